@@ -1,0 +1,132 @@
+//! Thin MuJoCo wrapper shared by every env: load, set state, step with a frame skip, read
+//! bodies. It mirrors Gymnasium's `MujocoEnv` so the dynamics match the reference exactly:
+//! `set_state` ends with `mj_forward`, a step writes `ctrl` then calls `mj_step` frame-skip
+//! times and nothing else (so `xpos` read after a step is, as in Gymnasium, the kinematics of
+//! the last sub-step's starting state).
+
+use crate::error::{Error, Result};
+use mujoco_rs::prelude::*;
+use std::sync::Arc;
+
+pub struct Sim {
+    env: &'static str,
+    model: Arc<MjModel>,
+    data: MjData<Arc<MjModel>>,
+    frame_skip: usize,
+}
+
+impl Sim {
+    pub fn from_xml_string(env: &'static str, source_desc: &str, xml: &str, frame_skip: usize) -> Result<Self> {
+        let model = MjModel::from_xml_string(xml).map_err(|e| Error::ModelLoad {
+            env,
+            source_desc: source_desc.to_string(),
+            message: format!("{e:?}"),
+        })?;
+        Ok(Self::from_model(env, Arc::new(model), frame_skip))
+    }
+
+    pub fn from_model(env: &'static str, model: Arc<MjModel>, frame_skip: usize) -> Self {
+        let data = MjData::new(model.clone());
+        Self { env, model, data, frame_skip }
+    }
+
+    pub fn model(&self) -> &MjModel {
+        &self.model
+    }
+
+    pub fn nq(&self) -> usize {
+        self.model.ffi().nq as usize
+    }
+
+    pub fn nv(&self) -> usize {
+        self.model.ffi().nv as usize
+    }
+
+    pub fn nu(&self) -> usize {
+        self.model.ffi().nu as usize
+    }
+
+    pub fn timestep(&self) -> f64 {
+        self.model.ffi().opt.timestep
+    }
+
+    pub fn frame_skip(&self) -> usize {
+        self.frame_skip
+    }
+
+    /// Control period.
+    pub fn dt(&self) -> f64 {
+        self.timestep() * self.frame_skip as f64
+    }
+
+    /// The model's default pose (Gymnasium's `init_qpos`).
+    pub fn init_qpos(&self) -> Vec<f64> {
+        self.model.qpos0().to_vec()
+    }
+
+    /// Actuator control ranges as (low, high) pairs.
+    pub fn ctrl_range(&self) -> Vec<[f64; 2]> {
+        self.model.actuator_ctrlrange().to_vec()
+    }
+
+    pub fn body_id(&self, name: &str) -> Result<usize> {
+        self.model.name_to_id(MjtObjBase::mjOBJ_BODY, name).ok_or_else(|| Error::Model {
+            env: self.env,
+            message: format!("model has no body named `{name}`"),
+        })
+    }
+
+    pub fn body_xpos(&self, body: usize) -> [f64; 3] {
+        self.data.xpos()[body]
+    }
+
+    pub fn qpos(&self) -> &[f64] {
+        self.data.qpos()
+    }
+
+    pub fn qvel(&self) -> &[f64] {
+        self.data.qvel()
+    }
+
+    pub fn qvel_mut(&mut self) -> &mut [f64] {
+        self.data.qvel_mut()
+    }
+
+    pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
+        let (nq, nv) = (self.nq(), self.nv());
+        if qpos.len() != nq {
+            return Err(Error::StateDim { env: self.env, what: "qpos", expected: nq, got: qpos.len() });
+        }
+        if qvel.len() != nv {
+            return Err(Error::StateDim { env: self.env, what: "qvel", expected: nv, got: qvel.len() });
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward();
+        Ok(())
+    }
+
+    /// Resets MuJoCo's data to the model defaults (time, warm starts, activations), then sets
+    /// the given state.
+    pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
+        self.data.reset();
+        self.set_state(qpos, qvel)
+    }
+
+    pub fn set_ctrl(&mut self, ctrl: &[f64]) {
+        self.data.ctrl_mut().copy_from_slice(ctrl);
+    }
+
+    /// Writes `ctrl` and advances `frame_skip` physics steps.
+    pub fn step(&mut self, ctrl: &[f64]) {
+        self.set_ctrl(ctrl);
+        for _ in 0..self.frame_skip {
+            self.data.step();
+        }
+    }
+
+    /// Raw `mj_step` once, for the bench's baseline.
+    pub fn raw_mj_step(&mut self) {
+        self.data.step();
+    }
+}

@@ -1,0 +1,11 @@
+//! subgoal: hierarchical, goal-conditioned offline RL with batched GPU hot loops.
+//!
+//! Layout: `env` (MuJoCo environments, mazes, vectorised runner), `report` (tables and
+//! pictures), `tour` (the environment tour behind `subgoal demo`).
+
+pub mod env;
+pub mod error;
+pub mod report;
+pub mod tour;
+
+pub use error::{Error, Result};

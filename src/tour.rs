@@ -1,0 +1,187 @@
+//! The environment tour behind `subgoal demo` (until the HiGOC demo replaces it): a short
+//! rollout in every environment, a summary table, and a picture of each maze with the path
+//! a scripted controller drove.
+//!
+//! Locomotion and antmaze use uniform random actions on the vectorised runner; maze2d uses the
+//! BFS-waypoint PD controller, so its rows show the goal being reached.
+
+use crate::env::maze::{MazeFrame, MazeGrid, WaypointPd};
+use crate::env::vector::VecEnv;
+use crate::env::{make, ENV_NAMES};
+use crate::error::Result;
+use crate::report::canvas::Canvas;
+use crate::report::table::Table;
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Debug, Clone)]
+pub struct TourRow {
+    pub env: &'static str,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub policy: &'static str,
+    pub steps: usize,
+    pub episodes_ended: usize,
+    pub mean_step_reward: f64,
+    pub success: Option<bool>,
+    pub steps_per_s: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct TourReport {
+    pub rows: Vec<TourRow>,
+    pub pictures: Vec<PathBuf>,
+}
+
+impl TourReport {
+    pub fn table(&self) -> String {
+        let mut t = Table::new(["env", "obs", "act", "policy", "steps", "ended", "reward/step", "goal reached", "steps/s"]);
+        for r in &self.rows {
+            t.row([
+                r.env.to_string(),
+                r.obs_dim.to_string(),
+                r.act_dim.to_string(),
+                r.policy.to_string(),
+                r.steps.to_string(),
+                r.episodes_ended.to_string(),
+                format!("{:.3}", r.mean_step_reward),
+                r.success.map_or("-".into(), |s| if s { "yes".into() } else { "no".into() }),
+                format!("{:.0}", r.steps_per_s),
+            ]);
+        }
+        t.render()
+    }
+}
+
+/// Runs the tour: `steps` env steps per environment, pictures under `out`.
+pub fn run(out: &Path, steps: usize, seed: u64) -> Result<TourReport> {
+    let mut rows = Vec::new();
+    let mut pictures = Vec::new();
+    for &name in ENV_NAMES {
+        let (row, trail) = if name.starts_with("maze2d") { scripted_maze2d(name, steps, seed)? } else { random_rollout(name, steps, seed)? };
+        if let Some((grid, frame, path, goal)) = trail {
+            let file = out.join(format!("{name}.png"));
+            draw_maze(&grid, frame, &path, goal).save_png(&file)?;
+            pictures.push(file);
+        }
+        rows.push(row);
+    }
+    Ok(TourReport { rows, pictures })
+}
+
+type Trail = Option<(MazeGrid, MazeFrame, Vec<[f64; 2]>, [f64; 2])>;
+
+fn random_rollout(name: &'static str, steps: usize, seed: u64) -> Result<(TourRow, Trail)> {
+    const COPIES: usize = 4;
+    let mut venv = VecEnv::new(name, COPIES, 0, seed)?;
+    let spec = venv.envs()[0].spec().clone();
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let mut actions = vec![0.0f32; COPIES * spec.act_dim];
+    let (mut ended, mut reward, mut success) = (0, 0.0, false);
+    let mut trail = vec![[venv.obs[0] as f64, venv.obs[1] as f64]];
+    let rounds = steps.div_ceil(COPIES);
+    let start = Instant::now();
+    for _ in 0..rounds {
+        for (i, a) in actions.iter_mut().enumerate() {
+            let d = i % spec.act_dim;
+            *a = rng.random_range(spec.action_low[d]..=spec.action_high[d]);
+        }
+        venv.step(&actions)?;
+        for i in 0..COPIES {
+            let o = venv.outcomes[i];
+            reward += o.reward as f64;
+            ended += venv.done(i) as usize;
+            success |= o.success.unwrap_or(false);
+        }
+        trail.push([venv.obs[0] as f64, venv.obs[1] as f64]);
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let total = rounds * COPIES;
+    let picture = if name.starts_with("antmaze") {
+        let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("antmaze-")).expect("antmaze layout");
+        let goal = venv.envs()[0].desired_goal().map(|g| [g[0] as f64, g[1] as f64]).unwrap_or_default();
+        Some((layout.grid(), MazeFrame::ANTMAZE, trail, goal))
+    } else {
+        None
+    };
+    let row = TourRow {
+        env: name,
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        policy: "random",
+        steps: total,
+        episodes_ended: ended,
+        mean_step_reward: reward / total as f64,
+        success: spec.goal.as_ref().map(|_| success),
+        steps_per_s: total as f64 / elapsed.max(1e-9),
+    };
+    Ok((row, picture))
+}
+
+fn scripted_maze2d(name: &'static str, steps: usize, seed: u64) -> Result<(TourRow, Trail)> {
+    let mut env = make(name)?;
+    let spec = env.spec().clone();
+    let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("maze2d-")).expect("maze2d layout");
+    let driver = WaypointPd::new(layout.grid(), MazeFrame::MAZE2D);
+    let goal = env.desired_goal().map(|g| [g[0] as f64, g[1] as f64]).expect("maze2d has a goal");
+    let mut obs = env.reset(seed);
+    let mut trail = vec![[obs[0] as f64, obs[1] as f64]];
+    let (mut reward, mut success, mut ended, mut taken) = (0.0, false, 0, 0);
+    let start = Instant::now();
+    for _ in 0..steps {
+        let a = driver.action([obs[0] as f64, obs[1] as f64], [obs[2] as f64, obs[3] as f64], goal);
+        let s = env.step(&a)?;
+        taken += 1;
+        reward += s.reward as f64;
+        success |= s.info.success.unwrap_or(false);
+        obs = s.obs;
+        trail.push([obs[0] as f64, obs[1] as f64]);
+        if s.terminated || s.truncated {
+            ended += 1;
+            break;
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let row = TourRow {
+        env: name,
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        policy: "bfs-waypoint pd",
+        steps: taken,
+        episodes_ended: ended,
+        mean_step_reward: reward / taken.max(1) as f64,
+        success: Some(success),
+        steps_per_s: taken as f64 / elapsed.max(1e-9),
+    };
+    Ok((row, Some((layout.grid(), MazeFrame::MAZE2D, trail, goal))))
+}
+
+/// Draws walls, the driven path (blue, start green) and the goal (red).
+pub fn draw_maze(grid: &MazeGrid, frame: MazeFrame, path: &[[f64; 2]], goal: [f64; 2]) -> Canvas {
+    const PX: f64 = 48.0;
+    let (w, h) = (grid.cols * PX as usize, grid.rows * PX as usize);
+    let mut canvas = Canvas::new(w, h, [245, 245, 240]);
+    for (r, c) in grid.wall_cells() {
+        let (x, y) = (c as i64 * PX as i64, r as i64 * PX as i64);
+        canvas.fill_rect(x, y, x + PX as i64, y + PX as i64, [110, 80, 50]);
+    }
+    // Picture coordinates: column → right, row → down, cell centres at (c + 0.5, r + 0.5)·PX.
+    let to_px = |xy: [f64; 2]| {
+        let (a, b) = ((xy[0] - frame.origin[0]) / frame.scale, (xy[1] - frame.origin[1]) / frame.scale);
+        let (row, col) = if frame.x_is_row { (a, b) } else { (b, a) };
+        ((col + 0.5) * PX, (row + 0.5) * PX)
+    };
+    for pair in path.windows(2) {
+        canvas.line(to_px(pair[0]), to_px(pair[1]), 3.0, [40, 90, 200]);
+    }
+    if let Some(&first) = path.first() {
+        let (x, y) = to_px(first);
+        canvas.disc(x, y, 7.0, [40, 160, 60]);
+    }
+    let (gx, gy) = to_px(goal);
+    // Drawn at the success radius (0.5 in env units).
+    canvas.disc(gx, gy, 0.5 / frame.scale * PX, [200, 40, 40]);
+    canvas
+}
