@@ -34,6 +34,48 @@ pub enum Error {
 
     #[error("I/O error on {}: {source}", path.display())]
     Io { path: PathBuf, #[source] source: std::io::Error },
+
+    /// A dataset file (D4RL or Minari HDF5, or Minari's metadata.json) that cannot be used:
+    /// names the file, the HDF5 key (or JSON key), the row where one is at fault, and the fix.
+    #[error("{}: `{key}`{}: {message}; fix: {fix}", path.display(), at_row(row))]
+    Dataset { path: PathBuf, key: String, row: Option<usize>, message: String, fix: String },
+
+    /// A data-layer config value (sampler, filter) that is out of range.
+    #[error("data config `{key}`: {message}; fix: {fix}")]
+    DataConfig { key: String, message: String, fix: String },
+
+    /// A device name (`--device`, a config's `device`) that is not cpu, wgpu or auto.
+    #[error("unknown device `{got}`; expected one of: cpu, wgpu, auto")]
+    DeviceChoice { got: String },
+
+    /// `wgpu` was asked for explicitly and no adapter could be opened.
+    #[error("no usable wgpu adapter: {reason}; fix: install a Vulkan driver (Debian's mesa-vulkan-drivers gives the lavapipe software adapter) or pass --device cpu")]
+    NoWgpuAdapter { reason: String },
+
+    /// A batch, observation or goal array whose length does not match the agent's dims.
+    #[error("{agent}: `{field}` has {got} values, expected {expected} ({what})")]
+    AgentInput { agent: &'static str, field: &'static str, expected: usize, got: usize, what: String },
+
+    /// An agent config value that is out of range.
+    #[error("{agent} config `{key}` = {value}: {message}")]
+    AgentConfig { agent: &'static str, key: &'static str, value: String, message: String },
+
+    /// A checkpoint folder that cannot be written or read, or that belongs to another agent.
+    #[error("checkpoint {}: `{key}`: {message}", path.display())]
+    Checkpoint { path: PathBuf, key: String, message: String },
+
+    /// Reading tensors back from the device (metrics, actions) failed.
+    #[error("device readback of {what} failed: {message}")]
+    Readback { what: &'static str, message: String },
+
+    /// Normaliser statistics that cannot be computed (no rows, ragged rows, non-finite values).
+    #[error("normaliser: {message}")]
+    Normalizer { message: String },
+}
+
+/// " row N" for errors that point at a row, "" otherwise.
+fn at_row(row: &Option<usize>) -> String {
+    row.map(|r| format!(" row {r}")).unwrap_or_default()
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

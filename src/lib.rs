@@ -3,6 +3,7 @@
 //! Layout: `env` (MuJoCo environments, mazes, vectorised runner), `report` (tables and
 //! pictures), `tour` (the environment tour behind `subgoal demo`).
 
+pub mod data;
 pub mod env;
 pub mod error;
 pub mod report;

@@ -28,6 +28,42 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Make a dataset by D4RL's procedure (maze2d) or by policy rollouts, as D4RL HDF5.
+    Collect {
+        #[arg(long)]
+        env: String,
+        /// Number of rows (D4RL used 1M / 2M / 4M for maze2d umaze / medium / large).
+        #[arg(long)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// `random`, or a run folder with a saved policy (arrives with the training loop).
+        #[arg(long, default_value = "random")]
+        policy: String,
+        /// Gaussian action noise σ (D4RL's noisy maze2d used 0.5).
+        #[arg(long)]
+        noise: Option<f64>,
+    },
+    /// Inspect or refine offline datasets (D4RL HDF5 files or Minari folders).
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Episodes, steps, per-episode return statistics (seed 003 Table 1) and flag counts.
+    Info { file: PathBuf },
+    /// Keep the episodes whose return is at least the given quantile ("refined dataset").
+    Filter {
+        #[arg(long, default_value_t = 0.5)]
+        quantile: f64,
+        input: PathBuf,
+        output: PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
@@ -73,6 +109,48 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             println!("summary: {}", summary.display());
         }
+        Command::Collect { env, steps, seed, out, policy, noise } => collect(&env, steps, seed, &out, &policy, noise)?,
+        Command::Dataset { command } => match command {
+            DatasetCommand::Info { file } => print!("{}", subgoal::data::info_report(&file)?),
+            DatasetCommand::Filter { quantile, input, output } => {
+                print!("{}", subgoal::data::filter_file(&input, &output, quantile)?);
+            }
+        },
     }
+    Ok(())
+}
+
+fn collect(env: &str, steps: usize, seed: u64, out: &std::path::Path, policy: &str, noise: Option<f64>) -> anyhow::Result<()> {
+    use subgoal::data::collect;
+    use subgoal::env::maze::MazeLayout;
+    let name = subgoal::env::canonical_name(env)
+        .ok_or_else(|| subgoal::Error::UnknownEnv { name: env.to_string(), known: ENV_NAMES.to_vec() })?;
+    if steps == 0 {
+        anyhow::bail!("--steps must be at least 1");
+    }
+    if policy != "random" {
+        anyhow::bail!(
+            "--policy {policy}: loading saved policies arrives with the training loop (issue 4); use --policy random for now"
+        );
+    }
+    let bar = indicatif::ProgressBar::new(steps as u64).with_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} rows {per_sec} eta {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("collect {name}"));
+    let ds = if let Some(layout) = name.strip_prefix("maze2d-") {
+        collect::collect_maze2d(MazeLayout::from_name(layout).expect("maze2d layout"), steps, seed, noise, &bar)?
+    } else if name.starts_with("antmaze-") {
+        anyhow::bail!(
+            "{name}: antmaze data needs a goal-reaching ant policy (D4RL's is not public); pass --policy RUN_DIR once one is trained"
+        );
+    } else {
+        collect::collect_rollouts(name, steps, seed, None, noise, &bar)?
+    };
+    bar.finish();
+    let source = ds.source().unwrap_or("subgoal collect").to_string();
+    subgoal::data::d4rl::save(out, &ds, &source)?;
+    println!("wrote {} ({} rows, {} episodes)", out.display(), ds.len(), ds.episodes().len());
     Ok(())
 }

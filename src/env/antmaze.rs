@@ -97,7 +97,12 @@ impl AntMaze {
 
     /// D4RL's evaluation goal sampler for this layout.
     pub fn eval_goal(layout: MazeLayout, rng: &mut SmallRng) -> [f64; 2] {
-        let [cx, cy] = MazeFrame::ANTMAZE.cell_center(layout.antmaze_goal_cell());
+        Self::eval_goal_at(layout.antmaze_goal_cell(), rng)
+    }
+
+    /// D4RL's goal sampler around any cell: centre + U(0, 1) + U(0, 0.5) per axis, ≥ 0.
+    pub fn eval_goal_at(cell: (usize, usize), rng: &mut SmallRng) -> [f64; 2] {
+        let [cx, cy] = MazeFrame::ANTMAZE.cell_center(cell);
         let x = cx + uniform(rng, 0.0, 1.0) + uniform(rng, 0.0, 0.5);
         let y = cy + uniform(rng, 0.0, 1.0) + uniform(rng, 0.0, 0.5);
         [x.max(0.0), y.max(0.0)]
