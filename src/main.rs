@@ -3,11 +3,15 @@
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use subgoal::env::{make, ENV_NAMES};
+use subgoal::env::{ENV_NAMES, make};
 use subgoal::report::table::Table;
 
 #[derive(Parser)]
-#[command(name = "subgoal", version, about = "Hierarchical, goal-conditioned offline RL")]
+#[command(
+    name = "subgoal",
+    version,
+    about = "Hierarchical, goal-conditioned offline RL"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -79,12 +83,24 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Envs => {
-            let mut t = Table::new(["env", "obs", "act", "action range", "max steps", "dt", "goal", "reference"]);
+            let mut t = Table::new([
+                "env",
+                "obs",
+                "act",
+                "action range",
+                "max steps",
+                "dt",
+                "goal",
+                "reference",
+            ]);
             for &name in ENV_NAMES {
                 let env = make(name)?;
                 let s = env.spec();
                 let range = format!("[{}, {}]", s.action_low[0], s.action_high[0]);
-                let goal = s.goal.as_ref().map_or("-".to_string(), |g| format!("xy, r={}", g.success_radius));
+                let goal = s
+                    .goal
+                    .as_ref()
+                    .map_or("-".to_string(), |g| format!("xy, r={}", g.success_radius));
                 t.row([
                     s.name.to_string(),
                     s.obs_dim.to_string(),
@@ -109,10 +125,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             println!("summary: {}", summary.display());
         }
-        Command::Collect { env, steps, seed, out, policy, noise } => collect(&env, steps, seed, &out, &policy, noise)?,
+        Command::Collect {
+            env,
+            steps,
+            seed,
+            out,
+            policy,
+            noise,
+        } => collect(&env, steps, seed, &out, &policy, noise)?,
         Command::Dataset { command } => match command {
             DatasetCommand::Info { file } => print!("{}", subgoal::data::info_report(&file)?),
-            DatasetCommand::Filter { quantile, input, output } => {
+            DatasetCommand::Filter {
+                quantile,
+                input,
+                output,
+            } => {
                 print!("{}", subgoal::data::filter_file(&input, &output, quantile)?);
             }
         },
@@ -120,11 +147,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn collect(env: &str, steps: usize, seed: u64, out: &std::path::Path, policy: &str, noise: Option<f64>) -> anyhow::Result<()> {
+fn collect(
+    env: &str,
+    steps: usize,
+    seed: u64,
+    out: &std::path::Path,
+    policy: &str,
+    noise: Option<f64>,
+) -> anyhow::Result<()> {
     use subgoal::data::collect;
     use subgoal::env::maze::MazeLayout;
-    let name = subgoal::env::canonical_name(env)
-        .ok_or_else(|| subgoal::Error::UnknownEnv { name: env.to_string(), known: ENV_NAMES.to_vec() })?;
+    let name = subgoal::env::canonical_name(env).ok_or_else(|| subgoal::Error::UnknownEnv {
+        name: env.to_string(),
+        known: ENV_NAMES.to_vec(),
+    })?;
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
     }
@@ -134,13 +170,21 @@ fn collect(env: &str, steps: usize, seed: u64, out: &std::path::Path, policy: &s
         );
     }
     let bar = indicatif::ProgressBar::new(steps as u64).with_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} rows {per_sec} eta {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:40}] {pos}/{len} rows {per_sec} eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
     );
     bar.set_message(format!("collect {name}"));
     let ds = if let Some(layout) = name.strip_prefix("maze2d-") {
-        collect::collect_maze2d(MazeLayout::from_name(layout).expect("maze2d layout"), steps, seed, noise, &bar)?
+        collect::collect_maze2d(
+            MazeLayout::from_name(layout).expect("maze2d layout"),
+            steps,
+            seed,
+            noise,
+            &bar,
+        )?
     } else if name.starts_with("antmaze-") {
         anyhow::bail!(
             "{name}: antmaze data needs a goal-reaching ant policy (D4RL's is not public); pass --policy RUN_DIR once one is trained"
@@ -151,6 +195,11 @@ fn collect(env: &str, steps: usize, seed: u64, out: &std::path::Path, policy: &s
     bar.finish();
     let source = ds.source().unwrap_or("subgoal collect").to_string();
     subgoal::data::d4rl::save(out, &ds, &source)?;
-    println!("wrote {} ({} rows, {} episodes)", out.display(), ds.len(), ds.episodes().len());
+    println!(
+        "wrote {} ({} rows, {} episodes)",
+        out.display(),
+        ds.len(),
+        ds.episodes().len()
+    );
     Ok(())
 }

@@ -7,7 +7,7 @@
 
 use crate::env::maze::{MazeFrame, MazeGrid, WaypointPd};
 use crate::env::vector::VecEnv;
-use crate::env::{make, ENV_NAMES};
+use crate::env::{ENV_NAMES, make};
 use crate::error::Result;
 use crate::report::canvas::Canvas;
 use crate::report::table::Table;
@@ -37,7 +37,17 @@ pub struct TourReport {
 
 impl TourReport {
     pub fn table(&self) -> String {
-        let mut t = Table::new(["env", "obs", "act", "policy", "steps", "ended", "reward/step", "goal reached", "steps/s"]);
+        let mut t = Table::new([
+            "env",
+            "obs",
+            "act",
+            "policy",
+            "steps",
+            "ended",
+            "reward/step",
+            "goal reached",
+            "steps/s",
+        ]);
         for r in &self.rows {
             t.row([
                 r.env.to_string(),
@@ -47,7 +57,8 @@ impl TourReport {
                 r.steps.to_string(),
                 r.episodes_ended.to_string(),
                 format!("{:.3}", r.mean_step_reward),
-                r.success.map_or("-".into(), |s| if s { "yes".into() } else { "no".into() }),
+                r.success
+                    .map_or("-".into(), |s| if s { "yes".into() } else { "no".into() }),
                 format!("{:.0}", r.steps_per_s),
             ]);
         }
@@ -60,7 +71,11 @@ pub fn run(out: &Path, steps: usize, seed: u64) -> Result<TourReport> {
     let mut rows = Vec::new();
     let mut pictures = Vec::new();
     for &name in ENV_NAMES {
-        let (row, trail) = if name.starts_with("maze2d") { scripted_maze2d(name, steps, seed)? } else { random_rollout(name, steps, seed)? };
+        let (row, trail) = if name.starts_with("maze2d") {
+            scripted_maze2d(name, steps, seed)?
+        } else {
+            random_rollout(name, steps, seed)?
+        };
         if let Some((grid, frame, path, goal)) = trail {
             let file = out.join(format!("{name}.png"));
             draw_maze(&grid, frame, &path, goal).save_png(&file)?;
@@ -100,8 +115,12 @@ fn random_rollout(name: &'static str, steps: usize, seed: u64) -> Result<(TourRo
     let elapsed = start.elapsed().as_secs_f64();
     let total = rounds * COPIES;
     let picture = if name.starts_with("antmaze") {
-        let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("antmaze-")).expect("antmaze layout");
-        let goal = venv.envs()[0].desired_goal().map(|g| [g[0] as f64, g[1] as f64]).unwrap_or_default();
+        let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("antmaze-"))
+            .expect("antmaze layout");
+        let goal = venv.envs()[0]
+            .desired_goal()
+            .map(|g| [g[0] as f64, g[1] as f64])
+            .unwrap_or_default();
         Some((layout.grid(), MazeFrame::ANTMAZE, trail, goal))
     } else {
         None
@@ -123,15 +142,23 @@ fn random_rollout(name: &'static str, steps: usize, seed: u64) -> Result<(TourRo
 fn scripted_maze2d(name: &'static str, steps: usize, seed: u64) -> Result<(TourRow, Trail)> {
     let mut env = make(name)?;
     let spec = env.spec().clone();
-    let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("maze2d-")).expect("maze2d layout");
+    let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("maze2d-"))
+        .expect("maze2d layout");
     let driver = WaypointPd::new(layout.grid(), MazeFrame::MAZE2D);
-    let goal = env.desired_goal().map(|g| [g[0] as f64, g[1] as f64]).expect("maze2d has a goal");
+    let goal = env
+        .desired_goal()
+        .map(|g| [g[0] as f64, g[1] as f64])
+        .expect("maze2d has a goal");
     let mut obs = env.reset(seed);
     let mut trail = vec![[obs[0] as f64, obs[1] as f64]];
     let (mut reward, mut success, mut ended, mut taken) = (0.0, false, 0, 0);
     let start = Instant::now();
     for _ in 0..steps {
-        let a = driver.action([obs[0] as f64, obs[1] as f64], [obs[2] as f64, obs[3] as f64], goal);
+        let a = driver.action(
+            [obs[0] as f64, obs[1] as f64],
+            [obs[2] as f64, obs[3] as f64],
+            goal,
+        );
         let s = env.step(&a)?;
         taken += 1;
         reward += s.reward as f64;
@@ -169,7 +196,10 @@ pub fn draw_maze(grid: &MazeGrid, frame: MazeFrame, path: &[[f64; 2]], goal: [f6
     }
     // Picture coordinates: column → right, row → down, cell centres at (c + 0.5, r + 0.5)·PX.
     let to_px = |xy: [f64; 2]| {
-        let (a, b) = ((xy[0] - frame.origin[0]) / frame.scale, (xy[1] - frame.origin[1]) / frame.scale);
+        let (a, b) = (
+            (xy[0] - frame.origin[0]) / frame.scale,
+            (xy[1] - frame.origin[1]) / frame.scale,
+        );
         let (row, col) = if frame.x_is_row { (a, b) } else { (b, a) };
         ((col + 0.5) * PX, (row + 0.5) * PX)
     };

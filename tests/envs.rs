@@ -3,14 +3,16 @@
 
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
+use subgoal::Error;
 use subgoal::env::maze::{MazeFrame, MazeLayout};
 use subgoal::env::vector::VecEnv;
-use subgoal::env::{canonical_name, make, Env, ENV_NAMES};
-use subgoal::Error;
+use subgoal::env::{ENV_NAMES, Env, canonical_name, make};
 
 fn random_action(env: &dyn Env, rng: &mut SmallRng) -> Vec<f32> {
     let s = env.spec();
-    (0..s.act_dim).map(|i| rng.random_range(s.action_low[i]..=s.action_high[i])).collect()
+    (0..s.act_dim)
+        .map(|i| rng.random_range(s.action_low[i]..=s.action_high[i]))
+        .collect()
 }
 
 #[test]
@@ -42,10 +44,17 @@ fn every_env_resets_and_steps_with_its_dims() {
             let a = random_action(env.as_ref(), &mut rng);
             let s = env.step(&a).unwrap();
             assert_eq!(s.obs.len(), obs_dim, "{name}");
-            assert!(s.obs.iter().all(|x| x.is_finite()) && s.reward.is_finite(), "{name}");
+            assert!(
+                s.obs.iter().all(|x| x.is_finite()) && s.reward.is_finite(),
+                "{name}"
+            );
         }
         assert_eq!(env.elapsed_steps(), 5);
-        assert_eq!(env.spec().goal.is_some(), name.contains("maze"), "{name} goal space");
+        assert_eq!(
+            env.spec().goal.is_some(),
+            name.contains("maze"),
+            "{name} goal space"
+        );
     }
 }
 
@@ -61,7 +70,11 @@ fn reset_is_deterministic_under_a_seed() {
         let mut rng = SmallRng::seed_from_u64(0);
         for _ in 0..20 {
             let act = random_action(a.as_ref(), &mut rng);
-            assert_eq!(a.step(&act).unwrap().obs, b.step(&act).unwrap().obs, "{name}");
+            assert_eq!(
+                a.step(&act).unwrap().obs,
+                b.step(&act).unwrap().obs,
+                "{name}"
+            );
         }
     }
 }
@@ -76,7 +89,10 @@ fn hopper_terminates_when_it_falls_and_halfcheetah_never_does() {
     assert!(env.step(&[0.0; 3]).unwrap().terminated);
 
     env.reset(0);
-    assert!(!env.step(&[0.0; 3]).unwrap().terminated, "upright hopper is healthy");
+    assert!(
+        !env.step(&[0.0; 3]).unwrap().terminated,
+        "upright hopper is healthy"
+    );
 
     let mut cheetah = make("halfcheetah").unwrap();
     cheetah.reset(0);
@@ -103,13 +119,20 @@ fn truncation_at_max_episode_steps() {
     env.reset(0);
     for t in 1..=50 {
         let s = env.step(&[0.0, 0.0]).unwrap();
-        assert_eq!(s.truncated, t == 50, "reacher truncates at step 50 only (t = {t})");
+        assert_eq!(
+            s.truncated,
+            t == 50,
+            "reacher truncates at step 50 only (t = {t})"
+        );
         assert!(!s.terminated);
     }
     assert_eq!(make("maze2d-umaze").unwrap().spec().max_episode_steps, 300);
     assert_eq!(make("maze2d-large").unwrap().spec().max_episode_steps, 800);
     assert_eq!(make("antmaze-umaze").unwrap().spec().max_episode_steps, 700);
-    assert_eq!(make("antmaze-medium").unwrap().spec().max_episode_steps, 1000);
+    assert_eq!(
+        make("antmaze-medium").unwrap().spec().max_episode_steps,
+        1000
+    );
     assert_eq!(make("hopper").unwrap().spec().max_episode_steps, 1000);
 }
 
@@ -118,7 +141,11 @@ fn bad_actions_are_errors_not_clips() {
     let mut env = make("hopper").unwrap();
     env.reset(0);
     match env.step(&[0.0, 0.0]) {
-        Err(Error::ActionDim { expected: 3, got: 2, .. }) => {}
+        Err(Error::ActionDim {
+            expected: 3,
+            got: 2,
+            ..
+        }) => {}
         other => panic!("expected ActionDim, got {other:?}"),
     }
     match env.step(&[0.0, f32::NAN, 0.0]) {
@@ -127,8 +154,15 @@ fn bad_actions_are_errors_not_clips() {
     }
     let mut maze = make("maze2d-umaze").unwrap();
     maze.reset(0);
-    assert!(matches!(maze.step(&[f32::INFINITY, 0.0]), Err(Error::NonFiniteAction { index: 0, .. })));
-    assert_eq!(env.elapsed_steps(), 0, "rejected actions do not advance the env");
+    assert!(matches!(
+        maze.step(&[f32::INFINITY, 0.0]),
+        Err(Error::NonFiniteAction { index: 0, .. })
+    ));
+    assert_eq!(
+        env.elapsed_steps(),
+        0,
+        "rejected actions do not advance the env"
+    );
 }
 
 #[test]
@@ -139,7 +173,10 @@ fn unknown_env_lists_the_known_ones() {
     for name in ENV_NAMES {
         assert!(msg.contains(name), "message lists {name}: {msg}");
     }
-    assert_eq!(canonical_name("antmaze-medium-diverse-v2"), Some("antmaze-medium"));
+    assert_eq!(
+        canonical_name("antmaze-medium-diverse-v2"),
+        Some("antmaze-medium")
+    );
     assert_eq!(canonical_name("maze2d-large-v1"), Some("maze2d-large"));
     assert_eq!(canonical_name("Hopper-v4"), Some("hopper"));
 }
@@ -156,8 +193,14 @@ fn maze2d_walls_stop_the_point_mass() {
         min_x = min_x.min(env.qpos()[0]);
     }
     // Sphere radius 0.1: the centre stays at the wall face + radius, up to soft-contact depth.
-    assert!(min_x > 0.3 + 0.05, "point mass went into the wall: x = {min_x}");
-    assert!(min_x < 0.45, "point mass should be pressed against the wall: x = {min_x}");
+    assert!(
+        min_x > 0.3 + 0.05,
+        "point mass went into the wall: x = {min_x}"
+    );
+    assert!(
+        min_x < 0.45,
+        "point mass should be pressed against the wall: x = {min_x}"
+    );
     // Without a wall the same push moves it far: open corridor along +y in row 1.
     env.set_state(&[0.8, 0.8], &[0.0, 0.0]).unwrap();
     for _ in 0..100 {
@@ -181,17 +224,32 @@ fn antmaze_walls_stop_the_ant() {
         min_x = min_x.min(env.qpos()[0]);
     }
     assert!(min_x > -2.0, "ant torso passed the wall face: x = {min_x}");
-    assert!(min_x < -1.0, "ant should have reached the wall: x = {min_x}");
+    assert!(
+        min_x < -1.0,
+        "ant should have reached the wall: x = {min_x}"
+    );
 }
 
 #[test]
 fn success_fires_within_half_a_unit() {
     let mut env = make("maze2d-medium").unwrap();
     env.reset(0);
-    let goal: Vec<f64> = env.desired_goal().unwrap().iter().map(|&g| g as f64).collect();
+    let goal: Vec<f64> = env
+        .desired_goal()
+        .unwrap()
+        .iter()
+        .map(|&g| g as f64)
+        .collect();
     assert_eq!(goal, vec![6.0, 6.0]);
-    for (dx, hit) in [(0.49, true), (0.3, true), (0.0, true), (0.51, false), (1.0, false)] {
-        env.set_state(&[goal[0] - dx, goal[1]], &[0.0, 0.0]).unwrap();
+    for (dx, hit) in [
+        (0.49, true),
+        (0.3, true),
+        (0.0, true),
+        (0.51, false),
+        (1.0, false),
+    ] {
+        env.set_state(&[goal[0] - dx, goal[1]], &[0.0, 0.0])
+            .unwrap();
         let s = env.step(&[0.0, 0.0]).unwrap();
         assert_eq!(s.info.success, Some(hit), "maze2d offset {dx}");
         assert_eq!(s.reward, if hit { 1.0 } else { 0.0 });
@@ -224,7 +282,11 @@ fn eval_goals_land_in_the_goal_cell() {
         for _ in 0..500 {
             let g = env.sample_eval_goal(&mut rng).unwrap();
             let cell = MazeFrame::ANTMAZE.cell_of(&grid, [g[0] as f64, g[1] as f64]);
-            assert_eq!(cell, Some(layout.antmaze_goal_cell()), "{layout:?} goal {g:?}");
+            assert_eq!(
+                cell,
+                Some(layout.antmaze_goal_cell()),
+                "{layout:?} goal {g:?}"
+            );
         }
         let maze2d = make(&format!("maze2d-{}", layout.name())).unwrap();
         let g = maze2d.sample_eval_goal(&mut rng).unwrap();
@@ -232,9 +294,18 @@ fn eval_goals_land_in_the_goal_cell() {
         assert_eq!(g, vec![r as f32, c as f32]);
     }
     // Goal centres from the reference: umaze (0, 8), medium (20, 20), large (32, 24).
-    assert_eq!(MazeFrame::ANTMAZE.cell_center(MazeLayout::UMaze.antmaze_goal_cell()), [0.0, 8.0]);
-    assert_eq!(MazeFrame::ANTMAZE.cell_center(MazeLayout::Medium.antmaze_goal_cell()), [20.0, 20.0]);
-    assert_eq!(MazeFrame::ANTMAZE.cell_center(MazeLayout::Large.antmaze_goal_cell()), [32.0, 24.0]);
+    assert_eq!(
+        MazeFrame::ANTMAZE.cell_center(MazeLayout::UMaze.antmaze_goal_cell()),
+        [0.0, 8.0]
+    );
+    assert_eq!(
+        MazeFrame::ANTMAZE.cell_center(MazeLayout::Medium.antmaze_goal_cell()),
+        [20.0, 20.0]
+    );
+    assert_eq!(
+        MazeFrame::ANTMAZE.cell_center(MazeLayout::Large.antmaze_goal_cell()),
+        [32.0, 24.0]
+    );
 }
 
 #[test]
@@ -277,6 +348,9 @@ fn missing_model_files_say_how_to_get_them() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("/nonexistent/subgoal-assets/hopper.xml"), "{err}");
+    assert!(
+        err.contains("/nonexistent/subgoal-assets/hopper.xml"),
+        "{err}"
+    );
     assert!(err.contains("tools/setup"), "{err}");
 }

@@ -5,7 +5,7 @@
 
 use serde::Deserialize;
 use std::path::PathBuf;
-use subgoal::env::{make, ENV_NAMES};
+use subgoal::env::{ENV_NAMES, make};
 
 #[derive(Deserialize)]
 struct Fixture {
@@ -34,12 +34,14 @@ fn close(a: f64, b: f64) -> bool {
 fn check(file: &str) {
     let path = fixture_dir().join(file);
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let fx: Fixture = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let fx: Fixture =
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     // Extra fixtures (`-wall`, `-goal`) are other rollouts of the same env.
     let name = fx.env.trim_end_matches("-wall").trim_end_matches("-goal");
     let mut env = make(name).unwrap();
     if let Some(goal) = &fx.goal {
-        env.set_desired_goal(&[goal[0] as f32, goal[1] as f32]).unwrap();
+        env.set_desired_goal(&[goal[0] as f32, goal[1] as f32])
+            .unwrap();
     }
     env.reset_to_state(&fx.qpos0, &fx.qvel0).unwrap();
     let mut obs = vec![0.0f32; env.spec().obs_dim];
@@ -53,17 +55,32 @@ fn check(file: &str) {
         let s = env.step(&a).unwrap();
         assert_eq!(s.obs.len(), fx.obs[t].len(), "{file}: obs dim");
         for (i, (&x, &y)) in s.obs.iter().zip(&fx.obs[t]).enumerate() {
-            assert!(close(x as f64, y), "{file} ({}): step {t} obs[{i}] = {x}, reference {y}", fx.reference);
+            assert!(
+                close(x as f64, y),
+                "{file} ({}): step {t} obs[{i}] = {x}, reference {y}",
+                fx.reference
+            );
         }
-        assert!(close(s.reward as f64, fx.rewards[t]), "{file}: step {t} reward {} vs {}", s.reward, fx.rewards[t]);
-        assert_eq!(s.terminated, fx.terminated[t], "{file}: step {t} terminated");
+        assert!(
+            close(s.reward as f64, fx.rewards[t]),
+            "{file}: step {t} reward {} vs {}",
+            s.reward,
+            fx.rewards[t]
+        );
+        assert_eq!(
+            s.terminated, fx.terminated[t],
+            "{file}: step {t} terminated"
+        );
     }
 }
 
 #[test]
 fn every_environment_has_a_fixture() {
     for name in ENV_NAMES {
-        assert!(fixture_dir().join(format!("{name}.json")).is_file(), "missing fixture for {name}");
+        assert!(
+            fixture_dir().join(format!("{name}.json")).is_file(),
+            "missing fixture for {name}"
+        );
     }
 }
 

@@ -23,8 +23,8 @@
 
 use super::dataset::{Dataset, DatasetParts, Infos, Rows};
 use crate::env::antmaze::AntMaze;
-use crate::env::maze::{bfs_path, MazeFrame, MazeGrid, MazeLayout};
-use crate::env::{make, Env};
+use crate::env::maze::{MazeFrame, MazeGrid, MazeLayout, bfs_path};
+use crate::env::{Env, make};
 use crate::error::Result;
 use indicatif::ProgressBar;
 use rand::rngs::SmallRng;
@@ -129,10 +129,18 @@ impl MazeWaypointController {
     /// Greedy rollout of Q-iteration values from `start` to `target` (grid cells, qpos frame).
     fn plan(&mut self, start: (i64, i64), target: (i64, i64), rng: &mut SmallRng) {
         let (rows, cols) = (self.grid.rows as i64, self.grid.cols as i64);
-        let free = |r: i64, c: i64| r >= 0 && c >= 0 && r < rows && c < cols && !self.grid.is_wall(r as usize, c as usize);
+        let free = |r: i64, c: i64| {
+            r >= 0 && c >= 0 && r < rows && c < cols && !self.grid.is_wall(r as usize, c as usize)
+        };
         let idx = |r: i64, c: i64| (r * cols + c) as usize;
         const MOVES: [(i64, i64); 5] = [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)];
-        let step = |r: i64, c: i64, m: (i64, i64)| if free(r + m.0, c + m.1) { (r + m.0, c + m.1) } else { (r, c) };
+        let step = |r: i64, c: i64, m: (i64, i64)| {
+            if free(r + m.0, c + m.1) {
+                (r + m.0, c + m.1)
+            } else {
+                (r, c)
+            }
+        };
         // Q(s, a) = R(s) + γ·max_a' Q(s', a'), reward on being at the target, 50 sweeps.
         let n = (rows * cols) as usize;
         let mut v = vec![0.0f64; n];
@@ -177,22 +185,38 @@ impl MazeWaypointController {
     }
 
     /// The action for `location`/`velocity` towards `target`, and whether the target is solved.
-    pub fn action(&mut self, location: [f64; 2], velocity: [f64; 2], target: [f64; 2], rng: &mut SmallRng) -> ([f64; 2], bool) {
+    pub fn action(
+        &mut self,
+        location: [f64; 2],
+        velocity: [f64; 2],
+        target: [f64; 2],
+        rng: &mut SmallRng,
+    ) -> ([f64; 2], bool) {
         let t = Self::gridify(target);
         if self.target != Some(t) {
             self.plan(Self::gridify(location), t, rng);
         }
         let tgt = [t.0 as f64, t.1 as f64];
-        let norm = |a: [f64; 2], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        let norm =
+            |a: [f64; 2], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
         let dist = norm(location, tgt);
         let vel_norm = norm(self.prev_loc, location);
         let not_solved = dist >= self.solve_thresh || vel_norm >= self.vel_thresh;
-        let next = if not_solved { self.waypoints[self.index.min(self.waypoints.len() - 1)] } else { tgt };
+        let next = if not_solved {
+            self.waypoints[self.index.min(self.waypoints.len() - 1)]
+        } else {
+            tgt
+        };
         let mut a = [0.0; 2];
         for i in 0..2 {
-            a[i] = (self.p_gain * (next[i] - location[i]) + self.d_gain * velocity[i]).clamp(-1.0, 1.0);
+            a[i] = (self.p_gain * (next[i] - location[i]) + self.d_gain * velocity[i])
+                .clamp(-1.0, 1.0);
         }
-        if not_solved && norm(location, next) < self.solve_thresh && vel_norm < self.vel_thresh && self.index + 1 < self.waypoints.len() {
+        if not_solved
+            && norm(location, next) < self.solve_thresh
+            && vel_norm < self.vel_thresh
+            && self.index + 1 < self.waypoints.len()
+        {
             self.index += 1;
         }
         self.prev_loc = location;
@@ -204,7 +228,10 @@ impl MazeWaypointController {
 fn random_target(grid: &MazeGrid, rng: &mut SmallRng) -> [f64; 2] {
     let cells = grid.free_cells();
     let (r, c) = cells[rng.random_range(0..cells.len())];
-    [r as f64 + rng.random_range(-0.1..0.1), c as f64 + rng.random_range(-0.1..0.1)]
+    [
+        r as f64 + rng.random_range(-0.1..0.1),
+        c as f64 + rng.random_range(-0.1..0.1),
+    ]
 }
 
 fn gaussian(rng: &mut SmallRng) -> f64 {
@@ -212,7 +239,13 @@ fn gaussian(rng: &mut SmallRng) -> f64 {
 }
 
 /// A maze2d dataset of `steps` rows by D4RL's procedure.
-pub fn collect_maze2d(layout: MazeLayout, steps: usize, seed: u64, noise: Option<f64>, progress: &ProgressBar) -> Result<Dataset> {
+pub fn collect_maze2d(
+    layout: MazeLayout,
+    steps: usize,
+    seed: u64,
+    noise: Option<f64>,
+    progress: &ProgressBar,
+) -> Result<Dataset> {
     let name = format!("maze2d-{}", layout.name());
     let mut env = make(&name)?;
     let grid = layout.grid();
@@ -228,7 +261,10 @@ pub fn collect_maze2d(layout: MazeLayout, steps: usize, seed: u64, noise: Option
     let mut obs = env.reset(seed);
     let mut ts = 0;
     for _ in 0..steps {
-        let (pos, vel) = ([obs[0] as f64, obs[1] as f64], [obs[2] as f64, obs[3] as f64]);
+        let (pos, vel) = (
+            [obs[0] as f64, obs[1] as f64],
+            [obs[2] as f64, obs[3] as f64],
+        );
         let (mut a, solved) = controller.action(pos, vel, target, &mut rng);
         if let Some(sigma) = noise {
             for x in &mut a {
@@ -239,11 +275,15 @@ pub fn collect_maze2d(layout: MazeLayout, steps: usize, seed: u64, noise: Option
         cols.push_state(env.as_ref(), &obs);
         let action = [a[0] as f32, a[1] as f32];
         cols.actions.extend_from_slice(&action);
-        let at_eval = ((pos[0] - eval_target[0]).powi(2) + (pos[1] - eval_target[1]).powi(2)).sqrt() <= 0.5;
+        let at_eval =
+            ((pos[0] - eval_target[0]).powi(2) + (pos[1] - eval_target[1]).powi(2)).sqrt() <= 0.5;
         cols.rewards.push(if at_eval { 1.0 } else { 0.0 });
         cols.terminals.push(false);
         cols.timeouts.push(done);
-        cols.goals.as_mut().unwrap().extend_from_slice(&[target[0] as f32, target[1] as f32]);
+        cols.goals
+            .as_mut()
+            .unwrap()
+            .extend_from_slice(&[target[0] as f32, target[1] as f32]);
         obs = env.step(&action)?.obs;
         ts += 1;
         if done {
@@ -252,7 +292,9 @@ pub fn collect_maze2d(layout: MazeLayout, steps: usize, seed: u64, noise: Option
         }
         progress.inc(1);
     }
-    cols.finish(&format!("subgoal collect {name} (D4RL maze2d procedure, seed {seed})"))
+    cols.finish(&format!(
+        "subgoal collect {name} (D4RL maze2d procedure, seed {seed})"
+    ))
 }
 
 /// Rollouts of `policy` (obs → action) with resets; `None` = uniform random actions.
@@ -273,11 +315,15 @@ pub fn collect_rollouts(
     for t in 0..steps {
         let mut action: Vec<f32> = match policy.as_mut() {
             Some(p) => p(&obs),
-            None => (0..spec.act_dim).map(|i| rng.random_range(spec.action_low[i]..=spec.action_high[i])).collect(),
+            None => (0..spec.act_dim)
+                .map(|i| rng.random_range(spec.action_low[i]..=spec.action_high[i]))
+                .collect(),
         };
         if let Some(sigma) = noise {
             for (i, x) in action.iter_mut().enumerate() {
-                *x = (*x as f64 + sigma * gaussian(&mut rng)).clamp(spec.action_low[i] as f64, spec.action_high[i] as f64) as f32;
+                *x = (*x as f64 + sigma * gaussian(&mut rng))
+                    .clamp(spec.action_low[i] as f64, spec.action_high[i] as f64)
+                    as f32;
             }
         }
         cols.push_state(env.as_ref(), &obs);
@@ -296,7 +342,9 @@ pub fn collect_rollouts(
         }
         progress.inc(1);
     }
-    cols.finish(&format!("subgoal collect {env_name} (rollouts, seed {seed})"))
+    cols.finish(&format!(
+        "subgoal collect {env_name} (rollouts, seed {seed})"
+    ))
 }
 
 /// How antmaze episodes choose their start and goal (D4RL's dataset variants).
@@ -315,7 +363,16 @@ fn play_cells(layout: MazeLayout) -> &'static [(usize, usize)] {
     match layout {
         MazeLayout::UMaze => &[(1, 3), (3, 1), (3, 3)],
         MazeLayout::Medium => &[(1, 6), (2, 4), (4, 1), (4, 6), (6, 3), (6, 6)],
-        MazeLayout::Large => &[(1, 4), (1, 10), (3, 6), (3, 10), (5, 4), (7, 1), (7, 6), (7, 9)],
+        MazeLayout::Large => &[
+            (1, 4),
+            (1, 10),
+            (3, 6),
+            (3, 10),
+            (5, 4),
+            (7, 1),
+            (7, 6),
+            (7, 9),
+        ],
     }
 }
 
@@ -365,7 +422,9 @@ pub fn collect_antmaze(
         let mut obs = vec![0.0f32; env.spec().obs_dim];
         env.observe(&mut obs);
         for t in 0..EPISODE.min(steps - row) {
-            let here = frame.cell_of(&grid, [obs[0] as f64, obs[1] as f64]).unwrap_or(start);
+            let here = frame
+                .cell_of(&grid, [obs[0] as f64, obs[1] as f64])
+                .unwrap_or(start);
             let path = bfs_path(&grid, here, goal_cell).unwrap_or_else(|| vec![goal_cell]);
             let waypoint = if path.len() > 1 {
                 let c = frame.cell_center(path[1]);
@@ -385,12 +444,17 @@ pub fn collect_antmaze(
             // only rewarded, the episode runs its full length.
             cols.terminals.push(false);
             cols.timeouts.push(t + 1 == EPISODE || row + 1 == steps);
-            cols.goals.as_mut().unwrap().extend_from_slice(&[goal[0] as f32, goal[1] as f32]);
+            cols.goals
+                .as_mut()
+                .unwrap()
+                .extend_from_slice(&[goal[0] as f32, goal[1] as f32]);
             obs = s.obs;
             row += 1;
             progress.inc(1);
         }
         episode += 1;
     }
-    cols.finish(&format!("subgoal collect {name} ({variant:?}, seed {seed})"))
+    cols.finish(&format!(
+        "subgoal collect {name} ({variant:?}, seed {seed})"
+    ))
 }

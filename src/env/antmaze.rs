@@ -13,13 +13,13 @@
 //! - reset: qpos0 + U(±0.1), qvel 0.1·N(0, 1), and a new evaluation goal: goal cell centre
 //!   + U(0, 1) + U(0, 0.5) per axis (clamped at 0), as the v2 envs do per episode.
 
-use super::maze::{antmaze_xml, uniform, MazeFrame, MazeGrid, MazeLayout};
+use super::maze::{MazeFrame, MazeGrid, MazeLayout, antmaze_xml, uniform};
 use super::maze2d::set_goal_checked;
 use super::sim::Sim;
-use super::{check_action, reset_rng, standard_normal, Env, EnvSpec, GoalSpec, StepOutcome};
+use super::{Env, EnvSpec, GoalSpec, StepOutcome, check_action, reset_rng, standard_normal};
 use crate::error::{Error, Result};
-use rand::rngs::SmallRng;
 use rand::Rng;
+use rand::rngs::SmallRng;
 
 pub const SUCCESS_RADIUS: f64 = 0.5;
 
@@ -59,9 +59,16 @@ impl AntMaze {
             act_dim: sim.nu(),
             action_low: vec![-1.0; sim.nu()],
             action_high: vec![1.0; sim.nu()],
-            max_episode_steps: if layout == MazeLayout::UMaze { 700 } else { 1000 },
+            max_episode_steps: if layout == MazeLayout::UMaze {
+                700
+            } else {
+                1000
+            },
             dt: sim.dt(),
-            goal: Some(GoalSpec { obs_indices: vec![0, 1], success_radius: SUCCESS_RADIUS as f32 }),
+            goal: Some(GoalSpec {
+                obs_indices: vec![0, 1],
+                success_radius: SUCCESS_RADIUS as f32,
+            }),
         };
         let init_qpos = sim.init_qpos();
         let goal = MazeFrame::ANTMAZE.cell_center(layout.antmaze_goal_cell());
@@ -124,10 +131,17 @@ impl Env for AntMaze {
         let goal = Self::eval_goal(self.layout, &mut rng);
         self.goal = goal;
         self.goal_f32 = [goal[0] as f32, goal[1] as f32];
-        let qpos: Vec<f64> = self.init_qpos.iter().map(|q| q + rng.random_range(-0.1..0.1)).collect();
-        let qvel: Vec<f64> =
-            (0..self.sim.nv()).map(|_| 0.1 * standard_normal(&mut rng)).collect();
-        self.sim.reset_to(&qpos, &qvel).expect("antmaze state has the model's dims");
+        let qpos: Vec<f64> = self
+            .init_qpos
+            .iter()
+            .map(|q| q + rng.random_range(-0.1..0.1))
+            .collect();
+        let qvel: Vec<f64> = (0..self.sim.nv())
+            .map(|_| 0.1 * standard_normal(&mut rng))
+            .collect();
+        self.sim
+            .reset_to(&qpos, &qvel)
+            .expect("antmaze state has the model's dims");
         self.elapsed = 0;
         self.observe(obs);
     }
@@ -158,27 +172,7 @@ impl Env for AntMaze {
         }
     }
 
-    fn qpos(&self) -> &[f64] {
-        self.sim.qpos()
-    }
-
-    fn qvel(&self) -> &[f64] {
-        self.sim.qvel()
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
-        self.sim.set_state(qpos, qvel)
-    }
-
-    fn elapsed_steps(&self) -> usize {
-        self.elapsed
-    }
-
-    fn reset_to_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
-        self.sim.reset_to(qpos, qvel)?;
-        self.elapsed = 0;
-        Ok(())
-    }
+    sim_state_methods!();
 
     fn desired_goal(&self) -> Option<&[f32]> {
         Some(&self.goal_f32)

@@ -12,7 +12,9 @@ const FIX: &str = "run `tools/setup` (extracts the reference MJCF files from the
 pub fn assets_dir() -> PathBuf {
     match std::env::var_os("SUBGOAL_ASSETS") {
         Some(dir) => PathBuf::from(dir),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".deps").join("assets"),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join(".deps")
+            .join("assets"),
     }
 }
 

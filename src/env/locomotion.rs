@@ -13,7 +13,7 @@
 //! - reacher: r = −|fingertip − target| − |a|², computed before the step as v4 does.
 
 use super::sim::Sim;
-use super::{check_action, reset_rng, standard_normal, Env, EnvSpec, StepOutcome};
+use super::{Env, EnvSpec, StepOutcome, check_action, reset_rng, standard_normal};
 use crate::error::Result;
 use rand::Rng;
 
@@ -150,7 +150,16 @@ impl Locomotion {
         };
         let init_qpos = sim.init_qpos();
         let ctrl = vec![0.0; sim.nu()];
-        let mut env = Self { task, spec, sim, init_qpos, ctrl, elapsed: 0, body_a, body_b };
+        let mut env = Self {
+            task,
+            spec,
+            sim,
+            init_qpos,
+            ctrl,
+            elapsed: 0,
+            body_a,
+            body_b,
+        };
         let (qpos, qvel) = (env.init_qpos.clone(), vec![0.0; env.sim.nv()]);
         env.sim.reset_to(&qpos, &qvel)?;
         Ok(env)
@@ -172,12 +181,8 @@ impl Locomotion {
                 let (z, angle) = (q[1], q[2]);
                 0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0
             }
-            Task::Ant => {
-                q.iter().chain(v).all(|s| s.is_finite()) && (0.2..=1.0).contains(&q[2])
-            }
-            Task::InvertedPendulum => {
-                q.iter().chain(v).all(|s| s.is_finite()) && q[1].abs() <= 0.2
-            }
+            Task::Ant => q.iter().chain(v).all(|s| s.is_finite()) && (0.2..=1.0).contains(&q[2]),
+            Task::InvertedPendulum => q.iter().chain(v).all(|s| s.is_finite()) && q[1].abs() <= 0.2,
             Task::HalfCheetah | Task::Reacher => true,
         }
     }
@@ -191,8 +196,11 @@ impl Env for Locomotion {
     fn reset_into(&mut self, seed: u64, obs: &mut [f32]) {
         let mut rng = reset_rng(seed);
         let (pos_noise, vel_noise) = self.task.reset_noise();
-        let mut qpos: Vec<f64> =
-            self.init_qpos.iter().map(|q| q + rng.random_range(-pos_noise..pos_noise)).collect();
+        let mut qpos: Vec<f64> = self
+            .init_qpos
+            .iter()
+            .map(|q| q + rng.random_range(-pos_noise..pos_noise))
+            .collect();
         let mut qvel: Vec<f64> = (0..self.sim.nv())
             .map(|_| match vel_noise {
                 QvelNoise::Uniform(h) => rng.random_range(-h..h),
@@ -212,7 +220,9 @@ impl Env for Locomotion {
             let m = qvel.len();
             qvel[m - 2..].fill(0.0);
         }
-        self.sim.reset_to(&qpos, &qvel).expect("reset state has the model's dims");
+        self.sim
+            .reset_to(&qpos, &qvel)
+            .expect("reset state has the model's dims");
         self.elapsed = 0;
         self.observe(obs);
     }
@@ -229,9 +239,17 @@ impl Env for Locomotion {
                 let x_before = self.sim.qpos()[0];
                 self.sim.step(&self.ctrl);
                 let forward = (self.sim.qpos()[0] - x_before) / dt;
-                let ctrl_cost = if self.task == Task::HalfCheetah { 0.1 } else { 1e-3 } * act_sq;
+                let ctrl_cost = if self.task == Task::HalfCheetah {
+                    0.1
+                } else {
+                    1e-3
+                } * act_sq;
                 // Healthy reward is paid every step: v4 terminates when unhealthy.
-                let healthy = if self.task == Task::HalfCheetah { 0.0 } else { 1.0 };
+                let healthy = if self.task == Task::HalfCheetah {
+                    0.0
+                } else {
+                    1.0
+                };
                 forward + healthy - ctrl_cost
             }
             Task::Ant => {
@@ -245,8 +263,12 @@ impl Env for Locomotion {
                 1.0
             }
             Task::Reacher => {
-                let (f, t) = (self.sim.body_xpos(self.body_a), self.sim.body_xpos(self.body_b));
-                let dist = ((f[0] - t[0]).powi(2) + (f[1] - t[1]).powi(2) + (f[2] - t[2]).powi(2)).sqrt();
+                let (f, t) = (
+                    self.sim.body_xpos(self.body_a),
+                    self.sim.body_xpos(self.body_b),
+                );
+                let dist =
+                    ((f[0] - t[0]).powi(2) + (f[1] - t[1]).powi(2) + (f[2] - t[2]).powi(2)).sqrt();
                 self.sim.step(&self.ctrl);
                 -dist - act_sq
             }
@@ -286,38 +308,23 @@ impl Env for Locomotion {
                 push(q[1].sin());
                 q[2..].iter().for_each(|&x| push(x));
                 v[..2].iter().for_each(|&x| push(x));
-                let (f, t) = (self.sim.body_xpos(self.body_a), self.sim.body_xpos(self.body_b));
+                let (f, t) = (
+                    self.sim.body_xpos(self.body_a),
+                    self.sim.body_xpos(self.body_b),
+                );
                 (0..3).for_each(|i| push(f[i] - t[i]));
             }
         }
     }
 
-    fn qpos(&self) -> &[f64] {
-        self.sim.qpos()
-    }
-
-    fn qvel(&self) -> &[f64] {
-        self.sim.qvel()
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
-        self.sim.set_state(qpos, qvel)
-    }
-
-    fn elapsed_steps(&self) -> usize {
-        self.elapsed
-    }
-
-    fn reset_to_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
-        self.sim.reset_to(qpos, qvel)?;
-        self.elapsed = 0;
-        Ok(())
-    }
+    sim_state_methods!();
 }
 
 impl std::fmt::Debug for Locomotion {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Locomotion").field("task", &self.task).field("elapsed", &self.elapsed).finish()
+        f.debug_struct("Locomotion")
+            .field("task", &self.task)
+            .field("elapsed", &self.elapsed)
+            .finish()
     }
 }
-

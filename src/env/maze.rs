@@ -21,8 +21,9 @@ pub enum MazeLayout {
 }
 
 const UMAZE: &[&str] = &["#####", "#OOO#", "###O#", "#OOO#", "#####"];
-const MEDIUM: &[&str] =
-    &["########", "#OO##OO#", "#OO#OOO#", "##OOO###", "#OO#OOO#", "#O#OO#O#", "#OOO#OO#", "########"];
+const MEDIUM: &[&str] = &[
+    "########", "#OO##OO#", "#OO#OOO#", "##OOO###", "#OO#OOO#", "#O#OO#O#", "#OOO#OO#", "########",
+];
 const LARGE: &[&str] = &[
     "############",
     "#OOOO#OOOOO#",
@@ -100,7 +101,11 @@ impl MazeGrid {
                 r.chars().map(|c| c == '#')
             })
             .collect();
-        Self { rows: rows.len(), cols, walls }
+        Self {
+            rows: rows.len(),
+            cols,
+            walls,
+        }
     }
 
     pub fn is_wall(&self, row: usize, col: usize) -> bool {
@@ -135,12 +140,27 @@ pub struct MazeFrame {
 }
 
 impl MazeFrame {
-    pub const MAZE2D: MazeFrame = MazeFrame { scale: 1.0, origin: [-0.2, -0.2], x_is_row: true };
-    pub const ANTMAZE: MazeFrame = MazeFrame { scale: 4.0, origin: [-4.0, -4.0], x_is_row: false };
+    pub const MAZE2D: MazeFrame = MazeFrame {
+        scale: 1.0,
+        origin: [-0.2, -0.2],
+        x_is_row: true,
+    };
+    pub const ANTMAZE: MazeFrame = MazeFrame {
+        scale: 4.0,
+        origin: [-4.0, -4.0],
+        x_is_row: false,
+    };
 
     pub fn cell_center(&self, (row, col): (usize, usize)) -> [f64; 2] {
-        let (a, b) = if self.x_is_row { (row, col) } else { (col, row) };
-        [self.origin[0] + a as f64 * self.scale, self.origin[1] + b as f64 * self.scale]
+        let (a, b) = if self.x_is_row {
+            (row, col)
+        } else {
+            (col, row)
+        };
+        [
+            self.origin[0] + a as f64 * self.scale,
+            self.origin[1] + b as f64 * self.scale,
+        ]
     }
 
     /// The cell containing xy (may be out of the grid: then `None`).
@@ -215,11 +235,19 @@ pub fn antmaze_xml(ant_xml: &str, grid: &MazeGrid) -> Option<String> {
 
 /// Uniform in [lo, hi), but returns lo when the interval is empty.
 pub(crate) fn uniform(rng: &mut SmallRng, lo: f64, hi: f64) -> f64 {
-    if hi > lo { rng.random_range(lo..hi) } else { lo }
+    if hi > lo {
+        rng.random_range(lo..hi)
+    } else {
+        lo
+    }
 }
 
 /// Shortest 4-connected path of free cells from `from` to `to` (both included), by BFS.
-pub fn bfs_path(grid: &MazeGrid, from: (usize, usize), to: (usize, usize)) -> Option<Vec<(usize, usize)>> {
+pub fn bfs_path(
+    grid: &MazeGrid,
+    from: (usize, usize),
+    to: (usize, usize),
+) -> Option<Vec<(usize, usize)>> {
     if grid.is_wall(from.0, from.1) || grid.is_wall(to.0, to.1) {
         return None;
     }
@@ -238,9 +266,18 @@ pub fn bfs_path(grid: &MazeGrid, from: (usize, usize), to: (usize, usize)) -> Op
             path.reverse();
             return Some(path);
         }
-        let neighbours = [(r.wrapping_sub(1), c), (r + 1, c), (r, c.wrapping_sub(1)), (r, c + 1)];
+        let neighbours = [
+            (r.wrapping_sub(1), c),
+            (r + 1, c),
+            (r, c.wrapping_sub(1)),
+            (r, c + 1),
+        ];
         for (nr, nc) in neighbours {
-            if nr < grid.rows && nc < grid.cols && !grid.is_wall(nr, nc) && prev[idx((nr, nc))] == usize::MAX {
+            if nr < grid.rows
+                && nc < grid.cols
+                && !grid.is_wall(nr, nc)
+                && prev[idx((nr, nc))] == usize::MAX
+            {
                 prev[idx((nr, nc))] = idx((r, c));
                 queue.push_back((nr, nc));
             }
@@ -260,12 +297,20 @@ pub struct WaypointPd {
 
 impl WaypointPd {
     pub fn new(grid: MazeGrid, frame: MazeFrame) -> Self {
-        Self { grid, frame, kp: 10.0, kd: 1.0 }
+        Self {
+            grid,
+            frame,
+            kp: 10.0,
+            kd: 1.0,
+        }
     }
 
     /// The next point to steer to from `pos` towards `goal`.
     pub fn waypoint(&self, pos: [f64; 2], goal: [f64; 2]) -> [f64; 2] {
-        let (Some(here), Some(there)) = (self.frame.cell_of(&self.grid, pos), self.frame.cell_of(&self.grid, goal)) else {
+        let (Some(here), Some(there)) = (
+            self.frame.cell_of(&self.grid, pos),
+            self.frame.cell_of(&self.grid, goal),
+        ) else {
             return goal;
         };
         match bfs_path(&self.grid, here, there) {

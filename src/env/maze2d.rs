@@ -8,12 +8,12 @@
 //! - reset: a random free cell + U(±0.1) on qpos, qvel = 0.1·N(0, 1);
 //! - the evaluation target is fixed: umaze (1, 1), medium (6, 6), large (7, 9).
 
-use super::maze::{maze2d_xml, MazeFrame, MazeGrid, MazeLayout};
+use super::maze::{MazeFrame, MazeGrid, MazeLayout, maze2d_xml};
 use super::sim::Sim;
-use super::{check_action, reset_rng, standard_normal, Env, EnvSpec, GoalSpec, StepOutcome};
+use super::{Env, EnvSpec, GoalSpec, StepOutcome, check_action, reset_rng, standard_normal};
 use crate::error::{Error, Result};
-use rand::rngs::SmallRng;
 use rand::Rng;
+use rand::rngs::SmallRng;
 
 pub const SUCCESS_RADIUS: f64 = 0.5;
 const QVEL_LIMIT: f64 = 5.0;
@@ -51,7 +51,10 @@ impl PointMaze {
                 MazeLayout::Large => 800,
             },
             dt: sim.dt(),
-            goal: Some(GoalSpec { obs_indices: vec![0, 1], success_radius: SUCCESS_RADIUS as f32 }),
+            goal: Some(GoalSpec {
+                obs_indices: vec![0, 1],
+                success_radius: SUCCESS_RADIUS as f32,
+            }),
         };
         let (r, c) = layout.maze2d_goal_cell();
         let target = [r as f64, c as f64];
@@ -97,12 +100,17 @@ impl Env for PointMaze {
         let mut rng = reset_rng(seed);
         let cells = self.grid.free_cells();
         let (r, c) = cells[rng.random_range(0..cells.len())];
-        let qpos = [r as f64 + rng.random_range(-0.1..0.1), c as f64 + rng.random_range(-0.1..0.1)];
+        let qpos = [
+            r as f64 + rng.random_range(-0.1..0.1),
+            c as f64 + rng.random_range(-0.1..0.1),
+        ];
         let mut qvel = [0.0; 2];
         for v in &mut qvel {
             *v = 0.1 * standard_normal(&mut rng);
         }
-        self.sim.reset_to(&qpos, &qvel).expect("maze2d state is 2 + 2");
+        self.sim
+            .reset_to(&qpos, &qvel)
+            .expect("maze2d state is 2 + 2");
         self.elapsed = 0;
         self.observe(obs);
     }
@@ -116,7 +124,10 @@ impl Env for PointMaze {
         // exceeds the limit that is the identity, so it is skipped.
         if self.sim.qvel().iter().any(|v| v.abs() > QVEL_LIMIT) {
             let qpos = [self.sim.qpos()[0], self.sim.qpos()[1]];
-            let qvel = [self.sim.qvel()[0].clamp(-QVEL_LIMIT, QVEL_LIMIT), self.sim.qvel()[1].clamp(-QVEL_LIMIT, QVEL_LIMIT)];
+            let qvel = [
+                self.sim.qvel()[0].clamp(-QVEL_LIMIT, QVEL_LIMIT),
+                self.sim.qvel()[1].clamp(-QVEL_LIMIT, QVEL_LIMIT),
+            ];
             self.sim.set_state(&qpos, &qvel)?;
         }
         self.sim.step(&self.ctrl);
@@ -139,27 +150,7 @@ impl Env for PointMaze {
         obs[3] = v[1] as f32;
     }
 
-    fn qpos(&self) -> &[f64] {
-        self.sim.qpos()
-    }
-
-    fn qvel(&self) -> &[f64] {
-        self.sim.qvel()
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
-        self.sim.set_state(qpos, qvel)
-    }
-
-    fn elapsed_steps(&self) -> usize {
-        self.elapsed
-    }
-
-    fn reset_to_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
-        self.sim.reset_to(qpos, qvel)?;
-        self.elapsed = 0;
-        Ok(())
-    }
+    sim_state_methods!();
 
     fn desired_goal(&self) -> Option<&[f32]> {
         Some(&self.target_f32)
@@ -177,12 +168,25 @@ impl Env for PointMaze {
 }
 
 /// Shared by both maze families: validate and store a 2-d goal.
-pub(crate) fn set_goal_checked(env: &'static str, goal: &[f32], f64_goal: &mut [f64; 2], f32_goal: &mut [f32; 2]) -> Result<()> {
+pub(crate) fn set_goal_checked(
+    env: &'static str,
+    goal: &[f32],
+    f64_goal: &mut [f64; 2],
+    f32_goal: &mut [f32; 2],
+) -> Result<()> {
     if goal.len() != 2 {
-        return Err(Error::StateDim { env, what: "goal", expected: 2, got: goal.len() });
+        return Err(Error::StateDim {
+            env,
+            what: "goal",
+            expected: 2,
+            got: goal.len(),
+        });
     }
     if goal.iter().any(|g| !g.is_finite()) {
-        return Err(Error::Model { env, message: format!("goal {goal:?} is not finite") });
+        return Err(Error::Model {
+            env,
+            message: format!("goal {goal:?} is not finite"),
+        });
     }
     *f64_goal = [goal[0] as f64, goal[1] as f64];
     *f32_goal = [goal[0], goal[1]];

@@ -5,6 +5,34 @@
 //! Observations are f32 in D4RL order; the MuJoCo state itself stays f64 so that a fixed
 //! action sequence from a fixed state reproduces the reference bit for bit.
 
+/// The `Env` methods that only delegate to a `sim: Sim` field and an `elapsed` counter,
+/// shared by every env type.
+macro_rules! sim_state_methods {
+    () => {
+        fn qpos(&self) -> &[f64] {
+            self.sim.qpos()
+        }
+
+        fn qvel(&self) -> &[f64] {
+            self.sim.qvel()
+        }
+
+        fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> $crate::error::Result<()> {
+            self.sim.set_state(qpos, qvel)
+        }
+
+        fn elapsed_steps(&self) -> usize {
+            self.elapsed
+        }
+
+        fn reset_to_state(&mut self, qpos: &[f64], qvel: &[f64]) -> $crate::error::Result<()> {
+            self.sim.reset_to(qpos, qvel)?;
+            self.elapsed = 0;
+            Ok(())
+        }
+    };
+}
+
 pub mod antmaze;
 pub mod assets;
 pub mod locomotion;
@@ -61,7 +89,12 @@ impl GoalSpec {
     }
 
     pub fn distance(&self, achieved: &[f32], desired: &[f32]) -> f32 {
-        achieved.iter().zip(desired).map(|(a, d)| (a - d) * (a - d)).sum::<f32>().sqrt()
+        achieved
+            .iter()
+            .zip(desired)
+            .map(|(a, d)| (a - d) * (a - d))
+            .sum::<f32>()
+            .sqrt()
     }
 
     pub fn is_success(&self, achieved: &[f32], desired: &[f32]) -> bool {
@@ -132,7 +165,13 @@ pub trait Env: Send {
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         let mut obs = vec![0.0; self.spec().obs_dim];
         let info = self.step_into(action, &mut obs)?;
-        Ok(Step { obs, reward: info.reward, terminated: info.terminated, truncated: info.truncated, info })
+        Ok(Step {
+            obs,
+            reward: info.reward,
+            terminated: info.terminated,
+            truncated: info.truncated,
+            info,
+        })
     }
 
     /// The goal the env currently rewards (mazes), else `None`.
@@ -141,7 +180,9 @@ pub trait Env: Send {
     }
 
     fn set_desired_goal(&mut self, _goal: &[f32]) -> Result<()> {
-        Err(Error::NotGoalConditioned { env: self.spec().name })
+        Err(Error::NotGoalConditioned {
+            env: self.spec().name,
+        })
     }
 
     /// Draws a goal from the D4RL evaluation-goal distribution (mazes), else `None`.
@@ -177,10 +218,14 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
         return Ok(Box::new(locomotion::Locomotion::new(task)?));
     }
     if let Some(layout) = canonical.strip_prefix("maze2d-") {
-        return Ok(Box::new(maze2d::PointMaze::new(maze::MazeLayout::from_name(layout).unwrap())?));
+        return Ok(Box::new(maze2d::PointMaze::new(
+            maze::MazeLayout::from_name(layout).unwrap(),
+        )?));
     }
     if let Some(layout) = canonical.strip_prefix("antmaze-") {
-        return Ok(Box::new(antmaze::AntMaze::new(maze::MazeLayout::from_name(layout).unwrap())?));
+        return Ok(Box::new(antmaze::AntMaze::new(
+            maze::MazeLayout::from_name(layout).unwrap(),
+        )?));
     }
     unreachable!("ENV_NAMES and make() disagree on {canonical}")
 }
@@ -189,8 +234,23 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
 pub fn canonical_name(name: &str) -> Option<&'static str> {
     let lower = name.trim().to_ascii_lowercase();
     let mut base = lower.as_str();
-    for suffix in ["-v0", "-v1", "-v2", "-v3", "-v4", "-dense", "-diverse", "-play", "-random", "-medium-replay", "-medium-expert", "-expert", "-replay"] {
-        if base.len() > suffix.len() && (base.starts_with("maze2d") || base.starts_with("antmaze")) {
+    for suffix in [
+        "-v0",
+        "-v1",
+        "-v2",
+        "-v3",
+        "-v4",
+        "-dense",
+        "-diverse",
+        "-play",
+        "-random",
+        "-medium-replay",
+        "-medium-expert",
+        "-expert",
+        "-replay",
+    ] {
+        if base.len() > suffix.len() && (base.starts_with("maze2d") || base.starts_with("antmaze"))
+        {
             base = base.strip_suffix(suffix).unwrap_or(base);
         }
     }
@@ -206,10 +266,18 @@ pub fn canonical_name(name: &str) -> Option<&'static str> {
 /// Shared action check: right length, every value finite.
 pub(crate) fn check_action(spec: &EnvSpec, action: &[f32]) -> Result<()> {
     if action.len() != spec.act_dim {
-        return Err(Error::ActionDim { env: spec.name, expected: spec.act_dim, got: action.len() });
+        return Err(Error::ActionDim {
+            env: spec.name,
+            expected: spec.act_dim,
+            got: action.len(),
+        });
     }
     if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
-        return Err(Error::NonFiniteAction { env: spec.name, index, value });
+        return Err(Error::NonFiniteAction {
+            env: spec.name,
+            index,
+            value,
+        });
     }
     Ok(())
 }

@@ -16,7 +16,12 @@ pub struct Sim {
 }
 
 impl Sim {
-    pub fn from_xml_string(env: &'static str, source_desc: &str, xml: &str, frame_skip: usize) -> Result<Self> {
+    pub fn from_xml_string(
+        env: &'static str,
+        source_desc: &str,
+        xml: &str,
+        frame_skip: usize,
+    ) -> Result<Self> {
         let model = MjModel::from_xml_string(xml).map_err(|e| Error::ModelLoad {
             env,
             source_desc: source_desc.to_string(),
@@ -27,7 +32,12 @@ impl Sim {
 
     pub fn from_model(env: &'static str, model: Arc<MjModel>, frame_skip: usize) -> Self {
         let data = MjData::new(model.clone());
-        Self { env, model, data, frame_skip }
+        Self {
+            env,
+            model,
+            data,
+            frame_skip,
+        }
     }
 
     pub fn model(&self) -> &MjModel {
@@ -70,10 +80,12 @@ impl Sim {
     }
 
     pub fn body_id(&self, name: &str) -> Result<usize> {
-        self.model.name_to_id(MjtObjBase::mjOBJ_BODY, name).ok_or_else(|| Error::Model {
-            env: self.env,
-            message: format!("model has no body named `{name}`"),
-        })
+        self.model
+            .name_to_id(MjtObjBase::mjOBJ_BODY, name)
+            .ok_or_else(|| Error::Model {
+                env: self.env,
+                message: format!("model has no body named `{name}`"),
+            })
     }
 
     pub fn body_xpos(&self, body: usize) -> [f64; 3] {
@@ -95,10 +107,20 @@ impl Sim {
     pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
         let (nq, nv) = (self.nq(), self.nv());
         if qpos.len() != nq {
-            return Err(Error::StateDim { env: self.env, what: "qpos", expected: nq, got: qpos.len() });
+            return Err(Error::StateDim {
+                env: self.env,
+                what: "qpos",
+                expected: nq,
+                got: qpos.len(),
+            });
         }
         if qvel.len() != nv {
-            return Err(Error::StateDim { env: self.env, what: "qvel", expected: nv, got: qvel.len() });
+            return Err(Error::StateDim {
+                env: self.env,
+                what: "qvel",
+                expected: nv,
+                got: qvel.len(),
+            });
         }
         self.data.qpos_mut().copy_from_slice(qpos);
         self.data.qvel_mut().copy_from_slice(qvel);

@@ -5,7 +5,7 @@
 //! single number. Finished copies auto-reset; their last observation is kept in
 //! `final_obs` so learners can bootstrap from it.
 
-use super::{make, Env, StepOutcome};
+use super::{Env, StepOutcome, make};
 use crate::error::{Error, Result};
 use rayon::prelude::*;
 
@@ -46,15 +46,25 @@ impl VecEnv {
     pub fn from_envs(envs: Vec<Box<dyn Env>>, threads: usize, seed: u64) -> Result<Self> {
         let n = envs.len();
         let (obs_dim, act_dim) = (envs[0].spec().obs_dim, envs[0].spec().act_dim);
-        if envs.iter().any(|e| e.spec().obs_dim != obs_dim || e.spec().act_dim != act_dim) {
-            return Err(Error::VecEnv("all copies must share observation and action dims".into()));
+        if envs
+            .iter()
+            .any(|e| e.spec().obs_dim != obs_dim || e.spec().act_dim != act_dim)
+        {
+            return Err(Error::VecEnv(
+                "all copies must share observation and action dims".into(),
+            ));
         }
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("subgoal-env-{i}"))
             .build()
             .map_err(|e| Error::VecEnv(format!("cannot start {threads} threads: {e}")))?;
-        let blank = StepOutcome { reward: 0.0, terminated: false, truncated: false, success: None };
+        let blank = StepOutcome {
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+            success: None,
+        };
         let mut v = Self {
             envs,
             episodes: vec![0; n],
@@ -101,9 +111,12 @@ impl VecEnv {
         let envs = &mut self.envs;
         let obs = &mut self.obs;
         self.pool.install(|| {
-            envs.par_iter_mut().zip(obs.par_chunks_mut(d)).enumerate().for_each(|(i, (env, o))| {
-                env.reset_into(episode_seed(seed, i, 0), o);
-            })
+            envs.par_iter_mut()
+                .zip(obs.par_chunks_mut(d))
+                .enumerate()
+                .for_each(|(i, (env, o))| {
+                    env.reset_into(episode_seed(seed, i, 0), o);
+                })
         });
         &self.obs
     }
@@ -121,8 +134,12 @@ impl VecEnv {
         }
         let seed = self.seed;
         let envs = &mut self.envs;
-        let (obs, final_obs, outcomes, episodes) =
-            (&mut self.obs, &mut self.final_obs, &mut self.outcomes, &mut self.episodes);
+        let (obs, final_obs, outcomes, episodes) = (
+            &mut self.obs,
+            &mut self.final_obs,
+            &mut self.outcomes,
+            &mut self.episodes,
+        );
         let errors: Vec<(usize, Error)> = self.pool.install(|| {
             envs.par_iter_mut()
                 .zip(obs.par_chunks_mut(d))

@@ -17,7 +17,11 @@ impl Canvas {
         for _ in 0..width * height {
             pixels.extend_from_slice(&background);
         }
-        Self { width, height, pixels }
+        Self {
+            width,
+            height,
+            pixels,
+        }
     }
 
     pub fn pixel(&self, x: usize, y: usize) -> Rgb {
@@ -58,7 +62,12 @@ impl Canvas {
         let steps = (len.ceil() as usize).max(1);
         for s in 0..=steps {
             let t = s as f64 / steps as f64;
-            self.disc(a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1), thickness / 2.0, color);
+            self.disc(
+                a.0 + t * (b.0 - a.0),
+                a.1 + t * (b.1 - a.1),
+                thickness / 2.0,
+                color,
+            );
         }
     }
 

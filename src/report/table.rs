@@ -9,7 +9,10 @@ pub struct Table {
 
 impl Table {
     pub fn new<S: Into<String>>(header: impl IntoIterator<Item = S>) -> Self {
-        Self { header: header.into_iter().map(Into::into).collect(), rows: Vec::new() }
+        Self {
+            header: header.into_iter().map(Into::into).collect(),
+            rows: Vec::new(),
+        }
     }
 
     pub fn row<S: Into<String>>(&mut self, cells: impl IntoIterator<Item = S>) {
@@ -28,14 +31,24 @@ impl Table {
             let cells: Vec<String> = (0..cols)
                 .map(|i| {
                     let cell = row.get(i).map(String::as_str).unwrap_or("");
-                    if i == 0 { format!("{cell:<w$}", w = width[i]) } else { format!("{cell:>w$}", w = width[i]) }
+                    if i == 0 {
+                        format!("{cell:<w$}", w = width[i])
+                    } else {
+                        format!("{cell:>w$}", w = width[i])
+                    }
                 })
                 .collect();
             cells.join("  ").trim_end().to_string()
         };
         let mut out = line(&self.header);
         out.push('\n');
-        out.push_str(&width.iter().map(|w| "-".repeat(*w)).collect::<Vec<_>>().join("  "));
+        out.push_str(
+            &width
+                .iter()
+                .map(|w| "-".repeat(*w))
+                .collect::<Vec<_>>()
+                .join("  "),
+        );
         for row in &self.rows {
             out.push('\n');
             out.push_str(&line(row));
