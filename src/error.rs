@@ -6,16 +6,32 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error("unknown environment `{name}`; known environments: {}", known.join(", "))]
-    UnknownEnv { name: String, known: Vec<&'static str> },
+    UnknownEnv {
+        name: String,
+        known: Vec<&'static str>,
+    },
 
     #[error("{env}: action has {got} values, expected {expected} (the env's action_dim)")]
-    ActionDim { env: &'static str, expected: usize, got: usize },
+    ActionDim {
+        env: &'static str,
+        expected: usize,
+        got: usize,
+    },
 
     #[error("{env}: action[{index}] = {value} is not finite; check the policy output for NaN/Inf")]
-    NonFiniteAction { env: &'static str, index: usize, value: f32 },
+    NonFiniteAction {
+        env: &'static str,
+        index: usize,
+        value: f32,
+    },
 
     #[error("{env}: {what} has {got} values, expected {expected}")]
-    StateDim { env: &'static str, what: &'static str, expected: usize, got: usize },
+    StateDim {
+        env: &'static str,
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
 
     #[error("{env}: this environment has no goal space (only the mazes are goal-conditioned)")]
     NotGoalConditioned { env: &'static str },
@@ -24,7 +40,11 @@ pub enum Error {
     AssetMissing { path: PathBuf, fix: &'static str },
 
     #[error("MuJoCo could not load the model for {env} ({source_desc}): {message}")]
-    ModelLoad { env: &'static str, source_desc: String, message: String },
+    ModelLoad {
+        env: &'static str,
+        source_desc: String,
+        message: String,
+    },
 
     #[error("{env}: {message}")]
     Model { env: &'static str, message: String },
@@ -32,37 +52,71 @@ pub enum Error {
     #[error("vectorised runner: {0}")]
     VecEnv(String),
 
+    #[error("planner: {message}")]
+    Planner { message: String },
+
     #[error("I/O error on {}: {source}", path.display())]
-    Io { path: PathBuf, #[source] source: std::io::Error },
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
 
     /// A dataset file (D4RL or Minari HDF5, or Minari's metadata.json) that cannot be used:
     /// names the file, the HDF5 key (or JSON key), the row where one is at fault, and the fix.
     #[error("{}: `{key}`{}: {message}; fix: {fix}", path.display(), at_row(row))]
-    Dataset { path: PathBuf, key: String, row: Option<usize>, message: String, fix: String },
+    Dataset {
+        path: PathBuf,
+        key: String,
+        row: Option<usize>,
+        message: String,
+        fix: String,
+    },
 
     /// A data-layer config value (sampler, filter) that is out of range.
     #[error("data config `{key}`: {message}; fix: {fix}")]
-    DataConfig { key: String, message: String, fix: String },
+    DataConfig {
+        key: String,
+        message: String,
+        fix: String,
+    },
 
     /// A device name (`--device`, a config's `device`) that is not cpu, wgpu or auto.
     #[error("unknown device `{got}`; expected one of: cpu, wgpu, auto")]
     DeviceChoice { got: String },
 
     /// `wgpu` was asked for explicitly and no adapter could be opened.
-    #[error("no usable wgpu adapter: {reason}; fix: install a Vulkan driver (Debian's mesa-vulkan-drivers gives the lavapipe software adapter) or pass --device cpu")]
+    #[error(
+        "no usable wgpu adapter: {reason}; fix: install a Vulkan driver (Debian's mesa-vulkan-drivers gives the lavapipe software adapter) or pass --device cpu"
+    )]
     NoWgpuAdapter { reason: String },
 
     /// A batch, observation or goal array whose length does not match the agent's dims.
     #[error("{agent}: `{field}` has {got} values, expected {expected} ({what})")]
-    AgentInput { agent: &'static str, field: &'static str, expected: usize, got: usize, what: String },
+    AgentInput {
+        agent: &'static str,
+        field: &'static str,
+        expected: usize,
+        got: usize,
+        what: String,
+    },
 
     /// An agent config value that is out of range.
     #[error("{agent} config `{key}` = {value}: {message}")]
-    AgentConfig { agent: &'static str, key: &'static str, value: String, message: String },
+    AgentConfig {
+        agent: &'static str,
+        key: &'static str,
+        value: String,
+        message: String,
+    },
 
     /// A checkpoint folder that cannot be written or read, or that belongs to another agent.
     #[error("checkpoint {}: `{key}`: {message}", path.display())]
-    Checkpoint { path: PathBuf, key: String, message: String },
+    Checkpoint {
+        path: PathBuf,
+        key: String,
+        message: String,
+    },
 
     /// Reading tensors back from the device (metrics, actions) failed.
     #[error("device readback of {what} failed: {message}")]
@@ -71,11 +125,46 @@ pub enum Error {
     /// Normaliser statistics that cannot be computed (no rows, ragged rows, non-finite values).
     #[error("normaliser: {message}")]
     Normalizer { message: String },
+
+    /// An experiment config (TOML) that cannot be used: names the file, the line where one
+    /// is known, and the fix.
+    #[error("{}{}: {message}; fix: {fix}", path.display(), at_line(line))]
+    Config {
+        path: PathBuf,
+        line: Option<usize>,
+        message: String,
+        fix: String,
+    },
+
+    /// Training produced a NaN or infinite value; the last good checkpoint (if any) is kept.
+    #[error(
+        "training stopped at step {step}: `{metric}` = {value} is not finite; {}; fix: lower the learning rates, check the dataset's rewards for huge values, or enable observation normalisation",
+        checkpoint.as_ref().map_or("no checkpoint was written yet".to_string(), |p| format!("the last good checkpoint is {}", p.display()))
+    )]
+    NonFinite {
+        metric: String,
+        step: u64,
+        value: f32,
+        checkpoint: Option<PathBuf>,
+    },
+
+    /// A run folder that cannot be resumed or evaluated.
+    #[error("run {}: {message}; fix: {fix}", path.display())]
+    Run {
+        path: PathBuf,
+        message: String,
+        fix: String,
+    },
 }
 
 /// " row N" for errors that point at a row, "" otherwise.
 fn at_row(row: &Option<usize>) -> String {
     row.map(|r| format!(" row {r}")).unwrap_or_default()
+}
+
+/// ":N" for errors that point at a line, "" otherwise.
+fn at_line(line: &Option<usize>) -> String {
+    line.map(|l| format!(":{l}")).unwrap_or_default()
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -6,6 +6,7 @@
 pub mod data;
 pub mod env;
 pub mod error;
+pub mod planner;
 pub mod report;
 pub mod tour;
 
