@@ -3,11 +3,15 @@
 //! Layout: `env` (MuJoCo environments, mazes, vectorised runner), `report` (tables and
 //! pictures), `tour` (the environment tour behind `subgoal demo`).
 
+pub mod agents;
 pub mod data;
 pub mod env;
 pub mod error;
+pub mod eval;
+pub mod nn;
 pub mod planner;
 pub mod report;
 pub mod tour;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -43,7 +43,7 @@ enum Command {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
-        /// `random`, or a run folder with a saved policy (arrives with the training loop).
+        /// `random`, or a `subgoal train` run folder whose checkpoint acts.
         #[arg(long, default_value = "random")]
         policy: String,
         /// Gaussian action noise σ (D4RL's noisy maze2d used 0.5).
@@ -54,6 +54,36 @@ enum Command {
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
+    },
+    /// Train an agent from a TOML experiment config (see configs/).
+    Train {
+        /// Experiment config; with --resume the run's own config.toml is used.
+        #[arg(long, required_unless_present = "resume")]
+        config: Option<PathBuf>,
+        /// Run folder: config.toml, metrics.jsonl, checkpoint/, plots/.
+        #[arg(long)]
+        out: PathBuf,
+        /// cpu | wgpu | auto (overrides train.device).
+        #[arg(long)]
+        device: Option<String>,
+        /// Overrides train.steps.
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Continue the run in --out from its checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Evaluate a run's checkpoint; prints a table and JSON.
+    Eval {
+        /// Run folder written by `subgoal train`.
+        #[arg(long)]
+        run: PathBuf,
+        /// Episodes (default: the run's train.eval_episodes).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// cpu | wgpu | auto (default: the run's train.device).
+        #[arg(long)]
+        device: Option<String>,
     },
 }
 
@@ -143,6 +173,50 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 print!("{}", subgoal::data::filter_file(&input, &output, quantile)?);
             }
         },
+        Command::Train {
+            config,
+            out,
+            device,
+            steps,
+            resume,
+        } => {
+            let opts = subgoal::train::TrainOptions {
+                config,
+                out,
+                device: device.map(|d| d.parse()).transpose()?,
+                steps,
+                resume,
+                stop_after: None,
+                quiet: false,
+            };
+            let s = subgoal::train::train(&opts)?;
+            println!(
+                "trained {} → step {} on {}",
+                s.run.display(),
+                s.step,
+                s.device
+            );
+            if let Some(r) = &s.last_eval {
+                print!("{}", r.table().render());
+            }
+            if let Some(c) = &s.checkpoint {
+                println!("checkpoint: {}", c.display());
+            }
+            println!("metrics: {}", s.run.join("metrics.jsonl").display());
+            for p in &s.plots {
+                println!("plot: {}", p.display());
+            }
+        }
+        Command::Eval {
+            run,
+            episodes,
+            device,
+        } => {
+            let device = device.map(|d| d.parse()).transpose()?;
+            let r = subgoal::train::eval_run(&run, episodes, device)?;
+            print!("{}", r.table().render());
+            println!("{}", serde_json::to_string(&r)?);
+        }
     }
     Ok(())
 }
@@ -164,11 +238,17 @@ fn collect(
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
     }
-    if policy != "random" {
-        anyhow::bail!(
-            "--policy {policy}: loading saved policies arrives with the training loop (issue 4); use --policy random for now"
-        );
-    }
+    // A saved policy: the checkpoint of a `subgoal train` run, acting deterministically.
+    let agent = if policy == "random" {
+        None
+    } else {
+        let run = std::path::Path::new(policy);
+        let dir = subgoal::train::checkpoint::checkpoint_dir(run).ok_or_else(|| {
+            anyhow::anyhow!("--policy {policy}: no checkpoint there; pass `random` or a `subgoal train --out` folder")
+        })?;
+        let device = subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
+        Some(subgoal::agents::registry::load_checkpoint(&dir, &device)?)
+    };
     let bar = indicatif::ProgressBar::new(steps as u64).with_style(
         indicatif::ProgressStyle::with_template(
             "{msg} [{bar:40}] {pos}/{len} rows {per_sec} eta {eta}",
@@ -177,7 +257,20 @@ fn collect(
         .progress_chars("=> "),
     );
     bar.set_message(format!("collect {name}"));
-    let ds = if let Some(layout) = name.strip_prefix("maze2d-") {
+    let ds = if name.starts_with("antmaze-") {
+        anyhow::bail!(
+            "{name}: antmaze data needs a goal-reaching ant policy (D4RL's is not public); `collect::collect_antmaze` drives one once trained"
+        );
+    } else if let Some(agent) = agent {
+        if agent.dims().goal_dim != 0 {
+            anyhow::bail!("--policy {policy}: a goal-conditioned agent needs a goal; collect rolls out goal-free policies");
+        }
+        if agent.dims().obs_dim != subgoal::env::make(name)?.spec().obs_dim {
+            anyhow::bail!("--policy {policy}: the agent was trained for another observation size than {name}'s");
+        }
+        let mut act = |obs: &[f32]| agent.act(obs, None, true).expect("dims checked above");
+        collect::collect_rollouts(name, steps, seed, Some(&mut act), noise, &bar)?
+    } else if let Some(layout) = name.strip_prefix("maze2d-") {
         collect::collect_maze2d(
             MazeLayout::from_name(layout).expect("maze2d layout"),
             steps,
@@ -185,10 +278,6 @@ fn collect(
             noise,
             &bar,
         )?
-    } else if name.starts_with("antmaze-") {
-        anyhow::bail!(
-            "{name}: antmaze data needs a goal-reaching ant policy (D4RL's is not public); pass --policy RUN_DIR once one is trained"
-        );
     } else {
         collect::collect_rollouts(name, steps, seed, None, noise, &bar)?
     };

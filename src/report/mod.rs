@@ -1,6 +1,7 @@
 //! Reporting: plain-text tables and raster pictures written atomically.
 
 pub mod canvas;
+pub mod plot;
 pub mod table;
 
 use crate::error::{Error, Result};

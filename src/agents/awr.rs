@@ -1,0 +1,431 @@
+//! Advantage-Weighted Regression (AWR), offline, with the partially bootstrapped returns of
+//! seed 003 ("bootstrap-AWR").
+//!
+//! Peng, Kumar, Zhang, Levine, "Advantage-Weighted Regression: Simple and Scalable Off-Policy
+//! Reinforcement Learning", 2019 (arXiv:1910.00177); seed 003 §2.2.
+//!
+//! - Value: L_V = E_D[(R_t − V(s_t))²]
+//! - Actor: L_π = −E_D[w_t · log π(a_t|s_t)],  w_t = min(exp((R_t − V(s_t)) / β), w_max)
+//!   (β = 1, w_max = 20 as in the paper; the advantage is a constant for the actor)
+//!
+//! Returns R_t (per dataset row, precomputed by the training loop from whole episodes):
+//! - Monte Carlo, [`discounted_returns`]: R_t = r_t + γ·R_{t+1}, R_T = r_T at an episode end.
+//! - Partially bootstrapped, [`bootstrapped_returns`]:
+//!   R_t = r_t + γ·((1 − w)·R_{t+1} + w·V(s_{t+1})), and at an episode end
+//!   R_T = r_T + γ·(1 − terminal_T)·V(s_{T+1}) (a time-limit end bootstraps, a terminal does
+//!   not). w = [`AwrConfig::bootstrap_w`], 0.05 as the report's text chose from
+//!   {0, 0.05, 0.1, 0.2, 0.5}; the code it shows (its Figure 2) used 0.5, and bootstrapped
+//!   the last step of its buffer with V of that step's own state. V changes as it trains: the
+//!   report recomputed these returns with the current V each iteration; [`Awr::values`] gives
+//!   V on a dataset for that. w = 0 with terminal ends is the Monte Carlo return.
+//!
+//! Implementation notes:
+//! - [`Awr::update_with_returns`] takes R for the batch rows. [`Agent::update`], which only
+//!   sees a [`Batch`] (no per-row returns), uses the one-step target R = r + γ·m·V(s')
+//!   evaluated on a graph-free snapshot of V (the w = 1 limit of the recursion, for a row
+//!   whose R_{t+1} is not known).
+//! - Actor: CORL IQL's Gaussian (μ = tanh(net), free log-std), so AWR and IQL differ only
+//!   in the advantage; both losses share one backward pass (no shared parameters).
+//! - Adam for both networks (the paper used SGD with momentum, policy 5e-5, value 1e-2); the
+//!   defaults here are Adam 5e-5 for the actor and 1e-3 for the value.
+
+use super::{
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, load_module,
+    normal_noise, param_norm, read_actions, read_meta, same_arch, save_module, upload_act_inputs,
+    write_checkpoint, write_meta,
+};
+use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
+use crate::nn::critic::ValueNet;
+use crate::nn::mlp::MlpConfig;
+use crate::nn::normalizer::InputNormalizer;
+use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
+use crate::nn::{tensor1, tensor2};
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::Mutex;
+
+pub const NAME: &str = "awr";
+
+/// AWR hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AwrConfig {
+    /// γ (of the one-step fallback target; the return functions take it as an argument).
+    pub discount: f64,
+    /// Temperature β of exp(A / β).
+    pub beta: f64,
+    /// w_max, the upper clip of the weights.
+    pub weight_clip: f64,
+    /// w of the partially bootstrapped returns (see the module docs).
+    pub bootstrap_w: f64,
+    pub actor_lr: f64,
+    pub value_lr: f64,
+    pub actor: MlpConfig,
+    pub value: MlpConfig,
+    /// Seeds initialisation and acting noise.
+    pub seed: u64,
+}
+
+impl Default for AwrConfig {
+    fn default() -> Self {
+        Self {
+            discount: 0.99,
+            beta: 1.0,
+            weight_clip: 20.0,
+            bootstrap_w: 0.05,
+            actor_lr: 5e-5,
+            value_lr: 1e-3,
+            actor: MlpConfig::default(),
+            value: MlpConfig::default(),
+            seed: 0,
+        }
+    }
+}
+
+impl AwrConfig {
+    pub fn check(&self) -> Result<()> {
+        let bad = |key: &'static str, value: f64, message: &str| {
+            Err(Error::AgentConfig {
+                agent: NAME,
+                key,
+                value: value.to_string(),
+                message: message.into(),
+            })
+        };
+        if !(0.0..=1.0).contains(&self.discount) {
+            return bad("discount", self.discount, "must lie in [0, 1]");
+        }
+        if !(self.beta > 0.0 && self.beta.is_finite()) {
+            return bad("beta", self.beta, "the temperature must be positive");
+        }
+        if !(self.weight_clip > 0.0) {
+            return bad("weight_clip", self.weight_clip, "must be positive");
+        }
+        if !(0.0..=1.0).contains(&self.bootstrap_w) {
+            return bad("bootstrap_w", self.bootstrap_w, "must lie in [0, 1]");
+        }
+        for (key, lr) in [("actor_lr", self.actor_lr), ("value_lr", self.value_lr)] {
+            if !(lr > 0.0 && lr.is_finite()) {
+                return bad(key, lr, "learning rates must be positive");
+            }
+        }
+        self.actor.check(NAME, "actor")?;
+        self.value.check(NAME, "value")
+    }
+
+    fn gaussian(&self) -> GaussianConfig {
+        GaussianConfig {
+            net: self.actor.clone(),
+            squash: Squash::TanhMean,
+            state_independent_std: true,
+        }
+    }
+}
+
+fn check_lengths(what: &'static str, n: usize, others: &[(&'static str, usize)]) -> Result<()> {
+    for &(field, got) in others {
+        if got != n {
+            return Err(Error::AgentInput {
+                agent: NAME,
+                field,
+                expected: n,
+                got,
+                what: format!("one value per row of `{what}`"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Monte Carlo returns R_t = r_t + γ·R_{t+1}, restarting after every `episode_ends[t]`
+/// (true on the last row of an episode; the final row always ends one).
+pub fn discounted_returns(rewards: &[f32], episode_ends: &[bool], gamma: f64) -> Result<Vec<f32>> {
+    check_lengths(
+        "rewards",
+        rewards.len(),
+        &[("episode_ends", episode_ends.len())],
+    )?;
+    let mut out = vec![0.0f32; rewards.len()];
+    let mut next = 0.0f64;
+    for t in (0..rewards.len()).rev() {
+        if episode_ends[t] {
+            next = 0.0;
+        }
+        next = rewards[t] as f64 + gamma * next;
+        out[t] = next as f32;
+    }
+    Ok(out)
+}
+
+/// Partially bootstrapped returns (seed 003): R_t = r_t + γ·((1 − w)·R_{t+1} + w·V(s_{t+1})),
+/// and R_T = r_T + γ·(1 − terminal_T)·V(s_{T+1}) on the last row of an episode.
+/// `next_values[t]` is V(s_{t+1}) (the value of row t's next observation).
+pub fn bootstrapped_returns(
+    rewards: &[f32],
+    episode_ends: &[bool],
+    terminals: &[bool],
+    next_values: &[f32],
+    gamma: f64,
+    w: f64,
+) -> Result<Vec<f32>> {
+    check_lengths(
+        "rewards",
+        rewards.len(),
+        &[
+            ("episode_ends", episode_ends.len()),
+            ("terminals", terminals.len()),
+            ("next_values", next_values.len()),
+        ],
+    )?;
+    let mut out = vec![0.0f32; rewards.len()];
+    let mut next_return = 0.0f64;
+    for t in (0..rewards.len()).rev() {
+        let v = next_values[t] as f64;
+        let r = rewards[t] as f64;
+        let ret = if episode_ends[t] || t + 1 == rewards.len() {
+            r + if terminals[t] { 0.0 } else { gamma * v }
+        } else {
+            r + gamma * ((1.0 - w) * next_return + w * v)
+        };
+        out[t] = ret as f32;
+        next_return = ret;
+    }
+    Ok(out)
+}
+
+/// w_t = min(exp(A_t / β), w_max), A a constant: `[B]` → `[B]`.
+pub fn awr_weights(advantage: Tensor<1>, beta: f64, clip: f64) -> Tensor<1> {
+    advantage.detach().div_scalar(beta).exp().clamp_max(clip)
+}
+
+/// −mean(w · log π(a|s)): `[B]`, `[B]` → `[1]`.
+pub fn awr_actor_loss(weights: Tensor<1>, log_probs: Tensor<1>) -> Tensor<1> {
+    (weights * log_probs).mean().neg()
+}
+
+/// The AWR agent.
+pub struct Awr {
+    config: AwrConfig,
+    dims: AgentDims,
+    norm: InputNormalizer,
+    inner: Device,
+    train: Device,
+    actor: Slot<GaussianPolicy>,
+    value: Slot<ValueNet>,
+    actor_optim: Adam,
+    value_optim: Adam,
+    steps: u64,
+    act_rng: Mutex<SmallRng>,
+}
+
+const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+
+impl Awr {
+    pub fn new(
+        config: AwrConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        config.check()?;
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let mut rng = SmallRng::seed_from_u64(config.seed);
+        let AgentDims {
+            obs_dim,
+            act_dim,
+            goal_dim,
+        } = dims;
+        let actor = GaussianPolicy::new(
+            obs_dim,
+            goal_dim,
+            act_dim,
+            &config.gaussian(),
+            &train,
+            &mut rng,
+        );
+        let value = ValueNet::new(obs_dim, goal_dim, &config.value, &train, &mut rng);
+        Ok(Self {
+            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            actor: Slot::new(actor),
+            value: Slot::new(value),
+            config,
+            dims,
+            norm,
+            inner: device.clone().without_autodiff(),
+            train: train.clone(),
+            actor_optim: Adam::new(&train),
+            value_optim: Adam::new(&train),
+            steps: 0,
+        })
+    }
+
+    pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        let meta: CheckpointMeta<AwrConfig> = read_meta(dir, NAME, None)?;
+        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
+        agent.load(dir)?;
+        Ok(agent)
+    }
+
+    pub fn config(&self) -> &AwrConfig {
+        &self.config
+    }
+
+    pub fn value(&self) -> &ValueNet {
+        &self.value
+    }
+
+    /// V(s, g) for `obs` `[B, obs_dim]` (raw, normalised here), e.g. to refresh
+    /// [`bootstrapped_returns`] on a dataset.
+    pub fn values(&self, obs: &[f32], goals: Option<&[f32]>) -> Result<Vec<f32>> {
+        let (_, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let v = self.value.valid().forward(obs, goals);
+        v.try_into_vec_as::<f32>().map_err(|e| Error::Readback {
+            what: "values",
+            message: format!("{e:?}"),
+        })
+    }
+
+    /// One gradient step with the given per-row returns R (`[batch_size]`).
+    pub fn update_with_returns(&mut self, batch: &Batch, returns: &[f32]) -> Result<Metrics> {
+        batch.check(NAME, self.dims)?;
+        check_lengths(
+            "batch rows",
+            batch.batch_size,
+            &[("returns", returns.len())],
+        )?;
+        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        let r = tensor1(returns, &self.inner);
+        self.step(b, r)
+    }
+
+    fn step(&mut self, b: DeviceBatch, returns: Tensor<1>) -> Result<Metrics> {
+        let c = &self.config;
+        let goals = || b.goals.clone();
+        let v = self.value.forward(b.obs.clone(), goals());
+        let value_loss = (returns.clone() - v.clone()).square().mean();
+        let advantage = returns.clone() - v.clone().detach();
+        let weights = awr_weights(advantage.clone(), c.beta, c.weight_clip);
+        let log_probs = self
+            .actor
+            .log_prob(b.obs.clone(), goals(), b.actions.clone());
+        let actor_loss = awr_actor_loss(weights.clone(), log_probs);
+
+        let mut grads = (value_loss.clone() + actor_loss.clone()).backward();
+        let value_grads = GradientsParams::from_module(&mut grads, &*self.value);
+        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
+        drop(grads);
+        let (value_lr, actor_lr) = (c.value_lr, c.actor_lr);
+        self.value
+            .replace_with(|m| self.value_optim.step(value_lr, m, value_grads));
+        self.actor
+            .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
+        self.steps += 1;
+
+        let mut m = Metrics::default();
+        m.push("value_loss", value_loss);
+        m.push("actor_loss", actor_loss);
+        m.push("v_mean", v.mean());
+        m.push("return_mean", returns.mean());
+        m.push("advantage_mean", advantage.mean());
+        m.push("weight_mean", weights.clone().mean());
+        m.push("weight_max", weights.max());
+        Ok(m)
+    }
+}
+
+impl Agent for Awr {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// One step with the one-step target R = r + γ·m·V(s') (see the module docs).
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        batch.check(NAME, self.dims)?;
+        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        let next_v = self
+            .value
+            .valid()
+            .forward(b.next_obs.clone(), b.goals.clone());
+        let returns = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(self.config.discount);
+        self.step(b, returns)
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let (rows, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let actor = self.actor.valid();
+        let actions = if deterministic {
+            actor.deterministic(obs, goals)
+        } else {
+            let noise = {
+                let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+                normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
+            };
+            actor
+                .sample(
+                    obs,
+                    goals,
+                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
+                )
+                .0
+        };
+        read_actions(actions)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        write_checkpoint(dir, |tmp| {
+            let meta = CheckpointMeta {
+                agent: NAME.into(),
+                format: super::CHECKPOINT_FORMAT,
+                dims: self.dims,
+                steps: self.steps,
+                seed: self.config.seed,
+                config: self.config.clone(),
+                normalizer: self.norm.clone(),
+            };
+            write_meta(tmp, &meta)?;
+            save_module(&*self.actor, tmp, "actor.bpk")?;
+            save_module(&*self.value, tmp, "value.bpk")
+        })
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        let meta: CheckpointMeta<AwrConfig> = read_meta(dir, NAME, Some(self.dims))?;
+        same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
+        same_arch(dir, "value", &self.config.value, &meta.config.value)?;
+        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
+        let value = load_module((*self.value).clone(), dir, "value.bpk")?;
+        self.actor = Slot::new(actor);
+        self.value = Slot::new(value);
+        self.norm = meta.normalizer;
+        self.steps = meta.steps;
+        self.actor_optim = Adam::new(&self.train);
+        self.value_optim = Adam::new(&self.train);
+        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
+            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        Ok(())
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        vec![
+            ("actor", param_norm(&*self.actor)),
+            ("value", param_norm(&*self.value)),
+        ]
+    }
+}

@@ -1,0 +1,255 @@
+//! Behaviour cloning.
+//!
+//! Pomerleau, "ALVINN" (1989) / Bain & Sammut (1995); the offline-RL baseline as in CORL's
+//! `any_percent_bc.py` (and D4RL's BC rows). Two losses:
+//!
+//! - `mse` (CORL): deterministic a = tanh(net([s | g])), L(φ) = E_D[(π_φ(s) − a)²] (mean over
+//!   rows and action dimensions).
+//! - `gaussian_nll`: a tanh-Gaussian policy, L(φ) = −E_D[log π_φ(a|s)] with the tanh
+//!   correction, the dataset action inverted through atanh after clamping to ±(1 − 1e-6).
+//!
+//! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
+
+use super::{
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, load_module,
+    mse, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
+    upload_act_inputs, write_checkpoint, write_meta,
+};
+use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
+use crate::nn::mlp::MlpConfig;
+use crate::nn::normalizer::InputNormalizer;
+use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squash};
+use crate::nn::tensor2;
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::Device;
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::Mutex;
+
+pub const NAME: &str = "bc";
+
+/// Which likelihood the clone maximises.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BcLoss {
+    /// Deterministic tanh policy, mean squared error.
+    #[default]
+    Mse,
+    /// Tanh-Gaussian policy, negative log-likelihood.
+    GaussianNll,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcConfig {
+    pub loss: BcLoss,
+    pub actor: MlpConfig,
+    pub lr: f64,
+    pub seed: u64,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        Self {
+            loss: BcLoss::Mse,
+            actor: MlpConfig::default(),
+            lr: 1e-3,
+            seed: 0,
+        }
+    }
+}
+
+impl BcConfig {
+    pub fn check(&self) -> Result<()> {
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(Error::AgentConfig {
+                agent: NAME,
+                key: "lr",
+                value: self.lr.to_string(),
+                message: "learning rates must be positive".into(),
+            });
+        }
+        self.actor.check(NAME, "actor")
+    }
+}
+
+#[derive(Module, Debug)]
+pub enum BcPolicy {
+    Deterministic(DeterministicPolicy),
+    Gaussian(GaussianPolicy),
+}
+
+pub struct Bc {
+    config: BcConfig,
+    dims: AgentDims,
+    norm: InputNormalizer,
+    inner: Device,
+    /// Autodiff device the networks train on.
+    train: Device,
+    policy: Slot<BcPolicy>,
+    optim: Adam,
+    steps: u64,
+    act_rng: Mutex<SmallRng>,
+}
+
+const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+
+impl Bc {
+    pub fn new(
+        config: BcConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        config.check()?;
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let mut rng = SmallRng::seed_from_u64(config.seed);
+        let AgentDims {
+            obs_dim,
+            act_dim,
+            goal_dim,
+        } = dims;
+        let policy = match config.loss {
+            BcLoss::Mse => BcPolicy::Deterministic(DeterministicPolicy::new(
+                obs_dim,
+                goal_dim,
+                act_dim,
+                &config.actor,
+                &train,
+                &mut rng,
+            )),
+            BcLoss::GaussianNll => {
+                let g = GaussianConfig {
+                    net: config.actor.clone(),
+                    squash: Squash::TanhSample,
+                    state_independent_std: false,
+                };
+                BcPolicy::Gaussian(GaussianPolicy::new(
+                    obs_dim, goal_dim, act_dim, &g, &train, &mut rng,
+                ))
+            }
+        };
+        Ok(Self {
+            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            config,
+            dims,
+            norm,
+            inner: device.clone().without_autodiff(),
+            train: train.clone(),
+            policy: Slot::new(policy),
+            optim: Adam::new(&train),
+            steps: 0,
+        })
+    }
+
+    pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        let meta: CheckpointMeta<BcConfig> = read_meta(dir, NAME, None)?;
+        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
+        agent.load(dir)?;
+        Ok(agent)
+    }
+
+    pub fn config(&self) -> &BcConfig {
+        &self.config
+    }
+}
+
+impl Agent for Bc {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        batch.check(NAME, self.dims)?;
+        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        let loss = match &*self.policy {
+            BcPolicy::Deterministic(p) => mse(p.forward(b.obs, b.goals), b.actions),
+            BcPolicy::Gaussian(p) => p.log_prob(b.obs, b.goals, b.actions).mean().neg(),
+        };
+        let mut grads = loss.backward();
+        let grads_p = GradientsParams::from_module(&mut grads, &*self.policy);
+        drop(grads);
+        let lr = self.config.lr;
+        self.policy
+            .replace_with(|m| self.optim.step(lr, m, grads_p));
+        self.steps += 1;
+        let mut m = Metrics::default();
+        m.push("bc_loss", loss);
+        Ok(m)
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let (rows, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let policy = self.policy.valid();
+        let actions = match (&policy, deterministic) {
+            (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
+            (BcPolicy::Gaussian(p), true) => p.deterministic(obs, goals),
+            (BcPolicy::Gaussian(p), false) => {
+                let noise = {
+                    let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+                    normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
+                };
+                p.sample(
+                    obs,
+                    goals,
+                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
+                )
+                .0
+            }
+        };
+        read_actions(actions)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        write_checkpoint(dir, |tmp| {
+            let meta = CheckpointMeta {
+                agent: NAME.into(),
+                format: super::CHECKPOINT_FORMAT,
+                dims: self.dims,
+                steps: self.steps,
+                seed: self.config.seed,
+                config: self.config.clone(),
+                normalizer: self.norm.clone(),
+            };
+            write_meta(tmp, &meta)?;
+            save_module(&*self.policy, tmp, "policy.bpk")?;
+            self.optim
+                .save_moments(&*self.policy, &tmp.join("policy.adam"))?;
+            Ok(())
+        })
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        let meta: CheckpointMeta<BcConfig> = read_meta(dir, NAME, Some(self.dims))?;
+        same_arch(dir, "loss", &self.config.loss, &meta.config.loss)?;
+        same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
+        let policy = load_module((*self.policy).clone(), dir, "policy.bpk")?;
+        self.policy = Slot::new(policy);
+        self.norm = meta.normalizer;
+        self.steps = meta.steps;
+        self.optim = Adam::new(&self.train);
+        self.optim
+            .load_moments(&*self.policy, &dir.join("policy.adam"))?;
+        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
+            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        Ok(())
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        vec![("policy", param_norm(&*self.policy))]
+    }
+}

@@ -1,0 +1,541 @@
+//! Batch-Constrained deep Q-learning (BCQ), continuous actions.
+//!
+//! Fujimoto, Meger, Precup, "Off-Policy Deep Reinforcement Learning without Exploration",
+//! ICML 2019 (arXiv:1812.02900); defaults follow the paper and the authors' `BCQ.py` (seed 003
+//! §2.1 uses it as the Hopper baseline).
+//!
+//! Networks: a conditional VAE G_ω over actions ([`ConditionalVae`], latent 2·act_dim), a
+//! perturbation network ξ_φ(s, a, Φ) = Φ·tanh(net([s | g | a])) with a + ξ clipped to [-1, 1],
+//! a twin critic Q_θ1, Q_θ2, and targets ξ_φ', Q_θ'.
+//!
+//! - VAE: L_ω = E[(D(s, z) − a)²] + ½·KL(N(μ, σ) ‖ N(0, 1)),  (μ, σ) = E(s, a)
+//! - Target: {a_i ~ G_ω(s')}_{i=1..n}, ã_i = a_i + ξ_φ'(s', a_i, Φ),
+//!   y = r + γ·m·max_i [λ·min_j Q_θ'j(s', ã_i) + (1 − λ)·max_j Q_θ'j(s', ã_i)]
+//! - Critic: L_θ = Σ_j E[(Q_θj(s, a) − y)²]
+//! - Perturbation: L_φ = −E[Q_θ1(s, a + ξ_φ(s, a, Φ))],  a ~ G_ω(s)
+//! - Targets: θ' ← τθ + (1 − τ)θ', φ' ← τφ + (1 − τ)φ'   (Φ 0.05, n 10, λ 0.75, τ 0.005)
+//! - Acting: π(s) = argmax_{a_i + ξ_φ(s, a_i, Φ)} Q_θ1(s, ·) over n decoded a_i ~ G_ω(s).
+//!
+//! Implementation notes:
+//! - Decoder latents are drawn from N(0, 1) clipped to [−0.5, 0.5] (the authors' code) on the
+//!   host from the agent's seeded RNG.
+//! - The VAE and the critic losses share one backward pass (they share no parameters); the
+//!   perturbation network then steps against the updated critic and VAE, as in the authors'
+//!   code. Its loss runs through Q1 with frozen weights.
+//! - `act(.., deterministic = true)` uses a fixed set of latents (the same for a row whatever
+//!   the batch size, and independent of the seed, so a loaded checkpoint acts exactly as the
+//!   saved agent): it is repeatable and still the argmax over n candidates.
+//!   `deterministic = false` draws fresh latents. The authors' code samples 100 candidates
+//!   when acting; `act_samples` defaults to the paper's n = 10.
+//! - Network widths as the authors' code: VAE 750×750, perturbation and critics 400×300.
+
+use super::{
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, ensemble_mse,
+    load_module, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
+    upload_act_inputs, write_checkpoint, write_meta,
+};
+use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
+use crate::nn::critic::QEnsemble;
+use crate::nn::mlp::{Mlp, MlpConfig};
+use crate::nn::net_input;
+use crate::nn::normalizer::InputNormalizer;
+use crate::nn::polyak::{polyak_update, target_copy};
+use crate::nn::tensor2;
+use crate::nn::vae::{ConditionalVae, vae_kl, vae_loss};
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::activation;
+use burn::tensor::{Device, Tensor};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::Mutex;
+
+pub const NAME: &str = "bcq";
+
+/// BCQ hyperparameters (paper / authors' code defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcqConfig {
+    /// γ.
+    pub discount: f64,
+    /// Polyak rate τ of both targets.
+    pub tau: f64,
+    /// λ of the soft clipped double-Q target.
+    pub lambda: f64,
+    /// Φ, the largest perturbation (actions lie in [-1, 1]).
+    pub phi: f64,
+    /// n, sampled actions per next state in the target.
+    pub n_actions: usize,
+    /// Candidates per state when acting.
+    pub act_samples: usize,
+    /// Latent width; `None`: 2·act_dim.
+    pub latent_dim: Option<usize>,
+    /// Weight of the KL term of the VAE loss.
+    pub kl_weight: f64,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub vae_lr: f64,
+    pub actor: MlpConfig,
+    pub critic: MlpConfig,
+    pub vae: MlpConfig,
+    /// Seeds initialisation and all noise.
+    pub seed: u64,
+}
+
+impl Default for BcqConfig {
+    fn default() -> Self {
+        Self {
+            discount: 0.99,
+            tau: 0.005,
+            lambda: 0.75,
+            phi: 0.05,
+            n_actions: 10,
+            act_samples: 10,
+            latent_dim: None,
+            kl_weight: 0.5,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            vae_lr: 1e-3,
+            actor: MlpConfig::new(&[400, 300]),
+            critic: MlpConfig::new(&[400, 300]),
+            vae: MlpConfig::new(&[750, 750]),
+            seed: 0,
+        }
+    }
+}
+
+impl BcqConfig {
+    pub fn check(&self) -> Result<()> {
+        let bad = |key: &'static str, value: String, message: &str| {
+            Err(Error::AgentConfig {
+                agent: NAME,
+                key,
+                value,
+                message: message.into(),
+            })
+        };
+        if !(0.0..=1.0).contains(&self.discount) {
+            return bad("discount", self.discount.to_string(), "must lie in [0, 1]");
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return bad("tau", self.tau.to_string(), "must lie in (0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.lambda) {
+            return bad("lambda", self.lambda.to_string(), "must lie in [0, 1]");
+        }
+        if !(self.phi >= 0.0 && self.phi <= 2.0) {
+            return bad(
+                "phi",
+                self.phi.to_string(),
+                "must lie in [0, 2] (actions lie in [-1, 1])",
+            );
+        }
+        for (key, v) in [
+            ("n_actions", self.n_actions),
+            ("act_samples", self.act_samples),
+        ] {
+            if v == 0 {
+                return bad(key, "0".into(), "must be at least 1");
+            }
+        }
+        if self.latent_dim == Some(0) {
+            return bad(
+                "latent_dim",
+                "0".into(),
+                "must be at least 1 (or left out for 2·act_dim)",
+            );
+        }
+        if !(self.kl_weight >= 0.0 && self.kl_weight.is_finite()) {
+            return bad(
+                "kl_weight",
+                self.kl_weight.to_string(),
+                "must be a finite value ≥ 0",
+            );
+        }
+        for (key, lr) in [
+            ("actor_lr", self.actor_lr),
+            ("critic_lr", self.critic_lr),
+            ("vae_lr", self.vae_lr),
+        ] {
+            if !(lr > 0.0 && lr.is_finite()) {
+                return bad(key, lr.to_string(), "learning rates must be positive");
+            }
+        }
+        self.actor.check(NAME, "actor")?;
+        self.critic.check(NAME, "critic")?;
+        self.vae.check(NAME, "vae")
+    }
+}
+
+/// ξ_φ: a ↦ clip(a + Φ·tanh(net([s | g | a])), −1, 1).
+#[derive(Module, Debug)]
+pub struct Perturbation {
+    pub net: Mlp,
+    pub obs_dim: usize,
+    pub goal_dim: usize,
+    pub act_dim: usize,
+}
+
+impl Perturbation {
+    pub fn new(
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl rand::Rng,
+    ) -> Self {
+        Self {
+            net: Mlp::new(
+                obs_dim + goal_dim + act_dim,
+                act_dim,
+                config,
+                1,
+                device,
+                rng,
+            ),
+            obs_dim,
+            goal_dim,
+            act_dim,
+        }
+    }
+
+    /// `[B, obs]`, `[B, goal]`, `[B, act]` → perturbed actions `[B, act]` in [-1, 1].
+    pub fn forward(
+        &self,
+        obs: Tensor<2>,
+        goal: Option<Tensor<2>>,
+        act: Tensor<2>,
+        phi: f64,
+    ) -> Tensor<2> {
+        let xi = activation::tanh(self.net.forward2(net_input(
+            obs,
+            goal,
+            Some(act.clone()),
+            self.goal_dim,
+        )));
+        (act + xi.mul_scalar(phi)).clamp(-1.0, 1.0)
+    }
+}
+
+/// λ·min_j Q_j + (1 − λ)·max_j Q_j over the heads of `[E, B]` → `[B]`.
+pub fn soft_clipped_q(qs: Tensor<2>, lambda: f64) -> Tensor<1> {
+    let [_, b] = qs.dims();
+    let lo = qs.clone().min_dim(0).reshape([b]);
+    let hi = qs.max_dim(0).reshape([b]);
+    lo.mul_scalar(lambda) + hi.mul_scalar(1.0 - lambda)
+}
+
+/// Each row repeated n times in place: `[B, D]` → `[B·n, D]`, rows i·n .. i·n + n being row i.
+fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
+    let [b, d] = x.dims();
+    x.reshape([b, 1, d]).repeat_dim(1, n).reshape([b * n, d])
+}
+
+/// The BCQ agent.
+pub struct Bcq {
+    config: BcqConfig,
+    dims: AgentDims,
+    latent_dim: usize,
+    norm: InputNormalizer,
+    inner: Device,
+    train: Device,
+    actor: Slot<Perturbation>,
+    target_actor: Slot<Perturbation>,
+    critic: Slot<QEnsemble>,
+    target_critic: Slot<QEnsemble>,
+    vae: Slot<ConditionalVae>,
+    actor_optim: Adam,
+    critic_optim: Adam,
+    vae_optim: Adam,
+    steps: u64,
+    rng: SmallRng,
+    act_rng: Mutex<SmallRng>,
+}
+
+const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
+const FIXED_STREAM: u64 = 0x2545_f491_4f6c_dd1d;
+
+impl Bcq {
+    pub fn new(
+        config: BcqConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        config.check()?;
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let mut rng = SmallRng::seed_from_u64(config.seed);
+        let AgentDims {
+            obs_dim,
+            act_dim,
+            goal_dim,
+        } = dims;
+        let latent_dim = config.latent_dim.unwrap_or(2 * act_dim);
+        let actor = Perturbation::new(obs_dim, goal_dim, act_dim, &config.actor, &train, &mut rng);
+        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
+        let vae = ConditionalVae::new(
+            obs_dim,
+            goal_dim,
+            act_dim,
+            latent_dim,
+            &config.vae,
+            &train,
+            &mut rng,
+        );
+        Ok(Self {
+            rng: SmallRng::seed_from_u64(config.seed ^ TRAIN_STREAM),
+            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            target_actor: Slot::new(target_copy(&actor)),
+            target_critic: Slot::new(target_copy(&critic)),
+            actor: Slot::new(actor),
+            critic: Slot::new(critic),
+            vae: Slot::new(vae),
+            config,
+            dims,
+            latent_dim,
+            norm,
+            inner: device.clone().without_autodiff(),
+            train: train.clone(),
+            actor_optim: Adam::new(&train),
+            critic_optim: Adam::new(&train),
+            vae_optim: Adam::new(&train),
+            steps: 0,
+        })
+    }
+
+    pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        let meta: CheckpointMeta<BcqConfig> = read_meta(dir, NAME, None)?;
+        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
+        agent.load(dir)?;
+        Ok(agent)
+    }
+
+    pub fn config(&self) -> &BcqConfig {
+        &self.config
+    }
+
+    pub fn critic(&self) -> &QEnsemble {
+        &self.critic
+    }
+
+    pub fn vae(&self) -> &ConditionalVae {
+        &self.vae
+    }
+
+    /// Prior latents N(0, 1) clipped to ±0.5, `[rows, latent]`.
+    fn latents(&mut self, rows: usize) -> Tensor<2> {
+        let l = self.latent_dim;
+        tensor2(
+            &normal_noise(&mut self.rng, rows, l, 1.0, Some(0.5)),
+            rows,
+            l,
+            &self.inner,
+        )
+    }
+}
+
+impl Agent for Bcq {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        batch.check(NAME, self.dims)?;
+        let c = self.config.clone();
+        let (rows, n) = (batch.batch_size, c.n_actions);
+        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        let goals = || b.goals.clone();
+
+        // VAE.
+        let l = self.latent_dim;
+        let noise = tensor2(
+            &normal_noise(&mut self.rng, rows, l, 1.0, None),
+            rows,
+            l,
+            &self.inner,
+        );
+        let out = self
+            .vae
+            .forward(b.obs.clone(), goals(), b.actions.clone(), noise);
+        let recon = (out.recon.clone() - b.actions.clone()).square().mean();
+        let kl = vae_kl(out.mean.clone(), out.log_std.clone());
+        let vae_l = vae_loss(
+            out.recon,
+            b.actions.clone(),
+            out.mean,
+            out.log_std,
+            c.kl_weight,
+        );
+
+        // Critic: n perturbed VAE samples per next state.
+        let next_n = repeat_rows(b.next_obs.clone(), n);
+        let goals_n = b.goals.clone().map(|g| repeat_rows(g, n));
+        let z = self.latents(rows * n);
+        let sampled = self.vae.valid().decode(next_n.clone(), goals_n.clone(), z);
+        let next_a = self
+            .target_actor
+            .forward(next_n.clone(), goals_n.clone(), sampled, c.phi);
+        let tq = soft_clipped_q(
+            self.target_critic.forward(next_n, goals_n, next_a),
+            c.lambda,
+        );
+        let tq = tq.reshape([rows, n]).max_dim(1).reshape([rows]);
+        let y = b.rewards.clone() + b.masks.clone() * tq.mul_scalar(c.discount);
+        let qs = self
+            .critic
+            .forward(b.obs.clone(), goals(), b.actions.clone());
+        let critic_loss = ensemble_mse(qs.clone(), y);
+
+        let mut grads = (vae_l.clone() + critic_loss.clone()).backward();
+        let vae_grads = GradientsParams::from_module(&mut grads, &*self.vae);
+        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
+        drop(grads);
+        self.vae
+            .replace_with(|m| self.vae_optim.step(c.vae_lr, m, vae_grads));
+        self.critic
+            .replace_with(|m| self.critic_optim.step(c.critic_lr, m, critic_grads));
+
+        // Perturbation network against the updated critic and VAE.
+        let z = self.latents(rows);
+        let sampled = self.vae.valid().decode(b.obs.clone(), goals(), z);
+        let perturbed = self.actor.forward(b.obs.clone(), goals(), sampled, c.phi);
+        let q = self
+            .critic
+            .head_frozen(0, b.obs.clone(), goals(), perturbed);
+        let actor_loss = q.clone().mean().neg();
+        let mut grads = actor_loss.backward();
+        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
+        drop(grads);
+        self.actor
+            .replace_with(|m| self.actor_optim.step(c.actor_lr, m, actor_grads));
+        self.target_critic
+            .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
+        self.target_actor
+            .replace_with(|t| polyak_update(t, &*self.actor, c.tau));
+        self.steps += 1;
+
+        let mut m = Metrics::default();
+        m.push("vae_loss", vae_l);
+        m.push("vae_recon", recon);
+        m.push("vae_kl", kl);
+        m.push("critic_loss", critic_loss);
+        m.push("actor_loss", actor_loss);
+        m.push("q_mean", qs.mean());
+        Ok(m)
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let (rows, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let (n, l, a) = (self.config.act_samples, self.latent_dim, self.dims.act_dim);
+        // Row-major [rows, n, latent]: a row's latents do not depend on the batch size.
+        let z = if deterministic {
+            normal_noise(
+                &mut SmallRng::seed_from_u64(FIXED_STREAM),
+                rows * n,
+                l,
+                1.0,
+                Some(0.5),
+            )
+        } else {
+            let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+            normal_noise(&mut *rng, rows * n, l, 1.0, Some(0.5))
+        };
+        let obs_n = repeat_rows(obs, n);
+        let goals_n = goals.map(|g| repeat_rows(g, n));
+        let sampled = self.vae.valid().decode(
+            obs_n.clone(),
+            goals_n.clone(),
+            tensor2(&z, rows * n, l, &self.inner),
+        );
+        let candidates =
+            self.actor
+                .valid()
+                .forward(obs_n.clone(), goals_n.clone(), sampled, self.config.phi);
+        let q1 = self
+            .critic
+            .valid()
+            .forward(obs_n, goals_n, candidates.clone())
+            .narrow(0, 0, 1)
+            .reshape([rows, n]);
+        let best = q1.argmax(1).reshape([rows, 1, 1]).repeat_dim(2, a);
+        read_actions(
+            candidates
+                .reshape([rows, n, a])
+                .gather(1, best)
+                .reshape([rows, a]),
+        )
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        write_checkpoint(dir, |tmp| {
+            let meta = CheckpointMeta {
+                agent: NAME.into(),
+                format: super::CHECKPOINT_FORMAT,
+                dims: self.dims,
+                steps: self.steps,
+                seed: self.config.seed,
+                config: self.config.clone(),
+                normalizer: self.norm.clone(),
+            };
+            write_meta(tmp, &meta)?;
+            save_module(&*self.actor, tmp, "actor.bpk")?;
+            save_module(&*self.target_actor, tmp, "target_actor.bpk")?;
+            save_module(&*self.critic, tmp, "critic.bpk")?;
+            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
+            save_module(&*self.vae, tmp, "vae.bpk")
+        })
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        let meta: CheckpointMeta<BcqConfig> = read_meta(dir, NAME, Some(self.dims))?;
+        let c = &self.config;
+        same_arch(dir, "actor", &c.actor, &meta.config.actor)?;
+        same_arch(dir, "critic", &c.critic, &meta.config.critic)?;
+        same_arch(dir, "vae", &c.vae, &meta.config.vae)?;
+        same_arch(dir, "latent_dim", &c.latent_dim, &meta.config.latent_dim)?;
+        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
+        let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
+        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
+        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
+        let vae = load_module((*self.vae).clone(), dir, "vae.bpk")?;
+        self.actor = Slot::new(actor);
+        self.target_actor = Slot::new(target_actor);
+        self.critic = Slot::new(critic);
+        self.target_critic = Slot::new(target_critic);
+        self.vae = Slot::new(vae);
+        self.norm = meta.normalizer;
+        self.steps = meta.steps;
+        self.actor_optim = Adam::new(&self.train);
+        self.critic_optim = Adam::new(&self.train);
+        self.vae_optim = Adam::new(&self.train);
+        self.rng = SmallRng::seed_from_u64(self.config.seed ^ TRAIN_STREAM ^ self.steps);
+        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
+            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        Ok(())
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        vec![
+            ("actor", param_norm(&*self.actor)),
+            ("target_actor", param_norm(&*self.target_actor)),
+            ("critic", param_norm(&*self.critic)),
+            ("target_critic", param_norm(&*self.target_critic)),
+            ("vae", param_norm(&*self.vae)),
+        ]
+    }
+}

@@ -1,0 +1,671 @@
+//! Conservative Q-Learning, SAC-based CQL(H).
+//!
+//! Kumar, Zhou, Tucker, Levine, "Conservative Q-Learning for Offline Reinforcement Learning",
+//! NeurIPS 2020 (arXiv:2006.04779); defaults and details follow CORL's `cql.py` (seed 003 §2.3
+//! runs CQL on Hopper).
+//!
+//! SAC part, with a tanh-Gaussian actor π, twin critic Q_1, Q_2 and targets Q'_1, Q'_2:
+//!
+//! - α = exp(log α)·alpha_multiplier; L_α = −E[log α · (log π(ã|s) + H̄)] (H̄ = −act_dim)
+//! - L_π = E_D[α·log π(ã|s) − min_i Q_i(s, ã)],  ã ~ π(·|s) reparameterised
+//!   (for the first `bc_steps` steps: E_D[α·log π(ã|s) − log π(a|s)])
+//! - y = r̃ + γ·m·min_i Q'_i(s', a'),  a' ~ π(·|s'),  r̃ = reward_scale·r + reward_bias
+//!   (`max_target_backup`: the max over n sampled a' of min_i Q'_i; `backup_entropy`:
+//!   − α·log π(a'|s') in the target)
+//! - L_Q = Σ_i E_D[(Q_i(s, a) − y)²] + Σ_i α'·(gap_i − τ_gap)   (α' = cql_alpha, or
+//!   cql_alpha·exp(log α'), clamped to [0, 1e6], with `lagrange`)
+//!
+//! CQL(H) regulariser per head (n = `n_actions` samples of each kind, T = `temperature`):
+//!
+//! - ood_i(s) = T·log Σ_k exp(q_k / T) over the 3n values
+//!   q = {Q_i(s, a_rand) − log U, Q_i(s, a_cur) − log π(a_cur|s), Q_i(s, a_next) − log π(a_next|s')}
+//!   with a_rand ~ U[−1, 1]^A (log U = A·log 0.5), a_cur ~ π(·|s), a_next ~ π(·|s'), all
+//!   evaluated at s (importance-sampled form, CORL's default). Without importance sampling the
+//!   3n + 1 raw values {Q(s, a_rand), Q(s, a), Q(s, a_next), Q(s, a_cur)} are used.
+//! - gap_i = E_D[clip(ood_i(s) − Q_i(s, a), clip_diff_min, clip_diff_max)]
+//! - Lagrange (target action gap τ_gap): L_α' = −½·Σ_i α'·cql_alpha·(gap_i − τ_gap).
+//!
+//! Implementation notes:
+//! - The sampled actions of the regulariser and of the target come from a graph-free snapshot
+//!   of π (CORL's actor gradients from the critic loss are zeroed before they are used, so this
+//!   is the same). The actor loss runs through the critic with frozen weights. All losses are
+//!   then independent in their parameters and share one backward pass, each network stepping
+//!   on its own gradients; every loss uses the parameters from before the step, as in CORL.
+//! - Target networks live off autodiff; all noise comes from the agent's seeded host RNG.
+//! - `act(.., deterministic = true)` returns tanh(μ(s)), otherwise a sample.
+//! - [`CqlConfig::antmaze`] gives CORL's antmaze settings as this module reads them (reward
+//!   10·r − 5, max backup, cql_alpha 5, 5×256 critics, actor lr 1e-4): check against the
+//!   CORL yaml of the run you reproduce.
+
+use super::{
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, ensemble_mse,
+    load_module, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
+    upload_act_inputs, write_checkpoint, write_meta,
+};
+use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
+use crate::nn::critic::QEnsemble;
+use crate::nn::mlp::MlpConfig;
+use crate::nn::normalizer::InputNormalizer;
+use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
+use crate::nn::polyak::{polyak_update, target_copy};
+use crate::nn::tensor2;
+use burn::module::{Module, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::Mutex;
+
+pub const NAME: &str = "cql";
+
+/// CQL hyperparameters (CORL `cql.py` defaults for locomotion; `antmaze()` for AntMaze).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CqlConfig {
+    /// γ.
+    pub discount: f64,
+    /// Polyak rate of the target critic.
+    pub tau: f64,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    /// Learning rate of log α (and of log α' with `lagrange`).
+    pub alpha_lr: f64,
+    /// Learn α against the target entropy −act_dim; otherwise α = `alpha_multiplier`.
+    pub automatic_entropy_tuning: bool,
+    pub alpha_multiplier: f64,
+    /// Subtract α·log π(a'|s') in the TD target.
+    pub backup_entropy: bool,
+    /// Actor steps that maximise log π(a|s) of dataset actions instead of Q.
+    pub bc_steps: u64,
+    /// n: sampled actions of each kind (random, current, next) per state.
+    pub n_actions: usize,
+    /// Importance-corrected logsumexp (subtract the sampling log-densities).
+    pub importance_sample: bool,
+    /// T of the logsumexp.
+    pub temperature: f64,
+    /// α' (the weight of the gap; the multiplier of exp(log α') with `lagrange`).
+    pub cql_alpha: f64,
+    /// Tune α' by dual gradient descent to keep the gap at `target_action_gap`.
+    pub lagrange: bool,
+    pub target_action_gap: f64,
+    /// Clip of ood − Q(s, a) per row (`None`: unbounded).
+    pub clip_diff_min: Option<f64>,
+    pub clip_diff_max: Option<f64>,
+    /// Target = max over n sampled next actions (AntMaze).
+    pub max_target_backup: bool,
+    /// r̃ = reward_scale·r + reward_bias.
+    pub reward_scale: f64,
+    pub reward_bias: f64,
+    pub actor: MlpConfig,
+    pub critic: MlpConfig,
+    /// Seeds initialisation and all noise.
+    pub seed: u64,
+}
+
+impl Default for CqlConfig {
+    fn default() -> Self {
+        Self {
+            discount: 0.99,
+            tau: 5e-3,
+            actor_lr: 3e-5,
+            critic_lr: 3e-4,
+            alpha_lr: 3e-4,
+            automatic_entropy_tuning: true,
+            alpha_multiplier: 1.0,
+            backup_entropy: false,
+            bc_steps: 0,
+            n_actions: 10,
+            importance_sample: true,
+            temperature: 1.0,
+            cql_alpha: 10.0,
+            lagrange: false,
+            target_action_gap: -1.0,
+            clip_diff_min: None,
+            clip_diff_max: None,
+            max_target_backup: false,
+            reward_scale: 1.0,
+            reward_bias: 0.0,
+            actor: MlpConfig::default(),
+            critic: MlpConfig::new(&[256, 256, 256]),
+            seed: 0,
+        }
+    }
+}
+
+impl CqlConfig {
+    /// AntMaze settings (see the module docs).
+    pub fn antmaze() -> Self {
+        Self {
+            actor_lr: 1e-4,
+            cql_alpha: 5.0,
+            max_target_backup: true,
+            reward_scale: 10.0,
+            reward_bias: -5.0,
+            critic: MlpConfig::new(&[256; 5]),
+            ..Self::default()
+        }
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let bad = |key: &'static str, value: String, message: &str| {
+            Err(Error::AgentConfig {
+                agent: NAME,
+                key,
+                value,
+                message: message.into(),
+            })
+        };
+        if !(0.0..=1.0).contains(&self.discount) {
+            return bad("discount", self.discount.to_string(), "must lie in [0, 1]");
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return bad("tau", self.tau.to_string(), "must lie in (0, 1]");
+        }
+        if self.n_actions == 0 {
+            return bad("n_actions", "0".into(), "must be at least 1");
+        }
+        if !(self.temperature > 0.0 && self.temperature.is_finite()) {
+            return bad(
+                "temperature",
+                self.temperature.to_string(),
+                "must be positive",
+            );
+        }
+        for (key, v) in [
+            ("cql_alpha", self.cql_alpha),
+            ("alpha_multiplier", self.alpha_multiplier),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(key, v.to_string(), "must be a finite value ≥ 0");
+            }
+        }
+        for (key, v) in [
+            ("target_action_gap", self.target_action_gap),
+            ("reward_scale", self.reward_scale),
+            ("reward_bias", self.reward_bias),
+        ] {
+            if !v.is_finite() {
+                return bad(key, v.to_string(), "must be finite");
+            }
+        }
+        if let (Some(lo), Some(hi)) = (self.clip_diff_min, self.clip_diff_max) {
+            if lo > hi {
+                return bad(
+                    "clip_diff_min",
+                    lo.to_string(),
+                    "must not exceed clip_diff_max",
+                );
+            }
+        }
+        if self.max_target_backup && self.backup_entropy {
+            return bad(
+                "backup_entropy",
+                "true".into(),
+                "is not supported with max_target_backup; set one of them to false",
+            );
+        }
+        for (key, lr) in [
+            ("actor_lr", self.actor_lr),
+            ("critic_lr", self.critic_lr),
+            ("alpha_lr", self.alpha_lr),
+        ] {
+            if !(lr > 0.0 && lr.is_finite()) {
+                return bad(key, lr.to_string(), "learning rates must be positive");
+            }
+        }
+        self.actor.check(NAME, "actor")?;
+        self.critic.check(NAME, "critic")
+    }
+
+    fn gaussian(&self) -> GaussianConfig {
+        GaussianConfig {
+            net: self.actor.clone(),
+            squash: Squash::TanhSample,
+            state_independent_std: false,
+        }
+    }
+}
+
+/// A learnable scalar (log α, log α').
+#[derive(Module, Debug)]
+pub struct LogScalar {
+    pub value: Param<Tensor<1>>,
+}
+
+impl LogScalar {
+    pub fn new(init: f32, device: &Device) -> Self {
+        Self {
+            value: Param::from_data(TensorData::new(vec![init], [1]), device),
+        }
+    }
+
+    pub fn val(&self) -> Tensor<1> {
+        self.value.val()
+    }
+}
+
+/// T·logsumexp(x / T) over axis 1 of `[E, K, B]` → `[E, B]` (max-shifted, stable).
+pub fn logsumexp_dim1(x: Tensor<3>, temperature: f64) -> Tensor<2> {
+    let [e, _, b] = x.dims();
+    let x = x.div_scalar(temperature);
+    let m = x.clone().max_dim(1).detach();
+    let lse = (x - m.clone()).exp().sum_dim(1).log() + m;
+    lse.mul_scalar(temperature).reshape([e, b])
+}
+
+/// The CQL(H) "ood" term per head and row, `[E, B]`, from Q values `[E, n, B]` of the random,
+/// current-policy and next-policy actions (all at s), the dataset Q `[E, B]`, and the policy
+/// log-densities `[n, B]` of the current and next actions. See the module docs for both forms.
+#[allow(clippy::too_many_arguments)]
+pub fn cql_ood(
+    q_data: Tensor<2>,
+    q_rand: Tensor<3>,
+    q_cur: Tensor<3>,
+    logp_cur: Tensor<2>,
+    q_next: Tensor<3>,
+    logp_next: Tensor<2>,
+    act_dim: usize,
+    temperature: f64,
+    importance_sample: bool,
+) -> Tensor<2> {
+    let [e, b] = q_data.dims();
+    let [n, _] = logp_cur.dims();
+    let parts = if importance_sample {
+        let log_uniform = act_dim as f64 * 0.5f64.ln();
+        vec![
+            q_rand.sub_scalar(log_uniform),
+            q_next - logp_next.detach().reshape([1, n, b]),
+            q_cur - logp_cur.detach().reshape([1, n, b]),
+        ]
+    } else {
+        vec![q_rand, q_data.reshape([e, 1, b]), q_next, q_cur]
+    };
+    logsumexp_dim1(Tensor::cat(parts, 1), temperature)
+}
+
+/// gap_i = mean over rows of clip(ood − Q(s, a)): `[E, B]`, `[E, B]` → `[E]`.
+pub fn cql_gap(
+    ood: Tensor<2>,
+    q_data: Tensor<2>,
+    clip_min: Option<f64>,
+    clip_max: Option<f64>,
+) -> Tensor<1> {
+    let [e, _] = ood.dims();
+    let mut d = ood - q_data;
+    if let Some(lo) = clip_min {
+        d = d.clamp_min(lo);
+    }
+    if let Some(hi) = clip_max {
+        d = d.clamp_max(hi);
+    }
+    d.mean_dim(1).reshape([e])
+}
+
+/// Rows tiled n times: `[B, D]` → `[n·B, D]`, row k·B + i being row i.
+fn tile(x: Tensor<2>, n: usize) -> Tensor<2> {
+    x.repeat_dim(0, n)
+}
+
+/// The CQL agent.
+pub struct Cql {
+    config: CqlConfig,
+    dims: AgentDims,
+    norm: InputNormalizer,
+    inner: Device,
+    train: Device,
+    actor: Slot<GaussianPolicy>,
+    critic: Slot<QEnsemble>,
+    target_critic: Slot<QEnsemble>,
+    log_alpha: Slot<LogScalar>,
+    log_alpha_prime: Slot<LogScalar>,
+    actor_optim: Adam,
+    critic_optim: Adam,
+    alpha_optim: Adam,
+    alpha_prime_optim: Adam,
+    steps: u64,
+    rng: SmallRng,
+    act_rng: Mutex<SmallRng>,
+}
+
+const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
+
+impl Cql {
+    pub fn new(
+        config: CqlConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        config.check()?;
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let mut rng = SmallRng::seed_from_u64(config.seed);
+        let AgentDims {
+            obs_dim,
+            act_dim,
+            goal_dim,
+        } = dims;
+        let actor = GaussianPolicy::new(
+            obs_dim,
+            goal_dim,
+            act_dim,
+            &config.gaussian(),
+            &train,
+            &mut rng,
+        );
+        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
+        Ok(Self {
+            rng: SmallRng::seed_from_u64(config.seed ^ TRAIN_STREAM),
+            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            target_critic: Slot::new(target_copy(&critic)),
+            actor: Slot::new(actor),
+            critic: Slot::new(critic),
+            log_alpha: Slot::new(LogScalar::new(0.0, &train)),
+            log_alpha_prime: Slot::new(LogScalar::new(0.0, &train)),
+            config,
+            dims,
+            norm,
+            inner: device.clone().without_autodiff(),
+            train: train.clone(),
+            actor_optim: Adam::new(&train),
+            critic_optim: Adam::new(&train),
+            alpha_optim: Adam::new(&train),
+            alpha_prime_optim: Adam::new(&train),
+            steps: 0,
+        })
+    }
+
+    pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        let meta: CheckpointMeta<CqlConfig> = read_meta(dir, NAME, None)?;
+        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
+        agent.load(dir)?;
+        Ok(agent)
+    }
+
+    pub fn config(&self) -> &CqlConfig {
+        &self.config
+    }
+
+    pub fn critic(&self) -> &QEnsemble {
+        &self.critic
+    }
+
+    fn noise(&mut self, rows: usize) -> Tensor<2> {
+        let a = self.dims.act_dim;
+        tensor2(
+            &normal_noise(&mut self.rng, rows, a, 1.0, None),
+            rows,
+            a,
+            &self.inner,
+        )
+    }
+}
+
+impl Agent for Cql {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        batch.check(NAME, self.dims)?;
+        let c = self.config.clone();
+        let (rows, act_dim, n) = (batch.batch_size, self.dims.act_dim, c.n_actions);
+        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        let goals = || b.goals.clone();
+        let goals_n = || b.goals.clone().map(|g| tile(g, n));
+        let (obs_n, next_n) = (tile(b.obs.clone(), n), tile(b.next_obs.clone(), n));
+        let snapshot = self.actor.valid();
+
+        // Entropy temperature.
+        let pi_noise = self.noise(rows);
+        let (pi_actions, pi_logp) = self.actor.sample(b.obs.clone(), goals(), pi_noise);
+        let (alpha, alpha_loss) = if c.automatic_entropy_tuning {
+            let log_alpha = self.log_alpha.val();
+            let target = pi_logp.clone().detach().add_scalar(-(act_dim as f64));
+            let loss = (log_alpha.clone() * target).mean().neg();
+            (
+                log_alpha.detach().exp().mul_scalar(c.alpha_multiplier),
+                Some(loss),
+            )
+        } else {
+            let one = Tensor::<1>::from_data(
+                TensorData::new(vec![c.alpha_multiplier as f32], [1]),
+                &self.inner,
+            );
+            (one, None)
+        };
+
+        // Actor.
+        let policy_term = if self.steps < c.bc_steps {
+            self.actor
+                .log_prob(b.obs.clone(), goals(), b.actions.clone())
+        } else {
+            let q0 = self
+                .critic
+                .head_frozen(0, b.obs.clone(), goals(), pi_actions.clone());
+            let q1 = self
+                .critic
+                .head_frozen(1, b.obs.clone(), goals(), pi_actions);
+            q0.clone().min_pair(q1)
+        };
+        let actor_loss = (pi_logp.clone() * alpha.clone() - policy_term).mean();
+
+        // TD target from the target critic and a snapshot of the actor.
+        let target_q = if c.max_target_backup {
+            let noise = self.noise(n * rows);
+            let (a, _) = snapshot.sample(next_n.clone(), goals_n(), noise);
+            let q = self
+                .target_critic
+                .forward(next_n.clone(), goals_n(), a)
+                .min_dim(0);
+            q.reshape([n, rows]).max_dim(0).reshape([rows])
+        } else {
+            let noise = self.noise(rows);
+            let (a, logp) = snapshot.sample(b.next_obs.clone(), goals(), noise);
+            let q = self.target_critic.min(b.next_obs.clone(), goals(), a);
+            if c.backup_entropy {
+                q - logp * alpha.clone()
+            } else {
+                q
+            }
+        };
+        let rewards = b
+            .rewards
+            .clone()
+            .mul_scalar(c.reward_scale)
+            .add_scalar(c.reward_bias);
+        let y = rewards + b.masks.clone() * target_q.mul_scalar(c.discount);
+        let qs = self
+            .critic
+            .forward(b.obs.clone(), goals(), b.actions.clone());
+        let td_loss = ensemble_mse(qs.clone(), y);
+
+        // CQL(H) regulariser.
+        let e = self.critic.members();
+        let uniform: Vec<f32> = (0..n * rows * act_dim)
+            .map(|_| self.rng.random_range(-1.0f32..1.0))
+            .collect();
+        let rand_actions = tensor2(&uniform, n * rows, act_dim, &self.inner);
+        let (noise_cur, noise_next) = (self.noise(n * rows), self.noise(n * rows));
+        let (cur, logp_cur) = snapshot.sample(obs_n.clone(), goals_n(), noise_cur);
+        let (next, logp_next) = snapshot.sample(next_n, goals_n(), noise_next);
+        let q_at = |a: Tensor<2>| {
+            self.critic
+                .forward(obs_n.clone(), goals_n(), a)
+                .reshape([e, n, rows])
+        };
+        let ood = cql_ood(
+            qs.clone(),
+            q_at(rand_actions),
+            q_at(cur),
+            logp_cur.reshape([n, rows]),
+            q_at(next),
+            logp_next.reshape([n, rows]),
+            act_dim,
+            c.temperature,
+            c.importance_sample,
+        );
+        let gap = cql_gap(ood, qs.clone(), c.clip_diff_min, c.clip_diff_max);
+        let (cql_loss, alpha_prime_loss, alpha_prime) = if c.lagrange {
+            let ap = self.log_alpha_prime.val().exp().clamp(0.0, 1e6);
+            let shifted = gap.clone().sub_scalar(c.target_action_gap);
+            let loss = (shifted.clone() * ap.clone().detach())
+                .sum()
+                .mul_scalar(c.cql_alpha);
+            let ap_loss = (shifted.detach() * ap.clone())
+                .sum()
+                .mul_scalar(-0.5 * c.cql_alpha);
+            (loss, Some(ap_loss), Some(ap))
+        } else {
+            (gap.clone().sum().mul_scalar(c.cql_alpha), None, None)
+        };
+        let critic_loss = td_loss.clone() + cql_loss;
+
+        let mut total = critic_loss.clone() + actor_loss.clone();
+        if let Some(l) = &alpha_loss {
+            total = total + l.clone();
+        }
+        if let Some(l) = &alpha_prime_loss {
+            total = total + l.clone();
+        }
+        let mut grads = total.backward();
+        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
+        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
+        let alpha_grads = alpha_loss
+            .is_some()
+            .then(|| GradientsParams::from_module(&mut grads, &*self.log_alpha));
+        let alpha_prime_grads = alpha_prime_loss
+            .is_some()
+            .then(|| GradientsParams::from_module(&mut grads, &*self.log_alpha_prime));
+        drop(grads);
+        self.critic
+            .replace_with(|m| self.critic_optim.step(c.critic_lr, m, critic_grads));
+        self.actor
+            .replace_with(|m| self.actor_optim.step(c.actor_lr, m, actor_grads));
+        if let Some(g) = alpha_grads {
+            self.log_alpha
+                .replace_with(|m| self.alpha_optim.step(c.alpha_lr, m, g));
+        }
+        if let Some(g) = alpha_prime_grads {
+            self.log_alpha_prime
+                .replace_with(|m| self.alpha_prime_optim.step(c.alpha_lr, m, g));
+        }
+        self.target_critic
+            .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
+        self.steps += 1;
+
+        let mut m = Metrics::default();
+        m.push("critic_loss", critic_loss);
+        m.push("td_loss", td_loss);
+        m.push("cql_gap", gap.mean());
+        m.push("actor_loss", actor_loss);
+        m.push("alpha", alpha);
+        m.push("log_pi", pi_logp.mean());
+        m.push("q_mean", qs.mean());
+        if let Some(l) = alpha_loss {
+            m.push("alpha_loss", l);
+        }
+        if let Some(ap) = alpha_prime {
+            m.push("alpha_prime", ap);
+        }
+        Ok(m)
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let (rows, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let actor = self.actor.valid();
+        let actions = if deterministic {
+            actor.deterministic(obs, goals)
+        } else {
+            let noise = {
+                let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+                normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
+            };
+            actor
+                .sample(
+                    obs,
+                    goals,
+                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
+                )
+                .0
+        };
+        read_actions(actions)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        write_checkpoint(dir, |tmp| {
+            let meta = CheckpointMeta {
+                agent: NAME.into(),
+                format: super::CHECKPOINT_FORMAT,
+                dims: self.dims,
+                steps: self.steps,
+                seed: self.config.seed,
+                config: self.config.clone(),
+                normalizer: self.norm.clone(),
+            };
+            write_meta(tmp, &meta)?;
+            save_module(&*self.actor, tmp, "actor.bpk")?;
+            save_module(&*self.critic, tmp, "critic.bpk")?;
+            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
+            save_module(&*self.log_alpha, tmp, "log_alpha.bpk")?;
+            save_module(&*self.log_alpha_prime, tmp, "log_alpha_prime.bpk")
+        })
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        let meta: CheckpointMeta<CqlConfig> = read_meta(dir, NAME, Some(self.dims))?;
+        same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
+        same_arch(dir, "critic", &self.config.critic, &meta.config.critic)?;
+        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
+        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
+        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
+        let log_alpha = load_module((*self.log_alpha).clone(), dir, "log_alpha.bpk")?;
+        let log_alpha_prime =
+            load_module((*self.log_alpha_prime).clone(), dir, "log_alpha_prime.bpk")?;
+        self.actor = Slot::new(actor);
+        self.critic = Slot::new(critic);
+        self.target_critic = Slot::new(target_critic);
+        self.log_alpha = Slot::new(log_alpha);
+        self.log_alpha_prime = Slot::new(log_alpha_prime);
+        self.norm = meta.normalizer;
+        self.steps = meta.steps;
+        self.actor_optim = Adam::new(&self.train);
+        self.critic_optim = Adam::new(&self.train);
+        self.alpha_optim = Adam::new(&self.train);
+        self.alpha_prime_optim = Adam::new(&self.train);
+        self.rng = SmallRng::seed_from_u64(self.config.seed ^ TRAIN_STREAM ^ self.steps);
+        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
+            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        Ok(())
+    }
+
+    /// Networks that train under this config: log α only with automatic entropy tuning,
+    /// log α' only with `lagrange`.
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        let mut v = vec![
+            ("actor", param_norm(&*self.actor)),
+            ("critic", param_norm(&*self.critic)),
+            ("target_critic", param_norm(&*self.target_critic)),
+        ];
+        if self.config.automatic_entropy_tuning {
+            v.push(("log_alpha", param_norm(&*self.log_alpha)));
+        }
+        if self.config.lagrange {
+            v.push(("log_alpha_prime", param_norm(&*self.log_alpha_prime)));
+        }
+        v
+    }
+}

@@ -1,0 +1,468 @@
+//! Implicit Q-Learning (IQL).
+//!
+//! Kostrikov, Nair, Levine, "Offline Reinforcement Learning with Implicit Q-Learning",
+//! ICLR 2022 (arXiv:2110.06169). Defaults follow CORL's `iql.py` and the HiGOC report's
+//! Table 2 (seed 000, §3.2.2).
+//!
+//! With u = Q̂(s, a) − V(s), Q̂ = min_i Q_θ̂i the target twin critic and L₂^τ(u) =
+//! |τ − 1(u < 0)|·u² the expectile loss, one gradient step minimises
+//!
+//! - value:  L_V(ψ) = E_D[ L₂^τ(Q̂(s, a) − V_ψ(s)) ]
+//! - critic: L_Q(θ) = ½ Σ_{i=1,2} E_D[ (Q_θi(s, a) − r − γ·m·V_ψ(s'))² ]  (m = 1 − done)
+//! - actor:  L_π(φ) = E_D[ min(exp(β·(Q̂(s, a) − V_ψ(s))), 100) · ℓ_φ(s, a) ]
+//!
+//! where ℓ_φ = −log π_φ(a|s) (Gaussian actor) or ‖π_φ(s) − a‖² (deterministic actor), then
+//! θ̂ ← (1 − α)θ̂ + αθ. Goals, when present, are extra inputs of every network.
+//!
+//! Implementation notes:
+//! - All three losses are computed from the parameters before the step (as in CORL, where
+//!   V(s') and the advantage are taken before the value update) and share no parameters, so
+//!   their sum goes through one backward pass and each network takes its own gradients.
+//! - V(s') is evaluated on a validation snapshot of V (no graph); the target critic lives
+//!   off autodiff altogether. The advantage is a constant for the actor loss.
+//! - The twin critic is one ensemble network (one batched product per layer).
+//! - Actor: CORL's Gaussian policy (μ = tanh(net(s)), state-independent log-std clamped to
+//!   [−20, 2]); its learning rate is cosine-annealed over `actor_lr_cosine_steps` steps.
+//! - expectile 0.7 for locomotion, 0.9 for antmaze ([`IqlConfig::antmaze`], β 3.0 as the
+//!   HiGOC report ran it; CORL's antmaze configs use β 10).
+
+use super::{
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, cosine_lr,
+    ensemble_mse, load_module, normal_noise, param_norm, read_actions, read_meta, same_arch,
+    save_module, upload_act_inputs, write_checkpoint, write_meta,
+};
+use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
+use crate::nn::critic::{QEnsemble, ValueNet};
+use crate::nn::mlp::MlpConfig;
+use crate::nn::normalizer::InputNormalizer;
+use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squash};
+use crate::nn::polyak::{polyak_update, target_copy};
+use crate::nn::tensor2;
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::Mutex;
+
+pub const NAME: &str = "iql";
+
+/// IQL hyperparameters (CORL defaults; `antmaze()` for the HiGOC antmaze runs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IqlConfig {
+    /// γ.
+    pub discount: f64,
+    /// Polyak rate α of the target critic.
+    pub tau: f64,
+    /// Expectile τ of the value regression (0.7; 0.9 on antmaze).
+    pub expectile: f64,
+    /// Inverse temperature β of the advantage weights.
+    pub beta: f64,
+    /// Upper clip of exp(β·A).
+    pub exp_adv_max: f64,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub value_lr: f64,
+    /// Cosine-anneal the actor learning rate to 0 over this many steps (CORL: the run
+    /// length, 1e6); `None` keeps it constant.
+    pub actor_lr_cosine_steps: Option<u64>,
+    /// Deterministic tanh actor with an MSE behaviour term instead of the Gaussian.
+    pub deterministic_actor: bool,
+    pub actor: MlpConfig,
+    pub critic: MlpConfig,
+    pub value: MlpConfig,
+    /// Seeds initialisation and acting noise.
+    pub seed: u64,
+}
+
+impl Default for IqlConfig {
+    fn default() -> Self {
+        Self {
+            discount: 0.99,
+            tau: 0.005,
+            expectile: 0.7,
+            beta: 3.0,
+            exp_adv_max: 100.0,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            value_lr: 3e-4,
+            actor_lr_cosine_steps: Some(1_000_000),
+            deterministic_actor: false,
+            actor: MlpConfig::default(),
+            critic: MlpConfig::default(),
+            value: MlpConfig::default(),
+            seed: 0,
+        }
+    }
+}
+
+impl IqlConfig {
+    /// HiGOC Table 2 on antmaze: expectile 0.9, β 3.0 (batch 2048 is the sampler's).
+    pub fn antmaze() -> Self {
+        Self {
+            expectile: 0.9,
+            ..Self::default()
+        }
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let bad = |key: &'static str, value: f64, message: &str| {
+            Err(Error::AgentConfig {
+                agent: NAME,
+                key,
+                value: value.to_string(),
+                message: message.into(),
+            })
+        };
+        if !(self.expectile > 0.0 && self.expectile < 1.0) {
+            return bad(
+                "expectile",
+                self.expectile,
+                "must lie strictly between 0 and 1 (0.5 is plain MSE)",
+            );
+        }
+        if !(0.0..=1.0).contains(&self.discount) {
+            return bad("discount", self.discount, "must lie in [0, 1]");
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return bad("tau", self.tau, "must lie in (0, 1]");
+        }
+        if !(self.beta >= 0.0 && self.exp_adv_max > 0.0) {
+            return bad("beta", self.beta, "β must be ≥ 0 and exp_adv_max > 0");
+        }
+        for (key, lr) in [
+            ("actor_lr", self.actor_lr),
+            ("critic_lr", self.critic_lr),
+            ("value_lr", self.value_lr),
+        ] {
+            if !(lr > 0.0 && lr.is_finite()) {
+                return bad(key, lr, "learning rates must be positive");
+            }
+        }
+        self.actor.check(NAME, "actor")?;
+        self.critic.check(NAME, "critic")?;
+        self.value.check(NAME, "value")
+    }
+
+    fn gaussian(&self) -> GaussianConfig {
+        GaussianConfig {
+            net: self.actor.clone(),
+            squash: Squash::TanhMean,
+            state_independent_std: true,
+        }
+    }
+}
+
+/// L₂^τ(u) = mean(|τ − 1(u < 0)| · u²), u = Q̂ − V: `[B]` → `[1]`.
+pub fn expectile_loss(diff: Tensor<1>, expectile: f64) -> Tensor<1> {
+    // |τ − 1(u<0)| is 1 − τ where u < 0 and τ elsewhere: τ + (1 − 2τ)·1(u<0).
+    let below = diff.clone().lower_elem(0.0).float();
+    let weight = below
+        .mul_scalar(1.0 - 2.0 * expectile)
+        .add_scalar(expectile);
+    (weight * diff.square()).mean()
+}
+
+/// mean(min(exp(β·A), clip) · ℓ) with the advantage A treated as a constant: `[B]` → `[1]`.
+pub fn awr_actor_loss(
+    advantage: Tensor<1>,
+    bc_losses: Tensor<1>,
+    beta: f64,
+    clip: f64,
+) -> Tensor<1> {
+    let weights = advantage.detach().mul_scalar(beta).exp().clamp_max(clip);
+    (weights * bc_losses).mean()
+}
+
+/// IQL's actor: CORL's Gaussian (default) or deterministic policy.
+#[derive(Module, Debug)]
+pub enum IqlActor {
+    Gaussian(GaussianPolicy),
+    Deterministic(DeterministicPolicy),
+}
+
+impl IqlActor {
+    /// ℓ(s, a) per row: −log π(a|s) or ‖π(s) − a‖².
+    fn bc_losses(&self, obs: Tensor<2>, goal: Option<Tensor<2>>, actions: Tensor<2>) -> Tensor<1> {
+        match self {
+            Self::Gaussian(p) => p.log_prob(obs, goal, actions).neg(),
+            Self::Deterministic(p) => (p.forward(obs, goal) - actions)
+                .square()
+                .sum_dim(1)
+                .squeeze_dim::<1>(1),
+        }
+    }
+}
+
+/// The IQL agent.
+pub struct Iql {
+    config: IqlConfig,
+    dims: AgentDims,
+    norm: InputNormalizer,
+    /// Plain device: batches, targets, acting.
+    inner: Device,
+    /// Autodiff device the networks train on.
+    train: Device,
+    actor: Slot<IqlActor>,
+    critic: Slot<QEnsemble>,
+    target_critic: Slot<QEnsemble>,
+    value: Slot<ValueNet>,
+    actor_optim: Adam,
+    critic_optim: Adam,
+    value_optim: Adam,
+    steps: u64,
+    act_rng: Mutex<SmallRng>,
+}
+
+impl Iql {
+    /// A fresh agent on `device` (plain or autodiff; training uses its autodiff form).
+    pub fn new(
+        config: IqlConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        config.check()?;
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let mut rng = SmallRng::seed_from_u64(config.seed);
+        let AgentDims {
+            obs_dim,
+            act_dim,
+            goal_dim,
+        } = dims;
+        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
+        let value = ValueNet::new(obs_dim, goal_dim, &config.value, &train, &mut rng);
+        let actor = if config.deterministic_actor {
+            IqlActor::Deterministic(DeterministicPolicy::new(
+                obs_dim,
+                goal_dim,
+                act_dim,
+                &config.actor,
+                &train,
+                &mut rng,
+            ))
+        } else {
+            IqlActor::Gaussian(GaussianPolicy::new(
+                obs_dim,
+                goal_dim,
+                act_dim,
+                &config.gaussian(),
+                &train,
+                &mut rng,
+            ))
+        };
+        let target_critic = target_copy(&critic);
+        Ok(Self {
+            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ 0x9e37_79b9_7f4a_7c15)),
+            config,
+            dims,
+            norm,
+            inner: device.clone().without_autodiff(),
+            train: train.clone(),
+            actor: Slot::new(actor),
+            critic: Slot::new(critic),
+            target_critic: Slot::new(target_critic),
+            value: Slot::new(value),
+            actor_optim: Adam::new(&train),
+            critic_optim: Adam::new(&train),
+            value_optim: Adam::new(&train),
+            steps: 0,
+        })
+    }
+
+    /// An agent built from a checkpoint's own config and loaded from it.
+    pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        let meta: CheckpointMeta<IqlConfig> = read_meta(dir, NAME, None)?;
+        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
+        agent.load(dir)?;
+        Ok(agent)
+    }
+
+    pub fn config(&self) -> &IqlConfig {
+        &self.config
+    }
+
+    /// The critic (for planners that score with Q, and for tests).
+    pub fn critic(&self) -> &QEnsemble {
+        &self.critic
+    }
+
+    /// V(s, g), e.g. for HiGOC's subgoal scoring.
+    pub fn value(&self) -> &ValueNet {
+        &self.value
+    }
+}
+
+impl Agent for Iql {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        batch.check(NAME, self.dims)?;
+        let c = &self.config;
+        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        let goals = || b.goals.clone();
+
+        // Constants: target Q̂(s, a) and V(s') from a graph-free snapshot.
+        let target_q = self
+            .target_critic
+            .min(b.obs.clone(), goals(), b.actions.clone());
+        let next_v = self.value.valid().forward(b.next_obs.clone(), goals());
+        let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
+
+        let v = self.value.forward(b.obs.clone(), goals());
+        let advantage = target_q.clone() - v.clone().detach();
+        let value_loss = expectile_loss(target_q - v.clone(), c.expectile);
+
+        let qs = self
+            .critic
+            .forward(b.obs.clone(), goals(), b.actions.clone());
+        let members = self.critic.members() as f64;
+        let critic_loss = ensemble_mse(qs.clone(), q_target).div_scalar(members);
+
+        let bc = self
+            .actor
+            .bc_losses(b.obs.clone(), goals(), b.actions.clone());
+        let actor_loss = awr_actor_loss(advantage.clone(), bc, c.beta, c.exp_adv_max);
+
+        let mut grads = (value_loss.clone() + critic_loss.clone() + actor_loss.clone()).backward();
+        let value_grads = GradientsParams::from_module(&mut grads, &*self.value);
+        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
+        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
+        drop(grads);
+
+        let actor_lr = match c.actor_lr_cosine_steps {
+            Some(total) => cosine_lr(c.actor_lr, self.steps, total),
+            None => c.actor_lr,
+        };
+        let (value_lr, critic_lr, tau) = (c.value_lr, c.critic_lr, c.tau);
+        self.value
+            .replace_with(|m| self.value_optim.step(value_lr, m, value_grads));
+        self.critic
+            .replace_with(|m| self.critic_optim.step(critic_lr, m, critic_grads));
+        self.actor
+            .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
+        self.target_critic
+            .replace_with(|t| polyak_update(t, &*self.critic, tau));
+        self.steps += 1;
+
+        let mut m = Metrics::default();
+        m.push("value_loss", value_loss);
+        m.push("critic_loss", critic_loss);
+        m.push("actor_loss", actor_loss);
+        m.push("v_mean", v.mean());
+        m.push("q_mean", qs.mean());
+        m.push("advantage_mean", advantage.mean());
+        Ok(m)
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let (rows, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let actor = self.actor.valid();
+        let actions = match (&actor, deterministic) {
+            (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
+            (IqlActor::Gaussian(p), true) => p.deterministic(obs, goals),
+            (IqlActor::Gaussian(p), false) => {
+                let noise = {
+                    let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+                    normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
+                };
+                p.sample(
+                    obs,
+                    goals,
+                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
+                )
+                .0
+            }
+        };
+        read_actions(actions)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        write_checkpoint(dir, |tmp| {
+            let meta = CheckpointMeta {
+                agent: NAME.into(),
+                format: super::CHECKPOINT_FORMAT,
+                dims: self.dims,
+                steps: self.steps,
+                seed: self.config.seed,
+                config: self.config.clone(),
+                normalizer: self.norm.clone(),
+            };
+            write_meta(tmp, &meta)?;
+            save_module(&*self.actor, tmp, "actor.bpk")?;
+            save_module(&*self.critic, tmp, "critic.bpk")?;
+            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
+            save_module(&*self.value, tmp, "value.bpk")?;
+            self.actor_optim
+                .save_moments(&*self.actor, &tmp.join("actor.adam"))?;
+            self.critic_optim
+                .save_moments(&*self.critic, &tmp.join("critic.adam"))?;
+            self.value_optim
+                .save_moments(&*self.value, &tmp.join("value.adam"))?;
+            Ok(())
+        })
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        let meta: CheckpointMeta<IqlConfig> = read_meta(dir, NAME, Some(self.dims))?;
+        let c = &self.config;
+        same_arch(dir, "actor", &c.actor, &meta.config.actor)?;
+        same_arch(dir, "critic", &c.critic, &meta.config.critic)?;
+        same_arch(dir, "value", &c.value, &meta.config.value)?;
+        same_arch(
+            dir,
+            "deterministic_actor",
+            &c.deterministic_actor,
+            &meta.config.deterministic_actor,
+        )?;
+        // Load everything before replacing anything, so a failed load leaves the agent as it was.
+        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
+        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
+        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
+        let value = load_module((*self.value).clone(), dir, "value.bpk")?;
+        self.actor = Slot::new(actor);
+        self.critic = Slot::new(critic);
+        self.target_critic = Slot::new(target_critic);
+        self.value = Slot::new(value);
+        self.norm = meta.normalizer;
+        self.steps = meta.steps;
+        self.actor_optim = Adam::new(&self.train);
+        self.critic_optim = Adam::new(&self.train);
+        self.value_optim = Adam::new(&self.train);
+        self.actor_optim
+            .load_moments(&*self.actor, &dir.join("actor.adam"))?;
+        self.critic_optim
+            .load_moments(&*self.critic, &dir.join("critic.adam"))?;
+        self.value_optim
+            .load_moments(&*self.value, &dir.join("value.adam"))?;
+        // Resumed acting noise depends on the seed and the step count only.
+        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
+            SmallRng::seed_from_u64(self.config.seed ^ 0x9e37_79b9_7f4a_7c15 ^ self.steps);
+        Ok(())
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        vec![
+            ("actor", param_norm(&*self.actor)),
+            ("critic", param_norm(&*self.critic)),
+            ("target_critic", param_norm(&*self.target_critic)),
+            ("value", param_norm(&*self.value)),
+        ]
+    }
+}

@@ -1,0 +1,581 @@
+//! Offline agents behind one flat trait.
+//!
+//! - [`bc`]: behaviour cloning (MSE or Gaussian NLL).
+//! - [`iql`]: Implicit Q-Learning (Kostrikov et al. 2021), CORL defaults.
+//! - [`td3_bc`]: TD3+BC (Fujimoto & Gu 2021).
+//!
+//! Every agent takes host-side [`Batch`]es (row-major `f32`), does one gradient step per
+//! [`Agent::update`], and returns [`Metrics`] that stay on the device until read: reading is
+//! one batched readback ([`Metrics::read`]), and a training loop that only reads every N
+//! steps never waits for the device in between. Acting is batched: `obs` is `[B, obs_dim]`.
+//!
+//! Checkpoints are folders: `agent.json` (agent name, format, dims, step count, seed, config,
+//! normalisers) and one burnpack file per network (`*.bpk`, including target networks).
+//! Saving writes a sibling temp folder and renames it over the old one, so a crash leaves
+//! either the old checkpoint or the new one, never a mix. On the CPU (the fused host Adam)
+//! the optimizer moments are saved too (`*.adam`, see `nn::adam::Adam::save_moments`), so a
+//! loaded agent continues bit-identically; burn's tensor-op Adam (wgpu) does not export its
+//! state (burn 0.22 loads optimizer records onto `Device::default()`), so there a loaded
+//! agent resumes with fresh moments.
+
+pub mod awr;
+pub mod bc;
+pub mod bcq;
+pub mod cql;
+pub mod iql;
+pub mod registry;
+pub mod td3_bc;
+
+use crate::error::{Error, Result};
+use crate::nn::normalizer::InputNormalizer;
+use crate::nn::tensor2;
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor, Transaction};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// The widths every agent is built for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentDims {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// 0: not goal-conditioned.
+    pub goal_dim: usize,
+}
+
+/// One minibatch of transitions, host side, row-major.
+///
+/// `masks` multiplies the bootstrap term: 1 − terminal (a time-limit truncation is not
+/// terminal). With goals, the same goal conditions (s, a) and s'.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Batch {
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub masks: Vec<f32>,
+    pub goals: Option<Vec<f32>>,
+    pub batch_size: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub goal_dim: usize,
+}
+
+impl Batch {
+    pub fn dims(&self) -> AgentDims {
+        AgentDims {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            goal_dim: self.goal_dim,
+        }
+    }
+
+    /// Errors unless every array has the length its dims say and the dims are `agent`'s.
+    pub fn check(&self, agent: &'static str, dims: AgentDims) -> Result<()> {
+        let b = self.batch_size;
+        let bad = |field: &'static str, expected: usize, got: usize, what: String| {
+            Err(Error::AgentInput {
+                agent,
+                field,
+                expected,
+                got,
+                what,
+            })
+        };
+        if b == 0 {
+            return bad("batch_size", 1, 0, "a batch needs at least one row".into());
+        }
+        for (field, expected, got) in [
+            ("obs_dim", dims.obs_dim, self.obs_dim),
+            ("act_dim", dims.act_dim, self.act_dim),
+            ("goal_dim", dims.goal_dim, self.goal_dim),
+        ] {
+            if expected != got {
+                return bad(
+                    field,
+                    expected,
+                    got,
+                    "the batch was sampled for another agent or dataset".into(),
+                );
+            }
+        }
+        let rows = |what: &str, w: usize| format!("{b} rows of {w} ({what})");
+        for (field, data, w) in [
+            ("obs", &self.obs, self.obs_dim),
+            ("actions", &self.actions, self.act_dim),
+            ("rewards", &self.rewards, 1),
+            ("next_obs", &self.next_obs, self.obs_dim),
+            ("masks", &self.masks, 1),
+        ] {
+            if data.len() != b * w {
+                return bad(field, b * w, data.len(), rows(field, w));
+            }
+        }
+        match (&self.goals, self.goal_dim) {
+            (Some(g), d) if g.len() != b * d => bad("goals", b * d, g.len(), rows("goals", d)),
+            (None, d) if d > 0 => bad("goals", b * d, 0, "the agent is goal-conditioned".into()),
+            (Some(g), 0) if !g.is_empty() => {
+                bad("goals", 0, g.len(), "the agent has no goal input".into())
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// A [`Batch`] normalised and uploaded to a device (no autodiff: batch data are constants).
+pub struct DeviceBatch {
+    pub obs: Tensor<2>,
+    pub actions: Tensor<2>,
+    pub rewards: Tensor<1>,
+    pub next_obs: Tensor<2>,
+    pub masks: Tensor<1>,
+    pub goals: Option<Tensor<2>>,
+}
+
+impl DeviceBatch {
+    pub fn upload(batch: &Batch, norm: &InputNormalizer, device: &Device) -> Self {
+        let b = batch.batch_size;
+        let obs = norm.obs.normalized(&batch.obs);
+        let next_obs = norm.obs.normalized(&batch.next_obs);
+        let goals = batch
+            .goals
+            .as_ref()
+            .filter(|_| batch.goal_dim > 0)
+            .map(|g| norm.goal.normalized(g));
+        Self {
+            obs: tensor2(&obs, b, batch.obs_dim, device),
+            actions: tensor2(&batch.actions, b, batch.act_dim, device),
+            rewards: crate::nn::tensor1(&batch.rewards, device),
+            next_obs: tensor2(&next_obs, b, batch.obs_dim, device),
+            masks: crate::nn::tensor1(&batch.masks, device),
+            goals: goals.map(|g| tensor2(&g, b, batch.goal_dim, device)),
+        }
+    }
+}
+
+/// Checks and uploads acting inputs: `obs` `[B, obs_dim]`, `goals` `[B, goal_dim]`.
+pub(crate) fn upload_act_inputs(
+    agent: &'static str,
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    obs: &[f32],
+    goals: Option<&[f32]>,
+    device: &Device,
+) -> Result<(usize, Tensor<2>, Option<Tensor<2>>)> {
+    let bad = |field, expected, got, what: String| {
+        Err(Error::AgentInput {
+            agent,
+            field,
+            expected,
+            got,
+            what,
+        })
+    };
+    if obs.is_empty() || obs.len() % dims.obs_dim != 0 {
+        return bad(
+            "obs",
+            dims.obs_dim,
+            obs.len(),
+            format!("a whole number (≥ 1) of rows of {}", dims.obs_dim),
+        );
+    }
+    let b = obs.len() / dims.obs_dim;
+    let goals = match (goals, dims.goal_dim) {
+        (Some(g), d) if d > 0 && g.len() == b * d => {
+            Some(tensor2(&norm.goal.normalized(g), b, d, device))
+        }
+        (Some(g), d) if d > 0 => return bad("goals", b * d, g.len(), format!("{b} rows of {d}")),
+        (None, d) if d > 0 => {
+            return bad("goals", b * d, 0, "the agent is goal-conditioned".into());
+        }
+        (Some(g), _) if !g.is_empty() => {
+            return bad("goals", 0, g.len(), "the agent has no goal input".into());
+        }
+        _ => None,
+    };
+    Ok((
+        b,
+        tensor2(&norm.obs.normalized(obs), b, dims.obs_dim, device),
+        goals,
+    ))
+}
+
+pub(crate) fn check_norm(norm: &InputNormalizer, dims: AgentDims) -> Result<()> {
+    for (what, got, expected) in [
+        ("obs", norm.obs.dim(), dims.obs_dim),
+        ("goal", norm.goal.dim(), dims.goal_dim),
+    ] {
+        if got != expected {
+            return Err(Error::Normalizer {
+                message: format!("the {what} normaliser has {got} features, the agent {expected}"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Reads a `[B, act]` action tensor back to the host.
+pub(crate) fn read_actions(actions: Tensor<2>) -> Result<Vec<f32>> {
+    actions
+        .try_into_vec_as::<f32>()
+        .map_err(|e| Error::Readback {
+            what: "actions",
+            message: format!("{e:?}"),
+        })
+}
+
+/// Scalar diagnostics of one update, still on the device.
+#[derive(Default)]
+pub struct Metrics {
+    entries: Vec<(&'static str, Tensor<1>)>,
+}
+
+impl std::fmt::Debug for Metrics {
+    // Names only: printing the values would read them back from the device.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Metrics")
+            .field("names", &self.names())
+            .finish()
+    }
+}
+
+impl Metrics {
+    /// Records a one-element tensor (detached: metrics never keep a graph alive).
+    pub fn push(&mut self, name: &'static str, value: Tensor<1>) {
+        self.entries.push((name, value.detach().without_autodiff()));
+    }
+
+    pub fn names(&self) -> Vec<&'static str> {
+        self.entries.iter().map(|(n, _)| *n).collect()
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Every value in one device readback.
+    pub fn read(self) -> Result<MetricValues> {
+        if self.entries.is_empty() {
+            return Ok(MetricValues(Vec::new()));
+        }
+        let (names, tensors): (Vec<_>, Vec<_>) = self.entries.into_iter().unzip();
+        let tx = tensors
+            .into_iter()
+            .fold(Transaction::default(), |tx, t| tx.register(t));
+        let data = tx.try_execute().map_err(|e| Error::Readback {
+            what: "metrics",
+            message: format!("{e:?}"),
+        })?;
+        let mut out = Vec::with_capacity(names.len());
+        for (name, d) in names.into_iter().zip(data) {
+            let v = d.try_to_vec::<f32>().map_err(|e| Error::Readback {
+                what: "metrics",
+                message: format!("{e:?}"),
+            })?;
+            out.push((name, v.first().copied().unwrap_or(f32::NAN)));
+        }
+        Ok(MetricValues(out))
+    }
+}
+
+/// Metric values read back to the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricValues(pub Vec<(&'static str, f32)>);
+
+impl MetricValues {
+    pub fn get(&self, name: &str) -> Option<f32> {
+        self.0.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
+    }
+}
+
+/// The interface every agent (and HIRO's levels and HiGOC's low level) implements.
+pub trait Agent: Send {
+    /// Short algorithm name (`bc`, `iql`, `td3_bc`), also written into checkpoints.
+    fn name(&self) -> &'static str;
+    fn dims(&self) -> AgentDims;
+    /// Gradient steps taken so far.
+    fn steps(&self) -> u64;
+    /// One gradient step on `batch`. Errors when the batch does not fit the agent's dims.
+    fn update(&mut self, batch: &Batch) -> Result<Metrics>;
+    /// Actions for `obs` `[B, obs_dim]` (and `goals` `[B, goal_dim]`), `[B, act_dim]` in
+    /// [-1, 1]. `deterministic` takes the policy's mode; otherwise a sample from a stochastic
+    /// policy, or the mode plus exploration noise where the algorithm defines one (TD3+BC).
+    /// A deterministic policy without exploration noise (BC-MSE, deterministic IQL) returns
+    /// its mode either way.
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>>;
+    /// Writes a checkpoint folder (atomically, see the module docs).
+    fn save(&self, dir: &Path) -> Result<()>;
+    /// Loads a checkpoint written by an agent of the same kind, dims and network shapes.
+    fn load(&mut self, dir: &Path) -> Result<()>;
+    /// L2 norm of each network's parameters (targets included), for diagnostics and tests.
+    fn param_norms(&self) -> Vec<(&'static str, f32)>;
+}
+
+/// A network that is moved out and back in around optimizer steps. Moving (rather than
+/// cloning) keeps every parameter buffer uniquely owned, so flex can update it in place.
+#[derive(Debug)]
+pub(crate) struct Slot<M>(Option<M>);
+
+impl<M> Slot<M> {
+    pub(crate) fn new(m: M) -> Self {
+        Self(Some(m))
+    }
+
+    pub(crate) fn replace_with(&mut self, f: impl FnOnce(M) -> M) {
+        let m = self
+            .0
+            .take()
+            .expect("network lost after a panic in an earlier update");
+        self.0 = Some(f(m));
+    }
+}
+
+impl<M> std::ops::Deref for Slot<M> {
+    type Target = M;
+    fn deref(&self) -> &M {
+        self.0
+            .as_ref()
+            .expect("network lost after a panic in an earlier update")
+    }
+}
+
+/// Σ over heads of the per-head mean squared error: `qs` `[E, B]` against `target` `[B]`.
+/// TD3 sums the heads' losses; IQL averages them (divide by E).
+pub fn ensemble_mse(qs: Tensor<2>, target: Tensor<1>) -> Tensor<1> {
+    let [_, b] = qs.dims();
+    (qs - target.reshape([1, b]))
+        .square()
+        .sum()
+        .div_scalar(b as f64)
+}
+
+/// Mean over every element of (a − b)²: PyTorch's `F.mse_loss`.
+pub fn mse(a: Tensor<2>, b: Tensor<2>) -> Tensor<1> {
+    (a - b).square().mean()
+}
+
+/// Standard-normal noise `[rows, cols]` from a host RNG (so a seed fixes it on any backend).
+pub(crate) fn normal_noise(
+    rng: &mut impl rand::Rng,
+    rows: usize,
+    cols: usize,
+    scale: f32,
+    clip: Option<f32>,
+) -> Vec<f32> {
+    use rand_distr::{Distribution, StandardNormal};
+    (0..rows * cols)
+        .map(|_| {
+            let x: f32 = StandardNormal.sample(rng);
+            let x = x * scale;
+            match clip {
+                Some(c) => x.clamp(-c, c),
+                None => x,
+            }
+        })
+        .collect()
+}
+
+/// Cosine annealing from `lr` to 0 over `total` steps (PyTorch `CosineAnnealingLR`, η_min 0).
+pub fn cosine_lr(lr: f64, step: u64, total: u64) -> f64 {
+    let t = (step.min(total)) as f64 / total.max(1) as f64;
+    lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+struct SquaredNorm(Vec<Tensor<1>>);
+
+impl ModuleVisitor for SquaredNorm {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0
+            .push(param.val().detach().without_autodiff().square().sum());
+    }
+}
+
+/// ‖θ‖₂ of a module (one readback).
+pub(crate) fn param_norm<M: Module>(module: &M) -> f32 {
+    let mut v = SquaredNorm(Vec::new());
+    module.visit(&mut v);
+    let total = v.0.into_iter().reduce(|a, b| a + b);
+    total.map(|t| t.into_scalar::<f32>().sqrt()).unwrap_or(0.0)
+}
+
+/// What `agent.json` holds.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct CheckpointMeta<C> {
+    pub agent: String,
+    pub format: u32,
+    pub dims: AgentDims,
+    pub steps: u64,
+    pub seed: u64,
+    pub config: C,
+    pub normalizer: InputNormalizer,
+}
+
+pub(crate) const CHECKPOINT_FORMAT: u32 = 1;
+pub(crate) const META_FILE: &str = "agent.json";
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes a checkpoint folder through a sibling temp folder and renames.
+pub(crate) fn write_checkpoint(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let name = dir
+        .file_name()
+        .and_then(|s| s.to_str())
+        .ok_or_else(|| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            key: "path".into(),
+            message: "a checkpoint path must end in a folder name".into(),
+        })?;
+    let sibling = |tag: &str| -> PathBuf {
+        dir.with_file_name(format!(".{name}.{tag}-{}-{n}", std::process::id()))
+    };
+    if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    }
+    let tmp = sibling("tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    let result = write(&tmp).and_then(|()| {
+        // Flush file contents before the rename makes them visible under the final name.
+        for entry in std::fs::read_dir(&tmp).map_err(io_err(&tmp))? {
+            let path = entry.map_err(io_err(&tmp))?.path();
+            std::fs::File::open(&path)
+                .and_then(|f| f.sync_all())
+                .map_err(io_err(&path))?;
+        }
+        if dir.exists() {
+            let old = sibling("old");
+            std::fs::rename(dir, &old).map_err(io_err(dir))?;
+            std::fs::rename(&tmp, dir).map_err(io_err(dir))?;
+            let _ = std::fs::remove_dir_all(&old);
+        } else {
+            std::fs::rename(&tmp, dir).map_err(io_err(dir))?;
+        }
+        Ok(())
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result
+}
+
+pub(crate) fn save_module<M: Module>(module: &M, dir: &Path, file: &str) -> Result<()> {
+    let path = dir.join(file);
+    module
+        .clone()
+        .into_record()
+        .save(&path)
+        .map_err(|e| Error::Checkpoint {
+            path: path.clone(),
+            key: file.to_string(),
+            message: e.to_string(),
+        })
+}
+
+pub(crate) fn load_module<M: Module>(module: M, dir: &Path, file: &str) -> Result<M> {
+    let path = dir.join(file);
+    let err = |message: String| Error::Checkpoint {
+        path: path.clone(),
+        key: file.to_string(),
+        message,
+    };
+    let record = burn::store::ModuleRecord::load(&path).map_err(|e| err(e.to_string()))?;
+    module.try_load_record(record).map_err(|e| {
+        err(format!(
+            "{e} (the checkpoint's network shapes differ from this agent's)"
+        ))
+    })
+}
+
+pub(crate) fn write_meta<C: Serialize>(dir: &Path, meta: &CheckpointMeta<C>) -> Result<()> {
+    let path = dir.join(META_FILE);
+    let text = serde_json::to_string_pretty(meta).map_err(|e| Error::Checkpoint {
+        path: path.clone(),
+        key: "agent.json".into(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(&path, text).map_err(io_err(&path))
+}
+
+/// Reads `agent.json` and checks that it is `agent`'s, in a known format, for `dims`.
+pub(crate) fn read_meta<C: DeserializeOwned>(
+    dir: &Path,
+    agent: &str,
+    dims: Option<AgentDims>,
+) -> Result<CheckpointMeta<C>> {
+    let path = dir.join(META_FILE);
+    let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+    let err = |key: &str, message: String| Error::Checkpoint {
+        path: path.clone(),
+        key: key.to_string(),
+        message,
+    };
+    // Check the name first, so loading another agent's checkpoint says so rather than
+    // complaining about its config keys.
+    let head: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| err("agent.json", e.to_string()))?;
+    let found = head.get("agent").and_then(|v| v.as_str()).unwrap_or("");
+    if found != agent {
+        return Err(err(
+            "agent",
+            format!("this is a `{found}` checkpoint, not `{agent}`"),
+        ));
+    }
+    let meta: CheckpointMeta<C> =
+        serde_json::from_value(head).map_err(|e| err("agent.json", e.to_string()))?;
+    if meta.format != CHECKPOINT_FORMAT {
+        return Err(err(
+            "format",
+            format!(
+                "format {} is not the supported {CHECKPOINT_FORMAT}",
+                meta.format
+            ),
+        ));
+    }
+    if let Some(d) = dims
+        && d != meta.dims
+    {
+        return Err(err(
+            "dims",
+            format!(
+                "checkpoint dims {:?} differ from the agent's {:?}",
+                meta.dims, d
+            ),
+        ));
+    }
+    Ok(meta)
+}
+
+/// Errors unless a checkpoint's value for an architecture key equals the agent's.
+pub(crate) fn same_arch<T: PartialEq + std::fmt::Debug>(
+    dir: &Path,
+    key: &str,
+    ours: &T,
+    theirs: &T,
+) -> Result<()> {
+    if ours == theirs {
+        Ok(())
+    } else {
+        Err(Error::Checkpoint {
+            path: dir.join(META_FILE),
+            key: format!("config.{key}"),
+            message: format!(
+                "the checkpoint has {theirs:?}, this agent {ours:?}; build the agent from the checkpoint's config"
+            ),
+        })
+    }
+}

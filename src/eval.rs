@@ -1,0 +1,171 @@
+//! Policy evaluation over parallel env rollouts (one episode per env copy).
+//!
+//! Each of the N episodes runs in its own copy of the env on a [`VecEnv`], all copies acting
+//! in one batched `act` call per step. Reported: mean and std of the undiscounted return, the
+//! D4RL normalised score 100·(R − REF_MIN)/(REF_MAX − REF_MIN) where the env has reference
+//! scores, and (goal envs) the success rate: the share of episodes that were at the goal at
+//! any step. Goal-conditioned agents get each copy's desired goal at every step.
+
+use crate::agents::Agent;
+use crate::env::vector::VecEnv;
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+
+/// D4RL's (REF_MIN, REF_MAX) for an env name (`../shared/reference/d4rl-and-envs.md`).
+pub fn reference_scores(env: &str) -> Option<(f64, f64)> {
+    let name = crate::env::canonical_name(env)?;
+    Some(match name {
+        "hopper" => (-20.272305, 3234.3),
+        "halfcheetah" => (-280.178953, 12135.0),
+        "walker2d" => (1.629008, 4592.3),
+        "ant" => (-325.6, 3879.7),
+        "maze2d-umaze" => (23.85, 161.86),
+        "maze2d-medium" => (13.13, 277.39),
+        "maze2d-large" => (6.7, 273.99),
+        n if n.starts_with("antmaze-") => (0.0, 1.0),
+        _ => return None,
+    })
+}
+
+/// The D4RL normalised score of a return, where the env has reference scores.
+pub fn normalized_score(env: &str, ret: f64) -> Option<f64> {
+    reference_scores(env).map(|(lo, hi)| 100.0 * (ret - lo) / (hi - lo))
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub env: String,
+    pub episodes: usize,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub score_mean: Option<f64>,
+    pub score_std: Option<f64>,
+    pub success_rate: Option<f64>,
+    pub mean_length: f64,
+    pub returns: Vec<f64>,
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, v.sqrt())
+}
+
+/// Runs `episodes` episodes of `env` (one per env copy, on `threads` host threads, 0 = one per
+/// core) with the agent acting deterministically; copy i's reset seed comes from `seed`.
+pub fn evaluate(
+    agent: &dyn Agent,
+    env: &str,
+    episodes: usize,
+    threads: usize,
+    seed: u64,
+) -> Result<EvalReport> {
+    let mut venv = VecEnv::new(env, episodes.max(1), threads, seed)?;
+    let n = venv.len();
+    let spec = venv.envs()[0].spec().clone();
+    let dims = agent.dims();
+    if dims.obs_dim != spec.obs_dim || dims.act_dim != spec.act_dim {
+        return Err(Error::VecEnv(format!(
+            "{}: the agent was built for obs {} / act {}, the env has obs {} / act {}",
+            spec.name, dims.obs_dim, dims.act_dim, spec.obs_dim, spec.act_dim
+        )));
+    }
+    let goal_dim = dims.goal_dim;
+    let mut returns = vec![0.0f64; n];
+    let mut lengths = vec![0usize; n];
+    let mut success = vec![false; n];
+    let mut done = vec![false; n];
+    let mut goals = vec![0.0f32; n * goal_dim];
+    for _ in 0..spec.max_episode_steps + 1 {
+        if done.iter().all(|&d| d) {
+            break;
+        }
+        let goal_arg = if goal_dim > 0 {
+            for (i, env) in venv.envs().iter().enumerate() {
+                let g = env
+                    .desired_goal()
+                    .ok_or(Error::NotGoalConditioned { env: spec.name })?;
+                if g.len() != goal_dim {
+                    return Err(Error::StateDim {
+                        env: spec.name,
+                        what: "desired goal",
+                        expected: goal_dim,
+                        got: g.len(),
+                    });
+                }
+                goals[i * goal_dim..(i + 1) * goal_dim].copy_from_slice(g);
+            }
+            Some(goals.as_slice())
+        } else {
+            None
+        };
+        let mut actions = agent.act(&venv.obs, goal_arg, true)?;
+        // Agents act in [-1, 1]; map to the env's box (identity for [-1, 1] envs).
+        for (k, a) in actions.iter_mut().enumerate() {
+            let j = k % spec.act_dim;
+            let (lo, hi) = (spec.action_low[j], spec.action_high[j]);
+            *a = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+        }
+        venv.step(&actions)?;
+        for i in 0..n {
+            if done[i] {
+                continue;
+            }
+            let out = venv.outcomes[i];
+            returns[i] += out.reward as f64;
+            lengths[i] += 1;
+            success[i] |= out.success == Some(true);
+            done[i] = venv.done(i);
+        }
+    }
+    let (return_mean, return_std) = mean_std(&returns);
+    let scores: Option<Vec<f64>> = returns
+        .iter()
+        .map(|&r| normalized_score(spec.name, r))
+        .collect();
+    let (score_mean, score_std) = match &scores {
+        Some(s) => {
+            let (m, sd) = mean_std(s);
+            (Some(m), Some(sd))
+        }
+        None => (None, None),
+    };
+    Ok(EvalReport {
+        env: spec.name.to_string(),
+        episodes: n,
+        return_mean,
+        return_std,
+        score_mean,
+        score_std,
+        success_rate: spec
+            .goal
+            .as_ref()
+            .map(|_| success.iter().filter(|&&s| s).count() as f64 / n as f64),
+        mean_length: lengths.iter().sum::<usize>() as f64 / n as f64,
+        returns,
+    })
+}
+
+impl EvalReport {
+    /// A one-row table: env, episodes, return, score, success, length.
+    pub fn table(&self) -> crate::report::table::Table {
+        let mut t = crate::report::table::Table::new([
+            "env", "episodes", "return", "score", "success", "length",
+        ]);
+        let pm = |m: f64, s: f64| format!("{m:.2} ± {s:.2}");
+        t.row([
+            self.env.clone(),
+            self.episodes.to_string(),
+            pm(self.return_mean, self.return_std),
+            match (self.score_mean, self.score_std) {
+                (Some(m), Some(s)) => pm(m, s),
+                _ => "-".into(),
+            },
+            self.success_rate
+                .map_or("-".into(), |s| format!("{:.0}%", 100.0 * s)),
+            format!("{:.1}", self.mean_length),
+        ]);
+        t
+    }
+}

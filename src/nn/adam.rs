@@ -1,0 +1,238 @@
+//! Adam (Kingma & Ba, ICLR 2015) with PyTorch's defaults (β = (0.9, 0.999), ε = 1e-8), as
+//! CORL's agents use it:
+//!
+//! m ← β₁m + (1 − β₁)g,  v ← β₂v + (1 − β₂)g²,
+//! θ ← θ − lr · (m / (1 − β₁ᵗ)) / (√v / √(1 − β₂ᵗ) + ε).
+//!
+//! On burn flex (the CPU backend) the update runs as one fused pass over host memory: a
+//! uniquely owned flex tensor converts to and from `TensorData` without copying, so each
+//! parameter is read and written once, where burn's tensor-op Adam makes about a dozen
+//! elementwise passes and several allocations per parameter (at CORL shapes that was a large
+//! share of an update). On every other device it is burn's own Adam, same formula.
+
+use burn::module::{Module, ModuleMapper, Param, ParamId};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use std::collections::HashMap;
+
+pub const BETA_1: f32 = 0.9;
+pub const BETA_2: f32 = 0.999;
+pub const EPSILON: f32 = 1e-8;
+
+/// Adam over one module's parameters.
+pub enum Adam {
+    /// Fused host loop (flex).
+    Host(HashMap<ParamId, Moments>),
+    /// burn's tensor-op Adam (any other device).
+    Burn(Box<ModuleOptimizer>),
+}
+
+/// First and second moments of one parameter, and its step count.
+pub struct Moments {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+}
+
+impl Adam {
+    /// The fused host path when `device` is flex, else burn's Adam.
+    pub fn new(device: &Device) -> Self {
+        if device.clone().without_autodiff() == Device::flex() {
+            Self::Host(HashMap::new())
+        } else {
+            Self::burn()
+        }
+    }
+
+    /// burn's tensor-op Adam regardless of device (the reference for tests).
+    pub fn burn() -> Self {
+        Self::Burn(Box::new(
+            AdamConfig::new()
+                .with_beta_1(BETA_1)
+                .with_beta_2(BETA_2)
+                .with_epsilon(EPSILON)
+                .init(),
+        ))
+    }
+
+    pub fn is_fused(&self) -> bool {
+        matches!(self, Self::Host(_))
+    }
+
+    /// One step on every parameter of `module` that has a gradient in `grads`.
+    pub fn step<M: Module>(&mut self, lr: f64, module: M, mut grads: GradientsParams) -> M {
+        match self {
+            Self::Burn(optim) => optim.step(lr, module, grads),
+            Self::Host(state) => module.map(&mut HostStep {
+                grads: &mut grads,
+                state,
+                lr: lr as f32,
+            }),
+        }
+    }
+}
+
+struct HostStep<'a> {
+    grads: &'a mut GradientsParams,
+    state: &'a mut HashMap<ParamId, Moments>,
+    lr: f32,
+}
+
+impl ModuleMapper for HostStep<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let Some(grad) = self.grads.remove::<D>(param.id) else {
+            return param;
+        };
+        let (id, tensor, mapper) = param.consume();
+        let (autodiff, require_grad) = (tensor.is_autodiff(), tensor.is_require_grad());
+        let inner = tensor.without_autodiff();
+        let device = inner.device();
+        // Zero-copy when the parameter buffer is uniquely owned (agents move their networks
+        // through updates for exactly this reason); a copy otherwise.
+        let mut data = inner.into_data().convert::<f32>();
+        let grad = grad.without_autodiff().into_data().convert::<f32>();
+        let g = grad.as_slice::<f32>().expect("Adam: f32 gradient");
+        let p = data.as_mut_slice::<f32>().expect("Adam: f32 parameter");
+        assert_eq!(
+            p.len(),
+            g.len(),
+            "Adam: gradient and parameter sizes differ"
+        );
+
+        let s = self.state.entry(id).or_insert_with(|| Moments {
+            m: vec![0.0; p.len()],
+            v: vec![0.0; p.len()],
+            t: 0,
+        });
+        s.t += 1;
+        let step_size = self.lr / (1.0 - BETA_1.powi(s.t));
+        let inv_bc2_sqrt = 1.0 / (1.0 - BETA_2.powi(s.t)).sqrt();
+        for (((p, g), m), v) in p.iter_mut().zip(g).zip(s.m.iter_mut()).zip(s.v.iter_mut()) {
+            *m = BETA_1 * *m + (1.0 - BETA_1) * g;
+            *v = BETA_2 * *v + (1.0 - BETA_2) * g * g;
+            *p -= step_size * *m / (v.sqrt() * inv_bc2_sqrt + EPSILON);
+        }
+
+        let updated = Tensor::<D>::from_data(data, &device);
+        let mut updated = if autodiff {
+            updated.autodiff()
+        } else {
+            updated
+        };
+        if require_grad {
+            updated = updated.require_grad();
+        }
+        Param::from_mapped_value(id, updated, mapper)
+    }
+}
+
+/// Parameter ids of a module in traversal order (stable across a checkpoint round trip,
+/// unlike the ids themselves).
+struct ParamOrder(Vec<ParamId>);
+
+impl burn::module::ModuleVisitor for ParamOrder {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(param.id);
+    }
+}
+
+const MOMENTS_MAGIC: &[u8; 8] = b"SGADAM1\0";
+
+impl Adam {
+    /// Writes the fused path's moments for `module`'s parameters (in traversal order) to
+    /// `path`. Burn's Adam (non-flex devices) has no exported state: nothing is written and
+    /// `false` is returned, so a resumed run restarts its moments there.
+    pub fn save_moments<M: Module>(
+        &self,
+        module: &M,
+        path: &std::path::Path,
+    ) -> crate::Result<bool> {
+        let Self::Host(state) = self else {
+            return Ok(false);
+        };
+        let mut order = ParamOrder(Vec::new());
+        module.visit(&mut order);
+        let mut out = Vec::with_capacity(16);
+        out.extend_from_slice(MOMENTS_MAGIC);
+        out.extend_from_slice(&(order.0.len() as u64).to_le_bytes());
+        for id in &order.0 {
+            match state.get(id) {
+                None => out.push(0),
+                Some(s) => {
+                    out.push(1);
+                    out.extend_from_slice(&s.t.to_le_bytes());
+                    out.extend_from_slice(&(s.m.len() as u64).to_le_bytes());
+                    out.extend_from_slice(bytemuck::cast_slice(&s.m));
+                    out.extend_from_slice(bytemuck::cast_slice(&s.v));
+                }
+            }
+        }
+        std::fs::write(path, out).map_err(|source| crate::Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(true)
+    }
+
+    /// Restores moments written by [`Adam::save_moments`] for the same module layout. A
+    /// missing file leaves fresh moments (`Ok(false)`); so does burn's Adam.
+    pub fn load_moments<M: Module>(
+        &mut self,
+        module: &M,
+        path: &std::path::Path,
+    ) -> crate::Result<bool> {
+        let Self::Host(state) = self else {
+            return Ok(false);
+        };
+        if !path.exists() {
+            return Ok(false);
+        }
+        let bytes = std::fs::read(path).map_err(|source| crate::Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let bad = |message: &str| crate::Error::Checkpoint {
+            path: path.to_path_buf(),
+            key: "adam".into(),
+            message: message.to_string(),
+        };
+        let mut order = ParamOrder(Vec::new());
+        module.visit(&mut order);
+        let mut at = 0usize;
+        let mut take = |n: usize| -> crate::Result<&[u8]> {
+            let s = bytes
+                .get(at..at + n)
+                .ok_or_else(|| bad("file is truncated"))?;
+            at += n;
+            Ok(s)
+        };
+        if take(8)? != MOMENTS_MAGIC {
+            return Err(bad("not an Adam moments file"));
+        }
+        let count = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes")) as usize;
+        if count != order.0.len() {
+            return Err(bad(&format!(
+                "{count} parameters saved, the network has {}",
+                order.0.len()
+            )));
+        }
+        let floats = |b: &[u8]| -> Vec<f32> {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect()
+        };
+        let mut restored = HashMap::new();
+        for id in order.0 {
+            if take(1)?[0] == 0 {
+                continue;
+            }
+            let t = i32::from_le_bytes(take(4)?.try_into().expect("4 bytes"));
+            let len = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes")) as usize;
+            let m = floats(take(len * 4)?);
+            let v = floats(take(len * 4)?);
+            restored.insert(id, Moments { m, v, t });
+        }
+        *state = restored;
+        Ok(true)
+    }
+}

@@ -1,0 +1,122 @@
+//! Critics: an ensemble of Q(s, g, a) networks (two members: the twin critic of TD3, IQL, CQL)
+//! and a state value V(s, g).
+//!
+//! The ensemble is one [`Mlp`] with an ensemble axis, so both twin heads are evaluated by one
+//! batched matrix product per layer rather than two networks (see `mlp.rs`).
+
+use super::mlp::{Mlp, MlpConfig, Params};
+use super::net_input;
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use rand::Rng;
+
+/// E independent Q(s, g, a) heads over the input `[obs | goal | act]`.
+#[derive(Module, Debug)]
+pub struct QEnsemble {
+    pub net: Mlp,
+    pub obs_dim: usize,
+    pub goal_dim: usize,
+    pub act_dim: usize,
+}
+
+impl QEnsemble {
+    pub fn new(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
+        let net = Mlp::new(
+            obs_dim + goal_dim + act_dim,
+            1,
+            config,
+            members,
+            device,
+            rng,
+        );
+        Self {
+            net,
+            obs_dim,
+            goal_dim,
+            act_dim,
+        }
+    }
+
+    /// The twin critic.
+    pub fn twin(
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
+        Self::new(2, obs_dim, goal_dim, act_dim, config, device, rng)
+    }
+
+    pub fn members(&self) -> usize {
+        self.net.ensemble
+    }
+
+    /// Every head: `[E, B]`.
+    pub fn forward(&self, obs: Tensor<2>, goal: Option<Tensor<2>>, act: Tensor<2>) -> Tensor<2> {
+        let [b, _] = obs.dims();
+        let x = net_input(obs, goal, Some(act), self.goal_dim).unsqueeze::<3>();
+        self.net.forward(x).reshape([self.members(), b])
+    }
+
+    /// The elementwise minimum over heads: `[B]` (the pessimistic target of TD3 and IQL).
+    pub fn min(&self, obs: Tensor<2>, goal: Option<Tensor<2>>, act: Tensor<2>) -> Tensor<1> {
+        self.forward(obs, goal, act).min_dim(0).squeeze_dim::<1>(0)
+    }
+
+    /// One head with frozen weights: `[B]`. Gradients reach `act` but not the critic.
+    pub fn head_frozen(
+        &self,
+        member: usize,
+        obs: Tensor<2>,
+        goal: Option<Tensor<2>>,
+        act: Tensor<2>,
+    ) -> Tensor<1> {
+        let [b, _] = obs.dims();
+        let x = net_input(obs, goal, Some(act), self.goal_dim).unsqueeze::<3>();
+        self.net
+            .forward_with(x, Some(member), Params::Frozen)
+            .reshape([b])
+    }
+}
+
+/// State value V(s, g) over the input `[obs | goal]`.
+#[derive(Module, Debug)]
+pub struct ValueNet {
+    pub net: Mlp,
+    pub obs_dim: usize,
+    pub goal_dim: usize,
+}
+
+impl ValueNet {
+    pub fn new(
+        obs_dim: usize,
+        goal_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
+        Self {
+            net: Mlp::new(obs_dim + goal_dim, 1, config, 1, device, rng),
+            obs_dim,
+            goal_dim,
+        }
+    }
+
+    /// `[B]`.
+    pub fn forward(&self, obs: Tensor<2>, goal: Option<Tensor<2>>) -> Tensor<1> {
+        let [b, _] = obs.dims();
+        self.net
+            .forward2(net_input(obs, goal, None, self.goal_dim))
+            .reshape([b])
+    }
+}

@@ -1,0 +1,64 @@
+//! The learning core: burn modules shared by every agent.
+//!
+//! - [`mlp`]: MLPs with an ensemble axis (a twin critic is one batched product per layer).
+//! - [`policy`]: deterministic tanh policy; Gaussian policy (tanh-Gaussian with the
+//!   log-det correction, or CORL IQL's tanh-mean form with an optional free log-std).
+//! - [`critic`]: Q ensembles (twin Q) and V.
+//! - [`polyak`]: target copies that really are copies, and the soft update.
+//! - [`normalizer`]: observation/goal statistics saved with an agent.
+//! - [`adam`]: Adam, fused into one host pass per parameter on burn flex.
+//! - [`device`]: `cpu | wgpu | auto` → a burn `Device`.
+//!
+//! Goal conditioning is uniform: every network's input is `[obs | goal (| act)]`, with
+//! goal_dim 0 meaning no goal input.
+
+pub mod adam;
+pub mod critic;
+pub mod device;
+pub mod mlp;
+pub mod normalizer;
+pub mod policy;
+pub mod polyak;
+pub mod vae;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// `[obs | goal | act]` along the feature axis. A network built with `goal_dim > 0` must be
+/// given a goal, and one built without must not: either mistake would silently shift every
+/// later feature, so it panics (agents validate host inputs before they get here).
+pub fn net_input(
+    obs: Tensor<2>,
+    goal: Option<Tensor<2>>,
+    act: Option<Tensor<2>>,
+    goal_dim: usize,
+) -> Tensor<2> {
+    let mut parts = vec![obs];
+    match (goal, goal_dim) {
+        (Some(g), d) if d > 0 => {
+            assert_eq!(g.dims()[1], d, "net_input: goal has the wrong width");
+            parts.push(g);
+        }
+        (None, 0) => {}
+        (Some(_), _) => panic!("net_input: a goal was given to a network without a goal input"),
+        (None, d) => panic!("net_input: the network expects a goal of width {d}"),
+    }
+    if let Some(a) = act {
+        parts.push(a);
+    }
+    if parts.len() == 1 {
+        parts.pop().expect("one part")
+    } else {
+        Tensor::cat(parts, 1)
+    }
+}
+
+/// A `[rows, cols]` tensor from row-major host data.
+pub fn tensor2(data: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    debug_assert_eq!(data.len(), rows * cols);
+    Tensor::from_data(TensorData::new(data.to_vec(), [rows, cols]), device)
+}
+
+/// A `[n]` tensor from host data.
+pub fn tensor1(data: &[f32], device: &Device) -> Tensor<1> {
+    Tensor::from_data(TensorData::new(data.to_vec(), [data.len()]), device)
+}

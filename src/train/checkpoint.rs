@@ -1,0 +1,93 @@
+//! Run checkpoints: `RUN/checkpoint/` holds the agent's checkpoint files (its `save`) plus
+//! `train_state.json` (step, seed, best score).
+//!
+//! Writing is atomic as a whole: the agent saves into a staging folder, `train_state.json` is
+//! added there, and the staging folder is renamed over `checkpoint/` (the old one moved aside
+//! first and deleted after). A crash between those two renames leaves `.checkpoint.old`,
+//! which [`checkpoint_dir`] falls back to.
+
+use crate::agents::Agent;
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+pub const TRAIN_STATE_FILE: &str = "train_state.json";
+pub const TRAIN_STATE_FORMAT: u32 = 1;
+
+/// What the trainer needs, beyond the agent, to continue a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainState {
+    pub format: u32,
+    /// Gradient steps done (the next batch is batch `step + 1`).
+    pub step: u64,
+    /// The run seed; batch k is drawn with `batch_seed(seed, k)`, so this and `step` are
+    /// the whole position of the batch stream.
+    pub seed: u64,
+    /// Best evaluation score so far (normalised score, or return where the env has none).
+    pub best_score: Option<f64>,
+    pub best_step: Option<u64>,
+    /// Whether Adam's moments were saved with the agent (false: a resumed run restarts them).
+    pub optimizer_state: bool,
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// The checkpoint folder of a run, falling back to the moved-aside one after a crash.
+pub fn checkpoint_dir(run: &Path) -> Option<PathBuf> {
+    let main = run.join("checkpoint");
+    if main.join(TRAIN_STATE_FILE).exists() {
+        return Some(main);
+    }
+    let old = run.join(".checkpoint.old");
+    old.join(TRAIN_STATE_FILE).exists().then_some(old)
+}
+
+/// Saves the agent and the train state as `run/checkpoint/`.
+pub fn save(run: &Path, agent: &dyn Agent, state: &TrainState) -> Result<PathBuf> {
+    let staging = run.join(".checkpoint.new");
+    let old = run.join(".checkpoint.old");
+    let dir = run.join("checkpoint");
+    let _ = std::fs::remove_dir_all(&staging);
+    agent.save(&staging)?;
+    let text = serde_json::to_string_pretty(state).map_err(|e| Error::Checkpoint {
+        path: staging.join(TRAIN_STATE_FILE),
+        key: "train_state".into(),
+        message: e.to_string(),
+    })?;
+    crate::report::write_atomic(&staging.join(TRAIN_STATE_FILE), text.as_bytes())?;
+    if dir.exists() {
+        let _ = std::fs::remove_dir_all(&old);
+        std::fs::rename(&dir, &old).map_err(io(&dir))?;
+    }
+    std::fs::rename(&staging, &dir).map_err(io(&dir))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(dir)
+}
+
+/// Reads `train_state.json` from a checkpoint folder.
+pub fn load_state(dir: &Path) -> Result<TrainState> {
+    let path = dir.join(TRAIN_STATE_FILE);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let state: TrainState = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path: path.clone(),
+        key: "train_state".into(),
+        message: e.to_string(),
+    })?;
+    if state.format != TRAIN_STATE_FORMAT {
+        return Err(Error::Checkpoint {
+            path,
+            key: "format".into(),
+            message: format!(
+                "format {} is not the supported {TRAIN_STATE_FORMAT}",
+                state.format
+            ),
+        });
+    }
+    Ok(state)
+}

@@ -1,0 +1,362 @@
+//! Experiment configs (TOML): plain serde structs with `deny_unknown_fields`, so a misspelt
+//! key is an error naming the file and line.
+//!
+//! ```toml
+//! [env]
+//! name = "maze2d-umaze"
+//!
+//! [dataset]                      # one of:
+//! path = "runs/data/maze2d-umaze-100k.hdf5"    # a D4RL HDF5 file or a Minari folder
+//! collect = { steps = 100000, noise = 0.5 }    # maze2d: make one into the run folder
+//!
+//! [agent]
+//! kind = "iql"                   # bc | iql | td3_bc | … (see agents::registry::KINDS)
+//! [agent.config]                 # that agent's own config struct; omitted keys take defaults
+//! expectile = 0.9
+//!
+//! [sampler]
+//! kind = "goal"                  # uniform (default) | goal
+//! [sampler.goal]                 # data::sampler::GoalSamplerConfig
+//! reward = { kind = "sparse", epsilon = 0.5 }
+//!
+//! [train]
+//! steps = 100000
+//! ```
+//!
+//! One seed (`train.seed`) drives everything: the agent's `seed` (unless `[agent.config]`
+//! sets one), the batch stream (batch k is drawn with a sampler seeded from (seed, k)), the
+//! dataset collection (unless `collect.seed` is set) and the evaluation episodes.
+
+use crate::agents::registry;
+use crate::data::sampler::GoalSamplerConfig;
+use crate::error::{Error, Result};
+use crate::nn::device::DeviceChoice;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    pub env: EnvSection,
+    pub dataset: DatasetSection,
+    pub agent: AgentSection,
+    #[serde(default)]
+    pub sampler: SamplerSection,
+    #[serde(default)]
+    pub train: TrainSection,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSection {
+    /// An env name `subgoal envs` lists (D4RL suffixes accepted).
+    pub name: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSection {
+    /// A D4RL HDF5 file or a Minari dataset folder (relative paths: from the working folder).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path: Option<PathBuf>,
+    /// Collect a maze2d dataset by D4RL's procedure into `RUN/dataset.hdf5`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub collect: Option<CollectSection>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSection {
+    pub steps: usize,
+    /// Defaults to `train.seed`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Gaussian action noise σ (D4RL's noisy maze2d used 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSection {
+    pub kind: String,
+    /// The agent's own config table; checked by its serde struct.
+    #[serde(default)]
+    pub config: toml::Table,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SamplerKind {
+    /// Uniform transitions with the dataset's rewards; the agent has no goal input.
+    #[default]
+    Uniform,
+    /// Goal-relabeled transitions (`GoalSamplerConfig`); the agent gets the env's goal space.
+    Goal,
+}
+
+#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SamplerSection {
+    pub kind: SamplerKind,
+    /// Used when `kind = "goal"`.
+    pub goal: GoalSamplerConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// Gradient steps in all.
+    pub steps: u64,
+    pub batch_size: usize,
+    pub seed: u64,
+    /// Metrics are read back (and written to metrics.jsonl) every this many steps.
+    pub log_every: u64,
+    /// Evaluate every this many steps (0: only at the end).
+    pub eval_every: u64,
+    /// Episodes per evaluation, run as parallel env copies.
+    pub eval_episodes: usize,
+    /// Host threads for the evaluation envs (0: one per core).
+    pub eval_threads: usize,
+    pub checkpoint_every: u64,
+    pub device: DeviceChoice,
+    /// Normalise observations (and goals) with the dataset's mean and std.
+    pub normalize_obs: bool,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        Self {
+            steps: 1_000_000,
+            batch_size: 256,
+            seed: 0,
+            log_every: 1000,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            eval_threads: 0,
+            checkpoint_every: 10_000,
+            device: DeviceChoice::Cpu,
+            normalize_obs: true,
+        }
+    }
+}
+
+/// 1-based line of byte `offset` in `text`.
+pub fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
+}
+
+fn toml_err(path: &Path, text: &str, e: &toml::de::Error, fix: &str) -> Error {
+    Error::Config {
+        path: path.to_path_buf(),
+        line: e.span().map(|s| line_of(text, s.start)),
+        message: e.message().trim().to_string(),
+        fix: fix.to_string(),
+    }
+}
+
+/// The line of `key = …` inside the `[section]` table of `text`, if written there.
+fn key_line(text: &str, section: &str, key: &str) -> Option<usize> {
+    let mut inside = false;
+    for (i, line) in text.lines().enumerate() {
+        let t = line.trim();
+        if t.starts_with('[') {
+            inside = t.trim_start_matches('[').trim_end_matches(']').trim() == section;
+        } else if inside && t.split('=').next().map(str::trim) == Some(key) {
+            return Some(i + 1);
+        }
+    }
+    None
+}
+
+impl ExperimentConfig {
+    /// Reads and checks a config file; errors name the file and line.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses `text` (read from `path`, used in messages) and checks every section.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let cfg: Self = toml::from_str(text).map_err(|e| {
+            toml_err(
+                path,
+                text,
+                &e,
+                "remove or correct the key; sections: env, dataset, agent, sampler, train",
+            )
+        })?;
+        match registry::check_in_file(&cfg.agent.kind, text) {
+            None => {
+                return Err(Error::Config {
+                    path: path.to_path_buf(),
+                    line: key_line(text, "agent", "kind"),
+                    message: format!("unknown agent kind `{}`", cfg.agent.kind),
+                    fix: format!("use one of: {}", registry::KINDS.join(", ")),
+                });
+            }
+            Some(Err(e)) => {
+                return Err(toml_err(
+                    path,
+                    text,
+                    &e,
+                    &format!(
+                        "see the `{}` agent's config struct for its keys",
+                        cfg.agent.kind
+                    ),
+                ));
+            }
+            Some(Ok(())) => {}
+        }
+        cfg.check(text, path)?;
+        Ok(cfg)
+    }
+
+    fn check(&self, text: &str, path: &Path) -> Result<()> {
+        let err = |section: &str, key: &str, message: String, fix: &str| Error::Config {
+            path: path.to_path_buf(),
+            line: key_line(text, section, key),
+            message: format!("`{section}.{key}`: {message}"),
+            fix: fix.to_string(),
+        };
+        let name = crate::env::canonical_name(&self.env.name).ok_or_else(|| {
+            err(
+                "env",
+                "name",
+                format!("unknown environment `{}`", self.env.name),
+                &format!("use one of: {}", crate::env::ENV_NAMES.join(", ")),
+            )
+        })?;
+        match (&self.dataset.path, &self.dataset.collect) {
+            (Some(_), Some(_)) => {
+                return Err(err(
+                    "dataset",
+                    "collect",
+                    "both `path` and `collect` are set".into(),
+                    "keep one of them",
+                ));
+            }
+            (None, None) => {
+                return Err(err(
+                    "dataset",
+                    "path",
+                    "no dataset".into(),
+                    "set `path` to a D4RL/Minari file, or `collect = { steps = N }` for maze2d",
+                ));
+            }
+            (None, Some(c)) => {
+                if !name.starts_with("maze2d-") {
+                    return Err(err(
+                        "dataset",
+                        "collect",
+                        format!("{name}: only maze2d datasets can be collected here"),
+                        "set `path` to a dataset file",
+                    ));
+                }
+                if c.steps < 2 {
+                    return Err(err(
+                        "dataset",
+                        "collect",
+                        "`steps` must be at least 2".into(),
+                        "collect more rows",
+                    ));
+                }
+            }
+            _ => {}
+        }
+        let t = &self.train;
+        for (key, v) in [
+            ("steps", t.steps),
+            ("log_every", t.log_every),
+            ("checkpoint_every", t.checkpoint_every),
+        ] {
+            if v == 0 {
+                return Err(err(
+                    "train",
+                    key,
+                    "must be at least 1".into(),
+                    "use a positive value",
+                ));
+            }
+        }
+        if t.batch_size == 0 {
+            return Err(err(
+                "train",
+                "batch_size",
+                "must be at least 1".into(),
+                "use a positive value",
+            ));
+        }
+        if t.eval_episodes == 0 {
+            return Err(err(
+                "train",
+                "eval_episodes",
+                "must be at least 1".into(),
+                "use a positive value",
+            ));
+        }
+        if t.seed > i64::MAX as u64 {
+            return Err(err(
+                "train",
+                "seed",
+                "does not fit TOML's integers".into(),
+                "use a seed below 2^63",
+            ));
+        }
+        if self.sampler.kind == SamplerKind::Goal {
+            let g = &self.sampler.goal;
+            g.validate().map_err(|e| {
+                err(
+                    "sampler.goal",
+                    "p_future",
+                    e.to_string(),
+                    "see GoalSamplerConfig",
+                )
+            })?;
+            if g.noisy.eta > 0.0 {
+                return Err(err(
+                    "sampler.goal.noisy",
+                    "eta",
+                    format!(
+                        "is {}: noisy goals need a trained CVAE, which this trainer does not have",
+                        g.noisy.eta
+                    ),
+                    "set `noisy = { eta = 0.0 }` in [sampler.goal]",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The agent config with the run's seed filled in (unless the file sets one).
+    pub fn agent_table(&self) -> toml::Value {
+        let mut table = self.agent.config.clone();
+        table
+            .entry("seed")
+            .or_insert_with(|| toml::Value::Integer(self.train.seed as i64));
+        toml::Value::Table(table)
+    }
+
+    /// This config with every default written out (agent config included), as TOML.
+    pub fn resolved_toml(&self) -> Result<String> {
+        let mut full = self.clone();
+        if let toml::Value::Table(t) =
+            registry::resolve_config(&self.agent.kind, self.agent_table())?
+        {
+            full.agent.config = t;
+        }
+        toml::to_string_pretty(&full).map_err(|e| Error::Config {
+            path: PathBuf::from("config.toml"),
+            line: None,
+            message: format!("cannot write the resolved config: {e}"),
+            fix: "report this as a bug".into(),
+        })
+    }
+}

@@ -1,0 +1,590 @@
+//! The training loop behind `subgoal train`.
+//!
+//! Per step: draw batch k with a sampler seeded from (seed, k), one `Agent::update`. Metrics
+//! stay on the device except every `log_every` steps (and at checkpoints), where that step's
+//! metrics are read in one readback, checked for NaN/Inf, and appended to `metrics.jsonl`.
+//! Every `eval_every` steps (and at the end) the agent is evaluated over parallel env
+//! rollouts. Every `checkpoint_every` steps (and at the end) a checkpoint is written, after
+//! checking that the metrics and parameter norms are finite, so a checkpoint on disk is
+//! always a good one. At the end: training-curve PNGs in `plots/`.
+
+use super::checkpoint::{self, TRAIN_STATE_FORMAT, TrainState};
+use super::config::{ExperimentConfig, SamplerKind};
+use crate::agents::{Agent, AgentDims, Batch, registry};
+use crate::data::{Dataset, GoalBatch, GoalSampler, GoalSpace, TransitionBatch, UniformSampler};
+use crate::error::{Error, Result};
+use crate::eval::{EvalReport, evaluate};
+use crate::nn::device::{DeviceChoice, resolve_device};
+use crate::nn::normalizer::InputNormalizer;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Seed streams derived from the run seed.
+const STREAM_BATCH: usize = 1;
+const STREAM_EVAL: usize = 2;
+
+/// Seed of the sampler that draws batch `step` (1-based).
+pub fn batch_seed(seed: u64, step: u64) -> u64 {
+    crate::env::vector::episode_seed(seed, STREAM_BATCH, step)
+}
+
+/// Seed of the evaluation episodes (the same episodes at every evaluation).
+pub fn eval_seed(seed: u64) -> u64 {
+    crate::env::vector::episode_seed(seed, STREAM_EVAL, 0)
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    /// The experiment file; with `resume` it may be left out (the run's `config.toml` is used).
+    pub config: Option<PathBuf>,
+    pub out: PathBuf,
+    pub device: Option<DeviceChoice>,
+    /// Overrides `train.steps`.
+    pub steps: Option<u64>,
+    pub resume: bool,
+    /// Stop after this step as if interrupted (after its checkpoint, if one is due).
+    pub stop_after: Option<u64>,
+    /// No progress bar.
+    pub quiet: bool,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub run: PathBuf,
+    pub start_step: u64,
+    pub step: u64,
+    pub device: String,
+    pub last_eval: Option<EvalReport>,
+    pub best_score: Option<f64>,
+    pub checkpoint: Option<PathBuf>,
+    pub plots: Vec<PathBuf>,
+}
+
+fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
+    Error::Run {
+        path: run.to_path_buf(),
+        message: message.into(),
+        fix: fix.into(),
+    }
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Loads the run's dataset: the configured file, or `RUN/dataset.hdf5` (collected once).
+pub fn load_dataset(cfg: &ExperimentConfig, run: &Path, quiet: bool) -> Result<Dataset> {
+    if let Some(path) = &cfg.dataset.path {
+        return crate::data::load_any(path);
+    }
+    let c = cfg
+        .dataset
+        .collect
+        .as_ref()
+        .expect("checked: path or collect");
+    let file = run.join("dataset.hdf5");
+    if file.exists() {
+        return crate::data::d4rl::load(&file);
+    }
+    let name = crate::env::canonical_name(&cfg.env.name).expect("checked env name");
+    let layout = name
+        .strip_prefix("maze2d-")
+        .and_then(crate::env::maze::MazeLayout::from_name)
+        .ok_or_else(|| {
+            run_err(
+                run,
+                format!("{name}: only maze2d datasets can be collected"),
+                "set dataset.path",
+            )
+        })?;
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(c.steps as u64)
+    };
+    let ds = crate::data::collect::collect_maze2d(
+        layout,
+        c.steps,
+        c.seed.unwrap_or(cfg.train.seed),
+        c.noise,
+        &bar,
+    )?;
+    bar.finish_and_clear();
+    crate::data::d4rl::save(&file, &ds, ds.source().unwrap_or("subgoal collect"))?;
+    crate::data::d4rl::load(&file)
+}
+
+/// The goal space of a goal-conditioned run, `None` for a plain one.
+fn goal_space(cfg: &ExperimentConfig) -> Result<Option<GoalSpace>> {
+    match cfg.sampler.kind {
+        SamplerKind::Uniform => Ok(None),
+        SamplerKind::Goal => {
+            let env = crate::env::make(&cfg.env.name)?;
+            Ok(Some(GoalSpace::for_env(env.spec())?))
+        }
+    }
+}
+
+/// The agent's input normaliser from the dataset (identity with `normalize_obs = false`).
+fn normalizer(
+    cfg: &ExperimentConfig,
+    ds: &Dataset,
+    space: Option<&GoalSpace>,
+) -> Result<InputNormalizer> {
+    let (od, gd) = (ds.obs_dim(), space.map_or(0, GoalSpace::dim));
+    if !cfg.train.normalize_obs {
+        return Ok(InputNormalizer::identity(od, gd));
+    }
+    let obs = ds.observations().as_slice();
+    let goals = space.map(|s| {
+        let mut g = vec![0.0; ds.len() * gd];
+        for (row, out) in obs.chunks(od).zip(g.chunks_mut(gd)) {
+            s.project(row, out);
+        }
+        g
+    });
+    InputNormalizer::from_dataset(obs, od, goals.as_deref().map(|g| (g, gd)))
+}
+
+/// Draws batch `step` into `batch`.
+enum Sampling<'a> {
+    Uniform {
+        ds: &'a Dataset,
+        buf: TransitionBatch,
+    },
+    Goal {
+        ds: &'a Dataset,
+        space: GoalSpace,
+        cfg: crate::data::GoalSamplerConfig,
+        buf: GoalBatch,
+    },
+}
+
+impl Sampling<'_> {
+    fn draw(&mut self, seed: u64, step: u64, batch: &mut Batch) -> Result<()> {
+        let s = batch_seed(seed, step);
+        match self {
+            Sampling::Uniform { ds, buf } => {
+                UniformSampler::new(ds, s)?.sample_into(buf);
+                batch.obs.clone_from(&buf.obs);
+                batch.actions.clone_from(&buf.actions);
+                batch.rewards.clone_from(&buf.rewards);
+                batch.next_obs.clone_from(&buf.next_obs);
+                batch.masks.clone_from(&buf.masks);
+                batch.goals = None;
+            }
+            Sampling::Goal {
+                ds,
+                space,
+                cfg,
+                buf,
+            } => {
+                GoalSampler::new(ds, space.clone(), *cfg, s)?.sample_into(buf, None)?;
+                batch.obs.clone_from(&buf.obs);
+                batch.actions.clone_from(&buf.actions);
+                batch.rewards.clone_from(&buf.rewards);
+                batch.next_obs.clone_from(&buf.next_obs);
+                batch.masks.clone_from(&buf.masks);
+                match &mut batch.goals {
+                    Some(g) => g.clone_from(&buf.goals),
+                    None => batch.goals = Some(buf.goals.clone()),
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Keeps the lines of `metrics.jsonl` with `step <= keep` (a resumed run rewrites the rest).
+fn truncate_metrics(path: &Path, keep: u64) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                .is_some_and(|s| s <= keep)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    crate::report::write_atomic(path, kept.as_bytes())
+}
+
+struct MetricsLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl MetricsLog {
+    fn open(path: &Path) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io(path))?;
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    fn write(&mut self, value: &serde_json::Value) -> Result<()> {
+        writeln!(self.file, "{value}")
+            .and_then(|()| self.file.flush())
+            .map_err(io(&self.path))
+    }
+}
+
+fn eval_line(step: u64, r: &EvalReport) -> serde_json::Value {
+    serde_json::json!({
+        "step": step,
+        "kind": "eval",
+        "return_mean": r.return_mean,
+        "return_std": r.return_std,
+        "score_mean": r.score_mean,
+        "score_std": r.score_std,
+        "success_rate": r.success_rate,
+        "episodes": r.episodes,
+    })
+}
+
+/// The score an evaluation is ranked by: normalised score, else return.
+pub fn headline(r: &EvalReport) -> f64 {
+    r.score_mean.unwrap_or(r.return_mean)
+}
+
+/// Trains (or resumes) a run; see the module docs.
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let run = opts.out.clone();
+    let resolved_path = run.join("config.toml");
+    let ckpt = checkpoint::checkpoint_dir(&run);
+    let (mut cfg, state) = if opts.resume {
+        let dir = ckpt.clone().ok_or_else(|| {
+            run_err(
+                &run,
+                "--resume: no checkpoint in this run folder",
+                "train without --resume to start the run",
+            )
+        })?;
+        let source = if resolved_path.exists() {
+            resolved_path.clone()
+        } else {
+            opts.config
+                .clone()
+                .ok_or_else(|| run_err(&run, "no config.toml in the run", "pass --config FILE"))?
+        };
+        (
+            ExperimentConfig::load(&source)?,
+            Some(checkpoint::load_state(&dir)?),
+        )
+    } else {
+        let file = opts
+            .config
+            .as_ref()
+            .ok_or_else(|| run_err(&run, "no experiment config given", "pass --config FILE"))?;
+        if ckpt.is_some() {
+            return Err(run_err(
+                &run,
+                "this run folder already has a checkpoint",
+                "pass --resume to continue it, or choose another --out",
+            ));
+        }
+        (ExperimentConfig::load(file)?, None)
+    };
+    if let Some(s) = opts.steps {
+        if s == 0 {
+            return Err(run_err(&run, "--steps 0", "train for at least one step"));
+        }
+        cfg.train.steps = s;
+    }
+    if let Some(d) = opts.device {
+        cfg.train.device = d;
+    }
+    let start = state.as_ref().map_or(0, |s| s.step);
+    if let Some(s) = &state
+        && s.seed != cfg.train.seed
+    {
+        return Err(run_err(
+            &run,
+            format!(
+                "the checkpoint's seed {} differs from config.toml's {}",
+                s.seed, cfg.train.seed
+            ),
+            "restore the run's config.toml",
+        ));
+    }
+    std::fs::create_dir_all(&run).map_err(io(&run))?;
+    crate::report::write_atomic(&resolved_path, cfg.resolved_toml()?.as_bytes())?;
+
+    let chosen = resolve_device(cfg.train.device)?;
+    let device = chosen.device.clone();
+    let ds = load_dataset(&cfg, &run, opts.quiet)?;
+    let env = crate::env::make(&cfg.env.name)?;
+    ds.check_env(env.spec())?;
+    let space = goal_space(&cfg)?;
+    let dims = AgentDims {
+        obs_dim: ds.obs_dim(),
+        act_dim: ds.act_dim(),
+        goal_dim: space.as_ref().map_or(0, GoalSpace::dim),
+    };
+    let mut agent: Box<dyn Agent> = match &ckpt {
+        Some(dir) if opts.resume => registry::load_checkpoint(dir, &device)?,
+        _ => registry::build(
+            &cfg.agent.kind,
+            cfg.agent_table(),
+            dims,
+            normalizer(&cfg, &ds, space.as_ref())?,
+            &device,
+        )?,
+    };
+    if agent.dims() != dims {
+        return Err(run_err(
+            &run,
+            format!(
+                "the checkpoint's dims {:?} differ from the data's {dims:?}",
+                agent.dims()
+            ),
+            "resume with the run's own dataset",
+        ));
+    }
+
+    let metrics_path = run.join("metrics.jsonl");
+    if opts.resume {
+        truncate_metrics(&metrics_path, start)?;
+    } else {
+        let _ = std::fs::remove_file(&metrics_path);
+    }
+    let mut log = MetricsLog::open(&metrics_path)?;
+    let t = cfg.train.clone();
+    let mut sampling = match &space {
+        None => Sampling::Uniform {
+            ds: &ds,
+            buf: TransitionBatch::for_dataset(&ds, t.batch_size),
+        },
+        Some(s) => Sampling::Goal {
+            ds: &ds,
+            space: s.clone(),
+            cfg: cfg.sampler.goal,
+            buf: GoalBatch::new(t.batch_size, ds.obs_dim(), ds.act_dim(), s.dim()),
+        },
+    };
+    let mut batch = Batch {
+        batch_size: t.batch_size,
+        obs_dim: dims.obs_dim,
+        act_dim: dims.act_dim,
+        goal_dim: dims.goal_dim,
+        ..Batch::default()
+    };
+
+    let bar = if opts.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(t.steps)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(format!("train {} on {}", cfg.agent.kind, chosen.backend));
+    bar.set_position(start);
+    bar.reset_eta();
+
+    let mut best = state.as_ref().and_then(|s| s.best_score);
+    let mut best_step = state.as_ref().and_then(|s| s.best_step);
+    let mut last_ckpt = ckpt.filter(|_| opts.resume);
+    let mut last_eval = None;
+    let mut window = (std::time::Instant::now(), start);
+    let mut step = start;
+    while step < t.steps {
+        step += 1;
+        sampling.draw(t.seed, step, &mut batch)?;
+        let metrics = agent.update(&batch)?;
+        let last = step == t.steps || opts.stop_after == Some(step);
+        let log_now = step % t.log_every == 0 || last;
+        let ckpt_now = step % t.checkpoint_every == 0 || last;
+        if log_now || ckpt_now {
+            let values = metrics.read()?;
+            if let Some((name, v)) = values.0.iter().find(|(_, v)| !v.is_finite()) {
+                bar.abandon();
+                return Err(Error::NonFinite {
+                    metric: name.to_string(),
+                    step,
+                    value: *v,
+                    checkpoint: last_ckpt,
+                });
+            }
+            if log_now {
+                let (t0, s0) = window;
+                let secs = t0.elapsed().as_secs_f64();
+                let mut line = serde_json::Map::new();
+                line.insert("step".into(), step.into());
+                line.insert("kind".into(), "train".into());
+                for (name, v) in &values.0 {
+                    line.insert((*name).into(), serde_json::json!(*v));
+                }
+                line.insert(
+                    "steps_per_s".into(),
+                    serde_json::json!((step - s0) as f64 / secs.max(1e-9)),
+                );
+                log.write(&serde_json::Value::Object(line))?;
+                window = (std::time::Instant::now(), step);
+                let shown: Vec<String> = values
+                    .0
+                    .iter()
+                    .take(3)
+                    .map(|(n, v)| format!("{n} {v:.3}"))
+                    .collect();
+                bar.set_message(format!("{} {}", cfg.agent.kind, shown.join(" ")));
+            }
+        }
+        if (t.eval_every > 0 && step % t.eval_every == 0) || last {
+            let r = evaluate(
+                agent.as_ref(),
+                &cfg.env.name,
+                t.eval_episodes,
+                t.eval_threads,
+                eval_seed(t.seed),
+            )?;
+            log.write(&eval_line(step, &r))?;
+            let h = headline(&r);
+            if best.is_none_or(|b| h > b) {
+                best = Some(h);
+                best_step = Some(step);
+            }
+            last_eval = Some(r);
+        }
+        if ckpt_now {
+            if let Some((name, v)) = agent
+                .param_norms()
+                .into_iter()
+                .find(|(_, v)| !v.is_finite())
+            {
+                bar.abandon();
+                return Err(Error::NonFinite {
+                    metric: format!("‖{name}‖ (parameter norm)"),
+                    step,
+                    value: v,
+                    checkpoint: last_ckpt,
+                });
+            }
+            let state = TrainState {
+                format: TRAIN_STATE_FORMAT,
+                step,
+                seed: t.seed,
+                best_score: best,
+                best_step,
+                optimizer_state: chosen.backend == "cpu",
+            };
+            last_ckpt = Some(checkpoint::save(&run, agent.as_ref(), &state)?);
+        }
+        bar.set_position(step);
+        if opts.stop_after == Some(step) {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    drop(log);
+    let plots = write_plots(&run)?;
+    Ok(TrainSummary {
+        run,
+        start_step: start,
+        step,
+        device: format!("{} ({})", chosen.backend, chosen.reason),
+        last_eval,
+        best_score: best,
+        checkpoint: last_ckpt,
+        plots,
+    })
+}
+
+/// One PNG per train metric and per eval series in `RUN/plots/`, plus `ranges.json` with the
+/// data range behind each chart's ticks.
+pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
+    let path = run.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let mut series: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
+    for line in text.lines() {
+        let Ok(serde_json::Value::Object(m)) = serde_json::from_str::<serde_json::Value>(line)
+        else {
+            continue;
+        };
+        let Some(step) = m.get("step").and_then(|s| s.as_f64()) else {
+            continue;
+        };
+        let kind = m
+            .get("kind")
+            .and_then(|k| k.as_str())
+            .unwrap_or("train")
+            .to_string();
+        for (k, v) in &m {
+            if k == "step" || k == "kind" || k == "episodes" || k.ends_with("_std") {
+                continue;
+            }
+            if let Some(x) = v.as_f64() {
+                series
+                    .entry(format!("{kind}_{k}"))
+                    .or_default()
+                    .push((step, x));
+            }
+        }
+    }
+    let dir = run.join("plots");
+    let mut out = Vec::new();
+    let mut ranges = serde_json::Map::new();
+    for (name, pts) in &series {
+        let file = dir.join(format!("{name}.png"));
+        if let Some(r) = crate::report::plot::save_line_chart(pts, &file)? {
+            ranges.insert(name.clone(), serde_json::to_value(r).expect("plain struct"));
+            out.push(file);
+        }
+    }
+    if !out.is_empty() {
+        let text = serde_json::to_string_pretty(&serde_json::Value::Object(ranges)).expect("json");
+        crate::report::write_atomic(&dir.join("ranges.json"), text.as_bytes())?;
+    }
+    Ok(out)
+}
+
+/// `subgoal eval`: loads `RUN/checkpoint` and `RUN/config.toml`, evaluates over `episodes`
+/// (default: the config's `eval_episodes`).
+pub fn eval_run(
+    run: &Path,
+    episodes: Option<usize>,
+    device: Option<DeviceChoice>,
+) -> Result<EvalReport> {
+    let dir = checkpoint::checkpoint_dir(run).ok_or_else(|| {
+        run_err(
+            run,
+            "no checkpoint in this run folder",
+            "train it first (subgoal train --out RUN)",
+        )
+    })?;
+    let cfg = ExperimentConfig::load(&run.join("config.toml"))?;
+    let chosen = resolve_device(device.unwrap_or(cfg.train.device))?;
+    let agent = registry::load_checkpoint(&dir, &chosen.device)?;
+    let n = episodes.unwrap_or(cfg.train.eval_episodes);
+    if n == 0 {
+        return Err(run_err(
+            run,
+            "--episodes 0",
+            "evaluate at least one episode",
+        ));
+    }
+    evaluate(
+        agent.as_ref(),
+        &cfg.env.name,
+        n,
+        cfg.train.eval_threads,
+        eval_seed(cfg.train.seed),
+    )
+}

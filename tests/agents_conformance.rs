@@ -1,0 +1,436 @@
+//! The conformance harness every agent passes: finite metrics, every network (targets
+//! included) moves under updates, save → load gives identical actions, actions have the
+//! right shape and lie in [-1, 1], and bad input is an `Err`, not a panic. Each agent runs
+//! plain and goal-conditioned, on burn flex, with tiny networks.
+
+use burn::tensor::Device;
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use std::path::PathBuf;
+use subgoal::agents::bc::{Bc, BcConfig, BcLoss};
+use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::td3_bc::{Td3Bc, Td3BcConfig};
+use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::nn::mlp::MlpConfig;
+use subgoal::nn::normalizer::InputNormalizer;
+
+const PLAIN: AgentDims = AgentDims {
+    obs_dim: 5,
+    act_dim: 3,
+    goal_dim: 0,
+};
+const GOAL: AgentDims = AgentDims {
+    obs_dim: 5,
+    act_dim: 3,
+    goal_dim: 2,
+};
+const BATCH: usize = 64;
+
+fn tiny() -> MlpConfig {
+    MlpConfig::new(&[32, 32])
+}
+
+type Make = fn(AgentDims, InputNormalizer, u64) -> Box<dyn Agent>;
+
+fn cases() -> Vec<(&'static str, Make)> {
+    vec![
+        ("bc_mse", |d, n, seed| {
+            Box::new(
+                Bc::new(
+                    BcConfig {
+                        actor: tiny(),
+                        seed,
+                        ..BcConfig::default()
+                    },
+                    d,
+                    n,
+                    &Device::flex(),
+                )
+                .unwrap(),
+            )
+        }),
+        ("bc_nll", |d, n, seed| {
+            let c = BcConfig {
+                loss: BcLoss::GaussianNll,
+                actor: tiny(),
+                seed,
+                ..BcConfig::default()
+            };
+            Box::new(Bc::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("iql", |d, n, seed| {
+            let c = IqlConfig {
+                actor: tiny(),
+                critic: tiny(),
+                value: tiny(),
+                seed,
+                ..IqlConfig::default()
+            };
+            Box::new(Iql::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("iql_deterministic", |d, n, seed| {
+            let c = IqlConfig {
+                actor: tiny(),
+                critic: tiny(),
+                value: tiny(),
+                deterministic_actor: true,
+                seed,
+                ..IqlConfig::default()
+            };
+            Box::new(Iql::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("td3_bc", |d, n, seed| {
+            let c = Td3BcConfig {
+                actor: tiny(),
+                critic: tiny(),
+                seed,
+                ..Td3BcConfig::default()
+            };
+            Box::new(Td3Bc::new(c, d, n, &Device::flex()).unwrap())
+        }),
+    ]
+}
+
+fn uniform(rng: &mut SmallRng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(lo..hi)).collect()
+}
+
+fn random_batch(rng: &mut SmallRng, d: AgentDims, b: usize) -> Batch {
+    Batch {
+        obs: uniform(rng, b * d.obs_dim, -2.0, 3.0),
+        actions: uniform(rng, b * d.act_dim, -1.0, 1.0),
+        rewards: uniform(rng, b, -1.0, 1.0),
+        next_obs: uniform(rng, b * d.obs_dim, -2.0, 3.0),
+        masks: (0..b)
+            .map(|_| if rng.random_bool(0.1) { 0.0 } else { 1.0 })
+            .collect(),
+        goals: (d.goal_dim > 0).then(|| uniform(rng, b * d.goal_dim, -1.0, 1.0)),
+        batch_size: b,
+        obs_dim: d.obs_dim,
+        act_dim: d.act_dim,
+        goal_dim: d.goal_dim,
+    }
+}
+
+/// A non-trivial normaliser, so checkpoints must carry it for actions to match.
+fn normalizer(rng: &mut SmallRng, d: AgentDims) -> InputNormalizer {
+    let obs = uniform(rng, 50 * d.obs_dim, -2.0, 3.0);
+    let goals = uniform(rng, 50 * d.goal_dim, -1.0, 1.0);
+    InputNormalizer::from_dataset(
+        &obs,
+        d.obs_dim,
+        (d.goal_dim > 0).then_some((&goals[..], d.goal_dim)),
+    )
+    .unwrap()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir =
+        std::env::temp_dir().join(format!("subgoal-conformance-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn obs_and_goals(rng: &mut SmallRng, d: AgentDims, rows: usize) -> (Vec<f32>, Option<Vec<f32>>) {
+    (
+        uniform(rng, rows * d.obs_dim, -2.0, 3.0),
+        (d.goal_dim > 0).then(|| uniform(rng, rows * d.goal_dim, -1.0, 1.0)),
+    )
+}
+
+#[test]
+fn every_agent_has_finite_metrics_and_every_network_moves() {
+    for (name, make) in cases() {
+        for dims in [PLAIN, GOAL] {
+            let mut rng = SmallRng::seed_from_u64(11);
+            let norm = normalizer(&mut rng, dims);
+            let mut agent = make(dims, norm, 1);
+            assert_eq!(agent.dims(), dims);
+            let before = agent.param_norms();
+            for step in 0..6 {
+                let metrics = agent.update(&random_batch(&mut rng, dims, BATCH)).unwrap();
+                assert!(!metrics.is_empty(), "{name}: no metrics");
+                let values = metrics.read().unwrap();
+                for (k, v) in &values.0 {
+                    assert!(v.is_finite(), "{name} step {step}: metric {k} = {v}");
+                }
+            }
+            assert_eq!(agent.steps(), 6);
+            let after = agent.param_norms();
+            assert_eq!(before.len(), after.len());
+            for ((net, a), (_, b)) in before.iter().zip(&after) {
+                assert!(
+                    b.is_finite() && (a - b).abs() > 1e-6,
+                    "{name} ({dims:?}): `{net}` did not move ({a} → {b})"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn actions_have_the_batch_shape_and_stay_in_bounds() {
+    for (name, make) in cases() {
+        for dims in [PLAIN, GOAL] {
+            let mut rng = SmallRng::seed_from_u64(5);
+            let mut agent = make(dims, normalizer(&mut rng, dims), 2);
+            for _ in 0..3 {
+                agent.update(&random_batch(&mut rng, dims, BATCH)).unwrap();
+            }
+            // Far-out observations push pre-activations hard into saturation.
+            let (mut obs, goals) = obs_and_goals(&mut rng, dims, 7);
+            obs[0] = 1e4;
+            obs[dims.obs_dim] = -1e4;
+            for deterministic in [true, false] {
+                let a = agent.act(&obs, goals.as_deref(), deterministic).unwrap();
+                assert_eq!(a.len(), 7 * dims.act_dim, "{name}");
+                assert!(
+                    a.iter().all(|x| x.is_finite() && (-1.0..=1.0).contains(x)),
+                    "{name}: {a:?}"
+                );
+            }
+            let det = agent.act(&obs, goals.as_deref(), true).unwrap();
+            assert_eq!(
+                det,
+                agent.act(&obs, goals.as_deref(), true).unwrap(),
+                "{name}: deterministic acting repeats"
+            );
+            let sto = agent.act(&obs, goals.as_deref(), false).unwrap();
+            // Deterministic policies without exploration noise return their mode either way.
+            let noisy = !matches!(name, "bc_mse" | "iql_deterministic");
+            assert_eq!(
+                det != sto,
+                noisy,
+                "{name}: stochastic acting adds noise exactly when the policy has some"
+            );
+            // One row behaves like a batch of one.
+            let one = agent
+                .act(
+                    &obs[..dims.obs_dim],
+                    goals.as_ref().map(|g| &g[..dims.goal_dim]),
+                    true,
+                )
+                .unwrap();
+            assert!(
+                one.iter().zip(&det).all(|(a, b)| (a - b).abs() < 1e-5),
+                "{name}: row 0 alone {one:?} vs {det:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn save_then_load_gives_identical_actions() {
+    for (name, make) in cases() {
+        for dims in [PLAIN, GOAL] {
+            let mut rng = SmallRng::seed_from_u64(21);
+            let mut agent = make(dims, normalizer(&mut rng, dims), 3);
+            for _ in 0..5 {
+                agent.update(&random_batch(&mut rng, dims, BATCH)).unwrap();
+            }
+            let dir = scratch(&format!("{name}-{}", dims.goal_dim));
+            agent.save(&dir).unwrap();
+            // Saving again over an existing checkpoint replaces it and leaves no temp folders.
+            agent.save(&dir).unwrap();
+            let parent = dir.parent().unwrap();
+            let leftovers = std::fs::read_dir(parent)
+                .unwrap()
+                .filter_map(|e| e.ok())
+                .filter(|e| {
+                    e.file_name()
+                        .to_string_lossy()
+                        .starts_with(&format!(".{}.", dir.file_name().unwrap().to_string_lossy()))
+                })
+                .count();
+            assert_eq!(leftovers, 0, "{name}: temp folders left behind");
+
+            // Another seed and another normaliser: everything must come from the checkpoint.
+            let mut other = make(dims, normalizer(&mut rng, dims), 99);
+            let (obs, goals) = obs_and_goals(&mut rng, dims, 9);
+            let want = agent.act(&obs, goals.as_deref(), true).unwrap();
+            assert_ne!(
+                want,
+                other.act(&obs, goals.as_deref(), true).unwrap(),
+                "{name}: fresh agent differs"
+            );
+            other.load(&dir).unwrap();
+            assert_eq!(
+                want,
+                other.act(&obs, goals.as_deref(), true).unwrap(),
+                "{name}: loaded actions differ"
+            );
+            assert_eq!(other.steps(), agent.steps());
+            let (pa, pb) = (agent.param_norms(), other.param_norms());
+            assert_eq!(pa, pb, "{name}: every network (targets too) is restored");
+            // The loaded agent keeps training.
+            let m = other
+                .update(&random_batch(&mut rng, dims, BATCH))
+                .unwrap()
+                .read()
+                .unwrap();
+            assert!(m.0.iter().all(|(_, v)| v.is_finite()));
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+    }
+}
+
+#[test]
+fn from_checkpoint_rebuilds_the_agent_from_its_own_config() {
+    let mut rng = SmallRng::seed_from_u64(4);
+    let norm = normalizer(&mut rng, GOAL);
+    let c = IqlConfig {
+        actor: MlpConfig::new(&[16, 24]),
+        critic: tiny(),
+        value: tiny(),
+        ..IqlConfig::default()
+    };
+    let mut agent = Iql::new(c, GOAL, norm, &Device::flex()).unwrap();
+    agent.update(&random_batch(&mut rng, GOAL, BATCH)).unwrap();
+    let dir = scratch("from-checkpoint");
+    agent.save(&dir).unwrap();
+    let back = Iql::from_checkpoint(&dir, &Device::flex()).unwrap();
+    let (obs, goals) = obs_and_goals(&mut rng, GOAL, 4);
+    assert_eq!(
+        agent.act(&obs, goals.as_deref(), true).unwrap(),
+        back.act(&obs, goals.as_deref(), true).unwrap()
+    );
+    assert_eq!(back.config().actor.hidden, vec![16, 24]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_input_is_an_error_that_names_the_field() {
+    let mut rng = SmallRng::seed_from_u64(8);
+    for (name, make) in cases() {
+        let mut agent = make(GOAL, normalizer(&mut rng, GOAL), 0);
+        let good = random_batch(&mut rng, GOAL, 8);
+
+        let mut b = good.clone();
+        b.obs.pop();
+        let e = agent.update(&b).unwrap_err().to_string();
+        assert!(
+            e.contains("`obs`") && e.contains(name.split('_').next().unwrap()),
+            "{name}: {e}"
+        );
+
+        let mut b = good.clone();
+        b.goals = None;
+        assert!(
+            agent
+                .update(&b)
+                .unwrap_err()
+                .to_string()
+                .contains("`goals`"),
+            "{name}"
+        );
+
+        let e = agent
+            .update(&random_batch(&mut rng, PLAIN, 8))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("goal_dim"), "{name}: {e}");
+
+        let (obs, goals) = obs_and_goals(&mut rng, GOAL, 2);
+        assert!(
+            agent
+                .act(&obs[1..], goals.as_deref(), true)
+                .unwrap_err()
+                .to_string()
+                .contains("`obs`")
+        );
+        assert!(
+            agent
+                .act(&obs, None, true)
+                .unwrap_err()
+                .to_string()
+                .contains("`goals`")
+        );
+        assert!(
+            agent
+                .act(&obs, Some(&[0.0; 3]), true)
+                .unwrap_err()
+                .to_string()
+                .contains("`goals`")
+        );
+        assert_eq!(agent.steps(), 0, "{name}: failed updates take no step");
+    }
+}
+
+#[test]
+fn loading_a_foreign_checkpoint_is_an_error_and_changes_nothing() {
+    let mut rng = SmallRng::seed_from_u64(9);
+    let norm = normalizer(&mut rng, PLAIN);
+    let mut iql = cases()[2].1(PLAIN, norm.clone(), 0);
+    iql.update(&random_batch(&mut rng, PLAIN, BATCH)).unwrap();
+    let dir = scratch("foreign");
+    iql.save(&dir).unwrap();
+
+    let mut td3 = cases()[4].1(PLAIN, norm.clone(), 0);
+    let e = td3.load(&dir).unwrap_err().to_string();
+    assert!(
+        e.contains("`iql` checkpoint") && e.contains("agent.json"),
+        "{e}"
+    );
+
+    let wide = IqlConfig {
+        actor: MlpConfig::new(&[64, 64]),
+        critic: tiny(),
+        value: tiny(),
+        ..IqlConfig::default()
+    };
+    let mut other = Iql::new(wide, PLAIN, norm.clone(), &Device::flex()).unwrap();
+    let (obs, _) = obs_and_goals(&mut rng, PLAIN, 3);
+    let before = other.act(&obs, None, true).unwrap();
+    let e = other.load(&dir).unwrap_err().to_string();
+    assert!(e.contains("config.actor"), "{e}");
+    assert_eq!(before, other.act(&obs, None, true).unwrap());
+
+    let mut goal_iql = cases()[2].1(GOAL, normalizer(&mut rng, GOAL), 0);
+    assert!(
+        goal_iql
+            .load(&dir)
+            .unwrap_err()
+            .to_string()
+            .contains("dims")
+    );
+    assert!(iql.load(&dir.join("missing")).is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn configs_reject_unknown_keys_and_out_of_range_values() {
+    let e = toml::from_str::<IqlConfig>("expectile = 0.9\nbetta = 3.0\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("betta"), "{e}");
+    let c: IqlConfig = toml::from_str("expectile = 0.9\n[actor]\nhidden = [64]\n").unwrap();
+    assert_eq!(
+        (c.expectile, c.beta, c.actor.hidden.clone()),
+        (0.9, 3.0, vec![64])
+    );
+    assert!(toml::from_str::<Td3BcConfig>("alpah = 2.5").is_err());
+    assert!(toml::from_str::<BcConfig>("loss = \"huber\"").is_err());
+    let norm = InputNormalizer::identity(5, 0);
+    let e = Iql::new(
+        IqlConfig {
+            expectile: 1.0,
+            ..IqlConfig::default()
+        },
+        PLAIN,
+        norm.clone(),
+        &Device::flex(),
+    );
+    assert!(e.err().unwrap().to_string().contains("expectile"));
+    let e = Td3Bc::new(
+        Td3BcConfig {
+            policy_freq: 0,
+            ..Td3BcConfig::default()
+        },
+        PLAIN,
+        norm.clone(),
+        &Device::flex(),
+    );
+    assert!(e.err().unwrap().to_string().contains("policy_freq"));
+    let e = Bc::new(BcConfig::default(), GOAL, norm, &Device::flex());
+    assert!(e.err().unwrap().to_string().contains("normaliser"));
+}

@@ -1,0 +1,421 @@
+//! The learning core against hand-computed numbers: losses, log-probs (including the tanh
+//! correction, checked by integrating the density), ensemble MLPs, target copies and the
+//! Polyak update, and device selection.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::nn::LinearConfig;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use subgoal::agents::iql::{awr_actor_loss, expectile_loss};
+use subgoal::agents::td3_bc::td3_bc_actor_loss;
+use subgoal::agents::{cosine_lr, ensemble_mse, mse};
+use subgoal::nn::adam::Adam;
+use subgoal::nn::critic::QEnsemble;
+use subgoal::nn::device::{AdapterClass, DeviceChoice, probe_adapters, resolve_device};
+use subgoal::nn::mlp::{Mlp, MlpConfig, Params};
+use subgoal::nn::policy::{
+    GaussianConfig, GaussianPolicy, Squash, gaussian_log_prob, tanh_gaussian_log_prob, tanh_log_det,
+};
+use subgoal::nn::polyak::{polyak_update, target_copy};
+
+fn cpu() -> Device {
+    Device::flex()
+}
+
+fn t1(v: &[f32], d: &Device) -> Tensor<1> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), d)
+}
+
+fn t2(v: &[f32], rows: usize, d: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [rows, v.len() / rows]), d)
+}
+
+fn vec1(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_scalar::<f32>()
+}
+
+fn close(a: f32, b: f32, tol: f32) -> bool {
+    (a - b).abs() <= tol * (1.0 + b.abs())
+}
+
+#[test]
+fn expectile_loss_weights_the_two_sides_by_tau_and_one_minus_tau() {
+    let d = cpu();
+    // u = [1, −2], τ = 0.7: (0.7·1² + 0.3·(−2)²) / 2 = 0.95.
+    let got = scalar(expectile_loss(t1(&[1.0, -2.0], &d), 0.7));
+    assert!(close(got, 0.95, 1e-6), "{got}");
+    // τ = 0.5 is half the MSE.
+    let got = scalar(expectile_loss(t1(&[1.0, -2.0, 3.0], &d), 0.5));
+    assert!(close(got, 0.5 * (1.0 + 4.0 + 9.0) / 3.0, 1e-6), "{got}");
+}
+
+#[test]
+fn awr_weights_are_exponentiated_clipped_and_constant() {
+    let d = cpu().autodiff();
+    // A = [0, 1, 10], ℓ = [1, 2, 3], β = 1, clip 100: (1·1 + e·2 + 100·3) / 3.
+    let adv = t1(&[0.0, 1.0, 10.0], &d).require_grad();
+    let bc = t1(&[1.0, 2.0, 3.0], &d).require_grad();
+    let loss = awr_actor_loss(adv.clone(), bc.clone(), 1.0, 100.0);
+    let want = (1.0 + 2.0 * std::f32::consts::E + 300.0) / 3.0;
+    assert!(close(scalar(loss.clone()), want, 1e-5));
+    let grads = loss.backward();
+    // The advantage is a constant: no gradient reaches it.
+    assert!(adv.grad(&grads).is_none());
+    let g = vec1(bc.grad(&grads).unwrap());
+    let want = [1.0 / 3.0, std::f32::consts::E / 3.0, 100.0 / 3.0];
+    assert!(g.iter().zip(want).all(|(a, b)| close(*a, b, 1e-5)), "{g:?}");
+}
+
+#[test]
+fn td3_bc_actor_loss_matches_hand_numbers_and_treats_lambda_as_constant() {
+    let d = cpu().autodiff();
+    // q = [1, −3]: mean|q| = 2, λ = 2.5 / 2 = 1.25, −λ·mean(q) = 1.25.
+    // π = [[0.5, 0], [0, 0]], a = [[0, 0], [0, 1]]: mse = (0.25 + 1) / 4 = 0.3125.
+    let q = t1(&[1.0, -3.0], &d).require_grad();
+    let pi = t2(&[0.5, 0.0, 0.0, 0.0], 2, &d).require_grad();
+    let a = t2(&[0.0, 0.0, 0.0, 1.0], 2, &d);
+    let loss = td3_bc_actor_loss(q.clone(), pi.clone(), a, 2.5);
+    assert!(close(scalar(loss.clone()), 1.5625, 1e-6));
+    let grads = loss.backward();
+    // ∂/∂q_i = −λ / B = −0.625 each; were λ differentiated, the two would differ.
+    let gq = vec1(q.grad(&grads).unwrap());
+    assert!(gq.iter().all(|g| close(*g, -0.625, 1e-6)), "{gq:?}");
+    // ∂mse/∂π = 2(π − a) / 4.
+    let gp = pi
+        .grad(&grads)
+        .unwrap()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    assert!(
+        gp.iter()
+            .zip([0.25, 0.0, 0.0, -0.5])
+            .all(|(a, b)| close(*a, b, 1e-6)),
+        "{gp:?}"
+    );
+}
+
+#[test]
+fn critic_losses_sum_heads_and_mse_averages_elements() {
+    let d = cpu();
+    // Heads [1, 2] and [3, 4] against [1, 1]: (0 + 1)/2 + (4 + 9)/2 = 7.
+    let got = scalar(ensemble_mse(
+        t2(&[1.0, 2.0, 3.0, 4.0], 2, &d),
+        t1(&[1.0, 1.0], &d),
+    ));
+    assert!(close(got, 7.0, 1e-6), "{got}");
+    let got = scalar(mse(t2(&[1.0, 2.0], 1, &d), t2(&[0.0, 0.0], 1, &d)));
+    assert!(close(got, 2.5, 1e-6), "{got}");
+    assert!(close(cosine_lr(1.0, 0, 100) as f32, 1.0, 1e-9));
+    assert!(close(cosine_lr(1.0, 50, 100) as f32, 0.5, 1e-6));
+    assert!(cosine_lr(1.0, 100, 100).abs() < 1e-12 && cosine_lr(1.0, 500, 100).abs() < 1e-12);
+}
+
+#[test]
+fn gaussian_and_tanh_log_probs_match_closed_forms() {
+    let d = cpu();
+    // x = 0.5, μ = 0, σ = 0.5: z = 1, log N = −0.5 − ln 0.5 − ½ ln 2π.
+    let lp = scalar(gaussian_log_prob(
+        t2(&[0.5], 1, &d),
+        t2(&[0.0], 1, &d),
+        t2(&[0.5f32.ln()], 1, &d),
+    ));
+    let want = -0.5 - 0.5f64.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    assert!(close(lp, want as f32, 1e-6), "{lp} vs {want}");
+    // Sums over action dimensions.
+    let lp2 = scalar(gaussian_log_prob(
+        t2(&[0.5, 0.5], 1, &d),
+        t2(&[0.0, 0.0], 1, &d),
+        t2(&[0.5f32.ln(); 2], 1, &d),
+    ));
+    assert!(close(lp2, 2.0 * want as f32, 1e-6));
+    // log(1 − tanh²u) against f64, including where tanh saturates in f32.
+    let us = [0.0f32, 0.5, -2.0, 8.0, -15.0];
+    let got = vec1(tanh_log_det(t2(&us, us.len(), &d)));
+    for (u, g) in us.iter().zip(got) {
+        let u = *u as f64;
+        let want = 2.0 * (std::f64::consts::LN_2 - u - (-2.0 * u).exp().ln_1p());
+        assert!(close(g, want as f32, 1e-5), "u = {u}: {g} vs {want}");
+    }
+}
+
+#[test]
+fn tanh_gaussian_density_integrates_to_one_over_the_action_box() {
+    // ∫_{−1}^{1} π(a) da = 1 only if the tanh correction is right.
+    let d = cpu();
+    let n = 200_001usize;
+    let h = 2.0 / n as f64;
+    let a: Vec<f32> = (0..n)
+        .map(|i| (-1.0 + (i as f64 + 0.5) * h) as f32)
+        .collect();
+    let u: Vec<f32> = a.iter().map(|x| x.atanh()).collect();
+    for (mu, log_std) in [(0.3f32, -0.5f32), (-1.2, 0.4), (0.0, -2.0)] {
+        let lp = vec1(tanh_gaussian_log_prob(
+            t2(&u, n, &d),
+            t2(&vec![mu; n], n, &d),
+            t2(&vec![log_std; n], n, &d),
+        ));
+        let mass: f64 = lp.iter().map(|l| (*l as f64).exp() * h).sum();
+        assert!(
+            (mass - 1.0).abs() < 2e-3,
+            "μ {mu}, log σ {log_std}: mass {mass}"
+        );
+    }
+}
+
+#[test]
+fn gaussian_policy_log_prob_of_its_own_samples_matches_sample_log_prob() {
+    let d = cpu();
+    let mut rng = SmallRng::seed_from_u64(1);
+    for squash in [Squash::TanhSample, Squash::TanhMean] {
+        for state_independent_std in [false, true] {
+            let cfg = GaussianConfig {
+                net: MlpConfig::new(&[16]),
+                squash,
+                state_independent_std,
+            };
+            let p = GaussianPolicy::new(3, 0, 2, &cfg, &d, &mut rng);
+            let obs = t2(&[0.1, -0.2, 0.3, 0.5, 0.5, -0.5], 2, &d);
+            let noise = t2(&[0.3, -0.1, 0.2, 0.4], 2, &d);
+            let (a, lp) = p.sample(obs.clone(), None, noise);
+            let a_host = a.clone().into_data().try_to_vec::<f32>().unwrap();
+            assert!(a_host.iter().all(|x| (-1.0..=1.0).contains(x)));
+            let lp2 = p.log_prob(obs, None, a);
+            let (x, y) = (vec1(lp), vec1(lp2));
+            // Small noise keeps samples inside the clip, so both modes must agree.
+            assert!(
+                x.iter().zip(&y).all(|(a, b)| close(*a, *b, 1e-3)),
+                "{squash:?}: {x:?} vs {y:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn ensemble_members_are_independent_networks_and_frozen_params_get_no_gradient() {
+    let d = cpu().autodiff();
+    let mut rng = SmallRng::seed_from_u64(7);
+    let net = Mlp::new(
+        4,
+        3,
+        &MlpConfig {
+            layer_norm: true,
+            ..MlpConfig::new(&[8, 8])
+        },
+        2,
+        &d,
+        &mut rng,
+    );
+    let x = Tensor::<3>::from_data(
+        TensorData::new(
+            (0..20).map(|i| i as f32 * 0.1 - 1.0).collect::<Vec<_>>(),
+            [1, 5, 4],
+        ),
+        &d,
+    );
+    let all = net.forward(x.clone());
+    assert_eq!(all.dims(), [2, 5, 3]);
+    let m1 = net.forward_with(x.clone(), Some(1), Params::Train);
+    let (a, b) = (
+        all.clone()
+            .narrow(0, 1, 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap(),
+        m1.into_data().try_to_vec::<f32>().unwrap(),
+    );
+    assert!(a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-6));
+    let m0 = all.narrow(0, 0, 1).into_data().try_to_vec::<f32>().unwrap();
+    assert!(
+        a.iter().zip(&m0).any(|(p, q)| (p - q).abs() > 1e-3),
+        "members must differ"
+    );
+
+    // Frozen: the input gets a gradient, no parameter does.
+    let xg = x.require_grad();
+    let out = net.forward_with(xg.clone(), Some(0), Params::Frozen).sum();
+    let mut grads = out.backward();
+    assert!(xg.grad(&grads).is_some());
+    assert!(GradientsParams::from_module(&mut grads, &net).is_empty());
+}
+
+struct Collect(Vec<f32>);
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        self.0.extend(
+            p.val()
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .unwrap(),
+        );
+    }
+}
+
+fn flat<M: Module>(m: &M) -> Vec<f32> {
+    let mut c = Collect(Vec::new());
+    m.visit(&mut c);
+    c.0
+}
+
+#[test]
+fn polyak_moves_the_target_by_tau_and_leaves_the_online_net_trainable() {
+    let d = cpu().autodiff();
+    let mut rng = SmallRng::seed_from_u64(3);
+    let mut online = QEnsemble::twin(3, 1, 2, &MlpConfig::new(&[8]), &d, &mut rng);
+    let target = target_copy(&online);
+    assert_eq!(flat(&online), flat(&target));
+
+    let obs = t2(&[0.1, 0.2, 0.3, -0.1, 0.0, 0.4], 2, &d);
+    let goal = t2(&[0.5, -0.5], 2, &d);
+    let act = t2(&[0.2, -0.3, 0.9, 0.1], 2, &d);
+    let step = |online: QEnsemble| {
+        let loss = online
+            .forward(obs.clone(), Some(goal.clone()), act.clone())
+            .square()
+            .mean();
+        let mut grads = loss.backward();
+        let g = GradientsParams::from_module(&mut grads, &online);
+        let n = g.len();
+        let mut opt = burn::optim::SgdConfig::new().init();
+        (opt.step(0.5, online, g), n)
+    };
+    let (moved, n_grads) = step(online);
+    online = moved;
+    assert_eq!(
+        n_grads, 4,
+        "every online parameter (2 layers × weight, bias) gets a gradient"
+    );
+
+    let (t_old, o_new) = (flat(&target), flat(&online));
+    assert_ne!(t_old, o_new, "the SGD step moved the online net");
+    let target = polyak_update(target, &online, 0.1);
+    let t_new = flat(&target);
+    for ((t, o), n) in t_old.iter().zip(&o_new).zip(&t_new) {
+        assert!(
+            (n - (0.9 * t + 0.1 * o)).abs() < 1e-6,
+            "{n} vs 0.9·{t} + 0.1·{o}"
+        );
+    }
+
+    // After the Polyak step the online net still trains; the target gets no gradients.
+    let (_, n_after) = step(online.clone());
+    assert_eq!(n_after, 4);
+    let loss = target
+        .forward(obs.clone(), Some(goal.clone()), act.clone())
+        .sum();
+    assert!(!loss.is_tracked(), "the target records no graph");
+}
+
+#[test]
+fn target_copy_of_a_lazily_initialised_module_does_not_freeze_the_original() {
+    // burn's Linear initialises lazily; `clone().no_grad()` would switch gradients off for the
+    // original through the shared init state. target_copy must not.
+    let d = cpu().autodiff();
+    let online = LinearConfig::new(3, 2).init(&d);
+    let target = target_copy(&online);
+    let x = Tensor::<2>::ones([4, 3], &d);
+    let mut grads = online.forward(x.clone()).sum().backward();
+    assert_eq!(GradientsParams::from_module(&mut grads, &online).len(), 2);
+    assert!(!target.weight.val().is_require_grad());
+    assert_ne!(online.weight.id, target.weight.id);
+}
+
+#[test]
+fn device_choice_resolves_consistently_with_the_adapters_found() {
+    let cpu = resolve_device(DeviceChoice::Cpu).unwrap();
+    assert_eq!(cpu.backend, "cpu");
+    assert_eq!(cpu.device, Device::flex());
+
+    let adapters = probe_adapters();
+    let has_gpu = adapters.iter().any(|a| a.class == AdapterClass::Gpu);
+    let auto = resolve_device(DeviceChoice::Auto).unwrap();
+    assert!(
+        !auto.software,
+        "auto never picks a software adapter: {}",
+        auto.reason
+    );
+    if !has_gpu {
+        assert_eq!(auto.backend, "cpu", "{}", auto.reason);
+        assert!(auto.reason.contains("auto"), "{}", auto.reason);
+    }
+    println!(
+        "auto: {} ({} adapters: {:?})",
+        auto.reason,
+        adapters.len(),
+        adapters.iter().map(|a| &a.name).collect::<Vec<_>>()
+    );
+
+    match resolve_device(DeviceChoice::Wgpu) {
+        Ok(w) => {
+            assert_eq!(w.backend, "wgpu");
+            assert_eq!(w.software, !has_gpu, "{}", w.reason);
+            // The device works.
+            let s = Tensor::<1>::from_floats([1.0, 2.0, 3.0], &w.device)
+                .sum()
+                .into_scalar::<f32>();
+            assert_eq!(s, 6.0);
+        }
+        Err(e) => {
+            assert!(adapters.is_empty() || !e.to_string().is_empty());
+            assert!(e.to_string().contains("--device cpu"), "{e}");
+        }
+    }
+}
+
+#[test]
+fn fused_host_adam_matches_burns_adam() {
+    let d = cpu().autodiff();
+    // Two identical, independent networks from the same seed.
+    let make = || {
+        QEnsemble::twin(
+            3,
+            0,
+            2,
+            &MlpConfig::new(&[8]),
+            &d,
+            &mut SmallRng::seed_from_u64(2),
+        )
+    };
+    let net = make();
+    let mut fused = Adam::new(&d);
+    let mut reference = Adam::burn();
+    assert!(fused.is_fused() && !reference.is_fused());
+    let (mut a, mut b) = (make(), make());
+    assert_eq!(flat(&a), flat(&b));
+    let obs = t2(&[0.1, 0.2, 0.3, -0.1, 0.0, 0.4], 2, &d);
+    let act = t2(&[0.2, -0.3, 0.9, 0.1], 2, &d);
+    let grads = |m: &QEnsemble, scale: f32| {
+        let loss = m
+            .forward(obs.clone(), None, act.clone())
+            .mul_scalar(scale)
+            .square()
+            .mean();
+        let mut g = loss.backward();
+        GradientsParams::from_module(&mut g, m)
+    };
+    for (step, scale) in [1.0f32, -0.5, 2.0, 0.1].into_iter().enumerate() {
+        let (ga, gb) = (grads(&a, scale), grads(&b, scale));
+        a = fused.step(1e-2, a, ga);
+        b = reference.step(1e-2, b, gb);
+        let (fa, fb) = (flat(&a), flat(&b));
+        let worst = fa
+            .iter()
+            .zip(&fb)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-6,
+            "step {step}: fused and burn Adam differ by {worst}"
+        );
+    }
+    assert_ne!(flat(&a), flat(&net), "the parameters moved");
+    // The fused step keeps the parameters trainable leaves.
+    assert_eq!(grads(&a, 1.0).len(), 4);
+}

@@ -1,0 +1,819 @@
+//! CQL, BCQ and AWR: the conformance checks of `agents_conformance.rs` (finite metrics, every
+//! network moves, actions in bounds and repeatable, save → load gives identical actions, bad
+//! input is an `Err`), one "it learns" test each on the contextual bandit of
+//! `agents_learn.rs`, and their loss functions against hand-computed numbers. Tiny networks
+//! (32×32), batch 64, burn flex.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use std::path::PathBuf;
+use subgoal::agents::awr::{self, Awr, AwrConfig};
+use subgoal::agents::bcq::{self, Bcq, BcqConfig};
+use subgoal::agents::cql::{self, Cql, CqlConfig};
+use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::nn::mlp::MlpConfig;
+use subgoal::nn::normalizer::InputNormalizer;
+use subgoal::nn::vae;
+
+const PLAIN: AgentDims = AgentDims {
+    obs_dim: 5,
+    act_dim: 3,
+    goal_dim: 0,
+};
+const GOAL: AgentDims = AgentDims {
+    obs_dim: 5,
+    act_dim: 3,
+    goal_dim: 2,
+};
+const BATCH: usize = 64;
+
+fn tiny() -> MlpConfig {
+    MlpConfig::new(&[32, 32])
+}
+
+fn cql_config(seed: u64) -> CqlConfig {
+    CqlConfig {
+        actor: tiny(),
+        critic: tiny(),
+        seed,
+        ..CqlConfig::default()
+    }
+}
+
+fn bcq_config(seed: u64) -> BcqConfig {
+    BcqConfig {
+        actor: tiny(),
+        critic: tiny(),
+        vae: tiny(),
+        seed,
+        ..BcqConfig::default()
+    }
+}
+
+fn awr_config(seed: u64) -> AwrConfig {
+    AwrConfig {
+        actor: tiny(),
+        value: tiny(),
+        seed,
+        ..AwrConfig::default()
+    }
+}
+
+type Make = fn(AgentDims, InputNormalizer, u64) -> Box<dyn Agent>;
+
+fn cases() -> Vec<(&'static str, Make)> {
+    vec![
+        ("cql", |d, n, seed| {
+            Box::new(Cql::new(cql_config(seed), d, n, &Device::flex()).unwrap())
+        }),
+        ("cql_lagrange_max_backup", |d, n, seed| {
+            let c = CqlConfig {
+                lagrange: true,
+                target_action_gap: 5.0,
+                max_target_backup: true,
+                importance_sample: false,
+                reward_scale: 10.0,
+                reward_bias: -5.0,
+                bc_steps: 2,
+                ..cql_config(seed)
+            };
+            Box::new(Cql::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        // τ 0.05: with the default 0.005 the target perturbation network moves by less than
+        // the 1e-6 the norm check resolves in six steps.
+        ("cql_fixed_alpha_backup_entropy", |d, n, seed| {
+            let c = CqlConfig {
+                automatic_entropy_tuning: false,
+                alpha_multiplier: 0.2,
+                backup_entropy: true,
+                clip_diff_min: Some(-10.0),
+                clip_diff_max: Some(10.0),
+                ..cql_config(seed)
+            };
+            Box::new(Cql::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("bcq", |d, n, seed| {
+            Box::new(
+                Bcq::new(
+                    BcqConfig {
+                        tau: 0.05,
+                        ..bcq_config(seed)
+                    },
+                    d,
+                    n,
+                    &Device::flex(),
+                )
+                .unwrap(),
+            )
+        }),
+        ("awr", |d, n, seed| {
+            Box::new(Awr::new(awr_config(seed), d, n, &Device::flex()).unwrap())
+        }),
+    ]
+}
+
+fn uniform(rng: &mut SmallRng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(lo..hi)).collect()
+}
+
+fn random_batch(rng: &mut SmallRng, d: AgentDims, b: usize) -> Batch {
+    Batch {
+        obs: uniform(rng, b * d.obs_dim, -2.0, 3.0),
+        actions: uniform(rng, b * d.act_dim, -1.0, 1.0),
+        rewards: uniform(rng, b, -1.0, 1.0),
+        next_obs: uniform(rng, b * d.obs_dim, -2.0, 3.0),
+        masks: (0..b)
+            .map(|_| if rng.random_bool(0.1) { 0.0 } else { 1.0 })
+            .collect(),
+        goals: (d.goal_dim > 0).then(|| uniform(rng, b * d.goal_dim, -1.0, 1.0)),
+        batch_size: b,
+        obs_dim: d.obs_dim,
+        act_dim: d.act_dim,
+        goal_dim: d.goal_dim,
+    }
+}
+
+fn normalizer(rng: &mut SmallRng, d: AgentDims) -> InputNormalizer {
+    let obs = uniform(rng, 50 * d.obs_dim, -2.0, 3.0);
+    let goals = uniform(rng, 50 * d.goal_dim, -1.0, 1.0);
+    InputNormalizer::from_dataset(
+        &obs,
+        d.obs_dim,
+        (d.goal_dim > 0).then_some((&goals[..], d.goal_dim)),
+    )
+    .unwrap()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!(
+        "subgoal-offline-more-{}-{name}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn obs_and_goals(rng: &mut SmallRng, d: AgentDims, rows: usize) -> (Vec<f32>, Option<Vec<f32>>) {
+    (
+        uniform(rng, rows * d.obs_dim, -2.0, 3.0),
+        (d.goal_dim > 0).then(|| uniform(rng, rows * d.goal_dim, -1.0, 1.0)),
+    )
+}
+
+// ---------------------------------------------------------------- conformance
+
+#[test]
+fn conformance_finite_metrics_and_every_network_moves() {
+    for (name, make) in cases() {
+        for dims in [PLAIN, GOAL] {
+            let mut rng = SmallRng::seed_from_u64(11);
+            let mut agent = make(dims, normalizer(&mut rng, dims), 1);
+            assert_eq!(agent.dims(), dims);
+            let before = agent.param_norms();
+            for step in 0..6 {
+                let metrics = agent.update(&random_batch(&mut rng, dims, BATCH)).unwrap();
+                assert!(!metrics.is_empty(), "{name}: no metrics");
+                for (k, v) in &metrics.read().unwrap().0 {
+                    assert!(v.is_finite(), "{name} step {step}: metric {k} = {v}");
+                }
+            }
+            assert_eq!(agent.steps(), 6);
+            let after = agent.param_norms();
+            assert_eq!(before.len(), after.len());
+            for ((net, a), (_, b)) in before.iter().zip(&after) {
+                assert!(
+                    b.is_finite() && (a - b).abs() > 1e-6,
+                    "{name} ({dims:?}): `{net}` did not move ({a} → {b})"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn conformance_actions_have_the_batch_shape_and_stay_in_bounds() {
+    for (name, make) in cases() {
+        for dims in [PLAIN, GOAL] {
+            let mut rng = SmallRng::seed_from_u64(5);
+            let mut agent = make(dims, normalizer(&mut rng, dims), 2);
+            for _ in 0..3 {
+                agent.update(&random_batch(&mut rng, dims, BATCH)).unwrap();
+            }
+            let (mut obs, goals) = obs_and_goals(&mut rng, dims, 7);
+            obs[0] = 1e4;
+            obs[dims.obs_dim] = -1e4;
+            for deterministic in [true, false] {
+                let a = agent.act(&obs, goals.as_deref(), deterministic).unwrap();
+                assert_eq!(a.len(), 7 * dims.act_dim, "{name}");
+                assert!(
+                    a.iter().all(|x| x.is_finite() && (-1.0..=1.0).contains(x)),
+                    "{name}: {a:?}"
+                );
+            }
+            let det = agent.act(&obs, goals.as_deref(), true).unwrap();
+            assert_eq!(
+                det,
+                agent.act(&obs, goals.as_deref(), true).unwrap(),
+                "{name}: deterministic acting repeats"
+            );
+            let sto = agent.act(&obs, goals.as_deref(), false).unwrap();
+            assert_ne!(det, sto, "{name}: stochastic acting differs");
+            let one = agent
+                .act(
+                    &obs[..dims.obs_dim],
+                    goals.as_ref().map(|g| &g[..dims.goal_dim]),
+                    true,
+                )
+                .unwrap();
+            assert!(
+                one.iter().zip(&det).all(|(a, b)| (a - b).abs() < 1e-5),
+                "{name}: row 0 alone {one:?} vs {det:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn conformance_save_then_load_gives_identical_actions() {
+    for (name, make) in cases() {
+        for dims in [PLAIN, GOAL] {
+            let mut rng = SmallRng::seed_from_u64(21);
+            let mut agent = make(dims, normalizer(&mut rng, dims), 3);
+            for _ in 0..5 {
+                agent.update(&random_batch(&mut rng, dims, BATCH)).unwrap();
+            }
+            let dir = scratch(&format!("{name}-{}", dims.goal_dim));
+            agent.save(&dir).unwrap();
+            agent.save(&dir).unwrap();
+            let mut other = make(dims, normalizer(&mut rng, dims), 99);
+            let (obs, goals) = obs_and_goals(&mut rng, dims, 9);
+            let want = agent.act(&obs, goals.as_deref(), true).unwrap();
+            assert_ne!(
+                want,
+                other.act(&obs, goals.as_deref(), true).unwrap(),
+                "{name}: fresh agent differs"
+            );
+            other.load(&dir).unwrap();
+            assert_eq!(
+                want,
+                other.act(&obs, goals.as_deref(), true).unwrap(),
+                "{name}: loaded actions differ"
+            );
+            assert_eq!(other.steps(), agent.steps());
+            assert_eq!(
+                agent.param_norms(),
+                other.param_norms(),
+                "{name}: every network (targets too) is restored"
+            );
+            let m = other
+                .update(&random_batch(&mut rng, dims, BATCH))
+                .unwrap()
+                .read()
+                .unwrap();
+            assert!(m.0.iter().all(|(_, v)| v.is_finite()));
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+    }
+    // Each agent rebuilds itself from its own checkpoint, and refuses another's.
+    let mut rng = SmallRng::seed_from_u64(4);
+    let norm = normalizer(&mut rng, GOAL);
+    let mut cql = Cql::new(cql_config(0), GOAL, norm.clone(), &Device::flex()).unwrap();
+    cql.update(&random_batch(&mut rng, GOAL, BATCH)).unwrap();
+    let dir = scratch("from-checkpoint");
+    cql.save(&dir).unwrap();
+    let back = Cql::from_checkpoint(&dir, &Device::flex()).unwrap();
+    let (obs, goals) = obs_and_goals(&mut rng, GOAL, 4);
+    assert_eq!(
+        cql.act(&obs, goals.as_deref(), true).unwrap(),
+        back.act(&obs, goals.as_deref(), true).unwrap()
+    );
+    let mut bcq = Bcq::new(bcq_config(0), GOAL, norm.clone(), &Device::flex()).unwrap();
+    let e = bcq.load(&dir).unwrap_err().to_string();
+    assert!(e.contains("`cql` checkpoint"), "{e}");
+    assert!(Awr::from_checkpoint(&dir, &Device::flex()).is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn conformance_bad_input_and_bad_configs_are_errors() {
+    let mut rng = SmallRng::seed_from_u64(8);
+    for (name, make) in cases() {
+        let mut agent = make(GOAL, normalizer(&mut rng, GOAL), 0);
+        let good = random_batch(&mut rng, GOAL, 8);
+        let mut b = good.clone();
+        b.obs.pop();
+        let e = agent.update(&b).unwrap_err().to_string();
+        assert!(e.contains("`obs`") && e.contains(&name[..3]), "{name}: {e}");
+        let mut b = good.clone();
+        b.goals = None;
+        assert!(
+            agent
+                .update(&b)
+                .unwrap_err()
+                .to_string()
+                .contains("`goals`"),
+            "{name}"
+        );
+        assert!(
+            agent
+                .update(&random_batch(&mut rng, PLAIN, 8))
+                .unwrap_err()
+                .to_string()
+                .contains("goal_dim")
+        );
+        let (obs, goals) = obs_and_goals(&mut rng, GOAL, 2);
+        assert!(
+            agent
+                .act(&obs[1..], goals.as_deref(), true)
+                .unwrap_err()
+                .to_string()
+                .contains("`obs`")
+        );
+        assert!(
+            agent
+                .act(&obs, None, true)
+                .unwrap_err()
+                .to_string()
+                .contains("`goals`")
+        );
+        assert_eq!(agent.steps(), 0, "{name}: failed updates take no step");
+    }
+    let mut awr = Awr::new(
+        awr_config(0),
+        PLAIN,
+        InputNormalizer::identity(5, 0),
+        &Device::flex(),
+    )
+    .unwrap();
+    let e = awr
+        .update_with_returns(&random_batch(&mut rng, PLAIN, 8), &[0.0; 7])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("`returns`"), "{e}");
+
+    assert!(
+        toml::from_str::<CqlConfig>("cql_alpah = 5.0")
+            .unwrap_err()
+            .to_string()
+            .contains("cql_alpah")
+    );
+    assert!(toml::from_str::<BcqConfig>("lamda = 0.75").is_err());
+    assert!(toml::from_str::<AwrConfig>("bootstrap = 0.5").is_err());
+    let c: AwrConfig = toml::from_str("bootstrap_w = 0.5").unwrap();
+    assert_eq!((c.bootstrap_w, c.beta, c.weight_clip), (0.5, 1.0, 20.0));
+    let norm = InputNormalizer::identity(5, 0);
+    let f = Device::flex();
+    let e = Cql::new(
+        CqlConfig {
+            n_actions: 0,
+            ..CqlConfig::default()
+        },
+        PLAIN,
+        norm.clone(),
+        &f,
+    );
+    assert!(e.err().unwrap().to_string().contains("n_actions"));
+    let e = Cql::new(
+        CqlConfig {
+            max_target_backup: true,
+            backup_entropy: true,
+            ..CqlConfig::default()
+        },
+        PLAIN,
+        norm.clone(),
+        &f,
+    );
+    assert!(e.err().unwrap().to_string().contains("backup_entropy"));
+    let e = Bcq::new(
+        BcqConfig {
+            lambda: 1.5,
+            ..BcqConfig::default()
+        },
+        PLAIN,
+        norm.clone(),
+        &f,
+    );
+    assert!(e.err().unwrap().to_string().contains("lambda"));
+    let e = Awr::new(
+        AwrConfig {
+            bootstrap_w: 2.0,
+            ..AwrConfig::default()
+        },
+        PLAIN,
+        norm,
+        &f,
+    );
+    assert!(e.err().unwrap().to_string().contains("bootstrap_w"));
+    // Paper defaults.
+    let (b, c) = (BcqConfig::default(), CqlConfig::default());
+    assert_eq!(
+        (b.phi, b.n_actions, b.lambda, b.tau),
+        (0.05, 10, 0.75, 0.005)
+    );
+    assert_eq!(
+        (c.n_actions, c.cql_alpha, c.temperature, c.importance_sample),
+        (10, 10.0, 1.0, true)
+    );
+}
+
+#[test]
+fn the_registry_builds_and_reloads_every_agent_here() {
+    use subgoal::agents::registry;
+    let mut rng = SmallRng::seed_from_u64(2);
+    let table: toml::Value = toml::from_str("seed = 1\n[actor]\nhidden = [32, 32]\n").unwrap();
+    for kind in ["cql", "bcq", "awr"] {
+        let mut agent = registry::build(
+            kind,
+            table.clone(),
+            GOAL,
+            normalizer(&mut rng, GOAL),
+            &Device::flex(),
+        )
+        .unwrap();
+        assert_eq!(agent.name(), kind);
+        agent.update(&random_batch(&mut rng, GOAL, 16)).unwrap();
+        let dir = scratch(&format!("registry-{kind}"));
+        agent.save(&dir).unwrap();
+        let back = registry::load_checkpoint(&dir, &Device::flex()).unwrap();
+        let (obs, goals) = obs_and_goals(&mut rng, GOAL, 3);
+        assert_eq!(
+            agent.act(&obs, goals.as_deref(), true).unwrap(),
+            back.act(&obs, goals.as_deref(), true).unwrap()
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn awr_trains_on_bootstrapped_returns_refreshed_from_its_value() {
+    // What a training loop does per dataset: V(s_{t+1}) for every row, then the returns.
+    let mut rng = SmallRng::seed_from_u64(6);
+    let mut agent = Awr::new(
+        awr_config(6),
+        PLAIN,
+        normalizer(&mut rng, PLAIN),
+        &Device::flex(),
+    )
+    .unwrap();
+    let data = random_batch(&mut rng, PLAIN, BATCH);
+    let ends: Vec<bool> = (0..BATCH).map(|t| t % 16 == 15).collect();
+    let terminals: Vec<bool> = (0..BATCH).map(|t| t == 31).collect();
+    for _ in 0..3 {
+        let next_v = agent.values(&data.next_obs, None).unwrap();
+        assert_eq!(next_v.len(), BATCH);
+        let w = agent.config().bootstrap_w;
+        let returns =
+            awr::bootstrapped_returns(&data.rewards, &ends, &terminals, &next_v, 0.99, w).unwrap();
+        let m = agent
+            .update_with_returns(&data, &returns)
+            .unwrap()
+            .read()
+            .unwrap();
+        let mean = returns.iter().sum::<f32>() / BATCH as f32;
+        assert!((m.get("return_mean").unwrap() - mean).abs() < 1e-4, "{m:?}");
+    }
+    assert_eq!(agent.steps(), 3);
+}
+
+// ---------------------------------------------------------------- loss functions
+
+fn t2(v: &[f32], r: usize, c: usize) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [r, c]), &Device::flex())
+}
+
+fn t3(v: &[f32], s: [usize; 3]) -> Tensor<3> {
+    Tensor::from_data(TensorData::new(v.to_vec(), s), &Device::flex())
+}
+
+fn t1(v: &[f32]) -> Tensor<1> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), &Device::flex())
+}
+
+fn vec2(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn vec1(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn close(got: &[f32], want: &[f64], tol: f64) {
+    assert_eq!(got.len(), want.len(), "{got:?} vs {want:?}");
+    for (g, w) in got.iter().zip(want) {
+        assert!((*g as f64 - w).abs() < tol, "{got:?} vs {want:?}");
+    }
+}
+
+#[test]
+fn cql_logsumexp_penalty_matches_hand_numbers() {
+    // One head, K = 3, B = 2: columns (0, 1, 2) and (10, 10, 10).
+    let x = t3(&[0.0, 10.0, 1.0, 10.0, 2.0, 10.0], [1, 3, 2]);
+    let lse = |xs: &[f64], t: f64| t * xs.iter().map(|x| (x / t).exp()).sum::<f64>().ln();
+    close(
+        &vec2(cql::logsumexp_dim1(x.clone(), 1.0)),
+        &[lse(&[0., 1., 2.], 1.0), lse(&[10.; 3], 1.0)],
+        1e-4,
+    );
+    close(
+        &vec2(cql::logsumexp_dim1(x, 2.0)),
+        &[lse(&[0., 1., 2.], 2.0), lse(&[10.; 3], 2.0)],
+        1e-4,
+    );
+
+    // n = 1, B = 1, E = 2, A = 2: Q(s, a) = (1, 2); Q of random, current, next actions.
+    let q_data = t2(&[1.0, 2.0], 2, 1);
+    let q_rand = t3(&[0.5, 0.0], [2, 1, 1]);
+    let q_cur = t3(&[1.5, 3.0], [2, 1, 1]);
+    let q_next = t3(&[-1.0, 1.0], [2, 1, 1]);
+    let logp_cur = t2(&[-0.5], 1, 1);
+    let logp_next = t2(&[0.25], 1, 1);
+    let log_u = 2.0 * 0.5f64.ln();
+    let is = [
+        lse(&[0.5 - log_u, -1.0 - 0.25, 1.5 + 0.5], 1.0),
+        lse(&[0.0 - log_u, 1.0 - 0.25, 3.0 + 0.5], 1.0),
+    ];
+    let ood = cql::cql_ood(
+        q_data.clone(),
+        q_rand.clone(),
+        q_cur.clone(),
+        logp_cur.clone(),
+        q_next.clone(),
+        logp_next.clone(),
+        2,
+        1.0,
+        true,
+    );
+    close(&vec2(ood.clone()), &is, 1e-4);
+    let gap = cql::cql_gap(ood.clone(), q_data.clone(), None, None);
+    close(&vec1(gap), &[is[0] - 1.0, is[1] - 2.0], 1e-4);
+    let clipped = cql::cql_gap(ood, q_data.clone(), Some(0.0), Some(2.0));
+    close(
+        &vec1(clipped),
+        &[(is[0] - 1.0).clamp(0.0, 2.0), (is[1] - 2.0).clamp(0.0, 2.0)],
+        1e-4,
+    );
+    // Without importance sampling: raw values, the dataset Q included.
+    let raw = cql::cql_ood(
+        q_data.clone(),
+        q_rand,
+        q_cur,
+        logp_cur,
+        q_next,
+        logp_next,
+        2,
+        1.0,
+        false,
+    );
+    close(
+        &vec2(raw),
+        &[
+            lse(&[0.5, 1.0, -1.0, 1.5], 1.0),
+            lse(&[0.0, 2.0, 1.0, 3.0], 1.0),
+        ],
+        1e-4,
+    );
+}
+
+#[test]
+fn bcq_vae_loss_and_soft_clipped_target_match_hand_numbers() {
+    // recon − a = (0.5, −1) → mse 0.625. μ = (1, 0), log σ = (0, ln 2): per-dim terms
+    // 1 + 0 − 1 − 1 = −1 and 1 + 2 ln 2 − 0 − 4 → KL = −½·mean = (4 − 2 ln 2)/4.
+    let kl = (4.0 - 2.0 * 2f64.ln()) / 4.0;
+    let (recon, a) = (t2(&[0.5, 0.0], 1, 2), t2(&[0.0, 1.0], 1, 2));
+    let (mean, log_std) = (t2(&[1.0, 0.0], 1, 2), t2(&[0.0, 2f32.ln()], 1, 2));
+    close(
+        &vec1(vae::vae_kl(mean.clone(), log_std.clone())),
+        &[kl],
+        1e-5,
+    );
+    close(
+        &vec1(vae::vae_loss(recon, a, mean, log_std, 0.5)),
+        &[0.625 + 0.5 * kl],
+        1e-5,
+    );
+    // λ·min + (1 − λ)·max over two heads, λ = 0.75.
+    let qs = t2(&[1.0, 4.0, 3.0, -2.0], 2, 2);
+    close(
+        &vec1(bcq::soft_clipped_q(qs, 0.75)),
+        &[0.75 * 1.0 + 0.25 * 3.0, 0.75 * -2.0 + 0.25 * 4.0],
+        1e-6,
+    );
+}
+
+#[test]
+fn awr_weights_and_both_return_recursions_match_hand_numbers() {
+    // w = min(exp(A/β), 20), β = 0.5.
+    let w = vec1(awr::awr_weights(t1(&[0.0, 1.0, -1.0, 5.0]), 0.5, 20.0));
+    close(&w, &[1.0, 2f64.exp(), (-2f64).exp(), 20.0], 1e-4);
+    close(
+        &vec1(awr::awr_actor_loss(t1(&[1.0, 2.0]), t1(&[-1.0, -3.0]))),
+        &[3.5],
+        1e-6,
+    );
+
+    // Two episodes: rows 0..2 (ends at 2, time limit), rows 3..4 (terminal at 4). γ = 0.5.
+    let r = [1.0, 2.0, 4.0, 1.0, 1.0];
+    let ends = [false, false, true, false, true];
+    let terminals = [false, false, false, false, true];
+    let next_v = [10.0, 20.0, 8.0, 6.0, 100.0];
+    let mc = awr::discounted_returns(&r, &ends, 0.5).unwrap();
+    close(
+        &mc,
+        &[
+            1.0 + 0.5 * (2.0 + 0.5 * 4.0),
+            2.0 + 0.5 * 4.0,
+            4.0,
+            1.5,
+            1.0,
+        ],
+        1e-6,
+    );
+    let w = 0.05;
+    let r2 = 4.0 + 0.5 * 8.0; // time limit: bootstraps V(s_3)
+    let r1 = 2.0 + 0.5 * ((1.0 - w) * r2 + w * 20.0);
+    let r0 = 1.0 + 0.5 * ((1.0 - w) * r1 + w * 10.0);
+    let r4 = 1.0; // terminal
+    let r3 = 1.0 + 0.5 * ((1.0 - w) * r4 + w * 6.0);
+    let boot = awr::bootstrapped_returns(&r, &ends, &terminals, &next_v, 0.5, w).unwrap();
+    close(&boot, &[r0, r1, r2, r3, r4], 1e-5);
+    // w = 0 with terminal ends is the Monte Carlo return.
+    let all_terminal = [false, false, true, false, true];
+    let zero = awr::bootstrapped_returns(&r, &ends, &all_terminal, &next_v, 0.5, 0.0).unwrap();
+    close(
+        &zero,
+        &mc.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+        1e-6,
+    );
+    assert!(
+        awr::discounted_returns(&r, &ends[..4], 0.5)
+            .unwrap_err()
+            .to_string()
+            .contains("episode_ends")
+    );
+}
+
+// ---------------------------------------------------------------- it learns
+
+const OBS: usize = 3;
+const ACT: usize = 2;
+const N: usize = 4096;
+const EVAL: usize = 512;
+
+struct Data {
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+}
+
+fn target(s: &[f32]) -> [f32; ACT] {
+    [0.8 * s[0], -0.8 * s[1]]
+}
+
+fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// The bandit of `agents_learn.rs`: `noise` None for uniform actions, Some(σ) for expert + N(0, σ²).
+fn collect(noise: Option<f32>, rng: &mut SmallRng) -> Data {
+    let obs: Vec<f32> = (0..N * OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut actions = Vec::with_capacity(N * ACT);
+    let mut rewards = Vec::with_capacity(N);
+    for i in 0..N {
+        let best = target(&obs[i * OBS..(i + 1) * OBS]);
+        let a: Vec<f32> = match noise {
+            None => (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            Some(sigma) => best
+                .iter()
+                .map(|b| {
+                    let z: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng);
+                    (b + sigma * z).clamp(-1.0, 1.0)
+                })
+                .collect(),
+        };
+        rewards.push(-sq_dist(&a, &best));
+        actions.extend(a);
+    }
+    Data {
+        obs,
+        actions,
+        rewards,
+    }
+}
+
+const DIMS: AgentDims = AgentDims {
+    obs_dim: OBS,
+    act_dim: ACT,
+    goal_dim: 0,
+};
+
+fn data_norm(d: &Data) -> InputNormalizer {
+    InputNormalizer::from_dataset(&d.obs, OBS, None).unwrap()
+}
+
+fn sample(d: &Data, rng: &mut SmallRng) -> Batch {
+    let mut b = Batch {
+        batch_size: BATCH,
+        obs_dim: OBS,
+        act_dim: ACT,
+        goal_dim: 0,
+        ..Batch::default()
+    };
+    for _ in 0..BATCH {
+        let i = rng.random_range(0..N);
+        b.obs.extend_from_slice(&d.obs[i * OBS..(i + 1) * OBS]);
+        b.actions
+            .extend_from_slice(&d.actions[i * ACT..(i + 1) * ACT]);
+        b.rewards.push(d.rewards[i]);
+    }
+    b.next_obs = b.obs.clone();
+    b.masks = vec![0.0; BATCH];
+    b
+}
+
+fn train(agent: &mut dyn Agent, d: &Data, steps: usize, seed: u64) {
+    let mut rng = SmallRng::seed_from_u64(seed);
+    for step in 0..steps {
+        let m = agent.update(&sample(d, &mut rng)).unwrap();
+        if step % 500 == 499 {
+            let v = m.read().unwrap();
+            assert!(
+                v.0.iter().all(|(_, x)| x.is_finite()),
+                "{}: {v:?}",
+                agent.name()
+            );
+        }
+    }
+}
+
+fn assert_learns(agent: &dyn Agent, d: &Data, label: &str) {
+    let mut rng = SmallRng::seed_from_u64(12345);
+    let obs: Vec<f32> = (0..EVAL * OBS)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let actions = agent.act(&obs, None, true).unwrap();
+    let (mut ours, mut constant) = (0.0, 0.0);
+    for i in 0..EVAL {
+        let best = target(&obs[i * OBS..(i + 1) * OBS]);
+        ours += sq_dist(&actions[i * ACT..(i + 1) * ACT], &best);
+        constant += sq_dist(&[0.0; ACT], &best);
+    }
+    let (ours, constant) = (ours / EVAL as f32, constant / EVAL as f32);
+    let behaviour = -d.rewards.iter().sum::<f32>() / N as f32;
+    println!(
+        "{label}: regret {ours:.4} vs best constant action {constant:.4} and behaviour {behaviour:.4}"
+    );
+    assert!(
+        ours < 0.25 * constant,
+        "{label}: regret {ours} is not well below the best constant action's {constant}"
+    );
+    assert!(
+        ours < 0.25 * behaviour,
+        "{label}: regret {ours} is not well below the behaviour's {behaviour}"
+    );
+}
+
+#[test]
+fn cql_finds_the_best_actions_in_random_data() {
+    let data = collect(None, &mut SmallRng::seed_from_u64(3));
+    let c = CqlConfig {
+        actor_lr: 1e-3,
+        critic_lr: 1e-3,
+        cql_alpha: 1.0,
+        ..cql_config(3)
+    };
+    let mut agent = Cql::new(c, DIMS, data_norm(&data), &Device::flex()).unwrap();
+    train(&mut agent, &data, 2000, 4);
+    assert_learns(&agent, &data, "cql");
+}
+
+#[test]
+fn bcq_improves_on_noisy_expert_actions() {
+    let data = collect(Some(0.5), &mut SmallRng::seed_from_u64(5));
+    let mut agent = Bcq::new(bcq_config(5), DIMS, data_norm(&data), &Device::flex()).unwrap();
+    train(&mut agent, &data, 2000, 6);
+    assert_learns(&agent, &data, "bcq");
+}
+
+#[test]
+fn awr_finds_the_best_actions_in_random_data() {
+    let data = collect(None, &mut SmallRng::seed_from_u64(7));
+    // β 0.1 with a loose clip: with the paper's clip of 20 most better-than-average actions
+    // saturate the weight on this task, and the fit is the mean of a wide region.
+    let c = AwrConfig {
+        beta: 0.1,
+        weight_clip: 1000.0,
+        actor_lr: 1e-3,
+        value_lr: 1e-3,
+        ..awr_config(7)
+    };
+    let mut agent = Awr::new(c, DIMS, data_norm(&data), &Device::flex()).unwrap();
+    // One-step episodes: R = r, through the explicit-returns path.
+    let mut rng = SmallRng::seed_from_u64(8);
+    for _ in 0..2000 {
+        let b = sample(&data, &mut rng);
+        let returns = b.rewards.clone();
+        agent.update_with_returns(&b, &returns).unwrap();
+    }
+    assert_learns(&agent, &data, "awr");
+}

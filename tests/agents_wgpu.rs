@@ -1,0 +1,123 @@
+//! The agents on a wgpu device (a real GPU, or lavapipe where there is none): a checkpoint
+//! trained on the CPU acts the same on wgpu, and updates there (burn's tensor-op Adam, the
+//! non-flex path) stay finite and track the CPU's fused Adam. Kept tiny. On lavapipe the
+//! training half compiles about a hundred kernels (about three minutes on two cores), so it
+//! runs there only with `SUBGOAL_WGPU_TRAIN=1`; on a real GPU it always runs. Machines with no
+//! wgpu adapter at all skip, saying so.
+
+use burn::tensor::Device;
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::td3_bc::Td3Bc;
+use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::nn::device::{DeviceChoice, resolve_device};
+use subgoal::nn::mlp::MlpConfig;
+use subgoal::nn::normalizer::InputNormalizer;
+
+const DIMS: AgentDims = AgentDims {
+    obs_dim: 4,
+    act_dim: 2,
+    goal_dim: 2,
+};
+
+fn batch(rng: &mut SmallRng, b: usize) -> Batch {
+    let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    Batch {
+        obs: u(b * 4),
+        actions: u(b * 2),
+        rewards: u(b),
+        next_obs: u(b * 4),
+        masks: vec![1.0; b],
+        goals: Some(u(b * 2)),
+        batch_size: b,
+        obs_dim: 4,
+        act_dim: 2,
+        goal_dim: 2,
+    }
+}
+
+#[test]
+fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
+    let wgpu = match resolve_device(DeviceChoice::Wgpu) {
+        Ok(w) => w,
+        Err(e) => {
+            println!("skipped: {e}");
+            return;
+        }
+    };
+    println!("{}", wgpu.reason);
+    let net = MlpConfig::new(&[8, 8]);
+    let config = IqlConfig {
+        actor: net.clone(),
+        critic: net.clone(),
+        value: net,
+        ..IqlConfig::default()
+    };
+    let mut rng = SmallRng::seed_from_u64(0);
+    let mut cpu = Iql::new(
+        config,
+        DIMS,
+        InputNormalizer::identity(4, 2),
+        &Device::flex(),
+    )
+    .unwrap();
+    let data: Vec<Batch> = (0..3).map(|_| batch(&mut rng, 8)).collect();
+    cpu.update(&data[0]).unwrap();
+    let dir = std::env::temp_dir().join(format!("subgoal-wgpu-{}", std::process::id()));
+    cpu.save(&dir).unwrap();
+
+    let mut gpu = Iql::from_checkpoint(&dir, &wgpu.device).unwrap();
+    let obs: Vec<f32> = (0..3 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let goals: Vec<f32> = (0..3 * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let (a, b) = (
+        cpu.act(&obs, Some(&goals), true).unwrap(),
+        gpu.act(&obs, Some(&goals), true).unwrap(),
+    );
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-4),
+        "cpu {a:?} vs wgpu {b:?}"
+    );
+
+    if wgpu.software && std::env::var_os("SUBGOAL_WGPU_TRAIN").is_none() {
+        println!("training on the software adapter skipped (set SUBGOAL_WGPU_TRAIN=1 to run it)");
+        std::fs::remove_dir_all(&dir).unwrap();
+        return;
+    }
+
+    // Both resume with fresh Adam state, so the next two updates agree too.
+    cpu.load(&dir).unwrap();
+    for batch in &data[1..] {
+        let (mc, mg) = (
+            cpu.update(batch).unwrap().read().unwrap(),
+            gpu.update(batch).unwrap().read().unwrap(),
+        );
+        for ((name, x), (_, y)) in mc.0.iter().zip(&mg.0) {
+            assert!(
+                y.is_finite() && (x - y).abs() < 1e-3 * (1.0 + x.abs()),
+                "{name}: cpu {x} vs wgpu {y}"
+            );
+        }
+    }
+    let (a, b) = (
+        cpu.act(&obs, Some(&goals), true).unwrap(),
+        gpu.act(&obs, Some(&goals), true).unwrap(),
+    );
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3),
+        "after training: cpu {a:?} vs wgpu {b:?}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    // TD3+BC's two-pass update (frozen Q1) also runs there.
+    let c = subgoal::agents::td3_bc::Td3BcConfig {
+        actor: MlpConfig::new(&[8]),
+        critic: MlpConfig::new(&[8]),
+        ..Default::default()
+    };
+    let mut td3 = Td3Bc::new(c, DIMS, InputNormalizer::identity(4, 2), &wgpu.device).unwrap();
+    for batch in &data {
+        let m = td3.update(batch).unwrap().read().unwrap();
+        assert!(m.0.iter().all(|(_, v)| v.is_finite()), "{m:?}");
+    }
+}

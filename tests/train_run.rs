@@ -1,0 +1,379 @@
+//! The training loop end to end on CPU: tiny nets, a small collected maze2d dataset.
+
+use std::path::{Path, PathBuf};
+use subgoal::Error;
+use subgoal::train::checkpoint::{checkpoint_dir, load_state};
+use subgoal::train::{TrainOptions, train};
+
+/// A scratch folder, removed when the test passes (kept for inspection when it fails).
+struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+fn scratch(name: &str) -> Scratch {
+    let dir = std::env::temp_dir().join(format!("subgoal-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    Scratch(dir)
+}
+
+/// A small experiment: 2k collected maze2d-umaze rows, 16-wide nets, batch 32.
+fn experiment(dir: &Path, agent: &str, dataset: &str, sampler: &str, steps: u64) -> PathBuf {
+    let text = format!(
+        r#"[env]
+name = "maze2d-umaze"
+
+[dataset]
+{dataset}
+
+[agent]
+kind = "{agent}"
+[agent.config.actor]
+hidden = [16, 16]
+{critic}
+
+{sampler}
+
+[train]
+steps = {steps}
+batch_size = 32
+seed = 7
+log_every = 5
+eval_every = 10
+eval_episodes = 2
+eval_threads = 2
+checkpoint_every = 10
+"#,
+        critic = match agent {
+            "bc" => "",
+            "iql" =>
+                "[agent.config.critic]\nhidden = [16, 16]\n[agent.config.value]\nhidden = [16, 16]",
+            _ => "[agent.config.critic]\nhidden = [16, 16]",
+        },
+    );
+    let path = dir.join(format!("{agent}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+const COLLECT: &str = "collect = { steps = 2000, seed = 1 }";
+
+fn opts(config: &Path, out: &Path) -> TrainOptions {
+    TrainOptions {
+        config: Some(config.to_path_buf()),
+        out: out.to_path_buf(),
+        quiet: true,
+        ..Default::default()
+    }
+}
+
+fn lines(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn short_run_writes_config_metrics_checkpoint_and_plots() {
+    let dir = scratch("short");
+    let cfg = experiment(&dir, "iql", COLLECT, "", 20);
+    let run = dir.join("run");
+    let s = train(&opts(&cfg, &run)).unwrap();
+    assert_eq!(s.step, 20);
+    let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(
+        resolved.contains("expectile"),
+        "defaults resolved:\n{resolved}"
+    );
+    let ls = lines(&run);
+    let train_steps: Vec<u64> = ls
+        .iter()
+        .filter(|l| l["kind"] == "train")
+        .map(|l| l["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(train_steps, [5, 10, 15, 20]);
+    for l in ls.iter().filter(|l| l["kind"] == "train") {
+        for (k, v) in l.as_object().unwrap() {
+            if let Some(x) = v.as_f64() {
+                assert!(x.is_finite(), "{k} = {x}");
+            }
+        }
+    }
+    let evals: Vec<&serde_json::Value> = ls.iter().filter(|l| l["kind"] == "eval").collect();
+    assert_eq!(evals.len(), 2);
+    assert!(evals[0]["score_mean"].as_f64().unwrap().is_finite());
+    assert!(evals[0]["success_rate"].as_f64().is_some());
+    let ck = checkpoint_dir(&run).unwrap();
+    assert_eq!(ck, run.join("checkpoint"));
+    assert_eq!(load_state(&ck).unwrap().step, 20);
+    assert!(ck.join("agent.json").exists());
+    assert!(run.join("dataset.hdf5").exists());
+    assert!(!s.plots.is_empty());
+    for p in &s.plots {
+        let bytes = std::fs::read(p).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{}", p.display());
+    }
+    assert!(
+        run.join("plots/train_critic_loss.png").exists()
+            || run.join("plots/train_q_loss.png").exists()
+            || s.plots.len() >= 3
+    );
+    // A second fresh run into the same folder is refused.
+    let e = train(&opts(&cfg, &run)).unwrap_err();
+    assert!(e.to_string().contains("--resume"), "{e}");
+}
+
+#[test]
+fn goal_conditioned_run_evaluates_with_the_env_goal() {
+    let dir = scratch("goal");
+    let sampler = "[sampler]\nkind = \"goal\"\n[sampler.goal]\nreward = { kind = \"sparse\", epsilon = 0.5 }\nnoisy = { eta = 0.0 }";
+    let cfg = experiment(&dir, "td3_bc", COLLECT, sampler, 10);
+    let run = dir.join("run");
+    let s = train(&opts(&cfg, &run)).unwrap();
+    let r = s.last_eval.unwrap();
+    assert_eq!(r.episodes, 2);
+    assert!(r.success_rate.is_some());
+}
+
+/// Train lines and eval lines without the timing field.
+fn comparable(ls: &[serde_json::Value]) -> Vec<serde_json::Value> {
+    ls.iter()
+        .map(|l| {
+            let mut l = l.clone();
+            l.as_object_mut().unwrap().remove("steps_per_s");
+            l
+        })
+        .collect()
+}
+
+fn resume_matches_an_uninterrupted_run(agent: &str) {
+    let dir = scratch(&format!("resume-{agent}"));
+    let cfg = experiment(&dir, agent, COLLECT, "", 20);
+    let whole = dir.join("whole");
+    train(&opts(&cfg, &whole)).unwrap();
+
+    let part = dir.join("part");
+    let s = train(&TrainOptions {
+        stop_after: Some(10),
+        ..opts(&cfg, &part)
+    })
+    .unwrap();
+    assert_eq!(s.step, 10);
+    let state = load_state(&part.join("checkpoint")).unwrap();
+    assert_eq!(state.step, 10);
+    assert!(state.optimizer_state, "Adam moments saved on CPU");
+    let s = train(&TrainOptions {
+        config: None,
+        resume: true,
+        ..opts(&cfg, &part)
+    })
+    .unwrap();
+    assert_eq!((s.start_step, s.step), (10, 20));
+    assert_eq!(load_state(&part.join("checkpoint")).unwrap().step, 20);
+
+    let (a, b) = (lines(&whole), lines(&part));
+    let steps = |kind: &str| -> Vec<u64> {
+        b.iter()
+            .filter(|l| l["kind"] == kind)
+            .map(|l| l["step"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(steps("train"), [5, 10, 15, 20], "each step logged once");
+    assert_eq!(steps("eval"), [10, 20]);
+    // Exact resume on CPU: same batches (sampler re-seeded from (seed, step)), same weights,
+    // same Adam moments, so every metric after the stop is bit-identical too.
+    assert_eq!(
+        comparable(&a),
+        comparable(&b),
+        "{agent}: resumed run differs"
+    );
+    let norms = |run: &Path| {
+        subgoal::agents::registry::load_checkpoint(
+            &run.join("checkpoint"),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap()
+        .param_norms()
+    };
+    assert_eq!(norms(&whole), norms(&part));
+}
+
+#[test]
+fn resume_bc_matches_an_uninterrupted_run() {
+    resume_matches_an_uninterrupted_run("bc");
+    // Control: without the saved Adam moments the resumed run does differ, so the check
+    // above has teeth.
+    let dir = scratch("resume-bc-control");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 20);
+    let (whole, part) = (dir.join("whole"), dir.join("part"));
+    train(&opts(&cfg, &whole)).unwrap();
+    train(&TrainOptions {
+        stop_after: Some(10),
+        ..opts(&cfg, &part)
+    })
+    .unwrap();
+    std::fs::remove_file(part.join("checkpoint/policy.adam")).unwrap();
+    train(&TrainOptions {
+        config: None,
+        resume: true,
+        ..opts(&cfg, &part)
+    })
+    .unwrap();
+    assert_ne!(comparable(&lines(&whole)), comparable(&lines(&part)));
+}
+
+#[test]
+fn resume_iql_matches_an_uninterrupted_run() {
+    resume_matches_an_uninterrupted_run("iql");
+}
+
+#[test]
+fn resume_without_a_checkpoint_is_an_error() {
+    let dir = scratch("resume-none");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 20);
+    let e = train(&TrainOptions {
+        resume: true,
+        ..opts(&cfg, &dir.join("none"))
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("no checkpoint"), "{e}");
+}
+
+#[test]
+fn nan_guard_stops_and_keeps_the_last_good_checkpoint() {
+    use subgoal::data::{Dataset, d4rl};
+    let dir = scratch("nan");
+    // A good dataset file, trained on for 10 steps (checkpoint at 10) …
+    let data = dir.join("data.hdf5");
+    let bar = indicatif::ProgressBar::hidden();
+    let ds = subgoal::data::collect::collect_maze2d(
+        subgoal::env::maze::MazeLayout::from_name("umaze").unwrap(),
+        2000,
+        1,
+        None,
+        &bar,
+    )
+    .unwrap();
+    d4rl::save(&data, &ds, "test").unwrap();
+    let cfg = experiment(
+        &dir,
+        "td3_bc",
+        &format!("path = {:?}", data.display().to_string()),
+        "",
+        10,
+    );
+    let run = dir.join("run");
+    train(&opts(&cfg, &run)).unwrap();
+    // … then replaced by one with absurd rewards, and the run resumed.
+    let mut parts = ds.into_parts();
+    parts.rewards.iter_mut().for_each(|r| *r = 3e38);
+    d4rl::save(&data, &Dataset::new(parts).unwrap(), "test").unwrap();
+    let e = train(&TrainOptions {
+        config: None,
+        resume: true,
+        steps: Some(30),
+        ..opts(&cfg, &run)
+    })
+    .unwrap_err();
+    let msg = e.to_string();
+    match &e {
+        Error::NonFinite {
+            metric,
+            step,
+            checkpoint,
+            ..
+        } => {
+            assert_eq!(*step, 15, "{msg}");
+            assert!(!metric.is_empty());
+            assert_eq!(
+                checkpoint.as_deref(),
+                Some(run.join("checkpoint").as_path())
+            );
+        }
+        other => panic!("expected NonFinite, got {other}"),
+    }
+    assert!(
+        msg.contains("step 15") && msg.contains("not finite"),
+        "{msg}"
+    );
+    assert_eq!(
+        load_state(&run.join("checkpoint")).unwrap().step,
+        10,
+        "last good checkpoint kept"
+    );
+}
+
+#[test]
+fn eval_cli_prints_table_and_json() {
+    let dir = scratch("eval");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let run = dir.join("run");
+    train(&opts(&cfg, &run)).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(["eval", "--run", run.to_str().unwrap(), "--episodes", "3"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("score") && stdout.contains("maze2d-umaze"),
+        "{stdout}"
+    );
+    let json: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(json["episodes"], 3);
+    assert!(json["score_mean"].as_f64().unwrap().is_finite());
+}
+
+#[test]
+fn collect_rolls_out_a_trained_policy() {
+    let dir = scratch("collect-policy");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let run = dir.join("run");
+    train(&opts(&cfg, &run)).unwrap();
+    let out = dir.join("rollouts.hdf5");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(["collect", "--env", "maze2d-umaze", "--steps", "150", "--seed", "3", "--policy"])
+        .arg(&run)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let ds = subgoal::data::d4rl::load(&out).unwrap();
+    assert_eq!(ds.len(), 150);
+    // Every action is the checkpoint's deterministic action for that row's observation.
+    let device = subgoal::nn::device::ChosenDevice::cpu("test").device;
+    let agent = subgoal::agents::registry::load_checkpoint(&checkpoint_dir(&run).unwrap(), &device).unwrap();
+    for t in [0, 77, 149] {
+        let a = agent.act(ds.obs(t), None, true).unwrap();
+        assert_eq!(a.as_slice(), ds.action(t), "row {t}");
+    }
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(["collect", "--env", "hopper", "--steps", "5", "--policy"])
+        .arg(&run)
+        .arg("--out")
+        .arg(dir.join("x.hdf5"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("observation size"), "{}", String::from_utf8_lossy(&bad.stderr));
+}
