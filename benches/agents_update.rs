@@ -18,7 +18,17 @@
 //!   backward and Q1 forward + input-only backward (its weights are frozen, the input
 //!   gradient reaches the action through the first layer too).
 //! - BC: the actor forward + backward.
-//! Bias additions and the 1- and 8-wide output layers are counted like any other layer.
+//!
+//! That is 556 MFLOP per IQL update, 431 per TD3+BC update and 111 per BC update. Bias
+//! additions are not counted; the thin 1- and 8-wide output layers are, like any other
+//! layer. The peak is the better of two measurements of a plain [256,256]×[256,256] burn
+//! matmul in the same process (criterion's median and a second median-of-41 pass). The report
+//! also prints a GEMM-only time per update: the sum, over the update's own products, of a plain
+//! matmul at each shape, which is what the update would take if nothing but GEMM ran.
+//!
+//! The process starts with `nn::device::tune_host_allocator` applied, as `resolve_device` does
+//! for the CPU; `SUBGOAL_UNTUNED_MALLOC=1` measures without it. Run with
+//! `cargo bench --bench agents_update` (it shares the release build's artifacts).
 
 #[allow(dead_code)] // not every bench uses every helper
 mod common;

@@ -434,3 +434,59 @@ fn configs_reject_unknown_keys_and_out_of_range_values() {
     let e = Bc::new(BcConfig::default(), GOAL, norm, &Device::flex());
     assert!(e.err().unwrap().to_string().contains("normaliser"));
 }
+
+#[test]
+fn training_resumes_from_a_checkpoint_exactly_on_the_cpu() {
+    // IQL and BC updates draw no noise, so with the Adam moments in the checkpoint the
+    // resumed agent takes exactly the steps the original would have taken.
+    for (name, make) in cases()
+        .into_iter()
+        .filter(|(n, _)| matches!(*n, "bc_mse" | "bc_nll" | "iql"))
+    {
+        let mut rng = SmallRng::seed_from_u64(31);
+        let norm = normalizer(&mut rng, GOAL);
+        let mut agent = make(GOAL, norm.clone(), 4);
+        for _ in 0..4 {
+            agent.update(&random_batch(&mut rng, GOAL, BATCH)).unwrap();
+        }
+        let dir = scratch(&format!("resume-{name}"));
+        agent.save(&dir).unwrap();
+        let mut resumed = make(GOAL, norm, 5);
+        resumed.load(&dir).unwrap();
+        let next: Vec<Batch> = (0..3)
+            .map(|_| random_batch(&mut rng, GOAL, BATCH))
+            .collect();
+        for b in &next {
+            agent.update(b).unwrap();
+            resumed.update(b).unwrap();
+        }
+        let (obs, goals) = obs_and_goals(&mut rng, GOAL, 5);
+        assert_eq!(
+            agent.act(&obs, goals.as_deref(), true).unwrap(),
+            resumed.act(&obs, goals.as_deref(), true).unwrap(),
+            "{name}: resumed training diverged"
+        );
+        assert_eq!(agent.param_norms(), resumed.param_norms(), "{name}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn updates_are_deterministic_under_a_seed() {
+    // The updates run parts of their work on two threads; the result must not depend on it.
+    for (name, make) in cases() {
+        let run = || {
+            let mut rng = SmallRng::seed_from_u64(41);
+            let mut agent = make(GOAL, normalizer(&mut rng, GOAL), 6);
+            for _ in 0..4 {
+                agent.update(&random_batch(&mut rng, GOAL, BATCH)).unwrap();
+            }
+            let (obs, goals) = obs_and_goals(&mut rng, GOAL, 5);
+            (
+                agent.act(&obs, goals.as_deref(), true).unwrap(),
+                agent.param_norms(),
+            )
+        };
+        assert_eq!(run(), run(), "{name}");
+    }
+}

@@ -238,12 +238,13 @@ impl Agent for Bc {
         same_arch(dir, "loss", &self.config.loss, &meta.config.loss)?;
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
         let policy = load_module((*self.policy).clone(), dir, "policy.bpk")?;
+        // Read everything before replacing anything: a failed load changes nothing.
+        let mut optim = Adam::new(&self.train);
+        optim.load_moments(&policy, &dir.join("policy.adam"))?;
         self.policy = Slot::new(policy);
+        self.optim = optim;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        self.optim = Adam::new(&self.train);
-        self.optim
-            .load_moments(&*self.policy, &dir.join("policy.adam"))?;
         *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
             SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
         Ok(())

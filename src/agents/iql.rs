@@ -16,8 +16,11 @@
 //!
 //! Implementation notes:
 //! - All three losses are computed from the parameters before the step (as in CORL, where
-//!   V(s') and the advantage are taken before the value update) and share no parameters, so
-//!   their sum goes through one backward pass and each network takes its own gradients.
+//!   V(s') and the advantage are taken before the value update) and share no parameters or
+//!   graph, so each takes its own backward pass and the gradients are those of their sum.
+//!   The critic's branch and the value-then-actor branch run on two threads (`rayon::join`):
+//!   burn's autodiff keeps disjoint graphs apart, and most of an update's small operations
+//!   are single-threaded, so this is what lets an update use a second core.
 //! - V(s') is evaluated on a validation snapshot of V (no graph); the target critic lives
 //!   off autodiff altogether. The advantage is a constant for the actor loss.
 //! - The twin critic is one ensemble network (one batched product per layer).
@@ -315,58 +318,79 @@ impl Agent for Iql {
         batch.check(NAME, self.dims)?;
         let c = &self.config;
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let goals = || b.goals.clone();
 
-        // Constants: target Q̂(s, a) and V(s') from a graph-free snapshot.
-        let target_q = self
-            .target_critic
-            .min(b.obs.clone(), goals(), b.actions.clone());
-        let next_v = self.value.valid().forward(b.next_obs.clone(), goals());
+        // Constants: target Q̂(s, a) and V(s') from a graph-free snapshot of V.
+        let (target_q, next_v) = rayon::join(
+            || {
+                self.target_critic
+                    .min(b.obs.clone(), b.goals.clone(), b.actions.clone())
+            },
+            || {
+                self.value
+                    .valid()
+                    .forward(b.next_obs.clone(), b.goals.clone())
+            },
+        );
         let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
-
-        let v = self.value.forward(b.obs.clone(), goals());
-        let advantage = target_q.clone() - v.clone().detach();
-        let value_loss = expectile_loss(target_q - v.clone(), c.expectile);
-
-        let qs = self
-            .critic
-            .forward(b.obs.clone(), goals(), b.actions.clone());
-        let members = self.critic.members() as f64;
-        let critic_loss = ensemble_mse(qs.clone(), q_target).div_scalar(members);
-
-        let bc = self
-            .actor
-            .bc_losses(b.obs.clone(), goals(), b.actions.clone());
-        let actor_loss = awr_actor_loss(advantage.clone(), bc, c.beta, c.exp_adv_max);
-
-        let mut grads = (value_loss.clone() + critic_loss.clone() + actor_loss.clone()).backward();
-        let value_grads = GradientsParams::from_module(&mut grads, &*self.value);
-        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
-        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-        drop(grads);
-
         let actor_lr = match c.actor_lr_cosine_steps {
             Some(total) => cosine_lr(c.actor_lr, self.steps, total),
             None => c.actor_lr,
         };
-        let (value_lr, critic_lr, tau) = (c.value_lr, c.critic_lr, c.tau);
-        self.value
-            .replace_with(|m| self.value_optim.step(value_lr, m, value_grads));
-        self.critic
-            .replace_with(|m| self.critic_optim.step(critic_lr, m, critic_grads));
-        self.actor
-            .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
-        self.target_critic
-            .replace_with(|t| polyak_update(t, &*self.critic, tau));
+
+        // The critic's loss shares no graph with the value's and the actor's, so the two
+        // branches (critic | value then actor) run on two threads, each with its own
+        // backward pass; the gradients are those of the summed loss.
+        let (critic, critic_optim, target_critic) = (
+            &mut self.critic,
+            &mut self.critic_optim,
+            &mut self.target_critic,
+        );
+        let (value, value_optim, actor, actor_optim) = (
+            &mut self.value,
+            &mut self.value_optim,
+            &mut self.actor,
+            &mut self.actor_optim,
+        );
+        let b = &b;
+        let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = rayon::join(
+            || {
+                let qs = critic.forward(b.obs.clone(), b.goals.clone(), b.actions.clone());
+                let members = critic.members() as f64;
+                let loss = ensemble_mse(qs.clone(), q_target).div_scalar(members);
+                let mut grads = loss.backward();
+                let g = GradientsParams::from_module(&mut grads, &**critic);
+                drop(grads);
+                critic.replace_with(|m| critic_optim.step(c.critic_lr, m, g));
+                target_critic.replace_with(|t| polyak_update(t, &**critic, c.tau));
+                (loss, qs.mean())
+            },
+            || {
+                let v = value.forward(b.obs.clone(), b.goals.clone());
+                let advantage = target_q.clone() - v.clone().detach();
+                let value_loss = expectile_loss(target_q - v.clone(), c.expectile);
+                let mut grads = value_loss.backward();
+                let g = GradientsParams::from_module(&mut grads, &**value);
+                drop(grads);
+                value.replace_with(|m| value_optim.step(c.value_lr, m, g));
+
+                let bc = actor.bc_losses(b.obs.clone(), b.goals.clone(), b.actions.clone());
+                let actor_loss = awr_actor_loss(advantage.clone(), bc, c.beta, c.exp_adv_max);
+                let mut grads = actor_loss.backward();
+                let g = GradientsParams::from_module(&mut grads, &**actor);
+                drop(grads);
+                actor.replace_with(|m| actor_optim.step(actor_lr, m, g));
+                (value_loss, v.mean(), advantage.mean(), actor_loss)
+            },
+        );
         self.steps += 1;
 
         let mut m = Metrics::default();
         m.push("value_loss", value_loss);
         m.push("critic_loss", critic_loss);
         m.push("actor_loss", actor_loss);
-        m.push("v_mean", v.mean());
-        m.push("q_mean", qs.mean());
-        m.push("advantage_mean", advantage.mean());
+        m.push("v_mean", v_mean);
+        m.push("q_mean", q_mean);
+        m.push("advantage_mean", advantage_mean);
         Ok(m)
     }
 
@@ -436,21 +460,22 @@ impl Agent for Iql {
         let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
         let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
         let value = load_module((*self.value).clone(), dir, "value.bpk")?;
+        let (mut actor_optim, mut critic_optim, mut value_optim) = (
+            Adam::new(&self.train),
+            Adam::new(&self.train),
+            Adam::new(&self.train),
+        );
+        actor_optim.load_moments(&actor, &dir.join("actor.adam"))?;
+        critic_optim.load_moments(&critic, &dir.join("critic.adam"))?;
+        value_optim.load_moments(&value, &dir.join("value.adam"))?;
         self.actor = Slot::new(actor);
         self.critic = Slot::new(critic);
         self.target_critic = Slot::new(target_critic);
         self.value = Slot::new(value);
+        (self.actor_optim, self.critic_optim, self.value_optim) =
+            (actor_optim, critic_optim, value_optim);
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        self.actor_optim = Adam::new(&self.train);
-        self.critic_optim = Adam::new(&self.train);
-        self.value_optim = Adam::new(&self.train);
-        self.actor_optim
-            .load_moments(&*self.actor, &dir.join("actor.adam"))?;
-        self.critic_optim
-            .load_moments(&*self.critic, &dir.join("critic.adam"))?;
-        self.value_optim
-            .load_moments(&*self.value, &dir.join("value.adam"))?;
         // Resumed acting noise depends on the seed and the step count only.
         *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
             SmallRng::seed_from_u64(self.config.seed ^ 0x9e37_79b9_7f4a_7c15 ^ self.steps);

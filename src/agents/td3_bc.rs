@@ -17,6 +17,10 @@
 //! - θ'_i ← (1 − τ)θ'_i + τθ_i, φ' ← (1 − τ)φ' + τφ   (τ = 0.005)
 //!
 //! Implementation notes:
+//! - Independent work runs on two threads (`rayon::join`): the target y beside the online
+//!   Q forward, π(s) beside the critic step, and the critic's Polyak update beside the actor
+//!   step. burn's autodiff keeps disjoint graphs apart, and many of an update's small
+//!   operations are single-threaded, so this is what lets an update use a second core.
 //! - The actor loss uses the critic just updated, so the two losses take separate backward
 //!   passes. The actor loss runs through Q1 with frozen (detached) weights: gradients reach
 //!   the action, and the critic's weight gradients, which nothing would use, are not computed.
@@ -236,10 +240,8 @@ impl Agent for Td3Bc {
         let c = &self.config;
         let (rows, act_dim) = (batch.batch_size, self.dims.act_dim);
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let goals = || b.goals.clone();
         self.steps += 1;
-
-        // Critic.
+        let actor_turn = self.steps % c.policy_freq == 0;
         let noise = normal_noise(
             &mut self.rng,
             rows,
@@ -247,47 +249,69 @@ impl Agent for Td3Bc {
             c.policy_noise as f32,
             Some(c.noise_clip as f32),
         );
-        let next_action = (self.target_actor.forward(b.next_obs.clone(), goals())
-            + tensor2(&noise, rows, act_dim, &self.inner))
-        .clamp(-1.0, 1.0);
-        let target_q = self
-            .target_critic
-            .min(b.next_obs.clone(), goals(), next_action);
-        let y = b.rewards.clone() + b.masks.clone() * target_q.mul_scalar(c.discount);
-        let qs = self
-            .critic
-            .forward(b.obs.clone(), goals(), b.actions.clone());
-        let critic_loss = ensemble_mse(qs.clone(), y);
-        let mut grads = critic_loss.backward();
-        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
-        drop(grads);
-        let (critic_lr, actor_lr, tau, alpha) = (c.critic_lr, c.actor_lr, c.tau, c.alpha);
-        self.critic
-            .replace_with(|m| self.critic_optim.step(critic_lr, m, critic_grads));
+        let noise = tensor2(&noise, rows, act_dim, &self.inner);
+
+        let (actor, actor_optim, target_actor) = (
+            &mut self.actor,
+            &mut self.actor_optim,
+            &mut self.target_actor,
+        );
+        let (critic, critic_optim, target_critic) = (
+            &mut self.critic,
+            &mut self.critic_optim,
+            &mut self.target_critic,
+        );
+        let b = &b;
+
+        // Critic step, with the target y and the online Q forward on two threads; alongside
+        // it, π(s) for the actor step (the actor loss needs the updated critic, π does not).
+        let ((critic_loss, q_mean), pi) = rayon::join(
+            || {
+                let (y, qs) = rayon::join(
+                    || {
+                        let next_action =
+                            (target_actor.forward(b.next_obs.clone(), b.goals.clone()) + noise)
+                                .clamp(-1.0, 1.0);
+                        let target_q =
+                            target_critic.min(b.next_obs.clone(), b.goals.clone(), next_action);
+                        b.rewards.clone() + b.masks.clone() * target_q.mul_scalar(c.discount)
+                    },
+                    || critic.forward(b.obs.clone(), b.goals.clone(), b.actions.clone()),
+                );
+                let loss = ensemble_mse(qs.clone(), y);
+                let mut grads = loss.backward();
+                let g = GradientsParams::from_module(&mut grads, &**critic);
+                drop(grads);
+                critic.replace_with(|m| critic_optim.step(c.critic_lr, m, g));
+                (loss, qs.mean())
+            },
+            || actor_turn.then(|| actor.forward(b.obs.clone(), b.goals.clone())),
+        );
 
         let mut m = Metrics::default();
         m.push("critic_loss", critic_loss);
-        m.push("q_mean", qs.mean());
+        m.push("q_mean", q_mean);
 
-        // Delayed actor and target updates.
-        if self.steps % c.policy_freq == 0 {
-            let pi = self.actor.forward(b.obs.clone(), goals());
-            let q = self
-                .critic
-                .head_frozen(0, b.obs.clone(), goals(), pi.clone());
-            let actor_loss = td3_bc_actor_loss(q.clone(), pi.clone(), b.actions.clone(), alpha);
-            let mut grads = actor_loss.backward();
-            let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-            drop(grads);
-            self.actor
-                .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
-            self.target_actor
-                .replace_with(|t| polyak_update(t, &*self.actor, tau));
-            self.target_critic
-                .replace_with(|t| polyak_update(t, &*self.critic, tau));
+        // Delayed actor step through the updated critic's Q1, and the target updates (the
+        // critic's target runs beside the actor step).
+        if let Some(pi) = pi {
+            let critic = &**critic;
+            let ((), (actor_loss, bc_mse, pi_q_mean)) = rayon::join(
+                || target_critic.replace_with(|t| polyak_update(t, critic, c.tau)),
+                || {
+                    let q = critic.head_frozen(0, b.obs.clone(), b.goals.clone(), pi.clone());
+                    let loss = td3_bc_actor_loss(q.clone(), pi.clone(), b.actions.clone(), c.alpha);
+                    let mut grads = loss.backward();
+                    let g = GradientsParams::from_module(&mut grads, &**actor);
+                    drop(grads);
+                    actor.replace_with(|m| actor_optim.step(c.actor_lr, m, g));
+                    target_actor.replace_with(|t| polyak_update(t, &**actor, c.tau));
+                    (loss, mse(pi, b.actions.clone()), q.mean())
+                },
+            );
             m.push("actor_loss", actor_loss);
-            m.push("bc_mse", mse(pi, b.actions.clone()));
-            m.push("pi_q_mean", q.mean());
+            m.push("bc_mse", bc_mse);
+            m.push("pi_q_mean", pi_q_mean);
         }
         Ok(m)
     }
@@ -345,18 +369,17 @@ impl Agent for Td3Bc {
         let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
         let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
         let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
+        // Everything is read before anything is replaced: a failed load changes nothing.
+        let (mut actor_optim, mut critic_optim) = (Adam::new(&self.train), Adam::new(&self.train));
+        actor_optim.load_moments(&actor, &dir.join("actor.adam"))?;
+        critic_optim.load_moments(&critic, &dir.join("critic.adam"))?;
         self.actor = Slot::new(actor);
         self.target_actor = Slot::new(target_actor);
         self.critic = Slot::new(critic);
         self.target_critic = Slot::new(target_critic);
+        (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        self.actor_optim = Adam::new(&self.train);
-        self.critic_optim = Adam::new(&self.train);
-        self.actor_optim
-            .load_moments(&*self.actor, &dir.join("actor.adam"))?;
-        self.critic_optim
-            .load_moments(&*self.critic, &dir.join("critic.adam"))?;
         self.rng = SmallRng::seed_from_u64(self.config.seed ^ TRAIN_STREAM ^ self.steps);
         *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
             SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
