@@ -15,14 +15,25 @@ const GOAL: usize = 2;
 const LATENT: usize = 8;
 
 fn model() -> PlannerModel {
-    let decoder = FlatMlp::random(&[GOAL + LATENT, 64, 64, GOAL], Activation::Relu, Activation::Identity, 1);
-    let value = FlatMlp::random(&[STATE + GOAL, 256, 256, 1], Activation::Relu, Activation::Identity, 2);
+    let decoder = FlatMlp::random(
+        &[GOAL + LATENT, 64, 64, GOAL],
+        Activation::Relu,
+        Activation::Identity,
+        1,
+    );
+    let value = FlatMlp::random(
+        &[STATE + GOAL, 256, 256, 1],
+        Activation::Relu,
+        Activation::Identity,
+        2,
+    );
     PlannerModel::new(decoder, value, STATE, GOAL, LATENT, vec![0, 1]).unwrap()
 }
 
 fn plan_flops(m: &PlannerModel, c: &PlannerConfig) -> f64 {
     let (k, h) = (c.samples as f64, c.horizon as f64);
-    let per_iter = h * k * m.decoder.macs_per_row() as f64 + k * (h + 1.0) * m.value.macs_per_row() as f64;
+    let per_iter =
+        h * k * m.decoder.macs_per_row() as f64 + k * (h + 1.0) * m.value.macs_per_row() as f64;
     2.0 * per_iter * c.iterations as f64
 }
 
@@ -33,14 +44,24 @@ fn main() {
     let mut group = c.benchmark_group("planner_cpu");
     let mut flops = Vec::new();
     for k in [500usize, 4096] {
-        let config = PlannerConfig { samples: k, ..Default::default() };
+        let config = PlannerConfig {
+            samples: k,
+            ..Default::default()
+        };
         flops.push((k, plan_flops(&m, &config), config.clone()));
         let mut cpu = CpuPlanner::new();
         group.bench_function(format!("plan_k{k}"), |b| {
             let mut seed = 0;
             b.iter(|| {
                 seed += 1;
-                let req = PlanRequest { state: &state, start_goal: &state[..2], goal: &[5.0, 5.0], horizon: 10, seed, warm_mean: None };
+                let req = PlanRequest {
+                    state: &state,
+                    start_goal: &state[..2],
+                    goal: &[5.0, 5.0],
+                    horizon: 10,
+                    seed,
+                    warm_mean: None,
+                };
                 black_box(cpu.plan(&m, &config, &req).unwrap().objective)
             })
         });
@@ -52,15 +73,39 @@ fn main() {
     let mut y = vec![0.0f32; rows * 256];
     group.bench_function("peak_gemm_45056x256x256", |b| {
         b.iter(|| unsafe {
-            gemm::gemm(rows, 256, 256, y.as_mut_ptr(), 1, 256, false, a.as_ptr(), 1, 256, w.as_ptr(), 1, 256, 0.0, 1.0, false, false, false, gemm::Parallelism::Rayon(0));
+            gemm::gemm(
+                rows,
+                256,
+                256,
+                y.as_mut_ptr(),
+                1,
+                256,
+                false,
+                a.as_ptr(),
+                1,
+                256,
+                w.as_ptr(),
+                1,
+                256,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::Rayon(0),
+            );
             black_box(y[0])
         })
     });
     group.finish();
     c.final_summary();
-    let peak = common::median_ns("planner_cpu", "peak_gemm_45056x256x256").map(|ns| 2.0 * (rows * 256 * 256) as f64 / ns);
+    let peak = common::median_ns("planner_cpu", "peak_gemm_45056x256x256")
+        .map(|ns| 2.0 * (rows * 256 * 256) as f64 / ns);
     for (k, f, config) in flops {
-        if let (Some(ns), Some(peak)) = (common::median_ns("planner_cpu", &format!("plan_k{k}")), peak) {
+        if let (Some(ns), Some(peak)) = (
+            common::median_ns("planner_cpu", &format!("plan_k{k}")),
+            peak,
+        ) {
             let gflops = f / ns;
             let verdict = if gflops >= 0.6 * peak { "PASS" } else { "FAIL" };
             println!(

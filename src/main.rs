@@ -246,7 +246,8 @@ fn collect(
         let dir = subgoal::train::checkpoint::checkpoint_dir(run).ok_or_else(|| {
             anyhow::anyhow!("--policy {policy}: no checkpoint there; pass `random` or a `subgoal train --out` folder")
         })?;
-        let device = subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
+        let device =
+            subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
         Some(subgoal::agents::registry::load_checkpoint(&dir, &device)?)
     };
     let bar = indicatif::ProgressBar::new(steps as u64).with_style(
@@ -263,10 +264,14 @@ fn collect(
         );
     } else if let Some(agent) = agent {
         if agent.dims().goal_dim != 0 {
-            anyhow::bail!("--policy {policy}: a goal-conditioned agent needs a goal; collect rolls out goal-free policies");
+            anyhow::bail!(
+                "--policy {policy}: a goal-conditioned agent needs a goal; collect rolls out goal-free policies"
+            );
         }
         if agent.dims().obs_dim != subgoal::env::make(name)?.spec().obs_dim {
-            anyhow::bail!("--policy {policy}: the agent was trained for another observation size than {name}'s");
+            anyhow::bail!(
+                "--policy {policy}: the agent was trained for another observation size than {name}'s"
+            );
         }
         let mut act = |obs: &[f32]| agent.act(obs, None, true).expect("dims checked above");
         collect::collect_rollouts(name, steps, seed, Some(&mut act), noise, &bar)?

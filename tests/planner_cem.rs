@@ -3,36 +3,70 @@
 
 use subgoal::planner::cpu::CpuPlanner;
 use subgoal::planner::mlp::{Activation, Dense, FlatMlp};
-use subgoal::planner::{log_prior, ObjectiveKind, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel};
+use subgoal::planner::{
+    ObjectiveKind, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel, log_prior,
+};
 
 fn dense(inputs: usize, outputs: usize, weight: Vec<f32>, bias: Vec<f32>) -> Dense {
-    Dense { inputs, outputs, weight, bias }
+    Dense {
+        inputs,
+        outputs,
+        weight,
+        bias,
+    }
 }
 
 /// 1-d toy: decoder g_i = g_{i−1} + z_i; value V(s, g) = s − g.
 fn linear_model() -> PlannerModel {
-    let decoder = FlatMlp::new(vec![dense(2, 1, vec![1.0, 1.0], vec![0.0])], Activation::Relu, Activation::Identity).unwrap();
-    let value = FlatMlp::new(vec![dense(2, 1, vec![1.0, -1.0], vec![0.0])], Activation::Relu, Activation::Identity).unwrap();
+    let decoder = FlatMlp::new(
+        vec![dense(2, 1, vec![1.0, 1.0], vec![0.0])],
+        Activation::Relu,
+        Activation::Identity,
+    )
+    .unwrap();
+    let value = FlatMlp::new(
+        vec![dense(2, 1, vec![1.0, -1.0], vec![0.0])],
+        Activation::Relu,
+        Activation::Identity,
+    )
+    .unwrap();
     PlannerModel::new(decoder, value, 1, 1, 1, vec![0]).unwrap()
 }
 
 #[test]
 fn objectives_match_hand_computed_values() {
     let model = linear_model();
-    let req = PlanRequest { state: &[0.0], start_goal: &[0.0], goal: &[3.0], horizon: 2, seed: 0, warm_mean: None };
+    let req = PlanRequest {
+        state: &[0.0],
+        start_goal: &[0.0],
+        goal: &[3.0],
+        horizon: 2,
+        seed: 0,
+        warm_mean: None,
+    };
     // z = (0.5, −1): g_1 = 0.5, g_2 = −0.5.
     // Values: V(0, 0.5) = −0.5, V(0.5, −0.5) = 1, V(−0.5, 3) = −3.5 → −3.
     // Prior: λ·Σ log N(z) = 0.1·(−0.5·(0.25 + 1) − ln 2π) = 0.1·(−0.625 − 1.837877).
     let prior = 0.1 * (-0.625 - (std::f32::consts::TAU).ln());
-    let higoc = PlannerConfig { prior_weight: 0.1, ..Default::default() };
+    let higoc = PlannerConfig {
+        prior_weight: 0.1,
+        ..Default::default()
+    };
     let mut cpu = CpuPlanner::new();
     let s = cpu.evaluate(&model, &higoc, &req, &[0.5, -1.0], 1)[0];
     assert!((s - (-3.0 + prior)).abs() < 1e-5, "HiGOC objective {s}");
     assert_eq!(cpu.subgoals(), &[0.5, -0.5]);
     // distance-HiGOC adds α·(|0.5 − 3| + |−0.5 − 3|) = 0.1·6 = 0.6.
-    let distance = PlannerConfig { prior_weight: 0.1, objective: ObjectiveKind::Distance { alpha: 0.1 }, ..Default::default() };
+    let distance = PlannerConfig {
+        prior_weight: 0.1,
+        objective: ObjectiveKind::Distance { alpha: 0.1 },
+        ..Default::default()
+    };
     let s = cpu.evaluate(&model, &distance, &req, &[0.5, -1.0], 1)[0];
-    assert!((s - (-3.0 + prior + 0.6)).abs() < 1e-5, "distance-HiGOC objective {s}");
+    assert!(
+        (s - (-3.0 + prior + 0.6)).abs() < 1e-5,
+        "distance-HiGOC objective {s}"
+    );
     assert!((log_prior(&[0.0, 0.0]) + (std::f32::consts::TAU).ln()).abs() < 1e-6);
     // The horizon shrinks per replanning only for distance-HiGOC.
     assert_eq!(higoc.horizon_at(3), 10);
@@ -46,25 +80,55 @@ fn objectives_match_hand_computed_values() {
 /// the whole sequence, not just the first latent.
 #[test]
 fn cem_finds_the_optimum_of_the_whole_sequence() {
-    let decoder = FlatMlp::new(vec![dense(2, 1, vec![1.0, 1.0], vec![0.0])], Activation::Relu, Activation::Identity).unwrap();
+    let decoder = FlatMlp::new(
+        vec![dense(2, 1, vec![1.0, 1.0], vec![0.0])],
+        Activation::Relu,
+        Activation::Identity,
+    )
+    .unwrap();
     let value = FlatMlp::new(
-        vec![dense(2, 2, vec![1.0, -1.0, -1.0, 1.0], vec![-1.0, -1.0]), dense(2, 1, vec![-10.0, -10.0], vec![0.0])],
+        vec![
+            dense(2, 2, vec![1.0, -1.0, -1.0, 1.0], vec![-1.0, -1.0]),
+            dense(2, 1, vec![-10.0, -10.0], vec![0.0]),
+        ],
         Activation::Relu,
         Activation::Identity,
     )
     .unwrap();
     let model = PlannerModel::new(decoder, value, 1, 1, 1, vec![0]).unwrap();
-    let config = PlannerConfig { samples: 1000, iterations: 25, horizon: 4, prior_weight: 0.1, min_std: 0.01, ..Default::default() };
-    let req = PlanRequest { state: &[0.0], start_goal: &[0.0], goal: &[5.0], horizon: 4, seed: 7, warm_mean: None };
+    let config = PlannerConfig {
+        samples: 1000,
+        iterations: 25,
+        horizon: 4,
+        prior_weight: 0.1,
+        min_std: 0.01,
+        ..Default::default()
+    };
+    let req = PlanRequest {
+        state: &[0.0],
+        start_goal: &[0.0],
+        goal: &[5.0],
+        horizon: 4,
+        seed: 7,
+        warm_mean: None,
+    };
     let plan = CpuPlanner::new().plan(&model, &config, &req).unwrap();
     for (i, z) in plan.latents.iter().enumerate() {
-        assert!((z - 1.0).abs() < 0.08, "latent {i} = {z}, optimum 1 (plan {:?})", plan.latents);
+        assert!(
+            (z - 1.0).abs() < 0.08,
+            "latent {i} = {z}, optimum 1 (plan {:?})",
+            plan.latents
+        );
     }
     for (i, g) in plan.subgoals.iter().enumerate() {
         assert!((g - (i + 1) as f32).abs() < 0.15, "subgoal {i} = {g}");
     }
     let optimum = 4.0 * 0.1 * log_prior(&[1.0]);
-    assert!(plan.objective <= optimum + 1e-5 && plan.objective > optimum - 0.05, "objective {} vs optimum {optimum}", plan.objective);
+    assert!(
+        plan.objective <= optimum + 1e-5 && plan.objective > optimum - 0.05,
+        "objective {} vs optimum {optimum}",
+        plan.objective
+    );
     // Same seed, same plan: the counter-based generator makes CEM deterministic.
     assert_eq!(CpuPlanner::new().plan(&model, &config, &req).unwrap(), plan);
 }
@@ -73,31 +137,73 @@ fn cem_finds_the_optimum_of_the_whole_sequence() {
 fn warm_start_shifts_the_previous_mean_and_bad_input_is_an_error() {
     let model = linear_model();
     // One iteration keeping every candidate: the refitted mean is the mean of the draws.
-    let config = PlannerConfig { samples: 4096, iterations: 1, elite_fraction: 1.0, horizon: 3, warm_start: true, ..Default::default() };
+    let config = PlannerConfig {
+        samples: 4096,
+        iterations: 1,
+        elite_fraction: 1.0,
+        horizon: 3,
+        warm_start: true,
+        ..Default::default()
+    };
     let prev = [9.0, 1.0, 2.0];
-    let req = PlanRequest { state: &[0.0], start_goal: &[0.0], goal: &[1.0], horizon: 3, seed: 1, warm_mean: Some(&prev) };
+    let req = PlanRequest {
+        state: &[0.0],
+        start_goal: &[0.0],
+        goal: &[1.0],
+        horizon: 3,
+        seed: 1,
+        warm_mean: Some(&prev),
+    };
     // The previous mean (9, 1, 2) shifted by one slot is (1, 2, 0): the new last slot starts
     // from the prior.
     let mut cpu = CpuPlanner::new();
     let plan = cpu.plan(&model, &config, &req).unwrap();
     assert_eq!(plan.latents.len(), 3);
     for (m, want) in plan.mean.iter().zip([1.0, 2.0, 0.0]) {
-        assert!((m - want).abs() < 0.1, "warm-started mean {:?}, expected ≈ (1, 2, 0)", plan.mean);
+        assert!(
+            (m - want).abs() < 0.1,
+            "warm-started mean {:?}, expected ≈ (1, 2, 0)",
+            plan.mean
+        );
     }
-    let cold = PlannerConfig { warm_start: false, ..config.clone() };
-    assert!(cpu.plan(&model, &cold, &req).unwrap().mean.iter().all(|m| m.abs() < 0.1));
-    let bad = PlanRequest { state: &[0.0, 1.0], ..req.clone() };
+    let cold = PlannerConfig {
+        warm_start: false,
+        ..config.clone()
+    };
+    assert!(
+        cpu.plan(&model, &cold, &req)
+            .unwrap()
+            .mean
+            .iter()
+            .all(|m| m.abs() < 0.1)
+    );
+    let bad = PlanRequest {
+        state: &[0.0, 1.0],
+        ..req.clone()
+    };
     assert!(cpu.plan(&model, &config, &bad).is_err());
-    let nan = PlanRequest { goal: &[f32::NAN], ..req.clone() };
+    let nan = PlanRequest {
+        goal: &[f32::NAN],
+        ..req.clone()
+    };
     assert!(cpu.plan(&model, &config, &nan).is_err());
-    assert!(FlatMlp::new(vec![dense(2, 1, vec![1.0], vec![0.0])], Activation::Relu, Activation::Identity).is_err());
+    assert!(
+        FlatMlp::new(
+            vec![dense(2, 1, vec![1.0], vec![0.0])],
+            Activation::Relu,
+            Activation::Identity
+        )
+        .is_err()
+    );
 }
 
 #[test]
 fn batched_mlp_forward_matches_a_naive_loop() {
     let mlp = FlatMlp::random(&[7, 33, 17, 3], Activation::Tanh, Activation::Identity, 5);
     let rows = 300;
-    let x: Vec<f32> = (0..rows * 7).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+    let x: Vec<f32> = (0..rows * 7)
+        .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+        .collect();
     let mut out = vec![0.0; rows * 3];
     mlp.forward(&x, rows, &mut Default::default(), &mut out);
     for r in [0, 1, 150, 299] {
@@ -115,7 +221,12 @@ fn batched_mlp_forward_matches_a_naive_loop() {
             h = y;
         }
         for o in 0..3 {
-            assert!((h[o] - out[r * 3 + o]).abs() < 1e-5, "row {r} out {o}: {} vs {}", h[o], out[r * 3 + o]);
+            assert!(
+                (h[o] - out[r * 3 + o]).abs() < 1e-5,
+                "row {r} out {o}: {} vs {}",
+                h[o],
+                out[r * 3 + o]
+            );
         }
     }
 }

@@ -351,18 +351,32 @@ fn collect_rolls_out_a_trained_policy() {
     train(&opts(&cfg, &run)).unwrap();
     let out = dir.join("rollouts.hdf5");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
-        .args(["collect", "--env", "maze2d-umaze", "--steps", "150", "--seed", "3", "--policy"])
+        .args([
+            "collect",
+            "--env",
+            "maze2d-umaze",
+            "--steps",
+            "150",
+            "--seed",
+            "3",
+            "--policy",
+        ])
         .arg(&run)
         .arg("--out")
         .arg(&out)
         .output()
         .unwrap();
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
     let ds = subgoal::data::d4rl::load(&out).unwrap();
     assert_eq!(ds.len(), 150);
     // Every action is the checkpoint's deterministic action for that row's observation.
     let device = subgoal::nn::device::ChosenDevice::cpu("test").device;
-    let agent = subgoal::agents::registry::load_checkpoint(&checkpoint_dir(&run).unwrap(), &device).unwrap();
+    let agent = subgoal::agents::registry::load_checkpoint(&checkpoint_dir(&run).unwrap(), &device)
+        .unwrap();
     for t in [0, 77, 149] {
         let a = agent.act(ds.obs(t), None, true).unwrap();
         assert_eq!(a.as_slice(), ds.action(t), "row {t}");
@@ -375,5 +389,9 @@ fn collect_rolls_out_a_trained_policy() {
         .output()
         .unwrap();
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("observation size"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("observation size"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
 }

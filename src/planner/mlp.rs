@@ -58,13 +58,28 @@ impl FlatMlp {
         }
         for (i, l) in layers.iter().enumerate() {
             if l.weight.len() != l.inputs * l.outputs || l.bias.len() != l.outputs {
-                return bad(format!("layer {i}: weight {} / bias {} values for {}×{}", l.weight.len(), l.bias.len(), l.inputs, l.outputs));
+                return bad(format!(
+                    "layer {i}: weight {} / bias {} values for {}×{}",
+                    l.weight.len(),
+                    l.bias.len(),
+                    l.inputs,
+                    l.outputs
+                ));
             }
             if i > 0 && layers[i - 1].outputs != l.inputs {
-                return bad(format!("layer {i} takes {} inputs but layer {} gives {}", l.inputs, i - 1, layers[i - 1].outputs));
+                return bad(format!(
+                    "layer {i} takes {} inputs but layer {} gives {}",
+                    l.inputs,
+                    i - 1,
+                    layers[i - 1].outputs
+                ));
             }
         }
-        Ok(Self { layers, hidden, output })
+        Ok(Self {
+            layers,
+            hidden,
+            output,
+        })
     }
 
     /// Random weights (uniform ±1/√fan_in, PyTorch's default scale), for tests and benches.
@@ -77,12 +92,18 @@ impl FlatMlp {
                 Dense {
                     inputs: w[0],
                     outputs: w[1],
-                    weight: (0..w[0] * w[1]).map(|_| rng.random_range(-bound..bound)).collect(),
+                    weight: (0..w[0] * w[1])
+                        .map(|_| rng.random_range(-bound..bound))
+                        .collect(),
                     bias: (0..w[1]).map(|_| rng.random_range(-bound..bound)).collect(),
                 }
             })
             .collect();
-        Self { layers, hidden, output }
+        Self {
+            layers,
+            hidden,
+            output,
+        }
     }
 
     pub fn input_dim(&self) -> usize {
@@ -129,7 +150,11 @@ fn affine(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
     for r in 0..rows {
         y[r * m..(r + 1) * m].copy_from_slice(&layer.bias);
     }
-    let parallelism = if rows * m * k >= 1 << 18 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    let parallelism = if rows * m * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    };
     // SAFETY: every pointer covers the [rows×m], [rows×k] and [k×m] row-major extents the
     // strides describe; dst does not alias the inputs.
     unsafe {

@@ -79,7 +79,10 @@ impl PlannerConfig {
             return bad(format!("samples = {} (need ≥ 2)", self.samples));
         }
         if !(self.elite_fraction > 0.0 && self.elite_fraction <= 1.0) {
-            return bad(format!("elite_fraction = {} (need 0 < ρ ≤ 1)", self.elite_fraction));
+            return bad(format!(
+                "elite_fraction = {} (need 0 < ρ ≤ 1)",
+                self.elite_fraction
+            ));
         }
         if self.horizon == 0 || self.iterations == 0 {
             return bad("horizon and iterations must be ≥ 1".into());
@@ -115,7 +118,14 @@ pub struct PlannerModel {
 }
 
 impl PlannerModel {
-    pub fn new(decoder: FlatMlp, value: FlatMlp, state_dim: usize, goal_dim: usize, latent_dim: usize, goal_indices: Vec<usize>) -> Result<Self> {
+    pub fn new(
+        decoder: FlatMlp,
+        value: FlatMlp,
+        state_dim: usize,
+        goal_dim: usize,
+        latent_dim: usize,
+        goal_indices: Vec<usize>,
+    ) -> Result<Self> {
         let bad = |message: String| Err(Error::Planner { message });
         if decoder.input_dim() != goal_dim + latent_dim || decoder.output_dim() != goal_dim {
             return bad(format!(
@@ -125,12 +135,25 @@ impl PlannerModel {
             ));
         }
         if value.input_dim() != state_dim + goal_dim || value.output_dim() != 1 {
-            return bad(format!("value maps {} → {}, expected state {state_dim} + goal {goal_dim} → 1", value.input_dim(), value.output_dim()));
+            return bad(format!(
+                "value maps {} → {}, expected state {state_dim} + goal {goal_dim} → 1",
+                value.input_dim(),
+                value.output_dim()
+            ));
         }
         if goal_indices.len() != goal_dim || goal_indices.iter().any(|&i| i >= state_dim) {
-            return bad(format!("goal_indices {goal_indices:?} must name {goal_dim} state entries < {state_dim}"));
+            return bad(format!(
+                "goal_indices {goal_indices:?} must name {goal_dim} state entries < {state_dim}"
+            ));
         }
-        Ok(Self { decoder, value, state_dim, goal_dim, latent_dim, goal_indices })
+        Ok(Self {
+            decoder,
+            value,
+            state_dim,
+            goal_dim,
+            latent_dim,
+            goal_indices,
+        })
     }
 }
 
@@ -173,7 +196,12 @@ impl Plan {
 /// A planner backend runs the whole CEM loop for a request.
 pub trait PlannerBackend {
     fn name(&self) -> &'static str;
-    fn plan(&mut self, model: &PlannerModel, config: &PlannerConfig, request: &PlanRequest) -> Result<Plan>;
+    fn plan(
+        &mut self,
+        model: &PlannerModel,
+        config: &PlannerConfig,
+        request: &PlanRequest,
+    ) -> Result<Plan>;
 }
 
 /// log N(z; 0, I) of one latent.
@@ -186,15 +214,29 @@ pub fn log_prior(z: &[f32]) -> f32 {
 pub(crate) fn check_request(model: &PlannerModel, r: &PlanRequest) -> Result<()> {
     let bad = |message: String| Err(Error::Planner { message });
     if r.state.len() != model.state_dim {
-        return bad(format!("state has {} values, the value net takes {}", r.state.len(), model.state_dim));
+        return bad(format!(
+            "state has {} values, the value net takes {}",
+            r.state.len(),
+            model.state_dim
+        ));
     }
     if r.start_goal.len() != model.goal_dim || r.goal.len() != model.goal_dim {
-        return bad(format!("start_goal/goal need {} values, got {}/{}", model.goal_dim, r.start_goal.len(), r.goal.len()));
+        return bad(format!(
+            "start_goal/goal need {} values, got {}/{}",
+            model.goal_dim,
+            r.start_goal.len(),
+            r.goal.len()
+        ));
     }
     if r.horizon == 0 {
         return bad("horizon must be ≥ 1".into());
     }
-    if r.state.iter().chain(r.start_goal).chain(r.goal).any(|v| !v.is_finite()) {
+    if r.state
+        .iter()
+        .chain(r.start_goal)
+        .chain(r.goal)
+        .any(|v| !v.is_finite())
+    {
         return bad("state or goals contain NaN/Inf".into());
     }
     Ok(())
