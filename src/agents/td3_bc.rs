@@ -240,6 +240,9 @@ impl Agent for Td3Bc {
         let c = &self.config;
         let (rows, act_dim) = (batch.batch_size, self.dims.act_dim);
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
+        // The target-policy noise of update k comes from a stream seeded by (seed, k), the
+        // same stream `load` restores, so a resumed run draws exactly the noise it would have.
+        self.rng = SmallRng::seed_from_u64(c.seed ^ TRAIN_STREAM ^ self.steps);
         self.steps += 1;
         let actor_turn = self.steps % c.policy_freq == 0;
         let noise = normal_noise(
