@@ -1,13 +1,17 @@
 //! The conformance harness every agent passes: finite metrics, every network (targets
 //! included) moves under updates, save → load gives identical actions, actions have the
 //! right shape and lie in [-1, 1], and bad input is an `Err`, not a panic. Each agent runs
-//! plain and goal-conditioned, on burn flex, with tiny networks.
+//! plain and goal-conditioned, on burn flex, with tiny networks: BC, IQL, TD3+BC, CQL (three
+//! variants), BCQ and AWR.
 
 use burn::tensor::Device;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
+use subgoal::agents::awr::{Awr, AwrConfig};
 use subgoal::agents::bc::{Bc, BcConfig, BcLoss};
+use subgoal::agents::bcq::{Bcq, BcqConfig};
+use subgoal::agents::cql::{Cql, CqlConfig};
 use subgoal::agents::iql::{Iql, IqlConfig};
 use subgoal::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use subgoal::agents::{Agent, AgentDims, Batch};
@@ -28,6 +32,34 @@ const BATCH: usize = 64;
 
 fn tiny() -> MlpConfig {
     MlpConfig::new(&[32, 32])
+}
+
+fn cql_config(seed: u64) -> CqlConfig {
+    CqlConfig {
+        actor: tiny(),
+        critic: tiny(),
+        seed,
+        ..CqlConfig::default()
+    }
+}
+
+fn bcq_config(seed: u64) -> BcqConfig {
+    BcqConfig {
+        actor: tiny(),
+        critic: tiny(),
+        vae: tiny(),
+        seed,
+        ..BcqConfig::default()
+    }
+}
+
+fn awr_config(seed: u64) -> AwrConfig {
+    AwrConfig {
+        actor: tiny(),
+        value: tiny(),
+        seed,
+        ..AwrConfig::default()
+    }
 }
 
 type Make = fn(AgentDims, InputNormalizer, u64) -> Box<dyn Agent>;
@@ -87,6 +119,52 @@ fn cases() -> Vec<(&'static str, Make)> {
                 ..Td3BcConfig::default()
             };
             Box::new(Td3Bc::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("cql", |d, n, seed| {
+            Box::new(Cql::new(cql_config(seed), d, n, &Device::flex()).unwrap())
+        }),
+        ("cql_lagrange_max_backup", |d, n, seed| {
+            let c = CqlConfig {
+                lagrange: true,
+                target_action_gap: 5.0,
+                max_target_backup: true,
+                importance_sample: false,
+                reward_scale: 10.0,
+                reward_bias: -5.0,
+                bc_steps: 2,
+                ..cql_config(seed)
+            };
+            Box::new(Cql::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        // τ 0.05: with the default 0.005 the target perturbation network moves by less than
+        // the 1e-6 the norm check resolves in six steps.
+        ("cql_fixed_alpha_backup_entropy", |d, n, seed| {
+            let c = CqlConfig {
+                automatic_entropy_tuning: false,
+                alpha_multiplier: 0.2,
+                backup_entropy: true,
+                clip_diff_min: Some(-10.0),
+                clip_diff_max: Some(10.0),
+                ..cql_config(seed)
+            };
+            Box::new(Cql::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("bcq", |d, n, seed| {
+            Box::new(
+                Bcq::new(
+                    BcqConfig {
+                        tau: 0.05,
+                        ..bcq_config(seed)
+                    },
+                    d,
+                    n,
+                    &Device::flex(),
+                )
+                .unwrap(),
+            )
+        }),
+        ("awr", |d, n, seed| {
+            Box::new(Awr::new(awr_config(seed), d, n, &Device::flex()).unwrap())
         }),
     ]
 }
