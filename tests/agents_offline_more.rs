@@ -1,8 +1,7 @@
-//! CQL, BCQ and AWR: the conformance checks of `agents_conformance.rs` (finite metrics, every
-//! network moves, actions in bounds and repeatable, save → load gives identical actions, bad
-//! input is an `Err`), one "it learns" test each on the contextual bandit of
-//! `agents_learn.rs`, and their loss functions against hand-computed numbers. Tiny networks
-//! (32×32), batch 64, burn flex.
+//! CQL, BCQ and AWR beyond the shared conformance harness (which runs them in
+//! agents_conformance.rs): their config checks, the registry round trip, AWR's return
+//! recursions, one "it learns" test each on the contextual bandit of `agents_learn.rs`, and
+//! their loss functions against hand-computed numbers. Tiny networks (32×32), batch 64, flex.
 
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::SmallRng;
@@ -60,59 +59,6 @@ fn awr_config(seed: u64) -> AwrConfig {
     }
 }
 
-type Make = fn(AgentDims, InputNormalizer, u64) -> Box<dyn Agent>;
-
-fn cases() -> Vec<(&'static str, Make)> {
-    vec![
-        ("cql", |d, n, seed| {
-            Box::new(Cql::new(cql_config(seed), d, n, &Device::flex()).unwrap())
-        }),
-        ("cql_lagrange_max_backup", |d, n, seed| {
-            let c = CqlConfig {
-                lagrange: true,
-                target_action_gap: 5.0,
-                max_target_backup: true,
-                importance_sample: false,
-                reward_scale: 10.0,
-                reward_bias: -5.0,
-                bc_steps: 2,
-                ..cql_config(seed)
-            };
-            Box::new(Cql::new(c, d, n, &Device::flex()).unwrap())
-        }),
-        // τ 0.05: with the default 0.005 the target perturbation network moves by less than
-        // the 1e-6 the norm check resolves in six steps.
-        ("cql_fixed_alpha_backup_entropy", |d, n, seed| {
-            let c = CqlConfig {
-                automatic_entropy_tuning: false,
-                alpha_multiplier: 0.2,
-                backup_entropy: true,
-                clip_diff_min: Some(-10.0),
-                clip_diff_max: Some(10.0),
-                ..cql_config(seed)
-            };
-            Box::new(Cql::new(c, d, n, &Device::flex()).unwrap())
-        }),
-        ("bcq", |d, n, seed| {
-            Box::new(
-                Bcq::new(
-                    BcqConfig {
-                        tau: 0.05,
-                        ..bcq_config(seed)
-                    },
-                    d,
-                    n,
-                    &Device::flex(),
-                )
-                .unwrap(),
-            )
-        }),
-        ("awr", |d, n, seed| {
-            Box::new(Awr::new(awr_config(seed), d, n, &Device::flex()).unwrap())
-        }),
-    ]
-}
-
 fn uniform(rng: &mut SmallRng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(lo..hi)).collect()
 }
@@ -164,49 +110,9 @@ fn obs_and_goals(rng: &mut SmallRng, d: AgentDims, rows: usize) -> (Vec<f32>, Op
 // ---------------------------------------------------------------- conformance
 
 #[test]
-fn conformance_bad_input_and_bad_configs_are_errors() {
+fn bad_configs_and_returns_are_errors() {
+    // The generic bad-input checks run for every agent in agents_conformance.rs.
     let mut rng = SmallRng::seed_from_u64(8);
-    for (name, make) in cases() {
-        let mut agent = make(GOAL, normalizer(&mut rng, GOAL), 0);
-        let good = random_batch(&mut rng, GOAL, 8);
-        let mut b = good.clone();
-        b.obs.pop();
-        let e = agent.update(&b).unwrap_err().to_string();
-        assert!(e.contains("`obs`") && e.contains(&name[..3]), "{name}: {e}");
-        let mut b = good.clone();
-        b.goals = None;
-        assert!(
-            agent
-                .update(&b)
-                .unwrap_err()
-                .to_string()
-                .contains("`goals`"),
-            "{name}"
-        );
-        assert!(
-            agent
-                .update(&random_batch(&mut rng, PLAIN, 8))
-                .unwrap_err()
-                .to_string()
-                .contains("goal_dim")
-        );
-        let (obs, goals) = obs_and_goals(&mut rng, GOAL, 2);
-        assert!(
-            agent
-                .act(&obs[1..], goals.as_deref(), true)
-                .unwrap_err()
-                .to_string()
-                .contains("`obs`")
-        );
-        assert!(
-            agent
-                .act(&obs, None, true)
-                .unwrap_err()
-                .to_string()
-                .contains("`goals`")
-        );
-        assert_eq!(agent.steps(), 0, "{name}: failed updates take no step");
-    }
     let mut awr = Awr::new(
         awr_config(0),
         PLAIN,
