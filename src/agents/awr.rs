@@ -390,15 +390,14 @@ impl Agent for Awr {
 
     fn save(&self, dir: &Path) -> Result<()> {
         write_checkpoint(dir, |tmp| {
-            let meta = CheckpointMeta {
-                agent: NAME.into(),
-                format: super::CHECKPOINT_FORMAT,
-                dims: self.dims,
-                steps: self.steps,
-                seed: self.config.seed,
-                config: self.config.clone(),
-                normalizer: self.norm.clone(),
-            };
+            let meta = CheckpointMeta::new(
+                NAME,
+                self.dims,
+                self.steps,
+                self.config.seed,
+                &self.config,
+                &self.norm,
+            );
             write_meta(tmp, &meta)?;
             save_module(&*self.actor, tmp, "actor.bpk")?;
             save_module(&*self.value, tmp, "value.bpk")

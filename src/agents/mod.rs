@@ -418,6 +418,28 @@ pub(crate) struct CheckpointMeta<C> {
     pub normalizer: InputNormalizer,
 }
 
+impl<C: Clone> CheckpointMeta<C> {
+    /// The metadata of a checkpoint written now, in the current format.
+    pub(crate) fn new(
+        agent: &str,
+        dims: AgentDims,
+        steps: u64,
+        seed: u64,
+        config: &C,
+        normalizer: &InputNormalizer,
+    ) -> Self {
+        Self {
+            agent: agent.into(),
+            format: CHECKPOINT_FORMAT,
+            dims,
+            steps,
+            seed,
+            config: config.clone(),
+            normalizer: normalizer.clone(),
+        }
+    }
+}
+
 pub(crate) const CHECKPOINT_FORMAT: u32 = 1;
 pub(crate) const META_FILE: &str = "agent.json";
 
