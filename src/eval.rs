@@ -45,7 +45,18 @@ pub struct EvalReport {
     pub returns: Vec<f64>,
 }
 
-fn mean_std(xs: &[f64]) -> (f64, f64) {
+/// Agents act in [-1, 1]; maps rows of such actions onto the env's box in place (identity
+/// for [-1, 1] envs).
+pub fn to_env_actions(spec: &crate::env::EnvSpec, actions: &mut [f32]) {
+    for (k, a) in actions.iter_mut().enumerate() {
+        let j = k % spec.act_dim;
+        let (lo, hi) = (spec.action_low[j], spec.action_high[j]);
+        *a = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+    }
+}
+
+/// Mean and population standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len().max(1) as f64;
     let m = xs.iter().sum::<f64>() / n;
     let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
@@ -101,12 +112,7 @@ pub fn evaluate(
             None
         };
         let mut actions = agent.act(&venv.obs, goal_arg, true)?;
-        // Agents act in [-1, 1]; map to the env's box (identity for [-1, 1] envs).
-        for (k, a) in actions.iter_mut().enumerate() {
-            let j = k % spec.act_dim;
-            let (lo, hi) = (spec.action_low[j], spec.action_high[j]);
-            *a = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
-        }
+        to_env_actions(&spec, &mut actions);
         venv.step(&actions)?;
         for i in 0..n {
             if done[i] {

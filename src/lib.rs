@@ -8,6 +8,7 @@ pub mod data;
 pub mod env;
 pub mod error;
 pub mod eval;
+pub mod higoc;
 pub mod nn;
 pub mod planner;
 pub mod report;

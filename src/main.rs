@@ -21,16 +21,54 @@ struct Cli {
 enum Command {
     /// List every environment with its dimensions and reference semantics.
     Envs,
-    /// Run the main demo (for now: the environment tour).
+    /// HiGOC end to end on maze2d-medium: collect data, train the subgoal CVAE and a
+    /// goal-conditioned IQL low level, compare flat vs HiGOC vs distance-HiGOC, write
+    /// report.md, report.json and path plots to --out (≤ 10 min on two cores).
     Demo {
-        /// Folder for the pictures and the summary.
         #[arg(long, default_value = "runs/demo")]
+        out: PathBuf,
+        /// Every stage shrunk: about a minute; shows the pipeline, not HiGOC's numbers.
+        #[arg(long)]
+        quick: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Random rollouts in every environment, with maze pictures (a quick install check).
+    Tour {
+        #[arg(long, default_value = "runs/tour")]
         out: PathBuf,
         /// Env steps per environment.
         #[arg(long, default_value_t = 400)]
         steps: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+    /// Evaluate a trained HiGOC run (low level + CVAE): flat vs HiGOC vs distance-HiGOC.
+    Plan {
+        /// Run folder of a `subgoal train` run whose config has a [cvae] section.
+        #[arg(long)]
+        run: PathBuf,
+        /// Report folder (default: the run folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Another goal env with the same dims (default: the run's env).
+        #[arg(long)]
+        env: Option<String>,
+        /// Episodes per method (default: the run's planner.episodes).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Comma-separated: flat,higoc,distance-higoc (default: the run's planner.methods).
+        #[arg(long, value_delimiter = ',')]
+        methods: Option<Vec<String>>,
+        /// cpu | wgpu | auto (default: the run's train.device).
+        #[arg(long)]
+        device: Option<String>,
+        /// Seed of the episodes and plans (default: the run's train.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Path plots per method (maze envs).
+        #[arg(long, default_value_t = 3)]
+        plots: usize,
     },
     /// Make a dataset by D4RL's procedure (maze2d) or by policy rollouts, as D4RL HDF5.
     Collect {
@@ -144,8 +182,57 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             print!("{}", t.render());
         }
-        Command::Demo { out, steps, seed } => {
-            println!("subgoal demo: environment tour ({steps} steps per env, seed {seed})");
+        Command::Demo { out, quick, seed } => {
+            println!(
+                "subgoal demo: HiGOC on maze2d-medium{} (seed {seed}) → {}",
+                if quick { " (--quick)" } else { "" },
+                out.display()
+            );
+            let start = std::time::Instant::now();
+            let report = subgoal::higoc::demo::run(&subgoal::higoc::demo::DemoOptions {
+                out: out.clone(),
+                quick,
+                seed,
+                quiet: false,
+            })?;
+            print!("{}", report.table().render());
+            println!(
+                "report: {} and {} ({:.0} s)",
+                out.join("report.md").display(),
+                out.join("report.json").display(),
+                start.elapsed().as_secs_f64()
+            );
+        }
+        Command::Plan {
+            run,
+            out,
+            env,
+            episodes,
+            methods,
+            device,
+            seed,
+            plots,
+        } => {
+            let methods = methods
+                .map(|m| m.iter().map(|s| s.parse()).collect::<Result<Vec<_>, _>>())
+                .transpose()?;
+            let report = subgoal::higoc::plan_run(&subgoal::higoc::PlanOptions {
+                out: out.clone(),
+                env,
+                episodes,
+                methods,
+                device: device.map(|d| d.parse()).transpose()?,
+                seed,
+                plots,
+                quiet: false,
+                run: run.clone(),
+            })?;
+            print!("{}", report.table().render());
+            println!("{}", serde_json::to_string(&report)?);
+            println!("report: {}", out.unwrap_or(run).join("report.md").display());
+        }
+        Command::Tour { out, steps, seed } => {
+            println!("subgoal tour: random rollouts ({steps} steps per env, seed {seed})");
             let report = subgoal::tour::run(&out, steps, seed)?;
             print!("{}", report.table());
             let summary = out.join("summary.txt");

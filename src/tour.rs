@@ -185,24 +185,31 @@ fn scripted_maze2d(name: &'static str, steps: usize, seed: u64) -> Result<(TourR
     Ok((row, Some((layout.grid(), MazeFrame::MAZE2D, trail, goal))))
 }
 
-/// Draws walls, the driven path (blue, start green) and the goal (red).
-pub fn draw_maze(grid: &MazeGrid, frame: MazeFrame, path: &[[f64; 2]], goal: [f64; 2]) -> Canvas {
-    const PX: f64 = 48.0;
-    let (w, h) = (grid.cols * PX as usize, grid.rows * PX as usize);
-    let mut canvas = Canvas::new(w, h, [245, 245, 240]);
-    for (r, c) in grid.wall_cells() {
-        let (x, y) = (c as i64 * PX as i64, r as i64 * PX as i64);
-        canvas.fill_rect(x, y, x + PX as i64, y + PX as i64, [110, 80, 50]);
-    }
-    // Picture coordinates: column → right, row → down, cell centres at (c + 0.5, r + 0.5)·PX.
-    let to_px = |xy: [f64; 2]| {
+/// Pixels per maze cell in [`draw_maze`] pictures.
+const PX: f64 = 48.0;
+
+/// Env coordinates → picture pixels of a [`draw_maze`] picture: column → right, row → down,
+/// cell centres at (c + 0.5, r + 0.5)·PX.
+pub fn maze_pixel(frame: MazeFrame) -> impl Fn([f64; 2]) -> (f64, f64) {
+    move |xy: [f64; 2]| {
         let (a, b) = (
             (xy[0] - frame.origin[0]) / frame.scale,
             (xy[1] - frame.origin[1]) / frame.scale,
         );
         let (row, col) = if frame.x_is_row { (a, b) } else { (b, a) };
         ((col + 0.5) * PX, (row + 0.5) * PX)
-    };
+    }
+}
+
+/// Draws walls, the driven path (blue, start green) and the goal (red).
+pub fn draw_maze(grid: &MazeGrid, frame: MazeFrame, path: &[[f64; 2]], goal: [f64; 2]) -> Canvas {
+    let (w, h) = (grid.cols * PX as usize, grid.rows * PX as usize);
+    let mut canvas = Canvas::new(w, h, [245, 245, 240]);
+    for (r, c) in grid.wall_cells() {
+        let (x, y) = (c as i64 * PX as i64, r as i64 * PX as i64);
+        canvas.fill_rect(x, y, x + PX as i64, y + PX as i64, [110, 80, 50]);
+    }
+    let to_px = maze_pixel(frame);
     for pair in path.windows(2) {
         canvas.line(to_px(pair[0]), to_px(pair[1]), 3.0, [40, 90, 200]);
     }

@@ -29,6 +29,7 @@ pub mod td3_bc;
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::tensor2;
+use crate::planner::mlp::FlatMlp;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, Transaction};
 use serde::de::DeserializeOwned;
@@ -316,6 +317,25 @@ pub trait Agent: Send {
     fn load(&mut self, dir: &Path) -> Result<()>;
     /// L2 norm of each network's parameters (targets included), for diagnostics and tests.
     fn param_norms(&self) -> Vec<(&'static str, f32)>;
+    /// The goal-conditioned state value V(s, g) as a host MLP over raw `[obs | goal]` (the
+    /// input normalisers folded in): what the HiGOC planner scores subgoal chains with.
+    /// Agents without a state-value network say so.
+    fn export_value(&self) -> Result<FlatMlp> {
+        Err(Error::Planner {
+            message: format!(
+                "the `{}` agent has no state-value network V(s, g) for the planner; \
+                 train the low level with kind = \"iql\"",
+                self.name()
+            ),
+        })
+    }
+}
+
+/// The affine map an agent applies to `[obs | goal]`, for folding into an exported network.
+pub(crate) fn obs_goal_affine(norm: &InputNormalizer) -> (Vec<f32>, Vec<f32>) {
+    let mean = [norm.obs.mean.as_slice(), norm.goal.mean.as_slice()].concat();
+    let std = [norm.obs.std.as_slice(), norm.goal.std.as_slice()].concat();
+    (mean, std)
 }
 
 /// A network that is moved out and back in around optimizer steps. Moving (rather than

@@ -79,6 +79,7 @@ impl CpuPlanner {
                     row[..sd].copy_from_slice(r.state);
                 } else {
                     let g = &self.subgoals[(c * h + t - 1) * gd..(c * h + t) * gd];
+                    row[..sd].copy_from_slice(&model.lift_state);
                     for (j, &idx) in model.goal_indices.iter().enumerate() {
                         row[idx] = g[j];
                     }

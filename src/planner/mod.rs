@@ -11,8 +11,8 @@
 //!   horizon shrinks by one per replanning: H_j = max(H − j, 1).
 //!
 //! V(g_i, ·) needs a state where it has a subgoal: `PlannerModel::goal_indices` says where the
-//! goal coordinates sit in the state vector; the other state entries are 0 (the normaliser is
-//! folded into the exported first layer, so 0 is the dataset mean).
+//! goal coordinates sit in the state vector; the other entries come from
+//! `PlannerModel::lift_state` (the dataset's mean observation when exported from a run).
 //!
 //! CEM: μ = 0, σ = 1 per latent slot (or μ from the previous plan shifted by one slot); each
 //! of N iterations draws K candidates from a counter-based generator (`rng`), scores them,
@@ -20,6 +20,7 @@
 //! seen. Backends implement the whole loop so it can stay on the device.
 
 pub mod cpu;
+pub mod export;
 pub mod mlp;
 pub mod rng;
 
@@ -115,6 +116,11 @@ pub struct PlannerModel {
     pub latent_dim: usize,
     /// Where goal coordinate j sits in a state vector.
     pub goal_indices: Vec<usize>,
+    /// The state a subgoal is lifted into before its goal entries are written: V(g_i, ·)
+    /// sees `lift_state` with `goal_indices` replaced by g_i. Zeros by default; the dataset's
+    /// mean observation ([`PlannerModel::with_lift_state`]) keeps the non-goal entries
+    /// (velocities, joint angles) at typical values.
+    pub lift_state: Vec<f32>,
 }
 
 impl PlannerModel {
@@ -153,7 +159,23 @@ impl PlannerModel {
             goal_dim,
             latent_dim,
             goal_indices,
+            lift_state: vec![0.0; state_dim],
         })
+    }
+
+    /// Lifts subgoals into `template` (length `state_dim`, finite) instead of zeros.
+    pub fn with_lift_state(mut self, template: Vec<f32>) -> Result<Self> {
+        if template.len() != self.state_dim || template.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Planner {
+                message: format!(
+                    "lift state needs {} finite values, got {}",
+                    self.state_dim,
+                    template.len()
+                ),
+            });
+        }
+        self.lift_state = template;
+        Ok(self)
     }
 }
 

@@ -30,6 +30,8 @@
 use crate::agents::registry;
 use crate::data::sampler::GoalSamplerConfig;
 use crate::error::{Error, Result};
+use crate::higoc::control::ControlConfig;
+use crate::higoc::cvae::CvaeConfig;
 use crate::nn::device::DeviceChoice;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -44,6 +46,13 @@ pub struct ExperimentConfig {
     pub sampler: SamplerSection,
     #[serde(default)]
     pub train: TrainSection,
+    /// HiGOC: a subgoal CVAE, trained into `RUN/cvae` before the low level; it supplies the
+    /// noisy goals (eq. 3) and the planner's decoder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cvae: Option<CvaeConfig>,
+    /// HiGOC evaluation (`subgoal plan`): planner and replanning settings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planner: Option<ControlConfig>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -320,17 +329,33 @@ impl ExperimentConfig {
                     "see GoalSamplerConfig",
                 )
             })?;
-            if g.noisy.eta > 0.0 {
+            if g.noisy.eta > 0.0 && self.cvae.is_none() {
                 return Err(err(
                     "sampler.goal.noisy",
                     "eta",
                     format!(
-                        "is {}: noisy goals need a trained CVAE, which this trainer does not have",
+                        "is {}: noisy goals are decoded by a subgoal CVAE, and this config has none",
                         g.noisy.eta
                     ),
-                    "set `noisy = { eta = 0.0 }` in [sampler.goal]",
+                    "add a `[cvae]` section (HiGOC), or set `noisy = { eta = 0.0 }` in [sampler.goal]",
                 ));
             }
+        }
+        if let Some(c) = &self.cvae {
+            if self.sampler.kind != SamplerKind::Goal {
+                return Err(err(
+                    "sampler",
+                    "kind",
+                    "a [cvae] section needs goal-relabeled sampling".into(),
+                    "set `kind = \"goal\"` in [sampler]",
+                ));
+            }
+            c.check()
+                .map_err(|e| err("cvae", "hidden", e.to_string(), "see CvaeConfig"))?;
+        }
+        if let Some(p) = &self.planner {
+            p.check()
+                .map_err(|e| err("planner", "cem", e.to_string(), "see ControlConfig"))?;
         }
         Ok(())
     }

@@ -7,13 +7,19 @@
 //! rollouts. Every `checkpoint_every` steps (and at the end) a checkpoint is written, after
 //! checking that the metrics and parameter norms are finite, so a checkpoint on disk is
 //! always a good one. At the end: training-curve PNGs in `plots/`.
+//!
+//! A config with a `[cvae]` section (HiGOC) first trains the subgoal CVAE into `RUN/cvae`
+//! (or loads it from there on a resumed run); its decoder makes the sampler's noisy goals.
 
 use super::checkpoint::{self, TRAIN_STATE_FORMAT, TrainState};
 use super::config::{ExperimentConfig, SamplerKind};
 use crate::agents::{Agent, AgentDims, Batch, registry};
-use crate::data::{Dataset, GoalBatch, GoalSampler, GoalSpace, TransitionBatch, UniformSampler};
+use crate::data::{
+    Dataset, GoalBatch, GoalCodec, GoalSampler, GoalSpace, TransitionBatch, UniformSampler,
+};
 use crate::error::{Error, Result};
 use crate::eval::{EvalReport, evaluate};
+use crate::higoc::cvae::HostCvae;
 use crate::nn::device::{DeviceChoice, resolve_device};
 use crate::nn::normalizer::InputNormalizer;
 use std::io::Write;
@@ -160,6 +166,8 @@ enum Sampling<'a> {
         space: GoalSpace,
         cfg: crate::data::GoalSamplerConfig,
         buf: GoalBatch,
+        /// The subgoal CVAE that decodes noisy goals (HiGOC runs).
+        codec: Option<HostCvae>,
     },
 }
 
@@ -181,8 +189,10 @@ impl Sampling<'_> {
                 space,
                 cfg,
                 buf,
+                codec,
             } => {
-                GoalSampler::new(ds, space.clone(), *cfg, s)?.sample_into(buf, None)?;
+                GoalSampler::new(ds, space.clone(), *cfg, s)?
+                    .sample_into(buf, codec.as_ref().map(|c| c as &dyn GoalCodec))?;
                 batch.obs.clone_from(&buf.obs);
                 batch.actions.clone_from(&buf.actions);
                 batch.rewards.clone_from(&buf.rewards);
@@ -329,6 +339,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let env = crate::env::make(&cfg.env.name)?;
     ds.check_env(env.spec())?;
     let space = goal_space(&cfg)?;
+    let codec = match (&cfg.cvae, &space) {
+        (Some(c), Some(s)) => Some(
+            crate::higoc::train_or_load_cvae(&run, &ds, s, c, cfg.train.seed, &device, opts.quiet)?
+                .export()?,
+        ),
+        _ => None,
+    };
     let dims = AgentDims {
         obs_dim: ds.obs_dim(),
         act_dim: ds.act_dim(),
@@ -373,6 +390,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             space: s.clone(),
             cfg: cfg.sampler.goal,
             buf: GoalBatch::new(t.batch_size, ds.obs_dim(), ds.act_dim(), s.dim()),
+            codec: codec.clone(),
         },
     };
     let mut batch = Batch {

@@ -1,0 +1,422 @@
+//! Steering a goal-conditioned low level: flat (the final goal itself) or through subgoals
+//! that the CEM planner proposes (HiGOC, distance-HiGOC), with the replanning rule.
+//!
+//! Per step, for a planned method:
+//! 1. Final approach: within `final_approach_radius` of the goal g the low level gets g
+//!    itself and no plan is made (near the goal every subgoal is within reach, and replanning
+//!    there would only spend time; the report's "excessive planning towards the end").
+//! 2. Otherwise a new plan is made when there is none yet, when the agent is within
+//!    `replan_radius` of its current subgoal (it got there), or when it has followed that
+//!    subgoal for `patience` steps (it is stuck). The plan's first subgoal farther than
+//!    `replan_radius` becomes the low level's goal (one already within the radius would only
+//!    trigger the next plan at once; if all are, the goal itself). distance-HiGOC's horizon
+//!    shrinks with every plan (H_j = max(H − j, 1)).
+//!
+//! Episodes run one after another on one env, so each episode's wall time is its own; the
+//! planner's matrix products use every core. Episode i is reset with the same seed
+//! (`episode_seed(seed, i, 0)`, as `VecEnv` does) for every method, so all methods face the
+//! same starts and goals.
+
+use crate::agents::Agent;
+use crate::data::GoalSpace;
+use crate::env::Env;
+use crate::env::vector::episode_seed;
+use crate::error::{Error, Result};
+use crate::eval::{mean_std, normalized_score, to_env_actions};
+use crate::planner::{ObjectiveKind, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// How the low level gets its goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The final goal, every step.
+    Flat,
+    /// Subgoals from the HiGOC objective (eq. 4).
+    Higoc,
+    /// Subgoals from the distance-HiGOC objective (eq. 5–6).
+    DistanceHigoc,
+}
+
+impl Method {
+    pub const ALL: [Method; 3] = [Method::Flat, Method::Higoc, Method::DistanceHigoc];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Flat => "flat",
+            Method::Higoc => "higoc",
+            Method::DistanceHigoc => "distance-higoc",
+        }
+    }
+
+    /// The planner objective, `None` for flat.
+    pub fn objective(self, alpha: f32) -> Option<ObjectiveKind> {
+        match self {
+            Method::Flat => None,
+            Method::Higoc => Some(ObjectiveKind::Higoc),
+            Method::DistanceHigoc => Some(ObjectiveKind::Distance { alpha }),
+        }
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Method::ALL
+            .into_iter()
+            .find(|m| {
+                m.name() == s || format!("{m:?}").eq_ignore_ascii_case(&s.replace(['-', '_'], ""))
+            })
+            .ok_or_else(|| Error::Planner {
+                message: format!("unknown method `{s}`: use flat, higoc or distance-higoc"),
+            })
+    }
+}
+
+/// Planning and replanning settings (`[planner]` in an experiment config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// CEM settings (seed 000 Table 4). Its `objective` is replaced per method.
+    pub cem: PlannerConfig,
+    /// α of distance-HiGOC (eq. 6), signed; Table 4: 0.1.
+    pub distance_alpha: f32,
+    /// Replan when the agent is this close to its current subgoal (goal-space units).
+    pub replan_radius: f32,
+    /// Replan after this many steps on one subgoal (the report: 50).
+    pub patience: usize,
+    /// Within this distance of the final goal the low level gets the goal itself.
+    pub final_approach_radius: f32,
+    /// Methods to compare, in table order.
+    pub methods: Vec<Method>,
+    /// Episodes per method.
+    pub episodes: usize,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        Self {
+            cem: PlannerConfig::default(),
+            distance_alpha: 0.1,
+            replan_radius: 0.5,
+            patience: 50,
+            final_approach_radius: 1.0,
+            methods: Method::ALL.to_vec(),
+            episodes: 20,
+        }
+    }
+}
+
+impl ControlConfig {
+    pub fn check(&self) -> Result<()> {
+        self.cem.check()?;
+        let bad = |message: String| Err(Error::Planner { message });
+        if self.patience == 0 {
+            return bad("patience = 0 (need ≥ 1 step per subgoal)".into());
+        }
+        if self.episodes == 0 {
+            return bad("episodes = 0 (need ≥ 1)".into());
+        }
+        if self.methods.is_empty() {
+            return bad("methods is empty (use flat, higoc, distance_higoc)".into());
+        }
+        for (key, v) in [
+            ("replan_radius", self.replan_radius),
+            ("final_approach_radius", self.final_approach_radius),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{key} = {v} (need a finite radius ≥ 0)"));
+            }
+        }
+        if !self.distance_alpha.is_finite() {
+            return bad(format!("distance_alpha = {}", self.distance_alpha));
+        }
+        Ok(())
+    }
+
+    /// The CEM settings of `method`.
+    pub fn planner_for(&self, method: Method) -> Option<PlannerConfig> {
+        method
+            .objective(self.distance_alpha)
+            .map(|objective| PlannerConfig {
+                objective,
+                ..self.cem.clone()
+            })
+    }
+}
+
+/// One plan made during an episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanRecord {
+    /// Env step at which it was made.
+    pub step: usize,
+    /// `[horizon, goal_dim]`.
+    pub subgoals: Vec<f32>,
+    pub objective: f32,
+}
+
+/// What happened in one episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeTrace {
+    pub method: Method,
+    pub episode: usize,
+    pub goal: Vec<f32>,
+    /// Goal-space positions, start first, `[length + 1, goal_dim]`.
+    pub path: Vec<f32>,
+    pub plans: Vec<PlanRecord>,
+    pub success: bool,
+    pub episode_return: f64,
+    pub length: usize,
+    pub wall_s: f64,
+    /// Of which planning.
+    pub plan_s: f64,
+}
+
+fn dist(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// The planner and its settings for a planned method.
+pub struct Planning<'a> {
+    pub model: &'a PlannerModel,
+    pub backend: &'a mut dyn PlannerBackend,
+    pub config: PlannerConfig,
+}
+
+/// Runs episode `episode` (reset seed `episode_seed(seed, episode, 0)`) of `env` with `agent`
+/// steered by `method`. `planning` is required for planned methods.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode(
+    env: &mut dyn Env,
+    agent: &dyn Agent,
+    space: &GoalSpace,
+    method: Method,
+    mut planning: Option<Planning<'_>>,
+    control: &ControlConfig,
+    seed: u64,
+    episode: usize,
+) -> Result<EpisodeTrace> {
+    let start = Instant::now();
+    let spec = env.spec().clone();
+    let gd = space.dim();
+    if method != Method::Flat && planning.is_none() {
+        return Err(Error::Planner {
+            message: format!("{} needs a planner model", method.name()),
+        });
+    }
+    let mut obs = vec![0.0f32; spec.obs_dim];
+    env.reset_into(episode_seed(seed, episode, 0), &mut obs);
+    let goal = env
+        .desired_goal()
+        .ok_or(Error::NotGoalConditioned { env: spec.name })?
+        .to_vec();
+    if goal.len() != gd {
+        return Err(Error::StateDim {
+            env: spec.name,
+            what: "desired goal",
+            expected: gd,
+            got: goal.len(),
+        });
+    }
+    let mut pos = vec![0.0f32; gd];
+    space.project(&obs, &mut pos);
+    let mut trace = EpisodeTrace {
+        method,
+        episode,
+        goal: goal.clone(),
+        path: pos.clone(),
+        plans: Vec::new(),
+        success: false,
+        episode_return: 0.0,
+        length: 0,
+        wall_s: 0.0,
+        plan_s: 0.0,
+    };
+    let mut subgoal: Option<Vec<f32>> = None;
+    let mut warm_mean: Option<Vec<f32>> = None;
+    let mut since_plan = 0usize;
+    for step in 0..spec.max_episode_steps {
+        let target: &[f32] = match planning.as_mut() {
+            Some(p) if dist(&pos, &goal) > control.final_approach_radius => {
+                let due = match &subgoal {
+                    None => true,
+                    Some(sg) => {
+                        dist(&pos, sg) <= control.replan_radius || since_plan >= control.patience
+                    }
+                };
+                if due {
+                    let t0 = Instant::now();
+                    let replan = trace.plans.len();
+                    let plan = p.backend.plan(
+                        p.model,
+                        &p.config,
+                        &PlanRequest {
+                            state: &obs,
+                            start_goal: &pos,
+                            goal: &goal,
+                            horizon: p.config.horizon_at(replan),
+                            seed: episode_seed(seed, episode, 1 + replan as u64),
+                            warm_mean: warm_mean.as_deref(),
+                        },
+                    )?;
+                    trace.plan_s += t0.elapsed().as_secs_f64();
+                    // Follow the first subgoal not already reached: one within the radius
+                    // would trigger the next replan at once. All reached: head for g.
+                    let next = (0..plan.horizon)
+                        .map(|i| plan.subgoal(i, gd))
+                        .find(|sg| dist(&pos, sg) > control.replan_radius)
+                        .unwrap_or(&goal);
+                    subgoal = Some(next.to_vec());
+                    trace.plans.push(PlanRecord {
+                        step,
+                        subgoals: plan.subgoals.clone(),
+                        objective: plan.objective,
+                    });
+                    warm_mean = Some(plan.mean);
+                    since_plan = 0;
+                }
+                subgoal.as_deref().expect("a plan was made")
+            }
+            _ => &goal,
+        };
+        let mut action = agent.act(&obs, Some(target), true)?;
+        to_env_actions(&spec, &mut action);
+        let out = env.step_into(&action, &mut obs)?;
+        since_plan += 1;
+        space.project(&obs, &mut pos);
+        trace.path.extend_from_slice(&pos);
+        trace.episode_return += out.reward as f64;
+        trace.length += 1;
+        trace.success |= out.success == Some(true);
+        if out.terminated || out.truncated {
+            break;
+        }
+    }
+    trace.wall_s = start.elapsed().as_secs_f64();
+    Ok(trace)
+}
+
+/// One method's episodes, summarised.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub method: Method,
+    pub episodes: usize,
+    pub success_rate: f64,
+    /// D4RL normalised score (mean, std over episodes), where the env has reference scores.
+    pub normalized_score: Option<f64>,
+    pub normalized_score_std: Option<f64>,
+    pub return_mean: f64,
+    /// Mean wall time of one episode, planning included.
+    pub episode_wall_s: f64,
+    pub plans_per_episode: f64,
+    #[serde(skip)]
+    pub traces: Vec<EpisodeTrace>,
+}
+
+impl MethodResult {
+    pub fn from_traces(env: &str, method: Method, traces: Vec<EpisodeTrace>) -> Self {
+        let n = traces.len().max(1) as f64;
+        let returns: Vec<f64> = traces.iter().map(|t| t.episode_return).collect();
+        let scores: Option<Vec<f64>> = returns.iter().map(|&r| normalized_score(env, r)).collect();
+        let (score, score_std) = match scores {
+            Some(s) => {
+                let (m, sd) = mean_std(&s);
+                (Some(m), Some(sd))
+            }
+            None => (None, None),
+        };
+        Self {
+            method,
+            episodes: traces.len(),
+            success_rate: traces.iter().filter(|t| t.success).count() as f64 / n,
+            normalized_score: score,
+            normalized_score_std: score_std,
+            return_mean: mean_std(&returns).0,
+            episode_wall_s: traces.iter().map(|t| t.wall_s).sum::<f64>() / n,
+            plans_per_episode: traces.iter().map(|t| t.plans.len()).sum::<usize>() as f64 / n,
+            traces,
+        }
+    }
+}
+
+/// Runs `control.episodes` episodes of every method in `control.methods` on `env_name`.
+/// `backend` makes the plans (planned methods need `model`).
+pub fn evaluate_methods(
+    env_name: &str,
+    agent: &dyn Agent,
+    model: Option<&PlannerModel>,
+    backend: &mut dyn PlannerBackend,
+    control: &ControlConfig,
+    seed: u64,
+    quiet: bool,
+) -> Result<Vec<MethodResult>> {
+    control.check()?;
+    let mut env = crate::env::make(env_name)?;
+    let spec = env.spec().clone();
+    let space = GoalSpace::for_env(&spec)?;
+    let dims = agent.dims();
+    if dims.obs_dim != spec.obs_dim || dims.act_dim != spec.act_dim || dims.goal_dim != space.dim()
+    {
+        return Err(Error::VecEnv(format!(
+            "{}: the low level was built for obs {} / act {} / goal {}, the env has {} / {} / {}",
+            spec.name,
+            dims.obs_dim,
+            dims.act_dim,
+            dims.goal_dim,
+            spec.obs_dim,
+            spec.act_dim,
+            space.dim()
+        )));
+    }
+    let total = (control.episodes * control.methods.len()) as u64;
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(total)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes eta {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    let mut results = Vec::new();
+    for &method in &control.methods {
+        bar.set_message(format!("evaluate {}", method.name()));
+        let config = control.planner_for(method);
+        if config.is_some() && model.is_none() {
+            return Err(Error::Planner {
+                message: format!("{} needs a CVAE and a value network", method.name()),
+            });
+        }
+        let mut traces = Vec::with_capacity(control.episodes);
+        for episode in 0..control.episodes {
+            let planning = match (&config, model) {
+                (Some(c), Some(m)) => Some(Planning {
+                    model: m,
+                    backend: &mut *backend,
+                    config: c.clone(),
+                }),
+                _ => None,
+            };
+            traces.push(run_episode(
+                env.as_mut(),
+                agent,
+                &space,
+                method,
+                planning,
+                control,
+                seed,
+                episode,
+            )?);
+            bar.inc(1);
+        }
+        results.push(MethodResult::from_traces(spec.name, method, traces));
+    }
+    bar.finish_and_clear();
+    Ok(results)
+}

@@ -1,0 +1,113 @@
+//! `subgoal demo`: HiGOC end to end on the embedded default
+//! (`configs/maze2d/higoc_iql.toml`): collect a maze2d-medium dataset, train the subgoal
+//! CVAE and a goal-conditioned IQL low level, compare flat / HiGOC / distance-HiGOC, and
+//! write the table, `report.md`, `report.json` and path plots.
+//!
+//! `--quick` shrinks every stage (data, CVAE epochs, low-level steps, episodes) so the whole
+//! pipeline runs in about a minute; its numbers show that the pipeline works, not what HiGOC
+//! reaches. Rerunning into the same folder continues the earlier run (`--resume` semantics)
+//! instead of overwriting it.
+
+use super::report::PlanReport;
+use super::{PlanOptions, plan_run};
+use crate::error::{Error, Result};
+use crate::train::{TrainOptions, checkpoint, train};
+use std::path::{Path, PathBuf};
+
+/// The demo's experiment config, embedded so a fresh binary needs no files.
+pub const DEFAULT_CONFIG: &str = include_str!("../../configs/maze2d/higoc_iql.toml");
+
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    pub out: PathBuf,
+    pub quick: bool,
+    pub seed: u64,
+    pub quiet: bool,
+}
+
+/// `--quick` overrides, as (TOML table path, key, value).
+const QUICK: &[(&str, &str, i64)] = &[
+    ("dataset.collect", "steps", 200_000),
+    ("cvae", "epochs", 5),
+    ("cvae", "max_steps_per_epoch", 40),
+    ("train", "steps", 3_000),
+    ("train", "eval_episodes", 4),
+    ("planner", "episodes", 5),
+];
+
+fn table_at<'a>(root: &'a mut toml::Table, path: &str) -> &'a mut toml::Table {
+    let mut t = root;
+    for part in path.split('.') {
+        t = t
+            .entry(part)
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .expect("the embedded config's sections are tables");
+    }
+    t
+}
+
+/// The demo's config text: the embedded default with the seed and (quick) overrides.
+pub fn demo_config(quick: bool, seed: u64) -> Result<String> {
+    let mut root: toml::Table = DEFAULT_CONFIG.parse().map_err(|e| Error::Config {
+        path: PathBuf::from("configs/maze2d/higoc_iql.toml"),
+        line: None,
+        message: format!("the embedded demo config does not parse: {e}"),
+        fix: "report this as a bug".into(),
+    })?;
+    table_at(&mut root, "train").insert("seed".into(), toml::Value::Integer(seed as i64));
+    if quick {
+        for &(path, key, value) in QUICK {
+            table_at(&mut root, path).insert(key.into(), toml::Value::Integer(value));
+        }
+    }
+    Ok(toml::to_string_pretty(&root).expect("a TOML table serialises"))
+}
+
+/// Runs the demo into `opts.out` (`experiment.toml`, `run/`, the report files).
+pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).map_err(|e| Error::Io {
+        path: out.clone(),
+        source: e,
+    })?;
+    let config = out.join("experiment.toml");
+    crate::report::write_atomic(&config, demo_config(opts.quick, opts.seed)?.as_bytes())?;
+    let run = out.join("run");
+    let resume = checkpoint::checkpoint_dir(&run).is_some();
+    if resume {
+        check_same_config(&run, &config)?;
+    }
+    train(&TrainOptions {
+        config: Some(config),
+        out: run.clone(),
+        device: None,
+        steps: None,
+        resume,
+        stop_after: None,
+        quiet: opts.quiet,
+    })?;
+    plan_run(&PlanOptions {
+        run,
+        out: Some(out.clone()),
+        plots: 3,
+        quiet: opts.quiet,
+        ..PlanOptions::default()
+    })
+}
+
+/// A folder holding a demo run made with other settings (e.g. `--quick` then a full demo)
+/// is not silently mixed with this one.
+fn check_same_config(run: &Path, config: &Path) -> Result<()> {
+    let a = crate::train::config::ExperimentConfig::load(&run.join("config.toml"))?;
+    let b = crate::train::config::ExperimentConfig::load(config)?;
+    if a.resolved_toml()? != b.resolved_toml()? {
+        return Err(Error::Config {
+            path: run.to_path_buf(),
+            line: None,
+            message: "this folder holds a demo run made with other settings".into(),
+            fix: "pass another --out (or the same --quick/--seed as before)".into(),
+        });
+    }
+    Ok(())
+}

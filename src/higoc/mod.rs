@@ -1,0 +1,200 @@
+//! HiGOC (seed 000): hierarchical goal-conditioned offline RL.
+//!
+//! - [`cvae`]: the subgoal CVAE E(z | g_t, g_{t+N}), D(g_{t+N} | g_t, z) (§2.1, §3.3).
+//! - The low level is any goal-conditioned agent from `agents`, trained by `train::runner`
+//!   on goal-relabeled batches (TDM or sparse reward, Algorithm 1) whose noisy goals (eq. 3)
+//!   the CVAE decodes; a config with a `[cvae]` section does both in one `subgoal train`.
+//! - The high level is `planner`: CEM over the CVAE's latent sequence, scored by the low
+//!   level's value network (Algorithm 2, eq. 4–6).
+//! - [`control`]: the replanning loop that steers the low level with the plan's first
+//!   subgoal, and the flat / HiGOC / distance-HiGOC comparison.
+//! - [`report`]: the comparison table, `report.json`, `report.md` and path plots.
+//!
+//! A HiGOC run folder is a `subgoal train` run folder plus `cvae/` (the CVAE checkpoint)
+//! and `cvae_train.json` (its per-epoch losses); `subgoal plan --run DIR` evaluates it.
+
+pub mod control;
+pub mod cvae;
+pub mod demo;
+pub mod report;
+
+use crate::agents::{Agent, registry};
+use crate::data::{Dataset, GoalSpace};
+use crate::env::EnvSpec;
+use crate::error::{Error, Result};
+use crate::nn::device::{DeviceChoice, resolve_device};
+use crate::planner::PlannerModel;
+use crate::planner::cpu::CpuPlanner;
+use crate::train::checkpoint;
+use crate::train::config::ExperimentConfig;
+use burn::tensor::Device;
+use control::{Method, evaluate_methods};
+use cvae::{CvaeConfig, HostCvae, SubgoalCvae, train_cvae};
+use report::PlanReport;
+use std::path::{Path, PathBuf};
+
+/// The CVAE checkpoint folder inside a run.
+pub const CVAE_DIR: &str = "cvae";
+
+/// The run's CVAE: loaded from `RUN/cvae` when a previous (interrupted) run trained it with
+/// the same config, else trained on `ds` and saved there atomically.
+pub fn train_or_load_cvae(
+    run: &Path,
+    ds: &Dataset,
+    space: &GoalSpace,
+    config: &CvaeConfig,
+    seed: u64,
+    device: &Device,
+    quiet: bool,
+) -> Result<SubgoalCvae> {
+    let dir = run.join(CVAE_DIR);
+    if dir.exists() {
+        let cvae = SubgoalCvae::load(&dir, device)?;
+        if cvae.config() != config || cvae.goal_dim() != space.dim() {
+            return Err(Error::Config {
+                path: run.join("config.toml"),
+                line: None,
+                message: format!(
+                    "{} was trained with another [cvae] config or goal space",
+                    dir.display()
+                ),
+                fix: format!(
+                    "delete {} to retrain it, or restore the run's [cvae] section",
+                    dir.display()
+                ),
+            });
+        }
+        return Ok(cvae);
+    }
+    let (cvae, losses) = train_cvae(ds, space, config, seed, device, quiet)?;
+    cvae.save(&dir)?;
+    let text = serde_json::to_string_pretty(&losses).expect("plain data");
+    crate::report::write_atomic(&run.join("cvae_train.json"), text.as_bytes())?;
+    Ok(cvae)
+}
+
+/// The mean observation of `ds`: where the planner lifts subgoals into states.
+pub fn mean_observation(ds: &Dataset) -> Vec<f32> {
+    let d = ds.obs_dim();
+    let mut mean = vec![0.0f64; d];
+    for row in ds.observations().as_slice().chunks(d) {
+        for (m, &x) in mean.iter_mut().zip(row) {
+            *m += x as f64;
+        }
+    }
+    let n = ds.len().max(1) as f64;
+    mean.into_iter().map(|m| (m / n) as f32).collect()
+}
+
+/// The planner's networks: the CVAE decoder and the low level's V(s, g), for `spec`.
+pub fn planner_model(
+    agent: &dyn Agent,
+    cvae: &HostCvae,
+    spec: &EnvSpec,
+    lift_state: Vec<f32>,
+) -> Result<PlannerModel> {
+    let goal_indices = match &spec.goal {
+        Some(g) => g.obs_indices.clone(),
+        None => (0..spec.obs_dim).collect(),
+    };
+    PlannerModel::new(
+        cvae.decoder.clone(),
+        agent.export_value()?,
+        spec.obs_dim,
+        cvae.goal_dim,
+        cvae.latent_dim,
+        goal_indices,
+    )?
+    .with_lift_state(lift_state)
+}
+
+/// `subgoal plan`: evaluate a trained HiGOC run.
+#[derive(Debug, Clone, Default)]
+pub struct PlanOptions {
+    /// A run folder with a low-level checkpoint and `cvae/`.
+    pub run: PathBuf,
+    /// Where the report goes (default: the run folder).
+    pub out: Option<PathBuf>,
+    /// Evaluate on another goal env with the same dims (default: the run's env).
+    pub env: Option<String>,
+    pub episodes: Option<usize>,
+    pub methods: Option<Vec<Method>>,
+    pub device: Option<DeviceChoice>,
+    /// Seed of the evaluation episodes and plans (default: the run's seed).
+    pub seed: Option<u64>,
+    /// Path plots per method.
+    pub plots: usize,
+    pub quiet: bool,
+}
+
+fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
+    Error::Config {
+        path: run.to_path_buf(),
+        line: None,
+        message: message.into(),
+        fix: fix.into(),
+    }
+}
+
+/// Loads the run's low level and CVAE, compares the methods, writes the report.
+pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
+    let run = &opts.run;
+    let cfg_path = run.join("config.toml");
+    if !cfg_path.exists() {
+        return Err(run_err(
+            run,
+            "not a run folder (no config.toml)",
+            "pass the --out folder of a `subgoal train` run",
+        ));
+    }
+    let cfg = ExperimentConfig::load(&cfg_path)?;
+    let ckpt = checkpoint::checkpoint_dir(run).ok_or_else(|| {
+        run_err(
+            run,
+            "the run has no checkpoint",
+            "train it first (`subgoal train --config FILE --out DIR`)",
+        )
+    })?;
+    let cvae_dir = run.join(CVAE_DIR);
+    if !cvae_dir.exists() {
+        return Err(run_err(
+            run,
+            "the run has no subgoal CVAE (cvae/)",
+            "train it with a [cvae] section in its config (see configs/maze2d/higoc_iql.toml)",
+        ));
+    }
+    let chosen = resolve_device(opts.device.unwrap_or(cfg.train.device))?;
+    let agent = registry::load_checkpoint(&ckpt, &chosen.device)?;
+    let cvae = SubgoalCvae::load(&cvae_dir, &chosen.device)?.export()?;
+    let env_name = opts.env.clone().unwrap_or_else(|| cfg.env.name.clone());
+    let env = crate::env::make(&env_name)?;
+    let ds = crate::train::runner::load_dataset(&cfg, run, opts.quiet)?;
+    let model = planner_model(agent.as_ref(), &cvae, env.spec(), mean_observation(&ds))?;
+    let mut control = cfg.planner.clone().unwrap_or_default();
+    if let Some(n) = opts.episodes {
+        control.episodes = n;
+    }
+    if let Some(m) = &opts.methods {
+        control.methods = m.clone();
+    }
+    let seed = opts.seed.unwrap_or(cfg.train.seed);
+    let mut backend = CpuPlanner::new();
+    let results = evaluate_methods(
+        env.spec().name,
+        agent.as_ref(),
+        Some(&model),
+        &mut backend,
+        &control,
+        crate::train::runner::eval_seed(seed),
+        opts.quiet,
+    )?;
+    let report = PlanReport::new(
+        env.spec().name,
+        agent.name(),
+        seed,
+        crate::planner::PlannerBackend::name(&backend),
+        results,
+    );
+    report.write(opts.out.as_deref().unwrap_or(run), opts.plots)?;
+    Ok(report)
+}

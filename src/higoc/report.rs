@@ -1,0 +1,187 @@
+//! The HiGOC comparison report: one table (success rate, normalised score, episode wall time,
+//! plans per episode), `report.json`, `report.md`, and maze path plots in the style of seed
+//! 000's Figures 9–11 (trajectory, every planned subgoal, the goal).
+
+use super::control::{EpisodeTrace, MethodResult};
+use crate::env::maze::{MazeFrame, MazeLayout};
+use crate::error::Result;
+use crate::report::canvas::Canvas;
+use crate::report::table::Table;
+use crate::report::write_atomic;
+use crate::tour::draw_maze;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// One row of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReportRow {
+    pub method: &'static str,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub normalized_score: Option<f64>,
+    pub normalized_score_std: Option<f64>,
+    pub return_mean: f64,
+    pub episode_wall_s: f64,
+    pub plans_per_episode: f64,
+}
+
+impl From<&MethodResult> for ReportRow {
+    fn from(r: &MethodResult) -> Self {
+        Self {
+            method: r.method.name(),
+            episodes: r.episodes,
+            success_rate: r.success_rate,
+            normalized_score: r.normalized_score,
+            normalized_score_std: r.normalized_score_std,
+            return_mean: r.return_mean,
+            episode_wall_s: r.episode_wall_s,
+            plans_per_episode: r.plans_per_episode,
+        }
+    }
+}
+
+/// Everything `report.json` records.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanReport {
+    pub env: String,
+    pub low_level: String,
+    pub seed: u64,
+    pub planner_backend: String,
+    pub rows: Vec<ReportRow>,
+    #[serde(skip)]
+    pub results: Vec<MethodResult>,
+}
+
+impl PlanReport {
+    pub fn new(
+        env: &str,
+        low_level: &str,
+        seed: u64,
+        planner_backend: &str,
+        results: Vec<MethodResult>,
+    ) -> Self {
+        Self {
+            env: env.to_string(),
+            low_level: low_level.to_string(),
+            seed,
+            planner_backend: planner_backend.to_string(),
+            rows: results.iter().map(ReportRow::from).collect(),
+            results,
+        }
+    }
+
+    pub fn table(&self) -> Table {
+        let mut t = Table::new([
+            "method",
+            "episodes",
+            "success",
+            "normalized score",
+            "episode wall s",
+            "plans/episode",
+        ]);
+        for r in &self.rows {
+            t.row([
+                r.method.to_string(),
+                r.episodes.to_string(),
+                format!("{:.0}%", 100.0 * r.success_rate),
+                match (r.normalized_score, r.normalized_score_std) {
+                    (Some(m), Some(s)) => format!("{m:.1} ± {s:.1}"),
+                    _ => "-".into(),
+                },
+                format!("{:.3}", r.episode_wall_s),
+                format!("{:.1}", r.plans_per_episode),
+            ]);
+        }
+        t
+    }
+
+    /// Writes `report.json`, `report.md` and (maze envs) `paths/*.png` for the first
+    /// `plots_per_method` episodes of each method. Returns the files written.
+    pub fn write(&self, out: &Path, plots_per_method: usize) -> Result<Vec<PathBuf>> {
+        std::fs::create_dir_all(out).map_err(|e| crate::Error::Io {
+            path: out.to_path_buf(),
+            source: e,
+        })?;
+        let mut files = Vec::new();
+        let json = out.join("report.json");
+        let text = serde_json::to_string_pretty(self).expect("plain data");
+        write_atomic(&json, text.as_bytes())?;
+        files.push(json);
+        let plots = self.write_plots(&out.join("paths"), plots_per_method)?;
+        let md = out.join("report.md");
+        let mut doc = format!(
+            "# HiGOC on {}\n\nLow level: `{}`; planner backend: `{}`; seed {}.\n\n{}\n",
+            self.env,
+            self.low_level,
+            self.planner_backend,
+            self.seed,
+            self.table().render()
+        );
+        if !plots.is_empty() {
+            doc.push_str(
+                "\nPath plots (blue: trajectory, orange: planned subgoals, red: goal):\n\n",
+            );
+            for p in &plots {
+                let rel = p.strip_prefix(out).unwrap_or(p);
+                doc.push_str(&format!("![{}]({})\n", rel.display(), rel.display()));
+            }
+        }
+        write_atomic(&md, doc.as_bytes())?;
+        files.push(md);
+        files.extend(plots);
+        Ok(files)
+    }
+
+    fn write_plots(&self, dir: &Path, per_method: usize) -> Result<Vec<PathBuf>> {
+        let Some((layout, frame)) = maze_of(&self.env) else {
+            return Ok(Vec::new());
+        };
+        let mut files = Vec::new();
+        for r in &self.results {
+            for trace in r.traces.iter().take(per_method) {
+                let canvas = path_plot(layout, frame, trace);
+                std::fs::create_dir_all(dir).map_err(|e| crate::Error::Io {
+                    path: dir.to_path_buf(),
+                    source: e,
+                })?;
+                let path = dir.join(format!("{}_episode{}.png", r.method.name(), trace.episode));
+                canvas.save_png(&path)?;
+                files.push(path);
+            }
+        }
+        Ok(files)
+    }
+}
+
+/// The maze layout and frame of a maze env name.
+pub fn maze_of(env: &str) -> Option<(MazeLayout, MazeFrame)> {
+    if let Some(l) = env.strip_prefix("maze2d-") {
+        return MazeLayout::from_name(l).map(|m| (m, MazeFrame::MAZE2D));
+    }
+    let l = env.strip_prefix("antmaze-")?;
+    let l = l.split('-').next()?;
+    MazeLayout::from_name(l).map(|m| (m, MazeFrame::ANTMAZE))
+}
+
+/// The trajectory (blue), every planned subgoal (orange; each plan's first subgoal, the one
+/// the low level followed, darker) and the goal (red).
+pub fn path_plot(layout: MazeLayout, frame: MazeFrame, trace: &EpisodeTrace) -> Canvas {
+    let xy = |v: &[f32]| [v[0] as f64, v[1] as f64];
+    let gd = trace.goal.len();
+    let path: Vec<[f64; 2]> = trace.path.chunks(gd).map(xy).collect();
+    let grid = layout.grid();
+    let mut canvas = draw_maze(&grid, frame, &path, xy(&trace.goal));
+    let to_px = crate::tour::maze_pixel(frame);
+    for plan in &trace.plans {
+        for (i, sg) in plan.subgoals.chunks(gd).enumerate() {
+            let (x, y) = to_px(xy(sg));
+            let (radius, color) = if i == 0 {
+                (5.0, [200, 100, 0])
+            } else {
+                (3.0, [250, 170, 60])
+            };
+            canvas.disc(x, y, radius, color);
+        }
+    }
+    canvas
+}

@@ -1,0 +1,366 @@
+//! HiGOC end to end on CPU, CI-sized: a `[cvae]` run trains the CVAE and a goal-conditioned
+//! IQL low level; `plan_run` compares flat / HiGOC / distance-HiGOC and writes the report;
+//! the replanning rule and the exported value network are checked on their own.
+
+#[path = "common/scratch.rs"]
+mod scratch;
+
+use scratch::Scratch;
+use subgoal::agents::Agent;
+use subgoal::agents::AgentDims;
+use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::data::GoalSpace;
+use subgoal::higoc::control::{ControlConfig, Method, Planning, run_episode};
+use subgoal::higoc::{PlanOptions, plan_run};
+use subgoal::nn::mlp::MlpConfig;
+use subgoal::nn::normalizer::{InputNormalizer, Normalizer};
+use subgoal::planner::cpu::CpuPlanner;
+use subgoal::planner::mlp::{Activation, FlatMlp, Scratch as MlpScratch};
+use subgoal::planner::{PlannerConfig, PlannerModel};
+use subgoal::train::{TrainOptions, train};
+
+fn tiny_iql(goal_dim: usize) -> Iql {
+    let config = IqlConfig {
+        actor: MlpConfig::new(&[16, 16]),
+        critic: MlpConfig::new(&[16, 16]),
+        value: MlpConfig::new(&[16, 16]),
+        ..IqlConfig::default()
+    };
+    let norm = InputNormalizer {
+        obs: Normalizer {
+            mean: vec![1.0, 2.0, 0.1, -0.1],
+            std: vec![2.0, 0.5, 1.5, 0.7],
+        },
+        goal: Normalizer {
+            mean: vec![1.5, 2.5],
+            std: vec![1.2, 0.8],
+        },
+    };
+    Iql::new(
+        config,
+        AgentDims {
+            obs_dim: 4,
+            act_dim: 2,
+            goal_dim,
+        },
+        norm,
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn exported_value_matches_the_agents_own_value_net() {
+    let agent = tiny_iql(2);
+    let flat = agent.export_value().unwrap();
+    let rows = 7;
+    let obs: Vec<f32> = (0..rows * 4)
+        .map(|i| (i as f32 * 0.37).sin() * 3.0)
+        .collect();
+    let goals: Vec<f32> = (0..rows * 2)
+        .map(|i| (i as f32 * 0.91).cos() * 4.0)
+        .collect();
+    let mut input = Vec::new();
+    for r in 0..rows {
+        input.extend_from_slice(&obs[r * 4..(r + 1) * 4]);
+        input.extend_from_slice(&goals[r * 2..(r + 1) * 2]);
+    }
+    let mut out = vec![0.0; rows];
+    flat.forward(&input, rows, &mut MlpScratch::default(), &mut out);
+    // The agent's V sees normalised inputs; the export folds that in.
+    let norm = InputNormalizer {
+        obs: Normalizer {
+            mean: vec![1.0, 2.0, 0.1, -0.1],
+            std: vec![2.0, 0.5, 1.5, 0.7],
+        },
+        goal: Normalizer {
+            mean: vec![1.5, 2.5],
+            std: vec![1.2, 0.8],
+        },
+    };
+    let device = burn::tensor::Device::flex();
+    let o = subgoal::nn::tensor2(&norm.obs.normalized(&obs), rows, 4, &device);
+    let g = subgoal::nn::tensor2(&norm.goal.normalized(&goals), rows, 2, &device);
+    let v: Vec<f32> = agent
+        .value()
+        .forward(o, Some(g))
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    for (a, b) in out.iter().zip(&v) {
+        assert!((a - b).abs() < 1e-4, "export {a} vs burn {b}");
+    }
+    // Agents without V(s, g) say so instead of planning with something else.
+    let bc = subgoal::agents::registry::build(
+        "bc",
+        toml::Value::Table(Default::default()),
+        agent.dims(),
+        InputNormalizer::identity(4, 2),
+        &device,
+    )
+    .unwrap();
+    let err = bc.export_value().unwrap_err().to_string();
+    assert!(err.contains("iql"), "{err}");
+}
+
+/// A planner model over maze2d's goal space with a linear decoder g' = g + z and a value
+/// that prefers subgoals far along +x, so plans move.
+fn toy_model(agent: &Iql) -> PlannerModel {
+    use subgoal::planner::mlp::Dense;
+    let decoder = FlatMlp::new(
+        vec![Dense {
+            inputs: 4,
+            outputs: 2,
+            weight: vec![1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0],
+            bias: vec![0.0, 0.0],
+        }],
+        Activation::Identity,
+        Activation::Identity,
+    )
+    .unwrap();
+    PlannerModel::new(decoder, agent.export_value().unwrap(), 4, 2, 2, vec![0, 1]).unwrap()
+}
+
+#[test]
+fn replanning_follows_patience_and_distance_higoc_shrinks_its_horizon() {
+    let agent = tiny_iql(2);
+    let model = toy_model(&agent);
+    let mut env = subgoal::env::make("maze2d-umaze").unwrap();
+    let space = GoalSpace::for_env(env.spec()).unwrap();
+    let control = ControlConfig {
+        cem: PlannerConfig {
+            samples: 16,
+            horizon: 4,
+            iterations: 2,
+            ..PlannerConfig::default()
+        },
+        // A radius of 0 is never reached and no final approach: only patience replans.
+        replan_radius: 0.0,
+        final_approach_radius: 0.0,
+        patience: 7,
+        ..ControlConfig::default()
+    };
+    let mut backend = CpuPlanner::new();
+    for method in [Method::Higoc, Method::DistanceHigoc] {
+        let trace = run_episode(
+            env.as_mut(),
+            &agent,
+            &space,
+            method,
+            Some(Planning {
+                model: &model,
+                backend: &mut backend,
+                config: control.planner_for(method).unwrap(),
+            }),
+            &control,
+            3,
+            0,
+        )
+        .unwrap();
+        assert_eq!(trace.length, 300, "maze2d-umaze runs its 300 steps");
+        assert_eq!(trace.path.len(), 301 * 2);
+        let steps: Vec<usize> = trace.plans.iter().map(|p| p.step).collect();
+        let expected: Vec<usize> = (0..300).step_by(7).collect();
+        assert_eq!(steps, expected, "{method:?}: a plan every `patience` steps");
+        for (j, p) in trace.plans.iter().enumerate() {
+            let h = match method {
+                Method::DistanceHigoc => 4usize.saturating_sub(j).max(1),
+                _ => 4,
+            };
+            assert_eq!(p.subgoals.len(), h * 2, "{method:?} plan {j}");
+        }
+        assert!(trace.plan_s > 0.0 && trace.plan_s <= trace.wall_s);
+    }
+    // Flat needs no planner and makes no plans; a planned method without one is an error.
+    let flat = run_episode(
+        env.as_mut(),
+        &agent,
+        &space,
+        Method::Flat,
+        None,
+        &control,
+        3,
+        0,
+    )
+    .unwrap();
+    assert!(flat.plans.is_empty());
+    let err = run_episode(
+        env.as_mut(),
+        &agent,
+        &space,
+        Method::Higoc,
+        None,
+        &control,
+        3,
+        0,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("planner"), "{err}");
+}
+
+#[test]
+fn a_reached_subgoal_triggers_the_next_plan_and_the_final_approach_stops_planning() {
+    let agent = tiny_iql(2);
+    let model = toy_model(&agent);
+    let mut env = subgoal::env::make("maze2d-umaze").unwrap();
+    let space = GoalSpace::for_env(env.spec()).unwrap();
+    // Radius larger than the maze: every subgoal counts as reached, so the plan's subgoals
+    // are all skipped (the low level heads for g) and a plan is made every step — unless the
+    // final approach (also larger than the maze) takes over, in which case none is.
+    let base = ControlConfig {
+        cem: PlannerConfig {
+            samples: 8,
+            horizon: 2,
+            iterations: 1,
+            ..PlannerConfig::default()
+        },
+        replan_radius: 100.0,
+        final_approach_radius: 0.0,
+        patience: 1000,
+        ..ControlConfig::default()
+    };
+    let mut backend = CpuPlanner::new();
+    let mut run = |control: &ControlConfig| {
+        run_episode(
+            env.as_mut(),
+            &agent,
+            &space,
+            Method::Higoc,
+            Some(Planning {
+                model: &model,
+                backend: &mut backend,
+                config: control.planner_for(Method::Higoc).unwrap(),
+            }),
+            control,
+            5,
+            1,
+        )
+        .unwrap()
+    };
+    assert_eq!(run(&base).plans.len(), 300);
+    let approach = ControlConfig {
+        final_approach_radius: 100.0,
+        ..base.clone()
+    };
+    assert_eq!(run(&approach).plans.len(), 0);
+}
+
+#[test]
+fn a_tiny_higoc_run_trains_plans_and_reports() {
+    let dir = Scratch::new("higoc", "pipeline");
+    let config = dir.join("higoc.toml");
+    std::fs::write(
+        &config,
+        r#"[env]
+name = "maze2d-umaze"
+[dataset]
+collect = { steps = 6000, seed = 1 }
+[agent]
+kind = "iql"
+[agent.config]
+actor = { hidden = [32, 32] }
+critic = { hidden = [32, 32] }
+value = { hidden = [32, 32] }
+[sampler]
+kind = "goal"
+[sampler.goal]
+reward = { kind = "sparse", epsilon = 0.5 }
+[cvae]
+hidden = [16]
+epochs = 3
+spacing = 20
+max_steps_per_epoch = 5
+batch_size = 256
+[train]
+steps = 40
+batch_size = 64
+seed = 11
+log_every = 20
+eval_every = 0
+eval_episodes = 1
+checkpoint_every = 40
+[planner]
+episodes = 2
+patience = 25
+cem = { samples = 32, horizon = 3, iterations = 2 }
+"#,
+    )
+    .unwrap();
+    let run = dir.join("run");
+    train(&TrainOptions {
+        config: Some(config.clone()),
+        out: run.clone(),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    assert!(run.join("cvae").join("cvae.json").exists());
+    let losses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("cvae_train.json")).unwrap())
+            .unwrap();
+    assert_eq!(losses["epochs"].as_array().unwrap().len(), 3);
+
+    let out = dir.join("report");
+    let report = plan_run(&PlanOptions {
+        run: run.clone(),
+        out: Some(out.clone()),
+        plots: 1,
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let rows = json["rows"].as_array().unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(names, ["flat", "higoc", "distance-higoc"]);
+    for r in rows {
+        for key in [
+            "success_rate",
+            "normalized_score",
+            "episode_wall_s",
+            "plans_per_episode",
+        ] {
+            assert!(r[key].as_f64().unwrap().is_finite(), "{key} in {r}");
+        }
+    }
+    assert_eq!(rows[0]["plans_per_episode"].as_f64(), Some(0.0));
+    // Patience 25 over 300 steps: at least 12 plans per planned episode.
+    assert!(rows[1]["plans_per_episode"].as_f64().unwrap() >= 12.0);
+    for m in ["flat", "higoc", "distance-higoc"] {
+        assert!(
+            out.join("paths").join(format!("{m}_episode0.png")).exists(),
+            "{m} plot"
+        );
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("distance-higoc") && md.contains("paths/higoc_episode0.png"));
+    // The table holds what the JSON holds.
+    assert!(report.table().render().contains("plans/episode"));
+
+    // A resumed run reuses its CVAE; a changed [cvae] section is an error naming the fix.
+    let changed = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("epochs = 3", "epochs = 4")
+        .replace("steps = 40\n", "steps = 41\n");
+    std::fs::write(run.join("config.toml"), &changed).unwrap();
+    let err = train(&TrainOptions {
+        out: run.clone(),
+        resume: true,
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("cvae") && err.contains("delete"), "{err}");
+
+    // A plain run folder is not a HiGOC run.
+    let err = plan_run(&PlanOptions {
+        run: dir.join("nothing"),
+        ..PlanOptions::default()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("config.toml"), "{err}");
+}
