@@ -9,6 +9,7 @@ use scratch::Scratch;
 use subgoal::agents::Agent;
 use subgoal::agents::AgentDims;
 use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use subgoal::data::GoalSpace;
 use subgoal::higoc::control::{ControlConfig, Method, Planning, run_episode};
 use subgoal::higoc::{PlanOptions, plan_run};
@@ -16,7 +17,7 @@ use subgoal::nn::mlp::MlpConfig;
 use subgoal::nn::normalizer::{InputNormalizer, Normalizer};
 use subgoal::planner::cpu::CpuPlanner;
 use subgoal::planner::mlp::{Activation, FlatMlp, Scratch as MlpScratch};
-use subgoal::planner::{PlannerConfig, PlannerModel};
+use subgoal::planner::{PlannerConfig, PlannerModel, ValueModel, ValueScratch};
 use subgoal::train::{TrainOptions, train};
 
 fn tiny_iql(goal_dim: usize) -> Iql {
@@ -26,7 +27,21 @@ fn tiny_iql(goal_dim: usize) -> Iql {
         value: MlpConfig::new(&[16, 16]),
         ..IqlConfig::default()
     };
-    let norm = InputNormalizer {
+    Iql::new(
+        config,
+        AgentDims {
+            obs_dim: 4,
+            act_dim: 2,
+            goal_dim,
+        },
+        test_norm(),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap()
+}
+
+fn test_norm() -> InputNormalizer {
+    InputNormalizer {
         obs: Normalizer {
             mean: vec![1.0, 2.0, 0.1, -0.1],
             std: vec![2.0, 0.5, 1.5, 0.7],
@@ -35,25 +50,11 @@ fn tiny_iql(goal_dim: usize) -> Iql {
             mean: vec![1.5, 2.5],
             std: vec![1.2, 0.8],
         },
-    };
-    Iql::new(
-        config,
-        AgentDims {
-            obs_dim: 4,
-            act_dim: 2,
-            goal_dim,
-        },
-        norm,
-        &burn::tensor::Device::flex(),
-    )
-    .unwrap()
+    }
 }
 
-#[test]
-fn exported_value_matches_the_agents_own_value_net() {
-    let agent = tiny_iql(2);
-    let flat = agent.export_value().unwrap();
-    let rows = 7;
+/// Raw inputs: `rows` observations, goals, and the `[obs | goal]` rows the planner feeds.
+fn test_inputs(rows: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let obs: Vec<f32> = (0..rows * 4)
         .map(|i| (i as f32 * 0.37).sin() * 3.0)
         .collect();
@@ -65,36 +66,100 @@ fn exported_value_matches_the_agents_own_value_net() {
         input.extend_from_slice(&obs[r * 4..(r + 1) * 4]);
         input.extend_from_slice(&goals[r * 2..(r + 1) * 2]);
     }
-    let mut out = vec![0.0; rows];
-    flat.forward(&input, rows, &mut MlpScratch::default(), &mut out);
-    // The agent's V sees normalised inputs; the export folds that in.
-    let norm = InputNormalizer {
-        obs: Normalizer {
-            mean: vec![1.0, 2.0, 0.1, -0.1],
-            std: vec![2.0, 0.5, 1.5, 0.7],
-        },
-        goal: Normalizer {
-            mean: vec![1.5, 2.5],
-            std: vec![1.2, 0.8],
-        },
-    };
+    (obs, goals, input)
+}
+
+fn read(t: burn::tensor::Tensor<1>) -> Vec<f32> {
+    t.into_data().try_to_vec().unwrap()
+}
+
+#[test]
+fn exported_values_match_the_agents_own_networks() {
     let device = burn::tensor::Device::flex();
+    let rows = 7;
+    let (obs, goals, input) = test_inputs(rows);
+    let norm = test_norm();
     let o = subgoal::nn::tensor2(&norm.obs.normalized(&obs), rows, 4, &device);
     let g = subgoal::nn::tensor2(&norm.goal.normalized(&goals), rows, 2, &device);
-    let v: Vec<f32> = agent
-        .value()
-        .forward(o, Some(g))
-        .into_data()
-        .try_to_vec()
-        .unwrap();
-    for (a, b) in out.iter().zip(&v) {
-        assert!((a - b).abs() < 1e-4, "export {a} vs burn {b}");
-    }
-    // Agents without V(s, g) say so instead of planning with something else.
+    let forward = |v: &ValueModel| {
+        let mut out = vec![0.0; rows];
+        v.forward(&input, rows, &mut ValueScratch::default(), &mut out);
+        out
+    };
+    let close = |a: &[f32], b: &[f32], what: &str| {
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-4, "{what}: export {x} vs agent {y}");
+        }
+    };
+
+    // IQL: its V, which sees normalised inputs; the export folds that in.
+    let agent = tiny_iql(2);
+    let value = agent.export_value().unwrap();
+    assert!(matches!(value, ValueModel::State(_)));
+    let v = read(agent.value().forward(o.clone(), Some(g.clone())));
+    close(&forward(&value), &v, "iql V");
+
+    // TD3+BC: Q1(s, g, π(s, g)), π the deterministic actor.
+    let dims = agent.dims();
+    let td3 = Td3Bc::new(
+        Td3BcConfig {
+            actor: MlpConfig::new(&[16, 16]),
+            critic: MlpConfig::new(&[16, 16]),
+            ..Td3BcConfig::default()
+        },
+        dims,
+        test_norm(),
+        &device,
+    )
+    .unwrap();
+    let value = td3.export_value().unwrap();
+    let ValueModel::Policy { actor, .. } = &value else {
+        panic!("td3_bc plans with Q(s, g, π(s, g))")
+    };
+    let mut actions = vec![0.0; rows * 2];
+    actor.forward(&input, rows, &mut MlpScratch::default(), &mut actions);
+    close(
+        &actions,
+        &td3.act(&obs, Some(&goals), true).unwrap(),
+        "td3_bc policy",
+    );
+    let a = subgoal::nn::tensor2(&actions, rows, 2, &device);
+    let q1 = read(
+        td3.critic()
+            .forward(o, Some(g), a)
+            .narrow(0, 0, 1)
+            .reshape([rows]),
+    );
+    close(&forward(&value), &q1, "td3_bc Q1");
+
+    // CQL: the tanh-Gaussian's mode.
+    let cql = subgoal::agents::registry::build(
+        "cql",
+        toml::toml! {
+            actor = { hidden = [16, 16] }
+            critic = { hidden = [16, 16] }
+        }
+        .into(),
+        dims,
+        test_norm(),
+        &device,
+    )
+    .unwrap();
+    let ValueModel::Policy { actor, .. } = cql.export_value().unwrap() else {
+        panic!("cql plans with Q(s, g, π(s, g))")
+    };
+    actor.forward(&input, rows, &mut MlpScratch::default(), &mut actions);
+    close(
+        &actions,
+        &cql.act(&obs, Some(&goals), true).unwrap(),
+        "cql policy",
+    );
+
+    // Agents without a value network say so instead of planning with something else.
     let bc = subgoal::agents::registry::build(
         "bc",
         toml::Value::Table(Default::default()),
-        agent.dims(),
+        dims,
         InputNormalizer::identity(4, 2),
         &device,
     )

@@ -1,3 +1,4 @@
+#![allow(dead_code)] // each bench uses a subset
 //! Shared bench plumbing: criterion with a known output folder, and ratios against a
 //! baseline measured in the same run (read back from criterion's estimates).
 

@@ -394,17 +394,19 @@ impl Agent for Iql {
         Ok(m)
     }
 
-    fn export_value(&self) -> Result<crate::planner::mlp::FlatMlp> {
+    fn export_value(&self) -> Result<crate::planner::ValueModel> {
         let (mean, std) = super::obs_goal_affine(&self.norm);
-        crate::planner::export::export_mlp(
-            &self.value.net,
-            0,
-            Some(crate::planner::export::InputAffine {
-                mean: &mean,
-                std: &std,
-            }),
-            crate::planner::mlp::Activation::Identity,
-        )
+        Ok(crate::planner::ValueModel::State(
+            crate::planner::export::export_mlp(
+                &self.value.net,
+                0,
+                Some(crate::planner::export::InputAffine {
+                    mean: &mean,
+                    std: &std,
+                }),
+                crate::planner::mlp::Activation::Identity,
+            )?,
+        ))
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {

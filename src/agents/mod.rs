@@ -29,7 +29,7 @@ pub mod td3_bc;
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::tensor2;
-use crate::planner::mlp::FlatMlp;
+use crate::planner::ValueModel;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, Transaction};
 use serde::de::DeserializeOwned;
@@ -317,18 +317,53 @@ pub trait Agent: Send {
     fn load(&mut self, dir: &Path) -> Result<()>;
     /// L2 norm of each network's parameters (targets included), for diagnostics and tests.
     fn param_norms(&self) -> Vec<(&'static str, f32)>;
-    /// The goal-conditioned state value V(s, g) as a host MLP over raw `[obs | goal]` (the
-    /// input normalisers folded in): what the HiGOC planner scores subgoal chains with.
-    /// Agents without a state-value network say so.
-    fn export_value(&self) -> Result<FlatMlp> {
+    /// The goal-conditioned value V(s, g) as host MLPs over raw `[obs | goal]` (the input
+    /// normalisers folded in): what the HiGOC planner scores subgoal chains with. IQL exports
+    /// its V; actor-critic agents Q(s, g, π(s, g)); agents with neither say so.
+    fn export_value(&self) -> Result<ValueModel> {
         Err(Error::Planner {
             message: format!(
-                "the `{}` agent has no state-value network V(s, g) for the planner; \
-                 train the low level with kind = \"iql\"",
+                "the `{}` agent has no value network for the planner; \
+                 train the low level with kind = \"iql\", \"td3_bc\" or \"cql\"",
                 self.name()
             ),
         })
     }
+}
+
+/// Q(s, g, π(s, g)) for the planner: the policy's mode (the first `act_dim` outputs of
+/// `actor`, through tanh) and member 0 of `critic`, with `norm` folded into both.
+pub(crate) fn export_policy_value(
+    norm: &InputNormalizer,
+    actor: &crate::nn::mlp::Mlp,
+    act_dim: usize,
+    critic: &crate::nn::critic::QEnsemble,
+) -> Result<ValueModel> {
+    use crate::planner::export::{InputAffine, export_head, export_mlp};
+    use crate::planner::mlp::Activation;
+    let (mut mean, mut std) = obs_goal_affine(norm);
+    let actor = export_head(
+        actor,
+        Some(InputAffine {
+            mean: &mean,
+            std: &std,
+        }),
+        act_dim,
+        Activation::Tanh,
+    )?;
+    // Actions enter the critic unnormalised.
+    mean.extend(std::iter::repeat_n(0.0, act_dim));
+    std.extend(std::iter::repeat_n(1.0, act_dim));
+    let critic = export_mlp(
+        &critic.net,
+        0,
+        Some(InputAffine {
+            mean: &mean,
+            std: &std,
+        }),
+        Activation::Identity,
+    )?;
+    Ok(ValueModel::Policy { actor, critic })
 }
 
 /// The affine map an agent applies to `[obs | goal]`, for folding into an exported network.

@@ -319,6 +319,10 @@ impl Agent for Td3Bc {
         Ok(m)
     }
 
+    fn export_value(&self) -> Result<crate::planner::ValueModel> {
+        super::export_policy_value(&self.norm, &self.actor.net, self.dims.act_dim, &self.critic)
+    }
+
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
         let (rows, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;

@@ -61,8 +61,8 @@ use crate::nn::mlp::{Activation as NetActivation, Mlp, MlpConfig};
 use crate::nn::normalizer::{DEFAULT_EPS, Normalizer};
 use crate::nn::tensor2;
 use crate::nn::vae::{LOG_STD_MAX, LOG_STD_MIN};
-use crate::planner::export::{InputAffine, export_mlp};
-use crate::planner::mlp::{Activation, Dense, FlatMlp, Scratch};
+use crate::planner::export::{InputAffine, export_head, export_mlp, fold_output_affine};
+use crate::planner::mlp::{Activation, FlatMlp, Scratch};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -734,19 +734,15 @@ impl SubgoalCvae {
 
         let pair_mean = [mean.as_slice(), mean.as_slice()].concat();
         let pair_std = [std.as_slice(), std.as_slice()].concat();
-        let full = export_mlp(
+        let encoder = export_head(
             &nets.encoder,
-            0,
             Some(InputAffine {
                 mean: &pair_mean,
                 std: &pair_std,
             }),
+            latent,
             Activation::Identity,
         )?;
-        let mut layers = full.layers;
-        let last = layers.last_mut().expect("an MLP has a layer");
-        *last = first_outputs(last, latent);
-        let encoder = FlatMlp::new(layers, full.hidden, full.output)?;
 
         let cond_z_mean = [mean.as_slice(), &vec![0.0; latent]].concat();
         let cond_z_std = [std.as_slice(), &vec![1.0; latent]].concat();
@@ -769,55 +765,6 @@ impl SubgoalCvae {
             latent_dim: latent,
         })
     }
-}
-
-/// Columns `0..keep` of `layer` (its first `keep` outputs).
-fn first_outputs(layer: &Dense, keep: usize) -> Dense {
-    let m = layer.outputs;
-    Dense {
-        inputs: layer.inputs,
-        outputs: keep,
-        weight: layer
-            .weight
-            .chunks_exact(m)
-            .flat_map(|row| &row[..keep])
-            .copied()
-            .collect(),
-        bias: layer.bias[..keep].to_vec(),
-    }
-}
-
-/// Folds y = ŷ·std + mean (denormalising the outputs) into `layer`:
-/// W'_ij = W_ij·std_j, b'_j = b_j·std_j + mean_j.
-pub fn fold_output_affine(layer: &mut Dense, mean: &[f32], std: &[f32]) -> Result<()> {
-    let m = layer.outputs;
-    if mean.len() != m || std.len() != m {
-        return Err(Error::Planner {
-            message: format!(
-                "output statistics for {}/{} features, the layer gives {m}",
-                mean.len(),
-                std.len()
-            ),
-        });
-    }
-    if let Some(j) = (0..m).find(|&j| !(std[j].is_finite() && std[j] > 0.0 && mean[j].is_finite()))
-    {
-        return Err(Error::Planner {
-            message: format!(
-                "output feature {j}: std {} / mean {} cannot be folded",
-                std[j], mean[j]
-            ),
-        });
-    }
-    for row in layer.weight.chunks_exact_mut(m) {
-        for (w, s) in row.iter_mut().zip(std) {
-            *w *= s;
-        }
-    }
-    for ((b, s), mu) in layer.bias.iter_mut().zip(std).zip(mean) {
-        *b = *b * s + mu;
-    }
-    Ok(())
 }
 
 /// Encoder and decoder as host MLPs over raw goal units.

@@ -4,8 +4,8 @@
 
 use super::mlp::Scratch;
 use super::{
-    ObjectiveKind, Plan, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel, check_request,
-    log_prior,
+    ObjectiveKind, Plan, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel, ValueScratch,
+    check_request, log_prior,
 };
 use crate::error::Result;
 
@@ -13,6 +13,7 @@ use crate::error::Result;
 #[derive(Debug, Default)]
 pub struct CpuPlanner {
     scratch: Scratch,
+    value_work: ValueScratch,
     latents: Vec<f32>,
     subgoals: Vec<f32>,
     decoder_in: Vec<f32>,
@@ -96,7 +97,7 @@ impl CpuPlanner {
         model.value.forward(
             &self.value_in,
             k * terms,
-            &mut self.scratch,
+            &mut self.value_work,
             &mut self.values,
         );
         // 3. Sum the terms, add the prior and (distance-HiGOC) the distance terms.

@@ -21,6 +21,27 @@ pub struct InputAffine<'a> {
     pub std: &'a [f32],
 }
 
+/// `net`'s member 0 with its outputs cut to the first `keep` (a mean head without its
+/// log-std head) and `output` applied to them.
+pub fn export_head(
+    net: &Mlp,
+    input: Option<InputAffine<'_>>,
+    keep: usize,
+    output: Activation,
+) -> Result<FlatMlp> {
+    let full = export_mlp(net, 0, input, output)?;
+    let mut layers = full.layers;
+    let last = layers.last_mut().expect("an MLP has a layer");
+    if keep > last.outputs {
+        return Err(export_err(format!(
+            "keeping {keep} of {} outputs",
+            last.outputs
+        )));
+    }
+    *last = first_outputs(last, keep);
+    FlatMlp::new(layers, full.hidden, full.output)
+}
+
 /// Member `member` of `net` as a [`FlatMlp`] whose last layer applies `output`.
 /// `input`: the normaliser that the network's callers apply, folded into layer 0.
 pub fn export_mlp(
@@ -107,6 +128,51 @@ pub fn fold_input_affine(layer: &mut Dense, affine: InputAffine<'_>) -> Result<(
             layer.bias[j] -= shift * *w;
             *w /= s;
         }
+    }
+    Ok(())
+}
+
+/// Columns `0..keep` of `layer` (its first `keep` outputs).
+pub fn first_outputs(layer: &Dense, keep: usize) -> Dense {
+    let m = layer.outputs;
+    Dense {
+        inputs: layer.inputs,
+        outputs: keep,
+        weight: layer
+            .weight
+            .chunks_exact(m)
+            .flat_map(|row| &row[..keep])
+            .copied()
+            .collect(),
+        bias: layer.bias[..keep].to_vec(),
+    }
+}
+
+/// Folds y = ŷ·std + mean (denormalising the outputs) into `layer`:
+/// W'_ij = W_ij·std_j, b'_j = b_j·std_j + mean_j.
+pub fn fold_output_affine(layer: &mut Dense, mean: &[f32], std: &[f32]) -> Result<()> {
+    let m = layer.outputs;
+    if mean.len() != m || std.len() != m {
+        return Err(export_err(format!(
+            "output statistics for {}/{} features, the layer gives {m}",
+            mean.len(),
+            std.len()
+        )));
+    }
+    if let Some(j) = (0..m).find(|&j| !(std[j].is_finite() && std[j] > 0.0 && mean[j].is_finite()))
+    {
+        return Err(export_err(format!(
+            "output feature {j}: std {} / mean {} cannot be folded",
+            std[j], mean[j]
+        )));
+    }
+    for row in layer.weight.chunks_exact_mut(m) {
+        for (w, s) in row.iter_mut().zip(std) {
+            *w *= s;
+        }
+    }
+    for ((b, s), mu) in layer.bias.iter_mut().zip(std).zip(mean) {
+        *b = *b * s + mu;
     }
     Ok(())
 }

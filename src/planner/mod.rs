@@ -104,13 +104,101 @@ impl PlannerConfig {
     }
 }
 
+/// V(s, g) as the planner evaluates it, over rows `[state | goal]` in raw units.
+#[derive(Debug, Clone)]
+pub enum ValueModel {
+    /// A state-value network over `[s | g]` (IQL's V).
+    State(FlatMlp),
+    /// Q(s, g, π(s, g)) for agents without a V: a deterministic policy over `[s | g]` (its
+    /// mode, in [-1, 1]) and one critic head over `[s | g | a]` (TD3+BC, CQL). TD3+BC's actor
+    /// is trained against Q1, so that head is the one to plan with.
+    Policy { actor: FlatMlp, critic: FlatMlp },
+}
+
+impl From<FlatMlp> for ValueModel {
+    fn from(v: FlatMlp) -> Self {
+        Self::State(v)
+    }
+}
+
+/// Buffers of [`ValueModel::forward`] beyond the MLP scratch.
+#[derive(Debug, Default)]
+pub struct ValueScratch {
+    pub mlp: mlp::Scratch,
+    actions: Vec<f32>,
+    critic_in: Vec<f32>,
+}
+
+impl ValueModel {
+    /// Width of the `[s | g]` rows it takes.
+    pub fn input_dim(&self) -> usize {
+        match self {
+            Self::State(v) => v.input_dim(),
+            Self::Policy { actor, .. } => actor.input_dim(),
+        }
+    }
+
+    /// Multiply-adds per row.
+    pub fn macs_per_row(&self) -> usize {
+        match self {
+            Self::State(v) => v.macs_per_row(),
+            Self::Policy { actor, critic } => actor.macs_per_row() + critic.macs_per_row(),
+        }
+    }
+
+    fn check(&self, state_dim: usize, goal_dim: usize) -> Result<()> {
+        let bad = |message: String| Err(Error::Planner { message });
+        let sg = state_dim + goal_dim;
+        match self {
+            Self::State(v) if v.input_dim() != sg || v.output_dim() != 1 => bad(format!(
+                "value maps {} → {}, expected state {state_dim} + goal {goal_dim} → 1",
+                v.input_dim(),
+                v.output_dim()
+            )),
+            Self::Policy { actor, critic }
+                if actor.input_dim() != sg
+                    || critic.input_dim() != sg + actor.output_dim()
+                    || critic.output_dim() != 1 =>
+            {
+                bad(format!(
+                    "policy maps {} → {} and critic {} → {}, expected state {state_dim} + goal \
+                     {goal_dim} → actions, and state + goal + actions → 1",
+                    actor.input_dim(),
+                    actor.output_dim(),
+                    critic.input_dim(),
+                    critic.output_dim()
+                ))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// `out[rows] = V(x[rows, state + goal])`.
+    pub fn forward(&self, x: &[f32], rows: usize, work: &mut ValueScratch, out: &mut [f32]) {
+        match self {
+            Self::State(v) => v.forward(x, rows, &mut work.mlp, out),
+            Self::Policy { actor, critic } => {
+                let (w, a) = (actor.input_dim(), actor.output_dim());
+                work.actions.resize(rows * a, 0.0);
+                actor.forward(x, rows, &mut work.mlp, &mut work.actions);
+                work.critic_in.clear();
+                for (row, act) in x.chunks_exact(w).zip(work.actions.chunks_exact(a)) {
+                    work.critic_in.extend_from_slice(row);
+                    work.critic_in.extend_from_slice(act);
+                }
+                critic.forward(&work.critic_in, rows, &mut work.mlp, out);
+            }
+        }
+    }
+}
+
 /// The networks the planner evaluates, as flat host weights.
 #[derive(Debug, Clone)]
 pub struct PlannerModel {
     /// D(g_i | g_{i−1}, z_i): input [goal ++ latent], output goal.
     pub decoder: FlatMlp,
-    /// V(s, g): input [state ++ goal], output 1.
-    pub value: FlatMlp,
+    /// V(s, g) over [state ++ goal].
+    pub value: ValueModel,
     pub state_dim: usize,
     pub goal_dim: usize,
     pub latent_dim: usize,
@@ -126,7 +214,7 @@ pub struct PlannerModel {
 impl PlannerModel {
     pub fn new(
         decoder: FlatMlp,
-        value: FlatMlp,
+        value: impl Into<ValueModel>,
         state_dim: usize,
         goal_dim: usize,
         latent_dim: usize,
@@ -140,13 +228,8 @@ impl PlannerModel {
                 decoder.output_dim()
             ));
         }
-        if value.input_dim() != state_dim + goal_dim || value.output_dim() != 1 {
-            return bad(format!(
-                "value maps {} → {}, expected state {state_dim} + goal {goal_dim} → 1",
-                value.input_dim(),
-                value.output_dim()
-            ));
-        }
+        let value = value.into();
+        value.check(state_dim, goal_dim)?;
         if goal_indices.len() != goal_dim || goal_indices.iter().any(|&i| i >= state_dim) {
             return bad(format!(
                 "goal_indices {goal_indices:?} must name {goal_dim} state entries < {state_dim}"
