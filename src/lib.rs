@@ -1,7 +1,10 @@
 //! subgoal: hierarchical, goal-conditioned offline RL with batched GPU hot loops.
 //!
-//! Layout: `env` (MuJoCo environments, mazes, vectorised runner), `report` (tables and
-//! pictures), `tour` (the environment tour behind `subgoal demo`).
+//! Layout: `env` (MuJoCo environments, mazes, vectorised runner), `data` (datasets,
+//! samplers, collectors), `nn` (burn modules), `agents` (one file per algorithm), `train`
+//! (configs, training loop, checkpoints), `planner` (CEM over CVAE latents, backends),
+//! `higoc` (CVAE, replanning control, the demo), `report` (tables and pictures), `tour` (the
+//! environment tour behind `subgoal tour`).
 
 pub mod agents;
 pub mod data;

@@ -1,5 +1,4 @@
-//! The environment tour behind `subgoal demo` (until the HiGOC demo replaces it): a short
-//! rollout in every environment, a summary table, and a picture of each maze with the path
+//! The environment tour behind `subgoal tour`: a short rollout in every environment, a summary table, and a picture of each maze with the path
 //! a scripted controller drove.
 //!
 //! Locomotion and antmaze use uniform random actions on the vectorised runner; maze2d uses the
