@@ -55,6 +55,10 @@ pub enum Error {
     #[error("planner: {message}")]
     Planner { message: String },
 
+    /// A sweep that cannot run (its backend, its folder); spec errors are `Config`.
+    #[error("sweep: {message}; fix: {fix}")]
+    Sweep { message: String, fix: String },
+
     #[error("I/O error on {}: {source}", path.display())]
     Io {
         path: PathBuf,

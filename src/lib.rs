@@ -15,6 +15,7 @@ pub mod higoc;
 pub mod nn;
 pub mod planner;
 pub mod report;
+pub mod sweep;
 pub mod tour;
 pub mod train;
 

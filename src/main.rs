@@ -111,6 +111,11 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
+    /// Sweeps over config keys and seeds, locally or as a Slurm job array.
+    Sweep {
+        #[command(subcommand)]
+        command: SweepCommand,
+    },
     /// Evaluate a run's checkpoint; prints a table and JSON.
     Eval {
         /// Run folder written by `subgoal train`.
@@ -122,6 +127,35 @@ enum Command {
         /// cpu | wgpu | auto (default: the run's train.device).
         #[arg(long)]
         device: Option<String>,
+    },
+}
+
+#[derive(Subcommand)]
+enum SweepCommand {
+    /// Run every missing or failed trial of a sweep spec (configs/sweeps/), then report.
+    Run {
+        #[arg(long)]
+        spec: PathBuf,
+        /// Sweep folder: trials/, report.md, report.csv, report.json, plots/.
+        #[arg(long)]
+        out: PathBuf,
+        /// local | slurm
+        #[arg(long, default_value = "local")]
+        backend: String,
+        /// Local worker threads (0: one per core).
+        #[arg(long, default_value_t = 0)]
+        jobs: usize,
+    },
+    /// Aggregate a sweep folder: a table per setting (mean ± std over seeds), CSV, JSON, plots.
+    Report { dir: PathBuf },
+    /// One Slurm array task (written into the job script by `sweep run --backend slurm`).
+    Task {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        list: PathBuf,
+        #[arg(long)]
+        task: usize,
     },
 }
 
@@ -231,6 +265,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&report)?);
             println!("report: {}", out.unwrap_or(run).join("report.md").display());
         }
+        Command::Sweep { command } => sweep(command)?,
         Command::Tour { out, steps, seed } => {
             println!("subgoal tour: random rollouts ({steps} steps per env, seed {seed})");
             let report = subgoal::tour::run(&out, steps, seed)?;
@@ -303,6 +338,71 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = subgoal::train::eval_run(&run, episodes, device)?;
             print!("{}", r.table().render());
             println!("{}", serde_json::to_string(&r)?);
+        }
+    }
+    Ok(())
+}
+
+fn sweep(command: SweepCommand) -> anyhow::Result<()> {
+    use subgoal::sweep::{Sweep, report, slurm};
+    match command {
+        SweepCommand::Run {
+            spec,
+            out,
+            backend,
+            jobs,
+        } => {
+            let sweep = Sweep::create(&spec, &out)?;
+            let before = sweep.progress();
+            println!(
+                "sweep {}: {} trials ({} done, {} failed for good, {} to run) on {backend}",
+                out.display(),
+                before.total,
+                before.done,
+                before.failed,
+                before.pending
+            );
+            let p = match backend.as_str() {
+                "local" => sweep.run_local(jobs, false)?,
+                "slurm" => slurm::run_slurm(&sweep, false)?,
+                other => anyhow::bail!("unknown backend `{other}`: use local or slurm"),
+            };
+            let r = report::build(&sweep);
+            r.write(&sweep)?;
+            print!("{}", r.table().render());
+            println!(
+                "{} of {} trials done, {} failed, {} pending; report: {}",
+                p.done,
+                p.total,
+                p.failed,
+                p.pending,
+                out.join("report.md").display()
+            );
+            if p.done < p.total {
+                anyhow::bail!(
+                    "{} trials missing (see report.md); rerun the same command to retry them",
+                    p.total - p.done
+                );
+            }
+        }
+        SweepCommand::Report { dir } => {
+            let sweep = Sweep::open(&dir)?;
+            let r = report::build(&sweep);
+            let files = r.write(&sweep)?;
+            print!("{}", r.table().render());
+            for m in &r.missing {
+                println!(
+                    "missing {} ({}, seed {}): {}",
+                    m.id, m.setting, m.seed, m.reason
+                );
+            }
+            for f in files {
+                println!("wrote {}", f.display());
+            }
+        }
+        SweepCommand::Task { out, list, task } => {
+            let sweep = Sweep::open(&out)?;
+            slurm::run_task(&sweep, &list, task)?;
         }
     }
     Ok(())

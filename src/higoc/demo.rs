@@ -11,6 +11,7 @@
 use super::report::PlanReport;
 use super::{PlanOptions, plan_run};
 use crate::error::{Error, Result};
+use crate::sweep::set_dotted;
 use crate::train::{TrainOptions, checkpoint, train};
 use std::path::{Path, PathBuf};
 
@@ -25,27 +26,15 @@ pub struct DemoOptions {
     pub quiet: bool,
 }
 
-/// `--quick` overrides, as (TOML table path, key, value).
-const QUICK: &[(&str, &str, i64)] = &[
-    ("dataset.collect", "steps", 200_000),
-    ("cvae", "epochs", 5),
-    ("cvae", "max_steps_per_epoch", 40),
-    ("train", "steps", 3_000),
-    ("train", "eval_episodes", 4),
-    ("planner", "episodes", 5),
+/// `--quick` overrides, as (dotted key, value).
+const QUICK: &[(&str, i64)] = &[
+    ("dataset.collect.steps", 200_000),
+    ("cvae.epochs", 5),
+    ("cvae.max_steps_per_epoch", 40),
+    ("train.steps", 3_000),
+    ("train.eval_episodes", 4),
+    ("planner.episodes", 5),
 ];
-
-fn table_at<'a>(root: &'a mut toml::Table, path: &str) -> &'a mut toml::Table {
-    let mut t = root;
-    for part in path.split('.') {
-        t = t
-            .entry(part)
-            .or_insert_with(|| toml::Value::Table(Default::default()))
-            .as_table_mut()
-            .expect("the embedded config's sections are tables");
-    }
-    t
-}
 
 /// The demo's config text: the embedded default with the seed and (quick) overrides.
 pub fn demo_config(quick: bool, seed: u64) -> Result<String> {
@@ -55,10 +44,10 @@ pub fn demo_config(quick: bool, seed: u64) -> Result<String> {
         message: format!("the embedded demo config does not parse: {e}"),
         fix: "report this as a bug".into(),
     })?;
-    table_at(&mut root, "train").insert("seed".into(), toml::Value::Integer(seed as i64));
+    set_dotted(&mut root, "train.seed", toml::Value::Integer(seed as i64))?;
     if quick {
-        for &(path, key, value) in QUICK {
-            table_at(&mut root, path).insert(key.into(), toml::Value::Integer(value));
+        for &(key, value) in QUICK {
+            set_dotted(&mut root, key, toml::Value::Integer(value))?;
         }
     }
     Ok(toml::to_string_pretty(&root).expect("a TOML table serialises"))

@@ -28,7 +28,7 @@ use crate::planner::cpu::CpuPlanner;
 use crate::train::checkpoint;
 use crate::train::config::ExperimentConfig;
 use burn::tensor::Device;
-use control::{Method, evaluate_methods};
+use control::{ControlConfig, Method, evaluate_methods};
 use cvae::{CvaeConfig, HostCvae, SubgoalCvae, train_cvae};
 use report::PlanReport;
 use std::path::{Path, PathBuf};
@@ -136,65 +136,110 @@ fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Er
     }
 }
 
+/// A trained HiGOC run, loaded once: the low level, the planner's networks and the run's
+/// settings. Evaluating several planner settings on it reloads nothing.
+pub struct HigocRun {
+    pub cfg: ExperimentConfig,
+    pub agent: Box<dyn Agent>,
+    pub model: PlannerModel,
+    /// The env evaluated on (the run's, or another with the same dims).
+    pub env: String,
+}
+
+impl HigocRun {
+    /// Loads `run`'s checkpoint and CVAE for evaluation on `env` (default: the run's env).
+    pub fn open(
+        run: &Path,
+        env: Option<&str>,
+        device: Option<DeviceChoice>,
+        quiet: bool,
+    ) -> Result<Self> {
+        let cfg_path = run.join("config.toml");
+        if !cfg_path.exists() {
+            return Err(run_err(
+                run,
+                "not a run folder (no config.toml)",
+                "pass the --out folder of a `subgoal train` run",
+            ));
+        }
+        let cfg = ExperimentConfig::load(&cfg_path)?;
+        let ckpt = checkpoint::checkpoint_dir(run).ok_or_else(|| {
+            run_err(
+                run,
+                "the run has no checkpoint",
+                "train it first (`subgoal train --config FILE --out DIR`)",
+            )
+        })?;
+        let cvae_dir = run.join(CVAE_DIR);
+        if !cvae_dir.exists() {
+            return Err(run_err(
+                run,
+                "the run has no subgoal CVAE (cvae/)",
+                "train it with a [cvae] section in its config (see configs/maze2d/higoc_iql.toml)",
+            ));
+        }
+        let chosen = resolve_device(device.unwrap_or(cfg.train.device))?;
+        let agent = registry::load_checkpoint(&ckpt, &chosen.device)?;
+        let cvae = SubgoalCvae::load(&cvae_dir, &chosen.device)?.export()?;
+        let env_name = env.map_or_else(|| cfg.env.name.clone(), str::to_string);
+        let spec_env = crate::env::make(&env_name)?;
+        let ds = crate::train::runner::load_dataset(&cfg, run, quiet)?;
+        let model = planner_model(
+            agent.as_ref(),
+            &cvae,
+            spec_env.spec(),
+            mean_observation(&ds),
+        )?;
+        Ok(Self {
+            env: spec_env.spec().name.to_string(),
+            cfg,
+            agent,
+            model,
+        })
+    }
+
+    /// The run's own planner settings (`[planner]`, or the defaults).
+    pub fn control(&self) -> ControlConfig {
+        self.cfg.planner.clone().unwrap_or_default()
+    }
+
+    /// Compares `control.methods` with the CPU planner; `seed` picks the episodes and plans.
+    pub fn evaluate(&self, control: &ControlConfig, seed: u64, quiet: bool) -> Result<PlanReport> {
+        let mut backend = CpuPlanner::new();
+        let results = evaluate_methods(
+            &self.env,
+            self.agent.as_ref(),
+            Some(&self.model),
+            &mut backend,
+            control,
+            crate::train::runner::eval_seed(seed),
+            quiet,
+        )?;
+        Ok(PlanReport::new(
+            &self.env,
+            self.agent.name(),
+            seed,
+            crate::planner::PlannerBackend::name(&backend),
+            results,
+        ))
+    }
+}
+
 /// Loads the run's low level and CVAE, compares the methods, writes the report.
 pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
-    let run = &opts.run;
-    let cfg_path = run.join("config.toml");
-    if !cfg_path.exists() {
-        return Err(run_err(
-            run,
-            "not a run folder (no config.toml)",
-            "pass the --out folder of a `subgoal train` run",
-        ));
-    }
-    let cfg = ExperimentConfig::load(&cfg_path)?;
-    let ckpt = checkpoint::checkpoint_dir(run).ok_or_else(|| {
-        run_err(
-            run,
-            "the run has no checkpoint",
-            "train it first (`subgoal train --config FILE --out DIR`)",
-        )
-    })?;
-    let cvae_dir = run.join(CVAE_DIR);
-    if !cvae_dir.exists() {
-        return Err(run_err(
-            run,
-            "the run has no subgoal CVAE (cvae/)",
-            "train it with a [cvae] section in its config (see configs/maze2d/higoc_iql.toml)",
-        ));
-    }
-    let chosen = resolve_device(opts.device.unwrap_or(cfg.train.device))?;
-    let agent = registry::load_checkpoint(&ckpt, &chosen.device)?;
-    let cvae = SubgoalCvae::load(&cvae_dir, &chosen.device)?.export()?;
-    let env_name = opts.env.clone().unwrap_or_else(|| cfg.env.name.clone());
-    let env = crate::env::make(&env_name)?;
-    let ds = crate::train::runner::load_dataset(&cfg, run, opts.quiet)?;
-    let model = planner_model(agent.as_ref(), &cvae, env.spec(), mean_observation(&ds))?;
-    let mut control = cfg.planner.clone().unwrap_or_default();
+    let run = HigocRun::open(&opts.run, opts.env.as_deref(), opts.device, opts.quiet)?;
+    let mut control = run.control();
     if let Some(n) = opts.episodes {
         control.episodes = n;
     }
     if let Some(m) = &opts.methods {
         control.methods = m.clone();
     }
-    let seed = opts.seed.unwrap_or(cfg.train.seed);
-    let mut backend = CpuPlanner::new();
-    let results = evaluate_methods(
-        env.spec().name,
-        agent.as_ref(),
-        Some(&model),
-        &mut backend,
+    let report = run.evaluate(
         &control,
-        crate::train::runner::eval_seed(seed),
+        opts.seed.unwrap_or(run.cfg.train.seed),
         opts.quiet,
     )?;
-    let report = PlanReport::new(
-        env.spec().name,
-        agent.name(),
-        seed,
-        crate::planner::PlannerBackend::name(&backend),
-        results,
-    );
-    report.write(opts.out.as_deref().unwrap_or(run), opts.plots)?;
+    report.write(opts.out.as_deref().unwrap_or(&opts.run), opts.plots)?;
     Ok(report)
 }

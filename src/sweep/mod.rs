@@ -1,0 +1,401 @@
+//! `subgoal sweep`: many trials of one experiment — training settings, or planner settings on
+//! one trained HiGOC run — over seeds, run locally or as a Slurm job array, with results that
+//! survive crashes and reruns that do only what is missing.
+//!
+//! A sweep folder `DIR` holds:
+//! - `spec.toml` (the spec as given) and `base.toml` (its base config), so array tasks and
+//!   reports read the sweep from `DIR` alone;
+//! - `trials/<id>/config.toml` — the trial's full experiment config;
+//! - `trials/<id>/attempts.json` — attempts so far and the last error (written atomically
+//!   when an attempt starts and when it fails);
+//! - `trials/<id>/result.json` — written atomically, last, only when the trial finished: a
+//!   trial killed mid-run has none and counts as missing;
+//! - `trials/<id>/run/` — train trials: the run folder (a killed attempt's partial folder is
+//!   removed before the next attempt starts).
+//!
+//! Local backend: `jobs` worker threads take pending trials in order. Plan trials share their
+//! trained run: each worker loads the checkpoint, CVAE and dataset once and evaluates every
+//! planner setting it takes on them (no reload per trial). Rerunning runs the trials without
+//! a result whose attempts are below `max_attempts`.
+
+pub mod report;
+pub mod slurm;
+pub mod spec;
+
+use crate::error::{Error, Result};
+use crate::higoc::HigocRun;
+use crate::report::write_atomic;
+use crate::train::config::ExperimentConfig;
+use serde::{Deserialize, Serialize};
+use spec::{LoadedSpec, SweepKind, Trial};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+pub use spec::set_dotted;
+
+/// What a finished trial measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialResult {
+    pub id: String,
+    pub setting: String,
+    pub settings: BTreeMap<String, serde_json::Value>,
+    pub seed: u64,
+    /// e.g. `higoc.success_rate`, `flat.normalized_score`, `score`.
+    pub metrics: BTreeMap<String, f64>,
+    pub wall_s: f64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Attempts {
+    pub attempts: usize,
+    pub last_error: Option<String>,
+}
+
+/// Where one trial stands.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrialState {
+    Done(TrialResult),
+    /// Attempts used up; the last error.
+    Failed(Attempts),
+    /// Not run yet, or interrupted / failed with attempts left.
+    Pending(Attempts),
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// A sweep folder with its spec and trials.
+pub struct Sweep {
+    pub dir: PathBuf,
+    pub spec: LoadedSpec,
+    pub trials: Vec<Trial>,
+}
+
+impl Sweep {
+    /// Expands `spec_path` into `dir` (writing `spec.toml` and `base.toml` there), checking
+    /// every trial's config first.
+    pub fn create(spec_path: &Path, dir: &Path) -> Result<Self> {
+        let spec = LoadedSpec::load(spec_path)?;
+        let trials = spec.trials()?;
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let spec_text = std::fs::read_to_string(spec_path).map_err(io(spec_path))?;
+        let existing = dir.join("spec.toml");
+        if let Ok(old) = std::fs::read_to_string(&existing)
+            && old != spec_text
+        {
+            // Earlier results stay valid (ids are settings hashes); the spec copy follows
+            // the latest command so array tasks and reports see what was asked for.
+            eprintln!(
+                "note: {} differs from the spec given; updating it",
+                existing.display()
+            );
+        }
+        write_atomic(&existing, spec_text.as_bytes())?;
+        let base_text = toml::to_string(&spec.base).expect("a table serialises");
+        write_atomic(&dir.join("base.toml"), base_text.as_bytes())?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            spec,
+            trials,
+        })
+    }
+
+    /// Reopens a sweep folder made by [`Sweep::create`].
+    pub fn open(dir: &Path) -> Result<Self> {
+        let spec_path = dir.join("spec.toml");
+        if !spec_path.exists() {
+            return Err(Error::Config {
+                path: dir.to_path_buf(),
+                line: None,
+                message: "not a sweep folder (no spec.toml)".into(),
+                fix: "pass the --out folder of `subgoal sweep run`".into(),
+            });
+        }
+        let mut spec = LoadedSpec::load_with_base(&spec_path, &dir.join("base.toml"))?;
+        spec.path = spec_path;
+        let trials = spec.trials()?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            spec,
+            trials,
+        })
+    }
+
+    pub fn trial_dir(&self, t: &Trial) -> PathBuf {
+        self.dir.join("trials").join(&t.id)
+    }
+
+    pub fn state(&self, t: &Trial) -> TrialState {
+        let dir = self.trial_dir(t);
+        if let Some(r) = std::fs::read_to_string(dir.join("result.json"))
+            .ok()
+            .and_then(|s| serde_json::from_str::<TrialResult>(&s).ok())
+        {
+            return TrialState::Done(r);
+        }
+        let a: Attempts = std::fs::read_to_string(dir.join("attempts.json"))
+            .ok()
+            .and_then(|s| serde_json::from_str(&s).ok())
+            .unwrap_or_default();
+        if a.attempts >= self.spec.spec.max_attempts {
+            TrialState::Failed(a)
+        } else {
+            TrialState::Pending(a)
+        }
+    }
+
+    /// Indexes of the trials still to run.
+    pub fn pending(&self) -> Vec<usize> {
+        (0..self.trials.len())
+            .filter(|&i| matches!(self.state(&self.trials[i]), TrialState::Pending(_)))
+            .collect()
+    }
+
+    fn write_attempts(&self, t: &Trial, a: &Attempts) -> Result<()> {
+        let dir = self.trial_dir(t);
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        write_atomic(
+            &dir.join("attempts.json"),
+            serde_json::to_string_pretty(a).expect("plain").as_bytes(),
+        )
+    }
+
+    /// Runs one trial attempt (counting it first) and records its result or error.
+    /// `plan_run` is the loaded HiGOC run for plan sweeps (loaded by the caller, once).
+    pub fn run_trial(&self, index: usize, plan_run: Option<&HigocRun>) -> Result<()> {
+        let t = &self.trials[index];
+        let mut attempts = match self.state(t) {
+            TrialState::Done(_) => return Ok(()),
+            TrialState::Failed(a) | TrialState::Pending(a) => a,
+        };
+        attempts.attempts += 1;
+        self.write_attempts(t, &attempts)?;
+        let dir = self.trial_dir(t);
+        let config_text = toml::to_string(&t.config).expect("a table serialises");
+        write_atomic(&dir.join("config.toml"), config_text.as_bytes())?;
+        let start = Instant::now();
+        let outcome = match self.spec.spec.kind {
+            SweepKind::Train => run_train_trial(&dir, &config_text),
+            SweepKind::Plan => match plan_run {
+                Some(run) => run_plan_trial(run, &dir, &config_text, t.seed),
+                None => Err(Error::Config {
+                    path: dir.clone(),
+                    line: None,
+                    message: "a plan trial needs its loaded run".into(),
+                    fix: "report this as a bug".into(),
+                }),
+            },
+        };
+        match outcome {
+            Ok(metrics) => {
+                let result = TrialResult {
+                    id: t.id.clone(),
+                    setting: t.label(),
+                    settings: t
+                        .settings
+                        .iter()
+                        .map(|(k, v)| {
+                            (
+                                k.clone(),
+                                serde_json::to_value(v).unwrap_or(serde_json::Value::Null),
+                            )
+                        })
+                        .collect(),
+                    seed: t.seed,
+                    metrics,
+                    wall_s: start.elapsed().as_secs_f64(),
+                };
+                write_atomic(
+                    &dir.join("result.json"),
+                    serde_json::to_string_pretty(&result)
+                        .expect("plain")
+                        .as_bytes(),
+                )
+            }
+            Err(e) => {
+                attempts.last_error = Some(e.to_string());
+                self.write_attempts(t, &attempts)?;
+                Err(e)
+            }
+        }
+    }
+
+    /// Loads the shared run of a plan sweep.
+    pub fn open_plan_run(&self) -> Result<Option<HigocRun>> {
+        match (&self.spec.spec.kind, &self.spec.spec.run) {
+            (SweepKind::Plan, Some(run)) => Ok(Some(HigocRun::open(run, None, None, true)?)),
+            _ => Ok(None),
+        }
+    }
+}
+
+/// Trains the trial's config into `dir/run` and evaluates it: the planner comparison for a
+/// HiGOC config (`[cvae]`), the plain evaluation otherwise.
+fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64>> {
+    let run = dir.join("run");
+    if run.exists() {
+        // A killed attempt's partial run: start over, so the result is the fresh run's.
+        std::fs::remove_dir_all(&run).map_err(io(&run))?;
+    }
+    let cfg_path = dir.join("config.toml");
+    let cfg = ExperimentConfig::parse(config_text, &cfg_path)?;
+    let summary = crate::train::train(&crate::train::TrainOptions {
+        config: Some(cfg_path),
+        out: run.clone(),
+        quiet: true,
+        ..Default::default()
+    })?;
+    if cfg.cvae.is_some() {
+        let report = crate::higoc::plan_run(&crate::higoc::PlanOptions {
+            run,
+            quiet: true,
+            plots: 0,
+            ..Default::default()
+        })?;
+        Ok(report_metrics(&report))
+    } else {
+        let mut m = BTreeMap::new();
+        if let Some(r) = summary.last_eval {
+            m.insert("return".into(), r.return_mean);
+            if let Some(s) = r.score_mean {
+                m.insert("score".into(), s);
+            }
+            if let Some(s) = r.success_rate {
+                m.insert("success_rate".into(), s);
+            }
+        }
+        Ok(m)
+    }
+}
+
+fn run_plan_trial(
+    run: &HigocRun,
+    dir: &Path,
+    config_text: &str,
+    seed: u64,
+) -> Result<BTreeMap<String, f64>> {
+    let cfg = ExperimentConfig::parse(config_text, &dir.join("config.toml"))?;
+    let control = cfg.planner.unwrap_or_default();
+    let report = run.evaluate(&control, seed, true)?;
+    Ok(report_metrics(&report))
+}
+
+/// `method.metric` for every row of a planner comparison.
+fn report_metrics(report: &crate::higoc::report::PlanReport) -> BTreeMap<String, f64> {
+    let mut m = BTreeMap::new();
+    for r in &report.rows {
+        m.insert(format!("{}.success_rate", r.method), r.success_rate);
+        if let Some(s) = r.normalized_score {
+            m.insert(format!("{}.normalized_score", r.method), s);
+        }
+        m.insert(format!("{}.episode_wall_s", r.method), r.episode_wall_s);
+        m.insert(
+            format!("{}.plans_per_episode", r.method),
+            r.plans_per_episode,
+        );
+    }
+    m
+}
+
+/// Counts for progress and the final summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Progress {
+    pub total: usize,
+    pub done: usize,
+    pub failed: usize,
+    pub pending: usize,
+}
+
+impl Sweep {
+    pub fn progress(&self) -> Progress {
+        let mut p = Progress {
+            total: self.trials.len(),
+            ..Default::default()
+        };
+        for t in &self.trials {
+            match self.state(t) {
+                TrialState::Done(_) => p.done += 1,
+                TrialState::Failed(_) => p.failed += 1,
+                TrialState::Pending(_) => p.pending += 1,
+            }
+        }
+        p
+    }
+
+    /// Runs every pending trial on `jobs` worker threads (0 = one per core). Failed attempts
+    /// are recorded and do not stop the others; the call errors only on I/O trouble.
+    pub fn run_local(&self, jobs: usize, quiet: bool) -> Result<Progress> {
+        let pending = self.pending();
+        let jobs = if jobs == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            jobs
+        }
+        .clamp(1, pending.len().max(1));
+        let bar = if quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(pending.len() as u64)
+        };
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "sweep [{bar:30}] {pos}/{len} trials {msg} eta {eta}",
+            )
+            .expect("static template")
+            .progress_chars("=> "),
+        );
+        let next = AtomicUsize::new(0);
+        let running = AtomicUsize::new(0);
+        let failed = AtomicUsize::new(0);
+        let fatal: Mutex<Option<Error>> = Mutex::new(None);
+        std::thread::scope(|scope| {
+            for _ in 0..jobs {
+                scope.spawn(|| {
+                    // Plan sweeps: this worker's copy of the shared run, loaded once.
+                    let plan_run = match self.open_plan_run() {
+                        Ok(r) => r,
+                        Err(e) => {
+                            *fatal.lock().expect("no poisoning") = Some(e);
+                            return;
+                        }
+                    };
+                    loop {
+                        let k = next.fetch_add(1, Ordering::SeqCst);
+                        let Some(&i) = pending.get(k) else { break };
+                        running.fetch_add(1, Ordering::SeqCst);
+                        let r = self.run_trial(i, plan_run.as_ref());
+                        running.fetch_sub(1, Ordering::SeqCst);
+                        if let Err(e) = r {
+                            failed.fetch_add(1, Ordering::SeqCst);
+                            if !quiet {
+                                bar.println(format!(
+                                    "trial {} ({}) failed: {e}",
+                                    self.trials[i].id,
+                                    self.trials[i].label()
+                                ));
+                            }
+                        }
+                        bar.inc(1);
+                        bar.set_message(format!(
+                            "running {} failed {}",
+                            running.load(Ordering::SeqCst),
+                            failed.load(Ordering::SeqCst)
+                        ));
+                    }
+                });
+            }
+        });
+        bar.finish_and_clear();
+        if let Some(e) = fatal.into_inner().expect("no poisoning") {
+            return Err(e);
+        }
+        Ok(self.progress())
+    }
+}

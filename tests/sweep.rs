@@ -1,0 +1,350 @@
+//! Sweeps: expansion and stable ids, an end-to-end local sweep of 8 CI-sized trials with its
+//! report, and a trial killed mid-run that the rerun completes alone.
+
+#[path = "common/scratch.rs"]
+mod scratch;
+
+use scratch::Scratch;
+use std::path::Path;
+use subgoal::sweep::report;
+use subgoal::sweep::spec::LoadedSpec;
+use subgoal::sweep::{Sweep, TrialState};
+
+/// A tiny IQL experiment on collected maze2d-umaze data.
+const BASE: &str = r#"[env]
+name = "maze2d-umaze"
+[dataset]
+collect = { steps = 1500, seed = 1 }
+[agent]
+kind = "iql"
+[agent.config]
+actor = { hidden = [8] }
+critic = { hidden = [8] }
+value = { hidden = [8] }
+[train]
+steps = 10
+batch_size = 16
+log_every = 5
+eval_every = 0
+eval_episodes = 1
+checkpoint_every = 10
+"#;
+
+fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn spec_text(base: &Path, extra: &str) -> String {
+    format!(
+        "base = {:?}\nmetric = \"score\"\nseeds = [0, 1]\n{extra}",
+        base.display().to_string()
+    )
+}
+
+#[test]
+fn expansion_is_deterministic_and_ids_depend_only_on_settings() {
+    let dir = Scratch::new("sweep", "expand");
+    let base = write(&dir, "base.toml", BASE);
+    let a = write(
+        &dir,
+        "a.toml",
+        &spec_text(
+            &base,
+            "[axes]\n\"train.batch_size\" = [16, 32]\n\"agent.config.expectile\" = { linspace = [0.7, 0.9, 3] }\n",
+        ),
+    );
+    // The same axes written in the other order.
+    let b = write(
+        &dir,
+        "b.toml",
+        &spec_text(
+            &base,
+            "[axes]\n\"agent.config.expectile\" = { linspace = [0.7, 0.9, 3] }\n\"train.batch_size\" = [16, 32]\n",
+        ),
+    );
+    let ta = LoadedSpec::load(&a).unwrap().trials().unwrap();
+    let tb = LoadedSpec::load(&b).unwrap().trials().unwrap();
+    assert_eq!(ta.len(), 2 * 3 * 2);
+    let ids =
+        |t: &[subgoal::sweep::spec::Trial]| t.iter().map(|t| t.id.clone()).collect::<Vec<_>>();
+    assert_eq!(
+        ids(&ta),
+        ids(&tb),
+        "axis order in the file does not change ids"
+    );
+    let unique: std::collections::BTreeSet<_> = ids(&ta).into_iter().collect();
+    assert_eq!(unique.len(), 12, "every trial has its own id");
+    // Seeds are innermost and land in train.seed; linspace hits both ends.
+    assert_eq!(ta[0].seed, 0);
+    assert_eq!(ta[1].seed, 1);
+    assert_eq!(ta[1].config["train"]["seed"].as_integer(), Some(1));
+    let expectiles: std::collections::BTreeSet<String> = ta
+        .iter()
+        .map(|t| t.settings["agent.config.expectile"].to_string())
+        .collect();
+    assert_eq!(
+        expectiles.into_iter().collect::<Vec<_>>(),
+        ["0.7", "0.8", "0.9"]
+    );
+    assert_eq!(
+        ta[0].setting_id(),
+        ta[1].setting_id(),
+        "seeds of one setting"
+    );
+
+    // Random search: the same seed draws the same settings; another seed others.
+    let random = |seed: u64| {
+        let p = write(
+            &dir,
+            &format!("r{seed}.toml"),
+            &spec_text(
+                &base,
+                &format!(
+                    "[random]\nbudget = 4\nseed = {seed}\n[random.axes]\n\"agent.config.beta\" = {{ log_uniform = [0.5, 10.0] }}\n\"train.batch_size\" = {{ choice = [8, 16] }}\n"
+                ),
+            ),
+        );
+        LoadedSpec::load(&p).unwrap().trials().unwrap()
+    };
+    let (r1, r2, r3) = (random(3), random(3), random(4));
+    assert_eq!(r1.len(), 8);
+    assert_eq!(ids(&r1), ids(&r2));
+    assert_ne!(ids(&r1), ids(&r3));
+    for t in &r1 {
+        let beta = t.settings["agent.config.beta"].as_float().unwrap();
+        assert!((0.5..=10.0).contains(&beta), "{beta}");
+    }
+
+    // Bad keys and values are found before anything runs, naming the trial and key.
+    let bad = write(
+        &dir,
+        "bad.toml",
+        &spec_text(&base, "[axes]\n\"agent.config.expectyle\" = [0.8]\n"),
+    );
+    let err = LoadedSpec::load(&bad)
+        .unwrap()
+        .trials()
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("expectyle"), "{err}");
+    let bad = write(
+        &dir,
+        "bad2.toml",
+        &spec_text(&base, "[axes]\n\"train.batch_size\" = [0]\n"),
+    );
+    let err = LoadedSpec::load(&bad)
+        .unwrap()
+        .trials()
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("batch_size"), "{err}");
+    let bad = write(&dir, "bad3.toml", &spec_text(&base, "bogus = 1\n"));
+    let err = LoadedSpec::load(&bad).unwrap_err().to_string();
+    assert!(err.contains("bogus"), "{err}");
+    // A plan sweep varies planner settings only.
+    let plan = write(
+        &dir,
+        "plan.toml",
+        "kind = \"plan\"\nrun = \"runs/x\"\nmetric = \"higoc.success_rate\"\n[axes]\n\"train.steps\" = [1]\n",
+    );
+    let err = LoadedSpec::load(&plan).unwrap_err().to_string();
+    assert!(err.contains("planner"), "{err}");
+}
+
+#[test]
+fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
+    let dir = Scratch::new("sweep", "local");
+    let base = write(&dir, "base.toml", BASE);
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &spec_text(
+            &base,
+            "[axes]\n\"train.batch_size\" = [8, 16]\n\"agent.config.expectile\" = [0.7, 0.9]\n",
+        ),
+    );
+    let out = dir.join("sweep");
+    let sweep = Sweep::create(&spec, &out).unwrap();
+    assert_eq!(sweep.trials.len(), 8);
+    let p = sweep.run_local(2, true).unwrap();
+    assert_eq!((p.done, p.failed, p.pending), (8, 0, 0));
+    let r = report::build(&sweep);
+    assert_eq!(r.rows.len(), 4);
+    assert!(r.missing.is_empty());
+    assert_eq!(r.rows.iter().filter(|row| row.best).count(), 1);
+    for row in &r.rows {
+        assert_eq!((row.seeds_done, row.seeds_total), (2, 2));
+        let (m, s) = row.metrics["score"];
+        assert!(m.is_finite() && s >= 0.0);
+    }
+    let best = r.rows.iter().find(|row| row.best).unwrap();
+    assert!(
+        r.rows
+            .iter()
+            .all(|row| row.metrics["score"].0 <= best.metrics["score"].0)
+    );
+    let files = r.write(&sweep).unwrap();
+    for name in ["report.md", "report.csv", "report.json"] {
+        assert!(out.join(name).exists(), "{name}");
+    }
+    let csv = std::fs::read_to_string(out.join("report.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 5, "header + one line per setting");
+    assert!(
+        files
+            .iter()
+            .any(|f| f.ends_with("plots/train_batch_size.png")),
+        "{files:?}"
+    );
+
+    // Rerunning finds every result and runs nothing; reopening the folder sees the same.
+    let stamp = |s: &Sweep| {
+        s.trials
+            .iter()
+            .map(|t| {
+                std::fs::metadata(s.trial_dir(t).join("result.json"))
+                    .unwrap()
+                    .modified()
+                    .unwrap()
+            })
+            .collect::<Vec<_>>()
+    };
+    let before = stamp(&sweep);
+    let again = Sweep::create(&spec, &out).unwrap();
+    assert!(again.pending().is_empty());
+    again.run_local(2, true).unwrap();
+    assert_eq!(stamp(&again), before);
+    let reopened = Sweep::open(&out).unwrap();
+    assert_eq!(reopened.progress().done, 8);
+}
+
+#[test]
+fn a_trial_killed_mid_run_is_rerun_alone() {
+    let dir = Scratch::new("sweep", "fault");
+    // Slow enough that the kill lands inside a trial: 1000 steps each, one job.
+    let base = write(
+        &dir,
+        "base.toml",
+        &BASE.replace("steps = 10\n", "steps = 1000\n"),
+    );
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &spec_text(&base, "[axes]\n\"train.batch_size\" = [8, 16]\n"),
+    );
+    let out = dir.join("sweep");
+    let bin = env!("CARGO_BIN_EXE_subgoal");
+    let mut child = std::process::Command::new(bin)
+        .args(["sweep", "run", "--jobs", "1", "--spec"])
+        .arg(&spec)
+        .arg("--out")
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once the first trial has finished and the second has started.
+    let sweep = loop {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        if let Ok(s) = Sweep::open(&out) {
+            let started = s
+                .trials
+                .iter()
+                .filter(|t| s.trial_dir(t).join("attempts.json").exists())
+                .count();
+            if s.progress().done == 1 && started == 2 {
+                break s;
+            }
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the sweep ended before it was killed"
+        );
+    };
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let p = sweep.progress();
+    assert!(p.done <= 2 && p.pending >= 1, "{p:?}");
+    // (trial, attempts before the rerun): the killed one has 1, the unstarted ones 0.
+    let killed: Vec<_> = sweep
+        .trials
+        .iter()
+        .filter_map(|t| match sweep.state(t) {
+            TrialState::Pending(a) => Some((t, a.attempts)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        killed.iter().filter(|(_, a)| *a == 1).count(),
+        1,
+        "one trial was killed"
+    );
+    let r = report::build(&sweep);
+    assert!(
+        r.missing
+            .iter()
+            .all(|m| m.reason.contains("interrupted") || m.reason == "not run"),
+        "{:?}",
+        r.missing
+    );
+    let done: Vec<_> = sweep
+        .trials
+        .iter()
+        .filter(|t| matches!(sweep.state(t), TrialState::Done(_)))
+        .map(|t| {
+            (
+                t.id.clone(),
+                std::fs::read(sweep.trial_dir(t).join("result.json")).unwrap(),
+            )
+        })
+        .collect();
+    // The rerun completes exactly the missing trials and leaves the finished one alone.
+    let again = Sweep::create(&spec, &out).unwrap();
+    assert_eq!(again.pending().len(), killed.len());
+    let p = again.run_local(1, true).unwrap();
+    assert_eq!((p.done, p.failed), (again.trials.len(), 0));
+    for (id, bytes) in done {
+        let t = again.trials.iter().find(|t| t.id == id).unwrap();
+        assert_eq!(
+            std::fs::read(again.trial_dir(t).join("result.json")).unwrap(),
+            bytes
+        );
+    }
+    for (t, before) in killed {
+        let TrialState::Done(_) = again.state(t) else {
+            panic!("trial {} was not completed", t.id)
+        };
+        let a: subgoal::sweep::Attempts = serde_json::from_str(
+            &std::fs::read_to_string(again.trial_dir(t).join("attempts.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(a.attempts, before + 1, "a killed attempt counts");
+    }
+}
+
+#[test]
+fn every_sweep_spec_in_configs_parses_and_train_specs_expand() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = root.join("configs/sweeps");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        let spec: subgoal::sweep::spec::SweepSpec =
+            toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        if spec.kind == subgoal::sweep::spec::SweepKind::Train {
+            // Paths in specs are relative to the repository root.
+            let cwd = std::env::current_dir().unwrap();
+            std::env::set_current_dir(root).unwrap();
+            let trials = LoadedSpec::load(&path).and_then(|s| s.trials());
+            std::env::set_current_dir(cwd).unwrap();
+            assert!(!trials.unwrap_or_else(|e| panic!("{e}")).is_empty());
+        }
+        n += 1;
+    }
+    assert!(n >= 2, "configs/sweeps holds the example specs");
+}
