@@ -94,7 +94,10 @@ pub fn run_slurm(sweep: &Sweep, quiet: bool) -> Result<Progress> {
         path: slurm_dir.clone(),
         source,
     })?;
-    let n = std::fs::read_dir(&slurm_dir).map_or(0, |d| d.count());
+    // Submission n of this sweep (1, 2, … across reruns): its list, script and logs.
+    let n = (1..)
+        .find(|i| !slurm_dir.join(format!("job-{i}.sbatch")).exists())
+        .expect("a free number");
     let list = slurm_dir.join(format!("pending-{n}.txt"));
     let ids: Vec<&str> = pending
         .iter()
