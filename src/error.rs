@@ -95,6 +95,11 @@ pub enum Error {
     )]
     NoWgpuAdapter { reason: String },
 
+    /// The GPU planner's device work failed after an adapter was opened (device request,
+    /// shader compilation, a buffer beyond the adapter's limits, a lost device).
+    #[error("wgpu: {message}; fix: {fix}")]
+    Gpu { message: String, fix: String },
+
     /// A batch, observation or goal array whose length does not match the agent's dims.
     #[error("{agent}: `{field}` has {got} values, expected {expected} ({what})")]
     AgentInput {

@@ -11,6 +11,7 @@ pub mod data;
 pub mod env;
 pub mod error;
 pub mod eval;
+pub mod gpu;
 pub mod higoc;
 pub mod nn;
 pub mod planner;

@@ -346,3 +346,31 @@ pub(crate) fn check_request(model: &PlannerModel, r: &PlanRequest) -> Result<()>
     }
     Ok(())
 }
+
+/// The planner backend for a device choice, and one sentence on what was chosen and why:
+/// `cpu` → [`cpu::CpuPlanner`]; `wgpu` → [`crate::gpu::WgpuPlanner`] on the best adapter (a
+/// software one where there is no GPU), or the `Err` that names the fix; `auto` → the wgpu
+/// backend on a real GPU adapter, else the CPU backend (a software adapter is never taken,
+/// and a GPU whose pipelines fail to build falls back too, saying so). Adapter choice is
+/// `crate::gpu::select`, which shares its probe and classification with `crate::nn::device`.
+pub fn backend_for(
+    choice: crate::nn::device::DeviceChoice,
+    model: &PlannerModel,
+) -> Result<(Box<dyn PlannerBackend>, String)> {
+    use crate::nn::device::DeviceChoice;
+    let selection = crate::gpu::select(choice)?;
+    let Some(ctx) = selection.context else {
+        return Ok((Box::new(cpu::CpuPlanner::new()), selection.reason));
+    };
+    match crate::gpu::WgpuPlanner::new(ctx, model) {
+        Ok(gpu) => Ok((Box::new(gpu), selection.reason)),
+        Err(e) if choice == DeviceChoice::Auto => Ok((
+            Box::new(cpu::CpuPlanner::new()),
+            format!(
+                "{}, but the wgpu planner did not start ({e}); using the CPU",
+                selection.reason
+            ),
+        )),
+        Err(e) => Err(e),
+    }
+}
