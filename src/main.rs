@@ -60,9 +60,12 @@ enum Command {
         /// Comma-separated: flat,higoc,distance-higoc (default: the run's planner.methods).
         #[arg(long, value_delimiter = ',')]
         methods: Option<Vec<String>>,
-        /// cpu | wgpu | auto (default: the run's train.device).
+        /// cpu | wgpu | auto for the low level (default: the run's train.device).
         #[arg(long)]
         device: Option<String>,
+        /// cpu | wgpu | auto for the CEM planner (auto: a real GPU, else the CPU).
+        #[arg(long, default_value = "cpu")]
+        planner_device: String,
         /// Seed of the episodes and plans (default: the run's train.seed).
         #[arg(long)]
         seed: Option<u64>,
@@ -244,6 +247,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             methods,
             device,
+            planner_device,
             seed,
             plots,
         } => {
@@ -256,6 +260,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 episodes,
                 methods,
                 device: device.map(|d| d.parse()).transpose()?,
+                planner_device: planner_device.parse()?,
                 seed,
                 plots,
                 quiet: false,

@@ -404,6 +404,31 @@ cem = { samples = 32, horizon = 3, iterations = 2 }
     // The table holds what the JSON holds.
     assert!(report.table().render().contains("plans/episode"));
 
+    // The same run planned on the WGSL backend (lavapipe in CI): `--planner-device wgpu`.
+    let gpu = plan_run(&PlanOptions {
+        run: run.clone(),
+        out: Some(dir.join("report-gpu")),
+        episodes: Some(1),
+        methods: Some(vec![Method::Higoc]),
+        planner_device: subgoal::nn::device::DeviceChoice::Wgpu,
+        quiet: true,
+        ..PlanOptions::default()
+    });
+    match gpu {
+        Ok(r) => {
+            assert_eq!(r.planner_backend, "wgpu");
+            assert!(r.rows[0].plans_per_episode >= 12.0);
+        }
+        Err(e) => {
+            let msg = e.to_string();
+            assert!(
+                msg.contains("mesa-vulkan-drivers") || msg.contains("adapter"),
+                "{msg}"
+            );
+            eprintln!("skipped the wgpu planner run: {msg}");
+        }
+    }
+
     // A resumed run reuses its CVAE; a changed [cvae] section is an error naming the fix.
     let changed = std::fs::read_to_string(&config)
         .unwrap()

@@ -23,14 +23,14 @@ use crate::data::{Dataset, GoalSpace};
 use crate::env::EnvSpec;
 use crate::error::{Error, Result};
 use crate::nn::device::{DeviceChoice, resolve_device};
-use crate::planner::PlannerModel;
-use crate::planner::cpu::CpuPlanner;
+use crate::planner::{PlannerBackend, PlannerModel};
 use crate::train::checkpoint;
 use crate::train::config::ExperimentConfig;
 use burn::tensor::Device;
 use control::{ControlConfig, Method, evaluate_methods};
 use cvae::{CvaeConfig, HostCvae, SubgoalCvae, train_cvae};
 use report::PlanReport;
+use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 
 /// The CVAE checkpoint folder inside a run.
@@ -120,6 +120,8 @@ pub struct PlanOptions {
     pub episodes: Option<usize>,
     pub methods: Option<Vec<Method>>,
     pub device: Option<DeviceChoice>,
+    /// Where the planner runs: cpu (default) | wgpu | auto.
+    pub planner_device: DeviceChoice,
     /// Seed of the evaluation episodes and plans (default: the run's seed).
     pub seed: Option<u64>,
     /// Path plots per method.
@@ -144,14 +146,21 @@ pub struct HigocRun {
     pub model: PlannerModel,
     /// The env evaluated on (the run's, or another with the same dims).
     pub env: String,
+    /// The planner backend (built once: GPU pipelines and weights stay on the device).
+    backend: RefCell<Box<dyn PlannerBackend>>,
+    /// Which backend and why (`--planner-device`).
+    pub backend_reason: String,
 }
 
 impl HigocRun {
     /// Loads `run`'s checkpoint and CVAE for evaluation on `env` (default: the run's env).
+    /// `device` runs the low level (default: the run's `train.device`), `planner_device`
+    /// the planner (cpu | wgpu | auto).
     pub fn open(
         run: &Path,
         env: Option<&str>,
         device: Option<DeviceChoice>,
+        planner_device: DeviceChoice,
         quiet: bool,
     ) -> Result<Self> {
         let cfg_path = run.join("config.toml");
@@ -190,11 +199,14 @@ impl HigocRun {
             spec_env.spec(),
             mean_observation(&ds),
         )?;
+        let (backend, backend_reason) = crate::planner::backend_for(planner_device, &model)?;
         Ok(Self {
             env: spec_env.spec().name.to_string(),
             cfg,
             agent,
             model,
+            backend: RefCell::new(backend),
+            backend_reason,
         })
     }
 
@@ -203,14 +215,15 @@ impl HigocRun {
         self.cfg.planner.clone().unwrap_or_default()
     }
 
-    /// Compares `control.methods` with the CPU planner; `seed` picks the episodes and plans.
+    /// Compares `control.methods` with the run's planner backend; `seed` picks the episodes
+    /// and plans.
     pub fn evaluate(&self, control: &ControlConfig, seed: u64, quiet: bool) -> Result<PlanReport> {
-        let mut backend = CpuPlanner::new();
+        let mut backend = self.backend.borrow_mut();
         let results = evaluate_methods(
             &self.env,
             self.agent.as_ref(),
             Some(&self.model),
-            &mut backend,
+            backend.as_mut(),
             control,
             crate::train::runner::eval_seed(seed),
             quiet,
@@ -219,7 +232,7 @@ impl HigocRun {
             &self.env,
             self.agent.name(),
             seed,
-            crate::planner::PlannerBackend::name(&backend),
+            backend.name(),
             results,
         ))
     }
@@ -227,7 +240,16 @@ impl HigocRun {
 
 /// Loads the run's low level and CVAE, compares the methods, writes the report.
 pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
-    let run = HigocRun::open(&opts.run, opts.env.as_deref(), opts.device, opts.quiet)?;
+    let run = HigocRun::open(
+        &opts.run,
+        opts.env.as_deref(),
+        opts.device,
+        opts.planner_device,
+        opts.quiet,
+    )?;
+    if !opts.quiet {
+        eprintln!("planner: {}", run.backend_reason);
+    }
     let mut control = run.control();
     if let Some(n) = opts.episodes {
         control.episodes = n;

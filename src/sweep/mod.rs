@@ -230,7 +230,13 @@ impl Sweep {
     /// Loads the shared run of a plan sweep.
     pub fn open_plan_run(&self) -> Result<Option<HigocRun>> {
         match (&self.spec.spec.kind, &self.spec.spec.run) {
-            (SweepKind::Plan, Some(run)) => Ok(Some(HigocRun::open(run, None, None, true)?)),
+            (SweepKind::Plan, Some(run)) => Ok(Some(HigocRun::open(
+                run,
+                None,
+                None,
+                crate::nn::device::DeviceChoice::Cpu,
+                true,
+            )?)),
             _ => Ok(None),
         }
     }
