@@ -12,6 +12,7 @@ use subgoal::agents::bc::{Bc, BcConfig, BcLoss};
 use subgoal::agents::bcq::{Bcq, BcqConfig};
 use subgoal::agents::cql::{Cql, CqlConfig};
 use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::td3::{Td3, Td3Config};
 use subgoal::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use subgoal::agents::{Agent, AgentDims, Batch};
 use subgoal::nn::mlp::MlpConfig;
@@ -78,6 +79,15 @@ fn cases() -> Vec<(&'static str, Make)> {
                 ..Td3BcConfig::default()
             };
             Box::new(Td3Bc::new(c, d, n, &Device::flex()).unwrap())
+        }),
+        ("td3", |d, n, seed| {
+            let c = Td3Config {
+                actor: tiny(),
+                critic: tiny(),
+                seed,
+                ..Td3Config::default()
+            };
+            Box::new(Td3::new(c, d, n, &Device::flex()).unwrap())
         }),
         ("cql", |d, n, seed| {
             Box::new(Cql::new(cql_config(seed), d, n, &Device::flex()).unwrap())

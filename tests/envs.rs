@@ -30,6 +30,7 @@ fn every_env_resets_and_steps_with_its_dims() {
         ("antmaze-umaze", 29, 8),
         ("antmaze-medium", 29, 8),
         ("antmaze-large", 29, 8),
+        ("hiro-antmaze", 29, 8),
     ];
     assert_eq!(expected.len(), ENV_NAMES.len());
     let mut rng = SmallRng::seed_from_u64(3);

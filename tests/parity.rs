@@ -106,4 +106,5 @@ parity! {
     maze2d_umaze_wall => "maze2d-umaze-wall.json",
     antmaze_umaze_wall => "antmaze-umaze-wall.json",
     antmaze_umaze_goal => "antmaze-umaze-goal.json",
+    hiro_antmaze => "hiro-antmaze.json",
 }

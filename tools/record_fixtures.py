@@ -467,7 +467,12 @@ ANTMAZE = [
 ANT_FRAME_SKIP = 5  # d4rl.locomotion.ant.AntEnv: mujoco_env.MujocoEnv.__init__(self, file_path, 5)
 
 
-def rollout_antmaze(model, qpos0, qvel0, actions, goal):
+def sparse_goal_reward(dist):
+    """D4RL antmaze (reward_type='sparse', eval=True): 1 and done within 0.5 of the goal."""
+    return (1.0 if dist <= 0.5 else 0.0), bool(dist <= 0.5)
+
+
+def rollout_antmaze(model, qpos0, qvel0, actions, goal, score=sparse_goal_reward):
     data = mujoco.MjData(model)
     mujoco.mj_resetData(model, data)
     set_state(model, data, qpos0, qvel0)
@@ -488,8 +493,7 @@ def rollout_antmaze(model, qpos0, qvel0, actions, goal):
         for _ in range(ANT_FRAME_SKIP):
             mujoco.mj_step(model, data)
         dist = np.linalg.norm(data.qpos[:2] - goal)  # get_xy() = qpos[:2]
-        reward = 1.0 if dist <= 0.5 else 0.0  # reward_type='sparse'
-        done = bool(dist <= 0.5)  # eval=True: episode ends when the goal is reached
+        reward, done = score(dist)
         out["obs"].append(f64list(get_obs()))
         out["rewards"].append(reward)
         out["terminated"].append(done)
@@ -574,6 +578,42 @@ def record_antmaze():
     return fixtures
 
 
+# HIRO's Ant Maze (hiro-antmaze): D4RL's ant in the U-maze at HIRO's size scaling 8, the
+# XML from D4RL's own MazeEnv generator; reward -||xy - (0, 16)||, no termination.
+HIRO_TARGET = np.array([0.0, 16.0])
+
+
+def record_hiro_antmaze():
+    name = "hiro-antmaze"
+    xml, _ = antmaze_xml(MAZE_ENV.U_MAZE, maze_size_scaling=8.0, maze_height=0.5)
+    write_xml(name, xml)
+    model = mujoco.MjModel.from_xml_string(xml)
+    assert (model.nq, model.nv, model.nu) == (15, 14, 8)
+    rng = np.random.default_rng(0)
+    qpos0 = model.qpos0.copy() + rng.uniform(-0.1, 0.1, size=model.nq)
+    qvel0 = rng.standard_normal(model.nv) * 0.1
+    actions = f32_exact(np.random.default_rng(1).uniform(-1.0, 1.0, size=(T, model.nu)))
+    roll, _ = rollout_antmaze(model, qpos0, qvel0, actions, HIRO_TARGET,
+                              score=lambda dist: (-float(dist), False))
+    fx = {
+        "env": name,
+        "reference": f"d4rl {D4RL_VERSION} MazeEnv XML (U_MAZE, maze_size_scaling 8) with HIRO's "
+                     f"Ant Maze reward -||xy - (0, 16)||, no termination, mujoco {MUJOCO_VERSION}",
+        "mujoco": MUJOCO_VERSION,
+        "model_xml": f"tests/fixtures/env/{name}.xml",
+        "maze_map": "d4rl.locomotion.maze_env.U_MAZE",
+        "maze_size_scaling": 8.0, "maze_height": 0.5,
+        "qpos0": f64list(qpos0), "qvel0": f64list(qvel0),
+        "action_rule": f"default_rng(1).uniform(-1, 1, ({T}, 8)); state: model qpos0 + "
+                       "default_rng(0).uniform(-0.1, 0.1, 15), then .standard_normal(14) * 0.1",
+        "actions": roll.pop("actions"),
+    }
+    fx.update(roll)
+    fx["timestep"] = float(model.opt.timestep)
+    fx["frame_skip"] = ANT_FRAME_SKIP
+    return {name: fx}
+
+
 def check_antmaze_wall(model, fx):
     """Sanity: replay the wall rollout and make sure ant geoms touched the wall block
     block_1_0 and the torso never crossed its face (x = -2)."""
@@ -602,6 +642,7 @@ def main():
         fixtures[name] = record_locomotion(name, env_id, asset, scale)
     fixtures.update(record_maze2d())
     fixtures.update(record_antmaze())
+    fixtures.update(record_hiro_antmaze())
     for name, fx in fixtures.items():
         write_json(name, fx)
         summarise(name, fx)

@@ -3,6 +3,9 @@
 //! - [`bc`]: behaviour cloning (MSE or Gaussian NLL).
 //! - [`iql`]: Implicit Q-Learning (Kostrikov et al. 2021), CORL defaults.
 //! - [`td3_bc`]: TD3+BC (Fujimoto & Gu 2021).
+//! - [`td3`]: online TD3 (Fujimoto et al. 2018), also HIRO's two levels.
+//! - [`hiro`]: HIRO (Nachum et al. 2018), two TD3 levels with off-policy goal correction;
+//!   trained online by `train::online`, not through the flat trait.
 //!
 //! Every agent takes host-side [`Batch`]es (row-major `f32`), does one gradient step per
 //! [`Agent::update`], and returns [`Metrics`] that stay on the device until read: reading is
@@ -22,8 +25,10 @@ pub mod awr;
 pub mod bc;
 pub mod bcq;
 pub mod cql;
+pub mod hiro;
 pub mod iql;
 pub mod registry;
+pub mod td3;
 pub mod td3_bc;
 
 use crate::error::{Error, Result};

@@ -147,4 +147,5 @@ registry! {
     "cql" => super::cql::Cql, super::cql::CqlConfig;
     "bcq" => super::bcq::Bcq, super::bcq::BcqConfig;
     "awr" => super::awr::Awr, super::awr::AwrConfig;
+    "td3" => super::td3::Td3, super::td3::Td3Config;
 }

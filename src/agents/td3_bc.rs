@@ -16,7 +16,8 @@
 //! - L_π(φ) = −λ·E_D[Q_θ1(s, π_φ(s))] + E_D[(π_φ(s) − a)²]
 //! - θ'_i ← (1 − τ)θ'_i + τθ_i, φ' ← (1 − τ)φ' + τφ   (τ = 0.005)
 //!
-//! Implementation notes:
+//! Implementation notes (the networks, update schedule, noise streams and checkpoint layout
+//! are `td3::Td3Core`, shared with online TD3, which differs only in its actor loss):
 //! - Independent work runs on two threads (`rayon::join`): the target y beside the online
 //!   Q forward, π(s) beside the critic step, and the critic's Polyak update beside the actor
 //!   step. burn's autodiff keeps disjoint graphs apart, and many of an update's small
@@ -32,27 +33,15 @@
 //! - The step counter is incremented before the delay test, as in the reference code, so the
 //!   first actor update happens on the second step.
 
-use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, ensemble_mse,
-    load_module, mse, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
-    upload_act_inputs, write_checkpoint, write_meta,
-};
+use super::td3::{Td3Core, Td3Hyper};
+use super::{Agent, AgentDims, Batch, CheckpointMeta, Metrics, mse, read_meta};
 use crate::error::{Error, Result};
-use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
-use crate::nn::policy::DeterministicPolicy;
-use crate::nn::polyak::{polyak_update, target_copy};
-use crate::nn::tensor2;
-use burn::module::Module;
-use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
-use rand::SeedableRng;
-use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "td3_bc";
 
@@ -103,40 +92,30 @@ impl Default for Td3BcConfig {
 
 impl Td3BcConfig {
     pub fn check(&self) -> Result<()> {
-        let bad = |key: &'static str, value: String, message: &str| {
-            Err(Error::AgentConfig {
+        if !(self.alpha >= 0.0 && self.alpha.is_finite()) {
+            return Err(Error::AgentConfig {
                 agent: NAME,
-                key,
-                value,
-                message: message.into(),
-            })
-        };
-        if !(0.0..=1.0).contains(&self.discount) {
-            return bad("discount", self.discount.to_string(), "must lie in [0, 1]");
+                key: "alpha",
+                value: self.alpha.to_string(),
+                message: "must be a finite value ≥ 0".into(),
+            });
         }
-        if !(self.tau > 0.0 && self.tau <= 1.0) {
-            return bad("tau", self.tau.to_string(), "must lie in (0, 1]");
-        }
-        if self.policy_freq == 0 {
-            return bad("policy_freq", "0".into(), "must be at least 1");
-        }
-        for (key, v) in [
-            ("alpha", self.alpha),
-            ("policy_noise", self.policy_noise),
-            ("noise_clip", self.noise_clip),
-            ("expl_noise", self.expl_noise),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return bad(key, v.to_string(), "must be a finite value ≥ 0");
-            }
-        }
-        for (key, lr) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr)] {
-            if !(lr > 0.0 && lr.is_finite()) {
-                return bad(key, lr.to_string(), "learning rates must be positive");
-            }
-        }
+        self.hyper().check(NAME)?;
         self.actor.check(NAME, "actor")?;
         self.critic.check(NAME, "critic")
+    }
+
+    fn hyper(&self) -> Td3Hyper {
+        Td3Hyper {
+            discount: self.discount,
+            tau: self.tau,
+            policy_noise: self.policy_noise,
+            noise_clip: self.noise_clip,
+            policy_freq: self.policy_freq,
+            expl_noise: self.expl_noise,
+            actor_lr: self.actor_lr,
+            critic_lr: self.critic_lr,
+        }
     }
 }
 
@@ -150,24 +129,8 @@ pub fn td3_bc_actor_loss(q: Tensor<1>, pi: Tensor<2>, actions: Tensor<2>, alpha:
 /// The TD3+BC agent.
 pub struct Td3Bc {
     config: Td3BcConfig,
-    dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    /// Autodiff device the networks train on.
-    train: Device,
-    actor: Slot<DeterministicPolicy>,
-    target_actor: Slot<DeterministicPolicy>,
-    critic: Slot<QEnsemble>,
-    target_critic: Slot<QEnsemble>,
-    actor_optim: Adam,
-    critic_optim: Adam,
-    steps: u64,
-    rng: SmallRng,
-    act_rng: Mutex<SmallRng>,
+    core: Td3Core,
 }
-
-const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
-const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
 
 impl Td3Bc {
     pub fn new(
@@ -177,33 +140,15 @@ impl Td3Bc {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let actor =
-            DeterministicPolicy::new(obs_dim, goal_dim, act_dim, &config.actor, &train, &mut rng);
-        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
-        Ok(Self {
-            rng: SmallRng::seed_from_u64(config.seed ^ TRAIN_STREAM),
-            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
-            target_actor: Slot::new(target_copy(&actor)),
-            target_critic: Slot::new(target_copy(&critic)),
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
-            config,
+        let core = Td3Core::new(
             dims,
             norm,
-            inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            actor_optim: Adam::new(&train),
-            critic_optim: Adam::new(&train),
-            steps: 0,
-        })
+            &config.actor,
+            &config.critic,
+            config.seed,
+            device,
+        )?;
+        Ok(Self { config, core })
     }
 
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
@@ -218,7 +163,7 @@ impl Td3Bc {
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.critic
+        &self.core.critic
     }
 }
 
@@ -228,176 +173,51 @@ impl Agent for Td3Bc {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.core.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.core.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        let c = &self.config;
-        let (rows, act_dim) = (batch.batch_size, self.dims.act_dim);
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        // The target-policy noise of update k comes from a stream seeded by (seed, k), the
-        // same stream `load` restores, so a resumed run draws exactly the noise it would have.
-        self.rng = SmallRng::seed_from_u64(c.seed ^ TRAIN_STREAM ^ self.steps);
-        self.steps += 1;
-        let actor_turn = self.steps % c.policy_freq == 0;
-        let noise = normal_noise(
-            &mut self.rng,
-            rows,
-            act_dim,
-            c.policy_noise as f32,
-            Some(c.noise_clip as f32),
-        );
-        let noise = tensor2(&noise, rows, act_dim, &self.inner);
-
-        let (actor, actor_optim, target_actor) = (
-            &mut self.actor,
-            &mut self.actor_optim,
-            &mut self.target_actor,
-        );
-        let (critic, critic_optim, target_critic) = (
-            &mut self.critic,
-            &mut self.critic_optim,
-            &mut self.target_critic,
-        );
-        let b = &b;
-
-        // Critic step, with the target y and the online Q forward on two threads; alongside
-        // it, π(s) for the actor step (the actor loss needs the updated critic, π does not).
-        let ((critic_loss, q_mean), pi) = rayon::join(
-            || {
-                let (y, qs) = rayon::join(
-                    || {
-                        let next_action =
-                            (target_actor.forward(b.next_obs.clone(), b.goals.clone()) + noise)
-                                .clamp(-1.0, 1.0);
-                        let target_q =
-                            target_critic.min(b.next_obs.clone(), b.goals.clone(), next_action);
-                        b.rewards.clone() + b.masks.clone() * target_q.mul_scalar(c.discount)
-                    },
-                    || critic.forward(b.obs.clone(), b.goals.clone(), b.actions.clone()),
-                );
-                let loss = ensemble_mse(qs.clone(), y);
-                let mut grads = loss.backward();
-                let g = GradientsParams::from_module(&mut grads, &**critic);
-                drop(grads);
-                critic.replace_with(|m| critic_optim.step(c.critic_lr, m, g));
-                (loss, qs.mean())
-            },
-            || actor_turn.then(|| actor.forward(b.obs.clone(), b.goals.clone())),
-        );
-
-        let mut m = Metrics::default();
-        m.push("critic_loss", critic_loss);
-        m.push("q_mean", q_mean);
-
-        // Delayed actor step through the updated critic's Q1, and the target updates (the
-        // critic's target runs beside the actor step).
-        if let Some(pi) = pi {
-            let critic = &**critic;
-            let ((), (actor_loss, bc_mse, pi_q_mean)) = rayon::join(
-                || target_critic.replace_with(|t| polyak_update(t, critic, c.tau)),
-                || {
-                    let q = critic.head_frozen(0, b.obs.clone(), b.goals.clone(), pi.clone());
-                    let loss = td3_bc_actor_loss(q.clone(), pi.clone(), b.actions.clone(), c.alpha);
-                    let mut grads = loss.backward();
-                    let g = GradientsParams::from_module(&mut grads, &**actor);
-                    drop(grads);
-                    actor.replace_with(|m| actor_optim.step(c.actor_lr, m, g));
-                    target_actor.replace_with(|t| polyak_update(t, &**actor, c.tau));
-                    (loss, mse(pi, b.actions.clone()), q.mean())
-                },
-            );
-            m.push("actor_loss", actor_loss);
-            m.push("bc_mse", bc_mse);
-            m.push("pi_q_mean", pi_q_mean);
-        }
-        Ok(m)
-    }
-
-    fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        super::export_policy_value(&self.norm, &self.actor.net, self.dims.act_dim, &self.critic)
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (rows, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let mut actions = self.actor.valid().forward(obs, goals);
-        if !deterministic && self.config.expl_noise > 0.0 {
-            let noise = {
-                let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-                normal_noise(
-                    &mut *rng,
-                    rows,
-                    self.dims.act_dim,
-                    self.config.expl_noise as f32,
-                    None,
-                )
-            };
-            actions =
-                (actions + tensor2(&noise, rows, self.dims.act_dim, &self.inner)).clamp(-1.0, 1.0);
-        }
-        read_actions(actions)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        write_checkpoint(dir, |tmp| {
-            let meta = CheckpointMeta::new(
-                NAME,
-                self.dims,
-                self.steps,
-                self.config.seed,
-                &self.config,
-                &self.norm,
-            );
-            write_meta(tmp, &meta)?;
-            save_module(&*self.actor, tmp, "actor.bpk")?;
-            save_module(&*self.target_actor, tmp, "target_actor.bpk")?;
-            save_module(&*self.critic, tmp, "critic.bpk")?;
-            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            self.actor_optim
-                .save_moments(&*self.actor, &tmp.join("actor.adam"))?;
-            self.critic_optim
-                .save_moments(&*self.critic, &tmp.join("critic.adam"))?;
-            Ok(())
+        let (h, alpha) = (self.config.hyper(), self.config.alpha);
+        self.core.update(NAME, &h, batch, None, &|q, pi, actions| {
+            let loss = td3_bc_actor_loss(q, pi.clone(), actions.clone(), alpha);
+            (loss, vec![("bc_mse", mse(pi, actions))])
         })
     }
 
+    fn export_value(&self) -> Result<crate::planner::ValueModel> {
+        super::export_policy_value(
+            &self.core.norm,
+            &self.core.actor.net,
+            self.core.dims.act_dim,
+            &self.core.critic,
+        )
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        self.core
+            .act(NAME, self.config.expl_noise, obs, goals, deterministic)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.core.save(NAME, &self.config, dir)
+    }
+
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let meta: CheckpointMeta<Td3BcConfig> = read_meta(dir, NAME, Some(self.dims))?;
-        same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
-        same_arch(dir, "critic", &self.config.critic, &meta.config.critic)?;
-        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
-        let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
-        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
-        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        // Everything is read before anything is replaced: a failed load changes nothing.
-        let (mut actor_optim, mut critic_optim) = (Adam::new(&self.train), Adam::new(&self.train));
-        actor_optim.load_moments(&actor, &dir.join("actor.adam"))?;
-        critic_optim.load_moments(&critic, &dir.join("critic.adam"))?;
-        self.actor = Slot::new(actor);
-        self.target_actor = Slot::new(target_actor);
-        self.critic = Slot::new(critic);
-        self.target_critic = Slot::new(target_critic);
-        (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
-        self.norm = meta.normalizer;
-        self.steps = meta.steps;
-        self.rng = SmallRng::seed_from_u64(self.config.seed ^ TRAIN_STREAM ^ self.steps);
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        self.core.load::<Td3BcConfig>(
+            NAME,
+            dir,
+            |c| (&c.actor, &c.critic),
+            &self.config.actor,
+            &self.config.critic,
+        )?;
         Ok(())
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![
-            ("actor", param_norm(&*self.actor)),
-            ("target_actor", param_norm(&*self.target_actor)),
-            ("critic", param_norm(&*self.critic)),
-            ("target_critic", param_norm(&*self.target_critic)),
-        ]
+        self.core.param_norms()
     }
 }

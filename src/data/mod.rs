@@ -7,6 +7,7 @@
 //!   the reports behind `subgoal dataset info` / `subgoal dataset filter`.
 //! - `relabel`: goal space, TDM (seed 000 eq. 2) and sparse rewards, the CVAE goal codec.
 //! - `sampler`: uniform, goal-relabeled (with noisy goals, eq. 3) and subgoal-pair samplers.
+//! - `replay`: the ring replay buffer of the online learners (TD3, HIRO).
 //! - `h5`: shared HDF5 reading/writing helpers.
 
 pub mod collect;
@@ -15,6 +16,7 @@ pub mod dataset;
 mod h5;
 pub mod minari;
 pub mod relabel;
+pub mod replay;
 pub mod sampler;
 pub mod stats;
 

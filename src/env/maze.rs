@@ -217,13 +217,25 @@ pub fn maze2d_xml(grid: &MazeGrid) -> String {
 /// antmaze's MJCF: D4RL's ant model with one 4 × 4 × 2 m box per wall cell appended to the
 /// worldbody, as D4RL's `MazeEnv` does (size scaling 4, maze height 0.5).
 pub fn antmaze_xml(ant_xml: &str, grid: &MazeGrid) -> Option<String> {
+    ant_arena_xml(ant_xml, grid, MazeFrame::ANTMAZE, 1.0)
+}
+
+/// The ant model with one box per wall cell of `grid` in `frame` (cells `frame.scale` wide),
+/// `2 · half_height` tall, appended to the worldbody. D4RL's antmaze is scale 4 and half-height
+/// 1; HIRO's Ant Maze (`hiro_antmaze.rs`) is scale 8.
+pub fn ant_arena_xml(
+    ant_xml: &str,
+    grid: &MazeGrid,
+    frame: MazeFrame,
+    half_height: f64,
+) -> Option<String> {
     let close = ant_xml.rfind("</worldbody>")?;
     let mut blocks = String::new();
-    let frame = MazeFrame::ANTMAZE;
+    let half = frame.scale / 2.0;
     for (r, c) in grid.wall_cells() {
         let [x, y] = frame.cell_center((r, c));
         blocks.push_str(&format!(
-            "    <geom name=\"block_{r}_{c}\" pos=\"{x:.6} {y:.6} 1.000000\" size=\"2.000000 2.000000 1.000000\" type=\"box\" contype=\"1\" conaffinity=\"1\" rgba=\"0.7 0.5 0.3 1.0\"/>\n"
+            "    <geom name=\"block_{r}_{c}\" pos=\"{x:.6} {y:.6} {half_height:.6}\" size=\"{half:.6} {half:.6} {half_height:.6}\" type=\"box\" contype=\"1\" conaffinity=\"1\" rgba=\"0.7 0.5 0.3 1.0\"/>\n"
         ));
     }
     let mut xml = String::with_capacity(ant_xml.len() + blocks.len());

@@ -35,6 +35,7 @@ macro_rules! sim_state_methods {
 
 pub mod antmaze;
 pub mod assets;
+pub mod hiro_antmaze;
 pub mod locomotion;
 pub mod maze;
 pub mod maze2d;
@@ -205,6 +206,7 @@ pub const ENV_NAMES: &[&str] = &[
     "antmaze-umaze",
     "antmaze-medium",
     "antmaze-large",
+    "hiro-antmaze",
 ];
 
 /// Builds an environment by name. D4RL-style suffixes (`-v2`, `-diverse`, `-play`, `-dense`)
@@ -226,6 +228,9 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
         return Ok(Box::new(antmaze::AntMaze::new(
             maze::MazeLayout::from_name(layout).unwrap(),
         )?));
+    }
+    if canonical == hiro_antmaze::NAME {
+        return Ok(Box::new(hiro_antmaze::HiroAntMaze::new()?));
     }
     unreachable!("ENV_NAMES and make() disagree on {canonical}")
 }

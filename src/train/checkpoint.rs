@@ -50,11 +50,21 @@ pub fn checkpoint_dir(run: &Path) -> Option<PathBuf> {
 
 /// Saves the agent and the train state as `run/checkpoint/`.
 pub fn save(run: &Path, agent: &dyn Agent, state: &TrainState) -> Result<PathBuf> {
+    save_with(run, |dir| agent.save(dir), state)
+}
+
+/// [`save`] for any learner: `save_into` writes the learner's files into the folder it is
+/// given (the online HIRO agent is not a flat `Agent`).
+pub fn save_with(
+    run: &Path,
+    save_into: impl FnOnce(&Path) -> Result<()>,
+    state: &TrainState,
+) -> Result<PathBuf> {
     let staging = run.join(".checkpoint.new");
     let old = run.join(".checkpoint.old");
     let dir = run.join("checkpoint");
     let _ = std::fs::remove_dir_all(&staging);
-    agent.save(&staging)?;
+    save_into(&staging)?;
     let text = serde_json::to_string_pretty(state).map_err(|e| Error::Checkpoint {
         path: staging.join(TRAIN_STATE_FILE),
         key: "train_state".into(),

@@ -23,6 +23,23 @@
 //! steps = 100000
 //! ```
 //!
+//! Online runs (TD3, HIRO; `train::online`) have an `[online]` section instead of
+//! `[dataset]` and `[agent]`:
+//!
+//! ```toml
+//! [env]
+//! name = "hiro-antmaze"
+//!
+//! [online]
+//! algorithm = "hiro"             # td3 | hiro
+//! [online.hiro]                  # agents::hiro::HiroConfig ([online.td3]: Td3Config)
+//! goal_dims = [0, 1]
+//! goal_bounds = [10.0]
+//!
+//! [train]
+//! steps = 2000000                # env steps
+//! ```
+//!
 //! One seed (`train.seed`) drives everything: the agent's `seed` (unless `[agent.config]`
 //! sets one), the batch stream (batch k is drawn with a sampler seeded from (seed, k)), the
 //! dataset collection (unless `collect.seed` is set) and the evaluation episodes.
@@ -33,6 +50,7 @@ use crate::error::{Error, Result};
 use crate::higoc::control::ControlConfig;
 use crate::higoc::cvae::CvaeConfig;
 use crate::nn::device::DeviceChoice;
+use crate::train::online::OnlineSection;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -40,8 +58,15 @@ use std::path::{Path, PathBuf};
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
     pub env: EnvSection,
+    /// Offline runs only (an `[online]` run collects its own data).
+    #[serde(default, skip_serializing_if = "DatasetSection::is_empty")]
     pub dataset: DatasetSection,
+    /// Offline runs only (an `[online]` run's agent is `[online.td3]` / `[online.hiro]`).
+    #[serde(default, skip_serializing_if = "AgentSection::is_empty")]
     pub agent: AgentSection,
+    /// Online training (TD3, HIRO): see `train::online`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub online: Option<OnlineSection>,
     #[serde(default)]
     pub sampler: SamplerSection,
     #[serde(default)]
@@ -73,6 +98,12 @@ pub struct DatasetSection {
     pub collect: Option<CollectSection>,
 }
 
+impl DatasetSection {
+    pub fn is_empty(&self) -> bool {
+        self.path.is_none() && self.collect.is_none()
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CollectSection {
@@ -85,13 +116,19 @@ pub struct CollectSection {
     pub noise: Option<f64>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentSection {
     pub kind: String,
     /// The agent's own config table; checked by its serde struct.
     #[serde(default)]
     pub config: toml::Table,
+}
+
+impl AgentSection {
+    pub fn is_empty(&self) -> bool {
+        self.kind.is_empty() && self.config.is_empty()
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -168,6 +205,16 @@ fn toml_err(path: &Path, text: &str, e: &toml::de::Error, fix: &str) -> Error {
     }
 }
 
+/// The line of the `[section]` header in `text`, if written there.
+fn section_line(text: &str, section: &str) -> Option<usize> {
+    text.lines()
+        .position(|l| {
+            let t = l.trim();
+            t.starts_with('[') && t.trim_start_matches('[').trim_end_matches(']').trim() == section
+        })
+        .map(|i| i + 1)
+}
+
 /// The line of `key = …` inside the `[section]` table of `text`, if written there.
 fn key_line(text: &str, section: &str, key: &str) -> Option<usize> {
     let mut inside = false;
@@ -199,9 +246,24 @@ impl ExperimentConfig {
                 path,
                 text,
                 &e,
-                "remove or correct the key; sections: env, dataset, agent, sampler, train",
+                "remove or correct the key; sections: env, dataset, agent, sampler, train, online",
             )
         })?;
+        if cfg.online.is_some() {
+            cfg.check_online(text, path)?;
+            return Ok(cfg);
+        }
+        if cfg.agent.is_empty() {
+            return Err(Error::Config {
+                path: path.to_path_buf(),
+                line: None,
+                message: "no [agent] section".into(),
+                fix: format!(
+                    "add `[agent]` with `kind = ` one of {} (offline), or an `[online]` section",
+                    registry::KINDS.join(", ")
+                ),
+            });
+        }
         match registry::check_in_file(&cfg.agent.kind, text) {
             None => {
                 return Err(Error::Config {
@@ -360,6 +422,105 @@ impl ExperimentConfig {
         Ok(())
     }
 
+    /// The checks of an `[online]` run: no dataset or agent sections, a known env, positive
+    /// counts, the agent config valid, and every seed from `train.seed`.
+    fn check_online(&self, text: &str, path: &Path) -> Result<()> {
+        let err = |section: &str, key: &str, message: String, fix: &str| Error::Config {
+            path: path.to_path_buf(),
+            line: key_line(text, section, key).or_else(|| section_line(text, section)),
+            message: format!("`{section}.{key}`: {message}"),
+            fix: fix.to_string(),
+        };
+        let online = self.online.as_ref().expect("online run");
+        if !self.dataset.is_empty() {
+            return Err(err(
+                "dataset",
+                "path",
+                "an [online] run collects its own data".into(),
+                "remove the [dataset] section (or the [online] one for offline training)",
+            ));
+        }
+        if !self.agent.is_empty() {
+            return Err(err(
+                "agent",
+                "kind",
+                "an [online] run takes its agent from [online.td3] / [online.hiro]".into(),
+                "remove the [agent] section; set `algorithm` in [online]",
+            ));
+        }
+        let name = crate::env::canonical_name(&self.env.name).ok_or_else(|| {
+            err(
+                "env",
+                "name",
+                format!("unknown environment `{}`", self.env.name),
+                &format!("use one of: {}", crate::env::ENV_NAMES.join(", ")),
+            )
+        })?;
+        let t = &self.train;
+        for (key, v) in [
+            ("steps", t.steps),
+            ("log_every", t.log_every),
+            ("checkpoint_every", t.checkpoint_every),
+            ("batch_size", t.batch_size as u64),
+            ("eval_episodes", t.eval_episodes as u64),
+        ] {
+            if v == 0 {
+                return Err(err(
+                    "train",
+                    key,
+                    "must be at least 1".into(),
+                    "use a positive value",
+                ));
+            }
+        }
+        if t.seed > i64::MAX as u64 {
+            return Err(err(
+                "train",
+                "seed",
+                "does not fit TOML's integers".into(),
+                "use a seed below 2^63",
+            ));
+        }
+        for (section, seed) in [
+            ("online.td3", online.td3.seed),
+            ("online.hiro", online.hiro.seed),
+        ] {
+            if seed != 0 && seed != t.seed {
+                return Err(err(
+                    section,
+                    "seed",
+                    format!(
+                        "is {seed}, but an online run's seeds all come from train.seed ({})",
+                        t.seed
+                    ),
+                    "remove it and set `seed` in [train]",
+                ));
+            }
+        }
+        let obs_dim = crate::env::make(name)?.spec().obs_dim;
+        online.check(obs_dim).map_err(|(key, message, fix)| {
+            let section = match key.as_str() {
+                "td3" | "hiro" => format!("online.{key}"),
+                _ => "online".to_string(),
+            };
+            let key = if section == "online" {
+                key
+            } else {
+                "seed".into()
+            };
+            Error::Config {
+                path: path.to_path_buf(),
+                line: key_line(text, &section, &key).or_else(|| section_line(text, &section)),
+                message: if section == "online" {
+                    format!("`online.{key}`: {message}")
+                } else {
+                    format!("[{section}]: {message}")
+                },
+                fix,
+            }
+        })
+    }
+
     /// The agent config with the run's seed filled in (unless the file sets one).
     pub fn agent_table(&self) -> toml::Value {
         let mut table = self.agent.config.clone();
@@ -372,7 +533,10 @@ impl ExperimentConfig {
     /// This config with every default written out (agent config included), as TOML.
     pub fn resolved_toml(&self) -> Result<String> {
         let mut full = self.clone();
-        if let toml::Value::Table(t) =
+        if let Some(o) = &mut full.online {
+            // Record the seeds the run really uses (all from train.seed).
+            (o.td3.seed, o.hiro.seed) = (self.train.seed, self.train.seed);
+        } else if let toml::Value::Table(t) =
             registry::resolve_config(&self.agent.kind, self.agent_table())?
         {
             full.agent.config = t;

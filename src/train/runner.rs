@@ -8,6 +8,8 @@
 //! checking that the metrics and parameter norms are finite, so a checkpoint on disk is
 //! always a good one. At the end: training-curve PNGs in `plots/`.
 //!
+//! A config with an `[online]` section (TD3, HIRO) is handed to `train::online`.
+//!
 //! A config with a `[cvae]` section (HiGOC) first trains the subgoal CVAE into `RUN/cvae`
 //! (or loads it from there on a resumed run); its decoder makes the sampler's noisy goals.
 
@@ -227,13 +229,13 @@ fn truncate_metrics(path: &Path, keep: u64) -> Result<()> {
     crate::report::write_atomic(path, kept.as_bytes())
 }
 
-struct MetricsLog {
+pub(crate) struct MetricsLog {
     file: std::fs::File,
     path: PathBuf,
 }
 
 impl MetricsLog {
-    fn open(path: &Path) -> Result<Self> {
+    pub(crate) fn open(path: &Path) -> Result<Self> {
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -245,14 +247,14 @@ impl MetricsLog {
         })
     }
 
-    fn write(&mut self, value: &serde_json::Value) -> Result<()> {
+    pub(crate) fn write(&mut self, value: &serde_json::Value) -> Result<()> {
         writeln!(self.file, "{value}")
             .and_then(|()| self.file.flush())
             .map_err(io(&self.path))
     }
 }
 
-fn eval_line(step: u64, r: &EvalReport) -> serde_json::Value {
+pub(crate) fn eval_line(step: u64, r: &EvalReport) -> serde_json::Value {
     serde_json::json!({
         "step": step,
         "kind": "eval",
@@ -316,6 +318,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     }
     if let Some(d) = opts.device {
         cfg.train.device = d;
+    }
+    if cfg.online.is_some() {
+        return super::online::train_online(opts, cfg);
     }
     let start = state.as_ref().map_or(0, |s| s.step);
     if let Some(s) = &state
@@ -589,7 +594,6 @@ pub fn eval_run(
     })?;
     let cfg = ExperimentConfig::load(&run.join("config.toml"))?;
     let chosen = resolve_device(device.unwrap_or(cfg.train.device))?;
-    let agent = registry::load_checkpoint(&dir, &chosen.device)?;
     let n = episodes.unwrap_or(cfg.train.eval_episodes);
     if n == 0 {
         return Err(run_err(
@@ -598,6 +602,10 @@ pub fn eval_run(
             "evaluate at least one episode",
         ));
     }
+    if cfg.online.is_some() {
+        return super::online::eval_online_run(run, &cfg, n, &chosen.device);
+    }
+    let agent = registry::load_checkpoint(&dir, &chosen.device)?;
     evaluate(
         agent.as_ref(),
         &cfg.env.name,

@@ -1,0 +1,117 @@
+//! Env-steps/s of the full online training loop (rollout + updates) for TD3 and for HIRO,
+//! and where the time goes: acting and env stepping vs gradient updates, both measured in the
+//! same run by `train::online::run_steps`' timers.
+//!
+//! Setup per learner: inverted-pendulum is too cheap to matter, so the bench uses the env
+//! HIRO was built for, `hiro-antmaze` (obs 29, act 8; one copy on one host thread), with each
+//! algorithm's paper shapes: TD3 256-256, batch 256; HIRO both levels 300-300, batch 100, c = 10,
+//! 10-candidate correction, one high update per 10 low updates. `WARM` random steps fill
+//! the buffers, then `STEPS` timed steps with one update per env step.
+//!
+//! Printed: env steps/s of the loop, updates/s, and `[ratio]` lines: the env's share of the
+//! loop (rollout time / total) and HIRO's loop rate against TD3's. A pure-env baseline
+//! (random actions, no learner) runs first in the same process, so the ratio of each loop to
+//! it is the slow-down learning costs. Run with `cargo bench --bench online_train`.
+
+use burn::tensor::Device;
+use std::time::Instant;
+use subgoal::agents::hiro::{Hiro, HiroConfig};
+use subgoal::agents::td3::Td3Config;
+use subgoal::env::vector::VecEnv;
+use subgoal::train::online::{
+    HiroLearner, OnlineLearner, OnlineSection, OnlineTiming, Td3Learner, run_steps,
+};
+
+const ENV: &str = "hiro-antmaze";
+const WARM: u64 = 2_000;
+const STEPS: u64 = 3_000;
+
+fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, OnlineTiming) {
+    let online = OnlineSection {
+        warmup: WARM,
+        ..OnlineSection::default()
+    };
+    let mut venv = VecEnv::new(ENV, 1, 1, 0).unwrap();
+    let mut timing = OnlineTiming::default();
+    let tick = |_: &mut dyn OnlineLearner, _: u64, latest: &mut Vec<_>| {
+        latest.clear();
+        Ok(())
+    };
+    run_steps(
+        learner,
+        &mut venv,
+        &online,
+        batch,
+        0,
+        WARM,
+        &mut timing,
+        tick,
+        |_, _, _, _| Ok(()),
+    )
+    .unwrap();
+    let mut timing = OnlineTiming::default();
+    let t0 = Instant::now();
+    run_steps(
+        learner,
+        &mut venv,
+        &online,
+        batch,
+        WARM,
+        WARM + STEPS,
+        &mut timing,
+        tick,
+        |_, _, _, _| Ok(()),
+    )
+    .unwrap();
+    let secs = t0.elapsed().as_secs_f64();
+    let rate = STEPS as f64 / secs;
+    println!(
+        "{name}: {rate:.1} env steps/s of the full loop ({} updates, {:.1} updates/s); rollout {:.2} s, updates {:.2} s",
+        timing.updates,
+        timing.updates as f64 / secs,
+        timing.rollout.as_secs_f64(),
+        timing.update.as_secs_f64()
+    );
+    let total = (timing.rollout + timing.update).as_secs_f64();
+    println!(
+        "[ratio] {name} env (rollout) share of the loop: {:.3} (updates {:.3})",
+        timing.rollout.as_secs_f64() / total,
+        timing.update.as_secs_f64() / total
+    );
+    (rate, timing)
+}
+
+fn main() {
+    subgoal::nn::device::tune_host_allocator();
+    let device = Device::flex();
+    // Baseline: the env alone under random actions, through the same loop with no updates.
+    let mut venv = VecEnv::new(ENV, 1, 1, 0).unwrap();
+    let t0 = Instant::now();
+    let mut actions = vec![0.0f32; 8];
+    for k in 0..STEPS as usize {
+        for (j, a) in actions.iter_mut().enumerate() {
+            *a = (((k * 8 + j) * 2_654_435_761) % 2001) as f32 / 1000.0 - 1.0;
+        }
+        venv.step(&actions).unwrap();
+    }
+    let env_rate = STEPS as f64 / t0.elapsed().as_secs_f64();
+    println!("baseline: {env_rate:.0} env steps/s ({ENV}, random actions, no learner)");
+
+    let mut td3 = Td3Learner::new(Td3Config::default(), 29, 8, 1_000_000, 0, &device).unwrap();
+    let (td3_rate, _) = measure("td3", &mut td3, 256);
+    let hiro_cfg = HiroConfig {
+        goal_dims: (0..15).collect(),
+        goal_bounds: vec![
+            10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3,
+        ],
+        ..HiroConfig::default()
+    };
+    let mut hiro = HiroLearner::new(Hiro::new(hiro_cfg, 29, 8, &device).unwrap());
+    let (hiro_rate, _) = measure("hiro", &mut hiro, 100);
+    println!("[ratio] td3 loop vs env alone: {:.4}", td3_rate / env_rate);
+    println!(
+        "[ratio] hiro loop vs env alone: {:.4}",
+        hiro_rate / env_rate
+    );
+    println!("[ratio] hiro loop vs td3 loop: {:.3}", hiro_rate / td3_rate);
+}

@@ -1,0 +1,849 @@
+//! The online training loop behind `subgoal train` for configs with an `[online]` section:
+//! TD3 alone, or HIRO (`agents::hiro`), learning from its own rollouts.
+//!
+//! ```toml
+//! [env]
+//! name = "inverted-pendulum"
+//!
+//! [online]
+//! algorithm = "hiro"     # td3 | hiro
+//! warmup = 10000         # env steps of uniformly random actions before the policy acts
+//! envs = 1               # env copies stepped together (host threads: `threads`)
+//! [online.hiro]          # agents::hiro::HiroConfig (levels in [online.hiro.low/high])
+//! goal_bounds = [1.0]
+//!
+//! [train]
+//! steps = 200000         # env steps in all (all copies together)
+//! ```
+//!
+//! Per iteration: every copy acts (random during warm-up, else the policy plus its
+//! exploration noise), the copies step in parallel on host threads ([`VecEnv`], auto-reset),
+//! the transitions go into the replay buffer(s), and once `warmup` env steps are done,
+//! `updates_per_step` gradient updates follow per env step. `train.batch_size`,
+//! `train.log_every`, `train.eval_every` and `train.checkpoint_every` count in env steps;
+//! `train.normalize_obs` does not apply (there is no dataset to take statistics from: inputs
+//! are raw, as in the TD3 and HIRO reference code). One seed (`train.seed`) drives the
+//! agents, the replay sampling, the random warm-up actions and the rollout resets.
+//!
+//! `metrics.jsonl` gets one `episode` line per finished training episode (its return, length
+//! and, in goal envs, final success), `train` lines with the last update's metrics and the
+//! throughput, and `eval` lines (deterministic policy, fixed episodes; success = the final
+//! state is a success, HIRO's Ant Maze criterion). At the end: a checkpoint
+//! (`RUN/checkpoint/`, the agent plus `train_state.json`), the training-curve PNGs of every
+//! series and `plots/reward_per_episode.png` (return against episode number, seed 001's plot).
+//! Online runs do not resume: the replay buffers are not checkpointed.
+
+use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
+use super::config::ExperimentConfig;
+use super::runner::{MetricsLog, TrainOptions, TrainSummary, eval_line, headline, write_plots};
+use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout};
+use crate::agents::td3::{Td3, Td3Config};
+use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
+use crate::data::replay::{ReplayBuffer, Transition};
+use crate::env::vector::{VecEnv, episode_seed};
+use crate::error::{Error, Result};
+use crate::eval::{EvalReport, mean_std, normalized_score, to_env_actions};
+use crate::nn::device::resolve_device;
+use crate::nn::normalizer::InputNormalizer;
+use burn::tensor::Device;
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Which learner an online run trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnlineAlgorithm {
+    /// Flat TD3 (`[online.td3]`).
+    #[default]
+    Td3,
+    /// HIRO (`[online.hiro]`).
+    Hiro,
+}
+
+impl OnlineAlgorithm {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Td3 => "td3",
+            Self::Hiro => "hiro",
+        }
+    }
+}
+
+/// The `[online]` section.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineSection {
+    pub algorithm: OnlineAlgorithm,
+    /// Env copies stepped together; each iteration adds `envs` env steps.
+    pub envs: usize,
+    /// Host threads for the copies (0: one per core).
+    pub threads: usize,
+    /// Env steps of uniformly random actions (goals too, for HIRO) before the policy acts
+    /// and the updates start.
+    pub warmup: u64,
+    /// Gradient updates per env step once the warm-up is over.
+    pub updates_per_step: usize,
+    /// TD3's replay capacity (HIRO's buffers are `low_buffer` / `high_buffer`).
+    pub buffer_size: usize,
+    pub td3: Td3Config,
+    pub hiro: HiroConfig,
+}
+
+impl Default for OnlineSection {
+    fn default() -> Self {
+        Self {
+            algorithm: OnlineAlgorithm::Td3,
+            envs: 1,
+            threads: 1,
+            warmup: 10_000,
+            updates_per_step: 1,
+            buffer_size: 1_000_000,
+            td3: Td3Config::default(),
+            hiro: HiroConfig::default(),
+        }
+    }
+}
+
+impl OnlineSection {
+    /// Errors as `(key, message, fix)` for the config layer to place in the file.
+    pub fn check(&self, obs_dim: usize) -> std::result::Result<(), (String, String, String)> {
+        for (key, v) in [
+            ("envs", self.envs),
+            ("updates_per_step", self.updates_per_step),
+            ("buffer_size", self.buffer_size),
+        ] {
+            if v == 0 {
+                return Err((
+                    key.into(),
+                    "must be at least 1".into(),
+                    "use a positive value".into(),
+                ));
+            }
+        }
+        let agent = match self.algorithm {
+            OnlineAlgorithm::Td3 => self.td3.check(),
+            OnlineAlgorithm::Hiro => self.hiro.resolve(obs_dim).map(|_| ()),
+        };
+        agent.map_err(|e| {
+            let section = self.algorithm.name();
+            (
+                section.into(),
+                e.to_string(),
+                format!("see the [online.{section}] keys (src/agents/{section}.rs)"),
+            )
+        })
+    }
+}
+
+/// What the online loop drives: a learner acting in every env copy and learning from what
+/// they return.
+pub trait OnlineLearner {
+    fn name(&self) -> &'static str;
+    /// Actions `[n, act_dim]` in [−1, 1] for the copies' current `obs`.
+    fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>>;
+    /// Stores the step every copy just took: `obs` before it, the `actions`, and `venv`
+    /// after it (outcomes; `final_obs` where an episode ended).
+    fn observe(&mut self, obs: &[f32], actions: &[f32], venv: &VecEnv) -> Result<()>;
+    /// One update; its metrics per part (a name prefix, "" for a flat agent), empty while
+    /// the buffers are empty.
+    fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>>;
+    /// A deterministic policy for `n` fresh copies.
+    fn policy(&self, n: usize) -> Box<dyn RolloutPolicy + '_>;
+    fn save(&self, dir: &Path) -> Result<()>;
+    fn param_norms(&self) -> Vec<(&'static str, f32)>;
+    /// Extra values for the `train` metrics line.
+    fn extra_metrics(&self) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
+}
+
+/// A (possibly stateful) policy over env copies, for evaluation.
+pub trait RolloutPolicy {
+    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>>;
+    /// Called after each env step, with the obs the actions were chosen on.
+    fn after_step(&mut self, _obs: &[f32], _venv: &VecEnv) {}
+}
+
+/// Each copy's s_{t+1}: the current obs, or the final obs where the episode just ended.
+pub fn next_observations(venv: &VecEnv) -> Vec<f32> {
+    let d = venv.obs_dim();
+    let mut next = venv.obs.clone();
+    for i in 0..venv.len() {
+        if venv.done(i) {
+            next[i * d..(i + 1) * d].copy_from_slice(&venv.final_obs[i * d..(i + 1) * d]);
+        }
+    }
+    next
+}
+
+/// Flat TD3 with its replay buffer.
+pub struct Td3Learner {
+    pub agent: Td3,
+    buffer: ReplayBuffer,
+    rng: SmallRng,
+    batch: Batch,
+    next_goals: Vec<f32>,
+}
+
+impl Td3Learner {
+    pub fn new(
+        config: Td3Config,
+        obs_dim: usize,
+        act_dim: usize,
+        buffer_size: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let dims = AgentDims {
+            obs_dim,
+            act_dim,
+            goal_dim: 0,
+        };
+        Ok(Self {
+            agent: Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?,
+            buffer: ReplayBuffer::new(buffer_size, dims, episode_seed(seed, 11, 0))?,
+            rng: SmallRng::seed_from_u64(episode_seed(seed, 12, 0)),
+            batch: Batch::default(),
+            next_goals: Vec::new(),
+        })
+    }
+}
+
+struct AgentPolicy<'a>(&'a dyn Agent);
+
+impl RolloutPolicy for AgentPolicy<'_> {
+    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
+        self.0.act(obs, None, true)
+    }
+}
+
+impl OnlineLearner for Td3Learner {
+    fn name(&self) -> &'static str {
+        "td3"
+    }
+
+    fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>> {
+        if random {
+            let n = obs.len() / self.agent.dims().obs_dim * self.agent.dims().act_dim;
+            return Ok((0..n).map(|_| self.rng.random_range(-1.0..=1.0)).collect());
+        }
+        self.agent.act(obs, None, false)
+    }
+
+    fn observe(&mut self, obs: &[f32], actions: &[f32], venv: &VecEnv) -> Result<()> {
+        let (o, a) = (venv.obs_dim(), venv.act_dim());
+        let next = next_observations(venv);
+        for i in 0..venv.len() {
+            let out = venv.outcomes[i];
+            self.buffer.push(Transition {
+                obs: &obs[i * o..(i + 1) * o],
+                action: &actions[i * a..(i + 1) * a],
+                reward: out.reward,
+                next_obs: &next[i * o..(i + 1) * o],
+                mask: if out.terminated { 0.0 } else { 1.0 },
+                goal: None,
+                next_goal: None,
+            })?;
+        }
+        Ok(())
+    }
+
+    fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>> {
+        if self.buffer.is_empty() {
+            return Ok(Vec::new());
+        }
+        self.buffer
+            .sample_into(batch_size, &mut self.batch, &mut self.next_goals)?;
+        Ok(vec![("", self.agent.update(&self.batch)?)])
+    }
+
+    fn policy(&self, _n: usize) -> Box<dyn RolloutPolicy + '_> {
+        Box::new(AgentPolicy(&self.agent))
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.agent.save(dir)
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        self.agent.param_norms()
+    }
+}
+
+/// HIRO with its training rollout state.
+pub struct HiroLearner {
+    pub agent: Hiro,
+    rollout: Option<HiroRollout>,
+}
+
+impl HiroLearner {
+    pub fn new(agent: Hiro) -> Self {
+        Self {
+            agent,
+            rollout: None,
+        }
+    }
+}
+
+struct HiroPolicy<'a> {
+    agent: &'a Hiro,
+    rollout: HiroRollout,
+    rng: SmallRng,
+}
+
+impl RolloutPolicy for HiroPolicy<'_> {
+    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
+        self.agent.act_with(
+            &mut self.rollout,
+            obs,
+            ActMode::Deterministic,
+            &mut self.rng,
+        )
+    }
+
+    fn after_step(&mut self, obs: &[f32], venv: &VecEnv) {
+        let done: Vec<bool> = (0..venv.len()).map(|i| venv.done(i)).collect();
+        self.agent
+            .advance(&mut self.rollout, obs, &next_observations(venv), &done);
+    }
+}
+
+impl OnlineLearner for HiroLearner {
+    fn name(&self) -> &'static str {
+        "hiro"
+    }
+
+    fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>> {
+        let n = obs.len() / self.agent.obs_dim();
+        let mut r = match self.rollout.take() {
+            Some(r) => r,
+            None => self.agent.rollout(n),
+        };
+        let mode = if random {
+            ActMode::Random
+        } else {
+            ActMode::Explore
+        };
+        let out = self.agent.act(&mut r, obs, mode);
+        self.rollout = Some(r);
+        out
+    }
+
+    fn observe(&mut self, obs: &[f32], actions: &[f32], venv: &VecEnv) -> Result<()> {
+        let mut r = self
+            .rollout
+            .take()
+            .unwrap_or_else(|| self.agent.rollout(venv.len()));
+        let n = venv.len();
+        let rewards: Vec<f32> = venv.outcomes.iter().map(|o| o.reward).collect();
+        let terminated: Vec<bool> = venv.outcomes.iter().map(|o| o.terminated).collect();
+        let done: Vec<bool> = (0..n).map(|i| venv.done(i)).collect();
+        let next = next_observations(venv);
+        let out = self
+            .agent
+            .observe(&mut r, obs, actions, &rewards, &next, &terminated, &done);
+        self.rollout = Some(r);
+        out
+    }
+
+    fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>> {
+        Ok(match self.agent.update(batch_size)? {
+            None => Vec::new(),
+            Some((low, None)) => vec![("low_", low)],
+            Some((low, Some(high))) => vec![("low_", low), ("high_", high)],
+        })
+    }
+
+    fn policy(&self, n: usize) -> Box<dyn RolloutPolicy + '_> {
+        Box::new(HiroPolicy {
+            agent: &self.agent,
+            rollout: self.agent.rollout(n),
+            rng: SmallRng::seed_from_u64(0),
+        })
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.agent.save(dir)
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        self.agent.param_norms()
+    }
+
+    fn extra_metrics(&self) -> Vec<(&'static str, f64)> {
+        let s = self.agent.stats();
+        let (lo, hi) = self.agent.buffer_lens();
+        vec![
+            ("high_updates", s.high_updates as f64),
+            ("correction_kept_original", s.kept_original),
+            ("correction_took_delta", s.took_delta),
+            ("low_buffer", lo as f64),
+            ("high_buffer", hi as f64),
+        ]
+    }
+}
+
+/// Builds the learner an `[online]` section names for `env` (obs / act dims).
+pub fn build_learner(
+    online: &OnlineSection,
+    obs_dim: usize,
+    act_dim: usize,
+    seed: u64,
+    device: &Device,
+) -> Result<Box<dyn OnlineLearner>> {
+    Ok(match online.algorithm {
+        OnlineAlgorithm::Td3 => Box::new(Td3Learner::new(
+            Td3Config {
+                seed,
+                ..online.td3.clone()
+            },
+            obs_dim,
+            act_dim,
+            online.buffer_size,
+            seed,
+            device,
+        )?),
+        OnlineAlgorithm::Hiro => Box::new(HiroLearner::new(Hiro::new(
+            HiroConfig {
+                seed,
+                ..online.hiro.clone()
+            },
+            obs_dim,
+            act_dim,
+            device,
+        )?)),
+    })
+}
+
+/// Runs `episodes` episodes (one per env copy) with `policy`; success is the final state's.
+pub fn evaluate_policy(
+    policy: &mut dyn RolloutPolicy,
+    env: &str,
+    episodes: usize,
+    threads: usize,
+    seed: u64,
+) -> Result<EvalReport> {
+    let mut venv = VecEnv::new(env, episodes.max(1), threads, seed)?;
+    let n = venv.len();
+    let spec = venv.envs()[0].spec().clone();
+    let mut returns = vec![0.0f64; n];
+    let mut lengths = vec![0usize; n];
+    let mut success = vec![false; n];
+    let mut done = vec![false; n];
+    for _ in 0..spec.max_episode_steps + 1 {
+        if done.iter().all(|&d| d) {
+            break;
+        }
+        let obs = venv.obs.clone();
+        let mut actions = policy.act(&obs)?;
+        to_env_actions(&spec, &mut actions);
+        venv.step(&actions)?;
+        policy.after_step(&obs, &venv);
+        for i in 0..n {
+            if done[i] {
+                continue;
+            }
+            let out = venv.outcomes[i];
+            returns[i] += out.reward as f64;
+            lengths[i] += 1;
+            success[i] = out.success == Some(true);
+            done[i] = venv.done(i);
+        }
+    }
+    let (return_mean, return_std) = mean_std(&returns);
+    let scores: Option<Vec<f64>> = returns
+        .iter()
+        .map(|&r| normalized_score(spec.name, r))
+        .collect();
+    let (score_mean, score_std) = match scores.as_deref().map(mean_std) {
+        Some((m, s)) => (Some(m), Some(s)),
+        None => (None, None),
+    };
+    Ok(EvalReport {
+        env: spec.name.to_string(),
+        episodes: n,
+        return_mean,
+        return_std,
+        score_mean,
+        score_std,
+        success_rate: spec
+            .goal
+            .as_ref()
+            .map(|_| success.iter().filter(|&&s| s).count() as f64 / n as f64),
+        mean_length: lengths.iter().sum::<usize>() as f64 / n as f64,
+        returns,
+    })
+}
+
+/// Where an online run's time went.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct OnlineTiming {
+    /// Acting (policy forwards) and env stepping, and storing transitions.
+    pub rollout: Duration,
+    /// Gradient updates (including HIRO's correction and metric readbacks).
+    pub update: Duration,
+    /// Evaluation episodes.
+    pub eval: Duration,
+    pub env_steps: u64,
+    pub updates: u64,
+}
+
+fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
+    Error::Run {
+        path: run.to_path_buf(),
+        message: message.into(),
+        fix: fix.into(),
+    }
+}
+
+/// The latest update metrics of each part (prefix), kept until read.
+pub type LatestMetrics = Vec<(&'static str, Metrics)>;
+
+/// Steps `learner` through `steps` env steps of `venv` (warm-up, rollouts, updates), calling
+/// `on_episode(env_step, return, length, success)` per finished episode and `on_tick` after
+/// every iteration with the env steps so far and the latest metrics of each part (which it
+/// may drain). What the CLI loop and the bench share.
+pub fn run_steps(
+    learner: &mut dyn OnlineLearner,
+    venv: &mut VecEnv,
+    online: &OnlineSection,
+    batch_size: usize,
+    start: u64,
+    steps: u64,
+    timing: &mut OnlineTiming,
+    mut on_tick: impl FnMut(&mut dyn OnlineLearner, u64, &mut LatestMetrics) -> Result<()>,
+    mut on_episode: impl FnMut(u64, f64, usize, Option<bool>) -> Result<()>,
+) -> Result<u64> {
+    let n = venv.len();
+    let mut returns = vec![0.0f64; n];
+    let mut lengths = vec![0usize; n];
+    let mut step = start;
+    let mut latest: LatestMetrics = Vec::new();
+    let spec = venv.envs()[0].spec().clone();
+    while step < steps {
+        let t0 = Instant::now();
+        let obs = venv.obs.clone();
+        let random = step < online.warmup;
+        let actions = learner.act(&obs, random)?;
+        let mut env_actions = actions.clone();
+        to_env_actions(&spec, &mut env_actions);
+        venv.step(&env_actions)?;
+        learner.observe(&obs, &actions, venv)?;
+        step += n as u64;
+        for i in 0..n {
+            let out = venv.outcomes[i];
+            returns[i] += out.reward as f64;
+            lengths[i] += 1;
+            if venv.done(i) {
+                on_episode(step, returns[i], lengths[i], out.success)?;
+                (returns[i], lengths[i]) = (0.0, 0);
+            }
+        }
+        let t1 = Instant::now();
+        timing.rollout += t1 - t0;
+        if step >= online.warmup {
+            for _ in 0..n * online.updates_per_step {
+                let parts = learner.update(batch_size)?;
+                if !parts.is_empty() {
+                    timing.updates += 1;
+                }
+                for (prefix, m) in parts {
+                    latest.retain(|(p, _)| *p != prefix);
+                    latest.push((prefix, m));
+                }
+            }
+        }
+        timing.update += t1.elapsed();
+        timing.env_steps = step;
+        on_tick(learner, step, &mut latest)?;
+    }
+    Ok(step)
+}
+
+fn check_finite(values: &MetricValues, step: u64, ckpt: &Option<PathBuf>) -> Result<()> {
+    if let Some((name, v)) = values.0.iter().find(|(_, v)| !v.is_finite()) {
+        return Err(Error::NonFinite {
+            metric: name.to_string(),
+            step,
+            value: *v,
+            checkpoint: ckpt.clone(),
+        });
+    }
+    Ok(())
+}
+
+/// Saves `learner` as `RUN/checkpoint/` with `train_state.json`, atomically.
+fn save_checkpoint(run: &Path, learner: &dyn OnlineLearner, state: &TrainState) -> Result<PathBuf> {
+    if let Some((name, v)) = learner
+        .param_norms()
+        .into_iter()
+        .find(|(_, v)| !v.is_finite())
+    {
+        return Err(Error::NonFinite {
+            metric: format!("‖{name}‖ (parameter norm)"),
+            step: state.step,
+            value: v,
+            checkpoint: None,
+        });
+    }
+    super::checkpoint::save_with(run, |dir| learner.save(dir), state)
+}
+
+/// `subgoal train` for a config with `[online]`; see the module docs.
+pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainSummary> {
+    let run = opts.out.clone();
+    let online = cfg.online.clone().expect("dispatched on [online]");
+    if opts.resume {
+        return Err(run_err(
+            &run,
+            "--resume: online runs cannot be resumed (their replay buffers are not checkpointed)",
+            "start a new run with another --out",
+        ));
+    }
+    if super::checkpoint::checkpoint_dir(&run).is_some() {
+        return Err(run_err(
+            &run,
+            "this run folder already has a checkpoint",
+            "choose another --out",
+        ));
+    }
+    std::fs::create_dir_all(&run).map_err(|source| Error::Io {
+        path: run.clone(),
+        source,
+    })?;
+    crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
+    let t = cfg.train.clone();
+    let chosen = resolve_device(t.device)?;
+    let mut venv = VecEnv::new(
+        &cfg.env.name,
+        online.envs,
+        online.threads,
+        episode_seed(t.seed, 13, 0),
+    )?;
+    let mut learner = build_learner(
+        &online,
+        venv.obs_dim(),
+        venv.act_dim(),
+        t.seed,
+        &chosen.device,
+    )?;
+    let metrics_path = run.join("metrics.jsonl");
+    let _ = std::fs::remove_file(&metrics_path);
+    let log = std::cell::RefCell::new(MetricsLog::open(&metrics_path)?);
+    let bar = if opts.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(t.steps)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} env steps {per_sec} eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    let name = online.algorithm.name();
+    bar.set_message(format!("{name} online on {}", chosen.backend));
+    let episodes = std::cell::RefCell::new(Vec::<f64>::new());
+    let mut timing = OnlineTiming::default();
+    let mut best: Option<(f64, u64)> = None;
+    let mut last_eval: Option<EvalReport> = None;
+    let mut last_ckpt: Option<PathBuf> = None;
+    let (mut next_log, mut next_eval, mut next_ckpt) =
+        (t.log_every, t.eval_every, t.checkpoint_every);
+    let mut window = (Instant::now(), 0u64);
+    let stop = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
+    let every = |x: u64| x.max(1);
+    let mut eval_time = Duration::ZERO;
+    let final_step = {
+        let on_episode = |step: u64, ret: f64, len: usize, success: Option<bool>| {
+            episodes.borrow_mut().push(ret);
+            let mut line = serde_json::json!({
+                "step": step, "kind": "episode", "return": ret, "length": len,
+            });
+            if let Some(s) = success {
+                line["success"] = serde_json::json!(s);
+            }
+            log.borrow_mut().write(&line)
+        };
+        let on_tick = |learner: &mut dyn OnlineLearner, step: u64, latest: &mut LatestMetrics| {
+            let last = step >= stop;
+            if step >= next_log || last {
+                if !latest.is_empty() {
+                    let (t0, s0) = window;
+                    let mut line = serde_json::Map::new();
+                    line.insert("step".into(), step.into());
+                    line.insert("kind".into(), "train".into());
+                    for (prefix, m) in latest.drain(..) {
+                        let values = m.read()?;
+                        check_finite(&values, step, &last_ckpt)?;
+                        for (k, v) in &values.0 {
+                            line.insert(format!("{prefix}{k}"), serde_json::json!(*v));
+                        }
+                    }
+                    for (k, v) in learner.extra_metrics() {
+                        line.insert(k.into(), serde_json::json!(v));
+                    }
+                    line.insert(
+                        "env_steps_per_s".into(),
+                        serde_json::json!(
+                            (step - s0) as f64 / t0.elapsed().as_secs_f64().max(1e-9)
+                        ),
+                    );
+                    log.borrow_mut().write(&serde_json::Value::Object(line))?;
+                    window = (Instant::now(), step);
+                }
+                let eps = episodes.borrow();
+                let recent = &eps[eps.len().saturating_sub(10)..];
+                if !recent.is_empty() {
+                    bar.set_message(format!(
+                        "{name} return(last {}) {:.1}",
+                        recent.len(),
+                        recent.iter().sum::<f64>() / recent.len() as f64
+                    ));
+                }
+                while next_log <= step {
+                    next_log += every(t.log_every);
+                }
+            }
+            if (t.eval_every > 0 && step >= next_eval) || last {
+                let e0 = Instant::now();
+                let mut policy = learner.policy(t.eval_episodes);
+                let r = evaluate_policy(
+                    policy.as_mut(),
+                    &cfg.env.name,
+                    t.eval_episodes,
+                    t.eval_threads,
+                    super::runner::eval_seed(t.seed),
+                )?;
+                drop(policy);
+                log.borrow_mut().write(&eval_line(step, &r))?;
+                let h = headline(&r);
+                if best.is_none_or(|(b, _)| h > b) {
+                    best = Some((h, step));
+                }
+                last_eval = Some(r);
+                while t.eval_every > 0 && next_eval <= step {
+                    next_eval += t.eval_every;
+                }
+                eval_time += e0.elapsed();
+            }
+            if step >= next_ckpt || last {
+                let state = TrainState {
+                    format: TRAIN_STATE_FORMAT,
+                    step,
+                    seed: t.seed,
+                    best_score: best.map(|b| b.0),
+                    best_step: best.map(|b| b.1),
+                    optimizer_state: chosen.backend == "cpu",
+                };
+                last_ckpt = Some(save_checkpoint(&run, &*learner, &state)?);
+                while next_ckpt <= step {
+                    next_ckpt += every(t.checkpoint_every);
+                }
+            }
+            bar.set_position(step.min(t.steps));
+            Ok(())
+        };
+        run_steps(
+            learner.as_mut(),
+            &mut venv,
+            &online,
+            t.batch_size,
+            0,
+            stop,
+            &mut timing,
+            on_tick,
+            on_episode,
+        )?
+    };
+    timing.eval = eval_time;
+    bar.finish_and_clear();
+    // Where the time went (rollout vs updates vs evaluation), beside the metrics.
+    let text = serde_json::to_string_pretty(&serde_json::json!({
+        "env_steps": timing.env_steps,
+        "updates": timing.updates,
+        "rollout_s": timing.rollout.as_secs_f64(),
+        "update_s": timing.update.as_secs_f64(),
+        "eval_s": timing.eval.as_secs_f64(),
+    }))
+    .expect("json");
+    crate::report::write_atomic(&run.join("timing.json"), text.as_bytes())?;
+    drop(log);
+    let mut plots = write_plots(&run)?;
+    let eps = episodes.into_inner();
+    let curve: Vec<(f64, f64)> = eps
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| ((i + 1) as f64, r))
+        .collect();
+    let file = run.join("plots").join("reward_per_episode.png");
+    if let Some(range) = crate::report::plot::save_line_chart(&curve, &file)? {
+        let ranges_path = run.join("plots").join("ranges.json");
+        let mut ranges: serde_json::Map<String, serde_json::Value> =
+            std::fs::read_to_string(&ranges_path)
+                .ok()
+                .and_then(|s| serde_json::from_str(&s).ok())
+                .unwrap_or_default();
+        ranges.insert(
+            "reward_per_episode".into(),
+            serde_json::to_value(range).expect("plain struct"),
+        );
+        let text = serde_json::to_string_pretty(&serde_json::Value::Object(ranges)).expect("json");
+        crate::report::write_atomic(&ranges_path, text.as_bytes())?;
+        plots.push(file);
+    }
+    Ok(TrainSummary {
+        run,
+        start_step: 0,
+        step: final_step,
+        device: format!("{} ({})", chosen.backend, chosen.reason),
+        last_eval,
+        best_score: best.map(|b| b.0),
+        checkpoint: last_ckpt,
+        plots,
+    })
+}
+
+/// `subgoal eval` for an online run: loads `RUN/checkpoint` (TD3 or HIRO) and evaluates.
+pub fn eval_online_run(
+    run: &Path,
+    cfg: &ExperimentConfig,
+    episodes: usize,
+    device: &Device,
+) -> Result<EvalReport> {
+    let dir = super::checkpoint::checkpoint_dir(run).ok_or_else(|| {
+        run_err(
+            run,
+            "no checkpoint in this run folder",
+            "train it first (subgoal train --out RUN)",
+        )
+    })?;
+    let online = cfg.online.as_ref().expect("dispatched on [online]");
+    let seed = super::runner::eval_seed(cfg.train.seed);
+    let t = &cfg.train;
+    match online.algorithm {
+        OnlineAlgorithm::Td3 => {
+            let agent = Td3::from_checkpoint(&dir, device)?;
+            evaluate_policy(
+                &mut AgentPolicy(&agent),
+                &cfg.env.name,
+                episodes,
+                t.eval_threads,
+                seed,
+            )
+        }
+        OnlineAlgorithm::Hiro => {
+            let agent = Hiro::from_checkpoint(&dir, device)?;
+            let mut policy = HiroPolicy {
+                rollout: agent.rollout(episodes),
+                agent: &agent,
+                rng: SmallRng::seed_from_u64(0),
+            };
+            evaluate_policy(&mut policy, &cfg.env.name, episodes, t.eval_threads, seed)
+        }
+    }
+}

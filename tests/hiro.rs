@@ -1,0 +1,493 @@
+//! Online TD3 and HIRO (issue 7): the goal algebra on hand-made numbers, the off-policy
+//! correction on synthetic data, the replay buffer, TD3 learning inverted-pendulum, and a tiny
+//! HIRO run from a config file through `subgoal train`'s entry point.
+
+use burn::tensor::Device;
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use std::path::{Path, PathBuf};
+use subgoal::agents::hiro::{
+    Hiro, HiroConfig, Segment, best_candidate, candidate_goal_sequence, correction_candidates,
+    correction_log_likelihood, goal_transition, intrinsic_reward, relabel_goals,
+};
+use subgoal::agents::td3::{Td3, Td3Config};
+use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::data::replay::{ReplayBuffer, Transition};
+use subgoal::env::vector::VecEnv;
+use subgoal::nn::mlp::MlpConfig;
+use subgoal::nn::normalizer::InputNormalizer;
+use subgoal::train::online::{
+    OnlineLearner, OnlineSection, OnlineTiming, RolloutPolicy, Td3Learner, evaluate_policy,
+    run_steps,
+};
+use subgoal::train::{ExperimentConfig, TrainOptions};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("subgoal-hiro-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn goal_transition_and_intrinsic_reward_by_hand() {
+    // s = (1, 2), g = (3, −1): target s + g = (4, 1). s' = (2, 0.5) → h = (2, 0.5).
+    let mut h = [0.0; 2];
+    goal_transition(&[1.0, 2.0], &[3.0, -1.0], &[2.0, 0.5], &mut h);
+    assert_eq!(h, [2.0, 0.5]);
+    // r = −||s + g − s'|| = −||(2, 0.5)|| = −√4.25.
+    let r = intrinsic_reward(&[1.0, 2.0], &[3.0, -1.0], &[2.0, 0.5]);
+    assert!((r + 4.25f32.sqrt()).abs() < 1e-6, "{r}");
+    // Reaching the target exactly gives 0, and the next goal is 0.
+    assert_eq!(
+        intrinsic_reward(&[1.0, 2.0], &[3.0, -1.0], &[4.0, 1.0]),
+        0.0
+    );
+    goal_transition(&[1.0, 2.0], &[3.0, -1.0], &[4.0, 1.0], &mut h);
+    assert_eq!(h, [0.0, 0.0]);
+    // The goal sequence of a candidate keeps the absolute target s_t + g̃ fixed.
+    let seq = candidate_goal_sequence(&[1.0, 2.0], &[3.0, -1.0], &[1.0, 2.0, 2.0, 0.5]);
+    assert_eq!(seq, vec![3.0, -1.0, 2.0, 0.5]);
+    // −½ Σ ||a − μ||²: (1 − 0)² + (0 − 2)² = 5 → −2.5.
+    assert_eq!(correction_log_likelihood(&[1.0, 0.0], &[0.0, 2.0]), -2.5);
+    assert_eq!(
+        best_candidate(&[-3.0, -1.0, -1.0, -2.0]),
+        1,
+        "first of the tied best"
+    );
+}
+
+#[test]
+fn candidates_are_original_delta_and_clipped_gaussians() {
+    let mut rng = SmallRng::seed_from_u64(0);
+    let c = correction_candidates(&[0.5, -0.5], &[3.0, 0.1], &[1.0, 2.0], 10, 0.5, &mut rng);
+    assert_eq!(c.len(), 20);
+    assert_eq!(&c[..2], &[0.5, -0.5]);
+    assert_eq!(&c[2..4], &[1.0, 0.1], "Δ clipped to the bounds");
+    for row in c.chunks(2) {
+        assert!(row[0].abs() <= 1.0 && row[1].abs() <= 2.0, "{row:?}");
+    }
+    let spread = c[4..]
+        .chunks(2)
+        .map(|r| r[1])
+        .fold(0.0f32, |m, x| m.max((x - 0.1).abs()));
+    assert!(spread > 0.05, "the Gaussian candidates vary");
+}
+
+fn small_td3(dims: AgentDims, seed: u64) -> Td3 {
+    let cfg = Td3Config {
+        actor: MlpConfig::new(&[32, 32]),
+        critic: MlpConfig::new(&[32, 32]),
+        seed,
+        ..Td3Config::default()
+    };
+    Td3::new(
+        cfg,
+        dims,
+        InputNormalizer::identity(dims.obs_dim, dims.goal_dim),
+        &Device::flex(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn correction_picks_the_generating_goal() {
+    // A fixed low-level policy generated a segment's actions from a known goal g*; the
+    // correction must pick g* over the other candidates.
+    let (o, a, k) = (5, 3, 10);
+    let goal_idx = [0usize, 1, 2];
+    let bounds = [2.0f32, 2.0, 2.0];
+    let dims = AgentDims {
+        obs_dim: o,
+        act_dim: a,
+        goal_dim: 3,
+    };
+    let low = small_td3(dims, 7);
+    let mut rng = SmallRng::seed_from_u64(1);
+    let states: Vec<f32> = (0..(k + 1) * o)
+        .map(|i| ((i * 37 % 17) as f32 / 17.0 - 0.5) * 2.0)
+        .collect();
+    let g_star = [1.2f32, -0.7, 0.4];
+    let generate = |g: &[f32]| -> Vec<f32> {
+        // a_i = μ(s_i, g_i) with g_i = s_t + g − s_i (what the low level acted on).
+        let sg: Vec<f32> = states[..k * o]
+            .chunks(o)
+            .flat_map(|s| s[..3].to_vec())
+            .collect();
+        let goals = candidate_goal_sequence(&states[..3], g, &sg);
+        low.act(&states[..k * o], Some(&goals), true).unwrap()
+    };
+    let actions = generate(&g_star);
+
+    // Case 1: the stored goal is g*; s_{t+c} − s_t (and the samples around it) are elsewhere.
+    let seg = Segment {
+        obs: &states[..k * o],
+        actions: &actions,
+        end: &states[k * o..],
+        goal: &g_star,
+    };
+    let (goals, chosen) =
+        relabel_goals(&low, &goal_idx, &bounds, &[seg], 10, 0.5, &mut rng).unwrap();
+    assert_eq!(chosen, vec![0], "kept the generating (original) goal");
+    assert_eq!(goals, g_star.to_vec());
+
+    // Case 2: the stored goal is stale, and the segment ended where g* points
+    // (s_{t+c} − s_t = g*), so candidate 1 is the generating goal.
+    let mut end = states[k * o..].to_vec();
+    for j in 0..3 {
+        end[j] = states[j] + g_star[j];
+    }
+    let stale = [-1.5f32, 1.5, -1.5];
+    let seg = Segment {
+        obs: &states[..k * o],
+        actions: &actions,
+        end: &end,
+        goal: &stale,
+    };
+    let (goals, chosen) =
+        relabel_goals(&low, &goal_idx, &bounds, &[seg, seg], 10, 0.5, &mut rng).unwrap();
+    assert_eq!(chosen, vec![1, 1], "took s_(t+c) − s_t");
+    for (g, want) in goals.iter().zip(g_star.iter().cycle()) {
+        assert!((g - want).abs() < 1e-5, "{goals:?}");
+    }
+    // And with g* absent from the candidates, the best one is the closest to it in action
+    // space: every score is below the generating goal's (0).
+    let acts_stale = generate(&stale);
+    assert!(correction_log_likelihood(&actions, &acts_stale) < 0.0);
+}
+
+#[test]
+fn replay_buffer_wraps_around_and_samples_what_it_holds() {
+    let dims = AgentDims {
+        obs_dim: 2,
+        act_dim: 1,
+        goal_dim: 1,
+    };
+    let mut buf = ReplayBuffer::new(3, dims, 5).unwrap();
+    for i in 0..5 {
+        let x = i as f32;
+        let slot = buf
+            .push(Transition {
+                obs: &[x, x],
+                action: &[x],
+                reward: x,
+                next_obs: &[x + 1.0, x + 1.0],
+                mask: 1.0,
+                goal: Some(&[10.0 + x]),
+                next_goal: Some(&[20.0 + x]),
+            })
+            .unwrap();
+        assert_eq!(slot, i % 3, "ring slot");
+    }
+    assert_eq!((buf.len(), buf.capacity(), buf.pushed()), (3, 3, 5));
+    // Rows 0 and 1 were overwritten by 3 and 4: slot 0 holds 3, slot 1 holds 4, slot 2 holds 2.
+    assert_eq!(buf.obs(0), &[3.0, 3.0]);
+    assert_eq!(buf.obs(1), &[4.0, 4.0]);
+    assert_eq!(buf.reward(2), 2.0);
+    let (mut batch, mut next_goals) = (Batch::default(), Vec::new());
+    let slots = buf.sample_into(200, &mut batch, &mut next_goals).unwrap();
+    batch.check("test", dims).unwrap();
+    let mut seen = [false; 5];
+    for (row, &s) in slots.iter().enumerate() {
+        let r = batch.rewards[row];
+        assert!((2.0..=4.0).contains(&r), "only held rows are drawn");
+        assert_eq!(batch.obs[row * 2], r);
+        assert_eq!(batch.next_obs[row * 2], r + 1.0);
+        assert_eq!(batch.goals.as_ref().unwrap()[row], 10.0 + r);
+        assert_eq!(next_goals[row], 20.0 + r);
+        assert_eq!(buf.reward(s), r);
+        seen[r as usize] = true;
+    }
+    assert!(seen[2] && seen[3] && seen[4], "every held row is drawn");
+    // Same seed, same stream.
+    let mut again = ReplayBuffer::new(3, dims, 5).unwrap();
+    for i in 0..5 {
+        let x = i as f32;
+        again
+            .push(Transition {
+                obs: &[x, x],
+                action: &[x],
+                reward: x,
+                next_obs: &[x + 1.0, x + 1.0],
+                mask: 1.0,
+                goal: Some(&[10.0 + x]),
+                next_goal: Some(&[20.0 + x]),
+            })
+            .unwrap();
+    }
+    assert_eq!(again.sample_slots(200).unwrap(), slots);
+    // Wrong widths are errors.
+    assert!(
+        buf.push(Transition {
+            obs: &[0.0],
+            action: &[0.0],
+            reward: 0.0,
+            next_obs: &[0.0, 0.0],
+            mask: 1.0,
+            goal: Some(&[0.0]),
+            next_goal: None,
+        })
+        .is_err()
+    );
+    assert!(ReplayBuffer::new(0, dims, 0).is_err());
+}
+
+struct Uniform(SmallRng);
+
+impl RolloutPolicy for Uniform {
+    fn act(&mut self, obs: &[f32]) -> subgoal::Result<Vec<f32>> {
+        use rand::Rng;
+        Ok((0..obs.len() / 4)
+            .map(|_| self.0.random_range(-1.0..=1.0))
+            .collect())
+    }
+}
+
+#[test]
+fn td3_balances_inverted_pendulum() {
+    let online = OnlineSection {
+        warmup: 1000,
+        ..OnlineSection::default()
+    };
+    let cfg = Td3Config {
+        actor: MlpConfig::new(&[64, 64]),
+        critic: MlpConfig::new(&[64, 64]),
+        actor_lr: 1e-3,
+        critic_lr: 1e-3,
+        ..Td3Config::default()
+    };
+    let mut learner = Td3Learner::new(cfg, 4, 1, 100_000, 3, &Device::flex()).unwrap();
+    let mut venv = VecEnv::new("inverted-pendulum", 1, 1, 11).unwrap();
+    let mut timing = OnlineTiming::default();
+    let mut returns = Vec::new();
+    run_steps(
+        &mut learner,
+        &mut venv,
+        &online,
+        64,
+        0,
+        8000,
+        &mut timing,
+        |_, _, latest| {
+            latest.clear();
+            Ok(())
+        },
+        |_, r, _, _| {
+            returns.push(r);
+            Ok(())
+        },
+    )
+    .unwrap();
+    assert!(timing.updates >= 6000, "{timing:?}");
+    let mut policy = learner.policy(5);
+    let trained = evaluate_policy(policy.as_mut(), "inverted-pendulum", 5, 1, 99).unwrap();
+    let random = evaluate_policy(
+        &mut Uniform(SmallRng::seed_from_u64(0)),
+        "inverted-pendulum",
+        5,
+        1,
+        99,
+    )
+    .unwrap();
+    eprintln!(
+        "TD3 inverted-pendulum: eval {:.1} vs random {:.1}; last training episodes {:?}",
+        trained.return_mean,
+        random.return_mean,
+        &returns[returns.len().saturating_sub(5)..]
+    );
+    assert!(
+        trained.return_mean > 5.0 * random.return_mean.max(1.0) && trained.return_mean > 30.0,
+        "TD3 {:.1} vs random {:.1}",
+        trained.return_mean,
+        random.return_mean
+    );
+}
+
+const TINY_HIRO: &str = r#"
+[env]
+name = "inverted-pendulum"
+
+[online]
+algorithm = "hiro"
+warmup = 200
+envs = 2
+
+[online.hiro]
+goal_dims = [0, 1]
+goal_bounds = [1.0, 0.2]
+low_buffer = 5000
+high_buffer = 1000
+low = { actor = { hidden = [16] }, critic = { hidden = [16] } }
+high = { actor = { hidden = [16] }, critic = { hidden = [16] } }
+
+[train]
+steps = 600
+batch_size = 32
+log_every = 100
+eval_every = 300
+eval_episodes = 2
+checkpoint_every = 1000
+"#;
+
+fn lines(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
+    let dir = tmp("run");
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("hiro.toml");
+    std::fs::write(&config, TINY_HIRO).unwrap();
+    let run = dir.join("run");
+    let summary = subgoal::train::train(&TrainOptions {
+        config: Some(config),
+        out: run.clone(),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    assert_eq!(summary.step, 600);
+    let ckpt = summary.checkpoint.expect("a checkpoint at the end");
+    for f in [
+        "hiro.json",
+        "train_state.json",
+        "low/agent.json",
+        "high/agent.json",
+    ] {
+        assert!(ckpt.join(f).exists(), "{f}");
+    }
+    let l = lines(&run);
+    let kind = |k: &str| l.iter().filter(|v| v["kind"] == k).count();
+    assert!(kind("episode") >= 2, "episodes logged");
+    assert!(kind("train") >= 3, "train lines");
+    assert_eq!(kind("eval"), 2, "evaluations at 300 and 600");
+    let train = l.iter().rev().find(|v| v["kind"] == "train").unwrap();
+    for key in ["low_critic_loss", "high_updates", "env_steps_per_s"] {
+        assert!(train[key].as_f64().unwrap().is_finite(), "{key}: {train}");
+    }
+    assert!(
+        l.iter()
+            .any(|v| v["kind"] == "train" && v.get("high_critic_loss").is_some()),
+        "the high level trained"
+    );
+    assert!(run.join("plots/reward_per_episode.png").exists());
+    assert!(run.join("timing.json").exists());
+    // The run folder evaluates, and the checkpoint loads into an agent that acts the same.
+    let report = subgoal::train::eval_run(&run, Some(2), None).unwrap();
+    assert_eq!(report.episodes, 2);
+    assert!(report.return_mean.is_finite());
+    let a = Hiro::from_checkpoint(&ckpt, &Device::flex()).unwrap();
+    let b = Hiro::from_checkpoint(&ckpt, &Device::flex()).unwrap();
+    let obs = [0.01f32, -0.02, 0.0, 0.1];
+    let act = |h: &Hiro| {
+        let mut r = h.rollout(1);
+        let mut rng = SmallRng::seed_from_u64(0);
+        h.act_with(
+            &mut r,
+            &obs,
+            subgoal::agents::hiro::ActMode::Deterministic,
+            &mut rng,
+        )
+        .unwrap()
+    };
+    assert_eq!(act(&a), act(&b));
+    // Online runs do not resume, and say so.
+    let e = subgoal::train::train(&TrainOptions {
+        out: run.clone(),
+        resume: true,
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("resume"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn toml_files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn every_online_config_parses_and_round_trips() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let envs = [
+        "inverted_pendulum",
+        "walker2d",
+        "ant",
+        "reacher",
+        "halfcheetah",
+        "antmaze",
+    ];
+    for sub in ["hiro", "td3"] {
+        let files = toml_files(&root.join(sub));
+        for env in envs {
+            assert!(
+                files.contains(&root.join(sub).join(format!("{env}.toml"))),
+                "configs/{sub}/{env}.toml missing"
+            );
+        }
+        for f in files {
+            let cfg = ExperimentConfig::load(&f).unwrap_or_else(|e| panic!("{e}"));
+            let online = cfg.online.as_ref().expect("an [online] section");
+            assert_eq!(online.algorithm.name(), sub, "{}", f.display());
+            let text = cfg.resolved_toml().unwrap();
+            let again = ExperimentConfig::parse(&text, Path::new("config.toml"))
+                .unwrap_or_else(|e| panic!("{}: {e}\n{text}", f.display()));
+            assert_eq!(again.resolved_toml().unwrap(), text);
+        }
+    }
+    // TD3 and HIRO configs of an env share the budget.
+    for env in envs {
+        let h = ExperimentConfig::load(&root.join(format!("hiro/{env}.toml"))).unwrap();
+        let t = ExperimentConfig::load(&root.join(format!("td3/{env}.toml"))).unwrap();
+        assert_eq!(h.train, t.train, "{env}");
+        assert_eq!(h.env, t.env, "{env}");
+    }
+}
+
+#[test]
+fn online_config_errors_name_the_key() {
+    let bad = |text: &str| {
+        ExperimentConfig::parse(text, Path::new("exp.toml"))
+            .unwrap_err()
+            .to_string()
+    };
+    let msg = bad(&format!("{TINY_HIRO}\n[agent]\nkind = \"td3\"\n"));
+    assert!(msg.contains("[agent]") && msg.contains("exp.toml"), "{msg}");
+    let msg = bad(&TINY_HIRO.replace("goal_dims = [0, 1]", "goal_dims = [0, 1]\ngoal_dimz = 2"));
+    assert!(
+        msg.contains("goal_dimz") && msg.contains("exp.toml:"),
+        "{msg}"
+    );
+    let msg = bad(&TINY_HIRO.replace("goal_dims = [0, 1]", "goal_dims = [0, 9]"));
+    assert!(msg.contains("goal_dims") && msg.contains("past"), "{msg}");
+    let msg = bad(&TINY_HIRO.replace("goal_bounds = [1.0, 0.2]", "goal_bounds = [1.0, 0.2, 3.0]"));
+    assert!(msg.contains("goal_bounds"), "{msg}");
+    let msg = bad(&TINY_HIRO.replace("envs = 2", "envs = 0"));
+    assert!(msg.contains("envs"), "{msg}");
+    let msg = bad(&TINY_HIRO.replace("[online.hiro]", "[online.hiro]\nseed = 4"));
+    assert!(msg.contains("train.seed"), "{msg}");
+    // An offline config still needs its [agent].
+    let msg = bad("[env]\nname = \"hopper\"\n[dataset]\npath = \"x.hdf5\"\n");
+    assert!(msg.contains("[agent]"), "{msg}");
+    // HiroConfig's own checks.
+    assert!(HiroConfig::default().resolve(4).is_ok());
+    assert!(
+        HiroConfig {
+            c: 0,
+            ..HiroConfig::default()
+        }
+        .resolve(4)
+        .is_err()
+    );
+}
