@@ -454,3 +454,93 @@ cem = { samples = 32, horizon = 3, iterations = 2 }
     .to_string();
     assert!(err.contains("config.toml"), "{err}");
 }
+
+#[test]
+fn episodes_run_side_by_side_match_episodes_run_alone() {
+    use subgoal::higoc::control::{EpisodeJob, run_episodes_lockstep};
+    let agent = tiny_iql(2);
+    let model = toy_model(&agent);
+    let mut env = subgoal::env::make("maze2d-umaze").unwrap();
+    let space = GoalSpace::for_env(env.spec()).unwrap();
+    let planner = |samples, horizon| PlannerConfig {
+        samples,
+        horizon,
+        iterations: 2,
+        ..PlannerConfig::default()
+    };
+    let controls = [
+        ControlConfig {
+            cem: planner(16, 3),
+            patience: 20,
+            replan_radius: 0.3,
+            ..ControlConfig::default()
+        },
+        ControlConfig {
+            cem: planner(8, 2),
+            patience: 35,
+            replan_radius: 0.6,
+            ..ControlConfig::default()
+        },
+    ];
+    let mut jobs = Vec::new();
+    for control in &controls {
+        for method in Method::ALL {
+            for episode in 0..2 {
+                jobs.push(EpisodeJob {
+                    method,
+                    control,
+                    seed: 5,
+                    episode,
+                });
+            }
+        }
+    }
+    let mut backend = CpuPlanner::new();
+    let together =
+        run_episodes_lockstep("maze2d-umaze", &agent, Some(&model), &mut backend, &jobs).unwrap();
+    assert_eq!(together.len(), jobs.len());
+    let mut planned = 0;
+    for (job, t) in jobs.iter().zip(&together) {
+        let planning = job.control.planner_for(job.method).map(|config| Planning {
+            model: &model,
+            backend: &mut backend,
+            config,
+        });
+        let alone = run_episode(
+            env.as_mut(),
+            &agent,
+            &space,
+            job.method,
+            planning,
+            job.control,
+            job.seed,
+            job.episode,
+        )
+        .unwrap();
+        assert_eq!(t.method, job.method);
+        assert_eq!(t.episode, job.episode);
+        assert_eq!(t.goal, alone.goal, "same reset");
+        assert_eq!(t.length, alone.length);
+        assert_eq!(t.success, alone.success);
+        let steps = |tr: &subgoal::higoc::control::EpisodeTrace| {
+            tr.plans.iter().map(|p| p.step).collect::<Vec<_>>()
+        };
+        assert_eq!(
+            steps(t),
+            steps(&alone),
+            "{:?}: plans at the same steps",
+            job.method
+        );
+        let gap = t
+            .path
+            .iter()
+            .zip(&alone.path)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(gap < 1e-3, "{:?}: paths differ by {gap}", job.method);
+        planned += t.plans.len();
+    }
+    assert!(planned > 0, "the planned methods planned");
+    // A planned method without a planner model is an error.
+    assert!(run_episodes_lockstep("maze2d-umaze", &agent, None, &mut backend, &jobs).is_err());
+}

@@ -230,3 +230,75 @@ fn batched_mlp_forward_matches_a_naive_loop() {
         }
     }
 }
+
+#[test]
+fn stacked_plans_match_plans_made_alone() {
+    // Random tanh networks over a 3-d goal space with latent 2: plans with different K, H,
+    // iteration counts, objectives and warm starts, made together in one `plan_many` call,
+    // equal each plan made on its own.
+    let decoder = FlatMlp::random(&[5, 16, 3], Activation::Tanh, Activation::Identity, 1);
+    let value = FlatMlp::random(&[7, 16, 1], Activation::Tanh, Activation::Identity, 2);
+    let model = PlannerModel::new(decoder, value, 4, 3, 2, vec![0, 1, 2]).unwrap();
+    let configs = [
+        PlannerConfig {
+            samples: 32,
+            horizon: 3,
+            iterations: 3,
+            ..Default::default()
+        },
+        PlannerConfig {
+            samples: 9,
+            horizon: 5,
+            iterations: 1,
+            objective: ObjectiveKind::Distance { alpha: -0.3 },
+            ..Default::default()
+        },
+        PlannerConfig {
+            samples: 64,
+            horizon: 2,
+            iterations: 4,
+            warm_start: true,
+            ..Default::default()
+        },
+    ];
+    let warm = [0.5f32, -0.5, 1.0, 0.25];
+    let states: Vec<[f32; 4]> = (0..3).map(|i| [0.1 * i as f32, -0.2, 0.3, 0.05]).collect();
+    let goal = [1.0f32, 0.5, -0.5];
+    let requests: Vec<PlanRequest> = (0..3)
+        .map(|i| PlanRequest {
+            state: &states[i],
+            start_goal: &states[i][..3],
+            goal: &goal,
+            horizon: [3, 4, 2][i],
+            seed: 10 + i as u64,
+            warm_mean: (i == 2).then_some(&warm[..]),
+        })
+        .collect();
+    let alone: Vec<_> = configs
+        .iter()
+        .zip(&requests)
+        .map(|(c, r)| CpuPlanner::new().plan(&model, c, r).unwrap())
+        .collect();
+    let jobs: Vec<(&PlannerConfig, PlanRequest)> =
+        configs.iter().zip(requests.iter().cloned()).collect();
+    let together = CpuPlanner::new().plan_many(&model, &jobs).unwrap();
+    assert_eq!(together.len(), 3);
+    for (i, (a, t)) in alone.iter().zip(&together).enumerate() {
+        assert_eq!(t.horizon, requests[i].horizon);
+        assert_eq!(a.latents, t.latents, "plan {i}: the same best candidate");
+        assert_eq!(a.mean, t.mean, "plan {i}: the same refits");
+        for (x, y) in a.subgoals.iter().zip(&t.subgoals) {
+            assert!(
+                (x - y).abs() < 1e-5,
+                "plan {i}: {:?} vs {:?}",
+                a.subgoals,
+                t.subgoals
+            );
+        }
+        assert!((a.objective - t.objective).abs() < 1e-4);
+    }
+    // A bad request anywhere in the batch is an error, not a silently skipped plan.
+    let mut bad = jobs.clone();
+    bad[1].1.goal = &[f32::NAN, 0.0, 0.0];
+    assert!(CpuPlanner::new().plan_many(&model, &bad).is_err());
+}

@@ -348,3 +348,76 @@ fn every_sweep_spec_in_configs_parses_and_train_specs_expand() {
     }
     assert!(n >= 2, "configs/sweeps holds the example specs");
 }
+
+#[test]
+fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
+    // A tiny HiGOC run, then 3 planner settings × 2 seeds on it: the worker runs all six
+    // trials' episodes side by side, and every trial measures what `subgoal plan` with
+    // the same settings and seed measures alone.
+    let dir = Scratch::new("sweep", "plan");
+    let config = write(
+        &dir,
+        "higoc.toml",
+        &format!(
+            "{BASE}[sampler]\nkind = \"goal\"\n[sampler.goal]\nreward = {{ kind = \"sparse\", epsilon = 0.5 }}\n\
+             [cvae]\nhidden = [8]\nepochs = 2\nspacing = 20\nmax_steps_per_epoch = 3\nbatch_size = 128\n\
+             [planner]\nepisodes = 2\npatience = 30\ncem = {{ samples = 16, horizon = 2, iterations = 2 }}\n"
+        )
+        .replace("steps = 1500", "steps = 4000"),
+    );
+    let run = dir.join("run");
+    subgoal::train::train(&subgoal::train::TrainOptions {
+        config: Some(config),
+        out: run.clone(),
+        quiet: true,
+        ..Default::default()
+    })
+    .unwrap();
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &format!(
+            "kind = \"plan\"\nrun = {:?}\nmetric = \"higoc.success_rate\"\nseeds = [0, 3]\n[axes]\n\
+             \"planner.cem.samples\" = [8, 16]\n\"planner.replan_radius\" = [0.3]\n\"planner.patience\" = [20, 40]\n",
+            run.display().to_string()
+        ),
+    );
+    let out = dir.join("sweep");
+    let sweep = Sweep::create(&spec, &out).unwrap();
+    assert_eq!(sweep.trials.len(), 8);
+    let p = sweep.run_local(1, true).unwrap();
+    assert_eq!((p.done, p.failed, p.pending), (8, 0, 0));
+    let loaded = subgoal::higoc::HigocRun::open(
+        &run,
+        None,
+        None,
+        subgoal::nn::device::DeviceChoice::Cpu,
+        true,
+    )
+    .unwrap();
+    let mut planned = 0.0;
+    for t in sweep.trials.iter().take(3) {
+        let TrialState::Done(result) = sweep.state(t) else {
+            panic!("trial {} not done", t.id)
+        };
+        let text = toml::to_string(&t.config).unwrap();
+        let cfg = subgoal::train::config::ExperimentConfig::parse(&text, &spec).unwrap();
+        let alone = loaded
+            .evaluate(&cfg.planner.unwrap(), t.seed, true)
+            .unwrap();
+        for row in &alone.rows {
+            for (metric, value) in [
+                ("success_rate", row.success_rate),
+                ("plans_per_episode", row.plans_per_episode),
+            ] {
+                let key = format!("{}.{metric}", row.method);
+                assert_eq!(result.metrics[&key], value, "trial {}: {key}", t.label());
+            }
+        }
+        planned += result.metrics["higoc.plans_per_episode"];
+    }
+    assert!(planned > 0.0, "the trials planned");
+    let r = report::build(&sweep);
+    assert_eq!(r.rows.len(), 4);
+    assert_eq!(r.rows.iter().filter(|row| row.best).count(), 1);
+}

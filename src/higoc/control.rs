@@ -23,7 +23,9 @@ use crate::env::Env;
 use crate::env::vector::episode_seed;
 use crate::error::{Error, Result};
 use crate::eval::{mean_std, normalized_score, to_env_actions};
-use crate::planner::{ObjectiveKind, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel};
+use crate::planner::{
+    ObjectiveKind, Plan, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel,
+};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -188,6 +190,169 @@ pub struct Planning<'a> {
     pub config: PlannerConfig,
 }
 
+/// One episode in progress: where the agent is, what it is heading for, and its trace.
+/// [`run_episode`] drives one; [`run_episodes_lockstep`] drives many side by side.
+struct Episode<'c> {
+    control: &'c ControlConfig,
+    /// The CEM settings of a planned method.
+    planner: Option<PlannerConfig>,
+    seed: u64,
+    obs: Vec<f32>,
+    pos: Vec<f32>,
+    subgoal: Option<Vec<f32>>,
+    warm_mean: Option<Vec<f32>>,
+    since_plan: usize,
+    trace: EpisodeTrace,
+    done: bool,
+}
+
+impl<'c> Episode<'c> {
+    /// Resets `env` with the episode's seed (`episode_seed(seed, episode, 0)`).
+    fn start(
+        env: &mut dyn Env,
+        space: &GoalSpace,
+        method: Method,
+        control: &'c ControlConfig,
+        seed: u64,
+        episode: usize,
+    ) -> Result<Self> {
+        let spec = env.spec();
+        let gd = space.dim();
+        let mut obs = vec![0.0f32; spec.obs_dim];
+        env.reset_into(episode_seed(seed, episode, 0), &mut obs);
+        let goal = env
+            .desired_goal()
+            .ok_or(Error::NotGoalConditioned {
+                env: env.spec().name,
+            })?
+            .to_vec();
+        if goal.len() != gd {
+            return Err(Error::StateDim {
+                env: env.spec().name,
+                what: "desired goal",
+                expected: gd,
+                got: goal.len(),
+            });
+        }
+        let mut pos = vec![0.0f32; gd];
+        space.project(&obs, &mut pos);
+        Ok(Self {
+            control,
+            planner: control.planner_for(method),
+            seed,
+            obs,
+            subgoal: None,
+            warm_mean: None,
+            since_plan: 0,
+            trace: EpisodeTrace {
+                method,
+                episode,
+                goal,
+                path: pos.clone(),
+                plans: Vec::new(),
+                success: false,
+                episode_return: 0.0,
+                length: 0,
+                wall_s: 0.0,
+                plan_s: 0.0,
+            },
+            pos,
+            done: false,
+        })
+    }
+
+    /// A planned method away from the goal steers by subgoals; near it (final approach),
+    /// and always for flat, the low level gets the goal itself.
+    fn steering(&self) -> bool {
+        self.planner.is_some()
+            && dist(&self.pos, &self.trace.goal) > self.control.final_approach_radius
+    }
+
+    /// Whether this step needs a new plan (no subgoal yet, subgoal reached, or patience
+    /// spent).
+    fn plan_due(&self) -> bool {
+        self.steering()
+            && match &self.subgoal {
+                None => true,
+                Some(sg) => {
+                    dist(&self.pos, sg) <= self.control.replan_radius
+                        || self.since_plan >= self.control.patience
+                }
+            }
+    }
+
+    fn request(&self) -> (&PlannerConfig, PlanRequest<'_>) {
+        let config = self.planner.as_ref().expect("a planned method");
+        let replan = self.trace.plans.len();
+        let request = PlanRequest {
+            state: &self.obs,
+            start_goal: &self.pos,
+            goal: &self.trace.goal,
+            horizon: config.horizon_at(replan),
+            seed: episode_seed(self.seed, self.trace.episode, 1 + replan as u64),
+            warm_mean: self.warm_mean.as_deref(),
+        };
+        (config, request)
+    }
+
+    /// Follows `plan` from this step on.
+    fn take_plan(&mut self, plan: Plan, plan_s: f64) {
+        let gd = self.pos.len();
+        // Follow the first subgoal not already reached: one within the radius would
+        // trigger the next replan at once. All reached: head for g.
+        let next = (0..plan.horizon)
+            .map(|i| plan.subgoal(i, gd))
+            .find(|sg| dist(&self.pos, sg) > self.control.replan_radius)
+            .unwrap_or(&self.trace.goal);
+        self.subgoal = Some(next.to_vec());
+        self.trace.plans.push(PlanRecord {
+            step: self.trace.length,
+            subgoals: plan.subgoals,
+            objective: plan.objective,
+        });
+        self.trace.plan_s += plan_s;
+        self.warm_mean = Some(plan.mean);
+        self.since_plan = 0;
+    }
+
+    /// What the low level is asked to reach this step.
+    fn target(&self) -> &[f32] {
+        match &self.subgoal {
+            Some(sg) if self.steering() => sg,
+            _ => &self.trace.goal,
+        }
+    }
+
+    /// Steps `env` with the low level's `action` (in [-1, 1]).
+    fn advance(
+        &mut self,
+        env: &mut dyn Env,
+        space: &GoalSpace,
+        mut action: Vec<f32>,
+    ) -> Result<()> {
+        to_env_actions(env.spec(), &mut action);
+        let out = env.step_into(&action, &mut self.obs)?;
+        self.since_plan += 1;
+        space.project(&self.obs, &mut self.pos);
+        self.trace.path.extend_from_slice(&self.pos);
+        self.trace.episode_return += out.reward as f64;
+        self.trace.length += 1;
+        self.trace.success |= out.success == Some(true);
+        self.done =
+            out.terminated || out.truncated || self.trace.length >= env.spec().max_episode_steps;
+        Ok(())
+    }
+}
+
+fn needs_planner(method: Method, planning: bool) -> Result<()> {
+    if method != Method::Flat && !planning {
+        return Err(Error::Planner {
+            message: format!("{} needs a planner model", method.name()),
+        });
+    }
+    Ok(())
+}
+
 /// Runs episode `episode` (reset seed `episode_seed(seed, episode, 0)`) of `env` with `agent`
 /// steered by `method`. `planning` is required for planned methods.
 #[allow(clippy::too_many_arguments)]
@@ -202,103 +367,145 @@ pub fn run_episode(
     episode: usize,
 ) -> Result<EpisodeTrace> {
     let start = Instant::now();
-    let spec = env.spec().clone();
-    let gd = space.dim();
-    if method != Method::Flat && planning.is_none() {
-        return Err(Error::Planner {
-            message: format!("{} needs a planner model", method.name()),
-        });
+    needs_planner(method, planning.is_some())?;
+    let mut ep = Episode::start(env, space, method, control, seed, episode)?;
+    // The method's own CEM settings come from `planning`.
+    if let Some(p) = &planning {
+        ep.planner = Some(p.config.clone());
     }
-    let mut obs = vec![0.0f32; spec.obs_dim];
-    env.reset_into(episode_seed(seed, episode, 0), &mut obs);
-    let goal = env
-        .desired_goal()
-        .ok_or(Error::NotGoalConditioned { env: spec.name })?
-        .to_vec();
-    if goal.len() != gd {
-        return Err(Error::StateDim {
-            env: spec.name,
-            what: "desired goal",
-            expected: gd,
-            got: goal.len(),
-        });
+    while !ep.done {
+        if ep.plan_due() {
+            let p = planning.as_mut().expect("checked above");
+            let t0 = Instant::now();
+            let (config, request) = ep.request();
+            let plan = p.backend.plan(p.model, config, &request)?;
+            ep.take_plan(plan, t0.elapsed().as_secs_f64());
+        }
+        let action = agent.act(&ep.obs, Some(ep.target()), true)?;
+        ep.advance(env, space, action)?;
     }
-    let mut pos = vec![0.0f32; gd];
-    space.project(&obs, &mut pos);
-    let mut trace = EpisodeTrace {
-        method,
-        episode,
-        goal: goal.clone(),
-        path: pos.clone(),
-        plans: Vec::new(),
-        success: false,
-        episode_return: 0.0,
-        length: 0,
-        wall_s: 0.0,
-        plan_s: 0.0,
-    };
-    let mut subgoal: Option<Vec<f32>> = None;
-    let mut warm_mean: Option<Vec<f32>> = None;
-    let mut since_plan = 0usize;
-    for step in 0..spec.max_episode_steps {
-        let target: &[f32] = match planning.as_mut() {
-            Some(p) if dist(&pos, &goal) > control.final_approach_radius => {
-                let due = match &subgoal {
-                    None => true,
-                    Some(sg) => {
-                        dist(&pos, sg) <= control.replan_radius || since_plan >= control.patience
-                    }
-                };
-                if due {
-                    let t0 = Instant::now();
-                    let replan = trace.plans.len();
-                    let plan = p.backend.plan(
-                        p.model,
-                        &p.config,
-                        &PlanRequest {
-                            state: &obs,
-                            start_goal: &pos,
-                            goal: &goal,
-                            horizon: p.config.horizon_at(replan),
-                            seed: episode_seed(seed, episode, 1 + replan as u64),
-                            warm_mean: warm_mean.as_deref(),
-                        },
-                    )?;
-                    trace.plan_s += t0.elapsed().as_secs_f64();
-                    // Follow the first subgoal not already reached: one within the radius
-                    // would trigger the next replan at once. All reached: head for g.
-                    let next = (0..plan.horizon)
-                        .map(|i| plan.subgoal(i, gd))
-                        .find(|sg| dist(&pos, sg) > control.replan_radius)
-                        .unwrap_or(&goal);
-                    subgoal = Some(next.to_vec());
-                    trace.plans.push(PlanRecord {
-                        step,
-                        subgoals: plan.subgoals.clone(),
-                        objective: plan.objective,
-                    });
-                    warm_mean = Some(plan.mean);
-                    since_plan = 0;
-                }
-                subgoal.as_deref().expect("a plan was made")
-            }
-            _ => &goal,
+    ep.trace.wall_s = start.elapsed().as_secs_f64();
+    Ok(ep.trace)
+}
+
+/// One episode for [`run_episodes_lockstep`]: `method` steered with `control`'s settings,
+/// reset with `episode_seed(seed, episode, 0)`.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeJob<'c> {
+    pub method: Method,
+    pub control: &'c ControlConfig,
+    pub seed: u64,
+    pub episode: usize,
+}
+
+/// Runs many episodes side by side, one env each, one step at a time: every step the plans
+/// due go to the planner in one `plan_many` call and the low level acts on every live
+/// episode in one batched forward pass. This is how a planner sweep evaluates many settings
+/// at once; each episode makes the same plans and actions as [`run_episode`] would (same
+/// seeds), up to the last bits of batched arithmetic.
+///
+/// Wall times are shared: each trace's `wall_s` is the batch's wall time over the number of
+/// episodes, `plan_s` its share of the planner calls it took part in.
+pub fn run_episodes_lockstep(
+    env_name: &str,
+    agent: &dyn Agent,
+    model: Option<&PlannerModel>,
+    backend: &mut dyn PlannerBackend,
+    jobs: &[EpisodeJob<'_>],
+) -> Result<Vec<EpisodeTrace>> {
+    let start = Instant::now();
+    let mut envs = Vec::with_capacity(jobs.len());
+    let mut episodes = Vec::with_capacity(jobs.len());
+    let mut space = None;
+    for job in jobs {
+        job.control.check()?;
+        needs_planner(job.method, model.is_some())?;
+        let mut env = crate::env::make(env_name)?;
+        let space = match &space {
+            Some(s) => s,
+            None => space.insert(GoalSpace::for_env(env.spec())?),
         };
-        let mut action = agent.act(&obs, Some(target), true)?;
-        to_env_actions(&spec, &mut action);
-        let out = env.step_into(&action, &mut obs)?;
-        since_plan += 1;
-        space.project(&obs, &mut pos);
-        trace.path.extend_from_slice(&pos);
-        trace.episode_return += out.reward as f64;
-        trace.length += 1;
-        trace.success |= out.success == Some(true);
-        if out.terminated || out.truncated {
+        check_agent_fits(agent, env.spec(), space)?;
+        episodes.push(Episode::start(
+            env.as_mut(),
+            space,
+            job.method,
+            job.control,
+            job.seed,
+            job.episode,
+        )?);
+        envs.push(env);
+    }
+    let Some(space) = space else {
+        return Ok(Vec::new());
+    };
+    let dims = agent.dims();
+    let (mut obs, mut goals) = (Vec::new(), Vec::new());
+    loop {
+        let live: Vec<usize> = (0..episodes.len()).filter(|&i| !episodes[i].done).collect();
+        if live.is_empty() {
             break;
         }
+        let due: Vec<usize> = live
+            .iter()
+            .copied()
+            .filter(|&i| episodes[i].plan_due())
+            .collect();
+        if !due.is_empty() {
+            let model = model.expect("checked above");
+            let t0 = Instant::now();
+            let plans = {
+                let requests: Vec<(&PlannerConfig, PlanRequest)> =
+                    due.iter().map(|&i| episodes[i].request()).collect();
+                backend.plan_many(model, &requests)?
+            };
+            let share = t0.elapsed().as_secs_f64() / due.len() as f64;
+            for (&i, plan) in due.iter().zip(plans) {
+                episodes[i].take_plan(plan, share);
+            }
+        }
+        obs.clear();
+        goals.clear();
+        for &i in &live {
+            obs.extend_from_slice(&episodes[i].obs);
+            goals.extend_from_slice(episodes[i].target());
+        }
+        let actions = agent.act(&obs, Some(&goals), true)?;
+        for (&i, action) in live.iter().zip(actions.chunks_exact(dims.act_dim)) {
+            episodes[i].advance(envs[i].as_mut(), &space, action.to_vec())?;
+        }
     }
-    trace.wall_s = start.elapsed().as_secs_f64();
-    Ok(trace)
+    let wall = start.elapsed().as_secs_f64() / jobs.len() as f64;
+    Ok(episodes
+        .into_iter()
+        .map(|mut e| {
+            e.trace.wall_s = wall;
+            e.trace
+        })
+        .collect())
+}
+
+/// Errors unless `agent` takes `spec`'s observations, actions and goals.
+fn check_agent_fits(
+    agent: &dyn Agent,
+    spec: &crate::env::EnvSpec,
+    space: &GoalSpace,
+) -> Result<()> {
+    let dims = agent.dims();
+    if dims.obs_dim != spec.obs_dim || dims.act_dim != spec.act_dim || dims.goal_dim != space.dim()
+    {
+        return Err(Error::VecEnv(format!(
+            "{}: the low level was built for obs {} / act {} / goal {}, the env has {} / {} / {}",
+            spec.name,
+            dims.obs_dim,
+            dims.act_dim,
+            dims.goal_dim,
+            spec.obs_dim,
+            spec.act_dim,
+            space.dim()
+        )));
+    }
+    Ok(())
 }
 
 /// One method's episodes, summarised.
@@ -359,20 +566,7 @@ pub fn evaluate_methods(
     let mut env = crate::env::make(env_name)?;
     let spec = env.spec().clone();
     let space = GoalSpace::for_env(&spec)?;
-    let dims = agent.dims();
-    if dims.obs_dim != spec.obs_dim || dims.act_dim != spec.act_dim || dims.goal_dim != space.dim()
-    {
-        return Err(Error::VecEnv(format!(
-            "{}: the low level was built for obs {} / act {} / goal {}, the env has {} / {} / {}",
-            spec.name,
-            dims.obs_dim,
-            dims.act_dim,
-            dims.goal_dim,
-            spec.obs_dim,
-            spec.act_dim,
-            space.dim()
-        )));
-    }
+    check_agent_fits(agent, &spec, &space)?;
     let total = (control.episodes * control.methods.len()) as u64;
     let bar = if quiet {
         indicatif::ProgressBar::hidden()

@@ -238,6 +238,52 @@ impl HigocRun {
     }
 }
 
+impl HigocRun {
+    /// Compares the methods for every `(control, seed)` setting at once: all their episodes
+    /// run side by side ([`control::run_episodes_lockstep`]) with the CPU planner stacking
+    /// the plans due at each step into shared passes. Reports come back in input order;
+    /// episode wall times in them are the batch's, shared out per episode.
+    pub fn evaluate_many(&self, settings: &[(ControlConfig, u64)]) -> Result<Vec<PlanReport>> {
+        let mut jobs = Vec::new();
+        for (control, seed) in settings {
+            control.check()?;
+            for &method in &control.methods {
+                for episode in 0..control.episodes {
+                    jobs.push(control::EpisodeJob {
+                        method,
+                        control,
+                        seed: crate::train::runner::eval_seed(*seed),
+                        episode,
+                    });
+                }
+            }
+        }
+        let mut backend = crate::planner::cpu::CpuPlanner::new();
+        let mut traces = control::run_episodes_lockstep(
+            &self.env,
+            self.agent.as_ref(),
+            Some(&self.model),
+            &mut backend,
+            &jobs,
+        )?
+        .into_iter();
+        Ok(settings
+            .iter()
+            .map(|(control, seed)| {
+                let results = control
+                    .methods
+                    .iter()
+                    .map(|&method| {
+                        let mine: Vec<_> = traces.by_ref().take(control.episodes).collect();
+                        control::MethodResult::from_traces(&self.env, method, mine)
+                    })
+                    .collect();
+                PlanReport::new(&self.env, self.agent.name(), *seed, backend.name(), results)
+            })
+            .collect())
+    }
+}
+
 /// Loads the run's low level and CVAE, compares the methods, writes the report.
 pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
     let run = HigocRun::open(

@@ -307,6 +307,19 @@ pub trait PlannerBackend {
         config: &PlannerConfig,
         request: &PlanRequest,
     ) -> Result<Plan>;
+
+    /// Several independent plans (each with its own settings and request), in request
+    /// order. Backends that can stack them into shared passes override this; the result is
+    /// what `plan` gives for each one alone.
+    fn plan_many(
+        &mut self,
+        model: &PlannerModel,
+        jobs: &[(&PlannerConfig, PlanRequest)],
+    ) -> Result<Vec<Plan>> {
+        jobs.iter()
+            .map(|(config, request)| self.plan(model, config, request))
+            .collect()
+    }
 }
 
 /// log N(z; 0, I) of one latent.

@@ -14,9 +14,11 @@
 //!   removed before the next attempt starts).
 //!
 //! Local backend: `jobs` worker threads take pending trials in order. Plan trials share their
-//! trained run: each worker loads the checkpoint, CVAE and dataset once and evaluates every
-//! planner setting it takes on them (no reload per trial). Rerunning runs the trials without
-//! a result whose attempts are below `max_attempts`.
+//! trained run: each worker loads the checkpoint, CVAE and dataset once, and takes the
+//! trials in groups whose episodes all run side by side — one batched low-level forward pass
+//! per step, and the plans due at that step stacked into shared planner passes — instead of
+//! one small forward pass per episode and step. Rerunning runs the trials without a result
+//! whose attempts are below `max_attempts`.
 
 pub mod report;
 pub mod slurm;
@@ -24,6 +26,7 @@ pub mod spec;
 
 use crate::error::{Error, Result};
 use crate::higoc::HigocRun;
+use crate::higoc::control::ControlConfig;
 use crate::report::write_atomic;
 use crate::train::config::ExperimentConfig;
 use serde::{Deserialize, Serialize};
@@ -35,6 +38,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 pub use spec::set_dotted;
+
+/// Most episodes a plan-sweep worker runs side by side (one env each).
+pub const LOCKSTEP_EPISODES: usize = 256;
 
 /// What a finished trial measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -167,12 +173,12 @@ impl Sweep {
         )
     }
 
-    /// Runs one trial attempt (counting it first) and records its result or error.
-    /// `plan_run` is the loaded HiGOC run for plan sweeps (loaded by the caller, once).
-    pub fn run_trial(&self, index: usize, plan_run: Option<&HigocRun>) -> Result<()> {
+    /// Counts a new attempt of trial `index` and writes its config: `None` when it is done
+    /// already.
+    fn begin_trial(&self, index: usize) -> Result<Option<Started>> {
         let t = &self.trials[index];
         let mut attempts = match self.state(t) {
-            TrialState::Done(_) => return Ok(()),
+            TrialState::Done(_) => return Ok(None),
             TrialState::Failed(a) | TrialState::Pending(a) => a,
         };
         attempts.attempts += 1;
@@ -180,19 +186,28 @@ impl Sweep {
         let dir = self.trial_dir(t);
         let config_text = toml::to_string(&t.config).expect("a table serialises");
         write_atomic(&dir.join("config.toml"), config_text.as_bytes())?;
-        let start = Instant::now();
-        let outcome = match self.spec.spec.kind {
-            SweepKind::Train => run_train_trial(&dir, &config_text),
-            SweepKind::Plan => match plan_run {
-                Some(run) => run_plan_trial(run, &dir, &config_text, t.seed),
-                None => Err(Error::Config {
-                    path: dir.clone(),
-                    line: None,
-                    message: "a plan trial needs its loaded run".into(),
-                    fix: "report this as a bug".into(),
-                }),
-            },
-        };
+        Ok(Some(Started {
+            index,
+            attempts,
+            dir,
+            config_text,
+        }))
+    }
+
+    /// Records what a started trial measured (its `result.json`, atomically) or its error.
+    fn finish_trial(
+        &self,
+        started: Started,
+        outcome: Result<BTreeMap<String, f64>>,
+        wall_s: f64,
+    ) -> Result<()> {
+        let Started {
+            index,
+            mut attempts,
+            dir,
+            ..
+        } = started;
+        let t = &self.trials[index];
         match outcome {
             Ok(metrics) => {
                 let result = TrialResult {
@@ -210,7 +225,7 @@ impl Sweep {
                         .collect(),
                     seed: t.seed,
                     metrics,
-                    wall_s: start.elapsed().as_secs_f64(),
+                    wall_s,
                 };
                 write_atomic(
                     &dir.join("result.json"),
@@ -225,6 +240,74 @@ impl Sweep {
                 Err(e)
             }
         }
+    }
+
+    /// Runs one trial attempt (counting it first) and records its result or error.
+    /// `plan_run` is the loaded HiGOC run for plan sweeps (loaded by the caller, once).
+    pub fn run_trial(&self, index: usize, plan_run: Option<&HigocRun>) -> Result<()> {
+        let Some(started) = self.begin_trial(index)? else {
+            return Ok(());
+        };
+        let start = Instant::now();
+        let outcome = match self.spec.spec.kind {
+            SweepKind::Train => run_train_trial(&started.dir, &started.config_text),
+            SweepKind::Plan => match plan_run {
+                Some(run) => plan_setting(&started, self.trials[index].seed)
+                    .and_then(|setting| run.evaluate_many(std::slice::from_ref(&setting)))
+                    .map(|reports| report_metrics(&reports[0])),
+                None => Err(missing_run(&started.dir)),
+            },
+        };
+        self.finish_trial(started, outcome, start.elapsed().as_secs_f64())
+    }
+
+    /// Runs plan trials `indexes` together on `run`: every trial's episodes side by side,
+    /// the plans due at each step in shared planner passes ([`HigocRun::evaluate_many`]).
+    /// A trial whose config is bad fails alone; an error while evaluating fails the group.
+    /// Returns how many failed.
+    pub fn run_plan_group(&self, indexes: &[usize], run: &HigocRun) -> Result<usize> {
+        let start = Instant::now();
+        let mut failed = 0;
+        let mut ready = Vec::new();
+        for &i in indexes {
+            let Some(started) = self.begin_trial(i)? else {
+                continue;
+            };
+            match plan_setting(&started, self.trials[i].seed) {
+                Ok(setting) => ready.push((started, setting)),
+                Err(e) => {
+                    failed += 1;
+                    let _ = self.finish_trial(started, Err(e), 0.0);
+                }
+            }
+        }
+        if ready.is_empty() {
+            return Ok(failed);
+        }
+        let settings: Vec<_> = ready.iter().map(|(_, s)| s.clone()).collect();
+        let outcome = run.evaluate_many(&settings);
+        let wall_s = start.elapsed().as_secs_f64() / ready.len() as f64;
+        match outcome {
+            Ok(reports) => {
+                for ((started, _), report) in ready.into_iter().zip(&reports) {
+                    self.finish_trial(started, Ok(report_metrics(report)), wall_s)?;
+                }
+            }
+            Err(e) => {
+                let message = e.to_string();
+                for (started, _) in ready {
+                    failed += 1;
+                    let _ = self.finish_trial(
+                        started,
+                        Err(Error::Planner {
+                            message: message.clone(),
+                        }),
+                        wall_s,
+                    );
+                }
+            }
+        }
+        Ok(failed)
     }
 
     /// Loads the shared run of a plan sweep.
@@ -281,16 +364,29 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
     }
 }
 
-fn run_plan_trial(
-    run: &HigocRun,
-    dir: &Path,
-    config_text: &str,
-    seed: u64,
-) -> Result<BTreeMap<String, f64>> {
-    let cfg = ExperimentConfig::parse(config_text, &dir.join("config.toml"))?;
+/// A trial that has started: its attempt counted, its config written.
+struct Started {
+    index: usize,
+    attempts: Attempts,
+    dir: PathBuf,
+    config_text: String,
+}
+
+/// The planner settings and evaluation seed of a started plan trial.
+fn plan_setting(started: &Started, seed: u64) -> Result<(ControlConfig, u64)> {
+    let cfg = ExperimentConfig::parse(&started.config_text, &started.dir.join("config.toml"))?;
     let control = cfg.planner.unwrap_or_default();
-    let report = run.evaluate(&control, seed, true)?;
-    Ok(report_metrics(&report))
+    control.check()?;
+    Ok((control, seed))
+}
+
+fn missing_run(dir: &Path) -> Error {
+    Error::Config {
+        path: dir.to_path_buf(),
+        line: None,
+        message: "a plan trial needs its loaded run".into(),
+        fix: "report this as a bug".into(),
+    }
 }
 
 /// `method.metric` for every row of a planner comparison.
@@ -335,6 +431,38 @@ impl Sweep {
         p
     }
 
+    /// How `pending` trials are handed to `jobs` workers: train trials one by one; plan
+    /// trials in groups evaluated together, each at most [`LOCKSTEP_EPISODES`] episodes and
+    /// small enough that every worker gets a group.
+    fn work_units(&self, pending: &[usize], jobs: usize) -> Vec<Vec<usize>> {
+        if self.spec.spec.kind != SweepKind::Plan {
+            return pending.iter().map(|&i| vec![i]).collect();
+        }
+        let episodes = |i: usize| {
+            let text = toml::to_string(&self.trials[i].config).expect("a table serialises");
+            ExperimentConfig::parse(&text, &self.spec.path)
+                .ok()
+                .and_then(|c| c.planner)
+                .map_or(1, |p| (p.episodes * p.methods.len()).max(1))
+        };
+        let sizes: Vec<usize> = pending.iter().map(|&i| episodes(i)).collect();
+        let per_worker = sizes.iter().sum::<usize>().div_ceil(jobs.max(1));
+        let cap = per_worker.clamp(1, LOCKSTEP_EPISODES);
+        let mut units: Vec<Vec<usize>> = Vec::new();
+        let mut load = 0;
+        for (&i, &n) in pending.iter().zip(&sizes) {
+            match units.last_mut() {
+                Some(unit) if load + n <= cap => unit.push(i),
+                _ => {
+                    units.push(vec![i]);
+                    load = 0;
+                }
+            }
+            load += n;
+        }
+        units
+    }
+
     /// Runs every pending trial on `jobs` worker threads (0 = one per core). Failed attempts
     /// are recorded and do not stop the others; the call errors only on I/O trouble.
     pub fn run_local(&self, jobs: usize, quiet: bool) -> Result<Progress> {
@@ -357,6 +485,7 @@ impl Sweep {
             .expect("static template")
             .progress_chars("=> "),
         );
+        let units = self.work_units(&pending, jobs);
         let next = AtomicUsize::new(0);
         let running = AtomicUsize::new(0);
         let failed = AtomicUsize::new(0);
@@ -374,11 +503,23 @@ impl Sweep {
                     };
                     loop {
                         let k = next.fetch_add(1, Ordering::SeqCst);
-                        let Some(&i) = pending.get(k) else { break };
-                        running.fetch_add(1, Ordering::SeqCst);
-                        let r = self.run_trial(i, plan_run.as_ref());
-                        running.fetch_sub(1, Ordering::SeqCst);
-                        if let Err(e) = r {
+                        let Some(unit) = units.get(k) else { break };
+                        running.fetch_add(unit.len(), Ordering::SeqCst);
+                        let errors: Vec<(usize, Error)> = match &plan_run {
+                            Some(run) => match self.run_plan_group(unit, run) {
+                                Ok(n) => {
+                                    failed.fetch_add(n, Ordering::SeqCst);
+                                    Vec::new()
+                                }
+                                Err(e) => vec![(unit[0], e)],
+                            },
+                            None => unit
+                                .iter()
+                                .filter_map(|&i| self.run_trial(i, None).err().map(|e| (i, e)))
+                                .collect(),
+                        };
+                        running.fetch_sub(unit.len(), Ordering::SeqCst);
+                        for (i, e) in errors {
                             failed.fetch_add(1, Ordering::SeqCst);
                             if !quiet {
                                 bar.println(format!(
@@ -388,7 +529,7 @@ impl Sweep {
                                 ));
                             }
                         }
-                        bar.inc(1);
+                        bar.inc(unit.len() as u64);
                         bar.set_message(format!(
                             "running {} failed {}",
                             running.load(Ordering::SeqCst),
