@@ -481,6 +481,15 @@ fn episodes_run_side_by_side_match_episodes_run_alone() {
             replan_radius: 0.6,
             ..ControlConfig::default()
         },
+        // The first one with another final-approach radius: the same path and plans
+        // until the agent gets near the goal (its plans are made once, for both).
+        ControlConfig {
+            cem: planner(16, 3),
+            patience: 20,
+            replan_radius: 0.3,
+            final_approach_radius: 0.4,
+            ..ControlConfig::default()
+        },
     ];
     let mut jobs = Vec::new();
     for control in &controls {

@@ -27,6 +27,7 @@ use crate::planner::{
     ObjectiveKind, Plan, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel,
 };
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::time::Instant;
 
 /// How the low level gets its goal.
@@ -402,7 +403,8 @@ pub struct EpisodeJob<'c> {
 /// due go to the planner in one `plan_many` call and the low level acts on every live
 /// episode in one batched forward pass. This is how a planner sweep evaluates many settings
 /// at once; each episode makes the same plans and actions as [`run_episode`] would (same
-/// seeds), up to the last bits of batched arithmetic.
+/// seeds), up to the last bits of batched arithmetic. Identical plan requests at a step are
+/// planned once.
 ///
 /// Wall times are shared: each trace's `wall_s` is the batch's wall time over the number of
 /// episodes, `plan_s` its share of the planner calls it took part in.
@@ -454,14 +456,25 @@ pub fn run_episodes_lockstep(
         if !due.is_empty() {
             let model = model.expect("checked above");
             let t0 = Instant::now();
-            let plans = {
-                let requests: Vec<(&PlannerConfig, PlanRequest)> =
-                    due.iter().map(|&i| episodes[i].request()).collect();
-                backend.plan_many(model, &requests)?
-            };
+            // Identical requests (same settings, state, goal, seed and warm start) are
+            // planned once: sweep trials that differ only in the replanning rule follow the
+            // same path until the rule makes a difference, and CEM is deterministic.
+            let mut unique: Vec<(&PlannerConfig, PlanRequest)> = Vec::new();
+            let mut index: HashMap<Vec<u32>, usize> = HashMap::new();
+            let mut slot = Vec::with_capacity(due.len());
+            for &i in &due {
+                let (config, request) = episodes[i].request();
+                let next = unique.len();
+                let at = *index.entry(plan_key(config, &request)).or_insert(next);
+                if at == next {
+                    unique.push((config, request));
+                }
+                slot.push(at);
+            }
+            let plans = backend.plan_many(model, &unique)?;
             let share = t0.elapsed().as_secs_f64() / due.len() as f64;
-            for (&i, plan) in due.iter().zip(plans) {
-                episodes[i].take_plan(plan, share);
+            for (&i, &at) in due.iter().zip(&slot) {
+                episodes[i].take_plan(plans[at].clone(), share);
             }
         }
         obs.clear();
@@ -483,6 +496,36 @@ pub fn run_episodes_lockstep(
             e.trace
         })
         .collect())
+}
+
+/// Everything a plan depends on, as exact bits: equal keys make equal plans.
+fn plan_key(config: &PlannerConfig, r: &PlanRequest) -> Vec<u32> {
+    let (kind, alpha) = match config.objective {
+        ObjectiveKind::Higoc => (0, 0.0),
+        ObjectiveKind::Distance { alpha } => (1, alpha),
+    };
+    let mut key = vec![
+        config.samples as u32,
+        config.elite_fraction.to_bits(),
+        config.horizon as u32,
+        config.iterations as u32,
+        config.prior_weight.to_bits(),
+        kind,
+        alpha.to_bits(),
+        config.min_std.to_bits(),
+        r.horizon as u32,
+        r.seed as u32,
+        (r.seed >> 32) as u32,
+    ];
+    for part in [r.state, r.start_goal, r.goal] {
+        key.push(part.len() as u32);
+        key.extend(part.iter().map(|v| v.to_bits()));
+    }
+    match (config.warm_start, r.warm_mean) {
+        (true, Some(m)) => key.extend(m.iter().map(|v| v.to_bits())),
+        _ => key.push(u32::MAX),
+    }
+    key
 }
 
 /// Errors unless `agent` takes `spec`'s observations, actions and goals.
