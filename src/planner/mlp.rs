@@ -133,23 +133,18 @@ impl FlatMlp {
                 (a.as_slice(), b)
             };
             if i + 1 == n {
-                affine(layer, src, rows, out);
-                self.output.apply(out);
+                affine(layer, src, rows, out, self.output);
             } else {
                 dst.resize(rows * layer.outputs, 0.0);
-                affine(layer, src, rows, dst);
-                self.hidden.apply(dst);
+                affine(layer, src, rows, dst, self.hidden);
             }
         }
     }
 }
 
-/// `y = x·W + b` for a block of rows.
-fn affine(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
+/// `y = act(x·W + b)` for a block of rows.
+fn affine(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], act: Activation) {
     let (k, m) = (layer.inputs, layer.outputs);
-    for r in 0..rows {
-        y[r * m..(r + 1) * m].copy_from_slice(&layer.bias);
-    }
     let parallelism = if rows * m * k >= 1 << 18 {
         gemm::Parallelism::Rayon(0)
     } else {
@@ -165,19 +160,27 @@ fn affine(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
             y.as_mut_ptr(),
             1,
             m as isize,
-            true,
+            false,
             x.as_ptr(),
             1,
             k as isize,
             layer.weight.as_ptr(),
             1,
             m as isize,
-            1.0,
+            0.0,
             1.0,
             false,
             false,
             false,
             parallelism,
         );
+    }
+    // Bias and activation in one pass over the product (not a bias copy per row before
+    // the GEMM: with narrow layers those small copies cost as much as the product).
+    for row in y[..rows * m].chunks_exact_mut(m) {
+        for (v, b) in row.iter_mut().zip(&layer.bias) {
+            *v += b;
+        }
+        act.apply(row);
     }
 }
