@@ -131,14 +131,7 @@ impl Env for AntMaze {
         let goal = Self::eval_goal(self.layout, &mut rng);
         self.goal = goal;
         self.goal_f32 = [goal[0] as f32, goal[1] as f32];
-        let qpos: Vec<f64> = self
-            .init_qpos
-            .iter()
-            .map(|q| q + rng.random_range(-0.1..0.1))
-            .collect();
-        let qvel: Vec<f64> = (0..self.sim.nv())
-            .map(|_| 0.1 * standard_normal(&mut rng))
-            .collect();
+        let (qpos, qvel) = ant_reset_state(&self.init_qpos, self.sim.nv(), &mut rng);
         self.sim
             .reset_to(&qpos, &qvel)
             .expect("antmaze state has the model's dims");
@@ -148,11 +141,7 @@ impl Env for AntMaze {
 
     fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome> {
         check_action(&self.spec, action)?;
-        for (i, &a) in action.iter().enumerate() {
-            let a = a as f64;
-            let (lo, hi) = (self.ctrl_lo[i], self.ctrl_hi[i]);
-            self.ctrl[i] = (lo + (a + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi);
-        }
+        ant_ctrl(action, &self.ctrl_lo, &self.ctrl_hi, &mut self.ctrl);
         self.sim.step(&self.ctrl);
         self.elapsed += 1;
         self.observe(obs);
@@ -185,5 +174,29 @@ impl Env for AntMaze {
     fn sample_eval_goal(&self, rng: &mut SmallRng) -> Option<Vec<f32>> {
         let [x, y] = Self::eval_goal(self.layout, rng);
         Some(vec![x as f32, y as f32])
+    }
+}
+
+/// D4RL's ant reset (shared with `hiro_antmaze`): qpos0 + U(±0.1) on every entry (the
+/// quaternion left unnormalised, as D4RL does), qvel 0.1·N(0, 1).
+pub(crate) fn ant_reset_state(
+    init_qpos: &[f64],
+    nv: usize,
+    rng: &mut rand::rngs::SmallRng,
+) -> (Vec<f64>, Vec<f64>) {
+    let qpos = init_qpos
+        .iter()
+        .map(|q| q + rng.random_range(-0.1..0.1))
+        .collect();
+    let qvel = (0..nv).map(|_| 0.1 * standard_normal(rng)).collect();
+    (qpos, qvel)
+}
+
+/// D4RL's NormalizedBoxEnv action map: the affine map of the *unclipped* action a ∈ [−1, 1]
+/// onto [lo, hi], then clipped.
+pub(crate) fn ant_ctrl(action: &[f32], lo: &[f64], hi: &[f64], ctrl: &mut [f64]) {
+    for (i, &a) in action.iter().enumerate() {
+        let (lo, hi) = (lo[i], hi[i]);
+        ctrl[i] = (lo + (a as f64 + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi);
     }
 }

@@ -16,11 +16,11 @@
 //!   success when its final state is, which is what the online evaluation reads;
 //! - reset: qpos0 + U(±0.1), qvel 0.1·N(0, 1) (efficient-hrl's ant reset).
 
+use super::antmaze::{ant_ctrl, ant_reset_state};
 use super::maze::{MazeFrame, MazeGrid, MazeLayout, ant_arena_xml};
 use super::sim::Sim;
-use super::{Env, EnvSpec, GoalSpec, StepOutcome, check_action, reset_rng, standard_normal};
+use super::{Env, EnvSpec, GoalSpec, StepOutcome, check_action, reset_rng};
 use crate::error::{Error, Result};
-use rand::Rng;
 use rand::rngs::SmallRng;
 
 pub const NAME: &str = "hiro-antmaze";
@@ -110,14 +110,7 @@ impl Env for HiroAntMaze {
 
     fn reset_into(&mut self, seed: u64, obs: &mut [f32]) {
         let mut rng = reset_rng(seed);
-        let qpos: Vec<f64> = self
-            .init_qpos
-            .iter()
-            .map(|q| q + rng.random_range(-0.1..0.1))
-            .collect();
-        let qvel: Vec<f64> = (0..self.sim.nv())
-            .map(|_| 0.1 * standard_normal(&mut rng))
-            .collect();
+        let (qpos, qvel) = ant_reset_state(&self.init_qpos, self.sim.nv(), &mut rng);
         self.sim
             .reset_to(&qpos, &qvel)
             .expect("ant state has the model's dims");
@@ -127,10 +120,7 @@ impl Env for HiroAntMaze {
 
     fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome> {
         check_action(&self.spec, action)?;
-        for (i, &a) in action.iter().enumerate() {
-            let (lo, hi) = (self.ctrl_lo[i], self.ctrl_hi[i]);
-            self.ctrl[i] = (lo + (a as f64 + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi);
-        }
+        ant_ctrl(action, &self.ctrl_lo, &self.ctrl_hi, &mut self.ctrl);
         self.sim.step(&self.ctrl);
         self.elapsed += 1;
         self.observe(obs);
