@@ -125,32 +125,45 @@ pub fn evaluate(
             done[i] = venv.done(i);
         }
     }
-    let (return_mean, return_std) = mean_std(&returns);
-    let scores: Option<Vec<f64>> = returns
-        .iter()
-        .map(|&r| normalized_score(spec.name, r))
-        .collect();
-    let (score_mean, score_std) = match &scores {
-        Some(s) => {
-            let (m, sd) = mean_std(s);
-            (Some(m), Some(sd))
+    Ok(EvalReport::from_episodes(
+        &spec, returns, &success, &lengths,
+    ))
+}
+
+impl EvalReport {
+    /// Summarises per-episode returns, success flags and lengths on `spec`'s env (D4RL
+    /// normalised scores where it has reference scores, success where it has goals).
+    pub fn from_episodes(
+        spec: &crate::env::EnvSpec,
+        returns: Vec<f64>,
+        success: &[bool],
+        lengths: &[usize],
+    ) -> Self {
+        let n = returns.len().max(1);
+        let (return_mean, return_std) = mean_std(&returns);
+        let scores: Option<Vec<f64>> = returns
+            .iter()
+            .map(|&r| normalized_score(spec.name, r))
+            .collect();
+        let (score_mean, score_std) = match scores.as_deref().map(mean_std) {
+            Some((m, s)) => (Some(m), Some(s)),
+            None => (None, None),
+        };
+        Self {
+            env: spec.name.to_string(),
+            episodes: returns.len(),
+            return_mean,
+            return_std,
+            score_mean,
+            score_std,
+            success_rate: spec
+                .goal
+                .as_ref()
+                .map(|_| success.iter().filter(|&&s| s).count() as f64 / n as f64),
+            mean_length: lengths.iter().sum::<usize>() as f64 / n as f64,
+            returns,
         }
-        None => (None, None),
-    };
-    Ok(EvalReport {
-        env: spec.name.to_string(),
-        episodes: n,
-        return_mean,
-        return_std,
-        score_mean,
-        score_std,
-        success_rate: spec
-            .goal
-            .as_ref()
-            .map(|_| success.iter().filter(|&&s| s).count() as f64 / n as f64),
-        mean_length: lengths.iter().sum::<usize>() as f64 / n as f64,
-        returns,
-    })
+    }
 }
 
 impl EvalReport {

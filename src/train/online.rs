@@ -42,7 +42,7 @@ use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
 use crate::data::replay::{ReplayBuffer, Transition};
 use crate::env::vector::{VecEnv, episode_seed};
 use crate::error::{Error, Result};
-use crate::eval::{EvalReport, mean_std, normalized_score, to_env_actions};
+use crate::eval::{EvalReport, to_env_actions};
 use crate::nn::device::resolve_device;
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::Device;
@@ -453,29 +453,9 @@ pub fn evaluate_policy(
             done[i] = venv.done(i);
         }
     }
-    let (return_mean, return_std) = mean_std(&returns);
-    let scores: Option<Vec<f64>> = returns
-        .iter()
-        .map(|&r| normalized_score(spec.name, r))
-        .collect();
-    let (score_mean, score_std) = match scores.as_deref().map(mean_std) {
-        Some((m, s)) => (Some(m), Some(s)),
-        None => (None, None),
-    };
-    Ok(EvalReport {
-        env: spec.name.to_string(),
-        episodes: n,
-        return_mean,
-        return_std,
-        score_mean,
-        score_std,
-        success_rate: spec
-            .goal
-            .as_ref()
-            .map(|_| success.iter().filter(|&&s| s).count() as f64 / n as f64),
-        mean_length: lengths.iter().sum::<usize>() as f64 / n as f64,
-        returns,
-    })
+    Ok(EvalReport::from_episodes(
+        &spec, returns, &success, &lengths,
+    ))
 }
 
 /// Where an online run's time went.
