@@ -8,27 +8,10 @@ use subgoal::data::{Dataset, DatasetParts, Infos, Rows, d4rl};
 use subgoal::env::{EnvSpec, GoalSpec};
 
 /// A fresh scratch folder per test (no tempfile crate): removed on drop.
-struct Scratch(PathBuf);
+#[path = "common/scratch.rs"]
+mod scratch;
 
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("subgoal-data-d4rl-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-
-    fn path(&self, file: &str) -> PathBuf {
-        self.0.join(file)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+use scratch::Scratch;
 
 fn seq(n: usize, scale: f32, offset: f32) -> Vec<f32> {
     (0..n).map(|i| i as f32 * scale + offset).collect()
@@ -73,8 +56,8 @@ fn dataset_error(e: Error) -> (PathBuf, String, Option<usize>, String) {
 
 #[test]
 fn round_trip_keeps_every_key() {
-    let dir = Scratch::new("round_trip");
-    let path = dir.path("full.hdf5");
+    let dir = Scratch::new("data-d4rl", "round_trip");
+    let path = dir.join("full.hdf5");
     let ds = full_dataset();
     d4rl::save(&path, &ds, "unit test").unwrap();
     let back = d4rl::load(&path).unwrap();
@@ -112,8 +95,8 @@ fn round_trip_keeps_every_key() {
 
 #[test]
 fn flags_are_written_as_h5py_bool_enum() {
-    let dir = Scratch::new("bool_enum");
-    let path = dir.path("flags.hdf5");
+    let dir = Scratch::new("data-d4rl", "bool_enum");
+    let path = dir.join("flags.hdf5");
     d4rl::save(&path, &full_dataset(), "t").unwrap();
     let file = hdf5::File::open(&path).unwrap();
     for key in ["terminals", "timeouts"] {
@@ -177,8 +160,8 @@ fn write_raw_file(path: &Path, n: usize, extra: impl FnOnce(&hdf5::File)) {
 
 #[test]
 fn reads_float64_columns_integer_flags_and_missing_optional_keys() {
-    let dir = Scratch::new("f64_u8");
-    let path = dir.path("f64.hdf5");
+    let dir = Scratch::new("data-d4rl", "f64_u8");
+    let path = dir.join("f64.hdf5");
     write_raw_file(&path, 5, |f| {
         let infos = f.create_group("infos").unwrap();
         let qpos: Vec<f64> = (0..15).map(|i| 1e-3 * i as f64).collect();
@@ -242,8 +225,8 @@ unsafe impl H5Type for RawBool {
 
 #[test]
 fn bool_enum_flags_read_and_bad_bytes_are_rejected() {
-    let dir = Scratch::new("bool_bytes");
-    let good = dir.path("good.hdf5");
+    let dir = Scratch::new("data-d4rl", "bool_bytes");
+    let good = dir.join("good.hdf5");
     write_raw_file(&good, 4, |f| {
         f.unlink("terminals").unwrap();
         let v = [RawBool(0), RawBool(1), RawBool(0), RawBool(0)];
@@ -259,7 +242,7 @@ fn bool_enum_flags_read_and_bad_bytes_are_rejected() {
         &[false, true, false, false]
     );
 
-    let bad = dir.path("bad.hdf5");
+    let bad = dir.join("bad.hdf5");
     write_raw_file(&bad, 4, |f| {
         f.unlink("terminals").unwrap();
         let v = [RawBool(0), RawBool(1), RawBool(2), RawBool(0)];
@@ -277,7 +260,7 @@ fn bool_enum_flags_read_and_bad_bytes_are_rejected() {
     );
     assert!(message.contains("neither 0 nor 1"), "{message}");
 
-    let three = dir.path("three.hdf5");
+    let three = dir.join("three.hdf5");
     write_raw_file(&three, 4, |f| {
         f.unlink("timeouts").unwrap();
         f.new_dataset::<u8>()
@@ -293,8 +276,8 @@ fn bool_enum_flags_read_and_bad_bytes_are_rejected() {
 
 #[test]
 fn non_hdf5_and_truncated_files_get_clear_errors() {
-    let dir = Scratch::new("bad_files");
-    let text = dir.path("notes.hdf5");
+    let dir = Scratch::new("data-d4rl", "bad_files");
+    let text = dir.join("notes.hdf5");
     std::fs::write(&text, "this is not an HDF5 file at all, just some text\n").unwrap();
     let e = d4rl::load(&text).unwrap_err();
     let shown = e.to_string();
@@ -303,16 +286,16 @@ fn non_hdf5_and_truncated_files_get_clear_errors() {
         "{shown}"
     );
 
-    let full = dir.path("full.hdf5");
+    let full = dir.join("full.hdf5");
     d4rl::save(&full, &full_dataset(), "t").unwrap();
     let bytes = std::fs::read(&full).unwrap();
-    let cut = dir.path("cut.hdf5");
+    let cut = dir.join("cut.hdf5");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let (path, key, _, message) = dataset_error(d4rl::load(&cut).unwrap_err());
     assert_eq!((path, key.as_str()), (cut.clone(), "/"));
     assert!(message.contains("truncated"), "{message}");
 
-    let missing = dir.path("nope.hdf5");
+    let missing = dir.join("nope.hdf5");
     let (path, _, _, message) = dataset_error(d4rl::load(&missing).unwrap_err());
     assert_eq!(path, missing);
     assert!(message.contains("cannot read"), "{message}");
@@ -320,8 +303,8 @@ fn non_hdf5_and_truncated_files_get_clear_errors() {
 
 #[test]
 fn non_finite_rows_are_named() {
-    let dir = Scratch::new("nan");
-    let path = dir.path("nan.hdf5");
+    let dir = Scratch::new("data-d4rl", "nan");
+    let path = dir.join("nan.hdf5");
     write_raw_file(&path, 6, |f| {
         f.unlink("rewards").unwrap();
         let mut rew = vec![0.0f64; 6];
@@ -337,7 +320,7 @@ fn non_finite_rows_are_named() {
     assert_eq!((p, key.as_str(), row), (path.clone(), "rewards", Some(4)));
 
     // A float64 too large for f32 becomes Inf and is reported, not clamped.
-    let big = dir.path("big.hdf5");
+    let big = dir.join("big.hdf5");
     write_raw_file(&big, 6, |f| {
         f.unlink("observations").unwrap();
         let mut obs = vec![0.0f64; 12];
@@ -377,8 +360,8 @@ fn non_finite_rows_are_named() {
 
 #[test]
 fn length_mismatch_and_missing_keys_are_named() {
-    let dir = Scratch::new("lengths");
-    let path = dir.path("short.hdf5");
+    let dir = Scratch::new("data-d4rl", "lengths");
+    let path = dir.join("short.hdf5");
     write_raw_file(&path, 6, |f| {
         f.unlink("actions").unwrap();
         f.new_dataset::<f32>()
@@ -395,7 +378,7 @@ fn length_mismatch_and_missing_keys_are_named() {
         "{message}"
     );
 
-    let goal = dir.path("goal.hdf5");
+    let goal = dir.join("goal.hdf5");
     write_raw_file(&goal, 6, |f| {
         let infos = f.create_group("infos").unwrap();
         infos
@@ -409,7 +392,7 @@ fn length_mismatch_and_missing_keys_are_named() {
     let (_, key, _, _) = dataset_error(d4rl::load(&goal).unwrap_err());
     assert_eq!(key, "infos/goal");
 
-    let next = dir.path("next.hdf5");
+    let next = dir.join("next.hdf5");
     write_raw_file(&next, 6, |f| {
         f.new_dataset::<f32>()
             .shape([6, 3])
@@ -422,12 +405,12 @@ fn length_mismatch_and_missing_keys_are_named() {
     assert_eq!(key, "next_observations");
     assert!(message.contains("3 columns"), "{message}");
 
-    let no_timeouts = dir.path("no_timeouts.hdf5");
+    let no_timeouts = dir.join("no_timeouts.hdf5");
     write_raw_file(&no_timeouts, 6, |f| f.unlink("timeouts").unwrap());
     let (_, key, _, message) = dataset_error(d4rl::load(&no_timeouts).unwrap_err());
     assert_eq!((key.as_str(), message.as_str()), ("timeouts", "is missing"));
 
-    let float_flags = dir.path("float_flags.hdf5");
+    let float_flags = dir.join("float_flags.hdf5");
     write_raw_file(&float_flags, 6, |f| {
         f.unlink("terminals").unwrap();
         f.new_dataset::<f32>()
@@ -498,8 +481,8 @@ fn dims_are_checked_against_the_env() {
 
 #[test]
 fn writes_are_atomic() {
-    let dir = Scratch::new("atomic");
-    let path = dir.path("out.hdf5");
+    let dir = Scratch::new("data-d4rl", "atomic");
+    let path = dir.join("out.hdf5");
     std::fs::write(&path, b"old contents").unwrap();
     d4rl::save(&path, &full_dataset(), "t").unwrap();
     assert_eq!(d4rl::load(&path).unwrap().len(), 7);
@@ -518,7 +501,7 @@ fn writes_are_atomic() {
     );
 
     // A failing write (the target folder is a file) leaves nothing under either name.
-    let blocker = dir.path("blocker");
+    let blocker = dir.join("blocker");
     std::fs::write(&blocker, b"x").unwrap();
     let target = blocker.join("out.hdf5");
     assert!(d4rl::save(&target, &full_dataset(), "t").is_err());

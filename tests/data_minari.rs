@@ -4,22 +4,16 @@ use std::path::{Path, PathBuf};
 use subgoal::Error;
 use subgoal::data::minari;
 
-struct Scratch(PathBuf);
+#[path = "common/scratch.rs"]
+mod scratch;
 
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("subgoal-data-minari-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(dir.join("data")).unwrap();
-        Self(dir)
-    }
-}
+use scratch::Scratch;
 
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
+/// A scratch folder with the `data/` subfolder Minari datasets keep their files in.
+fn minari_scratch(name: &str) -> Scratch {
+    let dir = Scratch::new("data-minari", name);
+    std::fs::create_dir_all(dir.join("data")).unwrap();
+    dir
 }
 
 /// One episode as Minari stores it. obs row t of episode e = [100 e + t, −t, 0.5 t].
@@ -108,7 +102,7 @@ fn dataset_error(e: Error) -> (PathBuf, String, Option<usize>, String) {
 
 #[test]
 fn flattens_episodes_to_d4rl_rows() {
-    let dir = Scratch::new("flat");
+    let dir = minari_scratch("flat");
     let eps = [
         Ep {
             steps: 3,
@@ -163,7 +157,7 @@ fn flattens_episodes_to_d4rl_rows() {
 
 #[test]
 fn episodes_are_read_in_numeric_order() {
-    let dir = Scratch::new("order");
+    let dir = minari_scratch("order");
     let eps: Vec<Ep> = (0..12)
         .map(|_| Ep {
             steps: 1,
@@ -184,7 +178,7 @@ fn episodes_are_read_in_numeric_order() {
 
 #[test]
 fn dict_observations_concatenate_in_documented_order() {
-    let dir = Scratch::new("dict");
+    let dir = minari_scratch("dict");
     let f = hdf5::File::create(dir.0.join("data/main_data.hdf5")).unwrap();
     let t = 2;
     let g = f.create_group("episode_0").unwrap();
@@ -252,7 +246,7 @@ fn dict_observations_concatenate_in_documented_order() {
 
 #[test]
 fn unsupported_dict_key_is_named() {
-    let dir = Scratch::new("dict_bad");
+    let dir = minari_scratch("dict_bad");
     let f = hdf5::File::create(dir.0.join("data/main_data.hdf5")).unwrap();
     let g = f.create_group("episode_0").unwrap();
     let obs = g.create_group("observations").unwrap();
@@ -316,7 +310,7 @@ fn malformed_datasets_are_named() {
         ]
     };
     // metadata.json disagrees with the file.
-    let dir = Scratch::new("meta");
+    let dir = minari_scratch("meta");
     write_flat(&dir.0, &ok(), |_, _| {});
     write_metadata(&dir.0, 2, 6);
     let (path, key, _, _) = dataset_error(minari::load(&dir.0).unwrap_err());
@@ -329,7 +323,7 @@ fn malformed_datasets_are_named() {
     assert_eq!(key, "total_episodes");
 
     // A termination in the middle of an episode.
-    let dir = Scratch::new("mid");
+    let dir = minari_scratch("mid");
     write_flat(&dir.0, &ok(), |e, g| {
         if e == 0 {
             g.unlink("terminations").unwrap();
@@ -353,7 +347,7 @@ fn malformed_datasets_are_named() {
     );
 
     // An empty episode.
-    let dir = Scratch::new("empty");
+    let dir = minari_scratch("empty");
     let eps = vec![
         Ep {
             steps: 2,
@@ -373,7 +367,7 @@ fn malformed_datasets_are_named() {
     assert!(message.contains("empty episode"), "{message}");
 
     // observations without the final row.
-    let dir = Scratch::new("short_obs");
+    let dir = minari_scratch("short_obs");
     write_flat(&dir.0, &ok(), |e, g| {
         if e == 1 {
             g.unlink("observations").unwrap();
@@ -391,7 +385,7 @@ fn malformed_datasets_are_named() {
     assert!(message.contains("T + 1"), "{message}");
 
     // A NaN observation is named by episode and episode-local row.
-    let dir = Scratch::new("nan");
+    let dir = minari_scratch("nan");
     write_flat(&dir.0, &ok(), |e, g| {
         if e == 1 {
             g.unlink("observations").unwrap();
@@ -410,7 +404,7 @@ fn malformed_datasets_are_named() {
     assert_eq!((key.as_str(), row), ("episode_1/observations", Some(1)));
 
     // Missing key, missing metadata, broken JSON.
-    let dir = Scratch::new("missing");
+    let dir = minari_scratch("missing");
     write_flat(&dir.0, &ok(), |e, g| {
         if e == 0 {
             g.unlink("rewards").unwrap();

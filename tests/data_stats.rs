@@ -46,23 +46,10 @@ fn hand_made() -> Dataset {
     .unwrap()
 }
 
-struct Scratch(PathBuf);
+#[path = "common/scratch.rs"]
+mod scratch;
 
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("subgoal-data-stats-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+use scratch::Scratch;
 
 #[test]
 fn table1_statistics_by_hand() {
@@ -132,7 +119,7 @@ fn quantile_filter_keeps_whole_episodes_in_order() {
 
 #[test]
 fn info_report_and_filter_file() {
-    let dir = Scratch::new("files");
+    let dir = Scratch::new("data-stats", "files");
     let input = dir.0.join("in.hdf5");
     let output = dir.0.join("refined/out.hdf5");
     d4rl::save(&input, &hand_made(), "hand").unwrap();

@@ -6,28 +6,13 @@ use subgoal::train::checkpoint::{checkpoint_dir, load_state};
 use subgoal::train::{TrainOptions, train};
 
 /// A scratch folder, removed when the test passes (kept for inspection when it fails).
-struct Scratch(PathBuf);
+#[path = "common/scratch.rs"]
+mod scratch;
 
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-}
+use scratch::Scratch;
 
 fn scratch(name: &str) -> Scratch {
-    let dir = std::env::temp_dir().join(format!("subgoal-train-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    Scratch(dir)
+    Scratch::new("train", name)
 }
 
 /// A small experiment: 2k collected maze2d-umaze rows, 16-wide nets, batch 32.
