@@ -29,9 +29,16 @@ fn every_shader_parses_and_validates_with_naga() {
         .filter(|p| p.extension().is_some_and(|e| e == "wgsl"))
         .collect();
     files.sort();
-    assert!(files.len() >= 5, "expected the planner kernels in {dir:?}");
+    assert!(files.len() >= 6, "expected the planner kernels in {dir:?}");
+    // Every kernel is compiled with the shared `Step` declaration in front (src/gpu/planner.rs).
+    let step = std::fs::read_to_string(dir.join("planner_step.wgsl")).unwrap();
     for path in files {
-        let source = std::fs::read_to_string(&path).unwrap();
+        let own = std::fs::read_to_string(&path).unwrap();
+        let source = if path.ends_with("planner_step.wgsl") {
+            own
+        } else {
+            format!("{step}{own}")
+        };
         let module = naga::front::wgsl::parse_str(&source)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&source)));
         naga::valid::Validator::new(

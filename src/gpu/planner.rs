@@ -114,13 +114,22 @@ const KERNELS: [(Kernel, &str, &str); 8] = [
     (Kernel::Refit, "planner_elite", "refit"),
 ];
 
+/// A kernel's source: the shared `Step` declaration (WGSL has no includes), then the kernel.
 fn shader_source(name: &str) -> &'static str {
+    macro_rules! kernel {
+        ($file:literal) => {
+            concat!(
+                include_str!("../../shaders/planner_step.wgsl"),
+                include_str!(concat!("../../shaders/", $file))
+            )
+        };
+    }
     match name {
-        "planner_sample" => include_str!("../../shaders/planner_sample.wgsl"),
-        "planner_layer" => include_str!("../../shaders/planner_layer.wgsl"),
-        "planner_gemm" => include_str!("../../shaders/planner_gemm.wgsl"),
-        "planner_score" => include_str!("../../shaders/planner_score.wgsl"),
-        "planner_elite" => include_str!("../../shaders/planner_elite.wgsl"),
+        "planner_sample" => kernel!("planner_sample.wgsl"),
+        "planner_layer" => kernel!("planner_layer.wgsl"),
+        "planner_gemm" => kernel!("planner_gemm.wgsl"),
+        "planner_score" => kernel!("planner_score.wgsl"),
+        "planner_elite" => kernel!("planner_elite.wgsl"),
         _ => unreachable!("KERNELS names only the files above"),
     }
 }
