@@ -103,6 +103,7 @@ fn batch(rng: &mut SmallRng) -> Batch {
         obs_dim: OBS,
         act_dim: ACT,
         goal_dim: 0,
+        returns: None,
     }
 }
 

@@ -437,12 +437,9 @@ fn configs_reject_unknown_keys_and_out_of_range_values() {
 
 #[test]
 fn training_resumes_from_a_checkpoint_exactly_on_the_cpu() {
-    // IQL and BC updates draw no noise, so with the Adam moments in the checkpoint the
-    // resumed agent takes exactly the steps the original would have taken.
-    for (name, make) in cases()
-        .into_iter()
-        .filter(|(n, _)| matches!(*n, "bc_mse" | "bc_nll" | "iql"))
-    {
+    // Every agent saves its Adam moments and draws update k's noise from a stream seeded by
+    // (seed, k), so the resumed agent takes exactly the steps the original would have taken.
+    for (name, make) in cases() {
         let mut rng = SmallRng::seed_from_u64(31);
         let norm = normalizer(&mut rng, GOAL);
         let mut agent = make(GOAL, norm.clone(), 4);

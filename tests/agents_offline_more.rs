@@ -499,3 +499,112 @@ fn awr_finds_the_best_actions_in_random_data() {
     }
     assert_learns(&agent, &data, "awr");
 }
+
+// ---------------------------------------------------------------- AWR on a dataset
+
+fn two_episode_dataset() -> subgoal::data::Dataset {
+    use subgoal::data::{Dataset, DatasetParts, Infos, Rows};
+    // Rows 0..3 end in a terminal, rows 3..6 in a time limit; rewards 1..6.
+    let n = 6;
+    let mut terminals = vec![false; n];
+    let mut timeouts = vec![false; n];
+    terminals[2] = true;
+    timeouts[5] = true;
+    Dataset::new(DatasetParts {
+        origin: "<memory>".into(),
+        observations: Rows::new((0..n * 5).map(|i| (i as f32 * 0.37).sin()).collect(), 5),
+        actions: Rows::new(
+            (0..n * 3).map(|i| (i as f32 * 0.11).cos() * 0.5).collect(),
+            3,
+        ),
+        rewards: (1..=n).map(|r| r as f32).collect(),
+        terminals,
+        timeouts,
+        next_observations: Some(Rows::new((0..n * 5).map(|i| i as f32 * 0.01).collect(), 5)),
+        infos: Default::default(),
+        source: None,
+    })
+    .unwrap()
+}
+
+#[test]
+fn awr_regresses_on_whole_episode_returns_of_the_dataset() {
+    let ds = two_episode_dataset();
+    let norm = InputNormalizer::identity(5, 0);
+    let make = |w: f64| {
+        let config = AwrConfig {
+            bootstrap_w: w,
+            ..awr_config(3)
+        };
+        Awr::new(config, PLAIN, norm.clone(), &Device::flex()).unwrap()
+    };
+    // Plain AWR: Monte Carlo returns that restart at each episode, never refreshed.
+    let plain = make(0.0);
+    let r = plain.dataset_returns(&ds).unwrap().unwrap();
+    let g = 0.99f32;
+    let hand = [
+        1.0 + g * (2.0 + g * 3.0),
+        2.0 + g * 3.0,
+        3.0,
+        4.0 + g * (5.0 + g * 6.0),
+        5.0 + g * 6.0,
+        6.0,
+    ];
+    for (a, b) in r.per_row.iter().zip(hand) {
+        assert!((a - b).abs() < 1e-4, "{:?} vs {hand:?}", r.per_row);
+    }
+    assert_eq!(r.refresh_every, None);
+
+    // bootstrap-AWR: V(s_{t+1}) from the next row inside an episode and from the file's
+    // next_observations at an episode end; refreshed with the current V.
+    let boot = make(0.5);
+    let r = boot.dataset_returns(&ds).unwrap().unwrap();
+    assert_eq!(r.refresh_every, Some(5000));
+    let obs = ds.observations().as_slice();
+    let next_rows = ds.next_observations().unwrap().as_slice();
+    let mut next = Vec::new();
+    for t in 0..6 {
+        let src = if t == 2 || t == 5 {
+            &next_rows[t * 5..(t + 1) * 5]
+        } else {
+            &obs[(t + 1) * 5..(t + 2) * 5]
+        };
+        next.extend_from_slice(src);
+    }
+    let v = boot.values(&next, None).unwrap();
+    let ends = [false, false, true, false, false, true];
+    let terms = [false, false, true, false, false, false];
+    let want = awr::bootstrapped_returns(ds.rewards(), &ends, &terms, &v, 0.99, 0.5).unwrap();
+    assert_eq!(r.per_row, want);
+    // The timeout row bootstraps (6 + γ·V), the terminal one does not.
+    assert_eq!(r.per_row[2], 3.0);
+    assert!((r.per_row[5] - (6.0 + 0.99 * v[5])).abs() < 1e-5);
+
+    // Goal-conditioned AWR keeps one-step targets (relabeled goals change the rewards).
+    let gc = Awr::new(
+        awr_config(3),
+        GOAL,
+        InputNormalizer::identity(5, 2),
+        &Device::flex(),
+    )
+    .unwrap();
+    assert!(gc.dataset_returns(&ds).is_none());
+
+    // `update` regresses on the batch's returns when it carries them.
+    let mut rng = SmallRng::seed_from_u64(4);
+    let mut batch = random_batch(&mut rng, PLAIN, 8);
+    let returns: Vec<f32> = (0..8).map(|i| 10.0 + i as f32).collect();
+    let (mut a, mut b) = (make(0.0), make(0.0));
+    a.update_with_returns(&batch, &returns).unwrap();
+    batch.returns = Some(returns.clone());
+    let m = b.update(&batch).unwrap().read().unwrap();
+    assert!((m.get("return_mean").unwrap() - 13.5).abs() < 1e-5, "{m:?}");
+    assert_eq!(a.param_norms(), b.param_norms());
+    batch.returns = Some(vec![0.0; 7]);
+    assert!(
+        b.update(&batch)
+            .unwrap_err()
+            .to_string()
+            .contains("returns")
+    );
+}

@@ -34,6 +34,7 @@ fn batch(rng: &mut SmallRng, b: usize) -> Batch {
         obs_dim: 4,
         act_dim: 2,
         goal_dim: 2,
+        returns: None,
     }
 }
 

@@ -126,12 +126,12 @@ fn every_config_file_parses() {
         checked += 1;
     }
     for sub in ["hopper", "maze2d"] {
-        for kind in ["bc", "iql", "td3_bc"] {
+        for kind in ["bc", "iql", "td3_bc", "cql", "bcq", "awr", "awr_bootstrap"] {
             assert!(
                 files.contains(&root.join(sub).join(format!("{kind}.toml"))),
                 "configs/{sub}/{kind}.toml missing"
             );
         }
     }
-    assert!(checked >= 6, "checked {checked} files");
+    assert!(checked >= 14, "checked {checked} files");
 }

@@ -46,6 +46,7 @@ checkpoint_every = 10
             "bc" => "",
             "iql" =>
                 "[agent.config.critic]\nhidden = [16, 16]\n[agent.config.value]\nhidden = [16, 16]",
+            "awr" => "[agent.config.value]\nhidden = [16, 16]",
             _ => "[agent.config.critic]\nhidden = [16, 16]",
         },
     );
@@ -225,6 +226,15 @@ fn resume_bc_matches_an_uninterrupted_run() {
 #[test]
 fn resume_iql_matches_an_uninterrupted_run() {
     resume_matches_an_uninterrupted_run("iql");
+}
+
+#[test]
+fn resume_of_agents_that_draw_update_noise_matches_an_uninterrupted_run() {
+    // Their update noise comes from (seed, step) streams; AWR also regresses on the
+    // dataset's Monte Carlo returns, which the loop recomputes on resume.
+    for agent in ["td3_bc", "cql", "bcq", "awr"] {
+        resume_matches_an_uninterrupted_run(agent);
+    }
 }
 
 #[test]

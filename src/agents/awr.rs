@@ -8,32 +8,39 @@
 //! - Actor: L_π = −E_D[w_t · log π(a_t|s_t)],  w_t = min(exp((R_t − V(s_t)) / β), w_max)
 //!   (β = 1, w_max = 20 as in the paper; the advantage is a constant for the actor)
 //!
-//! Returns R_t (per dataset row, precomputed by the training loop from whole episodes):
+//! Returns R_t (per dataset row, computed over whole episodes by [`Agent::dataset_returns`],
+//! which the training loop calls before the first update and, for bootstrapped returns, every
+//! [`AwrConfig::returns_refresh_every`] updates):
 //! - Monte Carlo, [`discounted_returns`]: R_t = r_t + γ·R_{t+1}, R_T = r_T at an episode end.
 //! - Partially bootstrapped, [`bootstrapped_returns`]:
 //!   R_t = r_t + γ·((1 − w)·R_{t+1} + w·V(s_{t+1})), and at an episode end
 //!   R_T = r_T + γ·(1 − terminal_T)·V(s_{T+1}) (a time-limit end bootstraps, a terminal does
-//!   not). w = [`AwrConfig::bootstrap_w`], 0.05 as the report's text chose from
-//!   {0, 0.05, 0.1, 0.2, 0.5}; the code it shows (its Figure 2) used 0.5, and bootstrapped
-//!   the last step of its buffer with V of that step's own state. V changes as it trains: the
-//!   report recomputed these returns with the current V each iteration; [`Awr::values`] gives
-//!   V on a dataset for that. w = 0 with terminal ends is the Monte Carlo return.
+//!   not). w = [`AwrConfig::bootstrap_w`]: 0 (the default) is plain AWR with Monte Carlo
+//!   returns; bootstrap-AWR takes 0.05, which the report's text chose from
+//!   {0, 0.05, 0.1, 0.2, 0.5} (the code it shows, its Figure 2, used 0.5, and bootstrapped
+//!   the last step of its buffer with V of that step's own state, as done here for a final
+//!   row without a next observation). V changes as it trains: the report recomputed these
+//!   returns with the current V each iteration; here every `returns_refresh_every` updates.
 //!
 //! Implementation notes:
-//! - [`Awr::update_with_returns`] takes R for the batch rows. [`Agent::update`], which only
-//!   sees a [`Batch`] (no per-row returns), uses the one-step target R = r + γ·m·V(s')
-//!   evaluated on a graph-free snapshot of V (the w = 1 limit of the recursion, for a row
-//!   whose R_{t+1} is not known).
+//! - [`Agent::update`] regresses on [`Batch::returns`] when the batch carries them. Without
+//!   (goal-relabeled batches, whose rewards depend on the goal, or a caller without a
+//!   dataset) it uses the one-step target R = r + γ·m·V(s') on a graph-free snapshot of V
+//!   (the w = 1 limit of the recursion, for a row whose R_{t+1} is not known).
+//! - A resumed bootstrap-AWR run recomputes its returns with the loaded V: it matches an
+//!   uninterrupted run exactly when it resumes at a refresh step (Monte Carlo returns never
+//!   change, so plain AWR always does).
 //! - Actor: CORL IQL's Gaussian (μ = tanh(net), free log-std), so AWR and IQL differ only
 //!   in the advantage; both losses share one backward pass (no shared parameters).
 //! - Adam for both networks (the paper used SGD with momentum, policy 5e-5, value 1e-2); the
 //!   defaults here are Adam 5e-5 for the actor and 1e-3 for the value.
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, load_module,
-    normal_noise, param_norm, read_actions, read_meta, same_arch, save_module, upload_act_inputs,
-    write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DatasetReturns, DeviceBatch, Metrics, Slot, act_rng,
+    check_norm, load_trained, normal_noise, param_norm, read_actions, read_meta, same_arch,
+    save_trained, upload_act_inputs, write_checkpoint, write_meta,
 };
+use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::ValueNet;
@@ -62,8 +69,10 @@ pub struct AwrConfig {
     pub beta: f64,
     /// w_max, the upper clip of the weights.
     pub weight_clip: f64,
-    /// w of the partially bootstrapped returns (see the module docs).
+    /// w of the partially bootstrapped returns (see the module docs); 0: Monte Carlo.
     pub bootstrap_w: f64,
+    /// Updates between recomputations of bootstrapped returns with the current V.
+    pub returns_refresh_every: u64,
     pub actor_lr: f64,
     pub value_lr: f64,
     pub actor: MlpConfig,
@@ -78,7 +87,8 @@ impl Default for AwrConfig {
             discount: 0.99,
             beta: 1.0,
             weight_clip: 20.0,
-            bootstrap_w: 0.05,
+            bootstrap_w: 0.0,
+            returns_refresh_every: 5000,
             actor_lr: 5e-5,
             value_lr: 1e-3,
             actor: MlpConfig::default(),
@@ -109,6 +119,13 @@ impl AwrConfig {
         }
         if !(0.0..=1.0).contains(&self.bootstrap_w) {
             return bad("bootstrap_w", self.bootstrap_w, "must lie in [0, 1]");
+        }
+        if self.returns_refresh_every == 0 {
+            return bad(
+                "returns_refresh_every",
+                0.0,
+                "refresh after at least one update",
+            );
         }
         for (key, lr) in [("actor_lr", self.actor_lr), ("value_lr", self.value_lr)] {
             if !(lr > 0.0 && lr.is_finite()) {
@@ -224,8 +241,6 @@ pub struct Awr {
     act_rng: Mutex<SmallRng>,
 }
 
-const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
-
 impl Awr {
     pub fn new(
         config: AwrConfig,
@@ -252,7 +267,7 @@ impl Awr {
         );
         let value = ValueNet::new(obs_dim, goal_dim, &config.value, &train, &mut rng);
         Ok(Self {
-            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            act_rng: act_rng(config.seed, 0),
             actor: Slot::new(actor),
             value: Slot::new(value),
             config,
@@ -290,6 +305,53 @@ impl Awr {
         v.try_into_vec_as::<f32>().map_err(|e| Error::Readback {
             what: "values",
             message: format!("{e:?}"),
+        })
+    }
+
+    /// R_t for every row of `ds`: Monte Carlo when w = 0, else bootstrapped from the current V
+    /// (V(s_{t+1}) for every row: the next row's observation inside an episode, the
+    /// dataset's `next_observations` at an episode end, or the row's own observation when
+    /// the file has none).
+    pub fn returns_over(&self, ds: &Dataset) -> Result<DatasetReturns> {
+        let n = ds.len();
+        let mut ends = vec![false; n];
+        for e in ds.episodes() {
+            ends[e.last()] = true;
+        }
+        let (gamma, w) = (self.config.discount, self.config.bootstrap_w);
+        if w == 0.0 {
+            return Ok(DatasetReturns {
+                per_row: discounted_returns(ds.rewards(), &ends, gamma)?,
+                refresh_every: None,
+            });
+        }
+        // V in chunks: a 1M-row dataset at once would hold every hidden activation.
+        const CHUNK: usize = 16384;
+        let od = ds.obs_dim();
+        let mut next_values = Vec::with_capacity(n);
+        let mut next_obs = Vec::with_capacity(CHUNK * od);
+        for start in (0..n).step_by(CHUNK) {
+            next_obs.clear();
+            for t in start..(start + CHUNK).min(n) {
+                let next = match (ends[t], ds.next_observations()) {
+                    (false, _) => ds.obs(t + 1),
+                    (true, Some(rows)) => rows.row(t),
+                    (true, None) => ds.obs(t),
+                };
+                next_obs.extend_from_slice(next);
+            }
+            next_values.extend(self.values(&next_obs, None)?);
+        }
+        Ok(DatasetReturns {
+            per_row: bootstrapped_returns(
+                ds.rewards(),
+                &ends,
+                ds.terminals(),
+                &next_values,
+                gamma,
+                w,
+            )?,
+            refresh_every: Some(self.config.returns_refresh_every),
         })
     }
 
@@ -354,9 +416,13 @@ impl Agent for Awr {
         self.steps
     }
 
-    /// One step with the one-step target R = r + γ·m·V(s') (see the module docs).
+    /// One step on the batch's returns, or else the one-step target R = r + γ·m·V(s') (see
+    /// the module docs).
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         batch.check(NAME, self.dims)?;
+        if let Some(returns) = &batch.returns {
+            return self.update_with_returns(batch, returns);
+        }
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
         let next_v = self
             .value
@@ -399,8 +465,8 @@ impl Agent for Awr {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_module(&*self.actor, tmp, "actor.bpk")?;
-            save_module(&*self.value, tmp, "value.bpk")
+            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
+            save_trained(&*self.value, &self.value_optim, tmp, "value")
         })
     }
 
@@ -408,17 +474,25 @@ impl Agent for Awr {
         let meta: CheckpointMeta<AwrConfig> = read_meta(dir, NAME, Some(self.dims))?;
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
         same_arch(dir, "value", &self.config.value, &meta.config.value)?;
-        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
-        let value = load_module((*self.value).clone(), dir, "value.bpk")?;
+        // Read everything before replacing anything: a failed load changes nothing.
+        let t = &self.train;
+        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
+        let (value, value_optim) = load_trained((*self.value).clone(), t, dir, "value")?;
         self.actor = Slot::new(actor);
         self.value = Slot::new(value);
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        self.actor_optim = Adam::new(&self.train);
-        self.value_optim = Adam::new(&self.train);
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        // The checkpoint's seed drives the restored noise streams.
+        self.config.seed = meta.seed;
+        (self.actor_optim, self.value_optim) = (actor_optim, value_optim);
+        self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
+    }
+
+    /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled
+    /// goals change the rewards, so per-row returns would not apply).
+    fn dataset_returns(&self, ds: &Dataset) -> Option<Result<DatasetReturns>> {
+        (self.dims.goal_dim == 0).then(|| self.returns_over(ds))
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {

@@ -11,8 +11,8 @@
 //! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, load_module,
-    mse, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
+    load_trained, mse, normal_noise, param_norm, read_actions, read_meta, same_arch, save_trained,
     upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
@@ -96,8 +96,6 @@ pub struct Bc {
     act_rng: Mutex<SmallRng>,
 }
 
-const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
-
 impl Bc {
     pub fn new(
         config: BcConfig,
@@ -135,7 +133,7 @@ impl Bc {
             }
         };
         Ok(Self {
-            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            act_rng: act_rng(config.seed, 0),
             config,
             dims,
             norm,
@@ -225,10 +223,7 @@ impl Agent for Bc {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_module(&*self.policy, tmp, "policy.bpk")?;
-            self.optim
-                .save_moments(&*self.policy, &tmp.join("policy.adam"))?;
-            Ok(())
+            save_trained(&*self.policy, &self.optim, tmp, "policy")
         })
     }
 
@@ -236,16 +231,15 @@ impl Agent for Bc {
         let meta: CheckpointMeta<BcConfig> = read_meta(dir, NAME, Some(self.dims))?;
         same_arch(dir, "loss", &self.config.loss, &meta.config.loss)?;
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
-        let policy = load_module((*self.policy).clone(), dir, "policy.bpk")?;
         // Read everything before replacing anything: a failed load changes nothing.
-        let mut optim = Adam::new(&self.train);
-        optim.load_moments(&policy, &dir.join("policy.adam"))?;
+        let (policy, optim) = load_trained((*self.policy).clone(), &self.train, dir, "policy")?;
         self.policy = Slot::new(policy);
         self.optim = optim;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        // The checkpoint's seed drives the restored noise streams.
+        self.config.seed = meta.seed;
+        self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
 

@@ -30,9 +30,10 @@
 //! - Network widths as the authors' code: VAE 750×750, perturbation and critics 400×300.
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, ensemble_mse,
-    load_module, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
+    ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions, read_meta,
+    same_arch, save_module, save_trained, update_rng, upload_act_inputs, write_checkpoint,
+    write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -256,8 +257,6 @@ pub struct Bcq {
     act_rng: Mutex<SmallRng>,
 }
 
-const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
-const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
 const FIXED_STREAM: u64 = 0x2545_f491_4f6c_dd1d;
 
 impl Bcq {
@@ -289,8 +288,8 @@ impl Bcq {
             &mut rng,
         );
         Ok(Self {
-            rng: SmallRng::seed_from_u64(config.seed ^ TRAIN_STREAM),
-            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            rng: update_rng(config.seed, 0),
+            act_rng: act_rng(config.seed, 0),
             target_actor: Slot::new(target_copy(&actor)),
             target_critic: Slot::new(target_copy(&critic)),
             actor: Slot::new(actor),
@@ -355,6 +354,9 @@ impl Agent for Bcq {
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         batch.check(NAME, self.dims)?;
+        // This update's noise comes from a stream seeded by (seed, step), the one `load`
+        // restores, so a resumed run draws what an uninterrupted one would have.
+        self.rng = update_rng(self.config.seed, self.steps);
         let c = self.config.clone();
         let (rows, n) = (batch.batch_size, c.n_actions);
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
@@ -492,11 +494,11 @@ impl Agent for Bcq {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_module(&*self.actor, tmp, "actor.bpk")?;
+            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
             save_module(&*self.target_actor, tmp, "target_actor.bpk")?;
-            save_module(&*self.critic, tmp, "critic.bpk")?;
+            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
             save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            save_module(&*self.vae, tmp, "vae.bpk")
+            save_trained(&*self.vae, &self.vae_optim, tmp, "vae")
         })
     }
 
@@ -507,11 +509,13 @@ impl Agent for Bcq {
         same_arch(dir, "critic", &c.critic, &meta.config.critic)?;
         same_arch(dir, "vae", &c.vae, &meta.config.vae)?;
         same_arch(dir, "latent_dim", &c.latent_dim, &meta.config.latent_dim)?;
-        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
+        // Load everything before replacing anything, so a failed load leaves the agent as it was.
+        let t = &self.train;
+        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
         let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
-        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
+        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
         let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        let vae = load_module((*self.vae).clone(), dir, "vae.bpk")?;
+        let (vae, vae_optim) = load_trained((*self.vae).clone(), t, dir, "vae")?;
         self.actor = Slot::new(actor);
         self.target_actor = Slot::new(target_actor);
         self.critic = Slot::new(critic);
@@ -519,12 +523,12 @@ impl Agent for Bcq {
         self.vae = Slot::new(vae);
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        self.actor_optim = Adam::new(&self.train);
-        self.critic_optim = Adam::new(&self.train);
-        self.vae_optim = Adam::new(&self.train);
-        self.rng = SmallRng::seed_from_u64(self.config.seed ^ TRAIN_STREAM ^ self.steps);
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        // The checkpoint's seed drives the restored noise streams.
+        self.config.seed = meta.seed;
+        (self.actor_optim, self.critic_optim, self.vae_optim) =
+            (actor_optim, critic_optim, vae_optim);
+        self.rng = update_rng(self.config.seed, self.steps);
+        self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
 

@@ -38,9 +38,10 @@
 //!   CORL yaml of the run you reproduce.
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, ensemble_mse,
-    load_module, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
+    ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions, read_meta,
+    same_arch, save_module, save_trained, update_rng, upload_act_inputs, write_checkpoint,
+    write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -330,9 +331,6 @@ pub struct Cql {
     act_rng: Mutex<SmallRng>,
 }
 
-const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
-const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
-
 impl Cql {
     pub fn new(
         config: CqlConfig,
@@ -359,8 +357,8 @@ impl Cql {
         );
         let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
         Ok(Self {
-            rng: SmallRng::seed_from_u64(config.seed ^ TRAIN_STREAM),
-            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ ACT_STREAM)),
+            rng: update_rng(config.seed, 0),
+            act_rng: act_rng(config.seed, 0),
             target_critic: Slot::new(target_copy(&critic)),
             actor: Slot::new(actor),
             critic: Slot::new(critic),
@@ -420,6 +418,9 @@ impl Agent for Cql {
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         batch.check(NAME, self.dims)?;
+        // This update's noise comes from a stream seeded by (seed, step), the one `load`
+        // restores, so a resumed run draws what an uninterrupted one would have.
+        self.rng = update_rng(self.config.seed, self.steps);
         let c = self.config.clone();
         let (rows, act_dim, n) = (batch.batch_size, self.dims.act_dim, c.n_actions);
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
@@ -620,11 +621,16 @@ impl Agent for Cql {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_module(&*self.actor, tmp, "actor.bpk")?;
-            save_module(&*self.critic, tmp, "critic.bpk")?;
+            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
+            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
             save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            save_module(&*self.log_alpha, tmp, "log_alpha.bpk")?;
-            save_module(&*self.log_alpha_prime, tmp, "log_alpha_prime.bpk")
+            save_trained(&*self.log_alpha, &self.alpha_optim, tmp, "log_alpha")?;
+            save_trained(
+                &*self.log_alpha_prime,
+                &self.alpha_prime_optim,
+                tmp,
+                "log_alpha_prime",
+            )
         })
     }
 
@@ -632,12 +638,15 @@ impl Agent for Cql {
         let meta: CheckpointMeta<CqlConfig> = read_meta(dir, NAME, Some(self.dims))?;
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
         same_arch(dir, "critic", &self.config.critic, &meta.config.critic)?;
-        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
-        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
+        // Load everything before replacing anything, so a failed load leaves the agent as it was.
+        let t = &self.train;
+        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
+        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
         let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        let log_alpha = load_module((*self.log_alpha).clone(), dir, "log_alpha.bpk")?;
-        let log_alpha_prime =
-            load_module((*self.log_alpha_prime).clone(), dir, "log_alpha_prime.bpk")?;
+        let (log_alpha, alpha_optim) =
+            load_trained((*self.log_alpha).clone(), t, dir, "log_alpha")?;
+        let (log_alpha_prime, alpha_prime_optim) =
+            load_trained((*self.log_alpha_prime).clone(), t, dir, "log_alpha_prime")?;
         self.actor = Slot::new(actor);
         self.critic = Slot::new(critic);
         self.target_critic = Slot::new(target_critic);
@@ -645,13 +654,12 @@ impl Agent for Cql {
         self.log_alpha_prime = Slot::new(log_alpha_prime);
         self.norm = meta.normalizer;
         self.steps = meta.steps;
-        self.actor_optim = Adam::new(&self.train);
-        self.critic_optim = Adam::new(&self.train);
-        self.alpha_optim = Adam::new(&self.train);
-        self.alpha_prime_optim = Adam::new(&self.train);
-        self.rng = SmallRng::seed_from_u64(self.config.seed ^ TRAIN_STREAM ^ self.steps);
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.config.seed ^ ACT_STREAM ^ self.steps);
+        // The checkpoint's seed drives the restored noise streams.
+        self.config.seed = meta.seed;
+        (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
+        (self.alpha_optim, self.alpha_prime_optim) = (alpha_optim, alpha_prime_optim);
+        self.rng = update_rng(self.config.seed, self.steps);
+        self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
 

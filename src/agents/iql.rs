@@ -30,9 +30,10 @@
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, cosine_lr,
-    ensemble_mse, load_module, normal_noise, param_norm, read_actions, read_meta, same_arch,
-    save_module, upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
+    cosine_lr, ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions,
+    read_meta, same_arch, save_module, save_trained, upload_act_inputs, write_checkpoint,
+    write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -261,7 +262,7 @@ impl Iql {
         };
         let target_critic = target_copy(&critic);
         Ok(Self {
-            act_rng: Mutex::new(SmallRng::seed_from_u64(config.seed ^ 0x9e37_79b9_7f4a_7c15)),
+            act_rng: act_rng(config.seed, 0),
             config,
             dims,
             norm,
@@ -443,17 +444,10 @@ impl Agent for Iql {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_module(&*self.actor, tmp, "actor.bpk")?;
-            save_module(&*self.critic, tmp, "critic.bpk")?;
+            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
+            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
             save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            save_module(&*self.value, tmp, "value.bpk")?;
-            self.actor_optim
-                .save_moments(&*self.actor, &tmp.join("actor.adam"))?;
-            self.critic_optim
-                .save_moments(&*self.critic, &tmp.join("critic.adam"))?;
-            self.value_optim
-                .save_moments(&*self.value, &tmp.join("value.adam"))?;
-            Ok(())
+            save_trained(&*self.value, &self.value_optim, tmp, "value")
         })
     }
 
@@ -470,18 +464,11 @@ impl Agent for Iql {
             &meta.config.deterministic_actor,
         )?;
         // Load everything before replacing anything, so a failed load leaves the agent as it was.
-        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
-        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
+        let t = &self.train;
+        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
+        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
         let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        let value = load_module((*self.value).clone(), dir, "value.bpk")?;
-        let (mut actor_optim, mut critic_optim, mut value_optim) = (
-            Adam::new(&self.train),
-            Adam::new(&self.train),
-            Adam::new(&self.train),
-        );
-        actor_optim.load_moments(&actor, &dir.join("actor.adam"))?;
-        critic_optim.load_moments(&critic, &dir.join("critic.adam"))?;
-        value_optim.load_moments(&value, &dir.join("value.adam"))?;
+        let (value, value_optim) = load_trained((*self.value).clone(), t, dir, "value")?;
         self.actor = Slot::new(actor);
         self.critic = Slot::new(critic);
         self.target_critic = Slot::new(target_critic);
@@ -490,9 +477,10 @@ impl Agent for Iql {
             (actor_optim, critic_optim, value_optim);
         self.norm = meta.normalizer;
         self.steps = meta.steps;
+        // The checkpoint's seed drives the restored noise streams.
+        self.config.seed = meta.seed;
         // Resumed acting noise depends on the seed and the step count only.
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.config.seed ^ 0x9e37_79b9_7f4a_7c15 ^ self.steps);
+        self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
 

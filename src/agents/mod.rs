@@ -31,7 +31,9 @@ pub mod registry;
 pub mod td3;
 pub mod td3_bc;
 
+use crate::data::Dataset;
 use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::tensor2;
 use crate::planner::ValueModel;
@@ -41,6 +43,14 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+
+/// What [`Agent::dataset_returns`] gives: one target per dataset row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DatasetReturns {
+    pub per_row: Vec<f32>,
+    /// Recompute after this many updates (None: they never change).
+    pub refresh_every: Option<u64>,
+}
 
 /// The widths every agent is built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -64,6 +74,9 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     pub masks: Vec<f32>,
     pub goals: Option<Vec<f32>>,
+    /// Per-row regression targets from [`Agent::dataset_returns`] (AWR's returns), when the
+    /// agent asked for them; None: the agent uses one-step targets.
+    pub returns: Option<Vec<f32>>,
     pub batch_size: usize,
     pub obs_dim: usize,
     pub act_dim: usize,
@@ -119,6 +132,11 @@ impl Batch {
             if data.len() != b * w {
                 return bad(field, b * w, data.len(), rows(field, w));
             }
+        }
+        if let Some(r) = &self.returns
+            && r.len() != b
+        {
+            return bad("returns", b, r.len(), rows("returns", 1));
         }
         match (&self.goals, self.goal_dim) {
             (Some(g), d) if g.len() != b * d => bad("goals", b * d, g.len(), rows("goals", d)),
@@ -322,6 +340,13 @@ pub trait Agent: Send {
     fn load(&mut self, dir: &Path) -> Result<()>;
     /// L2 norm of each network's parameters (targets included), for diagnostics and tests.
     fn param_norms(&self) -> Vec<(&'static str, f32)>;
+    /// Per-row regression targets over a whole dataset, for agents that regress on returns
+    /// rather than one-step targets (AWR). The training loop puts `per_row[row]` of every
+    /// sampled row into [`Batch::returns`] and asks again every `refresh_every` updates
+    /// (bootstrapped returns follow the agent's own V). None, the default: one-step targets.
+    fn dataset_returns(&self, _ds: &Dataset) -> Option<Result<DatasetReturns>> {
+        None
+    }
     /// The goal-conditioned value V(s, g) as host MLPs over raw `[obs | goal]` (the input
     /// normalisers folded in): what the HiGOC planner scores subgoal chains with. IQL exports
     /// its V; actor-critic agents Q(s, g, π(s, g)); agents with neither say so.
@@ -582,6 +607,52 @@ pub(crate) fn load_module<M: Module>(module: M, dir: &Path, file: &str) -> Resul
         ))
     })
 }
+
+/// Saves a trained network as `{name}.bpk` and, on the CPU, its Adam moments as
+/// `{name}.adam`, so a loaded agent takes exactly the steps the saved one would have.
+pub(crate) fn save_trained<M: Module>(
+    module: &M,
+    optim: &Adam,
+    dir: &Path,
+    name: &str,
+) -> Result<()> {
+    save_module(module, dir, &format!("{name}.bpk"))?;
+    optim.save_moments(module, &dir.join(format!("{name}.adam")))?;
+    Ok(())
+}
+
+/// Loads what [`save_trained`] wrote into `module`'s shapes, with a fresh optimizer for
+/// `device` holding the saved moments (fresh moments where none were saved: non-CPU
+/// devices, or a checkpoint from before moments were saved).
+pub(crate) fn load_trained<M: Module>(
+    module: M,
+    device: &Device,
+    dir: &Path,
+    name: &str,
+) -> Result<(M, Adam)> {
+    let module = load_module(module, dir, &format!("{name}.bpk"))?;
+    let mut optim = Adam::new(device);
+    optim.load_moments(&module, &dir.join(format!("{name}.adam")))?;
+    Ok((module, optim))
+}
+
+/// The update-noise stream of update `step`: seeded by (seed, step) alone, so a resumed
+/// agent draws exactly the noise an uninterrupted one would have.
+pub(crate) fn update_rng(seed: u64, step: u64) -> rand::rngs::SmallRng {
+    use rand::SeedableRng;
+    rand::rngs::SmallRng::seed_from_u64(seed ^ TRAIN_STREAM ^ step)
+}
+
+/// The acting-noise stream after `step` updates (restored by `load`).
+pub(crate) fn act_rng(seed: u64, step: u64) -> std::sync::Mutex<rand::rngs::SmallRng> {
+    use rand::SeedableRng;
+    std::sync::Mutex::new(rand::rngs::SmallRng::seed_from_u64(
+        seed ^ ACT_STREAM ^ step,
+    ))
+}
+
+const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
 
 pub(crate) fn write_meta<C: Serialize>(dir: &Path, meta: &CheckpointMeta<C>) -> Result<()> {
     let path = dir.join(META_FILE);

@@ -29,9 +29,10 @@
 //! loss; see that file's notes on threading, frozen-critic actor gradients and seeding.
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, check_norm, ensemble_mse,
-    load_module, normal_noise, param_norm, read_actions, read_meta, same_arch, save_module,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
+    ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions, read_meta,
+    same_arch, save_module, save_trained, update_rng, upload_act_inputs, write_checkpoint,
+    write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -208,9 +209,6 @@ pub(crate) type ActorLoss<'a> = &'a (
             + Sync
     );
 
-const ACT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
-const TRAIN_STREAM: u64 = 0x632b_e59b_d9b4_e019;
-
 /// TD3's machinery: actor, twin critic, their targets and optimizers, the step counter and the
 /// seeded noise streams. TD3 and TD3+BC are this plus a config and an actor loss.
 pub(crate) struct Td3Core {
@@ -251,7 +249,7 @@ impl Td3Core {
             DeterministicPolicy::new(obs_dim, goal_dim, act_dim, actor_cfg, &train, &mut rng);
         let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, critic_cfg, &train, &mut rng);
         Ok(Self {
-            act_rng: Mutex::new(SmallRng::seed_from_u64(seed ^ ACT_STREAM)),
+            act_rng: act_rng(seed, 0),
             target_actor: Slot::new(target_copy(&actor)),
             target_critic: Slot::new(target_copy(&critic)),
             actor: Slot::new(actor),
@@ -302,7 +300,7 @@ impl Td3Core {
         let next_goals = next_goals.or_else(|| b.goals.clone());
         // The target-policy noise of update k comes from a stream seeded by (seed, k), the
         // same stream `load` restores, so a resumed run draws exactly the noise it would have.
-        let mut rng = SmallRng::seed_from_u64(self.seed ^ TRAIN_STREAM ^ self.steps);
+        let mut rng = update_rng(self.seed, self.steps);
         self.steps += 1;
         let actor_turn = self.steps % h.policy_freq == 0;
         let noise = normal_noise(
@@ -417,15 +415,10 @@ impl Td3Core {
             let meta =
                 CheckpointMeta::new(name, self.dims, self.steps, self.seed, config, &self.norm);
             write_meta(tmp, &meta)?;
-            save_module(&*self.actor, tmp, "actor.bpk")?;
+            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
             save_module(&*self.target_actor, tmp, "target_actor.bpk")?;
-            save_module(&*self.critic, tmp, "critic.bpk")?;
-            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            self.actor_optim
-                .save_moments(&*self.actor, &tmp.join("actor.adam"))?;
-            self.critic_optim
-                .save_moments(&*self.critic, &tmp.join("critic.adam"))?;
-            Ok(())
+            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
+            save_module(&*self.target_critic, tmp, "target_critic.bpk")
         })
     }
 
@@ -443,14 +436,12 @@ impl Td3Core {
         let (a, c) = shapes(&meta.config);
         same_arch(dir, "actor", actor_cfg, a)?;
         same_arch(dir, "critic", critic_cfg, c)?;
-        let actor = load_module((*self.actor).clone(), dir, "actor.bpk")?;
-        let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
-        let critic = load_module((*self.critic).clone(), dir, "critic.bpk")?;
-        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
         // Everything is read before anything is replaced: a failed load changes nothing.
-        let (mut actor_optim, mut critic_optim) = (Adam::new(&self.train), Adam::new(&self.train));
-        actor_optim.load_moments(&actor, &dir.join("actor.adam"))?;
-        critic_optim.load_moments(&critic, &dir.join("critic.adam"))?;
+        let t = &self.train;
+        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
+        let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
+        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
+        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
         self.actor = Slot::new(actor);
         self.target_actor = Slot::new(target_actor);
         self.critic = Slot::new(critic);
@@ -458,8 +449,9 @@ impl Td3Core {
         (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
         self.norm = meta.normalizer.clone();
         self.steps = meta.steps;
-        *self.act_rng.lock().unwrap_or_else(|e| e.into_inner()) =
-            SmallRng::seed_from_u64(self.seed ^ ACT_STREAM ^ self.steps);
+        // The checkpoint's seed drives the restored noise streams.
+        self.seed = meta.seed;
+        self.act_rng = act_rng(self.seed, self.steps);
         Ok(meta)
     }
 

@@ -15,7 +15,7 @@
 
 use super::checkpoint::{self, TRAIN_STATE_FORMAT, TrainState};
 use super::config::{ExperimentConfig, SamplerKind};
-use crate::agents::{Agent, AgentDims, Batch, registry};
+use crate::agents::{Agent, AgentDims, Batch, DatasetReturns, registry};
 use crate::data::{
     Dataset, GoalBatch, GoalCodec, GoalSampler, GoalSpace, TransitionBatch, UniformSampler,
 };
@@ -174,6 +174,15 @@ enum Sampling<'a> {
 }
 
 impl Sampling<'_> {
+    /// The dataset rows of the last drawn batch, where each batch row is one (uniform
+    /// sampling; goal batches relabel their rewards, so per-row returns do not apply).
+    fn rows(&self) -> Option<&[u32]> {
+        match self {
+            Sampling::Uniform { buf, .. } => Some(&buf.rows),
+            Sampling::Goal { .. } => None,
+        }
+    }
+
     fn draw(&mut self, seed: u64, step: u64, batch: &mut Batch) -> Result<()> {
         let s = batch_seed(seed, step);
         match self {
@@ -428,9 +437,26 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let mut last_eval = None;
     let mut window = (std::time::Instant::now(), start);
     let mut step = start;
+    // Per-row returns for agents that regress on them (AWR), recomputed when stale.
+    let mut returns: Option<DatasetReturns> = None;
+    let mut wants_returns = sampling.rows().is_some();
     while step < t.steps {
         step += 1;
+        if wants_returns {
+            let stale = returns
+                .as_ref()
+                .is_none_or(|r| r.refresh_every.is_some_and(|every| (step - 1) % every == 0));
+            if stale {
+                returns = agent.dataset_returns(&ds).transpose()?;
+                wants_returns = returns.is_some();
+            }
+        }
         sampling.draw(t.seed, step, &mut batch)?;
+        if let (Some(r), Some(rows)) = (&returns, sampling.rows()) {
+            let targets = batch.returns.get_or_insert_with(Vec::new);
+            targets.clear();
+            targets.extend(rows.iter().map(|&row| r.per_row[row as usize]));
+        }
         let metrics = agent.update(&batch)?;
         let last = step == t.steps || opts.stop_after == Some(step);
         let log_now = step % t.log_every == 0 || last;

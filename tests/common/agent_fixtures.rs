@@ -74,6 +74,7 @@ pub fn random_batch(rng: &mut SmallRng, d: AgentDims, b: usize) -> Batch {
         obs_dim: d.obs_dim,
         act_dim: d.act_dim,
         goal_dim: d.goal_dim,
+        returns: None,
     }
 }
 
