@@ -197,37 +197,56 @@ fn warm_start_shifts_the_previous_mean_and_bad_input_is_an_error() {
     );
 }
 
+fn naive_forward(mlp: &FlatMlp, x: &[f32], relu: bool) -> Vec<f32> {
+    let mut h = x.to_vec();
+    for (li, l) in mlp.layers.iter().enumerate() {
+        let mut y = l.bias.clone();
+        for (i, &xi) in h.iter().enumerate() {
+            for o in 0..l.outputs {
+                y[o] += xi * l.weight[i * l.outputs + o];
+            }
+        }
+        if li + 1 < mlp.layers.len() {
+            let act = |v: f32| if relu { v.max(0.0) } else { v.tanh() };
+            y.iter_mut().for_each(|v| *v = act(*v));
+        }
+        h = y;
+    }
+    h
+}
+
 #[test]
 fn batched_mlp_forward_matches_a_naive_loop() {
-    let mlp = FlatMlp::random(&[7, 33, 17, 3], Activation::Tanh, Activation::Identity, 5);
-    let rows = 300;
-    let x: Vec<f32> = (0..rows * 7)
-        .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
-        .collect();
-    let mut out = vec![0.0; rows * 3];
-    mlp.forward(&x, rows, &mut Default::default(), &mut out);
-    for r in [0, 1, 150, 299] {
-        let mut h: Vec<f32> = x[r * 7..(r + 1) * 7].to_vec();
-        for (li, l) in mlp.layers.iter().enumerate() {
-            let mut y = l.bias.clone();
-            for (i, &xi) in h.iter().enumerate() {
-                for o in 0..l.outputs {
-                    y[o] += xi * l.weight[i * l.outputs + o];
-                }
+    // Small (one thread, one block), and large enough to split into per-thread shares of
+    // several row blocks, with a one-output value head (the dot-product path).
+    let cases = [
+        (vec![7, 33, 17, 3], Activation::Tanh, 300),
+        (vec![31, 256, 256, 1], Activation::Relu, 1100),
+    ];
+    for (sizes, act, rows) in cases {
+        let mlp = FlatMlp::random(&sizes, act, Activation::Identity, 5);
+        let (ind, outd) = (sizes[0], *sizes.last().unwrap());
+        let x: Vec<f32> = (0..rows * ind)
+            .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+            .collect();
+        let mut out = vec![0.0; rows * outd];
+        let mut scratch = Default::default();
+        mlp.forward(&x, rows, &mut scratch, &mut out);
+        for r in [0, 1, 150, 255, 256, 299, rows - 1] {
+            let h = naive_forward(&mlp, &x[r * ind..(r + 1) * ind], act == Activation::Relu);
+            for o in 0..outd {
+                let got = out[r * outd + o];
+                assert!(
+                    (h[o] - got).abs() < 1e-4 * (1.0 + h[o].abs()),
+                    "{sizes:?} row {r} out {o}: {} vs {got}",
+                    h[o]
+                );
             }
-            if li + 1 < mlp.layers.len() {
-                y.iter_mut().for_each(|v| *v = v.tanh());
-            }
-            h = y;
         }
-        for o in 0..3 {
-            assert!(
-                (h[o] - out[r * 3 + o]).abs() < 1e-5,
-                "row {r} out {o}: {} vs {}",
-                h[o],
-                out[r * 3 + o]
-            );
-        }
+        // The same scratch serves a smaller batch next.
+        let mut again = vec![0.0; 10 * outd];
+        mlp.forward(&x[..10 * ind], 10, &mut scratch, &mut again);
+        assert_eq!(again, out[..10 * outd]);
     }
 }
 

@@ -43,12 +43,24 @@ pub struct FlatMlp {
     pub output: Activation,
 }
 
-/// Reusable activations for [`FlatMlp::forward`] (two ping-pong buffers).
+/// Reusable activations for [`FlatMlp::forward`]: two ping-pong buffers, and one scratch per
+/// thread's share of the rows.
 #[derive(Debug, Default)]
 pub struct Scratch {
     a: Vec<f32>,
     b: Vec<f32>,
+    parts: Vec<Scratch>,
 }
+
+/// Rows a layer's GEMM takes at once: a block's activations (256 rows × 256 wide = 256 KB)
+/// stay in L2 from one layer to the next, where one GEMM over all rows of a large batch
+/// streams every hidden layer through memory (at 45k rows the 256×256 layer then ran at
+/// ~55% of its in-cache speed, and the bias/activation pass over it cost as much again).
+const BLOCK_ROWS: usize = 256;
+
+/// Below this many multiply-adds a forward pass stays on the calling thread (waking the
+/// pool costs more than the work).
+const PARALLEL_MACS: usize = 1 << 22;
 
 impl FlatMlp {
     pub fn new(layers: Vec<Dense>, hidden: Activation, output: Activation) -> Result<Self> {
@@ -120,11 +132,47 @@ impl FlatMlp {
     }
 
     /// `out[rows, output_dim] = mlp(x[rows, input_dim])`.
+    ///
+    /// Large batches are split into one contiguous share of rows per pool thread, and each
+    /// share runs every layer block by block ([`BLOCK_ROWS`]) with single-threaded GEMMs: one
+    /// pool dispatch per pass instead of one per layer, and the activations stay in cache.
     pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        assert_eq!(x.len(), rows * self.input_dim(), "planner MLP input");
-        assert_eq!(out.len(), rows * self.output_dim(), "planner MLP output");
+        let (ind, outd) = (self.input_dim(), self.output_dim());
+        assert_eq!(x.len(), rows * ind, "planner MLP input");
+        assert_eq!(out.len(), rows * outd, "planner MLP output");
+        let parts = if rows * self.macs_per_row() >= PARALLEL_MACS {
+            rayon::current_num_threads().min(rows.div_ceil(BLOCK_ROWS))
+        } else {
+            1
+        };
+        if parts <= 1 {
+            return self.forward_blocks(x, rows, scratch, out);
+        }
+        use rayon::prelude::*;
+        let per = rows.div_ceil(parts);
+        scratch.parts.resize_with(parts, Scratch::default);
+        out.par_chunks_mut(per * outd)
+            .zip(x.par_chunks(per * ind))
+            .zip(scratch.parts.par_iter_mut())
+            .for_each(|((out, x), scratch)| self.forward_blocks(x, x.len() / ind, scratch, out));
+    }
+
+    fn forward_blocks(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
+        let (ind, outd) = (self.input_dim(), self.output_dim());
+        for start in (0..rows).step_by(BLOCK_ROWS) {
+            let n = BLOCK_ROWS.min(rows - start);
+            self.forward_block(
+                &x[start * ind..(start + n) * ind],
+                n,
+                scratch,
+                &mut out[start * outd..(start + n) * outd],
+            );
+        }
+    }
+
+    fn forward_block(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
         let n = self.layers.len();
-        let Scratch { a, b } = scratch;
+        let Scratch { a, b, .. } = scratch;
         for (i, layer) in self.layers.iter().enumerate() {
             // Even layers write `a`, odd layers write `b`; each reads what the previous wrote.
             let (src, dst): (&[f32], &mut Vec<f32>) = if i % 2 == 0 {
@@ -142,14 +190,18 @@ impl FlatMlp {
     }
 }
 
-/// `y = act(x·W + b)` for a block of rows.
+/// `y = act(x·W + b)` for a block of rows, on the calling thread.
 fn affine(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], act: Activation) {
     let (k, m) = (layer.inputs, layer.outputs);
-    let parallelism = if rows * m * k >= 1 << 18 {
-        gemm::Parallelism::Rayon(0)
-    } else {
-        gemm::Parallelism::None
-    };
+    if m == 1 {
+        // A value head: one dot product per row (a GEMM with one output column wastes most
+        // of its microkernel's width).
+        for (row, v) in x.chunks_exact(k).zip(y.iter_mut()) {
+            *v = dot(row, &layer.weight) + layer.bias[0];
+        }
+        act.apply(&mut y[..rows]);
+        return;
+    }
     // SAFETY: every pointer covers the [rows×m], [rows×k] and [k×m] row-major extents the
     // strides describe; dst does not alias the inputs.
     unsafe {
@@ -172,15 +224,43 @@ fn affine(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], act: Activation)
             false,
             false,
             false,
-            parallelism,
+            gemm::Parallelism::None,
         );
     }
     // Bias and activation in one pass over the product (not a bias copy per row before
     // the GEMM: with narrow layers those small copies cost as much as the product).
-    for row in y[..rows * m].chunks_exact_mut(m) {
-        for (v, b) in row.iter_mut().zip(&layer.bias) {
-            *v += b;
-        }
-        act.apply(row);
+    let rows_out = y[..rows * m].chunks_exact_mut(m);
+    match act {
+        // One fused pass for the common hidden activation.
+        Activation::Relu => rows_out.for_each(|row| {
+            for (v, b) in row.iter_mut().zip(&layer.bias) {
+                let x = *v + b;
+                *v = if x > 0.0 { x } else { 0.0 };
+            }
+        }),
+        _ => rows_out.for_each(|row| {
+            for (v, b) in row.iter_mut().zip(&layer.bias) {
+                *v += b;
+            }
+            act.apply(row);
+        }),
     }
+}
+
+/// Σ a·b in 16 independent lanes (a strict left-to-right sum would not vectorise).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..16 {
+            lanes[i] += x[i] * y[i];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
 }
