@@ -35,7 +35,7 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
     let mut timing = OnlineTiming::default();
     let tick = |_: &mut dyn OnlineLearner, _: u64, latest: &mut Vec<_>| {
         latest.clear();
-        Ok(())
+        Ok(true)
     };
     run_steps(
         learner,
@@ -45,6 +45,7 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
         0,
         WARM,
         &mut timing,
+        None,
         tick,
         |_, _, _, _| Ok(()),
     )
@@ -59,6 +60,7 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
         WARM,
         WARM + STEPS,
         &mut timing,
+        None,
         tick,
         |_, _, _, _| Ok(()),
     )

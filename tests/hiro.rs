@@ -267,9 +267,10 @@ fn td3_balances_inverted_pendulum() {
         0,
         8000,
         &mut timing,
+        None,
         |_, _, latest| {
             latest.clear();
-            Ok(())
+            Ok(true)
         },
         |_, r, _, _| {
             returns.push(r);
@@ -490,4 +491,65 @@ fn online_config_errors_name_the_key() {
         .resolve(4)
         .is_err()
     );
+}
+
+#[test]
+fn online_td3_records_its_experience_as_a_d4rl_dataset_and_stops_at_a_return() {
+    // Two hopper copies side by side, tiny networks: the recorded replay holds every step
+    // (warm-up included) with each episode's rows contiguous (s' of a row is s of the next
+    // inside an episode), ends marked as D4RL does, and the run stops at its first
+    // evaluation because any return reaches the target.
+    let dir = tmp("record");
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("td3.toml");
+    std::fs::write(
+        &config,
+        r#"[env]
+name = "hopper"
+
+[online]
+algorithm = "td3"
+envs = 2
+threads = 2
+warmup = 100
+record_dataset = true
+stop_at_return = -1000.0
+[online.td3]
+actor = { hidden = [16, 16] }
+critic = { hidden = [16, 16] }
+
+[train]
+steps = 2000
+batch_size = 32
+eval_every = 300
+eval_episodes = 2
+checkpoint_every = 100000
+"#,
+    )
+    .unwrap();
+    let run = dir.join("run");
+    let summary = subgoal::train::train(&TrainOptions {
+        config: Some(config),
+        out: run.clone(),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    assert_eq!(summary.step, 300, "stopped at the first evaluation");
+    assert!(summary.checkpoint.is_some(), "the policy at the target is kept");
+    let ds = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
+    assert_eq!(ds.len(), 300);
+    let next = ds.next_observations().expect("s' recorded");
+    let mut ends = 0;
+    for e in ds.episodes() {
+        for t in e.start..e.last() {
+            assert_eq!(next.row(t), ds.obs(t + 1), "row {t} of episode {e:?}");
+            assert!(!ds.terminals()[t] && !ds.timeouts()[t]);
+        }
+        // Every episode ends in a fall (terminal) or a cut (timeout): none is left open.
+        assert!(e.terminal || e.timeout, "{e:?}");
+        ends += 1;
+    }
+    assert!(ends >= 2, "both copies' episodes are in the file");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -24,7 +24,7 @@
 use super::dataset::{Dataset, DatasetParts, Infos, Rows};
 use crate::env::antmaze::AntMaze;
 use crate::env::maze::{MazeFrame, MazeGrid, MazeLayout, bfs_path};
-use crate::env::{Env, make};
+use crate::env::{Env, StepOutcome, make};
 use crate::error::Result;
 use indicatif::ProgressBar;
 use rand::rngs::SmallRng;
@@ -32,6 +32,7 @@ use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 
 /// Column buffers shared by every collector.
+#[derive(Debug)]
 struct Columns {
     obs: Vec<f32>,
     next_obs: Option<Vec<f32>>,
@@ -63,6 +64,35 @@ impl Columns {
         }
     }
 
+    /// Columns without physics states (qpos/qvel are optional D4RL keys), with s'.
+    fn empty(o: usize, a: usize) -> Self {
+        Self {
+            obs: Vec::new(),
+            next_obs: Some(Vec::new()),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            terminals: Vec::new(),
+            timeouts: Vec::new(),
+            goals: None,
+            qpos: Vec::new(),
+            qvel: Vec::new(),
+            dims: (o, a, 0, 0),
+        }
+    }
+
+    fn append(&mut self, mut other: Columns) {
+        self.obs.append(&mut other.obs);
+        if let (Some(a), Some(b)) = (self.next_obs.as_mut(), other.next_obs.as_mut()) {
+            a.append(b);
+        }
+        self.actions.append(&mut other.actions);
+        self.rewards.append(&mut other.rewards);
+        self.terminals.append(&mut other.terminals);
+        self.timeouts.append(&mut other.timeouts);
+        self.qpos.append(&mut other.qpos);
+        self.qvel.append(&mut other.qvel);
+    }
+
     /// Records the state *before* the action, as D4RL does.
     fn push_state(&mut self, env: &dyn Env, obs: &[f32]) {
         self.obs.extend_from_slice(obs);
@@ -82,8 +112,8 @@ impl Columns {
             next_observations: self.next_obs.map(|n| Rows::new(n, o)),
             infos: Infos {
                 goal: self.goals.map(|g| Rows::new(g, 2)),
-                qpos: Some(Rows::new(self.qpos, q)),
-                qvel: Some(Rows::new(self.qvel, v)),
+                qpos: (q > 0).then(|| Rows::new(self.qpos, q)),
+                qvel: (v > 0).then(|| Rows::new(self.qvel, v)),
             },
             source: Some(origin.to_string()),
         })
@@ -457,4 +487,81 @@ pub fn collect_antmaze(
     cols.finish(&format!(
         "subgoal collect {name} ({variant:?}, seed {seed})"
     ))
+}
+
+/// Builds a D4RL-layout dataset from several env copies stepped side by side (an online
+/// run's experience): each copy's steps go to its own open episode, and a finished episode is
+/// appended whole, so the rows of every episode stay contiguous as D4RL's files have them.
+/// `finish` closes the episodes still open as time-limit ends.
+#[derive(Debug)]
+pub struct TrajectoryRecorder {
+    obs_dim: usize,
+    act_dim: usize,
+    open: Vec<Columns>,
+    done: Columns,
+}
+
+impl TrajectoryRecorder {
+    pub fn new(copies: usize, obs_dim: usize, act_dim: usize) -> Self {
+        let empty = || Columns::empty(obs_dim, act_dim);
+        Self {
+            obs_dim,
+            act_dim,
+            open: (0..copies).map(|_| empty()).collect(),
+            done: empty(),
+        }
+    }
+
+    /// Rows recorded so far (finished episodes and open ones).
+    pub fn len(&self) -> usize {
+        self.done.rewards.len() + self.open.iter().map(|c| c.rewards.len()).sum::<usize>()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// One step of copy `i`: (s, a, r, s') and how it ended.
+    pub fn push(
+        &mut self,
+        i: usize,
+        obs: &[f32],
+        action: &[f32],
+        next_obs: &[f32],
+        out: StepOutcome,
+    ) {
+        assert_eq!((obs.len(), action.len()), (self.obs_dim, self.act_dim));
+        let c = &mut self.open[i];
+        c.obs.extend_from_slice(obs);
+        c.actions.extend_from_slice(action);
+        c.rewards.push(out.reward);
+        c.next_obs
+            .as_mut()
+            .expect("recorder columns keep s'")
+            .extend_from_slice(next_obs);
+        c.terminals.push(out.terminated);
+        c.timeouts.push(out.truncated && !out.terminated);
+        if out.terminated || out.truncated {
+            self.close(i);
+        }
+    }
+
+    fn close(&mut self, i: usize) {
+        let c = std::mem::replace(
+            &mut self.open[i],
+            Columns::empty(self.obs_dim, self.act_dim),
+        );
+        self.done.append(c);
+    }
+
+    /// The dataset, open episodes closed as time-limit ends (their last row a timeout).
+    pub fn finish(mut self, origin: &str) -> Result<Dataset> {
+        for i in 0..self.open.len() {
+            if let Some(t) = self.open[i].timeouts.last_mut() {
+                *t = true;
+                self.close(i);
+            }
+        }
+        self.done.finish(origin)
+    }
 }

@@ -39,6 +39,7 @@ use super::runner::{MetricsLog, TrainOptions, TrainSummary, eval_line, headline,
 use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout};
 use crate::agents::td3::{Td3, Td3Config};
 use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
+use crate::data::collect::TrajectoryRecorder;
 use crate::data::replay::{ReplayBuffer, Transition};
 use crate::env::vector::{VecEnv, episode_seed};
 use crate::error::{Error, Result};
@@ -88,6 +89,13 @@ pub struct OnlineSection {
     pub updates_per_step: usize,
     /// TD3's replay capacity (HIRO's buffers are `low_buffer` / `high_buffer`).
     pub buffer_size: usize,
+    /// Write every transition the run collects (warm-up included) to `RUN/replay.hdf5` in
+    /// D4RL's layout, episodes contiguous: a medium-replay dataset.
+    pub record_dataset: bool,
+    /// End the run after the first evaluation whose mean return reaches this (its checkpoint
+    /// is then the policy at that level, e.g. a third of expert return for a medium
+    /// dataset).
+    pub stop_at_return: Option<f64>,
     pub td3: Td3Config,
     pub hiro: HiroConfig,
 }
@@ -101,6 +109,8 @@ impl Default for OnlineSection {
             warmup: 10_000,
             updates_per_step: 1,
             buffer_size: 1_000_000,
+            record_dataset: false,
+            stop_at_return: None,
             td3: Td3Config::default(),
             hiro: HiroConfig::default(),
         }
@@ -122,6 +132,15 @@ impl OnlineSection {
                     "use a positive value".into(),
                 ));
             }
+        }
+        if let Some(x) = self.stop_at_return
+            && !x.is_finite()
+        {
+            return Err((
+                "stop_at_return".into(),
+                format!("is {x}"),
+                "give a finite return, or leave the key out".into(),
+            ));
         }
         let agent = match self.algorithm {
             OnlineAlgorithm::Td3 => self.td3.check(),
@@ -485,7 +504,8 @@ pub type LatestMetrics = Vec<(&'static str, Metrics)>;
 /// Steps `learner` through `steps` env steps of `venv` (warm-up, rollouts, updates), calling
 /// `on_episode(env_step, return, length, success)` per finished episode and `on_tick` after
 /// every iteration with the env steps so far and the latest metrics of each part (which it
-/// may drain). What the CLI loop and the bench share.
+/// may drain); `on_tick` returning false ends the run there. `recorder` keeps every
+/// transition (env actions) for a dataset. What the CLI loop and the bench share.
 pub fn run_steps(
     learner: &mut dyn OnlineLearner,
     venv: &mut VecEnv,
@@ -494,7 +514,8 @@ pub fn run_steps(
     start: u64,
     steps: u64,
     timing: &mut OnlineTiming,
-    mut on_tick: impl FnMut(&mut dyn OnlineLearner, u64, &mut LatestMetrics) -> Result<()>,
+    mut recorder: Option<&mut TrajectoryRecorder>,
+    mut on_tick: impl FnMut(&mut dyn OnlineLearner, u64, &mut LatestMetrics) -> Result<bool>,
     mut on_episode: impl FnMut(u64, f64, usize, Option<bool>) -> Result<()>,
 ) -> Result<u64> {
     let n = venv.len();
@@ -512,6 +533,19 @@ pub fn run_steps(
         to_env_actions(&spec, &mut env_actions);
         venv.step(&env_actions)?;
         learner.observe(&obs, &actions, venv)?;
+        if let Some(r) = recorder.as_deref_mut() {
+            let (o, a) = (venv.obs_dim(), venv.act_dim());
+            let next = next_observations(venv);
+            for i in 0..n {
+                r.push(
+                    i,
+                    &obs[i * o..(i + 1) * o],
+                    &env_actions[i * a..(i + 1) * a],
+                    &next[i * o..(i + 1) * o],
+                    venv.outcomes[i],
+                );
+            }
+        }
         step += n as u64;
         for i in 0..n {
             let out = venv.outcomes[i];
@@ -538,7 +572,9 @@ pub fn run_steps(
         }
         timing.update += t1.elapsed();
         timing.env_steps = step;
-        on_tick(learner, step, &mut latest)?;
+        if !on_tick(learner, step, &mut latest)? {
+            break;
+        }
     }
     Ok(step)
 }
@@ -638,6 +674,10 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     let stop = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
     let every = |x: u64| x.max(1);
     let mut eval_time = Duration::ZERO;
+    let mut reached = false;
+    let mut recorder = online
+        .record_dataset
+        .then(|| TrajectoryRecorder::new(venv.len(), venv.obs_dim(), venv.act_dim()));
     let final_step = {
         let on_episode = |step: u64, ret: f64, len: usize, success: Option<bool>| {
             episodes.borrow_mut().push(ret);
@@ -705,13 +745,16 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
                 if best.is_none_or(|(b, _)| h > b) {
                     best = Some((h, step));
                 }
+                reached = online
+                    .stop_at_return
+                    .is_some_and(|target| r.return_mean >= target);
                 last_eval = Some(r);
                 while t.eval_every > 0 && next_eval <= step {
                     next_eval += t.eval_every;
                 }
                 eval_time += e0.elapsed();
             }
-            if step >= next_ckpt || last {
+            if step >= next_ckpt || last || reached {
                 let state = TrainState {
                     format: TRAIN_STATE_FORMAT,
                     step,
@@ -726,7 +769,7 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
                 }
             }
             bar.set_position(step.min(t.steps));
-            Ok(())
+            Ok(!reached)
         };
         run_steps(
             learner.as_mut(),
@@ -736,10 +779,26 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
             0,
             stop,
             &mut timing,
+            recorder.as_mut(),
             on_tick,
             on_episode,
         )?
     };
+    if let Some(r) = recorder {
+        let rows = r.len();
+        let origin = format!(
+            "subgoal train {} ({name} online, seed {})",
+            cfg.env.name, t.seed
+        );
+        let ds = r.finish(&origin)?;
+        crate::data::d4rl::save(&run.join("replay.hdf5"), &ds, &origin)?;
+        if !opts.quiet {
+            eprintln!(
+                "[train] wrote {rows} transitions to {}",
+                run.join("replay.hdf5").display()
+            );
+        }
+    }
     timing.eval = eval_time;
     bar.finish_and_clear();
     // Where the time went (rollout vs updates vs evaluation), beside the metrics.
