@@ -2,6 +2,10 @@
 //! 256×256 on state 29 + goal 2, decoder 64×64, latent 8) and at K 4096: ms per plan,
 //! candidate subgoals/s, and achieved GFLOP/s next to the peak GEMM GFLOP/s this bench
 //! measures at the value net's hidden shape. Bar (issue 5): planning ≥ 60% of that peak.
+//!
+//! GFLOP/s counts the matrix products the backend performs: the value net's first layer
+//! costs 2·goal_dim multiply-adds per hidden unit there, not (state + goal)
+//! (`PlannerModel::value_macs_per_term`), so skipped work never counts as achieved work.
 
 mod common;
 
@@ -33,7 +37,7 @@ fn model() -> PlannerModel {
 fn plan_flops(m: &PlannerModel, c: &PlannerConfig) -> f64 {
     let (k, h) = (c.samples as f64, c.horizon as f64);
     let per_iter =
-        h * k * m.decoder.macs_per_row() as f64 + k * (h + 1.0) * m.value.macs_per_row() as f64;
+        h * k * m.decoder.macs_per_row() as f64 + k * (h + 1.0) * m.value_macs_per_term() as f64;
     2.0 * per_iter * c.iterations as f64
 }
 

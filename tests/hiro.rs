@@ -536,7 +536,10 @@ checkpoint_every = 100000
     })
     .unwrap();
     assert_eq!(summary.step, 300, "stopped at the first evaluation");
-    assert!(summary.checkpoint.is_some(), "the policy at the target is kept");
+    assert!(
+        summary.checkpoint.is_some(),
+        "the policy at the target is kept"
+    );
     let ds = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
     assert_eq!(ds.len(), 300);
     let next = ds.next_observations().expect("s' recorded");

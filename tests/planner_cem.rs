@@ -321,3 +321,69 @@ fn stacked_plans_match_plans_made_alone() {
     bad[1].1.goal = &[f32::NAN, 0.0, 0.0];
     assert!(CpuPlanner::new().plan_many(&model, &bad).is_err());
 }
+
+#[test]
+fn state_values_match_full_rows_through_the_whole_mlp() {
+    // The CPU backend builds a state-value MLP's first layer from base rows plus goal
+    // coefficients; here every term is recomputed from its full [lift(g_i) | g_{i+1}] row
+    // (non-contiguous goal entries, a non-zero lift state, several candidates and plans).
+    let (sd, gd, l) = (6, 2, 3);
+    let decoder = FlatMlp::random(&[gd + l, 16, gd], Activation::Relu, Activation::Identity, 3);
+    let value = FlatMlp::random(
+        &[sd + gd, 24, 24, 1],
+        Activation::Relu,
+        Activation::Identity,
+        4,
+    );
+    let lift = vec![0.3, -0.7, 0.0, 1.1, 0.25, -0.4];
+    let goal_indices = vec![4, 1];
+    let model = PlannerModel::new(decoder, value.clone(), sd, gd, l, goal_indices.clone())
+        .unwrap()
+        .with_lift_state(lift.clone())
+        .unwrap();
+    let state = [0.5, -0.1, 0.9, 0.2, -0.6, 0.05];
+    let req = PlanRequest {
+        state: &state,
+        start_goal: &[-0.6, -0.1],
+        goal: &[1.5, 2.0],
+        horizon: 3,
+        seed: 0,
+        warm_mean: None,
+    };
+    let config = PlannerConfig {
+        prior_weight: 0.1,
+        ..Default::default()
+    };
+    let k = 7;
+    let latents: Vec<f32> = (0..k * 3 * l)
+        .map(|i| ((i * 29 % 17) as f32 / 8.0) - 1.0)
+        .collect();
+    let mut cpu = CpuPlanner::new();
+    let scores = cpu.evaluate(&model, &config, &req, &latents, k).to_vec();
+    let subgoals = cpu.subgoals().to_vec();
+    for c in 0..k {
+        let g = |i: usize| &subgoals[(c * 3 + i) * gd..(c * 3 + i + 1) * gd];
+        let mut want = 0.0;
+        for t in 0..=3 {
+            let mut row = if t == 0 {
+                state.to_vec()
+            } else {
+                let mut s = lift.clone();
+                for (j, &idx) in goal_indices.iter().enumerate() {
+                    s[idx] = g(t - 1)[j];
+                }
+                s
+            };
+            row.extend_from_slice(if t < 3 { g(t) } else { req.goal });
+            want += naive_forward(&value, &row, true)[0];
+        }
+        for slot in 0..3 {
+            want += 0.1 * log_prior(&latents[(c * 3 + slot) * l..(c * 3 + slot + 1) * l]);
+        }
+        assert!(
+            (scores[c] - want).abs() < 1e-4,
+            "candidate {c}: {} vs {want}",
+            scores[c]
+        );
+    }
+}

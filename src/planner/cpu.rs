@@ -8,10 +8,10 @@
 //! ones. Each plan's samples, elites and refits are its own: a plan made alone or together
 //! with others draws the same candidates and ranks them the same way.
 
-use super::mlp::Scratch;
+use super::mlp::{FlatMlp, Scratch, structured_first};
 use super::{
-    ObjectiveKind, Plan, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel, ValueScratch,
-    check_request, log_prior,
+    ObjectiveKind, Plan, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel, ValueModel,
+    ValueScratch, check_request, log_prior,
 };
 use crate::error::Result;
 
@@ -26,6 +26,10 @@ pub struct CpuPlanner {
     decoder_out: Vec<f32>,
     value_in: Vec<f32>,
     values: Vec<f32>,
+    /// First-layer base rows and per-row goal coefficients of [`CpuPlanner::state_values`].
+    bases: Vec<f32>,
+    base_of_row: Vec<u32>,
+    pair_coefs: Vec<f32>,
     scores: Vec<f32>,
     order: Vec<usize>,
 }
@@ -102,7 +106,7 @@ impl CpuPlanner {
         blocks: &[Block],
         latents: &[f32],
     ) {
-        let (l, gd, sd) = (model.latent_dim, model.goal_dim, model.state_dim);
+        let (l, gd) = (model.latent_dim, model.goal_dim);
         let candidates: usize = blocks.iter().map(|b| b.k).sum();
         let subgoal_len: usize = blocks.iter().map(|b| b.k * b.horizon * gd).sum();
         let max_h = blocks.iter().map(|b| b.horizon).max().unwrap_or(0);
@@ -148,8 +152,54 @@ impl CpuPlanner {
         }
         // 2. All value terms at once: term 0 = (s_0, g_1), term i = (lift(g_i), g_{i+1}),
         //    term H = (lift(g_H), g).
-        let width = sd + gd;
         let rows: usize = blocks.iter().map(|b| b.k * (b.horizon + 1)).sum();
+        self.values.resize(rows, 0.0);
+        match &model.value {
+            ValueModel::State(v) if v.layers.len() >= 2 => {
+                self.state_values(model, v, jobs, blocks, rows)
+            }
+            _ => self.full_row_values(model, jobs, blocks, rows),
+        }
+        // 3. Sum the terms, add the prior and (distance-HiGOC) the distance terms.
+        self.scores.resize(candidates, 0.0);
+        let mut value_row = 0;
+        for (b, (config, r)) in blocks.iter().zip(jobs) {
+            let h = b.horizon;
+            for c in 0..b.k {
+                let mut s: f32 = self.values[value_row..value_row + h + 1].iter().sum();
+                value_row += h + 1;
+                for slot in 0..h {
+                    let at = b.latent_at + (c * h + slot) * l;
+                    s += config.prior_weight * log_prior(&latents[at..at + l]);
+                }
+                if let ObjectiveKind::Distance { alpha } = config.objective {
+                    // The last term's second argument is g itself: its distance is 0.
+                    for slot in 0..h {
+                        let at = b.subgoal_at + (c * h + slot) * gd;
+                        let d: f32 = self.subgoals[at..at + gd]
+                            .iter()
+                            .zip(r.goal)
+                            .map(|(a, b)| (a - b) * (a - b))
+                            .sum::<f32>()
+                            .sqrt();
+                        s += alpha * d;
+                    }
+                }
+                self.scores[b.first + c] = s;
+            }
+        }
+    }
+
+    /// Value terms through the whole MLP over full `[state | goal]` rows (any value model).
+    fn full_row_values(
+        &mut self,
+        model: &PlannerModel,
+        jobs: &[(&PlannerConfig, &PlanRequest)],
+        blocks: &[Block],
+        rows: usize,
+    ) {
+        let (gd, sd) = (model.goal_dim, model.state_dim);
+        let width = sd + gd;
         self.value_in.clear();
         self.value_in.resize(rows * width, 0.0);
         let mut at_row = 0;
@@ -179,38 +229,99 @@ impl CpuPlanner {
                 }
             }
         }
-        self.values.resize(rows, 0.0);
         model
             .value
             .forward(&self.value_in, rows, &mut self.value_work, &mut self.values);
-        // 3. Sum the terms, add the prior and (distance-HiGOC) the distance terms.
-        self.scores.resize(candidates, 0.0);
-        let mut value_row = 0;
-        for (b, (config, r)) in blocks.iter().zip(jobs) {
-            let h = b.horizon;
-            for c in 0..b.k {
-                let mut s: f32 = self.values[value_row..value_row + h + 1].iter().sum();
-                value_row += h + 1;
-                for slot in 0..h {
-                    let at = b.latent_at + (c * h + slot) * l;
-                    s += config.prior_weight * log_prior(&latents[at..at + l]);
+    }
+
+    /// Value terms of a state-value MLP without materialising its `[state | goal]` rows: they
+    /// differ only in goal entries (a lifted subgoal is `lift_state` with its goal entries
+    /// written; term 0 is s_0), so the first layer is a per-plan base row (bias + the fixed
+    /// entries' product, for s_0 or for the lift state) plus 2·goal_dim weight rows scaled
+    /// by (g_i, g_{i+1}): 4 multiply-adds per hidden unit for 2-D goals instead of 31.
+    fn state_values(
+        &mut self,
+        model: &PlannerModel,
+        v: &FlatMlp,
+        jobs: &[(&PlannerConfig, &PlanRequest)],
+        blocks: &[Block],
+        rows: usize,
+    ) {
+        let (gd, sd) = (model.goal_dim, model.state_dim);
+        let first = &v.layers[0];
+        let h = first.outputs;
+        let w_row = |i: usize| &first.weight[i * h..(i + 1) * h];
+        // bases[0] = the lift state's row (goal entries zero), bases[1 + j] = job j's s_0.
+        let base_of = |x: &[f32], skip_goal: bool, out: &mut Vec<f32>| {
+            let at = out.len();
+            out.extend_from_slice(&first.bias);
+            for (i, &xi) in x.iter().enumerate() {
+                if xi == 0.0 || (skip_goal && model.goal_indices.contains(&i)) {
+                    continue;
                 }
-                if let ObjectiveKind::Distance { alpha } = config.objective {
-                    // The last term's second argument is g itself: its distance is 0.
-                    for slot in 0..h {
-                        let at = b.subgoal_at + (c * h + slot) * gd;
-                        let d: f32 = self.subgoals[at..at + gd]
-                            .iter()
-                            .zip(r.goal)
-                            .map(|(a, b)| (a - b) * (a - b))
-                            .sum::<f32>()
-                            .sqrt();
-                        s += alpha * d;
+                for (o, &w) in out[at..].iter_mut().zip(w_row(i)) {
+                    *o += xi * w;
+                }
+            }
+        };
+        self.bases.clear();
+        base_of(&model.lift_state, true, &mut self.bases);
+        for (_, r) in jobs {
+            base_of(r.state, false, &mut self.bases);
+        }
+        // Per row: which base, and the coefficients of the goal weight rows.
+        self.base_of_row.clear();
+        self.pair_coefs.clear();
+        for (j, (b, (_, r))) in blocks.iter().zip(jobs).enumerate() {
+            let hz = b.horizon;
+            for c in 0..b.k {
+                for t in 0..=hz {
+                    if t == 0 {
+                        self.base_of_row.push(1 + j as u32);
+                        self.pair_coefs.extend(std::iter::repeat_n(0.0, gd));
+                    } else {
+                        self.base_of_row.push(0);
+                        let at = b.subgoal_at + (c * hz + t - 1) * gd;
+                        self.pair_coefs
+                            .extend_from_slice(&self.subgoals[at..at + gd]);
+                    }
+                    if t < hz {
+                        let at = b.subgoal_at + (c * hz + t) * gd;
+                        self.pair_coefs
+                            .extend_from_slice(&self.subgoals[at..at + gd]);
+                    } else {
+                        self.pair_coefs.extend_from_slice(r.goal);
                     }
                 }
-                self.scores[b.first + c] = s;
             }
         }
+        let weight_rows: Vec<&[f32]> = model
+            .goal_indices
+            .iter()
+            .map(|&i| w_row(i))
+            .chain((0..gd).map(|j| w_row(sd + j)))
+            .collect();
+        let (bases, base_of_row, coefs) = (&self.bases, &self.base_of_row, &self.pair_coefs);
+        let fill = |start: usize, n: usize, dst: &mut [f32]| {
+            for r in 0..n {
+                let row = start + r;
+                let base = base_of_row[row] as usize * h;
+                structured_first(
+                    &bases[base..base + h],
+                    &coefs[row * 2 * gd..(row + 1) * 2 * gd],
+                    &weight_rows,
+                    v.hidden,
+                    &mut dst[r * h..(r + 1) * h],
+                );
+            }
+        };
+        v.forward_with_first(
+            rows,
+            fill,
+            model.value_macs_per_term(),
+            &mut self.value_work.mlp,
+            &mut self.values,
+        );
     }
 }
 

@@ -17,7 +17,7 @@ pub enum Activation {
 }
 
 impl Activation {
-    fn apply(self, x: &mut [f32]) {
+    pub fn apply(self, x: &mut [f32]) {
         match self {
             Activation::Identity => {}
             Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
@@ -137,56 +137,118 @@ impl FlatMlp {
     /// share runs every layer block by block ([`BLOCK_ROWS`]) with single-threaded GEMMs: one
     /// pool dispatch per pass instead of one per layer, and the activations stay in cache.
     pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        let (ind, outd) = (self.input_dim(), self.output_dim());
+        let ind = self.input_dim();
         assert_eq!(x.len(), rows * ind, "planner MLP input");
+        let first = &self.layers[0];
+        let act = if self.layers.len() == 1 {
+            self.output
+        } else {
+            self.hidden
+        };
+        self.forward_with_first(
+            rows,
+            |start, n, dst| affine(first, &x[start * ind..(start + n) * ind], n, dst, act),
+            self.macs_per_row(),
+            scratch,
+            out,
+        );
+    }
+
+    /// [`FlatMlp::forward`] with the first layer's activations supplied by `first(start, n,
+    /// dst)`, which writes rows `start..start + n` of act(x·W₀ + b₀) into `dst` `[n,
+    /// layers[0].outputs]`; for callers whose inputs have structure a GEMM cannot see (the
+    /// planner's value rows differ only in a few goal entries). `macs_per_row` is the work
+    /// per row, for the threading decision. A one-layer MLP's output is `first` itself.
+    pub fn forward_with_first(
+        &self,
+        rows: usize,
+        first: impl Fn(usize, usize, &mut [f32]) + Sync,
+        macs_per_row: usize,
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) {
+        let outd = self.output_dim();
         assert_eq!(out.len(), rows * outd, "planner MLP output");
-        let parts = if rows * self.macs_per_row() >= PARALLEL_MACS {
+        let parts = if rows * macs_per_row >= PARALLEL_MACS {
             rayon::current_num_threads().min(rows.div_ceil(BLOCK_ROWS))
         } else {
             1
         };
         if parts <= 1 {
-            return self.forward_blocks(x, rows, scratch, out);
+            return self.forward_blocks(0, rows, &first, scratch, out);
         }
         use rayon::prelude::*;
         let per = rows.div_ceil(parts);
         scratch.parts.resize_with(parts, Scratch::default);
         out.par_chunks_mut(per * outd)
-            .zip(x.par_chunks(per * ind))
             .zip(scratch.parts.par_iter_mut())
-            .for_each(|((out, x), scratch)| self.forward_blocks(x, x.len() / ind, scratch, out));
+            .enumerate()
+            .for_each(|(i, (out, scratch))| {
+                self.forward_blocks(i * per, out.len() / outd, &first, scratch, out)
+            });
     }
 
-    fn forward_blocks(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        let (ind, outd) = (self.input_dim(), self.output_dim());
+    fn forward_blocks(
+        &self,
+        at: usize,
+        rows: usize,
+        first: &(impl Fn(usize, usize, &mut [f32]) + Sync),
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) {
+        let outd = self.output_dim();
         for start in (0..rows).step_by(BLOCK_ROWS) {
             let n = BLOCK_ROWS.min(rows - start);
-            self.forward_block(
-                &x[start * ind..(start + n) * ind],
-                n,
-                scratch,
-                &mut out[start * outd..(start + n) * outd],
-            );
-        }
-    }
-
-    fn forward_block(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        let n = self.layers.len();
-        let Scratch { a, b, .. } = scratch;
-        for (i, layer) in self.layers.iter().enumerate() {
-            // Even layers write `a`, odd layers write `b`; each reads what the previous wrote.
-            let (src, dst): (&[f32], &mut Vec<f32>) = if i % 2 == 0 {
-                (if i == 0 { x } else { b.as_slice() }, a)
-            } else {
-                (a.as_slice(), b)
-            };
-            if i + 1 == n {
-                affine(layer, src, rows, out, self.output);
-            } else {
-                dst.resize(rows * layer.outputs, 0.0);
-                affine(layer, src, rows, dst, self.hidden);
+            let out = &mut out[start * outd..(start + n) * outd];
+            if self.layers.len() == 1 {
+                first(at + start, n, out);
+                continue;
+            }
+            let Scratch { a, b, .. } = scratch;
+            a.resize(n * self.layers[0].outputs, 0.0);
+            first(at + start, n, a);
+            let last = self.layers.len() - 1;
+            for (i, layer) in self.layers.iter().enumerate().skip(1) {
+                // Odd layers read `a` and write `b`, even layers the reverse.
+                let (src, dst): (&[f32], &mut Vec<f32>) = if i % 2 == 1 {
+                    (a.as_slice(), b)
+                } else {
+                    (b.as_slice(), a)
+                };
+                if i == last {
+                    affine(layer, src, n, out, self.output);
+                } else {
+                    dst.resize(n * layer.outputs, 0.0);
+                    affine(layer, src, n, dst, self.hidden);
+                }
             }
         }
+    }
+}
+
+/// act(base + Σ_j coef_j · row_j) for one output row: the first layer of an MLP whose input
+/// differs from a precomputed `base` (bias + the fixed inputs' product) only in a few
+/// entries, with `rows[j]` the weight rows of those entries.
+pub fn structured_first(
+    base: &[f32],
+    coefs: &[f32],
+    rows: &[&[f32]],
+    act: Activation,
+    out: &mut [f32],
+) {
+    out.copy_from_slice(base);
+    for (&c, w) in coefs.iter().zip(rows) {
+        if c != 0.0 {
+            for (o, &wv) in out.iter_mut().zip(w.iter()) {
+                *o += c * wv;
+            }
+        }
+    }
+    match act {
+        Activation::Relu => out
+            .iter_mut()
+            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
+        _ => act.apply(out),
     }
 }
 

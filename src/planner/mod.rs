@@ -246,6 +246,22 @@ impl PlannerModel {
         })
     }
 
+    /// Multiply-adds the CPU backend spends per value term: a state-value MLP's first layer
+    /// costs 2·goal_dim per hidden unit there (see `cpu::CpuPlanner::state_values`), any
+    /// other value model its full rows.
+    pub fn value_macs_per_term(&self) -> usize {
+        match &self.value {
+            ValueModel::State(v) if v.layers.len() >= 2 => {
+                2 * self.goal_dim * v.layers[0].outputs
+                    + v.layers[1..]
+                        .iter()
+                        .map(|l| l.inputs * l.outputs)
+                        .sum::<usize>()
+            }
+            other => other.macs_per_row(),
+        }
+    }
+
     /// Lifts subgoals into `template` (length `state_dim`, finite) instead of zeros.
     pub fn with_lift_state(mut self, template: Vec<f32>) -> Result<Self> {
         if template.len() != self.state_dim || template.iter().any(|v| !v.is_finite()) {
