@@ -404,12 +404,25 @@ impl PlannerBackend for CpuPlanner {
                 let (s, r) = (&searches[j], &jobs[j].1);
                 let n = b.horizon * l;
                 let base = (it * b.k * n) as u64;
-                for (i, z) in latents[b.latent_at..b.latent_at + b.k * n]
-                    .iter_mut()
-                    .enumerate()
-                {
-                    let d = i % n;
-                    *z = s.mean[d] + s.std[d] * super::rng::normal(r.seed, base + i as u64);
+                // Counter-based draws: any split of the block gives the same samples, so
+                // large blocks are drawn on every pool thread (log + cos per draw).
+                let draw = |at: usize, zs: &mut [f32]| {
+                    for (i, z) in zs.iter_mut().enumerate() {
+                        let i = at + i;
+                        let d = i % n;
+                        *z = s.mean[d] + s.std[d] * super::rng::normal(r.seed, base + i as u64);
+                    }
+                };
+                let block = &mut latents[b.latent_at..b.latent_at + b.k * n];
+                const CHUNK: usize = 8192;
+                if block.len() > CHUNK {
+                    use rayon::prelude::*;
+                    block
+                        .par_chunks_mut(CHUNK)
+                        .enumerate()
+                        .for_each(|(c, zs)| draw(c * CHUNK, zs));
+                } else {
+                    draw(0, block);
                 }
             }
             let live_jobs: Vec<(&PlannerConfig, &PlanRequest)> =

@@ -60,7 +60,7 @@ const BLOCK_ROWS: usize = 256;
 
 /// Below this many multiply-adds a forward pass stays on the calling thread (waking the
 /// pool costs more than the work).
-const PARALLEL_MACS: usize = 1 << 22;
+const PARALLEL_MACS: usize = 1 << 20;
 
 impl FlatMlp {
     pub fn new(layers: Vec<Dense>, hidden: Activation, output: Activation) -> Result<Self> {
@@ -236,9 +236,16 @@ pub fn structured_first(
     act: Activation,
     out: &mut [f32],
 ) {
-    out.copy_from_slice(base);
-    for (&c, w) in coefs.iter().zip(rows) {
-        if c != 0.0 {
+    if let ([c0, c1, c2, c3], [w0, w1, w2, w3]) = (coefs, rows) {
+        // 2-D goals (the mazes): one fused pass over the outputs.
+        let n = out.len();
+        let (w0, w1, w2, w3, base) = (&w0[..n], &w1[..n], &w2[..n], &w3[..n], &base[..n]);
+        for o in 0..n {
+            out[o] = base[o] + c0 * w0[o] + c1 * w1[o] + c2 * w2[o] + c3 * w3[o];
+        }
+    } else {
+        out.copy_from_slice(base);
+        for (&c, w) in coefs.iter().zip(rows) {
             for (o, &wv) in out.iter_mut().zip(w.iter()) {
                 *o += c * wv;
             }
