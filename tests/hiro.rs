@@ -329,6 +329,22 @@ eval_episodes = 2
 checkpoint_every = 1000
 "#;
 
+/// Writes `config` into `dir` and trains it quietly into `dir/run`.
+fn train_config(dir: &Path, config: &str) -> (PathBuf, subgoal::train::TrainSummary) {
+    std::fs::create_dir_all(dir).unwrap();
+    let file = dir.join("config.toml");
+    std::fs::write(&file, config).unwrap();
+    let run = dir.join("run");
+    let summary = subgoal::train::train(&TrainOptions {
+        config: Some(file),
+        out: run.clone(),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    (run, summary)
+}
+
 fn lines(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
@@ -340,17 +356,7 @@ fn lines(run: &Path) -> Vec<serde_json::Value> {
 #[test]
 fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
     let dir = tmp("run");
-    std::fs::create_dir_all(&dir).unwrap();
-    let config = dir.join("hiro.toml");
-    std::fs::write(&config, TINY_HIRO).unwrap();
-    let run = dir.join("run");
-    let summary = subgoal::train::train(&TrainOptions {
-        config: Some(config),
-        out: run.clone(),
-        quiet: true,
-        ..TrainOptions::default()
-    })
-    .unwrap();
+    let (run, summary) = train_config(&dir, TINY_HIRO);
     assert_eq!(summary.step, 600);
     let ckpt = summary.checkpoint.expect("a checkpoint at the end");
     for f in [
@@ -500,10 +506,8 @@ fn online_td3_records_its_experience_as_a_d4rl_dataset_and_stops_at_a_return() {
     // inside an episode), ends marked as D4RL does, and the run stops at its first
     // evaluation because any return reaches the target.
     let dir = tmp("record");
-    std::fs::create_dir_all(&dir).unwrap();
-    let config = dir.join("td3.toml");
-    std::fs::write(
-        &config,
+    let (run, summary) = train_config(
+        &dir,
         r#"[env]
 name = "hopper"
 
@@ -525,16 +529,7 @@ eval_every = 300
 eval_episodes = 2
 checkpoint_every = 100000
 "#,
-    )
-    .unwrap();
-    let run = dir.join("run");
-    let summary = subgoal::train::train(&TrainOptions {
-        config: Some(config),
-        out: run.clone(),
-        quiet: true,
-        ..TrainOptions::default()
-    })
-    .unwrap();
+    );
     assert_eq!(summary.step, 300, "stopped at the first evaluation");
     assert!(
         summary.checkpoint.is_some(),
