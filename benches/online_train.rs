@@ -33,7 +33,7 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
     };
     let mut venv = VecEnv::new(ENV, 1, 1, 0).unwrap();
     let mut timing = OnlineTiming::default();
-    let tick = |_: &mut dyn OnlineLearner, _: u64, latest: &mut Vec<_>| {
+    let tick = |_: &mut dyn OnlineLearner, _: u64, latest: &mut Vec<_>, _: Option<&_>| {
         latest.clear();
         Ok(true)
     };

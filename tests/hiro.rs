@@ -268,7 +268,7 @@ fn td3_balances_inverted_pendulum() {
         8000,
         &mut timing,
         None,
-        |_, _, latest| {
+        |_, _, latest, _| {
             latest.clear();
             Ok(true)
         },
@@ -527,7 +527,7 @@ steps = 2000
 batch_size = 32
 eval_every = 300
 eval_episodes = 2
-checkpoint_every = 100000
+checkpoint_every = 100
 "#,
     );
     assert_eq!(summary.step, 300, "stopped at the first evaluation");

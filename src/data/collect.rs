@@ -32,7 +32,7 @@ use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 
 /// Column buffers shared by every collector.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 struct Columns {
     obs: Vec<f32>,
     next_obs: Option<Vec<f32>>,
@@ -493,7 +493,7 @@ pub fn collect_antmaze(
 /// run's experience): each copy's steps go to its own open episode, and a finished episode is
 /// appended whole, so the rows of every episode stay contiguous as D4RL's files have them.
 /// `finish` closes the episodes still open as time-limit ends.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct TrajectoryRecorder {
     obs_dim: usize,
     act_dim: usize,
@@ -552,6 +552,11 @@ impl TrajectoryRecorder {
             Columns::empty(self.obs_dim, self.act_dim),
         );
         self.done.append(c);
+    }
+
+    /// The dataset so far, without ending the recording (for checkpoints).
+    pub fn snapshot(&self, origin: &str) -> Result<Dataset> {
+        self.clone().finish(origin)
     }
 
     /// The dataset, open episodes closed as time-limit ends (their last row a timeout).

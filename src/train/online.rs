@@ -504,8 +504,9 @@ pub type LatestMetrics = Vec<(&'static str, Metrics)>;
 /// Steps `learner` through `steps` env steps of `venv` (warm-up, rollouts, updates), calling
 /// `on_episode(env_step, return, length, success)` per finished episode and `on_tick` after
 /// every iteration with the env steps so far and the latest metrics of each part (which it
-/// may drain); `on_tick` returning false ends the run there. `recorder` keeps every
-/// transition (env actions) for a dataset. What the CLI loop and the bench share.
+/// may drain), and the recording so far; `on_tick` returning false ends the run there.
+/// `recorder` keeps every transition (env actions) for a dataset. What the CLI loop and the
+/// bench share.
 pub fn run_steps(
     learner: &mut dyn OnlineLearner,
     venv: &mut VecEnv,
@@ -515,7 +516,12 @@ pub fn run_steps(
     steps: u64,
     timing: &mut OnlineTiming,
     mut recorder: Option<&mut TrajectoryRecorder>,
-    mut on_tick: impl FnMut(&mut dyn OnlineLearner, u64, &mut LatestMetrics) -> Result<bool>,
+    mut on_tick: impl FnMut(
+        &mut dyn OnlineLearner,
+        u64,
+        &mut LatestMetrics,
+        Option<&TrajectoryRecorder>,
+    ) -> Result<bool>,
     mut on_episode: impl FnMut(u64, f64, usize, Option<bool>) -> Result<()>,
 ) -> Result<u64> {
     let n = venv.len();
@@ -572,7 +578,7 @@ pub fn run_steps(
         }
         timing.update += t1.elapsed();
         timing.env_steps = step;
-        if !on_tick(learner, step, &mut latest)? {
+        if !on_tick(learner, step, &mut latest, recorder.as_deref())? {
             break;
         }
     }
@@ -675,6 +681,11 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     let every = |x: u64| x.max(1);
     let mut eval_time = Duration::ZERO;
     let mut reached = false;
+    let replay_path = run.join("replay.hdf5");
+    let origin = format!(
+        "subgoal train {} ({name} online, seed {})",
+        cfg.env.name, t.seed
+    );
     let mut recorder = online
         .record_dataset
         .then(|| TrajectoryRecorder::new(venv.len(), venv.obs_dim(), venv.act_dim()));
@@ -689,7 +700,10 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
             }
             log.borrow_mut().write(&line)
         };
-        let on_tick = |learner: &mut dyn OnlineLearner, step: u64, latest: &mut LatestMetrics| {
+        let on_tick = |learner: &mut dyn OnlineLearner,
+                       step: u64,
+                       latest: &mut LatestMetrics,
+                       recording: Option<&TrajectoryRecorder>| {
             let last = step >= stop;
             if step >= next_log || last {
                 if !latest.is_empty() {
@@ -764,6 +778,11 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
                     optimizer_state: chosen.backend == "cpu",
                 };
                 last_ckpt = Some(save_checkpoint(&run, &*learner, &state)?);
+                // The recording so far goes beside each checkpoint (atomically), so a run
+                // that is stopped keeps its data up to there.
+                if let Some(r) = recording {
+                    crate::data::d4rl::save(&replay_path, &r.snapshot(&origin)?, &origin)?;
+                }
                 while next_ckpt <= step {
                     next_ckpt += every(t.checkpoint_every);
                 }
@@ -786,16 +805,11 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     };
     if let Some(r) = recorder {
         let rows = r.len();
-        let origin = format!(
-            "subgoal train {} ({name} online, seed {})",
-            cfg.env.name, t.seed
-        );
-        let ds = r.finish(&origin)?;
-        crate::data::d4rl::save(&run.join("replay.hdf5"), &ds, &origin)?;
+        crate::data::d4rl::save(&replay_path, &r.finish(&origin)?, &origin)?;
         if !opts.quiet {
             eprintln!(
                 "[train] wrote {rows} transitions to {}",
-                run.join("replay.hdf5").display()
+                replay_path.display()
             );
         }
     }
