@@ -251,12 +251,7 @@ pub fn structured_first(
             }
         }
     }
-    match act {
-        Activation::Relu => out
-            .iter_mut()
-            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
-        _ => act.apply(out),
-    }
+    act.apply(out);
 }
 
 /// `y = act(x·W + b)` for a block of rows, on the calling thread.
