@@ -161,14 +161,36 @@ impl IqlConfig {
     }
 }
 
-/// L₂^τ(u) = mean(|τ − 1(u < 0)| · u²), u = Q̂ − V: `[B]` → `[1]`.
-pub fn expectile_loss(diff: Tensor<1>, expectile: f64) -> Tensor<1> {
+/// |τ − 1(u < 0)| · u² per element, u = Q̂ − V.
+fn expectile_terms<const D: usize>(diff: Tensor<D>, expectile: f64) -> Tensor<D> {
     // |τ − 1(u<0)| is 1 − τ where u < 0 and τ elsewhere: τ + (1 − 2τ)·1(u<0).
     let below = diff.clone().lower_elem(0.0).float();
     let weight = below
         .mul_scalar(1.0 - 2.0 * expectile)
         .add_scalar(expectile);
-    (weight * diff.square()).mean()
+    weight * diff.square()
+}
+
+/// L₂^τ(u) = mean(|τ − 1(u < 0)| · u²), u = Q̂ − V: `[B]` → `[1]`.
+pub fn expectile_loss(diff: Tensor<1>, expectile: f64) -> Tensor<1> {
+    expectile_terms(diff, expectile).mean()
+}
+
+/// [`expectile_loss`] of each member's rows: `[E, B]` → `[E]`.
+pub fn expectile_losses(diff: Tensor<2>, expectile: f64) -> Tensor<1> {
+    let [e, _] = diff.dims();
+    expectile_terms(diff, expectile).mean_dim(1).reshape([e])
+}
+
+/// min(exp(β·A), clip) · ℓ per element, with the advantage A treated as a constant.
+fn awr_terms<const D: usize>(
+    advantage: Tensor<D>,
+    bc_losses: Tensor<D>,
+    beta: f64,
+    clip: f64,
+) -> Tensor<D> {
+    let weights = advantage.detach().mul_scalar(beta).exp().clamp_max(clip);
+    weights * bc_losses
 }
 
 /// mean(min(exp(β·A), clip) · ℓ) with the advantage A treated as a constant: `[B]` → `[1]`.
@@ -178,8 +200,20 @@ pub fn awr_actor_loss(
     beta: f64,
     clip: f64,
 ) -> Tensor<1> {
-    let weights = advantage.detach().mul_scalar(beta).exp().clamp_max(clip);
-    (weights * bc_losses).mean()
+    awr_terms(advantage, bc_losses, beta, clip).mean()
+}
+
+/// [`awr_actor_loss`] of each member's rows: `[E, B]` → `[E]`.
+pub fn awr_actor_losses(
+    advantage: Tensor<2>,
+    bc_losses: Tensor<2>,
+    beta: f64,
+    clip: f64,
+) -> Tensor<1> {
+    let [e, _] = advantage.dims();
+    awr_terms(advantage, bc_losses, beta, clip)
+        .mean_dim(1)
+        .reshape([e])
 }
 
 /// IQL's actor: CORL's Gaussian (default) or deterministic policy.
@@ -190,6 +224,23 @@ pub enum IqlActor {
 }
 
 impl IqlActor {
+    /// Per-member ℓ(s, a): inputs `[E, B, ·]` → `[E, B]` (batched agents).
+    pub(crate) fn bc_losses_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        actions: Tensor<3>,
+    ) -> Tensor<2> {
+        let [e, b, _] = actions.dims();
+        match self {
+            Self::Gaussian(p) => p.log_prob_members(obs, goal, actions).neg(),
+            Self::Deterministic(p) => (p.forward_members(obs, goal) - actions)
+                .square()
+                .sum_dim(2)
+                .reshape([e, b]),
+        }
+    }
+
     /// ℓ(s, a) per row: −log π(a|s) or ‖π(s) − a‖².
     fn bc_losses(&self, obs: Tensor<2>, goal: Option<Tensor<2>>, actions: Tensor<2>) -> Tensor<1> {
         match self {
@@ -203,23 +254,74 @@ impl IqlActor {
 }
 
 /// The IQL agent.
+///
+/// The fields are open to `agents::batched`, which stacks E of these into one batched model
+/// and takes members back out.
 pub struct Iql {
-    config: IqlConfig,
-    dims: AgentDims,
-    norm: InputNormalizer,
+    pub(in crate::agents) config: IqlConfig,
+    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) norm: InputNormalizer,
     /// Plain device: batches, targets, acting.
-    inner: Device,
+    pub(in crate::agents) inner: Device,
     /// Autodiff device the networks train on.
-    train: Device,
-    actor: Slot<IqlActor>,
-    critic: Slot<QEnsemble>,
-    target_critic: Slot<QEnsemble>,
-    value: Slot<ValueNet>,
-    actor_optim: Adam,
-    critic_optim: Adam,
-    value_optim: Adam,
-    steps: u64,
-    act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) train: Device,
+    pub(in crate::agents) actor: Slot<IqlActor>,
+    pub(in crate::agents) critic: Slot<QEnsemble>,
+    pub(in crate::agents) target_critic: Slot<QEnsemble>,
+    pub(in crate::agents) value: Slot<ValueNet>,
+    pub(in crate::agents) actor_optim: Adam,
+    pub(in crate::agents) critic_optim: Adam,
+    pub(in crate::agents) value_optim: Adam,
+    pub(in crate::agents) steps: u64,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+}
+
+/// IQL's three trained networks for `members` agents side by side (1: one agent), drawn from
+/// `rng` in the order a single agent draws them (critic, value, actor).
+pub(in crate::agents) fn iql_networks(
+    config: &IqlConfig,
+    dims: AgentDims,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> (QEnsemble, ValueNet, IqlActor) {
+    let AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim,
+    } = dims;
+    let critic = QEnsemble::new(
+        2 * members,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        &config.critic,
+        device,
+        rng,
+    );
+    let value = ValueNet::with_members(members, obs_dim, goal_dim, &config.value, device, rng);
+    let actor = if config.deterministic_actor {
+        IqlActor::Deterministic(DeterministicPolicy::with_members(
+            members,
+            obs_dim,
+            goal_dim,
+            act_dim,
+            &config.actor,
+            device,
+            rng,
+        ))
+    } else {
+        IqlActor::Gaussian(GaussianPolicy::with_members(
+            members,
+            obs_dim,
+            goal_dim,
+            act_dim,
+            &config.gaussian(),
+            device,
+            rng,
+        ))
+    };
+    (critic, value, actor)
 }
 
 impl Iql {
@@ -234,32 +336,7 @@ impl Iql {
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
         let mut rng = SmallRng::seed_from_u64(config.seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
-        let value = ValueNet::new(obs_dim, goal_dim, &config.value, &train, &mut rng);
-        let actor = if config.deterministic_actor {
-            IqlActor::Deterministic(DeterministicPolicy::new(
-                obs_dim,
-                goal_dim,
-                act_dim,
-                &config.actor,
-                &train,
-                &mut rng,
-            ))
-        } else {
-            IqlActor::Gaussian(GaussianPolicy::new(
-                obs_dim,
-                goal_dim,
-                act_dim,
-                &config.gaussian(),
-                &train,
-                &mut rng,
-            ))
-        };
+        let (critic, value, actor) = iql_networks(&config, dims, 1, &train, &mut rng);
         let target_critic = target_copy(&critic);
         Ok(Self {
             act_rng: act_rng(config.seed, 0),

@@ -4,6 +4,7 @@
 //! - [`iql`]: Implicit Q-Learning (Kostrikov et al. 2021), CORL defaults.
 //! - [`td3_bc`]: TD3+BC (Fujimoto & Gu 2021).
 //! - [`td3`]: online TD3 (Fujimoto et al. 2018), also HIRO's two levels.
+//! - [`batched`]: E agents (seeds) trained as one model with an ensemble axis.
 //! - [`hiro`]: HIRO (Nachum et al. 2018), two TD3 levels with off-policy goal correction;
 //!   trained online by `train::online`, not through the flat trait.
 //!
@@ -22,6 +23,7 @@
 //! agent resumes with fresh moments.
 
 pub mod awr;
+pub mod batched;
 pub mod bc;
 pub mod bcq;
 pub mod cql;

@@ -43,7 +43,7 @@ fn config_err(message: String) -> Error {
     }
 }
 
-fn parse<C: DeserializeOwned>(value: toml::Value) -> Result<C> {
+pub(crate) fn parse<C: DeserializeOwned>(value: toml::Value) -> Result<C> {
     value
         .try_into::<C>()
         .map_err(|e| config_err(e.message().to_string()))

@@ -150,12 +150,11 @@ impl Adam {
         let Self::Host(state) = self else {
             return Ok(false);
         };
-        let mut order = ParamOrder(Vec::new());
-        module.visit(&mut order);
+        let order = param_order(module);
         let mut out = Vec::with_capacity(16);
         out.extend_from_slice(MOMENTS_MAGIC);
-        out.extend_from_slice(&(order.0.len() as u64).to_le_bytes());
-        for id in &order.0 {
+        out.extend_from_slice(&(order.len() as u64).to_le_bytes());
+        for id in &order {
             match state.get(id) {
                 None => out.push(0),
                 Some(s) => {
@@ -196,8 +195,7 @@ impl Adam {
             key: "adam".into(),
             message: message.to_string(),
         };
-        let mut order = ParamOrder(Vec::new());
-        module.visit(&mut order);
+        let order = param_order(module);
         let mut at = 0usize;
         let mut take = |n: usize| -> crate::Result<&[u8]> {
             let s = bytes
@@ -210,10 +208,10 @@ impl Adam {
             return Err(bad("not an Adam moments file"));
         }
         let count = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes")) as usize;
-        if count != order.0.len() {
+        if count != order.len() {
             return Err(bad(&format!(
                 "{count} parameters saved, the network has {}",
-                order.0.len()
+                order.len()
             )));
         }
         let floats = |b: &[u8]| -> Vec<f32> {
@@ -222,7 +220,7 @@ impl Adam {
                 .collect()
         };
         let mut restored = HashMap::new();
-        for id in order.0 {
+        for id in order {
             if take(1)?[0] == 0 {
                 continue;
             }
@@ -234,5 +232,82 @@ impl Adam {
         }
         *state = restored;
         Ok(true)
+    }
+}
+
+fn param_order<M: Module>(module: &M) -> Vec<ParamId> {
+    let mut order = ParamOrder(Vec::new());
+    module.visit(&mut order);
+    order.0
+}
+
+impl Adam {
+    /// The optimizer of a stacked module (`nn::members::stack`): each parameter's moments are
+    /// the members' moments concatenated, so member e continues exactly as its own optimizer
+    /// would have. Burn's Adam (non-flex devices) keeps no exported state: a fresh one.
+    pub fn stack<M: Module>(parts: &[(&Adam, &M)], stacked: &M, device: &Device) -> Adam {
+        let mut out = Adam::new(device);
+        let Self::Host(state) = &mut out else {
+            return out;
+        };
+        let orders: Vec<Vec<ParamId>> = parts.iter().map(|(_, m)| param_order(*m)).collect();
+        for (i, id) in param_order(stacked).into_iter().enumerate() {
+            let moments: Vec<Option<&Moments>> = parts
+                .iter()
+                .zip(&orders)
+                .map(|((adam, _), order)| match adam {
+                    Self::Host(s) => s.get(&order[i]),
+                    Self::Burn(_) => None,
+                })
+                .collect();
+            // A parameter that no member has stepped yet stays fresh; members that stepped a
+            // different number of times cannot share one step count.
+            if moments.iter().all(Option::is_none) {
+                continue;
+            }
+            let t = moments[0].map_or(-1, |m| m.t);
+            assert!(
+                moments.iter().all(|m| m.is_some_and(|m| m.t == t)),
+                "Adam::stack: the members have taken different numbers of steps"
+            );
+            let (mut m, mut v) = (Vec::new(), Vec::new());
+            for s in moments.into_iter().flatten() {
+                m.extend_from_slice(&s.m);
+                v.extend_from_slice(&s.v);
+            }
+            state.insert(id, Moments { m, v, t });
+        }
+        out
+    }
+
+    /// Member `index` of `count`'s share of a stacked module's moments, keyed by `member`'s
+    /// parameters (the inverse of [`Adam::stack`]).
+    pub fn member<S: Module, M: Module>(
+        &self,
+        stacked: &S,
+        member: &M,
+        index: usize,
+        count: usize,
+        device: &Device,
+    ) -> Adam {
+        let mut out = Adam::new(device);
+        let (Self::Host(from), Self::Host(to)) = (self, &mut out) else {
+            return out;
+        };
+        for (sid, mid) in param_order(stacked).into_iter().zip(param_order(member)) {
+            if let Some(s) = from.get(&sid) {
+                let n = s.m.len() / count;
+                let range = index * n..(index + 1) * n;
+                to.insert(
+                    mid,
+                    Moments {
+                        m: s.m[range.clone()].to_vec(),
+                        v: s.v[range].to_vec(),
+                        t: s.t,
+                    },
+                );
+            }
+        }
+        out
     }
 }

@@ -73,6 +73,32 @@ impl QEnsemble {
         self.forward(obs, goal, act).min_dim(0).squeeze_dim::<1>(0)
     }
 
+    /// Per-member inputs `[G, B, ·]` for G groups of `members / G` consecutive heads (E
+    /// batched agents' twin critics: G = E, two heads each): `[G, members / G, B]`.
+    pub fn forward_groups(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        act: Tensor<3>,
+    ) -> Tensor<3> {
+        let [g, b, _] = obs.dims();
+        let heads = self.members() / g;
+        assert_eq!(
+            heads * g,
+            self.members(),
+            "QEnsemble: {g} groups of {}",
+            self.members()
+        );
+        let x = net_input(obs, goal, Some(act), self.goal_dim);
+        let d = x.dims()[2];
+        // Each group's rows feed each of its heads: [G, B, d] → [G·heads, B, d].
+        let x = x
+            .unsqueeze_dim::<4>(1)
+            .expand([g, heads, b, d])
+            .reshape([g * heads, b, d]);
+        self.net.forward(x).reshape([g, heads, b])
+    }
+
     /// One head with frozen weights: `[B]`. Gradients reach `act` but not the critic.
     pub fn head_frozen(
         &self,
@@ -105,11 +131,31 @@ impl ValueNet {
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
+        Self::with_members(1, obs_dim, goal_dim, config, device, rng)
+    }
+
+    /// `members` independent value networks (batched agents, one per member).
+    pub fn with_members(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
         Self {
-            net: Mlp::new(obs_dim + goal_dim, 1, config, 1, device, rng),
+            net: Mlp::new(obs_dim + goal_dim, 1, config, members, device, rng),
             obs_dim,
             goal_dim,
         }
+    }
+
+    /// Per-member inputs `[E, B, ·]` → `[E, B]`.
+    pub fn forward_members(&self, obs: Tensor<3>, goal: Option<Tensor<3>>) -> Tensor<2> {
+        let [e, b, _] = obs.dims();
+        self.net
+            .forward(net_input(obs, goal, None, self.goal_dim))
+            .reshape([e, b])
     }
 
     /// `[B]`.

@@ -4,6 +4,7 @@
 //! - [`policy`]: deterministic tanh policy; Gaussian policy (tanh-Gaussian with the
 //!   log-det correction, or CORL IQL's tanh-mean form with an optional free log-std).
 //! - [`critic`]: Q ensembles (twin Q) and V.
+//! - [`members`]: E single networks stacked into one ensemble network, and back.
 //! - [`polyak`]: target copies that really are copies, and the soft update.
 //! - [`normalizer`]: observation/goal statistics saved with an agent.
 //! - [`adam`]: Adam, fused into one host pass per parameter on burn flex.
@@ -15,6 +16,7 @@
 pub mod adam;
 pub mod critic;
 pub mod device;
+pub mod members;
 pub mod mlp;
 pub mod normalizer;
 pub mod policy;
@@ -23,19 +25,20 @@ pub mod vae;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-/// `[obs | goal | act]` along the feature axis. A network built with `goal_dim > 0` must be
-/// given a goal, and one built without must not: either mistake would silently shift every
-/// later feature, so it panics (agents validate host inputs before they get here).
-pub fn net_input(
-    obs: Tensor<2>,
-    goal: Option<Tensor<2>>,
-    act: Option<Tensor<2>>,
+/// `[obs | goal | act]` along the feature (last) axis, for `[B, ·]` inputs or `[E, B, ·]`
+/// per-member ones. A network built with `goal_dim > 0` must be given a goal, and one built
+/// without must not: either mistake would silently shift every later feature, so it panics
+/// (agents validate host inputs before they get here).
+pub fn net_input<const D: usize>(
+    obs: Tensor<D>,
+    goal: Option<Tensor<D>>,
+    act: Option<Tensor<D>>,
     goal_dim: usize,
-) -> Tensor<2> {
+) -> Tensor<D> {
     let mut parts = vec![obs];
     match (goal, goal_dim) {
         (Some(g), d) if d > 0 => {
-            assert_eq!(g.dims()[1], d, "net_input: goal has the wrong width");
+            assert_eq!(g.dims()[D - 1], d, "net_input: goal has the wrong width");
             parts.push(g);
         }
         (None, 0) => {}
@@ -48,7 +51,7 @@ pub fn net_input(
     if parts.len() == 1 {
         parts.pop().expect("one part")
     } else {
-        Tensor::cat(parts, 1)
+        Tensor::cat(parts, D - 1)
     }
 }
 

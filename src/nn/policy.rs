@@ -70,12 +70,30 @@ impl DeterministicPolicy {
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
+        Self::with_members(1, obs_dim, goal_dim, act_dim, config, device, rng)
+    }
+
+    /// `members` independent policies (batched agents, one per member).
+    pub fn with_members(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
         Self {
-            net: Mlp::new(obs_dim + goal_dim, act_dim, config, 1, device, rng),
+            net: Mlp::new(obs_dim + goal_dim, act_dim, config, members, device, rng),
             obs_dim,
             goal_dim,
             act_dim,
         }
+    }
+
+    /// Per-member inputs `[E, B, ·]` → `[E, B, act]`.
+    pub fn forward_members(&self, obs: Tensor<3>, goal: Option<Tensor<3>>) -> Tensor<3> {
+        activation::tanh(self.net.forward(net_input(obs, goal, None, self.goal_dim)))
     }
 
     /// `[B, obs]`, `[B, goal]` → `[B, act]` in [-1, 1].
@@ -144,15 +162,29 @@ impl GaussianPolicy {
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
+        Self::with_members(1, obs_dim, goal_dim, act_dim, config, device, rng)
+    }
+
+    /// `members` independent policies (batched agents); a free log-std is `[members·act]`.
+    pub fn with_members(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &GaussianConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
         let heads = if config.state_independent_std {
             act_dim
         } else {
             2 * act_dim
         };
-        let net = Mlp::new(obs_dim + goal_dim, heads, &config.net, 1, device, rng);
+        let net = Mlp::new(obs_dim + goal_dim, heads, &config.net, members, device, rng);
+        let n = members * act_dim;
         let log_std = config
             .state_independent_std
-            .then(|| Param::from_data(TensorData::new(vec![0.0f32; act_dim], [act_dim]), device));
+            .then(|| Param::from_data(TensorData::new(vec![0.0f32; n], [n]), device));
         Self {
             net,
             log_std,
@@ -179,6 +211,34 @@ impl GaussianPolicy {
             mean,
             log_std: log_std.clamp(LOG_STD_MIN, LOG_STD_MAX),
         }
+    }
+
+    /// Per-member log π(a|s, g): inputs `[E, B, ·]` → `[E, B]` (E = the ensemble size).
+    pub fn log_prob_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        actions: Tensor<3>,
+    ) -> Tensor<2> {
+        let [e, b, a] = actions.dims();
+        let out = self.net.forward(net_input(obs, goal, None, self.goal_dim));
+        let (raw_mean, log_std) = match &self.log_std {
+            Some(p) => (out, p.val().reshape([e, 1, a]).expand([e, b, a])),
+            None => (out.clone().narrow(2, 0, a), out.narrow(2, a, a)),
+        };
+        // The per-row densities are those of `log_prob`, on the members' rows side by side.
+        let flat = |t: Tensor<3>| t.reshape([e * b, a]);
+        let log_std = flat(log_std.clamp(LOG_STD_MIN, LOG_STD_MAX));
+        let lp = match self.squash {
+            Squash::TanhSample => {
+                let u = actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh();
+                tanh_gaussian_log_prob(flat(u), flat(raw_mean), log_std)
+            }
+            Squash::TanhMean => {
+                gaussian_log_prob(flat(actions), flat(activation::tanh(raw_mean)), log_std)
+            }
+        };
+        lp.reshape([e, b])
     }
 
     /// log π(a|s, g) of given actions in [-1, 1]: `[B]`.

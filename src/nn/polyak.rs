@@ -35,6 +35,13 @@ pub fn target_copy<M: Module>(online: &M) -> M {
 /// Every float parameter of a module, detached and flattened, in traversal order.
 struct Flatten(Vec<Tensor<1>>);
 
+/// The float parameters of `module`, detached, off autodiff and flattened, in traversal order.
+pub(crate) fn flat_params<M: Module>(module: &M) -> Vec<Tensor<1>> {
+    let mut flat = Flatten(Vec::new());
+    module.visit(&mut flat);
+    flat.0
+}
+
 impl ModuleVisitor for Flatten {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let value = param.val().detach().without_autodiff();
@@ -70,11 +77,10 @@ impl ModuleMapper for Blend {
 /// θ' ← (1 − τ)θ' + τθ for every parameter; the target keeps its ids and stays gradient-free,
 /// the online module is only read.
 pub fn polyak_update<M: Module>(target: M, online: &M, tau: f64) -> M {
-    let mut flat = Flatten(Vec::new());
-    online.visit(&mut flat);
-    let count = flat.0.len();
+    let flat = flat_params(online);
+    let count = flat.len();
     let mut blend = Blend {
-        online: flat.0.into_iter(),
+        online: flat.into_iter(),
         tau,
     };
     let target = target.map(&mut blend);

@@ -1,0 +1,167 @@
+//! Batched multi-member training: E independent agents (seeds) trained at once as one model
+//! with an ensemble axis.
+//!
+//! Member e's networks are chunk e of every parameter (`nn::members`): each layer is one
+//! batched matrix product over the E members (`[E, B, in] × [E, in, out]`), the losses are
+//! per-member means summed over members (so member e's gradient is exactly its own loss's),
+//! and Adam is elementwise, so its moments are per-member by construction. Each member draws
+//! its own batches (the sampler stream of its seed), and acting noise and checkpoints are
+//! those of the member as a standalone agent ([`BatchedAgent::member`]). Stacking E agents
+//! built from seeds s_0 … s_{E−1} and updating them on their own batches therefore follows
+//! the E separate runs, up to float summation order.
+//!
+//! Why: at CORL's shapes (256×256, batch 256) one agent's products are too small to fill a
+//! device (or even the two cores of a CPU: a 256³ product reaches about half of gemm's
+//! large-matrix speed here), and most of an update's cost is per-op overhead — launches,
+//! autodiff nodes, optimizer passes — that E members share.
+//!
+//! Members must differ only in their seed (per-member learning rates would need per-member
+//! optimizer settings); [`build`] says so otherwise.
+
+pub mod iql;
+
+use super::{Agent, AgentDims, Batch, Metrics};
+use crate::error::{Error, Result};
+use crate::nn::normalizer::InputNormalizer;
+use burn::tensor::{Device, Tensor, TensorData};
+use std::path::PathBuf;
+
+/// Agent kinds with a batched form.
+pub const KINDS: &[&str] = &[iql::NAME];
+
+/// E agents of one kind updated as one model.
+pub trait BatchedAgent: Send {
+    fn name(&self) -> &'static str;
+    /// E.
+    fn members(&self) -> usize;
+    fn dims(&self) -> AgentDims;
+    /// Gradient steps taken so far (the same for every member).
+    fn steps(&self) -> u64;
+    /// One gradient step for every member, member e on `batches[e]`; member e's metrics at
+    /// index e (the single agent's metric names).
+    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>>;
+    /// Member `e` as a standalone agent: its weights, optimizer moments, step count and
+    /// seed. This is what gets evaluated and checkpointed.
+    fn member(&self, e: usize) -> Result<Box<dyn Agent>>;
+}
+
+fn unsupported(kind: &str) -> Error {
+    Error::Config {
+        path: PathBuf::from("[agent]"),
+        line: None,
+        message: format!(
+            "batched multi-seed training (`--seeds`) is implemented for {} only, not `{kind}`",
+            KINDS.join(", ")
+        ),
+        fix: "train that agent's seeds as separate runs (one `subgoal train` per seed), or \
+              use a sweep"
+            .into(),
+    }
+}
+
+/// E members of `kind` with the agent configs `configs` (one table per member, equal except
+/// for `seed`), all on the same normaliser.
+pub fn build(
+    kind: &str,
+    configs: &[toml::Value],
+    dims: AgentDims,
+    norm: InputNormalizer,
+    device: &Device,
+) -> Result<Box<dyn BatchedAgent>> {
+    match kind {
+        iql::NAME => Ok(Box::new(iql::BatchedIql::new(configs, dims, norm, device)?)),
+        _ => Err(unsupported(kind)),
+    }
+}
+
+/// E members loaded from their checkpoint folders (a resumed batched run).
+pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
+    match kind {
+        iql::NAME => Ok(Box::new(iql::BatchedIql::load(dirs, device)?)),
+        _ => Err(unsupported(kind)),
+    }
+}
+
+/// E [`Batch`]es normalised, stacked and uploaded: `[E, B, ·]` (rewards and masks `[E, B]`).
+pub struct MemberBatch {
+    pub obs: Tensor<3>,
+    pub actions: Tensor<3>,
+    pub rewards: Tensor<2>,
+    pub next_obs: Tensor<3>,
+    pub masks: Tensor<2>,
+    pub goals: Option<Tensor<3>>,
+}
+
+impl MemberBatch {
+    /// Errors unless every batch fits `dims` and all have the same size.
+    pub fn upload(
+        agent: &'static str,
+        batches: &[Batch],
+        dims: AgentDims,
+        members: usize,
+        norm: &InputNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        if batches.len() != members {
+            return Err(Error::AgentInput {
+                agent,
+                field: "batches",
+                expected: members,
+                got: batches.len(),
+                what: "one batch per member".into(),
+            });
+        }
+        let b = batches[0].batch_size;
+        for batch in batches {
+            batch.check(agent, dims)?;
+            if batch.batch_size != b {
+                return Err(Error::AgentInput {
+                    agent,
+                    field: "batch_size",
+                    expected: b,
+                    got: batch.batch_size,
+                    what: "every member's batch has the same size".into(),
+                });
+            }
+        }
+        let e = members;
+        let stack3 = |width: usize, rows: &dyn Fn(&Batch) -> Vec<f32>| -> Tensor<3> {
+            let data: Vec<f32> = batches.iter().flat_map(rows).collect();
+            Tensor::from_data(TensorData::new(data, [e, b, width]), device)
+        };
+        let stack2 = |rows: &dyn Fn(&Batch) -> &[f32]| -> Tensor<2> {
+            let data: Vec<f32> = batches.iter().flat_map(|x| rows(x).to_vec()).collect();
+            Tensor::from_data(TensorData::new(data, [e, b]), device)
+        };
+        let goals = (dims.goal_dim > 0).then(|| {
+            stack3(dims.goal_dim, &|x: &Batch| {
+                norm.goal
+                    .normalized(x.goals.as_deref().expect("checked: goal-conditioned"))
+            })
+        });
+        Ok(Self {
+            obs: stack3(dims.obs_dim, &|x: &Batch| norm.obs.normalized(&x.obs)),
+            actions: stack3(dims.act_dim, &|x: &Batch| x.actions.clone()),
+            rewards: stack2(&|x: &Batch| &x.rewards),
+            next_obs: stack3(dims.obs_dim, &|x: &Batch| norm.obs.normalized(&x.next_obs)),
+            masks: stack2(&|x: &Batch| &x.masks),
+            goals,
+        })
+    }
+}
+
+/// Splits `[E]` metric tensors into one [`Metrics`] per member.
+pub(crate) fn split_metrics(
+    members: usize,
+    values: Vec<(&'static str, Tensor<1>)>,
+) -> Vec<Metrics> {
+    (0..members)
+        .map(|e| {
+            let mut m = Metrics::default();
+            for (name, v) in &values {
+                m.push(name, v.clone().narrow(0, e, 1));
+            }
+            m
+        })
+        .collect()
+}

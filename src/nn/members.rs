@@ -1,0 +1,102 @@
+//! Stacking E single networks into one network with an ensemble axis, and taking member e
+//! back out: what batched multi-seed training (`agents::batched`) is built on.
+//!
+//! Every parameter of an ensemble network carries the members along its first axis (`mlp.rs`:
+//! `[E, in, out]` weights, `[E, 1, out]` biases; a policy's free log-std is `[E·act]`), so
+//! member e of a module is chunk e of every flattened parameter, and stacking is the
+//! concatenation of the members' flattened parameters. Parameters pair up by traversal order,
+//! which is the same for modules of the same type; the shapes come from a *template*: a
+//! module of the wanted type and size (freshly built, its values are replaced), so fields that
+//! are not parameters (an MLP's `ensemble`, a policy's widths) are right by construction.
+//!
+//! Built this way, member e of a stack of agents initialised from seeds s_0 … s_{E−1} is
+//! exactly the network the single agent with seed s_e starts from.
+
+use super::polyak::flat_params;
+use burn::module::{Module, ModuleMapper, Param};
+use burn::tensor::Tensor;
+
+/// Replaces every parameter value (traversal order) with the next flattened tensor, keeping
+/// the template's ids, autodiff and gradient settings.
+struct Assign {
+    values: std::vec::IntoIter<Tensor<1>>,
+    what: &'static str,
+}
+
+impl ModuleMapper for Assign {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let value = self
+            .values
+            .next()
+            .unwrap_or_else(|| panic!("{}: the template has more parameters", self.what));
+        let (id, template, mapper) = param.consume();
+        let shape = template.shape();
+        assert_eq!(
+            value.dims()[0],
+            shape.num_elements(),
+            "{}: a parameter of {} elements does not fit the template's {:?}",
+            self.what,
+            value.dims()[0],
+            shape
+        );
+        let mut value: Tensor<D> = value.reshape(shape);
+        if template.is_autodiff() {
+            value = value.autodiff();
+        }
+        if template.is_require_grad() {
+            value = value.require_grad();
+        }
+        Param::from_mapped_value(id, value, mapper)
+    }
+}
+
+fn assign<M: Module>(template: M, values: Vec<Tensor<1>>, what: &'static str) -> M {
+    let mut assign = Assign {
+        values: values.into_iter(),
+        what,
+    };
+    let out = template.map(&mut assign);
+    assert!(
+        assign.values.next().is_none(),
+        "{what}: the template has fewer parameters"
+    );
+    out
+}
+
+/// `members` concatenated along every parameter's first axis, in the shapes of `template`
+/// (a module built for `members.len()` times each member's ensemble size).
+pub fn stack<M: Module>(template: M, members: &[&M]) -> M {
+    assert!(!members.is_empty(), "stack: no members");
+    let flats: Vec<Vec<Tensor<1>>> = members.iter().map(|m| flat_params(*m)).collect();
+    let count = flats[0].len();
+    assert!(
+        flats.iter().all(|f| f.len() == count),
+        "stack: the members have different parameter counts"
+    );
+    let values = (0..count)
+        .map(|i| Tensor::cat(flats.iter().map(|f| f[i].clone()).collect(), 0))
+        .collect();
+    assign(template, values, "stack")
+}
+
+/// Member `index` of a stack of `count` members, in the shapes of `template` (a module built
+/// for one member).
+pub fn member<M: Module>(stacked: &M, template: M, index: usize, count: usize) -> M {
+    assert!(
+        index < count,
+        "member: member {index} of a stack of {count}"
+    );
+    let values = flat_params(stacked)
+        .into_iter()
+        .map(|p| {
+            let n = p.dims()[0];
+            assert_eq!(
+                n % count,
+                0,
+                "member: a parameter of {n} elements in {count} members"
+            );
+            p.narrow(0, index * (n / count), n / count)
+        })
+        .collect();
+    assign(template, values, "member")
+}

@@ -1,0 +1,211 @@
+//! Batched multi-member training (`agents::batched`): E IQL agents stacked into one model
+//! follow E separate agents with the same seeds on the same batches; members come back out
+//! exactly (weights, optimizer moments, acting noise); bad input is an error.
+
+use burn::tensor::Device;
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use subgoal::agents::batched::{self, BatchedAgent, iql::BatchedIql};
+use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::nn::normalizer::InputNormalizer;
+
+#[path = "common/agent_fixtures.rs"]
+mod fixtures;
+use fixtures::*;
+
+fn config(seed: u64, deterministic_actor: bool) -> IqlConfig {
+    IqlConfig {
+        actor: tiny(),
+        critic: tiny(),
+        value: tiny(),
+        deterministic_actor,
+        seed,
+        ..IqlConfig::default()
+    }
+}
+
+fn singles(seeds: &[u64], d: AgentDims, norm: &InputNormalizer, det: bool) -> Vec<Iql> {
+    seeds
+        .iter()
+        .map(|&s| Iql::new(config(s, det), d, norm.clone(), &Device::flex()).unwrap())
+        .collect()
+}
+
+/// Step k's batch of member e (different data per member, as separate runs would draw).
+fn batches(step: u64, members: usize, d: AgentDims) -> Vec<Batch> {
+    (0..members)
+        .map(|e| {
+            random_batch(
+                &mut SmallRng::seed_from_u64(1000 * step + e as u64),
+                d,
+                BATCH,
+            )
+        })
+        .collect()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+fn probe(d: AgentDims) -> (Vec<f32>, Option<Vec<f32>>) {
+    obs_and_goals(&mut SmallRng::seed_from_u64(99), d, 16)
+}
+
+#[test]
+fn stacked_members_follow_separate_agents_with_the_same_seeds() {
+    for (d, det) in [(PLAIN, false), (GOAL, false), (GOAL, true)] {
+        let seeds = [3u64, 5, 11];
+        let norm = normalizer(&mut SmallRng::seed_from_u64(1), d);
+        let mut separate = singles(&seeds, d, &norm, det);
+        let mut stacked = BatchedIql::stack(singles(&seeds, d, &norm, det)).unwrap();
+        assert_eq!(stacked.members(), 3);
+        for step in 1..=6 {
+            let bs = batches(step, seeds.len(), d);
+            let per_member: Vec<_> = stacked
+                .update(&bs)
+                .unwrap()
+                .into_iter()
+                .map(|m| m.read().unwrap())
+                .collect();
+            for (e, (agent, batch)) in separate.iter_mut().zip(&bs).enumerate() {
+                let want = agent.update(batch).unwrap().read().unwrap();
+                assert_eq!(want.0.len(), per_member[e].0.len());
+                for ((name, w), (got_name, g)) in want.0.iter().zip(&per_member[e].0) {
+                    assert_eq!(name, got_name);
+                    assert!(
+                        (w - g).abs() <= 1e-4 * (1.0 + w.abs()),
+                        "{d:?} det {det} step {step} member {e} {name}: separate {w}, batched {g}"
+                    );
+                }
+            }
+        }
+        let (obs, goals) = probe(d);
+        for (e, agent) in separate.iter().enumerate() {
+            let member = stacked.member(e).unwrap();
+            assert_eq!(member.steps(), 6);
+            let want = agent.act(&obs, goals.as_deref(), true).unwrap();
+            let got = member.act(&obs, goals.as_deref(), true).unwrap();
+            let diff = max_abs_diff(&want, &got);
+            assert!(
+                diff < 1e-4,
+                "{d:?} det {det} member {e}: actions differ by {diff}"
+            );
+            for ((name, w), (_, g)) in agent.param_norms().iter().zip(member.param_norms()) {
+                assert!(
+                    (w - g).abs() <= 1e-4 * w.abs(),
+                    "{d:?} member {e} ‖{name}‖: separate {w}, batched {g}"
+                );
+            }
+            // Acting noise is the member's own stream: that of the separate agent's
+            // checkpoint loaded after 6 steps (noise depends on seed and step count only).
+            let dir = scratch(&format!("noise-{det}-{}-{e}", d.goal_dim));
+            agent.save(&dir).unwrap();
+            let loaded = Iql::from_checkpoint(&dir, &Device::flex()).unwrap();
+            let want = loaded.act(&obs, goals.as_deref(), false).unwrap();
+            let _ = std::fs::remove_dir_all(&dir);
+            let got = member.act(&obs, goals.as_deref(), false).unwrap();
+            assert!(
+                max_abs_diff(&want, &got) < 1e-3,
+                "member {e}: noisy actions differ"
+            );
+        }
+        // Members really are different agents.
+        let a0 = stacked
+            .member(0)
+            .unwrap()
+            .act(&obs, goals.as_deref(), true)
+            .unwrap();
+        let a1 = stacked
+            .member(1)
+            .unwrap()
+            .act(&obs, goals.as_deref(), true)
+            .unwrap();
+        assert!(max_abs_diff(&a0, &a1) > 1e-3);
+    }
+}
+
+/// Split into members, restack, continue: identical to never splitting (weights and Adam
+/// moments survive the round trip, through checkpoints too).
+#[test]
+fn members_round_trip_through_checkpoints_and_continue_exactly() {
+    let d = GOAL;
+    let seeds = [0u64, 1];
+    let norm = normalizer(&mut SmallRng::seed_from_u64(2), d);
+    let mut whole = BatchedIql::stack(singles(&seeds, d, &norm, false)).unwrap();
+    let mut split = BatchedIql::stack(singles(&seeds, d, &norm, false)).unwrap();
+    for step in 1..=3 {
+        whole.update(&batches(step, 2, d)).unwrap();
+        split.update(&batches(step, 2, d)).unwrap();
+    }
+    let root = scratch("round-trip");
+    let dirs: Vec<_> = (0..2).map(|e| root.join(format!("member-{e}"))).collect();
+    for (e, dir) in dirs.iter().enumerate() {
+        split.member(e).unwrap().save(dir).unwrap();
+    }
+    let mut resumed = BatchedIql::load(&dirs, &Device::flex()).unwrap();
+    assert_eq!(resumed.steps(), 3);
+    for step in 4..=5 {
+        whole.update(&batches(step, 2, d)).unwrap();
+        resumed.update(&batches(step, 2, d)).unwrap();
+    }
+    let (obs, goals) = probe(d);
+    for e in 0..2 {
+        let (w, r) = (whole.member(e).unwrap(), resumed.member(e).unwrap());
+        assert_eq!(
+            w.act(&obs, goals.as_deref(), true).unwrap(),
+            r.act(&obs, goals.as_deref(), true).unwrap(),
+            "member {e}: a resumed batched run must continue bit-identically"
+        );
+        assert_eq!(w.param_norms(), r.param_norms());
+    }
+    let _ = std::fs::remove_dir_all(root);
+}
+
+#[test]
+fn bad_members_and_batches_are_errors() {
+    let d = PLAIN;
+    let norm = normalizer(&mut SmallRng::seed_from_u64(3), d);
+    // Configs that differ in more than the seed.
+    let mut members = singles(&[0, 1], d, &norm, false);
+    members.push(
+        Iql::new(
+            IqlConfig {
+                expectile: 0.9,
+                ..config(2, false)
+            },
+            d,
+            norm.clone(),
+            &Device::flex(),
+        )
+        .unwrap(),
+    );
+    let err = BatchedIql::stack(members).err().expect("mixed configs");
+    assert!(err.to_string().contains("except `seed`"), "{err}");
+    assert!(BatchedIql::stack(Vec::new()).is_err());
+
+    let mut stacked = BatchedIql::stack(singles(&[0, 1], d, &norm, false)).unwrap();
+    let err = stacked.update(&batches(1, 3, d)).unwrap_err();
+    assert!(err.to_string().contains("one batch per member"), "{err}");
+    let mut wrong = batches(1, 2, d);
+    wrong[1] = random_batch(&mut SmallRng::seed_from_u64(7), d, BATCH / 2);
+    let err = stacked.update(&wrong).unwrap_err();
+    assert!(err.to_string().contains("same size"), "{err}");
+    let err = stacked.update(&batches(1, 2, GOAL)).unwrap_err();
+    assert!(err.to_string().contains("goal_dim"), "{err}");
+    assert!(stacked.member(2).is_err());
+
+    let table = toml::Value::Table(Default::default());
+    let err = batched::build("cql", &[table], d, norm, &Device::flex())
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("`cql`") && err.to_string().contains("iql"),
+        "{err}"
+    );
+}
