@@ -113,6 +113,10 @@ enum Command {
         /// Continue the run in --out from its checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Train these seeds at once as one batched model (`0..8`, `0..=7` or `0,3,7`), one
+        /// run folder per seed: OUT/seed-<s>/ (IQL; offline experiments).
+        #[arg(long)]
+        seeds: Option<String>,
     },
     /// Sweeps over config keys and seeds, locally or as a Slurm job array.
     Sweep {
@@ -306,6 +310,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             device,
             steps,
             resume,
+            seeds,
         } => {
             let opts = subgoal::train::TrainOptions {
                 config,
@@ -316,22 +321,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 stop_after: None,
                 quiet: false,
             };
-            let s = subgoal::train::train(&opts)?;
-            println!(
-                "trained {} → step {} on {}",
-                s.run.display(),
-                s.step,
-                s.device
-            );
-            if let Some(r) = &s.last_eval {
-                print!("{}", r.table().render());
-            }
-            if let Some(c) = &s.checkpoint {
-                println!("checkpoint: {}", c.display());
-            }
-            println!("metrics: {}", s.run.join("metrics.jsonl").display());
-            for p in &s.plots {
-                println!("plot: {}", p.display());
+            let summaries = match seeds {
+                Some(text) => {
+                    let seeds = subgoal::train::members::parse_seeds(&text)
+                        .map_err(|message| anyhow::anyhow!(message))?;
+                    subgoal::train::members::train_seeds(&opts, &seeds)?
+                }
+                None => vec![subgoal::train::train(&opts)?],
+            };
+            for s in &summaries {
+                println!(
+                    "trained {} → step {} on {}",
+                    s.run.display(),
+                    s.step,
+                    s.device
+                );
+                if let Some(r) = &s.last_eval {
+                    print!("{}", r.table().render());
+                }
+                if let Some(c) = &s.checkpoint {
+                    println!("checkpoint: {}", c.display());
+                }
+                println!("metrics: {}", s.run.join("metrics.jsonl").display());
+                for p in &s.plots {
+                    println!("plot: {}", p.display());
+                }
             }
         }
         Command::Eval {

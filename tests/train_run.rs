@@ -390,3 +390,111 @@ fn collect_rolls_out_a_trained_policy() {
         String::from_utf8_lossy(&bad.stderr)
     );
 }
+
+/// `train --seeds`: one batched model, one run folder per seed, each following the run that
+/// seed would give alone; resumable exactly; clear errors where it does not apply.
+#[test]
+fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
+    use subgoal::train::members::{member_dir, parse_seeds, train_seeds};
+    assert_eq!(parse_seeds("3..5").unwrap(), [3, 4]);
+    assert_eq!(parse_seeds("0..=2").unwrap(), [0, 1, 2]);
+    assert_eq!(parse_seeds("4,9").unwrap(), [4, 9]);
+    for bad in ["", "2..2", "a..3", "1,1"] {
+        assert!(parse_seeds(bad).is_err(), "{bad:?}");
+    }
+
+    let dir = scratch("seeds");
+    let cfg = experiment(&dir, "iql", COLLECT, "", 20);
+    let seeds = [3u64, 4];
+    let batched = dir.join("batched");
+    let summaries = train_seeds(&opts(&cfg, &batched), &seeds).unwrap();
+    assert_eq!(summaries.len(), 2);
+    for (s, &seed) in summaries.iter().zip(&seeds) {
+        let run = member_dir(&batched, seed);
+        assert_eq!(s.run, run);
+        assert_eq!(s.step, 20);
+        assert!(run.join("checkpoint/agent.json").exists());
+        assert!(!s.plots.is_empty());
+        let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(text.contains(&format!("seed = {seed}")), "{text}");
+
+        // The same experiment trained alone with this seed.
+        let alone_cfg = dir.join(format!("alone-{seed}.toml"));
+        let original = std::fs::read_to_string(&cfg).unwrap();
+        std::fs::write(
+            &alone_cfg,
+            original.replace("seed = 7", &format!("seed = {seed}")),
+        )
+        .unwrap();
+        let alone = dir.join(format!("alone-{seed}"));
+        train(&opts(&alone_cfg, &alone)).unwrap();
+        let (a, b) = (lines(&alone), lines(&run));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!((&x["kind"], &x["step"]), (&y["kind"], &y["step"]));
+            // Train metrics and evaluations (the member's own seed's episodes) alike.
+            for (k, v) in x.as_object().unwrap() {
+                if k == "steps_per_s" || !v.is_f64() {
+                    continue;
+                }
+                let (v, w) = (v.as_f64().unwrap(), y[k].as_f64().unwrap());
+                assert!(
+                    (v - w).abs() <= 1e-3 * (1.0 + v.abs()),
+                    "seed {seed} step {} {k}: alone {v}, batched {w}",
+                    x["step"]
+                );
+            }
+        }
+    }
+    // The members are different agents.
+    let (l3, l4) = (
+        lines(&member_dir(&batched, 3)),
+        lines(&member_dir(&batched, 4)),
+    );
+    assert_ne!(comparable(&l3), comparable(&l4));
+
+    // Stopped at 10 and resumed: exactly the uninterrupted batched run.
+    let part = dir.join("part");
+    train_seeds(
+        &TrainOptions {
+            stop_after: Some(10),
+            ..opts(&cfg, &part)
+        },
+        &seeds,
+    )
+    .unwrap();
+    let resumed = train_seeds(
+        &TrainOptions {
+            config: None,
+            resume: true,
+            ..opts(&cfg, &part)
+        },
+        &seeds,
+    )
+    .unwrap();
+    assert_eq!((resumed[0].start_step, resumed[0].step), (10, 20));
+    for &seed in &seeds {
+        assert_eq!(
+            comparable(&lines(&member_dir(&part, seed))),
+            comparable(&lines(&member_dir(&batched, seed))),
+            "seed {seed}: the resumed batched run differs"
+        );
+    }
+
+    // Errors that say what to do.
+    let e = train_seeds(&opts(&cfg, &part), &seeds).unwrap_err();
+    assert!(e.to_string().contains("--resume"), "{e}");
+    let e = train_seeds(
+        &TrainOptions {
+            config: None,
+            resume: true,
+            ..opts(&cfg, &part)
+        },
+        &[3, 5],
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("no checkpoint"), "{e}");
+    let bc = experiment(&dir, "bc", COLLECT, "", 20);
+    let e = train_seeds(&opts(&bc, &dir.join("bc")), &seeds).unwrap_err();
+    assert!(e.to_string().contains("no batched form"), "{e}");
+}

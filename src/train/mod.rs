@@ -5,6 +5,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod members;
 pub mod online;
 pub mod runner;
 

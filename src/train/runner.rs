@@ -15,7 +15,7 @@
 
 use super::checkpoint::{self, TRAIN_STATE_FORMAT, TrainState};
 use super::config::{ExperimentConfig, SamplerKind};
-use crate::agents::{Agent, AgentDims, Batch, DatasetReturns, registry};
+use crate::agents::{Agent, AgentDims, Batch, DatasetReturns, MetricValues, registry};
 use crate::data::{
     Dataset, GoalBatch, GoalCodec, GoalSampler, GoalSpace, TransitionBatch, UniformSampler,
 };
@@ -68,7 +68,7 @@ pub struct TrainSummary {
     pub plots: Vec<PathBuf>,
 }
 
-fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
+pub(super) fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
     Error::Run {
         path: run.to_path_buf(),
         message: message.into(),
@@ -76,7 +76,7 @@ fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Er
     }
 }
 
-fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+pub(super) fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
     move |source| Error::Io {
         path: path.to_path_buf(),
         source,
@@ -126,7 +126,7 @@ pub fn load_dataset(cfg: &ExperimentConfig, run: &Path, quiet: bool) -> Result<D
 }
 
 /// The goal space of a goal-conditioned run, `None` for a plain one.
-fn goal_space(cfg: &ExperimentConfig) -> Result<Option<GoalSpace>> {
+pub(super) fn goal_space(cfg: &ExperimentConfig) -> Result<Option<GoalSpace>> {
     match cfg.sampler.kind {
         SamplerKind::Uniform => Ok(None),
         SamplerKind::Goal => {
@@ -137,7 +137,7 @@ fn goal_space(cfg: &ExperimentConfig) -> Result<Option<GoalSpace>> {
 }
 
 /// The agent's input normaliser from the dataset (identity with `normalize_obs = false`).
-fn normalizer(
+pub(super) fn normalizer(
     cfg: &ExperimentConfig,
     ds: &Dataset,
     space: Option<&GoalSpace>,
@@ -157,8 +157,44 @@ fn normalizer(
     InputNormalizer::from_dataset(obs, od, goals.as_deref().map(|g| (g, gd)))
 }
 
+/// The training progress bar (hidden with `quiet`), positioned at `start`.
+pub(super) fn progress_bar(
+    quiet: bool,
+    total: u64,
+    start: u64,
+    message: String,
+) -> indicatif::ProgressBar {
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(total)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(message);
+    bar.set_position(start);
+    bar.reset_eta();
+    bar
+}
+
+/// A batch for `dims` with no rows yet (filled by [`Sampling::draw`]).
+pub(super) fn empty_batch(batch_size: usize, dims: AgentDims) -> Batch {
+    Batch {
+        batch_size,
+        obs_dim: dims.obs_dim,
+        act_dim: dims.act_dim,
+        goal_dim: dims.goal_dim,
+        ..Batch::default()
+    }
+}
+
 /// Draws batch `step` into `batch`.
-enum Sampling<'a> {
+pub(super) enum Sampling<'a> {
     Uniform {
         ds: &'a Dataset,
         buf: TransitionBatch,
@@ -173,7 +209,30 @@ enum Sampling<'a> {
     },
 }
 
-impl Sampling<'_> {
+impl<'a> Sampling<'a> {
+    /// Uniform transitions, or goal-relabeled ones when the run has a goal space.
+    pub(super) fn new(
+        ds: &'a Dataset,
+        space: Option<&GoalSpace>,
+        cfg: &ExperimentConfig,
+        codec: Option<HostCvae>,
+    ) -> Self {
+        let b = cfg.train.batch_size;
+        match space {
+            None => Sampling::Uniform {
+                ds,
+                buf: TransitionBatch::for_dataset(ds, b),
+            },
+            Some(s) => Sampling::Goal {
+                ds,
+                space: s.clone(),
+                cfg: cfg.sampler.goal,
+                buf: GoalBatch::new(b, ds.obs_dim(), ds.act_dim(), s.dim()),
+                codec,
+            },
+        }
+    }
+
     /// The dataset rows of the last drawn batch, where each batch row is one (uniform
     /// sampling; goal batches relabel their rewards, so per-row returns do not apply).
     fn rows(&self) -> Option<&[u32]> {
@@ -183,7 +242,7 @@ impl Sampling<'_> {
         }
     }
 
-    fn draw(&mut self, seed: u64, step: u64, batch: &mut Batch) -> Result<()> {
+    pub(super) fn draw(&mut self, seed: u64, step: u64, batch: &mut Batch) -> Result<()> {
         let s = batch_seed(seed, step);
         match self {
             Sampling::Uniform { ds, buf } => {
@@ -386,56 +445,24 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         ));
     }
 
-    let metrics_path = run.join("metrics.jsonl");
-    if opts.resume {
-        truncate_metrics(&metrics_path, start)?;
-    } else {
-        let _ = std::fs::remove_file(&metrics_path);
-    }
-    let mut log = MetricsLog::open(&metrics_path)?;
+    let mut log = RunLog::open(
+        &run,
+        start,
+        state.as_ref(),
+        ckpt.filter(|_| opts.resume),
+        chosen.backend == "cpu",
+    )?;
     let t = cfg.train.clone();
-    let mut sampling = match &space {
-        None => Sampling::Uniform {
-            ds: &ds,
-            buf: TransitionBatch::for_dataset(&ds, t.batch_size),
-        },
-        Some(s) => Sampling::Goal {
-            ds: &ds,
-            space: s.clone(),
-            cfg: cfg.sampler.goal,
-            buf: GoalBatch::new(t.batch_size, ds.obs_dim(), ds.act_dim(), s.dim()),
-            codec: codec.clone(),
-        },
-    };
-    let mut batch = Batch {
-        batch_size: t.batch_size,
-        obs_dim: dims.obs_dim,
-        act_dim: dims.act_dim,
-        goal_dim: dims.goal_dim,
-        ..Batch::default()
-    };
+    let mut sampling = Sampling::new(&ds, space.as_ref(), &cfg, codec.clone());
+    let mut batch = empty_batch(t.batch_size, dims);
 
-    let bar = if opts.quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(t.steps)
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
+    let bar = progress_bar(
+        opts.quiet,
+        t.steps,
+        start,
+        format!("train {} on {}", cfg.agent.kind, chosen.backend),
     );
-    bar.set_message(format!("train {} on {}", cfg.agent.kind, chosen.backend));
-    bar.set_position(start);
-    bar.reset_eta();
 
-    let mut best = state.as_ref().and_then(|s| s.best_score);
-    let mut best_step = state.as_ref().and_then(|s| s.best_step);
-    let mut last_ckpt = ckpt.filter(|_| opts.resume);
-    let mut last_eval = None;
-    let mut window = (std::time::Instant::now(), start);
     let mut step = start;
     // Per-row returns for agents that regress on them (AWR), recomputed when stale.
     let mut returns: Option<DatasetReturns> = None;
@@ -463,30 +490,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         let ckpt_now = step % t.checkpoint_every == 0 || last;
         if log_now || ckpt_now {
             let values = metrics.read()?;
-            if let Some((name, v)) = values.0.iter().find(|(_, v)| !v.is_finite()) {
-                bar.abandon();
-                return Err(Error::NonFinite {
-                    metric: name.to_string(),
-                    step,
-                    value: *v,
-                    checkpoint: last_ckpt,
-                });
-            }
+            log.check_finite(&values, step)
+                .inspect_err(|_| bar.abandon())?;
             if log_now {
-                let (t0, s0) = window;
-                let secs = t0.elapsed().as_secs_f64();
-                let mut line = serde_json::Map::new();
-                line.insert("step".into(), step.into());
-                line.insert("kind".into(), "train".into());
-                for (name, v) in &values.0 {
-                    line.insert((*name).into(), serde_json::json!(*v));
-                }
-                line.insert(
-                    "steps_per_s".into(),
-                    serde_json::json!((step - s0) as f64 / secs.max(1e-9)),
-                );
-                log.write(&serde_json::Value::Object(line))?;
-                window = (std::time::Instant::now(), step);
+                log.train_line(step, &values)?;
                 let shown: Vec<String> = values
                     .0
                     .iter()
@@ -497,44 +504,11 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             }
         }
         if (t.eval_every > 0 && step % t.eval_every == 0) || last {
-            let r = evaluate(
-                agent.as_ref(),
-                &cfg.env.name,
-                t.eval_episodes,
-                t.eval_threads,
-                eval_seed(t.seed),
-            )?;
-            log.write(&eval_line(step, &r))?;
-            let h = headline(&r);
-            if best.is_none_or(|b| h > b) {
-                best = Some(h);
-                best_step = Some(step);
-            }
-            last_eval = Some(r);
+            log.evaluate(agent.as_ref(), &cfg, step)?;
         }
         if ckpt_now {
-            if let Some((name, v)) = agent
-                .param_norms()
-                .into_iter()
-                .find(|(_, v)| !v.is_finite())
-            {
-                bar.abandon();
-                return Err(Error::NonFinite {
-                    metric: format!("‖{name}‖ (parameter norm)"),
-                    step,
-                    value: v,
-                    checkpoint: last_ckpt,
-                });
-            }
-            let state = TrainState {
-                format: TRAIN_STATE_FORMAT,
-                step,
-                seed: t.seed,
-                best_score: best,
-                best_step,
-                optimizer_state: chosen.backend == "cpu",
-            };
-            last_ckpt = Some(checkpoint::save(&run, agent.as_ref(), &state)?);
+            log.checkpoint(agent.as_ref(), step, t.seed)
+                .inspect_err(|_| bar.abandon())?;
         }
         bar.set_position(step);
         if opts.stop_after == Some(step) {
@@ -542,18 +516,164 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         }
     }
     bar.finish_and_clear();
-    drop(log);
-    let plots = write_plots(&run)?;
-    Ok(TrainSummary {
-        run,
-        start_step: start,
-        step,
-        device: format!("{} ({})", chosen.backend, chosen.reason),
-        last_eval,
-        best_score: best,
-        checkpoint: last_ckpt,
-        plots,
-    })
+    log.finish(start, step, &chosen)
+}
+
+/// One run folder's bookkeeping during training: its `metrics.jsonl`, the best evaluation so
+/// far, the last checkpoint. Shared by the single-agent loop and the batched one
+/// (`train::members`, one per member).
+pub(super) struct RunLog {
+    run: PathBuf,
+    log: MetricsLog,
+    best: Option<f64>,
+    best_step: Option<u64>,
+    last_ckpt: Option<PathBuf>,
+    last_eval: Option<EvalReport>,
+    /// Start of the current throughput window: (time, step).
+    window: (std::time::Instant, u64),
+    /// Whether checkpoints carry the optimizer moments (the CPU's fused Adam).
+    optimizer_state: bool,
+}
+
+impl RunLog {
+    /// Opens `RUN/metrics.jsonl`: truncated to `start` on a resumed run (`state` and
+    /// `checkpoint` from the run's checkpoint), emptied on a fresh one.
+    pub(super) fn open(
+        run: &Path,
+        start: u64,
+        state: Option<&TrainState>,
+        checkpoint: Option<PathBuf>,
+        optimizer_state: bool,
+    ) -> Result<Self> {
+        let path = run.join("metrics.jsonl");
+        if state.is_some() {
+            truncate_metrics(&path, start)?;
+        } else {
+            let _ = std::fs::remove_file(&path);
+        }
+        Ok(Self {
+            run: run.to_path_buf(),
+            log: MetricsLog::open(&path)?,
+            best: state.and_then(|s| s.best_score),
+            best_step: state.and_then(|s| s.best_step),
+            last_ckpt: checkpoint,
+            last_eval: None,
+            window: (std::time::Instant::now(), start),
+            optimizer_state,
+        })
+    }
+
+    /// Errors on the first NaN/Inf metric, naming the last good checkpoint.
+    pub(super) fn check_finite(&self, values: &MetricValues, step: u64) -> Result<()> {
+        match values.0.iter().find(|(_, v)| !v.is_finite()) {
+            Some((name, v)) => Err(Error::NonFinite {
+                metric: name.to_string(),
+                step,
+                value: *v,
+                checkpoint: self.last_ckpt.clone(),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// A `train` line: the metrics and the steps/s since the previous one.
+    pub(super) fn train_line(&mut self, step: u64, values: &MetricValues) -> Result<()> {
+        let (t0, s0) = self.window;
+        let secs = t0.elapsed().as_secs_f64();
+        let mut line = serde_json::Map::new();
+        line.insert("step".into(), step.into());
+        line.insert("kind".into(), "train".into());
+        for (name, v) in &values.0 {
+            line.insert((*name).into(), serde_json::json!(*v));
+        }
+        line.insert(
+            "steps_per_s".into(),
+            serde_json::json!((step - s0) as f64 / secs.max(1e-9)),
+        );
+        self.log.write(&serde_json::Value::Object(line))?;
+        self.window = (std::time::Instant::now(), step);
+        Ok(())
+    }
+
+    /// Evaluates `agent` on the run's fixed episodes and logs an `eval` line.
+    pub(super) fn evaluate(
+        &mut self,
+        agent: &dyn Agent,
+        cfg: &ExperimentConfig,
+        step: u64,
+    ) -> Result<()> {
+        let t = &cfg.train;
+        let r = evaluate(
+            agent,
+            &cfg.env.name,
+            t.eval_episodes,
+            t.eval_threads,
+            eval_seed(t.seed),
+        )?;
+        self.log.write(&eval_line(step, &r))?;
+        let h = headline(&r);
+        if self.best.is_none_or(|b| h > b) {
+            self.best = Some(h);
+            self.best_step = Some(step);
+        }
+        self.last_eval = Some(r);
+        Ok(())
+    }
+
+    /// Checks the parameter norms and writes the run's checkpoint.
+    pub(super) fn checkpoint(&mut self, agent: &dyn Agent, step: u64, seed: u64) -> Result<()> {
+        if let Some((name, v)) = agent
+            .param_norms()
+            .into_iter()
+            .find(|(_, v)| !v.is_finite())
+        {
+            return Err(Error::NonFinite {
+                metric: format!("‖{name}‖ (parameter norm)"),
+                step,
+                value: v,
+                checkpoint: self.last_ckpt.clone(),
+            });
+        }
+        let state = TrainState {
+            format: TRAIN_STATE_FORMAT,
+            step,
+            seed,
+            best_score: self.best,
+            best_step: self.best_step,
+            optimizer_state: self.optimizer_state,
+        };
+        self.last_ckpt = Some(checkpoint::save(&self.run, agent, &state)?);
+        Ok(())
+    }
+
+    /// Closes the log, draws the plots and sums the run up.
+    pub(super) fn finish(
+        self,
+        start: u64,
+        step: u64,
+        chosen: &crate::nn::device::ChosenDevice,
+    ) -> Result<TrainSummary> {
+        let Self {
+            run,
+            log,
+            best,
+            last_ckpt,
+            last_eval,
+            ..
+        } = self;
+        drop(log);
+        let plots = write_plots(&run)?;
+        Ok(TrainSummary {
+            run,
+            start_step: start,
+            step,
+            device: format!("{} ({})", chosen.backend, chosen.reason),
+            last_eval,
+            best_score: best,
+            checkpoint: last_ckpt,
+            plots,
+        })
+    }
 }
 
 /// One PNG per train metric and per eval series in `RUN/plots/`, plus `ranges.json` with the

@@ -1,0 +1,133 @@
+//! Batched multi-member training throughput (issue 6 §5): member-updates/s of E IQL agents
+//! trained as one batched model (`agents::batched`) for E = 1, 8, 32, against E separate
+//! agents updated one after another, measured in the same run at CORL shapes (256×256 MLPs,
+//! batch 256, obs 29, act 8).
+//!
+//! Separate runs' member-updates/s is the single agent's updates/s: on one device E separate
+//! runs share it, so E of them together do no more than one does alone (running them as
+//! parallel processes only splits the same cores or GPU). The batched model's
+//! member-updates/s is E / (seconds per batched update). Each member's batch is uploaded
+//! every update in both cases; batch sampling is not timed.
+//!
+//! Bars: E = 8 gives ≥ 1.3× the separate runs' member-updates/s on the CPU and ≥ 4× on a GPU.
+//! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu); run with
+//! `cargo bench --bench batched_update`.
+
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use std::time::Instant;
+use subgoal::agents::batched::BatchedAgent;
+use subgoal::agents::batched::iql::BatchedIql;
+use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::nn::device::{DeviceChoice, resolve_device};
+use subgoal::nn::normalizer::InputNormalizer;
+
+const B: usize = 256;
+const OBS: usize = 29;
+const ACT: usize = 8;
+const GROUP: &str = "batched_update";
+/// Seconds of timed updates per measurement (after warm-up).
+const BUDGET_S: f64 = 4.0;
+
+fn batch(rng: &mut SmallRng) -> Batch {
+    let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    Batch {
+        obs: u(B * OBS),
+        actions: u(B * ACT),
+        rewards: u(B),
+        next_obs: u(B * OBS),
+        masks: vec![1.0; B],
+        goals: None,
+        batch_size: B,
+        obs_dim: OBS,
+        act_dim: ACT,
+        goal_dim: 0,
+        returns: None,
+    }
+}
+
+/// Median seconds per call of `f` (each call reads its metrics back, so device work is done).
+fn median_secs(mut f: impl FnMut()) -> f64 {
+    for _ in 0..3 {
+        f();
+    }
+    let start = Instant::now();
+    let mut t = Vec::new();
+    while t.len() < 5 || (start.elapsed().as_secs_f64() < BUDGET_S && t.len() < 200) {
+        let s = Instant::now();
+        f();
+        t.push(s.elapsed().as_secs_f64());
+    }
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+fn main() {
+    let choice: DeviceChoice = std::env::var("SUBGOAL_BENCH_DEVICE")
+        .unwrap_or_else(|_| "cpu".into())
+        .parse()
+        .expect("SUBGOAL_BENCH_DEVICE: cpu, wgpu or auto");
+    let chosen = resolve_device(choice).expect("device");
+    let device = chosen.device.clone();
+    let gpu = chosen.backend != "cpu";
+    println!(
+        "[setup] {GROUP}: {} ({}); rayon threads: {}",
+        chosen.adapter.as_deref().unwrap_or(chosen.backend),
+        chosen.reason,
+        rayon::current_num_threads()
+    );
+    let dims = AgentDims {
+        obs_dim: OBS,
+        act_dim: ACT,
+        goal_dim: 0,
+    };
+    let norm = InputNormalizer::identity(OBS, 0);
+    let config = |seed| IqlConfig {
+        seed,
+        ..IqlConfig::default()
+    };
+    let mut rng = SmallRng::seed_from_u64(0);
+    let batches: Vec<Batch> = (0..32).map(|_| batch(&mut rng)).collect();
+
+    let mut single = Iql::new(config(0), dims, norm.clone(), &device).expect("iql");
+    let separate = median_secs(|| {
+        single
+            .update(&batches[0])
+            .expect("update")
+            .read()
+            .expect("read");
+    });
+    let separate_rate = 1.0 / separate;
+    println!(
+        "[bench] {GROUP}: separate runs: {:.2} ms per update = {separate_rate:.1} member-updates/s",
+        separate * 1e3
+    );
+    for e in [1usize, 8, 32] {
+        let members = (0..e as u64)
+            .map(|s| Iql::new(config(s), dims, norm.clone(), &device).expect("iql"))
+            .collect();
+        let mut stacked = BatchedIql::stack(members).expect("stack");
+        let secs = median_secs(|| {
+            for m in stacked.update(&batches[..e]).expect("update") {
+                m.read().expect("read");
+            }
+        });
+        let rate = e as f64 / secs;
+        let ratio = rate / separate_rate;
+        let bar = match (e, gpu) {
+            (8, false) => format!("; bar ≥ 1.3× (CPU): {}", pass(ratio >= 1.3)),
+            (8, true) => format!("; bar ≥ 4× (GPU): {}", pass(ratio >= 4.0)),
+            _ => String::new(),
+        };
+        println!(
+            "[ratio] {GROUP}: E = {e}: {:.2} ms per batched update = {rate:.1} member-updates/s = \
+             {ratio:.2}× separate runs{bar}",
+            secs * 1e3
+        );
+    }
+}
+
+fn pass(ok: bool) -> &'static str {
+    if ok { "PASS" } else { "FAIL" }
+}

@@ -1,0 +1,269 @@
+//! `subgoal train --seeds 0..8`: E seeds of one offline experiment trained at once as one
+//! batched model (`agents::batched`), with one complete run folder per seed.
+//!
+//! Layout: `OUT/seed-<s>/` for every seed s, each what `subgoal train` writes for that seed
+//! alone (`config.toml` with `train.seed = s`, `metrics.jsonl`, `checkpoint/`, `plots/`), so
+//! `subgoal eval`, `subgoal plan` and sweep reports read a member like any run. Per step,
+//! member e draws batch k from its own sampler stream (seed s_e, step k) — the batch the
+//! separate run would draw — and one batched update steps every member. Metrics, NaN checks,
+//! evaluations (each member on its own seed's episodes) and checkpoints are per member.
+//!
+//! All members train on one dataset: a collected one (`[dataset.collect]`) is collected once
+//! into `OUT/dataset.hdf5` with `collect.seed` (default: the first seed), and every member's
+//! `config.toml` records that seed, so a member rerun alone collects the same data.
+//!
+//! `--resume` continues every member from its checkpoint (they are written together, so they
+//! are at the same step). Offline experiments only: no `[online]` (TD3/HIRO collect their own
+//! data) and no `[cvae]` (HiGOC's CVAE is per run).
+
+use super::checkpoint;
+use super::config::ExperimentConfig;
+use super::runner::{
+    RunLog, Sampling, TrainOptions, TrainSummary, empty_batch, goal_space, io, load_dataset,
+    normalizer, progress_bar, run_err,
+};
+use crate::agents::AgentDims;
+use crate::agents::batched;
+use crate::data::GoalSpace;
+use crate::error::Result;
+use crate::nn::device::resolve_device;
+use std::path::{Path, PathBuf};
+
+/// Seeds from `A..B` (B excluded, as in Rust), `A..=B`, or a comma list `0,3,7`.
+pub fn parse_seeds(text: &str) -> std::result::Result<Vec<u64>, String> {
+    let bad = |why: &str| format!("--seeds {text:?}: {why} (write 0..8, 0..=7 or 0,3,7)");
+    let num = |s: &str| {
+        s.trim()
+            .parse::<u64>()
+            .map_err(|_| bad("not a seed number"))
+    };
+    let seeds: Vec<u64> = if let Some((a, b)) = text.split_once("..=") {
+        (num(a)?..=num(b)?).collect()
+    } else if let Some((a, b)) = text.split_once("..") {
+        (num(a)?..num(b)?).collect()
+    } else {
+        text.split(',')
+            .map(num)
+            .collect::<std::result::Result<_, _>>()?
+    };
+    if seeds.is_empty() {
+        return Err(bad("no seeds"));
+    }
+    let mut sorted = seeds.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    if sorted.len() != seeds.len() {
+        return Err(bad("a seed appears twice"));
+    }
+    Ok(seeds)
+}
+
+/// The run folder of `seed` under `out`.
+pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
+    out.join(format!("seed-{seed}"))
+}
+
+/// Trains (or resumes) every seed's run; see the module docs. One summary per seed.
+pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
+    let root = opts.out.clone();
+    let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&root, s)).collect();
+    let ckpts: Vec<Option<PathBuf>> = runs.iter().map(|r| checkpoint::checkpoint_dir(r)).collect();
+    let mut base = if opts.resume {
+        if let Some((run, _)) = runs.iter().zip(&ckpts).find(|(_, c)| c.is_none()) {
+            return Err(run_err(
+                run,
+                "--resume --seeds: this member has no checkpoint",
+                "resume with the seeds the run was started with, or train without --resume",
+            ));
+        }
+        ExperimentConfig::load(&runs[0].join("config.toml"))?
+    } else {
+        if let Some((run, _)) = runs.iter().zip(&ckpts).find(|(_, c)| c.is_some()) {
+            return Err(run_err(
+                run,
+                "this member's run folder already has a checkpoint",
+                "pass --resume to continue the seeds, or choose another --out",
+            ));
+        }
+        let file = opts
+            .config
+            .as_ref()
+            .ok_or_else(|| run_err(&root, "no experiment config given", "pass --config FILE"))?;
+        ExperimentConfig::load(file)?
+    };
+    if let Some(s) = opts.steps {
+        if s == 0 {
+            return Err(run_err(&root, "--steps 0", "train for at least one step"));
+        }
+        base.train.steps = s;
+    }
+    if let Some(d) = opts.device {
+        base.train.device = d;
+    }
+    if base.online.is_some() || base.cvae.is_some() {
+        return Err(run_err(
+            &root,
+            "--seeds trains offline experiments without [online] or [cvae] as one batched model",
+            "train this experiment's seeds as separate runs (a sweep over train.seed)",
+        ));
+    }
+    if !batched::KINDS.contains(&base.agent.kind.as_str()) {
+        return Err(run_err(
+            &root,
+            format!(
+                "--seeds: agent `{}` has no batched form (batched: {})",
+                base.agent.kind,
+                batched::KINDS.join(", ")
+            ),
+            "train this agent's seeds as separate runs (a sweep over train.seed)",
+        ));
+    }
+    if let Some(c) = &mut base.dataset.collect {
+        c.seed.get_or_insert(seeds[0]);
+    }
+    let configs: Vec<ExperimentConfig> = seeds
+        .iter()
+        .map(|&s| {
+            let mut c = base.clone();
+            c.train.seed = s;
+            c
+        })
+        .collect();
+    let states = if opts.resume {
+        let states = ckpts
+            .iter()
+            .map(|c| checkpoint::load_state(c.as_ref().expect("checked above")))
+            .collect::<Result<Vec<_>>>()?;
+        for ((state, run), &seed) in states.iter().zip(&runs).zip(seeds) {
+            if state.step != states[0].step || state.seed != seed {
+                return Err(run_err(
+                    run,
+                    format!(
+                        "this member's checkpoint is at step {} with seed {}; member 0's at step {}",
+                        state.step, state.seed, states[0].step
+                    ),
+                    "resume the seeds from checkpoints written together by one --seeds run",
+                ));
+            }
+        }
+        Some(states)
+    } else {
+        None
+    };
+    let start = states.as_ref().map_or(0, |s| s[0].step);
+    for (run, cfg) in runs.iter().zip(&configs) {
+        std::fs::create_dir_all(run).map_err(io(run))?;
+        crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
+    }
+
+    let chosen = resolve_device(base.train.device)?;
+    let device = chosen.device.clone();
+    let ds = load_dataset(&base, &root, opts.quiet)?;
+    let env = crate::env::make(&base.env.name)?;
+    ds.check_env(env.spec())?;
+    let space = goal_space(&base)?;
+    let dims = AgentDims {
+        obs_dim: ds.obs_dim(),
+        act_dim: ds.act_dim(),
+        goal_dim: space.as_ref().map_or(0, GoalSpace::dim),
+    };
+    let mut agent = match &states {
+        Some(_) => {
+            let dirs: Vec<PathBuf> = ckpts.iter().flatten().cloned().collect();
+            batched::load(&base.agent.kind, &dirs, &device)?
+        }
+        None => batched::build(
+            &base.agent.kind,
+            &configs
+                .iter()
+                .map(ExperimentConfig::agent_table)
+                .collect::<Vec<_>>(),
+            dims,
+            normalizer(&base, &ds, space.as_ref())?,
+            &device,
+        )?,
+    };
+    if agent.dims() != dims {
+        return Err(run_err(
+            &root,
+            format!(
+                "the checkpoints' dims {:?} differ from the data's {dims:?}",
+                agent.dims()
+            ),
+            "resume with the runs' own dataset",
+        ));
+    }
+    let cpu = chosen.backend == "cpu";
+    let mut logs = runs
+        .iter()
+        .zip(&ckpts)
+        .enumerate()
+        .map(|(e, (run, ckpt))| {
+            let state = states.as_ref().map(|s| &s[e]);
+            RunLog::open(
+                run,
+                start,
+                state,
+                ckpt.clone().filter(|_| state.is_some()),
+                cpu,
+            )
+        })
+        .collect::<Result<Vec<_>>>()?;
+
+    let t = base.train.clone();
+    let mut sampling = Sampling::new(&ds, space.as_ref(), &base, None);
+    let mut batches = vec![empty_batch(t.batch_size, dims); seeds.len()];
+    let bar = progress_bar(
+        opts.quiet,
+        t.steps,
+        start,
+        format!(
+            "train {} × {} seeds (batched) on {}",
+            base.agent.kind,
+            seeds.len(),
+            chosen.backend
+        ),
+    );
+    let mut step = start;
+    while step < t.steps {
+        step += 1;
+        for (batch, &seed) in batches.iter_mut().zip(seeds) {
+            sampling.draw(seed, step, batch)?;
+        }
+        let metrics = agent.update(&batches)?;
+        let last = step == t.steps || opts.stop_after == Some(step);
+        let log_now = step % t.log_every == 0 || last;
+        let ckpt_now = step % t.checkpoint_every == 0 || last;
+        if log_now || ckpt_now {
+            for (log, m) in logs.iter_mut().zip(metrics) {
+                let values = m.read()?;
+                log.check_finite(&values, step)
+                    .inspect_err(|_| bar.abandon())?;
+                if log_now {
+                    log.train_line(step, &values)?;
+                }
+            }
+        }
+        let eval_now = (t.eval_every > 0 && step % t.eval_every == 0) || last;
+        if eval_now || ckpt_now {
+            for (e, (log, cfg)) in logs.iter_mut().zip(&configs).enumerate() {
+                let member = agent.member(e)?;
+                if eval_now {
+                    log.evaluate(member.as_ref(), cfg, step)?;
+                }
+                if ckpt_now {
+                    log.checkpoint(member.as_ref(), step, cfg.train.seed)
+                        .inspect_err(|_| bar.abandon())?;
+                }
+            }
+        }
+        bar.set_position(step);
+        if opts.stop_after == Some(step) {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    logs.into_iter()
+        .map(|log| log.finish(start, step, &chosen))
+        .collect()
+}
