@@ -34,8 +34,8 @@
 mod common;
 
 use burn::tensor::{Device, Distribution, Tensor};
+use rand::SeedableRng;
 use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
 use std::hint::black_box;
 use std::time::Instant;
 use subgoal::agents::bc::{Bc, BcConfig};
@@ -91,20 +91,7 @@ fn bc_flops() -> f64 {
 }
 
 fn batch(rng: &mut SmallRng) -> Batch {
-    let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
-    Batch {
-        obs: u(B * OBS),
-        actions: u(B * ACT),
-        rewards: u(B),
-        next_obs: u(B * OBS),
-        masks: vec![1.0; B],
-        goals: None,
-        batch_size: B,
-        obs_dim: OBS,
-        act_dim: ACT,
-        goal_dim: 0,
-        returns: None,
-    }
+    common::uniform_batch(rng, B, OBS, ACT)
 }
 
 /// Median seconds of `f` over `reps` runs after `warm` untimed ones.

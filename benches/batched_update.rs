@@ -13,8 +13,11 @@
 //! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu); run with
 //! `cargo bench --bench batched_update`.
 
+#[allow(dead_code)] // not every bench uses every helper
+mod common;
+
+use rand::SeedableRng;
 use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
 use std::time::Instant;
 use subgoal::agents::batched::BatchedAgent;
 use subgoal::agents::batched::iql::BatchedIql;
@@ -31,20 +34,7 @@ const GROUP: &str = "batched_update";
 const BUDGET_S: f64 = 4.0;
 
 fn batch(rng: &mut SmallRng) -> Batch {
-    let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
-    Batch {
-        obs: u(B * OBS),
-        actions: u(B * ACT),
-        rewards: u(B),
-        next_obs: u(B * OBS),
-        masks: vec![1.0; B],
-        goals: None,
-        batch_size: B,
-        obs_dim: OBS,
-        act_dim: ACT,
-        goal_dim: 0,
-        returns: None,
-    }
+    common::uniform_batch(rng, B, OBS, ACT)
 }
 
 /// Median seconds per call of `f` (each call reads its metrics back, so device work is done).

@@ -53,3 +53,28 @@ pub fn report_ratio(
         _ => println!("[ratio] {group}: estimates missing (filtered out?)"),
     }
 }
+
+/// A batch of `b` uniform(−1, 1) transitions (masks 1) for an agent of `obs` × `act`: the
+/// agent benches' fixed input.
+pub fn uniform_batch(
+    rng: &mut rand::rngs::SmallRng,
+    b: usize,
+    obs: usize,
+    act: usize,
+) -> subgoal::agents::Batch {
+    use rand::Rng;
+    let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    subgoal::agents::Batch {
+        obs: u(b * obs),
+        actions: u(b * act),
+        rewards: u(b),
+        next_obs: u(b * obs),
+        masks: vec![1.0; b],
+        goals: None,
+        batch_size: b,
+        obs_dim: obs,
+        act_dim: act,
+        goal_dim: 0,
+        returns: None,
+    }
+}

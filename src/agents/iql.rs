@@ -30,10 +30,10 @@
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
-    cosine_lr, ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions,
-    read_meta, same_arch, save_module, save_trained, upload_act_inputs, write_checkpoint,
-    write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, branches,
+    check_norm, cosine_lr, ensemble_mse, load_module, load_trained, normal_noise, param_norm,
+    read_actions, read_meta, same_arch, save_module, save_trained, upload_act_inputs,
+    write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -150,6 +150,14 @@ impl IqlConfig {
         self.actor.check(NAME, "actor")?;
         self.critic.check(NAME, "critic")?;
         self.value.check(NAME, "value")
+    }
+
+    /// The actor's learning rate for update `step` (cosine-annealed when configured).
+    pub fn actor_lr_at(&self, step: u64) -> f64 {
+        match self.actor_lr_cosine_steps {
+            Some(total) => cosine_lr(self.actor_lr, step, total),
+            None => self.actor_lr,
+        }
     }
 
     fn gaussian(&self) -> GaussianConfig {
@@ -398,7 +406,8 @@ impl Agent for Iql {
         let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
 
         // Constants: target Q̂(s, a) and V(s') from a graph-free snapshot of V.
-        let (target_q, next_v) = rayon::join(
+        let (target_q, next_v) = branches(
+            &self.inner,
             || {
                 self.target_critic
                     .min(b.obs.clone(), b.goals.clone(), b.actions.clone())
@@ -410,10 +419,7 @@ impl Agent for Iql {
             },
         );
         let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
-        let actor_lr = match c.actor_lr_cosine_steps {
-            Some(total) => cosine_lr(c.actor_lr, self.steps, total),
-            None => c.actor_lr,
-        };
+        let actor_lr = c.actor_lr_at(self.steps);
 
         // The critic's loss shares no graph with the value's and the actor's, so the two
         // branches (critic | value then actor) run on two threads, each with its own
@@ -430,7 +436,8 @@ impl Agent for Iql {
             &mut self.actor_optim,
         );
         let b = &b;
-        let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = rayon::join(
+        let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = branches(
+            &self.inner,
             || {
                 let qs = critic.forward(b.obs.clone(), b.goals.clone(), b.actions.clone());
                 let members = critic.members() as f64;

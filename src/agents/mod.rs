@@ -405,6 +405,24 @@ pub(crate) fn obs_goal_affine(norm: &InputNormalizer) -> (Vec<f32>, Vec<f32>) {
     (mean, std)
 }
 
+/// Runs two independent pieces of an update: on two threads on the CPU (burn flex's small ops
+/// are single-threaded, so this is how an update uses a second core), one after the other on
+/// any other device. A GPU gains nothing from a second host thread (one queue), and burn's
+/// wgpu backend is not safe to drive from two threads inside one update: with two branches
+/// stepping their optimizers concurrently, a loss read after its branch's step sometimes came
+/// back computed from other values (`tests/agents_wgpu.rs` on lavapipe).
+pub(crate) fn branches<A: Send, B: Send>(
+    device: &Device,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if device.clone().without_autodiff() == Device::flex() {
+        rayon::join(a, b)
+    } else {
+        (a(), b())
+    }
+}
+
 /// A network that is moved out and back in around optimizer steps. Moving (rather than
 /// cloning) keeps every parameter buffer uniquely owned, so flex can update it in place.
 #[derive(Debug)]

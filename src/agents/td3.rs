@@ -29,10 +29,10 @@
 //! loss; see that file's notes on threading, frozen-critic actor gradients and seeding.
 
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
-    ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions, read_meta,
-    same_arch, save_module, save_trained, update_rng, upload_act_inputs, write_checkpoint,
-    write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, branches,
+    check_norm, ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions,
+    read_meta, same_arch, save_module, save_trained, update_rng, upload_act_inputs,
+    write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -326,9 +326,11 @@ impl Td3Core {
 
         // Critic step, with the target y and the online Q forward on two threads; alongside
         // it, π(s) for the actor step (the actor loss needs the updated critic, π does not).
-        let ((critic_loss, q_mean), pi) = rayon::join(
+        let ((critic_loss, q_mean), pi) = branches(
+            &self.inner,
             || {
-                let (y, qs) = rayon::join(
+                let (y, qs) = branches(
+                    &self.inner,
                     || {
                         td3_target(
                             target_actor,
@@ -361,7 +363,8 @@ impl Td3Core {
         // critic's target runs beside the actor step).
         if let Some(pi) = pi {
             let critic = &**critic;
-            let ((), (loss, extra, pi_q_mean)) = rayon::join(
+            let ((), (loss, extra, pi_q_mean)) = branches(
+                &self.inner,
                 || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
                 || {
                     let q = critic.head_frozen(0, b.obs.clone(), b.goals.clone(), pi.clone());

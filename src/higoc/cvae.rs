@@ -481,19 +481,7 @@ impl SubgoalCvae {
         let total = (per_epoch * c.epochs) as u64;
         let mut optim = Adam::new(&self.train);
 
-        let bar = if quiet {
-            indicatif::ProgressBar::hidden()
-        } else {
-            indicatif::ProgressBar::new(total)
-        };
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{msg} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
-        );
-        bar.set_message("train cvae");
+        let bar = crate::train::runner::progress_bar(quiet, total, 0, "train cvae".into());
 
         let mut report = CvaeTrainReport::default();
         let mut step = 0u64;

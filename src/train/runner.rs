@@ -158,7 +158,7 @@ pub(super) fn normalizer(
 }
 
 /// The training progress bar (hidden with `quiet`), positioned at `start`.
-pub(super) fn progress_bar(
+pub(crate) fn progress_bar(
     quiet: bool,
     total: u64,
     start: u64,

@@ -16,7 +16,7 @@ use crate::agents::iql::{
     Iql, IqlActor, IqlConfig, awr_actor_losses, expectile_losses, iql_networks,
 };
 use crate::agents::registry::parse;
-use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng, cosine_lr};
+use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches};
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::{QEnsemble, ValueNet};
@@ -240,7 +240,8 @@ impl BatchedAgent for BatchedIql {
         let c = &self.config;
 
         // Constants: target Q̂(s, a) (min over each member's twin) and V(s').
-        let (target_q, next_v) = rayon::join(
+        let (target_q, next_v) = branches(
+            &self.inner,
             || {
                 self.target_critic
                     .forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone())
@@ -254,10 +255,7 @@ impl BatchedAgent for BatchedIql {
             },
         );
         let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
-        let actor_lr = match c.actor_lr_cosine_steps {
-            Some(total) => cosine_lr(c.actor_lr, self.steps, total),
-            None => c.actor_lr,
-        };
+        let actor_lr = c.actor_lr_at(self.steps);
 
         // As in `Iql::update`: the critic branch and the value-then-actor branch share no
         // graph, so they run on two threads with their own backward passes.
@@ -273,7 +271,8 @@ impl BatchedAgent for BatchedIql {
             &mut self.actor_optim,
         );
         let b = &b;
-        let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = rayon::join(
+        let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = branches(
+            &self.inner,
             || {
                 let qs = critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone());
                 let heads = qs.dims()[1];
