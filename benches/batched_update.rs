@@ -1,7 +1,7 @@
-//! Batched multi-member training throughput (issue 6 §5): member-updates/s of E IQL agents
-//! trained as one batched model (`agents::batched`) for E = 1, 8, 32, against E separate
-//! agents updated one after another, measured in the same run at CORL shapes (256×256 MLPs,
-//! batch 256, obs 29, act 8).
+//! Batched multi-member training throughput (issue 6 §5): member-updates/s of E agents (IQL,
+//! TD3+BC) trained as one batched model (`agents::batched`) for E = 1, 8, 32, against E
+//! separate agents updated one after another, measured in the same run at CORL shapes
+//! (256×256 MLPs, batch 256, obs 29, act 8).
 //!
 //! Separate runs' member-updates/s is the single agent's updates/s: on one device E separate
 //! runs share it, so E of them together do no more than one does alone (running them as
@@ -19,10 +19,7 @@ mod common;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use std::time::Instant;
-use subgoal::agents::batched::BatchedAgent;
-use subgoal::agents::batched::iql::BatchedIql;
-use subgoal::agents::iql::{Iql, IqlConfig};
-use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::agents::{AgentDims, Batch, batched, registry};
 use subgoal::nn::device::{DeviceChoice, resolve_device};
 use subgoal::nn::normalizer::InputNormalizer;
 
@@ -73,48 +70,52 @@ fn main() {
         goal_dim: 0,
     };
     let norm = InputNormalizer::identity(OBS, 0);
-    let config = |seed| IqlConfig {
-        seed,
-        ..IqlConfig::default()
-    };
     let mut rng = SmallRng::seed_from_u64(0);
     let batches: Vec<Batch> = (0..32).map(|_| batch(&mut rng)).collect();
-
-    let mut single = Iql::new(config(0), dims, norm.clone(), &device).expect("iql");
-    let separate = median_secs(|| {
-        single
-            .update(&batches[0])
-            .expect("update")
-            .read()
-            .expect("read");
-    });
-    let separate_rate = 1.0 / separate;
-    println!(
-        "[bench] {GROUP}: separate runs: {:.2} ms per update = {separate_rate:.1} member-updates/s",
-        separate * 1e3
-    );
-    for e in [1usize, 8, 32] {
-        let members = (0..e as u64)
-            .map(|s| Iql::new(config(s), dims, norm.clone(), &device).expect("iql"))
-            .collect();
-        let mut stacked = BatchedIql::stack(members).expect("stack");
-        let secs = median_secs(|| {
-            for m in stacked.update(&batches[..e]).expect("update") {
-                m.read().expect("read");
-            }
-        });
-        let rate = e as f64 / secs;
-        let ratio = rate / separate_rate;
-        let bar = match (e, gpu) {
-            (8, false) => format!("; bar ≥ 1.3× (CPU): {}", pass(ratio >= 1.3)),
-            (8, true) => format!("; bar ≥ 4× (GPU): {}", pass(ratio >= 4.0)),
-            _ => String::new(),
+    for kind in subgoal::agents::batched::KINDS {
+        // Default (CORL) configs, seed s.
+        let table = |seed: u64| {
+            let mut t = toml::map::Map::new();
+            t.insert("seed".into(), toml::Value::Integer(seed as i64));
+            toml::Value::Table(t)
         };
+        let mut single =
+            registry::build(kind, table(0), dims, norm.clone(), &device).expect("agent");
+        let separate = median_secs(|| {
+            single
+                .update(&batches[0])
+                .expect("update")
+                .read()
+                .expect("read");
+        });
+        let separate_rate = 1.0 / separate;
         println!(
-            "[ratio] {GROUP}: E = {e}: {:.2} ms per batched update = {rate:.1} member-updates/s = \
-             {ratio:.2}× separate runs{bar}",
-            secs * 1e3
+            "[bench] {GROUP}: {kind}: separate runs: {:.2} ms per update = {separate_rate:.1} \
+             member-updates/s",
+            separate * 1e3
         );
+        for e in [1usize, 8, 32] {
+            let tables: Vec<_> = (0..e as u64).map(table).collect();
+            let mut stacked =
+                batched::build(kind, &tables, dims, norm.clone(), &device).expect("stack");
+            let secs = median_secs(|| {
+                for m in stacked.update(&batches[..e]).expect("update") {
+                    m.read().expect("read");
+                }
+            });
+            let rate = e as f64 / secs;
+            let ratio = rate / separate_rate;
+            let bar = match (e, gpu) {
+                (8, false) => format!("; bar ≥ 1.3× (CPU): {}", pass(ratio >= 1.3)),
+                (8, true) => format!("; bar ≥ 4× (GPU): {}", pass(ratio >= 4.0)),
+                _ => String::new(),
+            };
+            println!(
+                "[ratio] {GROUP}: {kind}: E = {e}: {:.2} ms per batched update = {rate:.1} \
+                 member-updates/s = {ratio:.2}× separate runs{bar}",
+                secs * 1e3
+            );
+        }
     }
 }
 

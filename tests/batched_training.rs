@@ -1,20 +1,22 @@
-//! Batched multi-member training (`agents::batched`): E IQL agents stacked into one model
-//! follow E separate agents with the same seeds on the same batches; members come back out
-//! exactly (weights, optimizer moments, acting noise); bad input is an error.
+//! Batched multi-member training (`agents::batched`): E agents stacked into one model follow
+//! E separate agents with the same seeds on the same batches (IQL with both actors, TD3+BC,
+//! plain and goal-conditioned); members come back out exactly (weights, optimizer moments,
+//! acting noise), also through checkpoints; bad input is an error.
 
 use burn::tensor::Device;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use subgoal::agents::batched::{self, BatchedAgent, iql::BatchedIql};
 use subgoal::agents::iql::{Iql, IqlConfig};
-use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::agents::td3_bc::Td3BcConfig;
+use subgoal::agents::{Agent, AgentDims, Batch, registry};
 use subgoal::nn::normalizer::InputNormalizer;
 
 #[path = "common/agent_fixtures.rs"]
 mod fixtures;
 use fixtures::*;
 
-fn config(seed: u64, deterministic_actor: bool) -> IqlConfig {
+fn iql_config(seed: u64, deterministic_actor: bool) -> IqlConfig {
     IqlConfig {
         actor: tiny(),
         critic: tiny(),
@@ -25,11 +27,49 @@ fn config(seed: u64, deterministic_actor: bool) -> IqlConfig {
     }
 }
 
-fn singles(seeds: &[u64], d: AgentDims, norm: &InputNormalizer, det: bool) -> Vec<Iql> {
+/// The agent config table of each case: (kind, table for a seed).
+fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
+    vec![
+        ("iql", |s| {
+            toml::Value::try_from(iql_config(s, false)).unwrap()
+        }),
+        ("iql", |s| {
+            toml::Value::try_from(iql_config(s, true)).unwrap()
+        }),
+        ("td3_bc", |s| {
+            toml::Value::try_from(Td3BcConfig {
+                actor: tiny(),
+                critic: tiny(),
+                seed: s,
+                ..Td3BcConfig::default()
+            })
+            .unwrap()
+        }),
+    ]
+}
+
+fn separate(
+    kind: &str,
+    table: fn(u64) -> toml::Value,
+    seeds: &[u64],
+    d: AgentDims,
+    norm: &InputNormalizer,
+) -> Vec<Box<dyn Agent>> {
     seeds
         .iter()
-        .map(|&s| Iql::new(config(s, det), d, norm.clone(), &Device::flex()).unwrap())
+        .map(|&s| registry::build(kind, table(s), d, norm.clone(), &Device::flex()).unwrap())
         .collect()
+}
+
+fn stacked(
+    kind: &str,
+    table: fn(u64) -> toml::Value,
+    seeds: &[u64],
+    d: AgentDims,
+    norm: &InputNormalizer,
+) -> Box<dyn BatchedAgent> {
+    let tables: Vec<_> = seeds.iter().map(|&s| table(s)).collect();
+    batched::build(kind, &tables, d, norm.clone(), &Device::flex()).unwrap()
 }
 
 /// Step k's batch of member e (different data per member, as separate runs would draw).
@@ -59,146 +99,150 @@ fn probe(d: AgentDims) -> (Vec<f32>, Option<Vec<f32>>) {
 
 #[test]
 fn stacked_members_follow_separate_agents_with_the_same_seeds() {
-    for (d, det) in [(PLAIN, false), (GOAL, false), (GOAL, true)] {
-        let seeds = [3u64, 5, 11];
-        let norm = normalizer(&mut SmallRng::seed_from_u64(1), d);
-        let mut separate = singles(&seeds, d, &norm, det);
-        let mut stacked = BatchedIql::stack(singles(&seeds, d, &norm, det)).unwrap();
-        assert_eq!(stacked.members(), 3);
-        for step in 1..=6 {
-            let bs = batches(step, seeds.len(), d);
-            let per_member: Vec<_> = stacked
-                .update(&bs)
-                .unwrap()
-                .into_iter()
-                .map(|m| m.read().unwrap())
-                .collect();
-            for (e, (agent, batch)) in separate.iter_mut().zip(&bs).enumerate() {
-                let want = agent.update(batch).unwrap().read().unwrap();
-                assert_eq!(want.0.len(), per_member[e].0.len());
-                for ((name, w), (got_name, g)) in want.0.iter().zip(&per_member[e].0) {
-                    assert_eq!(name, got_name);
-                    assert!(
-                        (w - g).abs() <= 1e-4 * (1.0 + w.abs()),
-                        "{d:?} det {det} step {step} member {e} {name}: separate {w}, batched {g}"
-                    );
+    for (kind, table) in cases() {
+        for d in [PLAIN, GOAL] {
+            let case = format!(
+                "{kind} {:?} goal_dim {}",
+                table(0).get("deterministic_actor"),
+                d.goal_dim
+            );
+            let seeds = [3u64, 5, 11];
+            let norm = normalizer(&mut SmallRng::seed_from_u64(1), d);
+            let mut alone = separate(kind, table, &seeds, d, &norm);
+            let mut together = stacked(kind, table, &seeds, d, &norm);
+            assert_eq!(together.members(), 3);
+            for step in 1..=6 {
+                let bs = batches(step, seeds.len(), d);
+                let per_member: Vec<_> = together
+                    .update(&bs)
+                    .unwrap()
+                    .into_iter()
+                    .map(|m| m.read().unwrap())
+                    .collect();
+                for (e, (agent, batch)) in alone.iter_mut().zip(&bs).enumerate() {
+                    let want = agent.update(batch).unwrap().read().unwrap();
+                    let names = |v: &subgoal::agents::MetricValues| {
+                        v.0.iter().map(|(n, _)| *n).collect::<Vec<_>>()
+                    };
+                    assert_eq!(names(&want), names(&per_member[e]), "{case} step {step}");
+                    for ((name, w), (_, g)) in want.0.iter().zip(&per_member[e].0) {
+                        assert!(
+                            (w - g).abs() <= 1e-4 * (1.0 + w.abs()),
+                            "{case} step {step} member {e} {name}: separate {w}, batched {g}"
+                        );
+                    }
                 }
             }
-        }
-        let (obs, goals) = probe(d);
-        for (e, agent) in separate.iter().enumerate() {
-            let member = stacked.member(e).unwrap();
-            assert_eq!(member.steps(), 6);
-            let want = agent.act(&obs, goals.as_deref(), true).unwrap();
-            let got = member.act(&obs, goals.as_deref(), true).unwrap();
-            let diff = max_abs_diff(&want, &got);
-            assert!(
-                diff < 1e-4,
-                "{d:?} det {det} member {e}: actions differ by {diff}"
-            );
-            for ((name, w), (_, g)) in agent.param_norms().iter().zip(member.param_norms()) {
+            let (obs, goals) = probe(d);
+            for (e, agent) in alone.iter().enumerate() {
+                let member = together.member(e).unwrap();
+                assert_eq!(member.steps(), 6);
+                let want = agent.act(&obs, goals.as_deref(), true).unwrap();
+                let got = member.act(&obs, goals.as_deref(), true).unwrap();
+                let diff = max_abs_diff(&want, &got);
+                assert!(diff < 1e-4, "{case} member {e}: actions differ by {diff}");
+                for ((name, w), (_, g)) in agent.param_norms().iter().zip(member.param_norms()) {
+                    assert!(
+                        (w - g).abs() <= 1e-4 * w.abs(),
+                        "{case} member {e} ‖{name}‖: separate {w}, batched {g}"
+                    );
+                }
+                // Acting noise is the member's own stream: that of the separate agent's
+                // checkpoint loaded after 6 steps (noise depends on seed and step count only).
+                let dir = scratch(&format!("noise-{kind}-{}-{e}", d.goal_dim));
+                agent.save(&dir).unwrap();
+                let loaded = registry::load_checkpoint(&dir, &Device::flex()).unwrap();
+                let want = loaded.act(&obs, goals.as_deref(), false).unwrap();
+                let got = member.act(&obs, goals.as_deref(), false).unwrap();
+                let _ = std::fs::remove_dir_all(&dir);
                 assert!(
-                    (w - g).abs() <= 1e-4 * w.abs(),
-                    "{d:?} member {e} ‖{name}‖: separate {w}, batched {g}"
+                    max_abs_diff(&want, &got) < 1e-3,
+                    "{case} member {e}: noisy actions differ"
                 );
             }
-            // Acting noise is the member's own stream: that of the separate agent's
-            // checkpoint loaded after 6 steps (noise depends on seed and step count only).
-            let dir = scratch(&format!("noise-{det}-{}-{e}", d.goal_dim));
-            agent.save(&dir).unwrap();
-            let loaded = Iql::from_checkpoint(&dir, &Device::flex()).unwrap();
-            let want = loaded.act(&obs, goals.as_deref(), false).unwrap();
-            let _ = std::fs::remove_dir_all(&dir);
-            let got = member.act(&obs, goals.as_deref(), false).unwrap();
-            assert!(
-                max_abs_diff(&want, &got) < 1e-3,
-                "member {e}: noisy actions differ"
-            );
+            // Members really are different agents.
+            let a0 = together
+                .member(0)
+                .unwrap()
+                .act(&obs, goals.as_deref(), true)
+                .unwrap();
+            let a1 = together
+                .member(1)
+                .unwrap()
+                .act(&obs, goals.as_deref(), true)
+                .unwrap();
+            assert!(max_abs_diff(&a0, &a1) > 1e-3, "{case}");
         }
-        // Members really are different agents.
-        let a0 = stacked
-            .member(0)
-            .unwrap()
-            .act(&obs, goals.as_deref(), true)
-            .unwrap();
-        let a1 = stacked
-            .member(1)
-            .unwrap()
-            .act(&obs, goals.as_deref(), true)
-            .unwrap();
-        assert!(max_abs_diff(&a0, &a1) > 1e-3);
     }
 }
 
-/// Split into members, restack, continue: identical to never splitting (weights and Adam
-/// moments survive the round trip, through checkpoints too).
+/// Split into members through checkpoints, restack, continue: identical to never splitting
+/// (weights and Adam moments survive the round trip).
 #[test]
 fn members_round_trip_through_checkpoints_and_continue_exactly() {
-    let d = GOAL;
-    let seeds = [0u64, 1];
-    let norm = normalizer(&mut SmallRng::seed_from_u64(2), d);
-    let mut whole = BatchedIql::stack(singles(&seeds, d, &norm, false)).unwrap();
-    let mut split = BatchedIql::stack(singles(&seeds, d, &norm, false)).unwrap();
-    for step in 1..=3 {
-        whole.update(&batches(step, 2, d)).unwrap();
-        split.update(&batches(step, 2, d)).unwrap();
+    for (kind, table) in cases() {
+        let d = GOAL;
+        let seeds = [0u64, 1];
+        let norm = normalizer(&mut SmallRng::seed_from_u64(2), d);
+        let mut whole = stacked(kind, table, &seeds, d, &norm);
+        let mut split = stacked(kind, table, &seeds, d, &norm);
+        for step in 1..=3 {
+            whole.update(&batches(step, 2, d)).unwrap();
+            split.update(&batches(step, 2, d)).unwrap();
+        }
+        let root = scratch(&format!("round-trip-{kind}"));
+        let dirs: Vec<_> = (0..2).map(|e| root.join(format!("member-{e}"))).collect();
+        for (e, dir) in dirs.iter().enumerate() {
+            split.member(e).unwrap().save(dir).unwrap();
+        }
+        let mut resumed = batched::load(kind, &dirs, &Device::flex()).unwrap();
+        assert_eq!(resumed.steps(), 3);
+        for step in 4..=5 {
+            whole.update(&batches(step, 2, d)).unwrap();
+            resumed.update(&batches(step, 2, d)).unwrap();
+        }
+        let (obs, goals) = probe(d);
+        for e in 0..2 {
+            let (w, r) = (whole.member(e).unwrap(), resumed.member(e).unwrap());
+            assert_eq!(
+                w.act(&obs, goals.as_deref(), true).unwrap(),
+                r.act(&obs, goals.as_deref(), true).unwrap(),
+                "{kind} member {e}: a resumed batched run must continue bit-identically"
+            );
+            assert_eq!(w.param_norms(), r.param_norms(), "{kind}");
+        }
+        let _ = std::fs::remove_dir_all(root);
     }
-    let root = scratch("round-trip");
-    let dirs: Vec<_> = (0..2).map(|e| root.join(format!("member-{e}"))).collect();
-    for (e, dir) in dirs.iter().enumerate() {
-        split.member(e).unwrap().save(dir).unwrap();
-    }
-    let mut resumed = BatchedIql::load(&dirs, &Device::flex()).unwrap();
-    assert_eq!(resumed.steps(), 3);
-    for step in 4..=5 {
-        whole.update(&batches(step, 2, d)).unwrap();
-        resumed.update(&batches(step, 2, d)).unwrap();
-    }
-    let (obs, goals) = probe(d);
-    for e in 0..2 {
-        let (w, r) = (whole.member(e).unwrap(), resumed.member(e).unwrap());
-        assert_eq!(
-            w.act(&obs, goals.as_deref(), true).unwrap(),
-            r.act(&obs, goals.as_deref(), true).unwrap(),
-            "member {e}: a resumed batched run must continue bit-identically"
-        );
-        assert_eq!(w.param_norms(), r.param_norms());
-    }
-    let _ = std::fs::remove_dir_all(root);
 }
 
 #[test]
 fn bad_members_and_batches_are_errors() {
     let d = PLAIN;
     let norm = normalizer(&mut SmallRng::seed_from_u64(3), d);
+    let iql = |c: IqlConfig| Iql::new(c, d, norm.clone(), &Device::flex()).unwrap();
     // Configs that differ in more than the seed.
-    let mut members = singles(&[0, 1], d, &norm, false);
-    members.push(
-        Iql::new(
-            IqlConfig {
-                expectile: 0.9,
-                ..config(2, false)
-            },
-            d,
-            norm.clone(),
-            &Device::flex(),
-        )
-        .unwrap(),
-    );
+    let members = vec![
+        iql(iql_config(0, false)),
+        iql(IqlConfig {
+            expectile: 0.9,
+            ..iql_config(1, false)
+        }),
+    ];
     let err = BatchedIql::stack(members).err().expect("mixed configs");
     assert!(err.to_string().contains("except `seed`"), "{err}");
     assert!(BatchedIql::stack(Vec::new()).is_err());
 
-    let mut stacked = BatchedIql::stack(singles(&[0, 1], d, &norm, false)).unwrap();
-    let err = stacked.update(&batches(1, 3, d)).unwrap_err();
+    let (kind, table) = cases()[0];
+    let mut together = stacked(kind, table, &[0, 1], d, &norm);
+    let err = together.update(&batches(1, 3, d)).unwrap_err();
     assert!(err.to_string().contains("one batch per member"), "{err}");
     let mut wrong = batches(1, 2, d);
     wrong[1] = random_batch(&mut SmallRng::seed_from_u64(7), d, BATCH / 2);
-    let err = stacked.update(&wrong).unwrap_err();
+    let err = together.update(&wrong).unwrap_err();
     assert!(err.to_string().contains("same size"), "{err}");
-    let err = stacked.update(&batches(1, 2, GOAL)).unwrap_err();
+    let err = together.update(&batches(1, 2, GOAL)).unwrap_err();
     assert!(err.to_string().contains("goal_dim"), "{err}");
-    assert!(stacked.member(2).is_err());
+    assert!(together.member(2).is_err());
 
     let table = toml::Value::Table(Default::default());
     let err = batched::build("cql", &[table], d, norm, &Device::flex())

@@ -404,48 +404,52 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
     }
 
     let dir = scratch("seeds");
-    let cfg = experiment(&dir, "iql", COLLECT, "", 20);
     let seeds = [3u64, 4];
-    let batched = dir.join("batched");
-    let summaries = train_seeds(&opts(&cfg, &batched), &seeds).unwrap();
-    assert_eq!(summaries.len(), 2);
-    for (s, &seed) in summaries.iter().zip(&seeds) {
-        let run = member_dir(&batched, seed);
-        assert_eq!(s.run, run);
-        assert_eq!(s.step, 20);
-        assert!(run.join("checkpoint/agent.json").exists());
-        assert!(!s.plots.is_empty());
-        let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
-        assert!(text.contains(&format!("seed = {seed}")), "{text}");
+    for kind in ["td3_bc", "iql"] {
+        let cfg = experiment(&dir, kind, COLLECT, "", 20);
+        let batched = dir.join(format!("batched-{kind}"));
+        let summaries = train_seeds(&opts(&cfg, &batched), &seeds).unwrap();
+        assert_eq!(summaries.len(), 2);
+        for (s, &seed) in summaries.iter().zip(&seeds) {
+            let run = member_dir(&batched, seed);
+            assert_eq!(s.run, run);
+            assert_eq!(s.step, 20);
+            assert!(run.join("checkpoint/agent.json").exists());
+            assert!(!s.plots.is_empty());
+            let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
+            assert!(text.contains(&format!("seed = {seed}")), "{text}");
 
-        // The same experiment trained alone with this seed.
-        let alone_cfg = dir.join(format!("alone-{seed}.toml"));
-        let original = std::fs::read_to_string(&cfg).unwrap();
-        std::fs::write(
-            &alone_cfg,
-            original.replace("seed = 7", &format!("seed = {seed}")),
-        )
-        .unwrap();
-        let alone = dir.join(format!("alone-{seed}"));
-        train(&opts(&alone_cfg, &alone)).unwrap();
-        let (a, b) = (lines(&alone), lines(&run));
-        assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
-            assert_eq!((&x["kind"], &x["step"]), (&y["kind"], &y["step"]));
-            // Train metrics and evaluations (the member's own seed's episodes) alike.
-            for (k, v) in x.as_object().unwrap() {
-                if k == "steps_per_s" || !v.is_f64() {
-                    continue;
+            // The same experiment trained alone with this seed.
+            let alone_cfg = dir.join(format!("alone-{kind}-{seed}.toml"));
+            let original = std::fs::read_to_string(&cfg).unwrap();
+            std::fs::write(
+                &alone_cfg,
+                original.replace("seed = 7", &format!("seed = {seed}")),
+            )
+            .unwrap();
+            let alone = dir.join(format!("alone-{kind}-{seed}"));
+            train(&opts(&alone_cfg, &alone)).unwrap();
+            let (a, b) = (lines(&alone), lines(&run));
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(&b) {
+                assert_eq!((&x["kind"], &x["step"]), (&y["kind"], &y["step"]));
+                // Train metrics and evaluations (the member's own seed's episodes) alike.
+                for (k, v) in x.as_object().unwrap() {
+                    if k == "steps_per_s" || !v.is_f64() {
+                        continue;
+                    }
+                    let (v, w) = (v.as_f64().unwrap(), y[k].as_f64().unwrap());
+                    assert!(
+                        (v - w).abs() <= 1e-3 * (1.0 + v.abs()),
+                        "{kind} seed {seed} step {} {k}: alone {v}, batched {w}",
+                        x["step"]
+                    );
                 }
-                let (v, w) = (v.as_f64().unwrap(), y[k].as_f64().unwrap());
-                assert!(
-                    (v - w).abs() <= 1e-3 * (1.0 + v.abs()),
-                    "seed {seed} step {} {k}: alone {v}, batched {w}",
-                    x["step"]
-                );
             }
         }
     }
+    let cfg = experiment(&dir, "iql", COLLECT, "", 20);
+    let batched = dir.join("batched-iql");
     // The members are different agents.
     let (l3, l4) = (
         lines(&member_dir(&batched, 3)),

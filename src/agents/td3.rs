@@ -221,11 +221,41 @@ pub(crate) struct Td3Core {
     pub target_actor: Slot<DeterministicPolicy>,
     pub critic: Slot<QEnsemble>,
     pub target_critic: Slot<QEnsemble>,
-    actor_optim: Adam,
-    critic_optim: Adam,
+    pub(in crate::agents) actor_optim: Adam,
+    pub(in crate::agents) critic_optim: Adam,
     pub steps: u64,
-    seed: u64,
-    act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) seed: u64,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+}
+
+/// TD3's actor and twin critic for `members` agents side by side (1: one agent), drawn from
+/// `rng` in the order a single agent draws them (actor, then critic).
+pub(in crate::agents) fn td3_networks(
+    dims: AgentDims,
+    actor_cfg: &MlpConfig,
+    critic_cfg: &MlpConfig,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> (DeterministicPolicy, QEnsemble) {
+    let AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim,
+    } = dims;
+    let actor = DeterministicPolicy::with_members(
+        members, obs_dim, goal_dim, act_dim, actor_cfg, device, rng,
+    );
+    let critic = QEnsemble::new(
+        2 * members,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        critic_cfg,
+        device,
+        rng,
+    );
+    (actor, critic)
 }
 
 impl Td3Core {
@@ -240,14 +270,7 @@ impl Td3Core {
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
         let mut rng = SmallRng::seed_from_u64(seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let actor =
-            DeterministicPolicy::new(obs_dim, goal_dim, act_dim, actor_cfg, &train, &mut rng);
-        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, critic_cfg, &train, &mut rng);
+        let (actor, critic) = td3_networks(dims, actor_cfg, critic_cfg, 1, &train, &mut rng);
         Ok(Self {
             act_rng: act_rng(seed, 0),
             target_actor: Slot::new(target_copy(&actor)),

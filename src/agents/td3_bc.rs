@@ -105,7 +105,7 @@ impl Td3BcConfig {
         self.critic.check(NAME, "critic")
     }
 
-    fn hyper(&self) -> Td3Hyper {
+    pub(in crate::agents) fn hyper(&self) -> Td3Hyper {
         Td3Hyper {
             discount: self.discount,
             tau: self.tau,
@@ -128,8 +128,8 @@ pub fn td3_bc_actor_loss(q: Tensor<1>, pi: Tensor<2>, actions: Tensor<2>, alpha:
 
 /// The TD3+BC agent.
 pub struct Td3Bc {
-    config: Td3BcConfig,
-    core: Td3Core,
+    pub(in crate::agents) config: Td3BcConfig,
+    pub(in crate::agents) core: Td3Core,
 }
 
 impl Td3Bc {

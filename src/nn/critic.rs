@@ -81,6 +81,17 @@ impl QEnsemble {
         goal: Option<Tensor<3>>,
         act: Tensor<3>,
     ) -> Tensor<3> {
+        self.forward_groups_with(obs, goal, act, Params::Train)
+    }
+
+    /// [`QEnsemble::forward_groups`] with trainable or frozen parameters.
+    pub fn forward_groups_with(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        act: Tensor<3>,
+        params: Params,
+    ) -> Tensor<3> {
         let [g, b, _] = obs.dims();
         let heads = self.members() / g;
         assert_eq!(
@@ -96,7 +107,9 @@ impl QEnsemble {
             .unsqueeze_dim::<4>(1)
             .expand([g, heads, b, d])
             .reshape([g * heads, b, d]);
-        self.net.forward(x).reshape([g, heads, b])
+        self.net
+            .forward_with(x, None, params)
+            .reshape([g, heads, b])
     }
 
     /// One head with frozen weights: `[B]`. Gradients reach `act` but not the critic.

@@ -11,13 +11,13 @@
 //! gradient is ∇L^e alone. The twin critics of the E members are one 2E-member ensemble
 //! (heads 2e and 2e+1 are member e's), V and the actor E-member ones.
 
-use super::{BatchedAgent, MemberBatch, split_metrics};
+use super::{BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, split_metrics};
 use crate::agents::iql::{
     Iql, IqlActor, IqlConfig, awr_actor_losses, expectile_losses, iql_networks,
 };
 use crate::agents::registry::parse;
 use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::{QEnsemble, ValueNet};
 use crate::nn::members::{member, stack};
@@ -77,41 +77,23 @@ impl BatchedIql {
 
     /// Stacks agents that differ only in their seed (and have taken the same number of steps).
     pub fn stack(members: Vec<Iql>) -> Result<Self> {
-        let first = members.first().ok_or_else(|| Error::AgentConfig {
-            agent: NAME,
-            key: "members",
-            value: "0".into(),
-            message: "a batched agent needs at least one member".into(),
-        })?;
-        let same = |m: &Iql| {
-            IqlConfig {
-                seed: first.config.seed,
-                ..m.config.clone()
-            } == first.config
-        };
-        if let Some(m) = members.iter().find(|m| !same(m)) {
-            return Err(Error::AgentConfig {
-                agent: NAME,
-                key: "members",
-                value: format!("seed {}", m.config.seed),
-                message: "batched members must have the same config except `seed`".into(),
-            });
-        }
-        if let Some(m) = members
-            .iter()
-            .find(|m| m.steps != first.steps || m.dims != first.dims || m.norm != first.norm)
-        {
-            return Err(Error::AgentConfig {
-                agent: NAME,
-                key: "members",
-                value: format!("seed {} at step {}", m.config.seed, m.steps),
-                message: format!(
-                    "batched members must share dims, normaliser and step count (member 0: \
-                     step {})",
-                    first.steps
-                ),
-            });
-        }
+        check_stackable(
+            NAME,
+            &members
+                .iter()
+                .map(|m| Stackable {
+                    config: IqlConfig {
+                        seed: 0,
+                        ..m.config.clone()
+                    },
+                    seed: m.config.seed,
+                    steps: m.steps,
+                    dims: m.dims,
+                    norm: &m.norm,
+                })
+                .collect::<Vec<_>>(),
+        )?;
+        let first = &members[0];
         let e = members.len();
         let (config, dims, norm) = (first.config.clone(), first.dims, first.norm.clone());
         let (inner, train) = (first.inner.clone(), first.train.clone());
@@ -324,15 +306,7 @@ impl BatchedAgent for BatchedIql {
     }
 
     fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        if e >= self.seeds.len() {
-            return Err(Error::AgentInput {
-                agent: NAME,
-                field: "member",
-                expected: self.seeds.len(),
-                got: e,
-                what: "a member index below the member count".into(),
-            });
-        }
+        member_index(NAME, e, self.seeds.len())?;
         Ok(Box::new(self.member_agent(e)?))
     }
 }

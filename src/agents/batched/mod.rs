@@ -19,6 +19,7 @@
 //! optimizer settings); [`build`] says so otherwise.
 
 pub mod iql;
+pub mod td3_bc;
 
 use super::{Agent, AgentDims, Batch, Metrics};
 use crate::error::{Error, Result};
@@ -27,7 +28,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use std::path::PathBuf;
 
 /// Agent kinds with a batched form.
-pub const KINDS: &[&str] = &[iql::NAME];
+pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME];
 
 /// E agents of one kind updated as one model.
 pub trait BatchedAgent: Send {
@@ -70,6 +71,9 @@ pub fn build(
 ) -> Result<Box<dyn BatchedAgent>> {
     match kind {
         iql::NAME => Ok(Box::new(iql::BatchedIql::new(configs, dims, norm, device)?)),
+        td3_bc::NAME => Ok(Box::new(td3_bc::BatchedTd3Bc::new(
+            configs, dims, norm, device,
+        )?)),
         _ => Err(unsupported(kind)),
     }
 }
@@ -78,6 +82,7 @@ pub fn build(
 pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     match kind {
         iql::NAME => Ok(Box::new(iql::BatchedIql::load(dirs, device)?)),
+        td3_bc::NAME => Ok(Box::new(td3_bc::BatchedTd3Bc::load(dirs, device)?)),
         _ => Err(unsupported(kind)),
     }
 }
@@ -148,6 +153,68 @@ impl MemberBatch {
             goals,
         })
     }
+}
+
+/// What [`check_stackable`] compares of each member: its config with the seed zeroed, and
+/// the rest of its state that members must share.
+pub(crate) struct Stackable<'a, C> {
+    pub config: C,
+    pub seed: u64,
+    pub steps: u64,
+    pub dims: AgentDims,
+    pub norm: &'a InputNormalizer,
+}
+
+/// Errors unless there is at least one member and all differ only in their seed.
+pub(crate) fn check_stackable<C: PartialEq>(
+    agent: &'static str,
+    members: &[Stackable<'_, C>],
+) -> Result<()> {
+    let bad = |value: String, message: String| Error::AgentConfig {
+        agent,
+        key: "members",
+        value,
+        message,
+    };
+    let first = members.first().ok_or_else(|| {
+        bad(
+            "0".into(),
+            "a batched agent needs at least one member".into(),
+        )
+    })?;
+    if let Some(m) = members.iter().find(|m| m.config != first.config) {
+        return Err(bad(
+            format!("seed {}", m.seed),
+            "batched members must have the same config except `seed`".into(),
+        ));
+    }
+    if let Some(m) = members
+        .iter()
+        .find(|m| m.steps != first.steps || m.dims != first.dims || m.norm != first.norm)
+    {
+        return Err(bad(
+            format!("seed {} at step {}", m.seed, m.steps),
+            format!(
+                "batched members must share dims, normaliser and step count (member 0: step {})",
+                first.steps
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Errors unless `e` is a member index.
+pub(crate) fn member_index(agent: &'static str, e: usize, members: usize) -> Result<()> {
+    if e < members {
+        return Ok(());
+    }
+    Err(Error::AgentInput {
+        agent,
+        field: "member",
+        expected: members,
+        got: e,
+        what: "a member index below the member count".into(),
+    })
 }
 
 /// Splits `[E]` metric tensors into one [`Metrics`] per member.
