@@ -551,3 +551,65 @@ checkpoint_every = 100
     assert!(ends >= 2, "both copies' episodes are in the file");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn online_td3_continues_from_an_earlier_runs_agent() {
+    // A short TD3 run, then one that starts from its agent and takes no updates (the whole
+    // budget is warm-up): its checkpoint is the first run's agent, step count included.
+    let config = |extra: &str, steps: u64, warmup: u64| {
+        format!(
+            r#"[env]
+name = "inverted-pendulum"
+
+[online]
+algorithm = "td3"
+warmup = {warmup}
+{extra}
+[online.td3]
+actor = {{ hidden = [16, 16] }}
+critic = {{ hidden = [16, 16] }}
+
+[train]
+steps = {steps}
+batch_size = 32
+eval_every = 0
+eval_episodes = 2
+checkpoint_every = 1000
+"#
+        )
+    };
+    let dir = tmp("init-from");
+    let (first, _) = train_config(&dir.join("a"), &config("", 300, 100));
+    let from = format!("init_from = {:?}", first.display().to_string());
+    let (second, summary) = train_config(&dir.join("b"), &config(&from, 50, 1000));
+    assert_eq!(summary.step, 50);
+    let load = |run: &Path| {
+        subgoal::agents::registry::load_checkpoint(
+            &run.join("checkpoint"),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap()
+    };
+    let (a, b) = (load(&first), load(&second));
+    assert_eq!(a.param_norms(), b.param_norms(), "the agent carried over");
+    assert_eq!(a.steps(), b.steps());
+    let obs = vec![0.01f32, -0.02, 0.03, 0.0];
+    assert_eq!(
+        a.act(&obs, None, true).unwrap(),
+        b.act(&obs, None, true).unwrap()
+    );
+
+    // Another env's agent is refused, naming the mismatch.
+    let wrong = format!("init_from = {:?}", first.display().to_string());
+    let text = config(&wrong, 50, 1000).replace("inverted-pendulum", "reacher");
+    std::fs::create_dir_all(dir.join("c")).unwrap();
+    std::fs::write(dir.join("c/config.toml"), text).unwrap();
+    let e = subgoal::train::train(&TrainOptions {
+        config: Some(dir.join("c/config.toml")),
+        out: dir.join("c/run"),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("init_from"), "{e}");
+}

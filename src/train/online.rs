@@ -96,6 +96,12 @@ pub struct OnlineSection {
     /// is then the policy at that level, e.g. a third of expert return for a medium
     /// dataset).
     pub stop_at_return: Option<f64>,
+    /// Start TD3 from the agent of this run folder (or checkpoint folder) instead of fresh
+    /// networks — weights, optimizer moments and hyperparameters all come from it — to keep
+    /// training a policy, e.g. the medium one on towards expert. The replay buffer starts
+    /// empty. TD3 only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
     pub td3: Td3Config,
     pub hiro: HiroConfig,
 }
@@ -111,6 +117,7 @@ impl Default for OnlineSection {
             buffer_size: 1_000_000,
             record_dataset: false,
             stop_at_return: None,
+            init_from: None,
             td3: Td3Config::default(),
             hiro: HiroConfig::default(),
         }
@@ -140,6 +147,13 @@ impl OnlineSection {
                 "stop_at_return".into(),
                 format!("is {x}"),
                 "give a finite return, or leave the key out".into(),
+            ));
+        }
+        if self.init_from.is_some() && self.algorithm != OnlineAlgorithm::Td3 {
+            return Err((
+                "init_from".into(),
+                format!("applies to td3, not {}", self.algorithm.name()),
+                "leave init_from out for HIRO runs".into(),
             ));
         }
         let agent = match self.algorithm {
@@ -405,6 +419,29 @@ impl OnlineLearner for HiroLearner {
     }
 }
 
+/// The TD3 agent of `from` (a run folder with a checkpoint, or a checkpoint folder), checked
+/// against the env's dims.
+fn initial_td3(from: &Path, obs_dim: usize, act_dim: usize, device: &Device) -> Result<Td3> {
+    let dir = super::checkpoint::checkpoint_dir(from).unwrap_or_else(|| from.to_path_buf());
+    let agent = Td3::from_checkpoint(&dir, device)?;
+    let want = AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim: 0,
+    };
+    if agent.dims() != want {
+        return Err(Error::Run {
+            path: from.to_path_buf(),
+            message: format!(
+                "online.init_from: the agent has dims {:?}, this env needs {want:?}",
+                agent.dims()
+            ),
+            fix: "start from a TD3 run on the same env".into(),
+        });
+    }
+    Ok(agent)
+}
+
 /// Builds the learner an `[online]` section names for `env` (obs / act dims).
 pub fn build_learner(
     online: &OnlineSection,
@@ -414,17 +451,23 @@ pub fn build_learner(
     device: &Device,
 ) -> Result<Box<dyn OnlineLearner>> {
     Ok(match online.algorithm {
-        OnlineAlgorithm::Td3 => Box::new(Td3Learner::new(
-            Td3Config {
+        OnlineAlgorithm::Td3 => {
+            let mut learner = Td3Learner::new(
+                Td3Config {
+                    seed,
+                    ..online.td3.clone()
+                },
+                obs_dim,
+                act_dim,
+                online.buffer_size,
                 seed,
-                ..online.td3.clone()
-            },
-            obs_dim,
-            act_dim,
-            online.buffer_size,
-            seed,
-            device,
-        )?),
+                device,
+            )?;
+            if let Some(from) = &online.init_from {
+                learner.agent = initial_td3(from, obs_dim, act_dim, device)?;
+            }
+            Box::new(learner)
+        }
         OnlineAlgorithm::Hiro => Box::new(HiroLearner::new(Hiro::new(
             HiroConfig {
                 seed,
