@@ -503,7 +503,7 @@ fn awr_finds_the_best_actions_in_random_data() {
 // ---------------------------------------------------------------- AWR on a dataset
 
 fn two_episode_dataset() -> subgoal::data::Dataset {
-    use subgoal::data::{Dataset, DatasetParts, Infos, Rows};
+    use subgoal::data::{Dataset, DatasetParts, Rows};
     // Rows 0..3 end in a terminal, rows 3..6 in a time limit; rewards 1..6.
     let n = 6;
     let mut terminals = vec![false; n];

@@ -15,7 +15,6 @@ use super::{BatchedAgent, MemberBatch, Stackable, check_stackable, member_index,
 use crate::agents::iql::{
     Iql, IqlActor, IqlConfig, awr_actor_losses, expectile_losses, iql_networks,
 };
-use crate::agents::registry::parse;
 use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches};
 use crate::error::Result;
 use crate::nn::adam::Adam;
@@ -28,7 +27,6 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
-use std::path::PathBuf;
 
 pub const NAME: &str = crate::agents::iql::NAME;
 
@@ -52,29 +50,6 @@ pub struct BatchedIql {
 }
 
 impl BatchedIql {
-    /// Members built from their config tables (IQL's `[agent.config]`, one per member).
-    pub fn new(
-        configs: &[toml::Value],
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Self> {
-        let members = configs
-            .iter()
-            .map(|t| Iql::new(parse::<IqlConfig>(t.clone())?, dims, norm.clone(), device))
-            .collect::<Result<Vec<_>>>()?;
-        Self::stack(members)
-    }
-
-    /// Members loaded from their checkpoints (a resumed run).
-    pub fn load(dirs: &[PathBuf], device: &Device) -> Result<Self> {
-        let members = dirs
-            .iter()
-            .map(|d| Iql::from_checkpoint(d, device))
-            .collect::<Result<Vec<_>>>()?;
-        Self::stack(members)
-    }
-
     /// Stacks agents that differ only in their seed (and have taken the same number of steps).
     pub fn stack(members: Vec<Iql>) -> Result<Self> {
         check_stackable(
@@ -308,5 +283,27 @@ impl BatchedAgent for BatchedIql {
     fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
         member_index(NAME, e, self.seeds.len())?;
         Ok(Box::new(self.member_agent(e)?))
+    }
+}
+
+impl super::Stacked for BatchedIql {
+    type Single = Iql;
+    type Config = IqlConfig;
+
+    fn single(
+        config: IqlConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Iql> {
+        Iql::new(config, dims, norm, device)
+    }
+
+    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Iql> {
+        Iql::from_checkpoint(dir, device)
+    }
+
+    fn stack(members: Vec<Iql>) -> Result<Self> {
+        Self::stack(members)
     }
 }

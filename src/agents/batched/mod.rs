@@ -21,11 +21,12 @@
 pub mod iql;
 pub mod td3_bc;
 
+use super::registry::parse;
 use super::{Agent, AgentDims, Batch, Metrics};
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::{Device, Tensor, TensorData};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Agent kinds with a batched form.
 pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME];
@@ -60,6 +61,42 @@ fn unsupported(kind: &str) -> Error {
     }
 }
 
+/// A batched agent built by stacking single agents of one kind.
+pub(crate) trait Stacked: BatchedAgent + Sized + 'static {
+    type Single;
+    type Config: serde::de::DeserializeOwned;
+    fn single(
+        config: Self::Config,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self::Single>;
+    fn single_from_checkpoint(dir: &Path, device: &Device) -> Result<Self::Single>;
+    /// Errors unless the members differ only in their seed ([`check_stackable`]).
+    fn stack(members: Vec<Self::Single>) -> Result<Self>;
+}
+
+fn build_as<S: Stacked>(
+    configs: &[toml::Value],
+    dims: AgentDims,
+    norm: InputNormalizer,
+    device: &Device,
+) -> Result<Box<dyn BatchedAgent>> {
+    let members = configs
+        .iter()
+        .map(|t| S::single(parse(t.clone())?, dims, norm.clone(), device))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Box::new(S::stack(members)?))
+}
+
+fn load_as<S: Stacked>(dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
+    let members = dirs
+        .iter()
+        .map(|d| S::single_from_checkpoint(d, device))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Box::new(S::stack(members)?))
+}
+
 /// E members of `kind` with the agent configs `configs` (one table per member, equal except
 /// for `seed`), all on the same normaliser.
 pub fn build(
@@ -70,10 +107,8 @@ pub fn build(
     device: &Device,
 ) -> Result<Box<dyn BatchedAgent>> {
     match kind {
-        iql::NAME => Ok(Box::new(iql::BatchedIql::new(configs, dims, norm, device)?)),
-        td3_bc::NAME => Ok(Box::new(td3_bc::BatchedTd3Bc::new(
-            configs, dims, norm, device,
-        )?)),
+        iql::NAME => build_as::<iql::BatchedIql>(configs, dims, norm, device),
+        td3_bc::NAME => build_as::<td3_bc::BatchedTd3Bc>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -81,8 +116,8 @@ pub fn build(
 /// E members loaded from their checkpoint folders (a resumed batched run).
 pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     match kind {
-        iql::NAME => Ok(Box::new(iql::BatchedIql::load(dirs, device)?)),
-        td3_bc::NAME => Ok(Box::new(td3_bc::BatchedTd3Bc::load(dirs, device)?)),
+        iql::NAME => load_as::<iql::BatchedIql>(dirs, device),
+        td3_bc::NAME => load_as::<td3_bc::BatchedTd3Bc>(dirs, device),
         _ => Err(unsupported(kind)),
     }
 }

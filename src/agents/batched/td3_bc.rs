@@ -14,7 +14,6 @@
 //! each member's first.
 
 use super::{BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, split_metrics};
-use crate::agents::registry::parse;
 use crate::agents::td3::{Td3Core, td3_networks};
 use crate::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::agents::{
@@ -32,7 +31,6 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
-use std::path::PathBuf;
 
 pub const NAME: &str = crate::agents::td3_bc::NAME;
 
@@ -59,29 +57,6 @@ fn refs<'a, T, M>(items: &'a [T], pick: impl Fn(&'a T) -> &'a M) -> Vec<&'a M> {
 }
 
 impl BatchedTd3Bc {
-    /// Members built from their config tables (TD3+BC's `[agent.config]`, one per member).
-    pub fn new(
-        configs: &[toml::Value],
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Self> {
-        let members = configs
-            .iter()
-            .map(|t| Td3Bc::new(parse::<Td3BcConfig>(t.clone())?, dims, norm.clone(), device))
-            .collect::<Result<Vec<_>>>()?;
-        Self::stack(members)
-    }
-
-    /// Members loaded from their checkpoints (a resumed run).
-    pub fn load(dirs: &[PathBuf], device: &Device) -> Result<Self> {
-        let members = dirs
-            .iter()
-            .map(|d| Td3Bc::from_checkpoint(d, device))
-            .collect::<Result<Vec<_>>>()?;
-        Self::stack(members)
-    }
-
     /// Stacks agents that differ only in their seed (and have taken the same number of steps).
     pub fn stack(members: Vec<Td3Bc>) -> Result<Self> {
         check_stackable(
@@ -329,5 +304,27 @@ impl BatchedAgent for BatchedTd3Bc {
     fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
         member_index(NAME, e, self.seeds.len())?;
         Ok(Box::new(self.member_agent(e)?))
+    }
+}
+
+impl super::Stacked for BatchedTd3Bc {
+    type Single = Td3Bc;
+    type Config = Td3BcConfig;
+
+    fn single(
+        config: Td3BcConfig,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Td3Bc> {
+        Td3Bc::new(config, dims, norm, device)
+    }
+
+    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Td3Bc> {
+        Td3Bc::from_checkpoint(dir, device)
+    }
+
+    fn stack(members: Vec<Td3Bc>) -> Result<Self> {
+        Self::stack(members)
     }
 }
