@@ -83,7 +83,7 @@ pub struct OnlineSection {
     /// Host threads for the copies (0: one per core).
     pub threads: usize,
     /// Env steps of uniformly random actions (goals too, for HIRO) before the policy acts
-    /// and the updates start.
+    /// and the updates start (with `init_from`: of the loaded policy's actions).
     pub warmup: u64,
     /// Gradient updates per env step once the warm-up is over.
     pub updates_per_step: usize,
@@ -576,7 +576,9 @@ pub fn run_steps(
     while step < steps {
         let t0 = Instant::now();
         let obs = venv.obs.clone();
-        let random = step < online.warmup;
+        // A run that starts from a trained agent collects its warm-up with that agent: random
+        // actions would fill the fresh buffer with data unlike the policy's and drag it down.
+        let random = step < online.warmup && online.init_from.is_none();
         let actions = learner.act(&obs, random)?;
         let mut env_actions = actions.clone();
         to_env_actions(&spec, &mut env_actions);
