@@ -579,7 +579,7 @@ checkpoint_every = 1000
         )
     };
     let dir = tmp("init-from");
-    let (first, _) = train_config(&dir.join("a"), &config("", 300, 100));
+    let (first, _) = train_config(&dir.join("a"), &config("record_dataset = true", 300, 100));
     let from = format!("init_from = {:?}", first.display().to_string());
     let (second, summary) = train_config(&dir.join("b"), &config(&from, 50, 1000));
     assert_eq!(summary.step, 50);
@@ -597,6 +597,19 @@ checkpoint_every = 1000
     assert_eq!(
         a.act(&obs, None, true).unwrap(),
         b.act(&obs, None, true).unwrap()
+    );
+
+    // With updates, the buffer starts from the first run's recorded 300 transitions.
+    let (third, _) = train_config(&dir.join("d"), &config(&from, 50, 10));
+    let buffer: Vec<f64> = lines(&third)
+        .iter()
+        .filter(|l| l["kind"] == "train")
+        .map(|l| l["buffer"].as_f64().unwrap())
+        .collect();
+    assert_eq!(
+        buffer.last(),
+        Some(&350.0),
+        "300 recorded + 50 new: {buffer:?}"
     );
 
     // Another env's agent is refused, naming the mismatch.

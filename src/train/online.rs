@@ -98,8 +98,9 @@ pub struct OnlineSection {
     pub stop_at_return: Option<f64>,
     /// Start TD3 from the agent of this run folder (or checkpoint folder) instead of fresh
     /// networks — weights, optimizer moments and hyperparameters all come from it — to keep
-    /// training a policy, e.g. the medium one on towards expert. The replay buffer starts
-    /// empty. TD3 only.
+    /// training a policy, e.g. the medium one on towards expert. When the folder holds the
+    /// run's recorded experience (`replay.hdf5`, `record_dataset`), the replay buffer starts
+    /// with it; otherwise empty. TD3 only.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub init_from: Option<PathBuf>,
     pub td3: Td3Config,
@@ -245,6 +246,31 @@ impl Td3Learner {
     }
 }
 
+impl Td3Learner {
+    /// Pushes every row of a recorded dataset (`record_dataset`'s layout: s' per row) into
+    /// the replay buffer, oldest first.
+    pub fn prefill(&mut self, ds: &crate::data::Dataset) -> Result<usize> {
+        let next = ds.next_observations().ok_or_else(|| Error::Run {
+            path: PathBuf::from(ds.source().unwrap_or("replay")),
+            message: "the recorded replay has no next_observations".into(),
+            fix: "prefill from a replay.hdf5 written by `record_dataset`".into(),
+        })?;
+        let (obs, actions) = (ds.observations(), ds.actions());
+        for i in 0..ds.len() {
+            self.buffer.push(Transition {
+                obs: obs.row(i),
+                action: actions.row(i),
+                reward: ds.rewards()[i],
+                next_obs: next.row(i),
+                mask: if ds.terminals()[i] { 0.0 } else { 1.0 },
+                goal: None,
+                next_goal: None,
+            })?;
+        }
+        Ok(ds.len())
+    }
+}
+
 struct AgentPolicy<'a>(&'a dyn Agent);
 
 impl RolloutPolicy for AgentPolicy<'_> {
@@ -303,6 +329,10 @@ impl OnlineLearner for Td3Learner {
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         self.agent.param_norms()
+    }
+
+    fn extra_metrics(&self) -> Vec<(&'static str, f64)> {
+        vec![("buffer", self.buffer.len() as f64)]
     }
 }
 
@@ -465,6 +495,13 @@ pub fn build_learner(
             )?;
             if let Some(from) = &online.init_from {
                 learner.agent = initial_td3(from, obs_dim, act_dim, device)?;
+                // The earlier run's recorded experience, when it kept it: a continuation
+                // that trains on it rather than on a fresh buffer of its own first steps
+                // (that alone dragged the medium policy from ~1000 to ~250 within 5k steps).
+                let replay = from.join("replay.hdf5");
+                if replay.exists() {
+                    learner.prefill(&crate::data::d4rl::load(&replay)?)?;
+                }
             }
             Box::new(learner)
         }
