@@ -1,10 +1,10 @@
 //! The agents on a wgpu device (a real GPU, or lavapipe where there is none): a checkpoint
 //! trained on the CPU acts the same on wgpu, and updates there (burn's tensor-op Adam, the
 //! non-flex path) stay finite and track the CPU's fused Adam, for single agents and for the
-//! batched E-member model. Kept tiny. On lavapipe the
-//! training half compiles about a hundred kernels (about three minutes on two cores), so it
-//! runs there only with `SUBGOAL_WGPU_TRAIN=1`; on a real GPU it always runs. Machines with no
-//! wgpu adapter at all skip, saying so.
+//! batched E-member model. Kept tiny. On lavapipe the training half compiles about a hundred
+//! kernels (about three minutes on two cores), so it runs there only with
+//! `SUBGOAL_WGPU_TRAIN=1`; on a real GPU it always runs. Machines with no wgpu adapter at all
+//! skip, saying so.
 
 use burn::tensor::Device;
 use rand::rngs::SmallRng;
