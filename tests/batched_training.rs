@@ -1,12 +1,15 @@
 //! Batched multi-member training (`agents::batched`): E agents stacked into one model follow
 //! E separate agents with the same seeds on the same batches (IQL with both actors, TD3+BC,
-//! plain and goal-conditioned); members come back out exactly (weights, optimizer moments,
+//! BC with both losses, AWR with per-row returns and with one-step targets; plain and
+//! goal-conditioned); members come back out exactly (weights, optimizer moments,
 //! acting noise), also through checkpoints; bad input is an error.
 
 use burn::tensor::Device;
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use subgoal::agents::awr::AwrConfig;
 use subgoal::agents::batched::{self, BatchedAgent, iql::BatchedIql};
+use subgoal::agents::bc::{BcConfig, BcLoss};
 use subgoal::agents::iql::{Iql, IqlConfig};
 use subgoal::agents::td3_bc::Td3BcConfig;
 use subgoal::agents::{Agent, AgentDims, Batch, registry};
@@ -45,7 +48,46 @@ fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
             })
             .unwrap()
         }),
+        ("bc", |s| bc_table(s, BcLoss::Mse)),
+        ("bc", |s| bc_table(s, BcLoss::GaussianNll)),
+        // Regresses on the batches' returns (`batches` attaches them for AWR).
+        ("awr", |s| {
+            toml::Value::try_from(AwrConfig {
+                actor: tiny(),
+                value: tiny(),
+                seed: s,
+                ..AwrConfig::default()
+            })
+            .unwrap()
+        }),
+        // The same without returns: one-step targets from each member's own V.
+        (ONE_STEP_AWR, |s| {
+            toml::Value::try_from(AwrConfig {
+                actor: tiny(),
+                value: tiny(),
+                seed: s,
+                ..AwrConfig::default()
+            })
+            .unwrap()
+        }),
     ]
+}
+
+/// AWR on batches without returns (an alias the helpers map to `awr`).
+const ONE_STEP_AWR: &str = "awr-one-step";
+
+fn agent_kind(case: &str) -> &str {
+    if case == ONE_STEP_AWR { "awr" } else { case }
+}
+
+fn bc_table(seed: u64, loss: BcLoss) -> toml::Value {
+    toml::Value::try_from(BcConfig {
+        loss,
+        actor: tiny(),
+        seed,
+        ..BcConfig::default()
+    })
+    .unwrap()
 }
 
 fn separate(
@@ -57,7 +99,9 @@ fn separate(
 ) -> Vec<Box<dyn Agent>> {
     seeds
         .iter()
-        .map(|&s| registry::build(kind, table(s), d, norm.clone(), &Device::flex()).unwrap())
+        .map(|&s| {
+            registry::build(agent_kind(kind), table(s), d, norm.clone(), &Device::flex()).unwrap()
+        })
         .collect()
 }
 
@@ -69,18 +113,20 @@ fn stacked(
     norm: &InputNormalizer,
 ) -> Box<dyn BatchedAgent> {
     let tables: Vec<_> = seeds.iter().map(|&s| table(s)).collect();
-    batched::build(kind, &tables, d, norm.clone(), &Device::flex()).unwrap()
+    batched::build(agent_kind(kind), &tables, d, norm.clone(), &Device::flex()).unwrap()
 }
 
-/// Step k's batch of member e (different data per member, as separate runs would draw).
-fn batches(step: u64, members: usize, d: AgentDims) -> Vec<Batch> {
+/// Step k's batch of member e (different data per member, as separate runs would draw),
+/// with per-row returns for the `awr` case.
+fn batches(case: &str, step: u64, members: usize, d: AgentDims) -> Vec<Batch> {
     (0..members)
         .map(|e| {
-            random_batch(
-                &mut SmallRng::seed_from_u64(1000 * step + e as u64),
-                d,
-                BATCH,
-            )
+            let rng = &mut SmallRng::seed_from_u64(1000 * step + e as u64);
+            let mut batch = random_batch(rng, d, BATCH);
+            if case == "awr" {
+                batch.returns = Some((0..BATCH).map(|_| rng.random_range(-2.0..3.0)).collect());
+            }
+            batch
         })
         .collect()
 }
@@ -112,7 +158,7 @@ fn stacked_members_follow_separate_agents_with_the_same_seeds() {
             let mut together = stacked(kind, table, &seeds, d, &norm);
             assert_eq!(together.members(), 3);
             for step in 1..=6 {
-                let bs = batches(step, seeds.len(), d);
+                let bs = batches(kind, step, seeds.len(), d);
                 let per_member: Vec<_> = together
                     .update(&bs)
                     .unwrap()
@@ -187,19 +233,19 @@ fn members_round_trip_through_checkpoints_and_continue_exactly() {
         let mut whole = stacked(kind, table, &seeds, d, &norm);
         let mut split = stacked(kind, table, &seeds, d, &norm);
         for step in 1..=3 {
-            whole.update(&batches(step, 2, d)).unwrap();
-            split.update(&batches(step, 2, d)).unwrap();
+            whole.update(&batches(kind, step, 2, d)).unwrap();
+            split.update(&batches(kind, step, 2, d)).unwrap();
         }
         let root = scratch(&format!("round-trip-{kind}"));
         let dirs: Vec<_> = (0..2).map(|e| root.join(format!("member-{e}"))).collect();
         for (e, dir) in dirs.iter().enumerate() {
             split.member(e).unwrap().save(dir).unwrap();
         }
-        let mut resumed = batched::load(kind, &dirs, &Device::flex()).unwrap();
+        let mut resumed = batched::load(agent_kind(kind), &dirs, &Device::flex()).unwrap();
         assert_eq!(resumed.steps(), 3);
         for step in 4..=5 {
-            whole.update(&batches(step, 2, d)).unwrap();
-            resumed.update(&batches(step, 2, d)).unwrap();
+            whole.update(&batches(kind, step, 2, d)).unwrap();
+            resumed.update(&batches(kind, step, 2, d)).unwrap();
         }
         let (obs, goals) = probe(d);
         for e in 0..2 {
@@ -234,15 +280,25 @@ fn bad_members_and_batches_are_errors() {
 
     let (kind, table) = cases()[0];
     let mut together = stacked(kind, table, &[0, 1], d, &norm);
-    let err = together.update(&batches(1, 3, d)).unwrap_err();
+    let err = together.update(&batches(kind, 1, 3, d)).unwrap_err();
     assert!(err.to_string().contains("one batch per member"), "{err}");
-    let mut wrong = batches(1, 2, d);
+    let mut wrong = batches(kind, 1, 2, d);
     wrong[1] = random_batch(&mut SmallRng::seed_from_u64(7), d, BATCH / 2);
     let err = together.update(&wrong).unwrap_err();
     assert!(err.to_string().contains("same size"), "{err}");
-    let err = together.update(&batches(1, 2, GOAL)).unwrap_err();
+    let err = together.update(&batches(kind, 1, 2, GOAL)).unwrap_err();
     assert!(err.to_string().contains("goal_dim"), "{err}");
     assert!(together.member(2).is_err());
+
+    // Returns in some members' batches only.
+    let mut awr = stacked("awr", cases()[5].1, &[0, 1], d, &norm);
+    let mut mixed = batches("awr", 1, 2, d);
+    mixed[1].returns = None;
+    let err = awr.update(&mixed).unwrap_err();
+    assert!(
+        err.to_string().contains("every member's batch or in none"),
+        "{err}"
+    );
 
     let table = toml::Value::Table(Default::default());
     let err = batched::build("cql", &[table], d, norm, &Device::flex())

@@ -405,8 +405,23 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
 
     let dir = scratch("seeds");
     let seeds = [3u64, 4];
-    for kind in ["td3_bc", "iql"] {
-        let cfg = experiment(&dir, kind, COLLECT, "", 20);
+    // Bootstrap-AWR refreshes each member's returns from its own V every 7 updates.
+    let bootstrap =
+        "[agent.config]\nbootstrap_w = 0.5\nreturns_refresh_every = 7\n[agent.config.value]";
+    for (kind, variant) in [
+        ("td3_bc", ""),
+        ("iql", ""),
+        ("bc", ""),
+        ("awr", ""),
+        ("awr", "-bootstrap"),
+    ] {
+        let mut cfg = experiment(&dir, kind, COLLECT, "", 20);
+        let kind = format!("{kind}{variant}");
+        if !variant.is_empty() {
+            let text = std::fs::read_to_string(&cfg).unwrap();
+            cfg = dir.join(format!("{kind}.toml"));
+            std::fs::write(&cfg, text.replace("[agent.config.value]", bootstrap)).unwrap();
+        }
         let batched = dir.join(format!("batched-{kind}"));
         let summaries = train_seeds(&opts(&cfg, &batched), &seeds).unwrap();
         assert_eq!(summaries.len(), 2);
@@ -498,7 +513,7 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("no checkpoint"), "{e}");
-    let bc = experiment(&dir, "bc", COLLECT, "", 20);
-    let e = train_seeds(&opts(&bc, &dir.join("bc")), &seeds).unwrap_err();
+    let cql = experiment(&dir, "cql", COLLECT, "", 20);
+    let e = train_seeds(&opts(&cql, &dir.join("cql")), &seeds).unwrap_err();
     assert!(e.to_string().contains("no batched form"), "{e}");
 }

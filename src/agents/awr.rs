@@ -216,8 +216,9 @@ pub fn bootstrapped_returns(
     Ok(out)
 }
 
-/// w_t = min(exp(A_t / β), w_max), A a constant: `[B]` → `[B]`.
-pub fn awr_weights(advantage: Tensor<1>, beta: f64, clip: f64) -> Tensor<1> {
+/// w_t = min(exp(A_t / β), w_max), A a constant, elementwise (`[B]`, or `[E, B]` for
+/// batched members).
+pub fn awr_weights<const D: usize>(advantage: Tensor<D>, beta: f64, clip: f64) -> Tensor<D> {
     advantage.detach().div_scalar(beta).exp().clamp_max(clip)
 }
 
@@ -226,19 +227,52 @@ pub fn awr_actor_loss(weights: Tensor<1>, log_probs: Tensor<1>) -> Tensor<1> {
     (weights * log_probs).mean().neg()
 }
 
+/// [`awr_actor_loss`] of each member's rows: `[E, B]`, `[E, B]` → `[E]`.
+pub fn awr_actor_losses(weights: Tensor<2>, log_probs: Tensor<2>) -> Tensor<1> {
+    let [e, _] = weights.dims();
+    (weights * log_probs).mean_dim(1).reshape([e]).neg()
+}
+
+/// The actor and V for `members` members (1: the single agent; more: a batched one,
+/// `agents::batched::awr`), initialised from `rng` in that order.
+pub(in crate::agents) fn awr_networks(
+    config: &AwrConfig,
+    dims: AgentDims,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> (GaussianPolicy, ValueNet) {
+    let AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim,
+    } = dims;
+    let actor = GaussianPolicy::with_members(
+        members,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        &config.gaussian(),
+        device,
+        rng,
+    );
+    let value = ValueNet::with_members(members, obs_dim, goal_dim, &config.value, device, rng);
+    (actor, value)
+}
+
 /// The AWR agent.
 pub struct Awr {
-    config: AwrConfig,
-    dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
-    actor: Slot<GaussianPolicy>,
-    value: Slot<ValueNet>,
-    actor_optim: Adam,
-    value_optim: Adam,
-    steps: u64,
-    act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) config: AwrConfig,
+    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) norm: InputNormalizer,
+    pub(in crate::agents) inner: Device,
+    pub(in crate::agents) train: Device,
+    pub(in crate::agents) actor: Slot<GaussianPolicy>,
+    pub(in crate::agents) value: Slot<ValueNet>,
+    pub(in crate::agents) actor_optim: Adam,
+    pub(in crate::agents) value_optim: Adam,
+    pub(in crate::agents) steps: u64,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
 impl Awr {
@@ -251,21 +285,13 @@ impl Awr {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let actor = GaussianPolicy::new(
-            obs_dim,
-            goal_dim,
-            act_dim,
-            &config.gaussian(),
+        let (actor, value) = awr_networks(
+            &config,
+            dims,
+            1,
             &train,
-            &mut rng,
+            &mut SmallRng::seed_from_u64(config.seed),
         );
-        let value = ValueNet::new(obs_dim, goal_dim, &config.value, &train, &mut rng);
         Ok(Self {
             act_rng: act_rng(config.seed, 0),
             actor: Slot::new(actor),

@@ -23,7 +23,7 @@ use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squ
 use crate::nn::tensor2;
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
@@ -83,17 +83,79 @@ pub enum BcPolicy {
     Gaussian(GaussianPolicy),
 }
 
-pub struct Bc {
-    config: BcConfig,
+impl BcPolicy {
+    /// Each member's loss (mean squared error, or negative log-likelihood) on its own rows:
+    /// inputs `[E, B, ·]` → `[E]`; the single agent's loss at E = 1.
+    pub(in crate::agents) fn losses_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        actions: Tensor<3>,
+    ) -> Tensor<1> {
+        let [e, _, _] = actions.dims();
+        match self {
+            Self::Deterministic(p) => (p.forward_members(obs, goal) - actions)
+                .square()
+                .mean_dim(2)
+                .mean_dim(1)
+                .reshape([e]),
+            Self::Gaussian(p) => p
+                .log_prob_members(obs, goal, actions)
+                .mean_dim(1)
+                .reshape([e])
+                .neg(),
+        }
+    }
+}
+
+/// The policy of `config.loss` for `members` members (1: the single agent; more: a batched
+/// one, `agents::batched::bc`).
+pub(in crate::agents) fn bc_policy(
+    config: &BcConfig,
     dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> BcPolicy {
+    let AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim,
+    } = dims;
+    match config.loss {
+        BcLoss::Mse => BcPolicy::Deterministic(DeterministicPolicy::with_members(
+            members,
+            obs_dim,
+            goal_dim,
+            act_dim,
+            &config.actor,
+            device,
+            rng,
+        )),
+        BcLoss::GaussianNll => {
+            let g = GaussianConfig {
+                net: config.actor.clone(),
+                squash: Squash::TanhSample,
+                state_independent_std: false,
+            };
+            BcPolicy::Gaussian(GaussianPolicy::with_members(
+                members, obs_dim, goal_dim, act_dim, &g, device, rng,
+            ))
+        }
+    }
+}
+
+pub struct Bc {
+    pub(in crate::agents) config: BcConfig,
+    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) norm: InputNormalizer,
+    pub(in crate::agents) inner: Device,
     /// Autodiff device the networks train on.
-    train: Device,
-    policy: Slot<BcPolicy>,
-    optim: Adam,
-    steps: u64,
-    act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) train: Device,
+    pub(in crate::agents) policy: Slot<BcPolicy>,
+    pub(in crate::agents) optim: Adam,
+    pub(in crate::agents) steps: u64,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
 impl Bc {
@@ -106,32 +168,13 @@ impl Bc {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let policy = match config.loss {
-            BcLoss::Mse => BcPolicy::Deterministic(DeterministicPolicy::new(
-                obs_dim,
-                goal_dim,
-                act_dim,
-                &config.actor,
-                &train,
-                &mut rng,
-            )),
-            BcLoss::GaussianNll => {
-                let g = GaussianConfig {
-                    net: config.actor.clone(),
-                    squash: Squash::TanhSample,
-                    state_independent_std: false,
-                };
-                BcPolicy::Gaussian(GaussianPolicy::new(
-                    obs_dim, goal_dim, act_dim, &g, &train, &mut rng,
-                ))
-            }
-        };
+        let policy = bc_policy(
+            &config,
+            dims,
+            1,
+            &train,
+            &mut SmallRng::seed_from_u64(config.seed),
+        );
         Ok(Self {
             act_rng: act_rng(config.seed, 0),
             config,

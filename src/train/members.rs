@@ -19,8 +19,8 @@
 use super::checkpoint;
 use super::config::ExperimentConfig;
 use super::runner::{
-    RunLog, Sampling, TrainOptions, TrainSummary, empty_batch, goal_space, io, load_dataset,
-    normalizer, progress_bar, run_err,
+    RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, empty_batch, goal_space, io,
+    load_dataset, normalizer, progress_bar, run_err,
 };
 use crate::agents::AgentDims;
 use crate::agents::batched;
@@ -213,6 +213,8 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     let t = base.train.clone();
     let mut sampling = Sampling::new(&ds, space.as_ref(), &base, None);
     let mut batches = vec![empty_batch(t.batch_size, dims); seeds.len()];
+    // Each member's own returns (bootstrap-AWR's follow that member's V).
+    let mut returns: Vec<RowReturns> = seeds.iter().map(|_| RowReturns::new(&sampling)).collect();
     let bar = progress_bar(
         opts.quiet,
         t.steps,
@@ -227,8 +229,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     let mut step = start;
     while step < t.steps {
         step += 1;
-        for (batch, &seed) in batches.iter_mut().zip(seeds) {
+        for (e, (batch, &seed)) in batches.iter_mut().zip(seeds).enumerate() {
+            returns[e].refresh(step, || agent.member_returns(e, &ds))?;
             sampling.draw(seed, step, batch)?;
+            returns[e].attach(&sampling, batch);
         }
         let metrics = agent.update(&batches)?;
         let last = step == t.steps || opts.stop_after == Some(step);

@@ -193,6 +193,53 @@ pub(super) fn empty_batch(batch_size: usize, dims: AgentDims) -> Batch {
     }
 }
 
+/// Per-row returns for agents that regress on them (AWR, [`Agent::dataset_returns`]),
+/// recomputed when stale and attached to every uniform batch.
+pub(super) struct RowReturns {
+    current: Option<DatasetReturns>,
+    /// Until the agent says it has none (or the batches are goal-relabeled).
+    wanted: bool,
+}
+
+impl RowReturns {
+    pub(super) fn new(sampling: &Sampling<'_>) -> Self {
+        Self {
+            current: None,
+            wanted: sampling.rows().is_some(),
+        }
+    }
+
+    /// Before update `step`: asks `compute` for the returns when there are none yet or
+    /// they are due for a refresh.
+    pub(super) fn refresh(
+        &mut self,
+        step: u64,
+        compute: impl FnOnce() -> Option<Result<DatasetReturns>>,
+    ) -> Result<()> {
+        if !self.wanted {
+            return Ok(());
+        }
+        let stale = self
+            .current
+            .as_ref()
+            .is_none_or(|r| r.refresh_every.is_some_and(|every| (step - 1) % every == 0));
+        if stale {
+            self.current = compute().transpose()?;
+            self.wanted = self.current.is_some();
+        }
+        Ok(())
+    }
+
+    /// Puts the returns of the rows `sampling` just drew into `batch`.
+    pub(super) fn attach(&self, sampling: &Sampling<'_>, batch: &mut Batch) {
+        if let (Some(r), Some(rows)) = (&self.current, sampling.rows()) {
+            let targets = batch.returns.get_or_insert_with(Vec::new);
+            targets.clear();
+            targets.extend(rows.iter().map(|&row| r.per_row[row as usize]));
+        }
+    }
+}
+
 /// Draws batch `step` into `batch`.
 pub(super) enum Sampling<'a> {
     Uniform {
@@ -464,26 +511,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     );
 
     let mut step = start;
-    // Per-row returns for agents that regress on them (AWR), recomputed when stale.
-    let mut returns: Option<DatasetReturns> = None;
-    let mut wants_returns = sampling.rows().is_some();
+    let mut returns = RowReturns::new(&sampling);
     while step < t.steps {
         step += 1;
-        if wants_returns {
-            let stale = returns
-                .as_ref()
-                .is_none_or(|r| r.refresh_every.is_some_and(|every| (step - 1) % every == 0));
-            if stale {
-                returns = agent.dataset_returns(&ds).transpose()?;
-                wants_returns = returns.is_some();
-            }
-        }
+        returns.refresh(step, || agent.dataset_returns(&ds))?;
         sampling.draw(t.seed, step, &mut batch)?;
-        if let (Some(r), Some(rows)) = (&returns, sampling.rows()) {
-            let targets = batch.returns.get_or_insert_with(Vec::new);
-            targets.clear();
-            targets.extend(rows.iter().map(|&row| r.per_row[row as usize]));
-        }
+        returns.attach(&sampling, &mut batch);
         let metrics = agent.update(&batch)?;
         let last = step == t.steps || opts.stop_after == Some(step);
         let log_now = step % t.log_every == 0 || last;

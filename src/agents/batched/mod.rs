@@ -18,18 +18,21 @@
 //! Members must differ only in their seed (per-member learning rates would need per-member
 //! optimizer settings); [`build`] says so otherwise.
 
+pub mod awr;
+pub mod bc;
 pub mod iql;
 pub mod td3_bc;
 
 use super::registry::parse;
-use super::{Agent, AgentDims, Batch, Metrics};
+use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics};
+use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use std::path::{Path, PathBuf};
 
 /// Agent kinds with a batched form.
-pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME];
+pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME, bc::NAME, awr::NAME];
 
 /// E agents of one kind updated as one model.
 pub trait BatchedAgent: Send {
@@ -45,6 +48,13 @@ pub trait BatchedAgent: Send {
     /// Member `e` as a standalone agent: its weights, optimizer moments, step count and
     /// seed. This is what gets evaluated and checkpointed.
     fn member(&self, e: usize) -> Result<Box<dyn Agent>>;
+    /// Member `e`'s per-row regression targets over `ds` ([`Agent::dataset_returns`]).
+    fn member_returns(&self, e: usize, ds: &Dataset) -> Option<Result<DatasetReturns>> {
+        match self.member(e) {
+            Ok(m) => m.dataset_returns(ds),
+            Err(err) => Some(Err(err)),
+        }
+    }
 }
 
 fn unsupported(kind: &str) -> Error {
@@ -109,6 +119,8 @@ pub fn build(
     match kind {
         iql::NAME => build_as::<iql::BatchedIql>(configs, dims, norm, device),
         td3_bc::NAME => build_as::<td3_bc::BatchedTd3Bc>(configs, dims, norm, device),
+        bc::NAME => build_as::<bc::BatchedBc>(configs, dims, norm, device),
+        awr::NAME => build_as::<awr::BatchedAwr>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -118,6 +130,8 @@ pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn Bat
     match kind {
         iql::NAME => load_as::<iql::BatchedIql>(dirs, device),
         td3_bc::NAME => load_as::<td3_bc::BatchedTd3Bc>(dirs, device),
+        bc::NAME => load_as::<bc::BatchedBc>(dirs, device),
+        awr::NAME => load_as::<awr::BatchedAwr>(dirs, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -130,6 +144,8 @@ pub struct MemberBatch {
     pub next_obs: Tensor<3>,
     pub masks: Tensor<2>,
     pub goals: Option<Tensor<3>>,
+    /// `[E, B]` per-row regression targets ([`Batch::returns`]) when every batch has them.
+    pub returns: Option<Tensor<2>>,
 }
 
 impl MemberBatch {
@@ -164,6 +180,16 @@ impl MemberBatch {
                 });
             }
         }
+        let with_returns = batches.iter().filter(|x| x.returns.is_some()).count();
+        if with_returns != 0 && with_returns != members {
+            return Err(Error::AgentInput {
+                agent,
+                field: "returns",
+                expected: members,
+                got: with_returns,
+                what: "per-row returns in every member's batch or in none".into(),
+            });
+        }
         let e = members;
         let stack3 = |width: usize, rows: &dyn Fn(&Batch) -> Vec<f32>| -> Tensor<3> {
             let data: Vec<f32> = batches.iter().flat_map(rows).collect();
@@ -185,6 +211,8 @@ impl MemberBatch {
             rewards: stack2(&|x: &Batch| &x.rewards),
             next_obs: stack3(dims.obs_dim, &|x: &Batch| norm.obs.normalized(&x.next_obs)),
             masks: stack2(&|x: &Batch| &x.masks),
+            returns: (with_returns > 0)
+                .then(|| stack2(&|x: &Batch| x.returns.as_deref().expect("checked: all have"))),
             goals,
         })
     }
