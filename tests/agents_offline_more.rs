@@ -208,8 +208,8 @@ fn cql_logsumexp_penalty_matches_hand_numbers() {
     let q_rand = t3(&[0.5, 0.0], [2, 1, 1]);
     let q_cur = t3(&[1.5, 3.0], [2, 1, 1]);
     let q_next = t3(&[-1.0, 1.0], [2, 1, 1]);
-    let logp_cur = t2(&[-0.5], 1, 1);
-    let logp_next = t2(&[0.25], 1, 1);
+    let logp_cur = t3(&[-0.5], [1, 1, 1]);
+    let logp_next = t3(&[0.25], [1, 1, 1]);
     let log_u = 2.0 * 0.5f64.ln();
     let is = [
         lse(&[0.5 - log_u, -1.0 - 0.25, 1.5 + 0.5], 1.0),

@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng};
 use subgoal::agents::awr::AwrConfig;
 use subgoal::agents::batched::{self, BatchedAgent, iql::BatchedIql};
 use subgoal::agents::bc::{BcConfig, BcLoss};
+use subgoal::agents::cql::CqlConfig;
 use subgoal::agents::iql::{Iql, IqlConfig};
 use subgoal::agents::td3_bc::Td3BcConfig;
 use subgoal::agents::{Agent, AgentDims, Batch, registry};
@@ -67,6 +68,48 @@ fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
                 value: tiny(),
                 seed: s,
                 ..AwrConfig::default()
+            })
+            .unwrap()
+        }),
+        ("cql", |s| {
+            toml::Value::try_from(CqlConfig {
+                actor: tiny(),
+                critic: tiny(),
+                n_actions: 3,
+                seed: s,
+                ..CqlConfig::default()
+            })
+            .unwrap()
+        }),
+        // The other branches: α' by dual descent, the max backup, BC warm-up then the
+        // critic's actor loss, fixed α with the entropy backup, clipped gaps, raw (not
+        // importance-sampled) values.
+        ("cql", |s| {
+            toml::Value::try_from(CqlConfig {
+                actor: tiny(),
+                critic: tiny(),
+                n_actions: 2,
+                lagrange: true,
+                max_target_backup: true,
+                bc_steps: 3,
+                seed: s,
+                ..CqlConfig::antmaze()
+            })
+            .unwrap()
+        }),
+        ("cql", |s| {
+            toml::Value::try_from(CqlConfig {
+                actor: tiny(),
+                critic: tiny(),
+                n_actions: 2,
+                automatic_entropy_tuning: false,
+                alpha_multiplier: 0.2,
+                backup_entropy: true,
+                importance_sample: false,
+                clip_diff_min: Some(-1.0),
+                clip_diff_max: Some(1.0),
+                seed: s,
+                ..CqlConfig::default()
             })
             .unwrap()
         }),
@@ -145,13 +188,9 @@ fn probe(d: AgentDims) -> (Vec<f32>, Option<Vec<f32>>) {
 
 #[test]
 fn stacked_members_follow_separate_agents_with_the_same_seeds() {
-    for (kind, table) in cases() {
+    for (c, (kind, table)) in cases().into_iter().enumerate() {
         for d in [PLAIN, GOAL] {
-            let case = format!(
-                "{kind} {:?} goal_dim {}",
-                table(0).get("deterministic_actor"),
-                d.goal_dim
-            );
+            let case = format!("{kind} case {c} goal_dim {}", d.goal_dim);
             let seeds = [3u64, 5, 11];
             let norm = normalizer(&mut SmallRng::seed_from_u64(1), d);
             let mut alone = separate(kind, table, &seeds, d, &norm);
@@ -301,11 +340,11 @@ fn bad_members_and_batches_are_errors() {
     );
 
     let table = toml::Value::Table(Default::default());
-    let err = batched::build("cql", &[table], d, norm, &Device::flex())
+    let err = batched::build("bcq", &[table], d, norm, &Device::flex())
         .err()
         .unwrap();
     assert!(
-        err.to_string().contains("`cql`") && err.to_string().contains("iql"),
+        err.to_string().contains("`bcq`") && err.to_string().contains("iql"),
         "{err}"
     );
 }

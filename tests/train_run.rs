@@ -414,6 +414,7 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
         ("bc", ""),
         ("awr", ""),
         ("awr", "-bootstrap"),
+        ("cql", ""),
     ] {
         let mut cfg = experiment(&dir, kind, COLLECT, "", 20);
         let kind = format!("{kind}{variant}");
@@ -513,7 +514,7 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("no checkpoint"), "{e}");
-    let cql = experiment(&dir, "cql", COLLECT, "", 20);
-    let e = train_seeds(&opts(&cql, &dir.join("cql")), &seeds).unwrap_err();
+    let bcq = experiment(&dir, "bcq", COLLECT, "", 20);
+    let e = train_seeds(&opts(&bcq, &dir.join("bcq")), &seeds).unwrap_err();
     assert!(e.to_string().contains("no batched form"), "{e}");
 }

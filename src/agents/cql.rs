@@ -238,8 +238,13 @@ pub struct LogScalar {
 
 impl LogScalar {
     pub fn new(init: f32, device: &Device) -> Self {
+        Self::with_members(1, init, device)
+    }
+
+    /// One scalar per member of a batched agent: `[members]`.
+    pub fn with_members(members: usize, init: f32, device: &Device) -> Self {
         Self {
-            value: Param::from_data(TensorData::new(vec![init], [1]), device),
+            value: Param::from_data(TensorData::new(vec![init; members], [members]), device),
         }
     }
 
@@ -259,27 +264,36 @@ pub fn logsumexp_dim1(x: Tensor<3>, temperature: f64) -> Tensor<2> {
 
 /// The CQL(H) "ood" term per head and row, `[E, B]`, from Q values `[E, n, B]` of the random,
 /// current-policy and next-policy actions (all at s), the dataset Q `[E, B]`, and the policy
-/// log-densities `[n, B]` of the current and next actions. See the module docs for both forms.
+/// log-densities `[G, n, B]` of the current and next actions, for G groups of E / G
+/// consecutive heads (G = 1: one policy for every head; batched agents: one per member's
+/// twin). See the module docs for both forms.
 #[allow(clippy::too_many_arguments)]
 pub fn cql_ood(
     q_data: Tensor<2>,
     q_rand: Tensor<3>,
     q_cur: Tensor<3>,
-    logp_cur: Tensor<2>,
+    logp_cur: Tensor<3>,
     q_next: Tensor<3>,
-    logp_next: Tensor<2>,
+    logp_next: Tensor<3>,
     act_dim: usize,
     temperature: f64,
     importance_sample: bool,
 ) -> Tensor<2> {
     let [e, b] = q_data.dims();
-    let [n, _] = logp_cur.dims();
+    let [g, n, _] = logp_cur.dims();
+    // Each group's densities serve each of its heads: [G, n, B] → [E, n, B].
+    let per_head = |logp: Tensor<3>| {
+        logp.detach()
+            .unsqueeze_dim::<4>(1)
+            .expand([g, e / g, n, b])
+            .reshape([e, n, b])
+    };
     let parts = if importance_sample {
         let log_uniform = act_dim as f64 * 0.5f64.ln();
         vec![
             q_rand.sub_scalar(log_uniform),
-            q_next - logp_next.detach().reshape([1, n, b]),
-            q_cur - logp_cur.detach().reshape([1, n, b]),
+            q_next - per_head(logp_next),
+            q_cur - per_head(logp_cur),
         ]
     } else {
         vec![q_rand, q_data.reshape([e, 1, b]), q_next, q_cur]
@@ -312,23 +326,59 @@ fn tile(x: Tensor<2>, n: usize) -> Tensor<2> {
 
 /// The CQL agent.
 pub struct Cql {
-    config: CqlConfig,
+    pub(in crate::agents) config: CqlConfig,
+    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) norm: InputNormalizer,
+    pub(in crate::agents) inner: Device,
+    pub(in crate::agents) train: Device,
+    pub(in crate::agents) actor: Slot<GaussianPolicy>,
+    pub(in crate::agents) critic: Slot<QEnsemble>,
+    pub(in crate::agents) target_critic: Slot<QEnsemble>,
+    pub(in crate::agents) log_alpha: Slot<LogScalar>,
+    pub(in crate::agents) log_alpha_prime: Slot<LogScalar>,
+    pub(in crate::agents) actor_optim: Adam,
+    pub(in crate::agents) critic_optim: Adam,
+    pub(in crate::agents) alpha_optim: Adam,
+    pub(in crate::agents) alpha_prime_optim: Adam,
+    pub(in crate::agents) steps: u64,
+    pub(in crate::agents) rng: SmallRng,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+}
+
+/// The actor and the twin critics (2·`members` heads: member e's are 2e and 2e + 1) for
+/// `members` members (1: the single agent; more: `agents::batched::cql`), initialised from
+/// `rng` in that order.
+pub(in crate::agents) fn cql_networks(
+    config: &CqlConfig,
     dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
-    actor: Slot<GaussianPolicy>,
-    critic: Slot<QEnsemble>,
-    target_critic: Slot<QEnsemble>,
-    log_alpha: Slot<LogScalar>,
-    log_alpha_prime: Slot<LogScalar>,
-    actor_optim: Adam,
-    critic_optim: Adam,
-    alpha_optim: Adam,
-    alpha_prime_optim: Adam,
-    steps: u64,
-    rng: SmallRng,
-    act_rng: Mutex<SmallRng>,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> (GaussianPolicy, QEnsemble) {
+    let AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim,
+    } = dims;
+    let actor = GaussianPolicy::with_members(
+        members,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        &config.gaussian(),
+        device,
+        rng,
+    );
+    let critic = QEnsemble::new(
+        2 * members,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        &config.critic,
+        device,
+        rng,
+    );
+    (actor, critic)
 }
 
 impl Cql {
@@ -341,21 +391,13 @@ impl Cql {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let actor = GaussianPolicy::new(
-            obs_dim,
-            goal_dim,
-            act_dim,
-            &config.gaussian(),
+        let (actor, critic) = cql_networks(
+            &config,
+            dims,
+            1,
             &train,
-            &mut rng,
+            &mut SmallRng::seed_from_u64(config.seed),
         );
-        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
         Ok(Self {
             rng: update_rng(config.seed, 0),
             act_rng: act_rng(config.seed, 0),
@@ -511,9 +553,9 @@ impl Agent for Cql {
             qs.clone(),
             q_at(rand_actions),
             q_at(cur),
-            logp_cur.reshape([n, rows]),
+            logp_cur.reshape([1, n, rows]),
             q_at(next),
-            logp_next.reshape([n, rows]),
+            logp_next.reshape([1, n, rows]),
             act_dim,
             c.temperature,
             c.importance_sample,

@@ -213,42 +213,29 @@ impl GaussianPolicy {
         }
     }
 
-    /// Per-member log π(a|s, g): inputs `[E, B, ·]` → `[E, B]` (E = the ensemble size).
-    pub fn log_prob_members(
-        &self,
-        obs: Tensor<3>,
-        goal: Option<Tensor<3>>,
-        actions: Tensor<3>,
-    ) -> Tensor<2> {
-        let [e, b, a] = actions.dims();
+    /// [`GaussianPolicy::params`] of every member's rows, side by side: inputs `[E, B, ·]` →
+    /// mean and log-std `[E·B, act]` (member e's rows at e·B..(e+1)·B).
+    fn params_members(&self, obs: Tensor<3>, goal: Option<Tensor<3>>) -> GaussianParams {
+        let [e, b, _] = obs.dims();
+        let a = self.act_dim;
         let out = self.net.forward(net_input(obs, goal, None, self.goal_dim));
         let (raw_mean, log_std) = match &self.log_std {
             Some(p) => (out, p.val().reshape([e, 1, a]).expand([e, b, a])),
             None => (out.clone().narrow(2, 0, a), out.narrow(2, a, a)),
         };
-        // The per-row densities are those of `log_prob`, on the members' rows side by side.
         let flat = |t: Tensor<3>| t.reshape([e * b, a]);
-        let log_std = flat(log_std.clamp(LOG_STD_MIN, LOG_STD_MAX));
-        let lp = match self.squash {
-            Squash::TanhSample => {
-                let u = actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh();
-                tanh_gaussian_log_prob(flat(u), flat(raw_mean), log_std)
-            }
-            Squash::TanhMean => {
-                gaussian_log_prob(flat(actions), flat(activation::tanh(raw_mean)), log_std)
-            }
+        let mean = match self.squash {
+            Squash::TanhSample => flat(raw_mean),
+            Squash::TanhMean => activation::tanh(flat(raw_mean)),
         };
-        lp.reshape([e, b])
+        GaussianParams {
+            mean,
+            log_std: flat(log_std).clamp(LOG_STD_MIN, LOG_STD_MAX),
+        }
     }
 
-    /// log π(a|s, g) of given actions in [-1, 1]: `[B]`.
-    pub fn log_prob(
-        &self,
-        obs: Tensor<2>,
-        goal: Option<Tensor<2>>,
-        actions: Tensor<2>,
-    ) -> Tensor<1> {
-        let p = self.params(obs, goal);
+    /// log π(a) under `p` of actions in [-1, 1]: `[B]`.
+    fn log_prob_under(&self, p: GaussianParams, actions: Tensor<2>) -> Tensor<1> {
         match self.squash {
             Squash::TanhSample => {
                 let u = actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh();
@@ -258,14 +245,8 @@ impl GaussianPolicy {
         }
     }
 
-    /// Reparameterised sample from standard-normal `noise` `[B, act]`: (actions, log-probs).
-    pub fn sample(
-        &self,
-        obs: Tensor<2>,
-        goal: Option<Tensor<2>>,
-        noise: Tensor<2>,
-    ) -> (Tensor<2>, Tensor<1>) {
-        let p = self.params(obs, goal);
+    /// A reparameterised sample under `p` from standard-normal `noise`: (actions, log-probs).
+    fn sample_under(&self, p: GaussianParams, noise: Tensor<2>) -> (Tensor<2>, Tensor<1>) {
         let u = p.mean.clone() + noise * p.log_std.clone().exp();
         match self.squash {
             Squash::TanhSample => {
@@ -277,6 +258,53 @@ impl GaussianPolicy {
                 (u.clamp(-1.0, 1.0), log_prob)
             }
         }
+    }
+
+    /// Per-member log π(a|s, g): inputs `[E, B, ·]` → `[E, B]` (E = the ensemble size).
+    pub fn log_prob_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        actions: Tensor<3>,
+    ) -> Tensor<2> {
+        let [e, b, a] = actions.dims();
+        let p = self.params_members(obs, goal);
+        self.log_prob_under(p, actions.reshape([e * b, a]))
+            .reshape([e, b])
+    }
+
+    /// Per-member [`GaussianPolicy::sample`]: inputs and noise `[E, B, ·]` → actions
+    /// `[E, B, act]` and log-probs `[E, B]`.
+    pub fn sample_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        noise: Tensor<3>,
+    ) -> (Tensor<3>, Tensor<2>) {
+        let [e, b, a] = noise.dims();
+        let p = self.params_members(obs, goal);
+        let (actions, log_prob) = self.sample_under(p, noise.reshape([e * b, a]));
+        (actions.reshape([e, b, a]), log_prob.reshape([e, b]))
+    }
+
+    /// log π(a|s, g) of given actions in [-1, 1]: `[B]`.
+    pub fn log_prob(
+        &self,
+        obs: Tensor<2>,
+        goal: Option<Tensor<2>>,
+        actions: Tensor<2>,
+    ) -> Tensor<1> {
+        self.log_prob_under(self.params(obs, goal), actions)
+    }
+
+    /// Reparameterised sample from standard-normal `noise` `[B, act]`: (actions, log-probs).
+    pub fn sample(
+        &self,
+        obs: Tensor<2>,
+        goal: Option<Tensor<2>>,
+        noise: Tensor<2>,
+    ) -> (Tensor<2>, Tensor<1>) {
+        self.sample_under(self.params(obs, goal), noise)
     }
 
     /// The mode of the squashed distribution: tanh(μ) (TanhSample) or μ (TanhMean).

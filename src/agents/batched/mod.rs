@@ -20,6 +20,7 @@
 
 pub mod awr;
 pub mod bc;
+pub mod cql;
 pub mod iql;
 pub mod td3_bc;
 
@@ -27,12 +28,13 @@ use super::registry::parse;
 use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
+use crate::nn::adam::Adam;
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use std::path::{Path, PathBuf};
 
 /// Agent kinds with a batched form.
-pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME, bc::NAME, awr::NAME];
+pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME, bc::NAME, awr::NAME, cql::NAME];
 
 /// E agents of one kind updated as one model.
 pub trait BatchedAgent: Send {
@@ -121,6 +123,7 @@ pub fn build(
         td3_bc::NAME => build_as::<td3_bc::BatchedTd3Bc>(configs, dims, norm, device),
         bc::NAME => build_as::<bc::BatchedBc>(configs, dims, norm, device),
         awr::NAME => build_as::<awr::BatchedAwr>(configs, dims, norm, device),
+        cql::NAME => build_as::<cql::BatchedCql>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -132,6 +135,7 @@ pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn Bat
         td3_bc::NAME => load_as::<td3_bc::BatchedTd3Bc>(dirs, device),
         bc::NAME => load_as::<bc::BatchedBc>(dirs, device),
         awr::NAME => load_as::<awr::BatchedAwr>(dirs, device),
+        cql::NAME => load_as::<cql::BatchedCql>(dirs, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -264,6 +268,22 @@ pub(crate) fn check_stackable<C: PartialEq>(
         ));
     }
     Ok(())
+}
+
+/// One reference per member, e.g. to each member's critic for [`crate::nn::members::stack`].
+pub(crate) fn refs<'a, T, M: ?Sized>(items: &'a [T], pick: impl Fn(&'a T) -> &'a M) -> Vec<&'a M> {
+    items.iter().map(pick).collect()
+}
+
+/// The members' optimizers of one network stacked for the `stacked` network
+/// ([`Adam::stack`]); `pick` gives each member's optimizer and network.
+pub(crate) fn stack_adam<'a, T, M: burn::module::Module + 'a>(
+    items: &'a [T],
+    pick: impl Fn(&'a T) -> (&'a Adam, &'a M),
+    stacked: &M,
+    device: &Device,
+) -> Adam {
+    Adam::stack(&items.iter().map(pick).collect::<Vec<_>>(), stacked, device)
 }
 
 /// Errors unless `e` is a member index.

@@ -13,7 +13,9 @@
 //! and 2e+1 are member e's); the actor loss runs every head with frozen weights and keeps
 //! each member's first.
 
-use super::{BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, split_metrics};
+use super::{
+    BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, refs, split_metrics,
+};
 use crate::agents::td3::{Td3Core, td3_networks};
 use crate::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::agents::{
@@ -50,10 +52,6 @@ pub struct BatchedTd3Bc {
     actor_optim: Adam,
     critic_optim: Adam,
     steps: u64,
-}
-
-fn refs<'a, T, M>(items: &'a [T], pick: impl Fn(&'a T) -> &'a M) -> Vec<&'a M> {
-    items.iter().map(pick).collect()
 }
 
 impl BatchedTd3Bc {
