@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng};
 use subgoal::agents::awr::AwrConfig;
 use subgoal::agents::batched::{self, BatchedAgent, iql::BatchedIql};
 use subgoal::agents::bc::{BcConfig, BcLoss};
+use subgoal::agents::bcq::BcqConfig;
 use subgoal::agents::cql::CqlConfig;
 use subgoal::agents::iql::{Iql, IqlConfig};
 use subgoal::agents::td3_bc::Td3BcConfig;
@@ -110,6 +111,17 @@ fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
                 clip_diff_max: Some(1.0),
                 seed: s,
                 ..CqlConfig::default()
+            })
+            .unwrap()
+        }),
+        ("bcq", |s| {
+            toml::Value::try_from(BcqConfig {
+                actor: tiny(),
+                critic: tiny(),
+                vae: tiny(),
+                n_actions: 3,
+                seed: s,
+                ..BcqConfig::default()
             })
             .unwrap()
         }),
@@ -340,11 +352,11 @@ fn bad_members_and_batches_are_errors() {
     );
 
     let table = toml::Value::Table(Default::default());
-    let err = batched::build("bcq", &[table], d, norm, &Device::flex())
+    let err = batched::build("td3", &[table], d, norm, &Device::flex())
         .err()
         .unwrap();
     assert!(
-        err.to_string().contains("`bcq`") && err.to_string().contains("iql"),
+        err.to_string().contains("`td3`") && err.to_string().contains("iql"),
         "{err}"
     );
 }

@@ -415,6 +415,7 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
         ("awr", ""),
         ("awr", "-bootstrap"),
         ("cql", ""),
+        ("bcq", ""),
     ] {
         let mut cfg = experiment(&dir, kind, COLLECT, "", 20);
         let kind = format!("{kind}{variant}");
@@ -514,7 +515,7 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("no checkpoint"), "{e}");
-    let bcq = experiment(&dir, "bcq", COLLECT, "", 20);
-    let e = train_seeds(&opts(&bcq, &dir.join("bcq")), &seeds).unwrap_err();
+    let td3 = experiment(&dir, "td3", COLLECT, "", 20);
+    let e = train_seeds(&opts(&td3, &dir.join("td3")), &seeds).unwrap_err();
     assert!(e.to_string().contains("no batched form"), "{e}");
 }

@@ -20,7 +20,7 @@ use crate::nn::adam::Adam;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squash};
-use crate::nn::tensor2;
+use crate::nn::{mse_members, tensor2};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -94,11 +94,7 @@ impl BcPolicy {
     ) -> Tensor<1> {
         let [e, _, _] = actions.dims();
         match self {
-            Self::Deterministic(p) => (p.forward_members(obs, goal) - actions)
-                .square()
-                .mean_dim(2)
-                .mean_dim(1)
-                .reshape([e]),
+            Self::Deterministic(p) => mse_members(p.forward_members(obs, goal), actions),
             Self::Gaussian(p) => p
                 .log_prob_members(obs, goal, actions)
                 .mean_dim(1)

@@ -189,12 +189,25 @@ impl Perturbation {
         device: &Device,
         rng: &mut impl rand::Rng,
     ) -> Self {
+        Self::with_members(1, obs_dim, goal_dim, act_dim, config, device, rng)
+    }
+
+    /// `members` independent perturbation networks (batched agents, one per member).
+    pub fn with_members(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl rand::Rng,
+    ) -> Self {
         Self {
             net: Mlp::new(
                 obs_dim + goal_dim + act_dim,
                 act_dim,
                 config,
-                1,
+                members,
                 device,
                 rng,
             ),
@@ -202,6 +215,19 @@ impl Perturbation {
             goal_dim,
             act_dim,
         }
+    }
+
+    /// Per member: inputs `[E, B, ·]` → perturbed actions `[E, B, act]` in [-1, 1].
+    pub fn forward_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        act: Tensor<3>,
+        phi: f64,
+    ) -> Tensor<3> {
+        let x = net_input(obs, goal, Some(act.clone()), self.goal_dim);
+        let xi = activation::tanh(self.net.forward(x));
+        (act + xi.mul_scalar(phi)).clamp(-1.0, 1.0)
     }
 
     /// `[B, obs]`, `[B, goal]`, `[B, act]` → perturbed actions `[B, act]` in [-1, 1].
@@ -212,49 +238,104 @@ impl Perturbation {
         act: Tensor<2>,
         phi: f64,
     ) -> Tensor<2> {
-        let xi = activation::tanh(self.net.forward2(net_input(
-            obs,
-            goal,
-            Some(act.clone()),
-            self.goal_dim,
-        )));
-        (act + xi.mul_scalar(phi)).clamp(-1.0, 1.0)
+        let one = |x: Tensor<2>| x.unsqueeze::<3>();
+        self.forward_members(one(obs), goal.map(one), one(act), phi)
+            .squeeze_dim::<2>(0)
     }
 }
 
 /// λ·min_j Q_j + (1 − λ)·max_j Q_j over the heads of `[E, B]` → `[B]`.
 pub fn soft_clipped_q(qs: Tensor<2>, lambda: f64) -> Tensor<1> {
     let [_, b] = qs.dims();
-    let lo = qs.clone().min_dim(0).reshape([b]);
-    let hi = qs.max_dim(0).reshape([b]);
+    soft_clipped_q_groups(qs.unsqueeze::<3>(), lambda).reshape([b])
+}
+
+/// [`soft_clipped_q`] per group of heads (each batched member's twin): `[G, H, B]` → `[G, B]`.
+pub fn soft_clipped_q_groups(qs: Tensor<3>, lambda: f64) -> Tensor<2> {
+    let [g, _, b] = qs.dims();
+    let lo = qs.clone().min_dim(1).reshape([g, b]);
+    let hi = qs.max_dim(1).reshape([g, b]);
     lo.mul_scalar(lambda) + hi.mul_scalar(1.0 - lambda)
 }
 
 /// Each row repeated n times in place: `[B, D]` → `[B·n, D]`, rows i·n .. i·n + n being row i.
 fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
     let [b, d] = x.dims();
-    x.reshape([b, 1, d]).repeat_dim(1, n).reshape([b * n, d])
+    repeat_rows_members(x.unsqueeze::<3>(), n).reshape([b * n, d])
+}
+
+/// [`repeat_rows`] within each member: `[E, B, D]` → `[E, B·n, D]`.
+pub(in crate::agents) fn repeat_rows_members(x: Tensor<3>, n: usize) -> Tensor<3> {
+    let [e, b, d] = x.dims();
+    x.reshape([e, b, 1, d])
+        .repeat_dim(2, n)
+        .reshape([e, b * n, d])
+}
+
+/// The VAE, the perturbation network and the twin critics (2·`members` heads) for `members`
+/// members (1: the single agent; more: `agents::batched::bcq`), initialised from `rng` in
+/// the order the single agent always used.
+pub(in crate::agents) fn bcq_networks(
+    config: &BcqConfig,
+    dims: AgentDims,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> (Perturbation, QEnsemble, ConditionalVae) {
+    let AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim,
+    } = dims;
+    let m = members;
+    let actor =
+        Perturbation::with_members(m, obs_dim, goal_dim, act_dim, &config.actor, device, rng);
+    let critic = QEnsemble::new(
+        2 * m,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        &config.critic,
+        device,
+        rng,
+    );
+    let vae = ConditionalVae::with_members(
+        m,
+        obs_dim,
+        goal_dim,
+        act_dim,
+        latent_dim(config, dims),
+        &config.vae,
+        device,
+        rng,
+    );
+    (actor, critic, vae)
+}
+
+/// The VAE's latent width: `latent_dim`, or 2·act_dim as in the authors' code.
+fn latent_dim(config: &BcqConfig, dims: AgentDims) -> usize {
+    config.latent_dim.unwrap_or(2 * dims.act_dim)
 }
 
 /// The BCQ agent.
 pub struct Bcq {
-    config: BcqConfig,
-    dims: AgentDims,
-    latent_dim: usize,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
-    actor: Slot<Perturbation>,
-    target_actor: Slot<Perturbation>,
-    critic: Slot<QEnsemble>,
-    target_critic: Slot<QEnsemble>,
-    vae: Slot<ConditionalVae>,
-    actor_optim: Adam,
-    critic_optim: Adam,
-    vae_optim: Adam,
-    steps: u64,
-    rng: SmallRng,
-    act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) config: BcqConfig,
+    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) latent_dim: usize,
+    pub(in crate::agents) norm: InputNormalizer,
+    pub(in crate::agents) inner: Device,
+    pub(in crate::agents) train: Device,
+    pub(in crate::agents) actor: Slot<Perturbation>,
+    pub(in crate::agents) target_actor: Slot<Perturbation>,
+    pub(in crate::agents) critic: Slot<QEnsemble>,
+    pub(in crate::agents) target_critic: Slot<QEnsemble>,
+    pub(in crate::agents) vae: Slot<ConditionalVae>,
+    pub(in crate::agents) actor_optim: Adam,
+    pub(in crate::agents) critic_optim: Adam,
+    pub(in crate::agents) vae_optim: Adam,
+    pub(in crate::agents) steps: u64,
+    pub(in crate::agents) rng: SmallRng,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
 const FIXED_STREAM: u64 = 0x2545_f491_4f6c_dd1d;
@@ -269,24 +350,14 @@ impl Bcq {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim,
-        } = dims;
-        let latent_dim = config.latent_dim.unwrap_or(2 * act_dim);
-        let actor = Perturbation::new(obs_dim, goal_dim, act_dim, &config.actor, &train, &mut rng);
-        let critic = QEnsemble::twin(obs_dim, goal_dim, act_dim, &config.critic, &train, &mut rng);
-        let vae = ConditionalVae::new(
-            obs_dim,
-            goal_dim,
-            act_dim,
-            latent_dim,
-            &config.vae,
+        let (actor, critic, vae) = bcq_networks(
+            &config,
+            dims,
+            1,
             &train,
-            &mut rng,
+            &mut SmallRng::seed_from_u64(config.seed),
         );
+        let latent_dim = latent_dim(&config, dims);
         Ok(Self {
             rng: update_rng(config.seed, 0),
             act_rng: act_rng(config.seed, 0),

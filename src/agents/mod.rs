@@ -461,6 +461,18 @@ pub fn ensemble_mse(qs: Tensor<2>, target: Tensor<1>) -> Tensor<1> {
         .div_scalar(b as f64)
 }
 
+/// [`ensemble_mse`] per group of heads (batched agents: each member's twin): `qs`
+/// `[G, H, B]` against `target` `[G, B]` → `[G]`.
+pub fn ensemble_mse_groups(qs: Tensor<3>, target: Tensor<2>) -> Tensor<1> {
+    let [g, _, b] = qs.dims();
+    (qs - target.unsqueeze_dim::<3>(1))
+        .square()
+        .sum_dim(2)
+        .sum_dim(1)
+        .reshape([g])
+        .div_scalar(b as f64)
+}
+
 /// Mean over every element of (a − b)²: PyTorch's `F.mse_loss`.
 pub fn mse(a: Tensor<2>, b: Tensor<2>) -> Tensor<1> {
     (a - b).square().mean()

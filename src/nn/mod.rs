@@ -25,6 +25,13 @@ pub mod vae;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
+/// Mean squared error of each member's rows (PyTorch's `F.mse_loss` per member):
+/// `[E, B, D]`, `[E, B, D]` → `[E]`.
+pub fn mse_members(a: Tensor<3>, b: Tensor<3>) -> Tensor<1> {
+    let [e, _, _] = a.dims();
+    (a - b).square().mean_dim(2).mean_dim(1).reshape([e])
+}
+
 /// `[obs | goal | act]` along the feature (last) axis, for `[B, ·]` inputs or `[E, B, ·]`
 /// per-member ones. A network built with `goal_dim > 0` must be given a goal, and one built
 /// without must not: either mistake would silently shift every later feature, so it panics

@@ -8,7 +8,7 @@
 //! (means over rows and dimensions; kl_weight 0.5 in BCQ).
 
 use super::mlp::{Mlp, MlpConfig};
-use super::net_input;
+use super::{mse_members, net_input};
 use burn::module::Module;
 use burn::tensor::activation;
 use burn::tensor::{Device, Tensor};
@@ -28,11 +28,20 @@ pub struct ConditionalVae {
     pub latent_dim: usize,
 }
 
-/// One pass through encoder and decoder.
-pub struct VaeOutput {
-    pub recon: Tensor<2>,
-    pub mean: Tensor<2>,
-    pub log_std: Tensor<2>,
+/// One pass through encoder and decoder: `[B, ·]` (D = 2) or per member `[E, B, ·]` (D = 3).
+pub struct VaeOutput<const D: usize> {
+    pub recon: Tensor<D>,
+    pub mean: Tensor<D>,
+    pub log_std: Tensor<D>,
+}
+
+/// `[B, ·]` → `[1, B, ·]`, the single network's rows as one member's.
+fn one(x: Tensor<2>) -> Tensor<3> {
+    x.unsqueeze::<3>()
+}
+
+fn unone(x: Tensor<3>) -> Tensor<2> {
+    x.squeeze_dim::<2>(0)
 }
 
 impl ConditionalVae {
@@ -46,11 +55,28 @@ impl ConditionalVae {
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
+        Self::with_members(
+            1, obs_dim, goal_dim, act_dim, latent_dim, config, device, rng,
+        )
+    }
+
+    /// `members` independent VAEs (batched agents, one per member).
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_members(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        latent_dim: usize,
+        config: &MlpConfig,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
         let encoder = Mlp::new(
             obs_dim + goal_dim + act_dim,
             2 * latent_dim,
             config,
-            1,
+            members,
             device,
             rng,
         );
@@ -58,7 +84,7 @@ impl ConditionalVae {
             obs_dim + goal_dim + latent_dim,
             act_dim,
             config,
-            1,
+            members,
             device,
             rng,
         );
@@ -72,6 +98,54 @@ impl ConditionalVae {
         }
     }
 
+    /// Per member (μ, clamped log σ), both `[E, B, latent]`, from inputs `[E, B, ·]`.
+    pub fn encode_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        act: Tensor<3>,
+    ) -> (Tensor<3>, Tensor<3>) {
+        let out = self
+            .encoder
+            .forward(net_input(obs, goal, Some(act), self.goal_dim));
+        let l = self.latent_dim;
+        (
+            out.clone().narrow(2, 0, l),
+            out.narrow(2, l, l).clamp(LOG_STD_MIN, LOG_STD_MAX),
+        )
+    }
+
+    /// Per member actions `[E, B, act]` in [-1, 1] for latents `z` `[E, B, latent]`.
+    pub fn decode_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        z: Tensor<3>,
+    ) -> Tensor<3> {
+        activation::tanh(
+            self.decoder
+                .forward(net_input(obs, goal, Some(z), self.goal_dim)),
+        )
+    }
+
+    /// Per member: encode, reparameterise with standard-normal `noise` `[E, B, latent]`,
+    /// decode.
+    pub fn forward_members(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        act: Tensor<3>,
+        noise: Tensor<3>,
+    ) -> VaeOutput<3> {
+        let (mean, log_std) = self.encode_members(obs.clone(), goal.clone(), act);
+        let z = mean.clone() + noise * log_std.clone().exp();
+        VaeOutput {
+            recon: self.decode_members(obs, goal, z),
+            mean,
+            log_std,
+        }
+    }
+
     /// (μ, clamped log σ), both `[B, latent]`.
     pub fn encode(
         &self,
@@ -79,22 +153,13 @@ impl ConditionalVae {
         goal: Option<Tensor<2>>,
         act: Tensor<2>,
     ) -> (Tensor<2>, Tensor<2>) {
-        let out = self
-            .encoder
-            .forward2(net_input(obs, goal, Some(act), self.goal_dim));
-        let l = self.latent_dim;
-        (
-            out.clone().narrow(1, 0, l),
-            out.narrow(1, l, l).clamp(LOG_STD_MIN, LOG_STD_MAX),
-        )
+        let (mean, log_std) = self.encode_members(one(obs), goal.map(one), one(act));
+        (unone(mean), unone(log_std))
     }
 
     /// Actions `[B, act]` in [-1, 1] for latents `z` `[B, latent]`.
     pub fn decode(&self, obs: Tensor<2>, goal: Option<Tensor<2>>, z: Tensor<2>) -> Tensor<2> {
-        activation::tanh(
-            self.decoder
-                .forward2(net_input(obs, goal, Some(z), self.goal_dim)),
-        )
+        unone(self.decode_members(one(obs), goal.map(one), one(z)))
     }
 
     /// Encode, reparameterise with standard-normal `noise` `[B, latent]`, decode.
@@ -104,22 +169,29 @@ impl ConditionalVae {
         goal: Option<Tensor<2>>,
         act: Tensor<2>,
         noise: Tensor<2>,
-    ) -> VaeOutput {
-        let (mean, log_std) = self.encode(obs.clone(), goal.clone(), act);
-        let z = mean.clone() + noise * log_std.clone().exp();
+    ) -> VaeOutput<2> {
+        let out = self.forward_members(one(obs), goal.map(one), one(act), one(noise));
         VaeOutput {
-            recon: self.decode(obs, goal, z),
-            mean,
-            log_std,
+            recon: unone(out.recon),
+            mean: unone(out.mean),
+            log_std: unone(out.log_std),
         }
     }
 }
 
 /// KL(N(μ, σ) ‖ N(0, 1)) as BCQ writes it: −½·mean(1 + log σ² − μ² − σ²) → `[1]`.
 pub fn vae_kl(mean: Tensor<2>, log_std: Tensor<2>) -> Tensor<1> {
+    vae_kl_members(one(mean), one(log_std))
+}
+
+/// [`vae_kl`] of each member's rows: `[E, B, latent]` → `[E]`.
+pub fn vae_kl_members(mean: Tensor<3>, log_std: Tensor<3>) -> Tensor<1> {
+    let [e, _, _] = mean.dims();
     let log_var = log_std.mul_scalar(2.0);
     (log_var.clone().add_scalar(1.0) - mean.square() - log_var.exp())
-        .mean()
+        .mean_dim(2)
+        .mean_dim(1)
+        .reshape([e])
         .mul_scalar(-0.5)
 }
 
@@ -131,5 +203,16 @@ pub fn vae_loss(
     log_std: Tensor<2>,
     kl_weight: f64,
 ) -> Tensor<1> {
-    (recon - actions).square().mean() + vae_kl(mean, log_std).mul_scalar(kl_weight)
+    vae_loss_members(one(recon), one(actions), one(mean), one(log_std), kl_weight)
+}
+
+/// [`vae_loss`] of each member's rows: `[E, B, ·]` → `[E]`.
+pub fn vae_loss_members(
+    recon: Tensor<3>,
+    actions: Tensor<3>,
+    mean: Tensor<3>,
+    log_std: Tensor<3>,
+    kl_weight: f64,
+) -> Tensor<1> {
+    mse_members(recon, actions) + vae_kl_members(mean, log_std).mul_scalar(kl_weight)
 }

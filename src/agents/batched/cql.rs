@@ -15,7 +15,9 @@ use super::{
     stack_adam,
 };
 use crate::agents::cql::{Cql, CqlConfig, LogScalar, cql_gap, cql_networks, cql_ood};
-use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng, normal_noise, update_rng};
+use crate::agents::{
+    Agent, AgentDims, Batch, Metrics, Slot, act_rng, ensemble_mse_groups, normal_noise, update_rng,
+};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
@@ -297,12 +299,7 @@ impl BatchedAgent for BatchedCql {
             .critic
             .forward_groups(b.obs.clone(), goals(), b.actions.clone());
         // Σ_i mean_B (Q_i − y)² per member.
-        let td_loss = (qs.clone() - y.unsqueeze_dim::<3>(1))
-            .square()
-            .sum_dim(2)
-            .sum_dim(1)
-            .reshape([e])
-            .div_scalar(rows as f64);
+        let td_loss = ensemble_mse_groups(qs.clone(), y);
 
         // CQL(H) regulariser over the 2E heads.
         let heads = 2 * e;

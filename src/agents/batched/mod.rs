@@ -20,6 +20,7 @@
 
 pub mod awr;
 pub mod bc;
+pub mod bcq;
 pub mod cql;
 pub mod iql;
 pub mod td3_bc;
@@ -34,7 +35,14 @@ use burn::tensor::{Device, Tensor, TensorData};
 use std::path::{Path, PathBuf};
 
 /// Agent kinds with a batched form.
-pub const KINDS: &[&str] = &[iql::NAME, td3_bc::NAME, bc::NAME, awr::NAME, cql::NAME];
+pub const KINDS: &[&str] = &[
+    iql::NAME,
+    td3_bc::NAME,
+    bc::NAME,
+    awr::NAME,
+    cql::NAME,
+    bcq::NAME,
+];
 
 /// E agents of one kind updated as one model.
 pub trait BatchedAgent: Send {
@@ -124,6 +132,7 @@ pub fn build(
         bc::NAME => build_as::<bc::BatchedBc>(configs, dims, norm, device),
         awr::NAME => build_as::<awr::BatchedAwr>(configs, dims, norm, device),
         cql::NAME => build_as::<cql::BatchedCql>(configs, dims, norm, device),
+        bcq::NAME => build_as::<bcq::BatchedBcq>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -136,6 +145,7 @@ pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn Bat
         bc::NAME => load_as::<bc::BatchedBc>(dirs, device),
         awr::NAME => load_as::<awr::BatchedAwr>(dirs, device),
         cql::NAME => load_as::<cql::BatchedCql>(dirs, device),
+        bcq::NAME => load_as::<bcq::BatchedBcq>(dirs, device),
         _ => Err(unsupported(kind)),
     }
 }

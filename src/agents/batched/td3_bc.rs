@@ -19,13 +19,15 @@ use super::{
 use crate::agents::td3::{Td3Core, td3_networks};
 use crate::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::agents::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches, normal_noise, update_rng,
+    Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches, ensemble_mse_groups, normal_noise,
+    update_rng,
 };
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
 use crate::nn::members::{member, stack};
 use crate::nn::mlp::Params;
+use crate::nn::mse_members;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::DeterministicPolicy;
 use crate::nn::polyak::{polyak_update, target_copy};
@@ -236,12 +238,7 @@ impl BatchedAgent for BatchedTd3Bc {
                     || critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone()),
                 );
                 // Per member: Σ_i mean_B (Q_i − y)² (TD3 sums its twin's losses).
-                let per_member = (qs.clone() - y.unsqueeze_dim::<3>(1))
-                    .square()
-                    .sum_dim(2)
-                    .sum_dim(1)
-                    .reshape([e])
-                    .div_scalar(rows as f64);
+                let per_member = ensemble_mse_groups(qs.clone(), y);
                 let mut grads = per_member.clone().sum().backward();
                 let g = GradientsParams::from_module(&mut grads, &**critic);
                 drop(grads);
@@ -275,11 +272,7 @@ impl BatchedAgent for BatchedTd3Bc {
                         .detach()
                         .recip()
                         .mul_scalar(alpha);
-                    let bc = (pi - b.actions.clone())
-                        .square()
-                        .mean_dim(2)
-                        .mean_dim(1)
-                        .reshape([e]);
+                    let bc = mse_members(pi, b.actions.clone());
                     let q_mean = q1.mean_dim(1).reshape([e]);
                     let loss = bc.clone() - q_mean.clone() * lambda.reshape([e]);
                     let mut grads = loss.clone().sum().backward();
