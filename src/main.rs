@@ -123,6 +123,20 @@ enum Command {
         #[command(subcommand)]
         command: SweepCommand,
     },
+    /// One series of several runs on one chart (e.g. TD3 against HIRO), with each run's last
+    /// and best value.
+    Compare {
+        /// A run folder, as NAME=DIR (the legend's name) or DIR; repeat per run.
+        #[arg(long = "run", required = true)]
+        runs: Vec<String>,
+        /// The series: a PNG name in RUN/plots/ (eval_return_mean, reward_per_episode,
+        /// episode_return, train_<metric>, ...).
+        #[arg(long, default_value = "eval_return_mean")]
+        series: String,
+        /// The chart (PNG).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Evaluate a run's checkpoint; prints a table and JSON.
     Eval {
         /// Run folder written by `subgoal train`.
@@ -347,6 +361,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     println!("plot: {}", p.display());
                 }
             }
+        }
+        Command::Compare { runs, series, out } => {
+            use subgoal::train::compare::{compare, parse_run};
+            let runs: Vec<_> = runs.iter().map(|r| parse_run(r)).collect();
+            let c = compare(&runs, &series, &out)?;
+            print!("{}", c.table().render());
+            println!("chart: {}", c.chart.display());
         }
         Command::Eval {
             run,

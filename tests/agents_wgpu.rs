@@ -124,12 +124,11 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
     }
 }
 
-/// The batched E-member model (`agents::batched`) runs on wgpu and follows the CPU's: two
-/// IQL members built from the same seeds, updated on the same batches.
+/// The batched E-member model (`agents::batched`) of every offline agent runs on wgpu and
+/// follows the CPU's: two members built from the same seeds, updated on the same batches.
 #[test]
 fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
-    use subgoal::agents::batched::BatchedAgent;
-    use subgoal::agents::batched::iql::BatchedIql;
+    use subgoal::agents::batched::{self, BatchedAgent};
     let wgpu = match resolve_device(DeviceChoice::Wgpu) {
         Ok(w) => w,
         Err(e) => {
@@ -141,54 +140,61 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
         println!("training on the software adapter skipped (set SUBGOAL_WGPU_TRAIN=1 to run it)");
         return;
     }
-    let net = MlpConfig::new(&[8, 8]);
-    let stack = |device: &Device| {
-        let members = [3u64, 4]
-            .iter()
-            .map(|&seed| {
-                let config = IqlConfig {
-                    actor: net.clone(),
-                    critic: net.clone(),
-                    value: net.clone(),
-                    seed,
-                    ..IqlConfig::default()
-                };
-                Iql::new(config, DIMS, InputNormalizer::identity(4, 2), device).unwrap()
-            })
-            .collect();
-        BatchedIql::stack(members).unwrap()
-    };
-    let (mut cpu, mut gpu) = (stack(&Device::flex()), stack(&wgpu.device));
-    let mut rng = SmallRng::seed_from_u64(5);
-    for _ in 0..3 {
-        let batches: Vec<Batch> = (0..2).map(|_| batch(&mut rng, 8)).collect();
-        let (mc, mg) = (cpu.update(&batches).unwrap(), gpu.update(&batches).unwrap());
-        for (e, (c, g)) in mc.into_iter().zip(mg).enumerate() {
-            let (c, g) = (c.read().unwrap(), g.read().unwrap());
-            for ((name, x), (_, y)) in c.0.iter().zip(&g.0) {
-                assert!(
-                    y.is_finite() && (x - y).abs() < 1e-3 * (1.0 + x.abs()),
-                    "member {e} {name}: cpu {x} vs wgpu {y}"
-                );
+    let net = toml::Value::try_from(MlpConfig::new(&[8, 8])).unwrap();
+    for kind in batched::KINDS {
+        // Every network of the agent 8×8 (each agent reads only its own keys).
+        let nets: &[&str] = match *kind {
+            "iql" => &["actor", "critic", "value"],
+            "td3_bc" | "cql" => &["actor", "critic"],
+            "bc" => &["actor"],
+            "awr" => &["actor", "value"],
+            "bcq" => &["actor", "critic", "vae"],
+            other => panic!("a batched kind this test does not know: {other}"),
+        };
+        let table = |seed: u64| {
+            let mut t = toml::Table::new();
+            t.insert("seed".into(), toml::Value::Integer(seed as i64));
+            for n in nets {
+                t.insert((*n).into(), net.clone());
+            }
+            toml::Value::Table(t)
+        };
+        let stack = |device: &Device| {
+            let tables = [table(3), table(4)];
+            batched::build(kind, &tables, DIMS, InputNormalizer::identity(4, 2), device).unwrap()
+        };
+        let (mut cpu, mut gpu) = (stack(&Device::flex()), stack(&wgpu.device));
+        let mut rng = SmallRng::seed_from_u64(5);
+        for _ in 0..3 {
+            let batches: Vec<Batch> = (0..2).map(|_| batch(&mut rng, 8)).collect();
+            let (mc, mg) = (cpu.update(&batches).unwrap(), gpu.update(&batches).unwrap());
+            for (e, (c, g)) in mc.into_iter().zip(mg).enumerate() {
+                let (c, g) = (c.read().unwrap(), g.read().unwrap());
+                for ((name, x), (_, y)) in c.0.iter().zip(&g.0) {
+                    assert!(
+                        y.is_finite() && (x - y).abs() < 1e-3 * (1.0 + x.abs()),
+                        "{kind} member {e} {name}: cpu {x} vs wgpu {y}"
+                    );
+                }
             }
         }
-    }
-    let obs: Vec<f32> = (0..3 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let goals: Vec<f32> = (0..3 * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
-    for e in 0..2 {
-        let a = cpu
-            .member(e)
-            .unwrap()
-            .act(&obs, Some(&goals), true)
-            .unwrap();
-        let b = gpu
-            .member(e)
-            .unwrap()
-            .act(&obs, Some(&goals), true)
-            .unwrap();
-        assert!(
-            a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3),
-            "member {e}: cpu {a:?} vs wgpu {b:?}"
-        );
+        let obs: Vec<f32> = (0..3 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let goals: Vec<f32> = (0..3 * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for e in 0..2 {
+            let a = cpu
+                .member(e)
+                .unwrap()
+                .act(&obs, Some(&goals), true)
+                .unwrap();
+            let b = gpu
+                .member(e)
+                .unwrap()
+                .act(&obs, Some(&goals), true)
+                .unwrap();
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3),
+                "{kind} member {e}: cpu {a:?} vs wgpu {b:?}"
+            );
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! Reporting: plain-text tables and raster pictures written atomically.
 
 pub mod canvas;
+pub mod font;
 pub mod plot;
 pub mod table;
 

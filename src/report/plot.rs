@@ -1,19 +1,33 @@
-//! Training-curve pictures on the [`Canvas`]: one line chart per series, no text (the machine
-//! has no fonts). Axes carry five evenly spaced tick marks; the data ranges behind them are
-//! returned (and written by the trainer next to each PNG) so the ticks can be read.
+//! Line charts on the [`Canvas`]: a title, five labelled ticks per axis, one line per series
+//! and a legend when there are several (`subgoal compare` overlays runs). Text uses the
+//! built-in bitmap font (`font.rs`); the data ranges behind the ticks are also returned (and
+//! written by the trainer next to each PNG) for exact values.
 
 use super::canvas::{Canvas, Rgb};
+use super::font::{text_height, text_width};
 use crate::error::Result;
 use serde::Serialize;
 use std::path::Path;
 
 const WIDTH: usize = 640;
 const HEIGHT: usize = 400;
-const MARGIN: f64 = 40.0;
+/// Plot area insets: room for the y tick labels on the left, the title on top.
+const LEFT: f64 = 76.0;
+const RIGHT: f64 = 20.0;
+const TOP: f64 = 34.0;
+const BOTTOM: f64 = 34.0;
+const TEXT_SCALE: i64 = 2;
 const BACKGROUND: Rgb = [255, 255, 255];
 const AXIS: Rgb = [40, 40, 40];
 const GRID: Rgb = [225, 225, 225];
-const LINE: Rgb = [31, 119, 180];
+/// Series colours in order (matplotlib's first five).
+pub const PALETTE: [Rgb; 5] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+];
 pub const TICKS: usize = 5;
 
 /// The data range a chart spans (ticks at even fractions of it).
@@ -25,19 +39,55 @@ pub struct ChartRange {
     pub y_max: f64,
 }
 
-/// Draws `points` (x, y) as a line chart; non-finite points are skipped. `None` if there is
-/// nothing finite to draw.
-pub fn line_chart(points: &[(f64, f64)]) -> Option<(Canvas, ChartRange)> {
-    let pts: Vec<(f64, f64)> = points
+/// One line of a chart; non-finite points are skipped.
+pub struct Series<'a> {
+    pub name: &'a str,
+    pub points: &'a [(f64, f64)],
+}
+
+/// A tick value as short text: `k`/`M` suffixes for large magnitudes, and as many decimals as
+/// the tick spacing `step` needs to tell neighbouring ticks apart.
+pub fn tick_label(value: f64, step: f64) -> String {
+    let (scaled, step, suffix) = match value.abs().max(step.abs()) {
+        m if m >= 1e6 => (value / 1e6, step / 1e6, "M"),
+        m if m >= 1e4 => (value / 1e3, step / 1e3, "k"),
+        _ => (value, step, ""),
+    };
+    let decimals = if step > 0.0 && step < 1.0 {
+        (-step.log10()).ceil().clamp(0.0, 4.0) as usize
+    } else {
+        0
+    };
+    let text = format!("{scaled:.decimals$}");
+    // "-0" reads as a different number from its neighbours' "0".
+    let text = if text
+        .trim_start_matches('-')
+        .chars()
+        .all(|c| c == '0' || c == '.')
+    {
+        text.trim_start_matches('-').to_string()
+    } else {
+        text
+    };
+    format!("{text}{suffix}")
+}
+
+/// Draws the series under `title`. `None` if no series has a finite point.
+pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)> {
+    let finite: Vec<Vec<(f64, f64)>> = series
         .iter()
-        .copied()
-        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .map(|s| {
+            s.points
+                .iter()
+                .copied()
+                .filter(|(x, y)| x.is_finite() && y.is_finite())
+                .collect()
+        })
         .collect();
-    if pts.is_empty() {
-        return None;
-    }
+    let all = || finite.iter().flatten();
+    all().next()?;
     let fold = |f: fn(f64, f64) -> f64, init: f64, pick: fn(&(f64, f64)) -> f64| {
-        pts.iter().map(pick).fold(init, f)
+        all().map(pick).fold(init, f)
     };
     let mut r = ChartRange {
         x_min: fold(f64::min, f64::INFINITY, |p| p.0),
@@ -55,9 +105,14 @@ pub fn line_chart(points: &[(f64, f64)]) -> Option<(Canvas, ChartRange)> {
     }
     let mut c = Canvas::new(WIDTH, HEIGHT, BACKGROUND);
     let (w, h) = (WIDTH as f64, HEIGHT as f64);
-    let (x0, x1, y0, y1) = (MARGIN, w - MARGIN / 2.0, h - MARGIN, MARGIN / 2.0);
+    let (x0, x1, y0, y1) = (LEFT, w - RIGHT, h - BOTTOM, TOP);
     let px = |x: f64| x0 + (x - r.x_min) / (r.x_max - r.x_min) * (x1 - x0);
     let py = |y: f64| y0 + (y - r.y_min) / (r.y_max - r.y_min) * (y1 - y0);
+    let s = TEXT_SCALE;
+    let (x_step, y_step) = (
+        (r.x_max - r.x_min) / (TICKS - 1) as f64,
+        (r.y_max - r.y_min) / (TICKS - 1) as f64,
+    );
     for k in 0..TICKS {
         let f = k as f64 / (TICKS - 1) as f64;
         let (gx, gy) = (x0 + f * (x1 - x0), y0 + f * (y1 - y0));
@@ -65,26 +120,84 @@ pub fn line_chart(points: &[(f64, f64)]) -> Option<(Canvas, ChartRange)> {
         c.line((x0, gy), (x1, gy), 1.0, GRID);
         c.line((gx, y0), (gx, y0 + 6.0), 2.0, AXIS);
         c.line((x0 - 6.0, gy), (x0, gy), 2.0, AXIS);
+        let xl = tick_label(r.x_min + f * (r.x_max - r.x_min), x_step);
+        let xw = text_width(&xl, s);
+        // The last label ends at the plot's right edge rather than past the canvas.
+        let left = (gx as i64 - xw / 2).min(WIDTH as i64 - 2 - xw);
+        c.text(left, y0 as i64 + 9, &xl, s, AXIS);
+        let yl = tick_label(r.y_min + f * (r.y_max - r.y_min), y_step);
+        let yw = text_width(&yl, s);
+        c.text(
+            x0 as i64 - 10 - yw,
+            gy as i64 - text_height(s) / 2,
+            &yl,
+            s,
+            AXIS,
+        );
     }
     c.line((x0, y0), (x1, y0), 2.0, AXIS);
     c.line((x0, y0), (x0, y1), 2.0, AXIS);
-    if pts.len() == 1 {
-        c.disc(px(pts[0].0), py(pts[0].1), 3.0, LINE);
+    c.text(x0 as i64, 8, title, s, AXIS);
+    for (i, pts) in finite.iter().enumerate() {
+        let color = PALETTE[i % PALETTE.len()];
+        if pts.len() == 1 {
+            c.disc(px(pts[0].0), py(pts[0].1), 3.0, color);
+        }
+        for pair in pts.windows(2) {
+            c.line(
+                (px(pair[0].0), py(pair[0].1)),
+                (px(pair[1].0), py(pair[1].1)),
+                2.0,
+                color,
+            );
+        }
     }
-    for pair in pts.windows(2) {
-        c.line(
-            (px(pair[0].0), py(pair[0].1)),
-            (px(pair[1].0), py(pair[1].1)),
-            2.0,
-            LINE,
+    if series.len() > 1 {
+        // Legend in the top-left corner of the plot area, on a white box over the lines.
+        let row = text_height(s) + 6;
+        let wide = series
+            .iter()
+            .map(|x| text_width(x.name, s))
+            .max()
+            .unwrap_or(0);
+        let (lx, ly) = (x0 as i64 + 10, y1 as i64 + 8);
+        c.fill_rect(
+            lx - 4,
+            ly - 4,
+            lx + 30 + wide + 4,
+            ly + row * series.len() as i64,
+            BACKGROUND,
         );
+        for (i, x) in series.iter().enumerate() {
+            let (color, top) = (PALETTE[i % PALETTE.len()], ly + i as i64 * row);
+            let mid = (top + text_height(s) / 2) as f64;
+            c.line((lx as f64, mid), (lx as f64 + 22.0, mid), 3.0, color);
+            c.text(lx + 30, top, x.name, s, AXIS);
+        }
     }
     Some((c, r))
 }
 
-/// Draws and saves a chart as PNG (atomically); returns its range, `None` if nothing to draw.
-pub fn save_line_chart(points: &[(f64, f64)], path: &Path) -> Result<Option<ChartRange>> {
-    match line_chart(points) {
+/// One series under `title`, drawn and saved as PNG (atomically); returns its range, `None`
+/// if there is nothing finite to draw.
+pub fn save_line_chart(
+    title: &str,
+    points: &[(f64, f64)],
+    path: &Path,
+) -> Result<Option<ChartRange>> {
+    save_chart(
+        title,
+        &[Series {
+            name: title,
+            points,
+        }],
+        path,
+    )
+}
+
+/// [`chart`] saved as PNG (atomically); returns its range, `None` if nothing to draw.
+pub fn save_chart(title: &str, series: &[Series<'_>], path: &Path) -> Result<Option<ChartRange>> {
+    match chart(title, series) {
         Some((canvas, range)) => {
             canvas.save_png(path)?;
             Ok(Some(range))

@@ -283,7 +283,8 @@ impl SweepReport {
                 .dir
                 .join("plots")
                 .join(format!("{}.png", key.replace(['.', '/'], "_")));
-            if crate::report::plot::save_line_chart(&points, &path)?.is_some() {
+            let title = format!("{} vs {key}", self.metric);
+            if crate::report::plot::save_line_chart(&title, &points, &path)?.is_some() {
                 files.push(path);
             }
         }

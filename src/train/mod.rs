@@ -1,9 +1,11 @@
 //! Training: experiment configs ([`config`]), the offline loop ([`runner`]), the online loop
-//! ([`online`]: TD3, HIRO) and run checkpoints ([`checkpoint`]). `subgoal train` and
+//! ([`online`]: TD3, HIRO), run checkpoints ([`checkpoint`]) and run comparisons
+//! ([`compare`]). `subgoal train` and
 //! `subgoal eval` are thin wrappers over [`runner::train`] and [`runner::eval_run`], which
 //! hand configs with an `[online]` section to [`online`].
 
 pub mod checkpoint;
+pub mod compare;
 pub mod config;
 pub mod members;
 pub mod online;

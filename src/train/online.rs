@@ -751,6 +751,7 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     );
     let name = online.algorithm.name();
     bar.set_message(format!("{name} online on {}", chosen.backend));
+    // Returns of the episodes so far, for the progress bar's running mean.
     let episodes = std::cell::RefCell::new(Vec::<f64>::new());
     let mut timing = OnlineTiming::default();
     let mut best: Option<(f64, u64)> = None;
@@ -908,29 +909,7 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     .expect("json");
     crate::report::write_atomic(&run.join("timing.json"), text.as_bytes())?;
     drop(log);
-    let mut plots = write_plots(&run)?;
-    let eps = episodes.into_inner();
-    let curve: Vec<(f64, f64)> = eps
-        .iter()
-        .enumerate()
-        .map(|(i, &r)| ((i + 1) as f64, r))
-        .collect();
-    let file = run.join("plots").join("reward_per_episode.png");
-    if let Some(range) = crate::report::plot::save_line_chart(&curve, &file)? {
-        let ranges_path = run.join("plots").join("ranges.json");
-        let mut ranges: serde_json::Map<String, serde_json::Value> =
-            std::fs::read_to_string(&ranges_path)
-                .ok()
-                .and_then(|s| serde_json::from_str(&s).ok())
-                .unwrap_or_default();
-        ranges.insert(
-            "reward_per_episode".into(),
-            serde_json::to_value(range).expect("plain struct"),
-        );
-        let text = serde_json::to_string_pretty(&serde_json::Value::Object(ranges)).expect("json");
-        crate::report::write_atomic(&ranges_path, text.as_bytes())?;
-        plots.push(file);
-    }
+    let plots = write_plots(&run)?;
     Ok(TrainSummary {
         run,
         start_step: 0,

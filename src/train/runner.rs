@@ -24,6 +24,7 @@ use crate::eval::{EvalReport, evaluate};
 use crate::higoc::cvae::HostCvae;
 use crate::nn::device::{DeviceChoice, resolve_device};
 use crate::nn::normalizer::InputNormalizer;
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -709,12 +710,14 @@ impl RunLog {
     }
 }
 
-/// One PNG per train metric and per eval series in `RUN/plots/`, plus `ranges.json` with the
-/// data range behind each chart's ticks.
-pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
+/// A run's curves: every number in its `metrics.jsonl` as series `<kind>_<metric>` against
+/// the step (`train_critic_loss`, `eval_return_mean`, `episode_return`, …; `_std` columns
+/// are left out), plus `reward_per_episode` (each logged episode's return against its
+/// number, seed 001's plot) when the run logged episodes.
+pub fn run_series(run: &Path) -> Result<BTreeMap<String, Vec<(f64, f64)>>> {
     let path = run.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let mut series: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
+    let mut series: BTreeMap<String, Vec<(f64, f64)>> = Default::default();
     for line in text.lines() {
         let Ok(serde_json::Value::Object(m)) = serde_json::from_str::<serde_json::Value>(line)
         else {
@@ -740,12 +743,40 @@ pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
             }
         }
     }
+    if let Some(returns) = series.get("episode_return") {
+        let per_episode = returns
+            .iter()
+            .enumerate()
+            .map(|(i, &(_, r))| ((i + 1) as f64, r))
+            .collect();
+        series.insert("reward_per_episode".into(), per_episode);
+    }
+    Ok(series)
+}
+
+/// What a [`run_series`] series is plotted against.
+pub fn x_axis(series: &str) -> &'static str {
+    if series == "reward_per_episode" {
+        "episode"
+    } else {
+        "step"
+    }
+}
+
+/// One PNG per series of [`run_series`] in `RUN/plots/`, plus `ranges.json` with the data
+/// range behind each chart's ticks.
+pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
+    let series = run_series(run)?;
+    let label = run
+        .file_name()
+        .map_or_else(String::new, |n| format!("{}: ", n.to_string_lossy()));
     let dir = run.join("plots");
     let mut out = Vec::new();
     let mut ranges = serde_json::Map::new();
     for (name, pts) in &series {
         let file = dir.join(format!("{name}.png"));
-        if let Some(r) = crate::report::plot::save_line_chart(pts, &file)? {
+        let title = format!("{label}{name} vs {}", x_axis(name));
+        if let Some(r) = crate::report::plot::save_line_chart(&title, pts, &file)? {
             ranges.insert(name.clone(), serde_json::to_value(r).expect("plain struct"));
             out.push(file);
         }

@@ -1,0 +1,162 @@
+//! Charts that can be read: tick labels tell neighbouring ticks apart, titles and legends are
+//! drawn, and `subgoal compare` overlays one series of several runs with the right summary
+//! and clear errors.
+
+use subgoal::report::plot::{PALETTE, Series, chart, tick_label};
+use subgoal::train::compare::{compare, parse_run};
+
+#[path = "common/scratch.rs"]
+mod scratch;
+use scratch::Scratch;
+
+#[test]
+fn tick_labels_are_short_and_tell_neighbouring_ticks_apart() {
+    assert_eq!(tick_label(30000.0, 5000.0), "30k");
+    assert_eq!(tick_label(1.5e6, 2.5e5), "1.5M");
+    assert_eq!(tick_label(414.33, 113.0), "414");
+    assert_eq!(tick_label(0.5, 0.25), "0.5");
+    assert_eq!(tick_label(-0.0001, 1.0), "0", "no `-0` beside `1`");
+    // Ticks at even fractions of assorted data ranges: five distinct labels each.
+    for (lo, hi) in [
+        (-57.0, 971.0),
+        (1.0, 618.0),
+        (0.0, 0.01),
+        (0.998, 1.002),
+        (10000.0, 30000.0),
+        (-3.2e6, 4.1e6),
+        (0.0, 1.0),
+    ] {
+        let step = (hi - lo) / 4.0;
+        let labels: Vec<String> = (0..5)
+            .map(|k| tick_label(lo + k as f64 * step, step))
+            .collect();
+        let mut unique = labels.clone();
+        unique.dedup();
+        assert_eq!(unique.len(), 5, "range [{lo}, {hi}]: {labels:?}");
+    }
+}
+
+fn count(
+    canvas: &subgoal::report::canvas::Canvas,
+    color: [u8; 3],
+    rows: std::ops::Range<usize>,
+) -> usize {
+    rows.flat_map(|y| (0..canvas.width).map(move |x| (x, y)))
+        .filter(|&(x, y)| canvas.pixel(x, y) == color)
+        .count()
+}
+
+#[test]
+fn charts_draw_a_title_every_series_and_a_legend_for_several() {
+    let up: Vec<(f64, f64)> = (0..50).map(|i| (i as f64, i as f64)).collect();
+    let down: Vec<(f64, f64)> = (0..50).map(|i| (i as f64, 50.0 - i as f64)).collect();
+    let axis = [40, 40, 40];
+    let (one, r) = chart(
+        "one",
+        &[Series {
+            name: "up",
+            points: &up,
+        }],
+    )
+    .unwrap();
+    assert_eq!((r.x_min, r.x_max, r.y_min, r.y_max), (0.0, 49.0, 0.0, 49.0));
+    assert!(count(&one, axis, 0..30) > 20, "a title above the plot");
+    assert!(count(&one, PALETTE[0], 0..400) > 100);
+    assert_eq!(count(&one, PALETTE[1], 0..400), 0);
+    let (two, r) = chart(
+        "two",
+        &[
+            Series {
+                name: "up",
+                points: &up,
+            },
+            Series {
+                name: "down",
+                points: &down,
+            },
+        ],
+    )
+    .unwrap();
+    assert_eq!((r.y_min, r.y_max), (0.0, 50.0));
+    assert!(
+        count(&two, PALETTE[1], 0..400) > 100,
+        "the second series in its own colour"
+    );
+    // The legend's text sits in the plot area, below the title band.
+    assert!(count(&two, axis, 40..80) > count(&one, axis, 40..80) + 20);
+    let empty: Vec<(f64, f64)> = vec![(f64::NAN, 1.0)];
+    assert!(
+        chart(
+            "none",
+            &[Series {
+                name: "x",
+                points: &empty
+            }]
+        )
+        .is_none()
+    );
+}
+
+fn write_run(dir: &std::path::Path, evals: &[(u64, f64)], episodes: &[f64]) {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut text = String::new();
+    for (i, r) in episodes.iter().enumerate() {
+        text += &format!(
+            "{{\"kind\":\"episode\",\"step\":{},\"return\":{r}}}\n",
+            10 * (i + 1)
+        );
+    }
+    for (step, r) in evals {
+        text += &format!(
+            "{{\"kind\":\"eval\",\"step\":{step},\"return_mean\":{r},\"return_std\":1}}\n"
+        );
+    }
+    std::fs::write(dir.join("metrics.jsonl"), text).unwrap();
+}
+
+#[test]
+fn compare_overlays_runs_and_summarises_each() {
+    let dir = Scratch::new("report_charts", "compare");
+    let (a, b) = (dir.join("td3-run"), dir.join("hiro-run"));
+    write_run(&a, &[(100, 5.0), (200, 9.0), (300, 7.0)], &[1.0, 2.0, 3.0]);
+    write_run(&b, &[(100, 4.0), (200, 6.0), (300, 8.0)], &[3.0, 1.0]);
+    assert_eq!(parse_run("td3=x/y"), ("td3".to_string(), "x/y".into()));
+    assert_eq!(parse_run("runs/hiro-ant").0, "hiro-ant");
+    let runs = vec![
+        parse_run(&format!("td3={}", a.display())),
+        parse_run(b.to_str().unwrap()),
+    ];
+    let out = dir.join("charts/eval.png");
+    let c = compare(&runs, "eval_return_mean", &out).unwrap();
+    assert!(out.exists());
+    assert_eq!(c.runs[0].name, "td3");
+    assert_eq!(c.runs[1].name, "hiro-run");
+    assert_eq!(
+        (c.runs[0].last, c.runs[0].best),
+        ((300.0, 7.0), (200.0, 9.0))
+    );
+    assert_eq!(
+        (c.runs[1].last, c.runs[1].best),
+        ((300.0, 8.0), (300.0, 8.0))
+    );
+    let text = c.table().render();
+    assert!(text.contains("td3") && text.contains("9.000"), "{text}");
+    // Reward per episode: x is the episode number.
+    let c = compare(&runs, "reward_per_episode", &dir.join("rpe.png")).unwrap();
+    assert_eq!((c.runs[0].points, c.runs[0].last), (3, (3.0, 3.0)));
+    assert_eq!((c.runs[1].points, c.runs[1].best), (2, (1.0, 3.0)));
+
+    let e = compare(&runs, "nope", &dir.join("x.png"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no series `nope`") && e.contains("eval_return_mean"),
+        "{e}"
+    );
+    let missing = vec![parse_run(dir.join("absent").to_str().unwrap())];
+    let e = compare(&missing, "eval_return_mean", &dir.join("x.png"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no metrics.jsonl"), "{e}");
+    assert!(compare(&[], "eval_return_mean", &dir.join("x.png")).is_err());
+}
