@@ -128,7 +128,7 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
 /// follows the CPU's: two members built from the same seeds, updated on the same batches.
 #[test]
 fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
-    use subgoal::agents::batched::{self, BatchedAgent};
+    use subgoal::agents::batched;
     let wgpu = match resolve_device(DeviceChoice::Wgpu) {
         Ok(w) => w,
         Err(e) => {

@@ -10,19 +10,22 @@
 //!
 //! and both networks minimise Σ_e (L_V^e + L_π^e) in one backward pass. Batches without
 //! returns take the one-step target R = r + γ·m·V_e(s') as the single agent does.
+//!
+//! [`Agent::dataset_returns`]: crate::agents::Agent::dataset_returns
 
-use super::{BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, split_metrics};
+use super::{
+    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
+};
 use crate::agents::awr::{Awr, AwrConfig, awr_actor_losses, awr_networks, awr_weights};
-use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng};
+use crate::agents::{Batch, Metrics, Slot, act_rng};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::ValueNet;
-use crate::nn::members::{member, stack};
-use crate::nn::normalizer::InputNormalizer;
+use crate::nn::members::stack;
 use crate::nn::policy::GaussianPolicy;
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -30,129 +33,49 @@ pub const NAME: &str = crate::agents::awr::NAME;
 
 /// E AWR agents as one batched model.
 pub struct BatchedAwr {
-    /// Member 0's config; the members differ only in `seed`.
-    config: AwrConfig,
-    seeds: Vec<u64>,
-    dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
+    core: Core<AwrConfig>,
     actor: Slot<GaussianPolicy>,
     value: Slot<ValueNet>,
     actor_optim: Adam,
     value_optim: Adam,
-    steps: u64,
 }
 
-impl BatchedAwr {
-    /// Stacks agents that differ only in their seed (and have taken the same number of steps).
-    pub fn stack(members: Vec<Awr>) -> Result<Self> {
-        check_stackable(
-            NAME,
-            &members
-                .iter()
-                .map(|m| Stackable {
-                    config: AwrConfig {
-                        seed: 0,
-                        ..m.config.clone()
-                    },
-                    seed: m.config.seed,
-                    steps: m.steps,
-                    dims: m.dims,
-                    norm: &m.norm,
-                })
-                .collect::<Vec<_>>(),
-        )?;
-        let first = &members[0];
-        let train = first.train.clone();
+impl Stacked for BatchedAwr {
+    const NAME: &'static str = NAME;
+    type Single = Awr;
+    type Config = AwrConfig;
+    single_ctors!(Awr, AwrConfig);
+
+    fn stack(members: Vec<Awr>) -> Result<Self> {
+        let core = Core::new(NAME, &members, fields_view!())?;
+        let (e, t) = (core.members(), &core.train);
         let (actor_t, value_t) = awr_networks(
-            &first.config,
-            first.dims,
-            members.len(),
-            &train,
+            &core.config,
+            core.dims,
+            e,
+            t,
             &mut SmallRng::seed_from_u64(0),
         );
-        let actor = stack(
-            actor_t,
-            &members.iter().map(|m| &*m.actor).collect::<Vec<_>>(),
-        );
-        let value = stack(
-            value_t,
-            &members.iter().map(|m| &*m.value).collect::<Vec<_>>(),
-        );
-        let actor_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.actor_optim, &*m.actor))
-                .collect::<Vec<_>>(),
-            &actor,
-            &train,
-        );
-        let value_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.value_optim, &*m.value))
-                .collect::<Vec<_>>(),
-            &value,
-            &train,
-        );
+        let actor = stack(actor_t, &refs(&members, |m| &*m.actor));
+        let value = stack(value_t, &refs(&members, |m| &*m.value));
         Ok(Self {
-            seeds: members.iter().map(|m| m.config.seed).collect(),
-            config: first.config.clone(),
-            dims: first.dims,
-            norm: first.norm.clone(),
-            inner: first.inner.clone(),
-            train,
+            actor_optim: stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, t),
+            value_optim: stack_adam(&members, |m| (&m.value_optim, &*m.value), &value, t),
             actor: Slot::new(actor),
             value: Slot::new(value),
-            actor_optim,
-            value_optim,
-            steps: first.steps,
+            core,
         })
     }
 
-    /// Member `e` as a standalone AWR agent.
-    pub fn member_agent(&self, e: usize) -> Result<Awr> {
-        let config = AwrConfig {
-            seed: self.seeds[e],
-            ..self.config.clone()
-        };
-        let n = self.seeds.len();
-        let t = &self.train;
-        let mut agent = Awr::new(config, self.dims, self.norm.clone(), &self.inner)?;
-        let actor = member(&*self.actor, (*agent.actor).clone(), e, n);
-        let value = member(&*self.value, (*agent.value).clone(), e, n);
-        agent.actor_optim = self.actor_optim.member(&*self.actor, &actor, e, n, t);
-        agent.value_optim = self.value_optim.member(&*self.value, &value, e, n, t);
-        agent.actor = Slot::new(actor);
-        agent.value = Slot::new(value);
-        agent.steps = self.steps;
-        agent.act_rng = act_rng(self.seeds[e], self.steps);
-        Ok(agent)
-    }
-}
-
-impl BatchedAgent for BatchedAwr {
-    fn name(&self) -> &'static str {
-        NAME
+    fn core(&self) -> &Core<AwrConfig> {
+        &self.core
     }
 
-    fn members(&self) -> usize {
-        self.seeds.len()
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let e = self.seeds.len();
-        let b = MemberBatch::upload(NAME, batches, self.dims, e, &self.norm, &self.inner)?;
-        let c = &self.config;
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        let core = &self.core;
+        let e = core.members();
+        let b = MemberBatch::upload(NAME, batches, core.dims, e, &core.norm, &core.inner)?;
+        let c = &core.config;
         let returns: Tensor<2> = match b.returns {
             Some(r) => r,
             None => {
@@ -182,7 +105,7 @@ impl BatchedAgent for BatchedAwr {
             .replace_with(|m| self.value_optim.step(value_lr, m, value_grads));
         self.actor
             .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
-        self.steps += 1;
+        self.core.steps += 1;
 
         let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
         Ok(split_metrics(
@@ -199,30 +122,21 @@ impl BatchedAgent for BatchedAwr {
         ))
     }
 
-    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        member_index(NAME, e, self.seeds.len())?;
-        Ok(Box::new(self.member_agent(e)?))
-    }
-}
-
-impl super::Stacked for BatchedAwr {
-    type Single = Awr;
-    type Config = AwrConfig;
-
-    fn single(
-        config: AwrConfig,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Awr> {
-        Awr::new(config, dims, norm, device)
-    }
-
-    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Awr> {
-        Awr::from_checkpoint(dir, device)
-    }
-
-    fn stack(members: Vec<Awr>) -> Result<Self> {
-        Self::stack(members)
+    fn member_agent(&self, e: usize) -> Result<Awr> {
+        let c = &self.core;
+        let mut agent = Awr::new(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        c.take(
+            e,
+            (&*self.actor, &self.actor_optim),
+            (&mut agent.actor, &mut agent.actor_optim),
+        );
+        c.take(
+            e,
+            (&*self.value, &self.value_optim),
+            (&mut agent.value, &mut agent.value_optim),
+        );
+        agent.steps = c.steps;
+        agent.act_rng = act_rng(c.seeds[e], c.steps);
+        Ok(agent)
     }
 }

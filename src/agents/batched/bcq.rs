@@ -9,22 +9,18 @@
 //! perturbation network E-member ones.
 
 use super::{
-    BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, refs, split_metrics,
-    stack_adam,
+    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
 };
 use crate::agents::bcq::{
     Bcq, BcqConfig, Perturbation, bcq_networks, repeat_rows_members, soft_clipped_q_groups,
 };
-use crate::agents::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, ensemble_mse_groups, normal_noise, update_rng,
-};
+use crate::agents::{Batch, Metrics, Slot, act_rng, ensemble_mse_groups, normal_noise, update_rng};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
-use crate::nn::members::{member, stack};
+use crate::nn::members::stack;
 use crate::nn::mlp::Params;
 use crate::nn::mse_members;
-use crate::nn::normalizer::InputNormalizer;
 use crate::nn::polyak::{polyak_update, target_copy};
 use crate::nn::vae::{ConditionalVae, vae_kl_members, vae_loss_members};
 use burn::module::Module;
@@ -37,14 +33,8 @@ pub const NAME: &str = crate::agents::bcq::NAME;
 
 /// E BCQ agents as one batched model.
 pub struct BatchedBcq {
-    /// Member 0's config; the members differ only in `seed`.
-    config: BcqConfig,
-    seeds: Vec<u64>,
-    dims: AgentDims,
+    core: Core<BcqConfig>,
     latent_dim: usize,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
     actor: Slot<Perturbation>,
     target_actor: Slot<Perturbation>,
     critic: Slot<QEnsemble>,
@@ -53,7 +43,6 @@ pub struct BatchedBcq {
     actor_optim: Adam,
     critic_optim: Adam,
     vae_optim: Adam,
-    steps: u64,
 }
 
 /// One update's host noise for every member, each drawn as the single agent draws it.
@@ -87,32 +76,20 @@ impl MemberLatents {
     }
 }
 
-impl BatchedBcq {
-    /// Stacks agents that differ only in their seed (and have taken the same number of steps).
-    pub fn stack(members: Vec<Bcq>) -> Result<Self> {
-        check_stackable(
-            NAME,
-            &members
-                .iter()
-                .map(|m| Stackable {
-                    config: BcqConfig {
-                        seed: 0,
-                        ..m.config.clone()
-                    },
-                    seed: m.config.seed,
-                    steps: m.steps,
-                    dims: m.dims,
-                    norm: &m.norm,
-                })
-                .collect::<Vec<_>>(),
-        )?;
-        let first = &members[0];
-        let (e, train) = (members.len(), first.train.clone());
+impl Stacked for BatchedBcq {
+    const NAME: &'static str = NAME;
+    type Single = Bcq;
+    type Config = BcqConfig;
+    single_ctors!(Bcq, BcqConfig);
+
+    fn stack(members: Vec<Bcq>) -> Result<Self> {
+        let core = Core::new(NAME, &members, fields_view!())?;
+        let (e, t) = (core.members(), &core.train);
         let (actor_t, critic_t, vae_t) = bcq_networks(
-            &first.config,
-            first.dims,
+            &core.config,
+            core.dims,
             e,
-            &train,
+            t,
             &mut SmallRng::seed_from_u64(0),
         );
         let (target_actor_t, target_critic_t) = (target_copy(&actor_t), target_copy(&critic_t));
@@ -121,86 +98,43 @@ impl BatchedBcq {
         let critic = stack(critic_t, &refs(&members, |m| &*m.critic));
         let target_critic = stack(target_critic_t, &refs(&members, |m| &*m.target_critic));
         let vae = stack(vae_t, &refs(&members, |m| &*m.vae));
-        let actor_optim = stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, &train);
-        let critic_optim = stack_adam(&members, |m| (&m.critic_optim, &*m.critic), &critic, &train);
-        let vae_optim = stack_adam(&members, |m| (&m.vae_optim, &*m.vae), &vae, &train);
         Ok(Self {
-            seeds: members.iter().map(|m| m.config.seed).collect(),
-            config: first.config.clone(),
-            dims: first.dims,
-            latent_dim: first.latent_dim,
-            norm: first.norm.clone(),
-            inner: first.inner.clone(),
-            train,
+            latent_dim: members[0].latent_dim,
+            actor_optim: stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, t),
+            critic_optim: stack_adam(&members, |m| (&m.critic_optim, &*m.critic), &critic, t),
+            vae_optim: stack_adam(&members, |m| (&m.vae_optim, &*m.vae), &vae, t),
             actor: Slot::new(actor),
             target_actor: Slot::new(target_actor),
             critic: Slot::new(critic),
             target_critic: Slot::new(target_critic),
             vae: Slot::new(vae),
-            actor_optim,
-            critic_optim,
-            vae_optim,
-            steps: first.steps,
+            core,
         })
     }
 
-    /// Member `e` as a standalone BCQ agent.
-    pub fn member_agent(&self, e: usize) -> Result<Bcq> {
-        let config = BcqConfig {
-            seed: self.seeds[e],
-            ..self.config.clone()
-        };
-        let (n, t) = (self.seeds.len(), &self.train);
-        let mut agent = Bcq::new(config, self.dims, self.norm.clone(), &self.inner)?;
-        let actor = member(&*self.actor, (*agent.actor).clone(), e, n);
-        let target_actor = member(&*self.target_actor, (*agent.target_actor).clone(), e, n);
-        let critic = member(&*self.critic, (*agent.critic).clone(), e, n);
-        let target_critic = member(&*self.target_critic, (*agent.target_critic).clone(), e, n);
-        let vae = member(&*self.vae, (*agent.vae).clone(), e, n);
-        agent.actor_optim = self.actor_optim.member(&*self.actor, &actor, e, n, t);
-        agent.critic_optim = self.critic_optim.member(&*self.critic, &critic, e, n, t);
-        agent.vae_optim = self.vae_optim.member(&*self.vae, &vae, e, n, t);
-        agent.actor = Slot::new(actor);
-        agent.target_actor = Slot::new(target_actor);
-        agent.critic = Slot::new(critic);
-        agent.target_critic = Slot::new(target_critic);
-        agent.vae = Slot::new(vae);
-        agent.steps = self.steps;
-        agent.rng = update_rng(self.seeds[e], self.steps);
-        agent.act_rng = act_rng(self.seeds[e], self.steps);
-        Ok(agent)
-    }
-}
-
-impl BatchedAgent for BatchedBcq {
-    fn name(&self) -> &'static str {
-        NAME
+    fn core(&self) -> &Core<BcqConfig> {
+        &self.core
     }
 
-    fn members(&self) -> usize {
-        self.seeds.len()
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let e = self.seeds.len();
-        let b = MemberBatch::upload(NAME, batches, self.dims, e, &self.norm, &self.inner)?;
-        let c = self.config.clone();
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        let e = self.core.members();
+        let b = MemberBatch::upload(
+            NAME,
+            batches,
+            self.core.dims,
+            e,
+            &self.core.norm,
+            &self.core.inner,
+        )?;
+        let c = self.core.config.clone();
         let (rows, n) = (batches[0].batch_size, c.n_actions);
         let z = MemberLatents::draw(
-            &self.seeds,
-            self.steps,
+            &self.core.seeds,
+            self.core.steps,
             rows,
             n,
             self.latent_dim,
-            &self.inner,
+            &self.core.inner,
         );
         let goals = || b.goals.clone();
 
@@ -272,7 +206,7 @@ impl BatchedAgent for BatchedBcq {
             .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
         self.target_actor
             .replace_with(|t| polyak_update(t, &*self.actor, c.tau));
-        self.steps += 1;
+        self.core.steps += 1;
 
         Ok(split_metrics(
             e,
@@ -287,30 +221,29 @@ impl BatchedAgent for BatchedBcq {
         ))
     }
 
-    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        member_index(NAME, e, self.seeds.len())?;
-        Ok(Box::new(self.member_agent(e)?))
-    }
-}
-
-impl super::Stacked for BatchedBcq {
-    type Single = Bcq;
-    type Config = BcqConfig;
-
-    fn single(
-        config: BcqConfig,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Bcq> {
-        Bcq::new(config, dims, norm, device)
-    }
-
-    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Bcq> {
-        Bcq::from_checkpoint(dir, device)
-    }
-
-    fn stack(members: Vec<Bcq>) -> Result<Self> {
-        Self::stack(members)
+    fn member_agent(&self, e: usize) -> Result<Bcq> {
+        let c = &self.core;
+        let mut agent = Bcq::new(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        c.take(
+            e,
+            (&*self.actor, &self.actor_optim),
+            (&mut agent.actor, &mut agent.actor_optim),
+        );
+        c.take(
+            e,
+            (&*self.critic, &self.critic_optim),
+            (&mut agent.critic, &mut agent.critic_optim),
+        );
+        c.take(
+            e,
+            (&*self.vae, &self.vae_optim),
+            (&mut agent.vae, &mut agent.vae_optim),
+        );
+        c.take_target(e, &*self.target_actor, &mut agent.target_actor);
+        c.take_target(e, &*self.target_critic, &mut agent.target_critic);
+        agent.steps = c.steps;
+        agent.rng = update_rng(c.seeds[e], c.steps);
+        agent.act_rng = act_rng(c.seeds[e], c.steps);
+        Ok(agent)
     }
 }

@@ -11,19 +11,15 @@
 //! hold one value per member.
 
 use super::{
-    BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, refs, split_metrics,
-    stack_adam,
+    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
 };
 use crate::agents::cql::{Cql, CqlConfig, LogScalar, cql_gap, cql_networks, cql_ood};
-use crate::agents::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, ensemble_mse_groups, normal_noise, update_rng,
-};
+use crate::agents::{Batch, Metrics, Slot, act_rng, ensemble_mse_groups, normal_noise, update_rng};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
-use crate::nn::members::{member, stack};
+use crate::nn::members::stack;
 use crate::nn::mlp::Params;
-use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::GaussianPolicy;
 use crate::nn::polyak::{polyak_update, target_copy};
 use burn::module::Module;
@@ -36,13 +32,7 @@ pub const NAME: &str = crate::agents::cql::NAME;
 
 /// E CQL agents as one batched model.
 pub struct BatchedCql {
-    /// Member 0's config; the members differ only in `seed`.
-    config: CqlConfig,
-    seeds: Vec<u64>,
-    dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
+    core: Core<CqlConfig>,
     actor: Slot<GaussianPolicy>,
     critic: Slot<QEnsemble>,
     target_critic: Slot<QEnsemble>,
@@ -52,7 +42,6 @@ pub struct BatchedCql {
     critic_optim: Adam,
     alpha_optim: Adam,
     alpha_prime_optim: Adam,
-    steps: u64,
 }
 
 /// One update's host noise for every member, each drawn as the single agent draws it.
@@ -94,139 +83,72 @@ impl MemberNoise {
     }
 }
 
-impl BatchedCql {
-    /// Stacks agents that differ only in their seed (and have taken the same number of steps).
-    pub fn stack(members: Vec<Cql>) -> Result<Self> {
-        check_stackable(
-            NAME,
-            &members
-                .iter()
-                .map(|m| Stackable {
-                    config: CqlConfig {
-                        seed: 0,
-                        ..m.config.clone()
-                    },
-                    seed: m.config.seed,
-                    steps: m.steps,
-                    dims: m.dims,
-                    norm: &m.norm,
-                })
-                .collect::<Vec<_>>(),
-        )?;
-        let first = &members[0];
-        let (e, train) = (members.len(), first.train.clone());
+impl Stacked for BatchedCql {
+    const NAME: &'static str = NAME;
+    type Single = Cql;
+    type Config = CqlConfig;
+    single_ctors!(Cql, CqlConfig);
+
+    fn stack(members: Vec<Cql>) -> Result<Self> {
+        let core = Core::new(NAME, &members, fields_view!())?;
+        let (e, t) = (core.members(), &core.train);
         let (actor_t, critic_t) = cql_networks(
-            &first.config,
-            first.dims,
+            &core.config,
+            core.dims,
             e,
-            &train,
+            t,
             &mut SmallRng::seed_from_u64(0),
         );
         let target_t = target_copy(&critic_t);
         let actor = stack(actor_t, &refs(&members, |m| &*m.actor));
         let critic = stack(critic_t, &refs(&members, |m| &*m.critic));
         let target_critic = stack(target_t, &refs(&members, |m| &*m.target_critic));
-        let scalar = || LogScalar::with_members(e, 0.0, &train);
+        let scalar = || LogScalar::with_members(e, 0.0, t);
         let log_alpha = stack(scalar(), &refs(&members, |m| &*m.log_alpha));
         let log_alpha_prime = stack(scalar(), &refs(&members, |m| &*m.log_alpha_prime));
-        let optims = (
-            stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, &train),
-            stack_adam(&members, |m| (&m.critic_optim, &*m.critic), &critic, &train),
-            stack_adam(
-                &members,
-                |m| (&m.alpha_optim, &*m.log_alpha),
-                &log_alpha,
-                &train,
-            ),
-            stack_adam(
+        Ok(Self {
+            actor_optim: stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, t),
+            critic_optim: stack_adam(&members, |m| (&m.critic_optim, &*m.critic), &critic, t),
+            alpha_optim: stack_adam(&members, |m| (&m.alpha_optim, &*m.log_alpha), &log_alpha, t),
+            alpha_prime_optim: stack_adam(
                 &members,
                 |m| (&m.alpha_prime_optim, &*m.log_alpha_prime),
                 &log_alpha_prime,
-                &train,
+                t,
             ),
-        );
-        let (actor_optim, critic_optim, alpha_optim, alpha_prime_optim) = optims;
-        Ok(Self {
-            seeds: members.iter().map(|m| m.config.seed).collect(),
-            config: first.config.clone(),
-            dims: first.dims,
-            norm: first.norm.clone(),
-            inner: first.inner.clone(),
-            train,
             actor: Slot::new(actor),
             critic: Slot::new(critic),
             target_critic: Slot::new(target_critic),
             log_alpha: Slot::new(log_alpha),
             log_alpha_prime: Slot::new(log_alpha_prime),
-            actor_optim,
-            critic_optim,
-            alpha_optim,
-            alpha_prime_optim,
-            steps: first.steps,
+            core,
         })
     }
 
-    /// Member `e` as a standalone CQL agent.
-    pub fn member_agent(&self, e: usize) -> Result<Cql> {
-        let config = CqlConfig {
-            seed: self.seeds[e],
-            ..self.config.clone()
-        };
-        let (n, t) = (self.seeds.len(), &self.train);
-        let mut agent = Cql::new(config, self.dims, self.norm.clone(), &self.inner)?;
-        let actor = member(&*self.actor, (*agent.actor).clone(), e, n);
-        let critic = member(&*self.critic, (*agent.critic).clone(), e, n);
-        let target_critic = member(&*self.target_critic, (*agent.target_critic).clone(), e, n);
-        let log_alpha = member(&*self.log_alpha, (*agent.log_alpha).clone(), e, n);
-        let log_alpha_prime = member(
-            &*self.log_alpha_prime,
-            (*agent.log_alpha_prime).clone(),
+    fn core(&self) -> &Core<CqlConfig> {
+        &self.core
+    }
+
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        let e = self.core.members();
+        let b = MemberBatch::upload(
+            NAME,
+            batches,
+            self.core.dims,
             e,
-            n,
+            &self.core.norm,
+            &self.core.inner,
+        )?;
+        let c = self.core.config.clone();
+        let (rows, act_dim, n) = (batches[0].batch_size, self.core.dims.act_dim, c.n_actions);
+        let noise = MemberNoise::draw(
+            &self.core.seeds,
+            self.core.steps,
+            &c,
+            rows,
+            act_dim,
+            &self.core.inner,
         );
-        agent.actor_optim = self.actor_optim.member(&*self.actor, &actor, e, n, t);
-        agent.critic_optim = self.critic_optim.member(&*self.critic, &critic, e, n, t);
-        agent.alpha_optim = self
-            .alpha_optim
-            .member(&*self.log_alpha, &log_alpha, e, n, t);
-        agent.alpha_prime_optim =
-            self.alpha_prime_optim
-                .member(&*self.log_alpha_prime, &log_alpha_prime, e, n, t);
-        agent.actor = Slot::new(actor);
-        agent.critic = Slot::new(critic);
-        agent.target_critic = Slot::new(target_critic);
-        agent.log_alpha = Slot::new(log_alpha);
-        agent.log_alpha_prime = Slot::new(log_alpha_prime);
-        agent.steps = self.steps;
-        agent.rng = update_rng(self.seeds[e], self.steps);
-        agent.act_rng = act_rng(self.seeds[e], self.steps);
-        Ok(agent)
-    }
-}
-
-impl BatchedAgent for BatchedCql {
-    fn name(&self) -> &'static str {
-        NAME
-    }
-
-    fn members(&self) -> usize {
-        self.seeds.len()
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let e = self.seeds.len();
-        let b = MemberBatch::upload(NAME, batches, self.dims, e, &self.norm, &self.inner)?;
-        let c = self.config.clone();
-        let (rows, act_dim, n) = (batches[0].batch_size, self.dims.act_dim, c.n_actions);
-        let noise = MemberNoise::draw(&self.seeds, self.steps, &c, rows, act_dim, &self.inner);
         let goals = || b.goals.clone();
         // Rows tiled n times per member: [E, B, ·] → [E, n·B, ·], row k·B + i being row i.
         let tile = |x: Tensor<3>| x.repeat_dim(1, n);
@@ -248,13 +170,13 @@ impl BatchedAgent for BatchedCql {
         } else {
             let alpha = vec![c.alpha_multiplier as f32; e];
             (
-                Tensor::from_data(TensorData::new(alpha, [e]), &self.inner),
+                Tensor::from_data(TensorData::new(alpha, [e]), &self.core.inner),
                 None,
             )
         };
 
         // Actor.
-        let policy_term = if self.steps < c.bc_steps {
+        let policy_term = if self.core.steps < c.bc_steps {
             self.actor
                 .log_prob_members(b.obs.clone(), goals(), b.actions.clone())
         } else {
@@ -373,7 +295,7 @@ impl BatchedAgent for BatchedCql {
         }
         self.target_critic
             .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
-        self.steps += 1;
+        self.core.steps += 1;
 
         let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
         let mut metrics = vec![
@@ -394,30 +316,33 @@ impl BatchedAgent for BatchedCql {
         Ok(split_metrics(e, metrics))
     }
 
-    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        member_index(NAME, e, self.seeds.len())?;
-        Ok(Box::new(self.member_agent(e)?))
-    }
-}
-
-impl super::Stacked for BatchedCql {
-    type Single = Cql;
-    type Config = CqlConfig;
-
-    fn single(
-        config: CqlConfig,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Cql> {
-        Cql::new(config, dims, norm, device)
-    }
-
-    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Cql> {
-        Cql::from_checkpoint(dir, device)
-    }
-
-    fn stack(members: Vec<Cql>) -> Result<Self> {
-        Self::stack(members)
+    fn member_agent(&self, e: usize) -> Result<Cql> {
+        let c = &self.core;
+        let mut agent = Cql::new(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        c.take(
+            e,
+            (&*self.actor, &self.actor_optim),
+            (&mut agent.actor, &mut agent.actor_optim),
+        );
+        c.take(
+            e,
+            (&*self.critic, &self.critic_optim),
+            (&mut agent.critic, &mut agent.critic_optim),
+        );
+        c.take(
+            e,
+            (&*self.log_alpha, &self.alpha_optim),
+            (&mut agent.log_alpha, &mut agent.alpha_optim),
+        );
+        c.take(
+            e,
+            (&*self.log_alpha_prime, &self.alpha_prime_optim),
+            (&mut agent.log_alpha_prime, &mut agent.alpha_prime_optim),
+        );
+        c.take_target(e, &*self.target_critic, &mut agent.target_critic);
+        agent.steps = c.steps;
+        agent.rng = update_rng(c.seeds[e], c.steps);
+        agent.act_rng = act_rng(c.seeds[e], c.steps);
+        Ok(agent)
     }
 }

@@ -11,20 +11,21 @@
 //! gradient is ∇L^e alone. The twin critics of the E members are one 2E-member ensemble
 //! (heads 2e and 2e+1 are member e's), V and the actor E-member ones.
 
-use super::{BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, split_metrics};
+use super::{
+    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
+};
 use crate::agents::iql::{
     Iql, IqlActor, IqlConfig, awr_actor_losses, expectile_losses, iql_networks,
 };
-use crate::agents::{Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches};
+use crate::agents::{Batch, Metrics, Slot, act_rng, branches};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::{QEnsemble, ValueNet};
-use crate::nn::members::{member, stack};
-use crate::nn::normalizer::InputNormalizer;
+use crate::nn::members::stack;
 use crate::nn::polyak::{polyak_update, target_copy};
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -32,13 +33,7 @@ pub const NAME: &str = crate::agents::iql::NAME;
 
 /// E IQL agents as one batched model.
 pub struct BatchedIql {
-    /// Member 0's config; the members differ only in `seed`.
-    config: IqlConfig,
-    seeds: Vec<u64>,
-    dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
+    core: Core<IqlConfig>,
     actor: Slot<IqlActor>,
     critic: Slot<QEnsemble>,
     target_critic: Slot<QEnsemble>,
@@ -46,159 +41,62 @@ pub struct BatchedIql {
     actor_optim: Adam,
     critic_optim: Adam,
     value_optim: Adam,
-    steps: u64,
 }
 
 impl BatchedIql {
     /// Stacks agents that differ only in their seed (and have taken the same number of steps).
     pub fn stack(members: Vec<Iql>) -> Result<Self> {
-        check_stackable(
-            NAME,
-            &members
-                .iter()
-                .map(|m| Stackable {
-                    config: IqlConfig {
-                        seed: 0,
-                        ..m.config.clone()
-                    },
-                    seed: m.config.seed,
-                    steps: m.steps,
-                    dims: m.dims,
-                    norm: &m.norm,
-                })
-                .collect::<Vec<_>>(),
-        )?;
-        let first = &members[0];
-        let e = members.len();
-        let (config, dims, norm) = (first.config.clone(), first.dims, first.norm.clone());
-        let (inner, train) = (first.inner.clone(), first.train.clone());
-        let steps = first.steps;
-        let (critic_t, value_t, actor_t) =
-            iql_networks(&config, dims, e, &train, &mut SmallRng::seed_from_u64(0));
-        let target_t = target_copy(&critic_t);
-        let critic = stack(
-            critic_t,
-            &members.iter().map(|m| &*m.critic).collect::<Vec<_>>(),
-        );
-        let value = stack(
-            value_t,
-            &members.iter().map(|m| &*m.value).collect::<Vec<_>>(),
-        );
-        let actor = stack(
-            actor_t,
-            &members.iter().map(|m| &*m.actor).collect::<Vec<_>>(),
-        );
-        let target_critic = stack(
-            target_t,
-            &members
-                .iter()
-                .map(|m| &*m.target_critic)
-                .collect::<Vec<_>>(),
-        );
-        let critic_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.critic_optim, &*m.critic))
-                .collect::<Vec<_>>(),
-            &critic,
-            &train,
-        );
-        let value_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.value_optim, &*m.value))
-                .collect::<Vec<_>>(),
-            &value,
-            &train,
-        );
-        let actor_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.actor_optim, &*m.actor))
-                .collect::<Vec<_>>(),
-            &actor,
-            &train,
-        );
-        Ok(Self {
-            seeds: members.iter().map(|m| m.config.seed).collect(),
-            config,
-            dims,
-            norm,
-            inner,
-            train,
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
-            target_critic: Slot::new(target_critic),
-            value: Slot::new(value),
-            actor_optim,
-            critic_optim,
-            value_optim,
-            steps,
-        })
-    }
-
-    /// Member `e` as a standalone IQL agent.
-    pub fn member_agent(&self, e: usize) -> Result<Iql> {
-        let n = self.seeds.len();
-        let config = IqlConfig {
-            seed: self.seeds[e],
-            ..self.config.clone()
-        };
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let (critic_t, value_t, actor_t) =
-            iql_networks(&config, self.dims, 1, &self.train, &mut rng);
-        let target_t = target_copy(&critic_t);
-        // Each member's twin is two consecutive heads of the 2E-head critic: chunk e of E.
-        let critic = member(&*self.critic, critic_t, e, n);
-        let target_critic = member(&*self.target_critic, target_t, e, n);
-        let value = member(&*self.value, value_t, e, n);
-        let actor = member(&*self.actor, actor_t, e, n);
-        let t = &self.train;
-        Ok(Iql {
-            critic_optim: self.critic_optim.member(&*self.critic, &critic, e, n, t),
-            value_optim: self.value_optim.member(&*self.value, &value, e, n, t),
-            actor_optim: self.actor_optim.member(&*self.actor, &actor, e, n, t),
-            act_rng: act_rng(config.seed, self.steps),
-            config,
-            dims: self.dims,
-            norm: self.norm.clone(),
-            inner: self.inner.clone(),
-            train: self.train.clone(),
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
-            target_critic: Slot::new(target_critic),
-            value: Slot::new(value),
-            steps: self.steps,
-        })
+        <Self as Stacked>::stack(members)
     }
 }
 
-impl BatchedAgent for BatchedIql {
-    fn name(&self) -> &'static str {
-        NAME
+impl Stacked for BatchedIql {
+    const NAME: &'static str = NAME;
+    type Single = Iql;
+    type Config = IqlConfig;
+    single_ctors!(Iql, IqlConfig);
+
+    fn stack(members: Vec<Iql>) -> Result<Self> {
+        let core = Core::new(NAME, &members, fields_view!())?;
+        let (e, t) = (core.members(), &core.train);
+        let (critic_t, value_t, actor_t) = iql_networks(
+            &core.config,
+            core.dims,
+            e,
+            t,
+            &mut SmallRng::seed_from_u64(0),
+        );
+        let target_t = target_copy(&critic_t);
+        let critic = stack(critic_t, &refs(&members, |m| &*m.critic));
+        let target_critic = stack(target_t, &refs(&members, |m| &*m.target_critic));
+        let value = stack(value_t, &refs(&members, |m| &*m.value));
+        let actor = stack(actor_t, &refs(&members, |m| &*m.actor));
+        Ok(Self {
+            critic_optim: stack_adam(&members, |m| (&m.critic_optim, &*m.critic), &critic, t),
+            value_optim: stack_adam(&members, |m| (&m.value_optim, &*m.value), &value, t),
+            actor_optim: stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, t),
+            actor: Slot::new(actor),
+            critic: Slot::new(critic),
+            target_critic: Slot::new(target_critic),
+            value: Slot::new(value),
+            core,
+        })
     }
 
-    fn members(&self) -> usize {
-        self.seeds.len()
+    fn core(&self) -> &Core<IqlConfig> {
+        &self.core
     }
 
-    fn dims(&self) -> AgentDims {
-        self.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let e = self.seeds.len();
-        let b = MemberBatch::upload(NAME, batches, self.dims, e, &self.norm, &self.inner)?;
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        let core = &self.core;
+        let e = core.members();
+        let b = MemberBatch::upload(NAME, batches, core.dims, e, &core.norm, &core.inner)?;
         let rows = batches[0].batch_size;
-        let c = &self.config;
+        let c = &core.config;
 
         // Constants: target Q̂(s, a) (min over each member's twin) and V(s').
         let (target_q, next_v) = branches(
-            &self.inner,
+            &core.inner,
             || {
                 self.target_critic
                     .forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone())
@@ -212,7 +110,7 @@ impl BatchedAgent for BatchedIql {
             },
         );
         let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
-        let actor_lr = c.actor_lr_at(self.steps);
+        let actor_lr = c.actor_lr_at(core.steps);
 
         // As in `Iql::update`: the critic branch and the value-then-actor branch share no
         // graph, so they run on two threads with their own backward passes.
@@ -229,7 +127,7 @@ impl BatchedAgent for BatchedIql {
         );
         let b = &b;
         let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = branches(
-            &self.inner,
+            &core.inner,
             || {
                 let qs = critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone());
                 let heads = qs.dims()[1];
@@ -266,7 +164,7 @@ impl BatchedAgent for BatchedIql {
                 (value_loss, mean(v), mean(advantage), actor_loss)
             },
         );
-        self.steps += 1;
+        self.core.steps += 1;
         Ok(split_metrics(
             e,
             vec![
@@ -280,30 +178,28 @@ impl BatchedAgent for BatchedIql {
         ))
     }
 
-    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        member_index(NAME, e, self.seeds.len())?;
-        Ok(Box::new(self.member_agent(e)?))
-    }
-}
-
-impl super::Stacked for BatchedIql {
-    type Single = Iql;
-    type Config = IqlConfig;
-
-    fn single(
-        config: IqlConfig,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Iql> {
-        Iql::new(config, dims, norm, device)
-    }
-
-    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Iql> {
-        Iql::from_checkpoint(dir, device)
-    }
-
-    fn stack(members: Vec<Iql>) -> Result<Self> {
-        Self::stack(members)
+    /// Each member's twin is two consecutive heads of the 2E-head critic: chunk e of E.
+    fn member_agent(&self, e: usize) -> Result<Iql> {
+        let c = &self.core;
+        let mut agent = Iql::new(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        c.take(
+            e,
+            (&*self.critic, &self.critic_optim),
+            (&mut agent.critic, &mut agent.critic_optim),
+        );
+        c.take(
+            e,
+            (&*self.value, &self.value_optim),
+            (&mut agent.value, &mut agent.value_optim),
+        );
+        c.take(
+            e,
+            (&*self.actor, &self.actor_optim),
+            (&mut agent.actor, &mut agent.actor_optim),
+        );
+        c.take_target(e, &*self.target_critic, &mut agent.target_critic);
+        agent.steps = c.steps;
+        agent.act_rng = act_rng(c.seeds[e], c.steps);
+        Ok(agent)
     }
 }

@@ -26,11 +26,13 @@ pub mod iql;
 pub mod td3_bc;
 
 use super::registry::parse;
-use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics};
+use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
+use crate::nn::members::member;
 use crate::nn::normalizer::InputNormalizer;
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use std::path::{Path, PathBuf};
 
@@ -81,10 +83,12 @@ fn unsupported(kind: &str) -> Error {
     }
 }
 
-/// A batched agent built by stacking single agents of one kind.
-pub(crate) trait Stacked: BatchedAgent + Sized + 'static {
-    type Single;
-    type Config: serde::de::DeserializeOwned;
+/// A batched agent built by stacking single agents of one kind; every such agent is a
+/// [`BatchedAgent`] through the blanket impl below.
+pub trait Stacked: Send + Sized + 'static {
+    const NAME: &'static str;
+    type Single: Agent + 'static;
+    type Config: Seeded + serde::de::DeserializeOwned;
     fn single(
         config: Self::Config,
         dims: AgentDims,
@@ -92,8 +96,212 @@ pub(crate) trait Stacked: BatchedAgent + Sized + 'static {
         device: &Device,
     ) -> Result<Self::Single>;
     fn single_from_checkpoint(dir: &Path, device: &Device) -> Result<Self::Single>;
-    /// Errors unless the members differ only in their seed ([`check_stackable`]).
+    /// Errors unless the members differ only in their seed ([`Core::new`]).
     fn stack(members: Vec<Self::Single>) -> Result<Self>;
+    fn core(&self) -> &Core<Self::Config>;
+    /// [`BatchedAgent::update`].
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>>;
+    /// Member `e` (checked) as a standalone agent.
+    fn member_agent(&self, e: usize) -> Result<Self::Single>;
+}
+
+impl<S: Stacked> BatchedAgent for S {
+    fn name(&self) -> &'static str {
+        S::NAME
+    }
+
+    fn members(&self) -> usize {
+        self.core().seeds.len()
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.core().dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.core().steps
+    }
+
+    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        self.step(batches)
+    }
+
+    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
+        member_index(S::NAME, e, self.members())?;
+        Ok(Box::new(self.member_agent(e)?))
+    }
+}
+
+/// `Stacked::single` and `Stacked::single_from_checkpoint` for a single agent type with the
+/// usual `new(config, dims, norm, device)` and `from_checkpoint(dir, device)`.
+macro_rules! single_ctors {
+    ($single:ty, $config:ty) => {
+        fn single(
+            config: $config,
+            dims: $crate::agents::AgentDims,
+            norm: $crate::nn::normalizer::InputNormalizer,
+            device: &burn::tensor::Device,
+        ) -> $crate::error::Result<$single> {
+            <$single>::new(config, dims, norm, device)
+        }
+
+        fn single_from_checkpoint(
+            dir: &std::path::Path,
+            device: &burn::tensor::Device,
+        ) -> $crate::error::Result<$single> {
+            <$single>::from_checkpoint(dir, device)
+        }
+    };
+}
+pub(crate) use single_ctors;
+
+/// A config with a `seed`: what batched members may differ in.
+pub trait Seeded: Clone + PartialEq {
+    fn seed(&self) -> u64;
+    fn with_seed(&self, seed: u64) -> Self;
+}
+
+macro_rules! seeded {
+    ($($config:ty),*) => {
+        $(impl Seeded for $config {
+            fn seed(&self) -> u64 {
+                self.seed
+            }
+
+            fn with_seed(&self, seed: u64) -> Self {
+                Self { seed, ..self.clone() }
+            }
+        })*
+    };
+}
+seeded!(
+    crate::agents::bc::BcConfig,
+    crate::agents::iql::IqlConfig,
+    crate::agents::td3_bc::Td3BcConfig,
+    crate::agents::cql::CqlConfig,
+    crate::agents::bcq::BcqConfig,
+    crate::agents::awr::AwrConfig
+);
+
+/// What every batched agent keeps besides its networks and optimizers.
+pub struct Core<C> {
+    /// Member 0's config; the members differ only in `seed`.
+    pub config: C,
+    pub seeds: Vec<u64>,
+    pub dims: AgentDims,
+    pub norm: InputNormalizer,
+    /// Plain device: batches, targets.
+    pub inner: Device,
+    /// Autodiff device the networks train on.
+    pub train: Device,
+    /// Gradient steps so far (the same for every member).
+    pub steps: u64,
+}
+
+/// What [`Core::new`] reads of each single agent.
+pub(crate) struct MemberView<'a, C> {
+    pub config: &'a C,
+    pub steps: u64,
+    pub dims: AgentDims,
+    pub norm: &'a InputNormalizer,
+    pub inner: &'a Device,
+    pub train: &'a Device,
+}
+
+/// The [`MemberView`] of a single agent that keeps its state in fields named as the view's
+/// (`config`, `steps`, `dims`, `norm`, `inner`, `train`).
+macro_rules! fields_view {
+    () => {
+        |m| $crate::agents::batched::MemberView {
+            config: &m.config,
+            steps: m.steps,
+            dims: m.dims,
+            norm: &m.norm,
+            inner: &m.inner,
+            train: &m.train,
+        }
+    };
+}
+pub(crate) use fields_view;
+
+impl<C: Seeded> Core<C> {
+    /// The shared state of `members`; errors unless there is at least one and all differ
+    /// only in their seed (same config otherwise, dims, normaliser and step count).
+    pub(crate) fn new<S>(
+        agent: &'static str,
+        members: &[S],
+        view: impl Fn(&S) -> MemberView<'_, C>,
+    ) -> Result<Self> {
+        let bad = |value: String, message: String| Error::AgentConfig {
+            agent,
+            key: "members",
+            value,
+            message,
+        };
+        let views: Vec<MemberView<'_, C>> = members.iter().map(view).collect();
+        let first = views.first().ok_or_else(|| {
+            bad(
+                "0".into(),
+                "a batched agent needs at least one member".into(),
+            )
+        })?;
+        let unseeded = first.config.with_seed(0);
+        if let Some(m) = views.iter().find(|m| m.config.with_seed(0) != unseeded) {
+            return Err(bad(
+                format!("seed {}", m.config.seed()),
+                "batched members must have the same config except `seed`".into(),
+            ));
+        }
+        if let Some(m) = views
+            .iter()
+            .find(|m| m.steps != first.steps || m.dims != first.dims || m.norm != first.norm)
+        {
+            return Err(bad(
+                format!("seed {} at step {}", m.config.seed(), m.steps),
+                format!(
+                    "batched members must share dims, normaliser and step count (member 0: step {})",
+                    first.steps
+                ),
+            ));
+        }
+        Ok(Self {
+            config: first.config.clone(),
+            seeds: views.iter().map(|m| m.config.seed()).collect(),
+            dims: first.dims,
+            norm: first.norm.clone(),
+            inner: first.inner.clone(),
+            train: first.train.clone(),
+            steps: first.steps,
+        })
+    }
+
+    pub fn members(&self) -> usize {
+        self.seeds.len()
+    }
+
+    /// Member `e`'s config: member 0's with seed `seeds[e]`.
+    pub fn member_config(&self, e: usize) -> C {
+        self.config.with_seed(self.seeds[e])
+    }
+
+    /// Member `e` of a `stacked` network, and its optimizer moments, into a single agent's
+    /// network and optimizer (whose shapes the single network gives).
+    pub(crate) fn take<M: Module>(
+        &self,
+        e: usize,
+        stacked: (&M, &Adam),
+        single: (&mut Slot<M>, &mut Adam),
+    ) {
+        let n = self.members();
+        let net = member(stacked.0, (**single.0).clone(), e, n);
+        *single.1 = stacked.1.member(stacked.0, &net, e, n, &self.train);
+        *single.0 = Slot::new(net);
+    }
+
+    /// Member `e` of a stacked target network (no optimizer) into a single agent's.
+    pub(crate) fn take_target<M: Module>(&self, e: usize, stacked: &M, single: &mut Slot<M>) {
+        *single = Slot::new(member(stacked, (**single).clone(), e, self.members()));
+    }
 }
 
 fn build_as<S: Stacked>(
@@ -230,54 +438,6 @@ impl MemberBatch {
             goals,
         })
     }
-}
-
-/// What [`check_stackable`] compares of each member: its config with the seed zeroed, and
-/// the rest of its state that members must share.
-pub(crate) struct Stackable<'a, C> {
-    pub config: C,
-    pub seed: u64,
-    pub steps: u64,
-    pub dims: AgentDims,
-    pub norm: &'a InputNormalizer,
-}
-
-/// Errors unless there is at least one member and all differ only in their seed.
-pub(crate) fn check_stackable<C: PartialEq>(
-    agent: &'static str,
-    members: &[Stackable<'_, C>],
-) -> Result<()> {
-    let bad = |value: String, message: String| Error::AgentConfig {
-        agent,
-        key: "members",
-        value,
-        message,
-    };
-    let first = members.first().ok_or_else(|| {
-        bad(
-            "0".into(),
-            "a batched agent needs at least one member".into(),
-        )
-    })?;
-    if let Some(m) = members.iter().find(|m| m.config != first.config) {
-        return Err(bad(
-            format!("seed {}", m.seed),
-            "batched members must have the same config except `seed`".into(),
-        ));
-    }
-    if let Some(m) = members
-        .iter()
-        .find(|m| m.steps != first.steps || m.dims != first.dims || m.norm != first.norm)
-    {
-        return Err(bad(
-            format!("seed {} at step {}", m.seed, m.steps),
-            format!(
-                "batched members must share dims, normaliser and step count (member 0: step {})",
-                first.steps
-            ),
-        ));
-    }
-    Ok(())
 }
 
 /// One reference per member, e.g. to each member's critic for [`crate::nn::members::stack`].

@@ -14,25 +14,23 @@
 //! each member's first.
 
 use super::{
-    BatchedAgent, MemberBatch, Stackable, check_stackable, member_index, refs, split_metrics,
+    Core, MemberBatch, MemberView, Stacked, refs, single_ctors, split_metrics, stack_adam,
 };
-use crate::agents::td3::{Td3Core, td3_networks};
+use crate::agents::td3::td3_networks;
 use crate::agents::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::agents::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches, ensemble_mse_groups, normal_noise,
-    update_rng,
+    Batch, Metrics, Slot, act_rng, branches, ensemble_mse_groups, normal_noise, update_rng,
 };
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
-use crate::nn::members::{member, stack};
+use crate::nn::members::stack;
 use crate::nn::mlp::Params;
 use crate::nn::mse_members;
-use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::DeterministicPolicy;
 use crate::nn::polyak::{polyak_update, target_copy};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -40,50 +38,37 @@ pub const NAME: &str = crate::agents::td3_bc::NAME;
 
 /// E TD3+BC agents as one batched model.
 pub struct BatchedTd3Bc {
-    /// Member 0's config; the members differ only in `seed`.
-    config: Td3BcConfig,
-    seeds: Vec<u64>,
-    dims: AgentDims,
-    norm: InputNormalizer,
-    inner: Device,
-    train: Device,
+    core: Core<Td3BcConfig>,
     actor: Slot<DeterministicPolicy>,
     target_actor: Slot<DeterministicPolicy>,
     critic: Slot<QEnsemble>,
     target_critic: Slot<QEnsemble>,
     actor_optim: Adam,
     critic_optim: Adam,
-    steps: u64,
 }
 
-impl BatchedTd3Bc {
-    /// Stacks agents that differ only in their seed (and have taken the same number of steps).
-    pub fn stack(members: Vec<Td3Bc>) -> Result<Self> {
-        check_stackable(
-            NAME,
-            &members
-                .iter()
-                .map(|m| Stackable {
-                    config: Td3BcConfig {
-                        seed: 0,
-                        ..m.config.clone()
-                    },
-                    seed: m.config.seed,
-                    steps: m.core.steps,
-                    dims: m.core.dims,
-                    norm: &m.core.norm,
-                })
-                .collect::<Vec<_>>(),
-        )?;
-        let first = &members[0];
-        let (config, e) = (first.config.clone(), members.len());
-        let c = &first.core;
+impl Stacked for BatchedTd3Bc {
+    const NAME: &'static str = NAME;
+    type Single = Td3Bc;
+    type Config = Td3BcConfig;
+    single_ctors!(Td3Bc, Td3BcConfig);
+
+    fn stack(members: Vec<Td3Bc>) -> Result<Self> {
+        let core = Core::new(NAME, &members, |m| MemberView {
+            config: &m.config,
+            steps: m.core.steps,
+            dims: m.core.dims,
+            norm: &m.core.norm,
+            inner: &m.core.inner,
+            train: &m.core.train,
+        })?;
+        let (e, t, c) = (core.members(), &core.train, &core.config);
         let (actor_t, critic_t) = td3_networks(
-            c.dims,
-            &config.actor,
-            &config.critic,
+            core.dims,
+            &c.actor,
+            &c.critic,
             e,
-            &c.train,
+            t,
             &mut SmallRng::seed_from_u64(0),
         );
         let (target_actor_t, target_critic_t) = (target_copy(&actor_t), target_copy(&critic_t));
@@ -91,108 +76,50 @@ impl BatchedTd3Bc {
         let critic = stack(critic_t, &refs(&members, |m| &*m.core.critic));
         let target_actor = stack(target_actor_t, &refs(&members, |m| &*m.core.target_actor));
         let target_critic = stack(target_critic_t, &refs(&members, |m| &*m.core.target_critic));
-        let actor_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.core.actor_optim, &*m.core.actor))
-                .collect::<Vec<_>>(),
-            &actor,
-            &c.train,
-        );
-        let critic_optim = Adam::stack(
-            &members
-                .iter()
-                .map(|m| (&m.core.critic_optim, &*m.core.critic))
-                .collect::<Vec<_>>(),
-            &critic,
-            &c.train,
-        );
         Ok(Self {
-            seeds: members.iter().map(|m| m.config.seed).collect(),
-            dims: c.dims,
-            norm: c.norm.clone(),
-            inner: c.inner.clone(),
-            train: c.train.clone(),
-            steps: c.steps,
-            config,
+            actor_optim: stack_adam(
+                &members,
+                |m| (&m.core.actor_optim, &*m.core.actor),
+                &actor,
+                t,
+            ),
+            critic_optim: stack_adam(
+                &members,
+                |m| (&m.core.critic_optim, &*m.core.critic),
+                &critic,
+                t,
+            ),
             actor: Slot::new(actor),
             target_actor: Slot::new(target_actor),
             critic: Slot::new(critic),
             target_critic: Slot::new(target_critic),
-            actor_optim,
-            critic_optim,
+            core,
         })
     }
 
-    /// Member `e` as a standalone TD3+BC agent.
-    pub fn member_agent(&self, e: usize) -> Result<Td3Bc> {
-        let n = self.seeds.len();
-        let config = Td3BcConfig {
-            seed: self.seeds[e],
-            ..self.config.clone()
-        };
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let (actor_t, critic_t) = td3_networks(
-            self.dims,
-            &config.actor,
-            &config.critic,
-            1,
-            &self.train,
-            &mut rng,
-        );
-        let (target_actor_t, target_critic_t) = (target_copy(&actor_t), target_copy(&critic_t));
-        let actor = member(&*self.actor, actor_t, e, n);
-        let critic = member(&*self.critic, critic_t, e, n);
-        let target_actor = member(&*self.target_actor, target_actor_t, e, n);
-        let target_critic = member(&*self.target_critic, target_critic_t, e, n);
-        let t = &self.train;
-        let core = Td3Core {
-            actor_optim: self.actor_optim.member(&*self.actor, &actor, e, n, t),
-            critic_optim: self.critic_optim.member(&*self.critic, &critic, e, n, t),
-            dims: self.dims,
-            norm: self.norm.clone(),
-            inner: self.inner.clone(),
-            train: self.train.clone(),
-            actor: Slot::new(actor),
-            target_actor: Slot::new(target_actor),
-            critic: Slot::new(critic),
-            target_critic: Slot::new(target_critic),
-            steps: self.steps,
-            seed: config.seed,
-            act_rng: act_rng(config.seed, self.steps),
-        };
-        Ok(Td3Bc { config, core })
-    }
-}
-
-impl BatchedAgent for BatchedTd3Bc {
-    fn name(&self) -> &'static str {
-        NAME
+    fn core(&self) -> &Core<Td3BcConfig> {
+        &self.core
     }
 
-    fn members(&self) -> usize {
-        self.seeds.len()
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let e = self.seeds.len();
-        let b = MemberBatch::upload(NAME, batches, self.dims, e, &self.norm, &self.inner)?;
-        let (rows, act_dim) = (batches[0].batch_size, self.dims.act_dim);
-        let h = self.config.hyper();
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        let e = self.core.members();
+        let b = MemberBatch::upload(
+            NAME,
+            batches,
+            self.core.dims,
+            e,
+            &self.core.norm,
+            &self.core.inner,
+        )?;
+        let (rows, act_dim) = (batches[0].batch_size, self.core.dims.act_dim);
+        let h = self.core.config.hyper();
         // Each member's target-policy noise from its own (seed, step) stream, as alone.
         let noise: Vec<f32> = self
+            .core
             .seeds
             .iter()
             .flat_map(|&seed| {
-                let mut rng = update_rng(seed, self.steps);
+                let mut rng = update_rng(seed, self.core.steps);
                 normal_noise(
                     &mut rng,
                     rows,
@@ -202,9 +129,10 @@ impl BatchedAgent for BatchedTd3Bc {
                 )
             })
             .collect();
-        let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), &self.inner);
-        self.steps += 1;
-        let actor_turn = self.steps % h.policy_freq == 0;
+        let noise =
+            Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), &self.core.inner);
+        self.core.steps += 1;
+        let actor_turn = self.core.steps % h.policy_freq == 0;
 
         let (actor, actor_optim, target_actor) = (
             &mut self.actor,
@@ -220,10 +148,10 @@ impl BatchedAgent for BatchedTd3Bc {
         // As in `Td3Core::update`: the critic step (target y beside the online Q forward),
         // with π(s) for the actor step alongside.
         let ((critic_loss, q_mean), pi) = branches(
-            &self.inner,
+            &self.core.inner,
             || {
                 let (y, qs) = branches(
-                    &self.inner,
+                    &self.core.inner,
                     || {
                         let next = (target_actor
                             .forward_members(b.next_obs.clone(), b.goals.clone())
@@ -250,9 +178,9 @@ impl BatchedAgent for BatchedTd3Bc {
         let mut values = vec![("critic_loss", critic_loss), ("q_mean", q_mean)];
         if let Some(pi) = pi {
             let critic = &**critic;
-            let alpha = self.config.alpha;
+            let alpha = self.core.config.alpha;
             let ((), (actor_loss, bc_mse, pi_q_mean)) = branches(
-                &self.inner,
+                &self.core.inner,
                 || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
                 || {
                     // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each pair.
@@ -292,30 +220,24 @@ impl BatchedAgent for BatchedTd3Bc {
         Ok(split_metrics(e, values))
     }
 
-    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        member_index(NAME, e, self.seeds.len())?;
-        Ok(Box::new(self.member_agent(e)?))
-    }
-}
-
-impl super::Stacked for BatchedTd3Bc {
-    type Single = Td3Bc;
-    type Config = Td3BcConfig;
-
-    fn single(
-        config: Td3BcConfig,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Td3Bc> {
-        Td3Bc::new(config, dims, norm, device)
-    }
-
-    fn single_from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Td3Bc> {
-        Td3Bc::from_checkpoint(dir, device)
-    }
-
-    fn stack(members: Vec<Td3Bc>) -> Result<Self> {
-        Self::stack(members)
+    fn member_agent(&self, e: usize) -> Result<Td3Bc> {
+        let c = &self.core;
+        let mut agent = Td3Bc::new(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        let a = &mut agent.core;
+        c.take(
+            e,
+            (&*self.actor, &self.actor_optim),
+            (&mut a.actor, &mut a.actor_optim),
+        );
+        c.take(
+            e,
+            (&*self.critic, &self.critic_optim),
+            (&mut a.critic, &mut a.critic_optim),
+        );
+        c.take_target(e, &*self.target_actor, &mut a.target_actor);
+        c.take_target(e, &*self.target_critic, &mut a.target_critic);
+        a.steps = c.steps;
+        a.act_rng = act_rng(c.seeds[e], c.steps);
+        Ok(agent)
     }
 }
