@@ -219,6 +219,92 @@ fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
     assert_eq!(reopened.progress().done, 8);
 }
 
+/// `batch_seeds = true`: each setting's seeds train as one batched model and every trial
+/// gets the result (and the run folder) its separate run gives.
+#[test]
+fn batched_seed_groups_give_the_results_of_separate_trials() {
+    let dir = Scratch::new("sweep", "batch-seeds");
+    let base = write(
+        &dir,
+        "base.toml",
+        &BASE.replace(
+            "eval_every = 0\neval_episodes = 1",
+            "eval_every = 0\neval_episodes = 2",
+        ),
+    );
+    let axes = "[axes]\n\"agent.config.expectile\" = [0.7, 0.9]\n";
+    let spec = |name: &str, extra: &str| {
+        write(
+            &dir,
+            name,
+            &format!(
+                "base = {:?}\nmetric = \"return\"\nseeds = [0, 1, 2]\n{extra}{axes}",
+                base.display().to_string()
+            ),
+        )
+    };
+    let alone = Sweep::create(&spec("alone.toml", ""), &dir.join("alone")).unwrap();
+    let grouped = Sweep::create(
+        &spec("grouped.toml", "batch_seeds = true\n"),
+        &dir.join("grouped"),
+    )
+    .unwrap();
+    assert_eq!(alone.run_local(2, true).unwrap().done, 6);
+    assert_eq!(grouped.run_local(2, true).unwrap().done, 6);
+    for (a, g) in alone.trials.iter().zip(&grouped.trials) {
+        assert_eq!(a.id, g.id, "the execution option does not change trial ids");
+        let result = |s: &Sweep, t| {
+            let TrialState::Done(r) = s.state(t) else {
+                panic!("trial {} not done", t.id)
+            };
+            r
+        };
+        let (ra, rg) = (result(&alone, a), result(&grouped, g));
+        let (x, y) = (ra.metrics["return"], rg.metrics["return"]);
+        assert!(
+            (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
+            "trial {} ({}, seed {}): alone {x}, batched {y}",
+            a.id,
+            a.label(),
+            a.seed
+        );
+        let run = grouped.trial_dir(g).join("run");
+        assert!(
+            run.join("checkpoint/agent.json").exists(),
+            "{}",
+            run.display()
+        );
+        let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(text.contains(&format!("seed = {}", g.seed)), "{text}");
+    }
+    // One batched run per setting: its seeds share that run's wall time.
+    let walls = |s: &Sweep| {
+        s.trials
+            .iter()
+            .map(|t| match s.state(t) {
+                TrialState::Done(r) => r.wall_s,
+                _ => unreachable!(),
+            })
+            .collect::<Vec<f64>>()
+    };
+    let w = walls(&grouped);
+    assert!(
+        w[0] == w[1] && w[1] == w[2] && w[3] == w[4] && w[4] == w[5],
+        "{w:?}"
+    );
+    assert_ne!(w[0], w[3]);
+    let w = walls(&alone);
+    assert!(
+        w[0] != w[1] || w[1] != w[2],
+        "separate trials time themselves: {w:?}"
+    );
+    assert!(
+        !dir.join("grouped/groups")
+            .read_dir()
+            .is_ok_and(|mut d| d.next().is_some())
+    );
+}
+
 #[test]
 fn a_trial_killed_mid_run_is_rerun_alone() {
     let dir = Scratch::new("sweep", "fault");

@@ -325,6 +325,115 @@ impl Sweep {
     }
 }
 
+/// Whether a train trial's config can join a batched seed group: an offline experiment
+/// (no `[online]`, no `[cvae]`) whose agent has a batched form.
+fn batchable(config: &toml::Table) -> bool {
+    let kind = config
+        .get("agent")
+        .and_then(|a| a.get("kind"))
+        .and_then(|k| k.as_str())
+        .unwrap_or_default();
+    crate::agents::batched::KINDS.contains(&kind)
+        && !config.contains_key("online")
+        && !config.contains_key("cvae")
+}
+
+/// The plain evaluation's metrics of a finished training run.
+fn eval_metrics(summary: &crate::train::TrainSummary) -> BTreeMap<String, f64> {
+    let mut m = BTreeMap::new();
+    if let Some(r) = &summary.last_eval {
+        m.insert("return".into(), r.return_mean);
+        if let Some(s) = r.score_mean {
+            m.insert("score".into(), s);
+        }
+        if let Some(s) = r.success_rate {
+            m.insert("success_rate".into(), s);
+        }
+    }
+    m
+}
+
+impl Sweep {
+    /// Trains the pending seeds of one setting as one batched model
+    /// ([`crate::train::members::train_seeds`]) in `groups/<setting>/`, then moves each
+    /// member's run folder into its trial's `run/` and records its result. A failed group
+    /// fails each of its trials (a rerun trains the group again). Returns the failures.
+    fn run_seed_group(&self, indexes: &[usize]) -> Vec<(usize, Error)> {
+        let mut started = Vec::new();
+        let mut errors = Vec::new();
+        for &i in indexes {
+            match self.begin_trial(i) {
+                Ok(Some(s)) => started.push(s),
+                Ok(None) => {}
+                Err(e) => errors.push((i, e)),
+            }
+        }
+        if started.is_empty() {
+            return errors;
+        }
+        let start = Instant::now();
+        let group = self
+            .dir
+            .join("groups")
+            .join(self.trials[started[0].index].setting_id());
+        let seeds: Vec<u64> = started.iter().map(|s| self.trials[s.index].seed).collect();
+        let outcome = (|| {
+            if group.exists() {
+                // A killed attempt's partial group: start over.
+                std::fs::remove_dir_all(&group).map_err(io(&group))?;
+            }
+            std::fs::create_dir_all(&group).map_err(io(&group))?;
+            let cfg_path = group.join("config.toml");
+            write_atomic(&cfg_path, started[0].config_text.as_bytes())?;
+            crate::train::members::train_seeds(
+                &crate::train::TrainOptions {
+                    config: Some(cfg_path),
+                    out: group.clone(),
+                    quiet: true,
+                    ..Default::default()
+                },
+                &seeds,
+            )
+        })();
+        let wall_s = start.elapsed().as_secs_f64() / started.len() as f64;
+        match outcome {
+            Ok(summaries) => {
+                for (s, summary) in started.into_iter().zip(&summaries) {
+                    let index = s.index;
+                    let run = s.dir.join("run");
+                    let moved = (|| {
+                        if run.exists() {
+                            std::fs::remove_dir_all(&run).map_err(io(&run))?;
+                        }
+                        std::fs::rename(&summary.run, &run).map_err(io(&summary.run))
+                    })();
+                    let outcome = moved.map(|()| eval_metrics(summary));
+                    if let Err(e) = self.finish_trial(s, outcome, wall_s) {
+                        errors.push((index, e));
+                    }
+                }
+                let _ = std::fs::remove_dir_all(&group);
+            }
+            Err(e) => {
+                let message = e.to_string();
+                for s in started {
+                    let index = s.index;
+                    let e = Error::Run {
+                        path: group.clone(),
+                        message: format!("batched seed group: {message}"),
+                        fix: "fix the config, or set batch_seeds = false to run the seeds alone"
+                            .into(),
+                    };
+                    if let Err(e) = self.finish_trial(s, Err(e), wall_s) {
+                        errors.push((index, e));
+                    }
+                }
+            }
+        }
+        errors
+    }
+}
+
 /// Trains the trial's config into `dir/run` and evaluates it: the planner comparison for a
 /// HiGOC config (`[cvae]`), the plain evaluation otherwise.
 fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64>> {
@@ -350,17 +459,7 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
         })?;
         Ok(report_metrics(&report))
     } else {
-        let mut m = BTreeMap::new();
-        if let Some(r) = summary.last_eval {
-            m.insert("return".into(), r.return_mean);
-            if let Some(s) = r.score_mean {
-                m.insert("score".into(), s);
-            }
-            if let Some(s) = r.success_rate {
-                m.insert("success_rate".into(), s);
-            }
-        }
-        Ok(m)
+        Ok(eval_metrics(&summary))
     }
 }
 
@@ -436,7 +535,27 @@ impl Sweep {
     /// small enough that every worker gets a group.
     fn work_units(&self, pending: &[usize], jobs: usize) -> Vec<Vec<usize>> {
         if self.spec.spec.kind != SweepKind::Plan {
-            return pending.iter().map(|&i| vec![i]).collect();
+            if !self.spec.spec.batch_seeds {
+                return pending.iter().map(|&i| vec![i]).collect();
+            }
+            // One unit per setting: its pending seeds, trained together when they can be.
+            let mut units: Vec<Vec<usize>> = Vec::new();
+            let mut by_setting: BTreeMap<String, usize> = BTreeMap::new();
+            for &i in pending {
+                let t = &self.trials[i];
+                if !batchable(&t.config) {
+                    units.push(vec![i]);
+                    continue;
+                }
+                match by_setting.get(&t.setting_id()) {
+                    Some(&u) => units[u].push(i),
+                    None => {
+                        by_setting.insert(t.setting_id(), units.len());
+                        units.push(vec![i]);
+                    }
+                }
+            }
+            return units;
         }
         let episodes = |i: usize| {
             let text = toml::to_string(&self.trials[i].config).expect("a table serialises");
@@ -513,6 +632,7 @@ impl Sweep {
                                 }
                                 Err(e) => vec![(unit[0], e)],
                             },
+                            None if unit.len() > 1 => self.run_seed_group(unit),
                             None => unit
                                 .iter()
                                 .filter_map(|&i| self.run_trial(i, None).err().map(|e| (i, e)))

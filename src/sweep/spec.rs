@@ -7,6 +7,7 @@
 //! # base = "configs/maze2d/higoc_iql.toml" # (train) the experiment config trials start from
 //! metric = "higoc.success_rate"            # what `report` ranks settings by (higher wins)
 //! seeds = [0, 1, 2]                        # the seed axis (train.seed, or the plan seed)
+//! # batch_seeds = true                     # (train) each setting's seeds as one batched model
 //!
 //! [axes]                                   # grid axes: every combination
 //! "planner.cem.samples" = [256, 512]
@@ -132,6 +133,12 @@ pub struct SweepSpec {
     /// Attempts per trial before it counts as failed for good.
     #[serde(default = "default_retries")]
     pub max_attempts: usize,
+    /// Train each setting's seeds at once as one batched model (`subgoal train --seeds`),
+    /// for offline experiments whose agent has a batched form; other trials run alone.
+    /// Faster on a GPU; on a CPU about the speed of separate runs. Results match the
+    /// separate runs up to float summation order (members share one collected dataset).
+    #[serde(default)]
+    pub batch_seeds: bool,
     #[serde(default)]
     pub slurm: SlurmSection,
 }
