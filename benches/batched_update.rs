@@ -1,8 +1,10 @@
-//! Batched multi-member training throughput (issue 6 §5): member-updates/s of E agents (IQL,
-//! TD3+BC) trained as one batched model (`agents::batched`) for E = 1, 8, 32, against E
+//! Batched multi-member training throughput (issue 6 §5): member-updates/s of E agents (every
+//! offline agent with a batched form) trained as one batched model (`agents::batched`) for E = 1, 8, 32, against E
 //! separate agents updated one after another, measured in the same run at CORL shapes
 //! (256×256 MLPs, batch 256, obs 29, act 8).
 //!
+//! The two are timed in alternating rounds and the ratio is the median of the rounds' ratios,
+//! so a machine that speeds up or slows down during the run does not favour either side.
 //! Separate runs' member-updates/s is the single agent's updates/s: on one device E separate
 //! runs share it, so E of them together do no more than one does alone (running them as
 //! parallel processes only splits the same cores or GPU). The batched model's
@@ -10,7 +12,8 @@
 //! every update in both cases; batch sampling is not timed.
 //!
 //! Bars: E = 8 gives ≥ 1.3× the separate runs' member-updates/s on the CPU and ≥ 4× on a GPU.
-//! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu); run with
+//! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu) and
+//! `SUBGOAL_BENCH_KINDS=iql,cql` the agents (default: every batched one); run with
 //! `cargo bench --bench batched_update`.
 
 #[allow(dead_code)] // not every bench uses every helper
@@ -27,27 +30,54 @@ const B: usize = 256;
 const OBS: usize = 29;
 const ACT: usize = 8;
 const GROUP: &str = "batched_update";
-/// Seconds of timed updates per measurement (after warm-up).
-const BUDGET_S: f64 = 4.0;
+/// Seconds of timed updates per E (after warm-up), both sides together.
+const BUDGET_S: f64 = 8.0;
+/// Alternating rounds per E, at least.
+const ROUNDS: usize = 5;
 
 fn batch(rng: &mut SmallRng) -> Batch {
     common::uniform_batch(rng, B, OBS, ACT)
 }
 
-/// Median seconds per call of `f` (each call reads its metrics back, so device work is done).
-fn median_secs(mut f: impl FnMut()) -> f64 {
-    for _ in 0..3 {
-        f();
-    }
-    let start = Instant::now();
-    let mut t = Vec::new();
-    while t.len() < 5 || (start.elapsed().as_secs_f64() < BUDGET_S && t.len() < 200) {
-        let s = Instant::now();
-        f();
-        t.push(s.elapsed().as_secs_f64());
-    }
+/// Median seconds per call of `f` over `calls` calls (each call reads its metrics back, so
+/// device work is done).
+fn median_secs(calls: usize, f: &mut dyn FnMut()) -> f64 {
+    let mut t: Vec<f64> = (0..calls)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
     t.sort_by(f64::total_cmp);
     t[t.len() / 2]
+}
+
+/// Seconds per call of `separate` and of `batched`, measured in alternating rounds (so drift
+/// in the machine's speed hits both alike), and the median over rounds of their ratio
+/// `separate / batched`: (median separate s, median batched s, median ratio).
+fn paired(separate: &mut dyn FnMut(), batched: &mut dyn FnMut()) -> (f64, f64, f64) {
+    for _ in 0..2 {
+        separate();
+        batched();
+    }
+    // Calls per round: about a tenth of the budget per side, at least 3.
+    let probe = Instant::now();
+    batched();
+    let calls = ((BUDGET_S / 20.0 / probe.elapsed().as_secs_f64().max(1e-6)) as usize).clamp(3, 50);
+    let start = Instant::now();
+    let (mut s, mut b, mut r) = (Vec::new(), Vec::new(), Vec::new());
+    while r.len() < ROUNDS || (start.elapsed().as_secs_f64() < BUDGET_S && r.len() < 4 * ROUNDS) {
+        let (ts, tb) = (median_secs(calls, separate), median_secs(calls, batched));
+        s.push(ts);
+        b.push(tb);
+        r.push(ts / tb);
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    (median(s), median(b), median(r))
 }
 
 fn main() {
@@ -72,7 +102,13 @@ fn main() {
     let norm = InputNormalizer::identity(OBS, 0);
     let mut rng = SmallRng::seed_from_u64(0);
     let batches: Vec<Batch> = (0..32).map(|_| batch(&mut rng)).collect();
-    for kind in subgoal::agents::batched::KINDS {
+    let wanted = std::env::var("SUBGOAL_BENCH_KINDS").ok();
+    let kinds = subgoal::agents::batched::KINDS.iter().filter(|k| {
+        wanted
+            .as_deref()
+            .is_none_or(|w| w.split(',').any(|x| x.trim() == **k))
+    });
+    for kind in kinds {
         // Default (CORL) configs, seed s.
         let table = |seed: u64| {
             let mut t = toml::map::Map::new();
@@ -81,39 +117,38 @@ fn main() {
         };
         let mut single =
             registry::build(kind, table(0), dims, norm.clone(), &device).expect("agent");
-        let separate = median_secs(|| {
+        let mut separate = || {
             single
                 .update(&batches[0])
                 .expect("update")
                 .read()
                 .expect("read");
-        });
-        let separate_rate = 1.0 / separate;
-        println!(
-            "[bench] {GROUP}: {kind}: separate runs: {:.2} ms per update = {separate_rate:.1} \
-             member-updates/s",
-            separate * 1e3
-        );
+        };
         for e in [1usize, 8, 32] {
             let tables: Vec<_> = (0..e as u64).map(table).collect();
             let mut stacked =
                 batched::build(kind, &tables, dims, norm.clone(), &device).expect("stack");
-            let secs = median_secs(|| {
+            let mut batched = || {
                 for m in stacked.update(&batches[..e]).expect("update") {
                     m.read().expect("read");
                 }
-            });
-            let rate = e as f64 / secs;
-            let ratio = rate / separate_rate;
+            };
+            let (single_s, batched_s, per_round) = paired(&mut separate, &mut batched);
+            // Member-updates/s: E per batched update against one per separate update.
+            let ratio = e as f64 * per_round;
             let bar = match (e, gpu) {
                 (8, false) => format!("; bar ≥ 1.3× (CPU): {}", pass(ratio >= 1.3)),
                 (8, true) => format!("; bar ≥ 4× (GPU): {}", pass(ratio >= 4.0)),
                 _ => String::new(),
             };
             println!(
-                "[ratio] {GROUP}: {kind}: E = {e}: {:.2} ms per batched update = {rate:.1} \
-                 member-updates/s = {ratio:.2}× separate runs{bar}",
-                secs * 1e3
+                "[ratio] {GROUP}: {kind}: E = {e}: {:.2} ms per batched update = {:.1} \
+                 member-updates/s; separate runs {:.2} ms per update = {:.1} member-updates/s; \
+                 {ratio:.2}× separate runs (median over alternating rounds){bar}",
+                batched_s * 1e3,
+                e as f64 / batched_s,
+                single_s * 1e3,
+                1.0 / single_s,
             );
         }
     }
