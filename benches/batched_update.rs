@@ -13,7 +13,8 @@
 //!
 //! Bars: E = 8 gives ≥ 1.3× the separate runs' member-updates/s on the CPU and ≥ 4× on a GPU.
 //! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu) and
-//! `SUBGOAL_BENCH_KINDS=iql,cql` the agents (default: every batched one); run with
+//! `SUBGOAL_BENCH_KINDS=iql,cql` the agents (default: every batched one) and
+//! `SUBGOAL_BENCH_MEMBERS=8` the member counts (default 1,8,32); run with
 //! `cargo bench --bench batched_update`.
 
 #[allow(dead_code)] // not every bench uses every helper
@@ -102,6 +103,15 @@ fn main() {
     let norm = InputNormalizer::identity(OBS, 0);
     let mut rng = SmallRng::seed_from_u64(0);
     let batches: Vec<Batch> = (0..32).map(|_| batch(&mut rng)).collect();
+    let members: Vec<usize> = std::env::var("SUBGOAL_BENCH_MEMBERS")
+        .unwrap_or_else(|_| "1,8,32".into())
+        .split(',')
+        .map(|x| {
+            x.trim()
+                .parse()
+                .expect("SUBGOAL_BENCH_MEMBERS: a list like 1,8,32")
+        })
+        .collect();
     let wanted = std::env::var("SUBGOAL_BENCH_KINDS").ok();
     let kinds = subgoal::agents::batched::KINDS.iter().filter(|k| {
         wanted
@@ -124,7 +134,7 @@ fn main() {
                 .read()
                 .expect("read");
         };
-        for e in [1usize, 8, 32] {
+        for &e in &members {
             let tables: Vec<_> = (0..e as u64).map(table).collect();
             let mut stacked =
                 batched::build(kind, &tables, dims, norm.clone(), &device).expect("stack");

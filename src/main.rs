@@ -169,6 +169,27 @@ enum SweepCommand {
     },
     /// Aggregate a sweep folder: a table per setting (mean ± std over seeds), CSV, JSON, plots.
     Report { dir: PathBuf },
+    /// One metric of one or more sweep folders as a table: one axis down, one across
+    /// (e.g. agents × datasets), mean ± std over seeds.
+    Table {
+        /// Sweep folders (their settings are pooled).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The axis down the table (a swept key, e.g. `agent`).
+        #[arg(long)]
+        rows: String,
+        /// The axis across (e.g. `dataset.path`).
+        #[arg(long)]
+        cols: String,
+        /// The metric (default: the first sweep's ranking metric).
+        #[arg(long)]
+        metric: Option<String>,
+        #[arg(long, default_value_t = 1)]
+        decimals: usize,
+        /// Also write the Markdown table here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// One Slurm array task (written into the job script by `sweep run --backend slurm`).
     Task {
         #[arg(long)]
@@ -423,6 +444,26 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                     "{} trials missing (see report.md); rerun the same command to retry them",
                     p.total - p.done
                 );
+            }
+        }
+        SweepCommand::Table {
+            dirs,
+            rows,
+            cols,
+            metric,
+            decimals,
+            out,
+        } => {
+            let reports = dirs
+                .iter()
+                .map(|d| Ok((d.clone(), report::build(&Sweep::open(d)?))))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let metric = metric.unwrap_or_else(|| reports[0].1.metric.clone());
+            let table = subgoal::sweep::pivot::pivot(&reports, &rows, &cols, &metric)?;
+            let md = table.markdown(decimals);
+            print!("{md}");
+            if let Some(out) = out {
+                subgoal::report::write_atomic(&out, md.as_bytes())?;
             }
         }
         SweepCommand::Report { dir } => {

@@ -507,3 +507,122 @@ fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
     assert_eq!(r.rows.len(), 4);
     assert_eq!(r.rows.iter().filter(|row| row.best).count(), 1);
 }
+
+fn row(
+    settings: serde_json::Value,
+    metric: Option<(f64, f64)>,
+    done: usize,
+    total: usize,
+) -> report::SettingRow {
+    let settings: std::collections::BTreeMap<String, serde_json::Value> =
+        serde_json::from_value(settings).unwrap();
+    report::SettingRow {
+        setting_id: format!("{settings:?}"),
+        setting: format!("{settings:?}"),
+        settings,
+        seeds_done: done,
+        seeds_total: total,
+        metrics: metric
+            .into_iter()
+            .map(|m| ("score".to_string(), m))
+            .collect(),
+        best: false,
+    }
+}
+
+/// `sweep table`: settings of several sweeps pivoted into agents × datasets, with short
+/// labels, partial and missing cells marked, and errors for ambiguous or unknown input.
+#[test]
+fn sweep_tables_pivot_two_axes_across_sweeps() {
+    use serde_json::json;
+    use subgoal::sweep::pivot::{pivot, value_label};
+    assert_eq!(
+        value_label(&json!("runs/hopper/medium-replay.hdf5")),
+        "medium-replay"
+    );
+    assert_eq!(
+        value_label(&json!({"kind": "awr", "config": {"bootstrap_w": 0.05}})),
+        "awr, config.bootstrap_w=0.05"
+    );
+    assert_eq!(value_label(&json!(3000)), "3000");
+    let report = |rows| report::SweepReport {
+        metric: "score".into(),
+        rows,
+        missing: Vec::new(),
+    };
+    let fast = report(vec![
+        row(
+            json!({"agent": {"kind": "bc"}, "dataset.path": "d/medium.hdf5"}),
+            Some((33.0, 0.7)),
+            3,
+            3,
+        ),
+        row(
+            json!({"agent": {"kind": "bc"}, "dataset.path": "d/expert.hdf5"}),
+            Some((74.1, 34.7)),
+            3,
+            3,
+        ),
+    ]);
+    let slow = report(vec![
+        row(
+            json!({"agent": {"kind": "cql"}, "dataset.path": "d/medium.hdf5"}),
+            Some((29.3, 1.6)),
+            3,
+            3,
+        ),
+        row(
+            json!({"agent": {"kind": "cql"}, "dataset.path": "d/expert.hdf5"}),
+            Some((64.5, 0.0)),
+            1,
+            3,
+        ),
+        row(
+            json!({"agent": {"kind": "cql"}, "dataset.path": "d/random.hdf5"}),
+            None,
+            0,
+            3,
+        ),
+    ]);
+    let reports = vec![("fast".into(), fast), ("slow".into(), slow)];
+    let t = pivot(&reports, "agent", "dataset.path", "score").unwrap();
+    assert_eq!(t.rows, ["bc", "cql"]);
+    assert_eq!(t.cols, ["medium", "expert", "random"]);
+    let md = t.markdown(1);
+    assert!(md.contains("| bc | 33.0 ± 0.7 | 74.1 ± 34.7 | — |"), "{md}");
+    assert!(md.contains("| cql | 29.3 ± 1.6 | 64.5 (1/3) | — |"), "{md}");
+
+    let e = pivot(&reports, "agent", "train.steps", "score")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("`train.steps`") && e.contains("dataset.path"),
+        "{e}"
+    );
+    let e = pivot(&reports, "agent", "dataset.path", "return")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("`return`"), "{e}");
+    // Another axis varying puts two settings in one cell.
+    let clash = vec![(
+        "x".into(),
+        report(vec![
+            row(
+                json!({"agent": "bc", "dataset.path": "m", "lr": 1}),
+                Some((1.0, 0.0)),
+                1,
+                1,
+            ),
+            row(
+                json!({"agent": "bc", "dataset.path": "m", "lr": 2}),
+                Some((2.0, 0.0)),
+                1,
+                1,
+            ),
+        ]),
+    )];
+    let e = pivot(&clash, "agent", "dataset.path", "score")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("share the cell"), "{e}");
+}

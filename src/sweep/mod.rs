@@ -20,6 +20,7 @@
 //! one small forward pass per episode and step. Rerunning runs the trials without a result
 //! whose attempts are below `max_attempts`.
 
+pub mod pivot;
 pub mod report;
 pub mod slurm;
 pub mod spec;
