@@ -32,21 +32,24 @@
 //!   then independent in their parameters and share one backward pass, each network stepping
 //!   on its own gradients; every loss uses the parameters from before the step, as in CORL.
 //! - Target networks live off autodiff; all noise comes from the agent's seeded host RNG.
+//! - The step is written once, for E members at a time ([`cql_step`]): the agent is its
+//!   E = 1 case and `agents::batched::cql` trains E seeds as one model with it.
 //! - `act(.., deterministic = true)` returns tanh(μ(s)), otherwise a sample.
 //! - [`CqlConfig::antmaze`] gives CORL's antmaze settings as this module reads them (reward
 //!   10·r − 5, max backup, cql_alpha 5, 5×256 critics, actor lr 1e-4): check against the
 //!   CORL yaml of the run you reproduce.
 
+use super::batched::MemberBatch;
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
-    ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions, read_meta,
-    same_arch, save_module, save_trained, update_rng, upload_act_inputs, write_checkpoint,
-    write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm,
+    ensemble_mse_groups, load_module, load_trained, normal_noise, param_norm, read_actions,
+    read_meta, same_arch, save_module, save_trained, update_rng, upload_act_inputs,
+    write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
-use crate::nn::mlp::MlpConfig;
+use crate::nn::mlp::{MlpConfig, Params};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
 use crate::nn::polyak::{polyak_update, target_copy};
@@ -319,9 +322,240 @@ pub fn cql_gap(
     d.mean_dim(1).reshape([e])
 }
 
-/// Rows tiled n times: `[B, D]` → `[n·B, D]`, row k·B + i being row i.
-fn tile(x: Tensor<2>, n: usize) -> Tensor<2> {
-    x.repeat_dim(0, n)
+/// One update's host noise for every member, each drawn as the single agent draws it.
+struct MemberNoise {
+    /// ã ~ π(·|s): `[E, B, act]`.
+    pi: Tensor<3>,
+    /// a' ~ π(·|s'): `[E, B, act]`, or `[E, n·B, act]` with `max_target_backup`.
+    target: Tensor<3>,
+    /// Uniform actions in [−1, 1]: `[E, n·B, act]`.
+    uniform: Tensor<3>,
+    /// The regulariser's current- and next-policy samples: `[E, n·B, act]` each.
+    cur: Tensor<3>,
+    next: Tensor<3>,
+}
+
+impl MemberNoise {
+    fn draw(seeds: &[u64], step: u64, c: &CqlConfig, rows: usize, a: usize, d: &Device) -> Self {
+        let (e, n) = (seeds.len(), c.n_actions);
+        let target_rows = if c.max_target_backup { n * rows } else { rows };
+        let mut parts: [Vec<f32>; 5] = Default::default();
+        for &seed in seeds {
+            // The order of `Cql::update`'s draws.
+            let rng = &mut update_rng(seed, step);
+            parts[0].extend(normal_noise(rng, rows, a, 1.0, None));
+            parts[1].extend(normal_noise(rng, target_rows, a, 1.0, None));
+            parts[2].extend((0..n * rows * a).map(|_| rng.random_range(-1.0f32..1.0)));
+            parts[3].extend(normal_noise(rng, n * rows, a, 1.0, None));
+            parts[4].extend(normal_noise(rng, n * rows, a, 1.0, None));
+        }
+        let [pi, target, uniform, cur, next] = parts;
+        let up = |v: Vec<f32>, r: usize| Tensor::from_data(TensorData::new(v, [e, r, a]), d);
+        Self {
+            pi: up(pi, rows),
+            target: up(target, target_rows),
+            uniform: up(uniform, n * rows),
+            cur: up(cur, n * rows),
+            next: up(next, n * rows),
+        }
+    }
+}
+
+/// What one CQL step trains: the networks and optimizers of one agent (E = 1) or of E
+/// batched members (`agents::batched::cql`; heads 2e and 2e+1 are member e's twin, log α and
+/// log α' hold one value per member).
+pub(in crate::agents) struct CqlTrained<'a> {
+    pub actor: &'a mut Slot<GaussianPolicy>,
+    pub critic: &'a mut Slot<QEnsemble>,
+    pub target_critic: &'a mut Slot<QEnsemble>,
+    pub log_alpha: &'a mut Slot<LogScalar>,
+    pub log_alpha_prime: &'a mut Slot<LogScalar>,
+    pub actor_optim: &'a mut Adam,
+    pub critic_optim: &'a mut Adam,
+    pub alpha_optim: &'a mut Adam,
+    pub alpha_prime_optim: &'a mut Adam,
+}
+
+/// One CQL step (the module docs' losses) for every member: member e on `batches[e]` with the
+/// noise of its (`seeds[e]`, `steps`) stream. Every loss is a per-member mean (per-head gaps
+/// summed over the member's two heads) and all networks minimise the sum over members in one
+/// backward pass. Each metric holds one value per member.
+#[allow(clippy::too_many_arguments)]
+pub(in crate::agents) fn cql_step(
+    t: CqlTrained<'_>,
+    c: &CqlConfig,
+    seeds: &[u64],
+    steps: u64,
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    inner: &Device,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let e = seeds.len();
+    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let (rows, act_dim, n) = (batches[0].batch_size, dims.act_dim, c.n_actions);
+    let noise = MemberNoise::draw(seeds, steps, c, rows, act_dim, inner);
+    let goals = || b.goals.clone();
+    // Rows tiled n times per member: [E, B, ·] → [E, n·B, ·], row k·B + i being row i.
+    let tile = |x: Tensor<3>| x.repeat_dim(1, n);
+    let goals_n = || b.goals.clone().map(tile);
+    let (obs_n, next_n) = (tile(b.obs.clone()), tile(b.next_obs.clone()));
+    let snapshot = t.actor.valid();
+    let per_row = |t: Tensor<1>| t.reshape([e, 1]);
+
+    // Entropy temperature, one per member.
+    let (pi_actions, pi_logp) = t.actor.sample_members(b.obs.clone(), goals(), noise.pi);
+    let (alpha, alpha_loss) = if c.automatic_entropy_tuning {
+        let log_alpha = t.log_alpha.val();
+        let target = pi_logp.clone().detach().add_scalar(-(act_dim as f64));
+        let loss = (log_alpha.clone() * target.mean_dim(1).reshape([e])).neg();
+        (
+            log_alpha.detach().exp().mul_scalar(c.alpha_multiplier),
+            Some(loss),
+        )
+    } else {
+        let alpha = vec![c.alpha_multiplier as f32; e];
+        (Tensor::from_data(TensorData::new(alpha, [e]), inner), None)
+    };
+
+    // Actor.
+    let policy_term = if steps < c.bc_steps {
+        t.actor
+            .log_prob_members(b.obs.clone(), goals(), b.actions.clone())
+    } else {
+        t.critic
+            .forward_groups_with(b.obs.clone(), goals(), pi_actions, Params::Frozen)
+            .min_dim(1)
+            .reshape([e, rows])
+    };
+    let actor_loss = (pi_logp.clone() * per_row(alpha.clone()) - policy_term)
+        .mean_dim(1)
+        .reshape([e]);
+
+    // TD target from the target twin and a snapshot of the actor.
+    let target_q = if c.max_target_backup {
+        let (a, _) = snapshot.sample_members(next_n.clone(), goals_n(), noise.target);
+        t.target_critic
+            .forward_groups(next_n.clone(), goals_n(), a)
+            .min_dim(1)
+            .reshape([e, n, rows])
+            .max_dim(1)
+            .reshape([e, rows])
+    } else {
+        let (a, logp) = snapshot.sample_members(b.next_obs.clone(), goals(), noise.target);
+        let q = t
+            .target_critic
+            .forward_groups(b.next_obs.clone(), goals(), a)
+            .min_dim(1)
+            .reshape([e, rows]);
+        if c.backup_entropy {
+            q - logp * per_row(alpha.clone())
+        } else {
+            q
+        }
+    };
+    let rewards = b
+        .rewards
+        .clone()
+        .mul_scalar(c.reward_scale)
+        .add_scalar(c.reward_bias);
+    let y = rewards + b.masks.clone() * target_q.mul_scalar(c.discount);
+    let qs = t
+        .critic
+        .forward_groups(b.obs.clone(), goals(), b.actions.clone());
+    // Σ_i mean_B (Q_i − y)² per member.
+    let td_loss = ensemble_mse_groups(qs.clone(), y);
+
+    // CQL(H) regulariser over the 2E heads.
+    let heads = 2 * e;
+    let q_data = qs.clone().reshape([heads, rows]);
+    let (cur, logp_cur) = snapshot.sample_members(obs_n.clone(), goals_n(), noise.cur);
+    let (next, logp_next) = snapshot.sample_members(next_n, goals_n(), noise.next);
+    let q_at = |a: Tensor<3>| {
+        t.critic
+            .forward_groups(obs_n.clone(), goals_n(), a)
+            .reshape([heads, n, rows])
+    };
+    let ood = cql_ood(
+        q_data.clone(),
+        q_at(noise.uniform),
+        q_at(cur),
+        logp_cur.reshape([e, n, rows]),
+        q_at(next),
+        logp_next.reshape([e, n, rows]),
+        act_dim,
+        c.temperature,
+        c.importance_sample,
+    );
+    // Per head, then summed over each member's two heads.
+    let gap = cql_gap(ood, q_data, c.clip_diff_min, c.clip_diff_max).reshape([e, 2]);
+    let (cql_loss, alpha_prime_loss, alpha_prime) = if c.lagrange {
+        let ap = t.log_alpha_prime.val().exp().clamp(0.0, 1e6);
+        let shifted = gap.clone().sub_scalar(c.target_action_gap);
+        let loss = (shifted.clone() * per_row(ap.clone().detach()))
+            .sum_dim(1)
+            .reshape([e])
+            .mul_scalar(c.cql_alpha);
+        let ap_loss = (shifted.detach() * per_row(ap.clone()))
+            .sum_dim(1)
+            .reshape([e])
+            .mul_scalar(-0.5 * c.cql_alpha);
+        (loss, Some(ap_loss), Some(ap))
+    } else {
+        let loss = gap.clone().sum_dim(1).reshape([e]).mul_scalar(c.cql_alpha);
+        (loss, None, None)
+    };
+    let critic_loss = td_loss.clone() + cql_loss;
+
+    let mut total = critic_loss.clone() + actor_loss.clone();
+    if let Some(l) = &alpha_loss {
+        total = total + l.clone();
+    }
+    if let Some(l) = &alpha_prime_loss {
+        total = total + l.clone();
+    }
+    let mut grads = total.sum().backward();
+    let critic_grads = GradientsParams::from_module(&mut grads, &**t.critic);
+    let actor_grads = GradientsParams::from_module(&mut grads, &**t.actor);
+    let alpha_grads = alpha_loss
+        .is_some()
+        .then(|| GradientsParams::from_module(&mut grads, &**t.log_alpha));
+    let alpha_prime_grads = alpha_prime_loss
+        .is_some()
+        .then(|| GradientsParams::from_module(&mut grads, &**t.log_alpha_prime));
+    drop(grads);
+    t.critic
+        .replace_with(|m| t.critic_optim.step(c.critic_lr, m, critic_grads));
+    t.actor
+        .replace_with(|m| t.actor_optim.step(c.actor_lr, m, actor_grads));
+    if let Some(g) = alpha_grads {
+        t.log_alpha
+            .replace_with(|m| t.alpha_optim.step(c.alpha_lr, m, g));
+    }
+    if let Some(g) = alpha_prime_grads {
+        t.log_alpha_prime
+            .replace_with(|m| t.alpha_prime_optim.step(c.alpha_lr, m, g));
+    }
+    t.target_critic
+        .replace_with(|target| polyak_update(target, &**t.critic, c.tau));
+
+    let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
+    let mut metrics = vec![
+        ("critic_loss", critic_loss),
+        ("td_loss", td_loss),
+        ("cql_gap", mean(gap)),
+        ("actor_loss", actor_loss),
+        ("alpha", alpha),
+        ("log_pi", mean(pi_logp)),
+        ("q_mean", mean(qs.reshape([e, 2 * rows]))),
+    ];
+    if let Some(l) = alpha_loss {
+        metrics.push(("alpha_loss", l));
+    }
+    if let Some(ap) = alpha_prime {
+        metrics.push(("alpha_prime", ap));
+    }
+    Ok(metrics)
 }
 
 /// The CQL agent.
@@ -341,7 +575,6 @@ pub struct Cql {
     pub(in crate::agents) alpha_optim: Adam,
     pub(in crate::agents) alpha_prime_optim: Adam,
     pub(in crate::agents) steps: u64,
-    pub(in crate::agents) rng: SmallRng,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
@@ -399,7 +632,6 @@ impl Cql {
             &mut SmallRng::seed_from_u64(config.seed),
         );
         Ok(Self {
-            rng: update_rng(config.seed, 0),
             act_rng: act_rng(config.seed, 0),
             target_critic: Slot::new(target_copy(&critic)),
             actor: Slot::new(actor),
@@ -433,16 +665,6 @@ impl Cql {
     pub fn critic(&self) -> &QEnsemble {
         &self.critic
     }
-
-    fn noise(&mut self, rows: usize) -> Tensor<2> {
-        let a = self.dims.act_dim;
-        tensor2(
-            &normal_noise(&mut self.rng, rows, a, 1.0, None),
-            rows,
-            a,
-            &self.inner,
-        )
-    }
 }
 
 impl Agent for Cql {
@@ -459,171 +681,30 @@ impl Agent for Cql {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        // This update's noise comes from a stream seeded by (seed, step), the one `load`
-        // restores, so a resumed run draws what an uninterrupted one would have.
-        self.rng = update_rng(self.config.seed, self.steps);
-        let c = self.config.clone();
-        let (rows, act_dim, n) = (batch.batch_size, self.dims.act_dim, c.n_actions);
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let goals = || b.goals.clone();
-        let goals_n = || b.goals.clone().map(|g| tile(g, n));
-        let (obs_n, next_n) = (tile(b.obs.clone(), n), tile(b.next_obs.clone(), n));
-        let snapshot = self.actor.valid();
-
-        // Entropy temperature.
-        let pi_noise = self.noise(rows);
-        let (pi_actions, pi_logp) = self.actor.sample(b.obs.clone(), goals(), pi_noise);
-        let (alpha, alpha_loss) = if c.automatic_entropy_tuning {
-            let log_alpha = self.log_alpha.val();
-            let target = pi_logp.clone().detach().add_scalar(-(act_dim as f64));
-            let loss = (log_alpha.clone() * target).mean().neg();
-            (
-                log_alpha.detach().exp().mul_scalar(c.alpha_multiplier),
-                Some(loss),
-            )
-        } else {
-            let one = Tensor::<1>::from_data(
-                TensorData::new(vec![c.alpha_multiplier as f32], [1]),
-                &self.inner,
-            );
-            (one, None)
-        };
-
-        // Actor.
-        let policy_term = if self.steps < c.bc_steps {
-            self.actor
-                .log_prob(b.obs.clone(), goals(), b.actions.clone())
-        } else {
-            let q0 = self
-                .critic
-                .head_frozen(0, b.obs.clone(), goals(), pi_actions.clone());
-            let q1 = self
-                .critic
-                .head_frozen(1, b.obs.clone(), goals(), pi_actions);
-            q0.clone().min_pair(q1)
-        };
-        let actor_loss = (pi_logp.clone() * alpha.clone() - policy_term).mean();
-
-        // TD target from the target critic and a snapshot of the actor.
-        let target_q = if c.max_target_backup {
-            let noise = self.noise(n * rows);
-            let (a, _) = snapshot.sample(next_n.clone(), goals_n(), noise);
-            let q = self
-                .target_critic
-                .forward(next_n.clone(), goals_n(), a)
-                .min_dim(0);
-            q.reshape([n, rows]).max_dim(0).reshape([rows])
-        } else {
-            let noise = self.noise(rows);
-            let (a, logp) = snapshot.sample(b.next_obs.clone(), goals(), noise);
-            let q = self.target_critic.min(b.next_obs.clone(), goals(), a);
-            if c.backup_entropy {
-                q - logp * alpha.clone()
-            } else {
-                q
-            }
-        };
-        let rewards = b
-            .rewards
-            .clone()
-            .mul_scalar(c.reward_scale)
-            .add_scalar(c.reward_bias);
-        let y = rewards + b.masks.clone() * target_q.mul_scalar(c.discount);
-        let qs = self
-            .critic
-            .forward(b.obs.clone(), goals(), b.actions.clone());
-        let td_loss = ensemble_mse(qs.clone(), y);
-
-        // CQL(H) regulariser.
-        let e = self.critic.members();
-        let uniform: Vec<f32> = (0..n * rows * act_dim)
-            .map(|_| self.rng.random_range(-1.0f32..1.0))
-            .collect();
-        let rand_actions = tensor2(&uniform, n * rows, act_dim, &self.inner);
-        let (noise_cur, noise_next) = (self.noise(n * rows), self.noise(n * rows));
-        let (cur, logp_cur) = snapshot.sample(obs_n.clone(), goals_n(), noise_cur);
-        let (next, logp_next) = snapshot.sample(next_n, goals_n(), noise_next);
-        let q_at = |a: Tensor<2>| {
-            self.critic
-                .forward(obs_n.clone(), goals_n(), a)
-                .reshape([e, n, rows])
-        };
-        let ood = cql_ood(
-            qs.clone(),
-            q_at(rand_actions),
-            q_at(cur),
-            logp_cur.reshape([1, n, rows]),
-            q_at(next),
-            logp_next.reshape([1, n, rows]),
-            act_dim,
-            c.temperature,
-            c.importance_sample,
-        );
-        let gap = cql_gap(ood, qs.clone(), c.clip_diff_min, c.clip_diff_max);
-        let (cql_loss, alpha_prime_loss, alpha_prime) = if c.lagrange {
-            let ap = self.log_alpha_prime.val().exp().clamp(0.0, 1e6);
-            let shifted = gap.clone().sub_scalar(c.target_action_gap);
-            let loss = (shifted.clone() * ap.clone().detach())
-                .sum()
-                .mul_scalar(c.cql_alpha);
-            let ap_loss = (shifted.detach() * ap.clone())
-                .sum()
-                .mul_scalar(-0.5 * c.cql_alpha);
-            (loss, Some(ap_loss), Some(ap))
-        } else {
-            (gap.clone().sum().mul_scalar(c.cql_alpha), None, None)
-        };
-        let critic_loss = td_loss.clone() + cql_loss;
-
-        let mut total = critic_loss.clone() + actor_loss.clone();
-        if let Some(l) = &alpha_loss {
-            total = total + l.clone();
-        }
-        if let Some(l) = &alpha_prime_loss {
-            total = total + l.clone();
-        }
-        let mut grads = total.backward();
-        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
-        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-        let alpha_grads = alpha_loss
-            .is_some()
-            .then(|| GradientsParams::from_module(&mut grads, &*self.log_alpha));
-        let alpha_prime_grads = alpha_prime_loss
-            .is_some()
-            .then(|| GradientsParams::from_module(&mut grads, &*self.log_alpha_prime));
-        drop(grads);
-        self.critic
-            .replace_with(|m| self.critic_optim.step(c.critic_lr, m, critic_grads));
-        self.actor
-            .replace_with(|m| self.actor_optim.step(c.actor_lr, m, actor_grads));
-        if let Some(g) = alpha_grads {
-            self.log_alpha
-                .replace_with(|m| self.alpha_optim.step(c.alpha_lr, m, g));
-        }
-        if let Some(g) = alpha_prime_grads {
-            self.log_alpha_prime
-                .replace_with(|m| self.alpha_prime_optim.step(c.alpha_lr, m, g));
-        }
-        self.target_critic
-            .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
+        // Noise from the (seed, step) stream `load` restores, so a resumed run draws what an
+        // uninterrupted one would have.
+        let values = cql_step(
+            CqlTrained {
+                actor: &mut self.actor,
+                critic: &mut self.critic,
+                target_critic: &mut self.target_critic,
+                log_alpha: &mut self.log_alpha,
+                log_alpha_prime: &mut self.log_alpha_prime,
+                actor_optim: &mut self.actor_optim,
+                critic_optim: &mut self.critic_optim,
+                alpha_optim: &mut self.alpha_optim,
+                alpha_prime_optim: &mut self.alpha_prime_optim,
+            },
+            &self.config,
+            &[self.config.seed],
+            self.steps,
+            self.dims,
+            &self.norm,
+            &self.inner,
+            std::slice::from_ref(batch),
+        )?;
         self.steps += 1;
-
-        let mut m = Metrics::default();
-        m.push("critic_loss", critic_loss);
-        m.push("td_loss", td_loss);
-        m.push("cql_gap", gap.mean());
-        m.push("actor_loss", actor_loss);
-        m.push("alpha", alpha);
-        m.push("log_pi", pi_logp.mean());
-        m.push("q_mean", qs.mean());
-        if let Some(l) = alpha_loss {
-            m.push("alpha_loss", l);
-        }
-        if let Some(ap) = alpha_prime {
-            m.push("alpha_prime", ap);
-        }
-        Ok(m)
+        Ok(Metrics::of_member(values))
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
@@ -700,7 +781,6 @@ impl Agent for Cql {
         self.config.seed = meta.seed;
         (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
         (self.alpha_optim, self.alpha_prime_optim) = (alpha_optim, alpha_prime_optim);
-        self.rng = update_rng(self.config.seed, self.steps);
         self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }

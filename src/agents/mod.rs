@@ -269,6 +269,16 @@ impl std::fmt::Debug for Metrics {
 }
 
 impl Metrics {
+    /// The metrics of a one-member step: the `[1]` values that an agent's members-form step
+    /// function (`cql::cql_step`, …) returns for E = 1.
+    pub(crate) fn of_member(values: Vec<(&'static str, Tensor<1>)>) -> Self {
+        let mut m = Self::default();
+        for (name, v) in values {
+            m.push(name, v);
+        }
+        m
+    }
+
     /// Records a one-element tensor (detached: metrics never keep a graph alive).
     pub fn push(&mut self, name: &'static str, value: Tensor<1>) {
         self.entries.push((name, value.detach().without_autodiff()));
