@@ -28,26 +28,28 @@
 //!   `deterministic = false` draws fresh latents. The authors' code samples 100 candidates
 //!   when acting; `act_samples` defaults to the paper's n = 10.
 //! - Network widths as the authors' code: VAE 750×750, perturbation and critics 400×300.
+//! - The step is written once, for E members at a time ([`bcq_step`]): the agent is its
+//!   E = 1 case and `agents::batched::bcq` trains E seeds as one model with it.
 
+use super::batched::MemberBatch;
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
-    ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions, read_meta,
-    same_arch, save_module, save_trained, update_rng, upload_act_inputs, write_checkpoint,
-    write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm,
+    ensemble_mse_groups, load_module, load_trained, normal_noise, param_norm, read_actions,
+    read_meta, same_arch, save_module, save_trained, update_rng, upload_act_inputs,
+    write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
-use crate::nn::mlp::{Mlp, MlpConfig};
-use crate::nn::net_input;
+use crate::nn::mlp::{Mlp, MlpConfig, Params};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::polyak::{polyak_update, target_copy};
-use crate::nn::tensor2;
-use crate::nn::vae::{ConditionalVae, vae_kl, vae_loss};
+use crate::nn::vae::{ConditionalVae, vae_kl_members, vae_loss_members};
+use crate::nn::{mse_members, net_input, tensor2};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::activation;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
@@ -317,6 +319,149 @@ fn latent_dim(config: &BcqConfig, dims: AgentDims) -> usize {
     config.latent_dim.unwrap_or(2 * dims.act_dim)
 }
 
+/// One update's host noise for every member, each drawn as the single agent draws it.
+struct MemberLatents {
+    /// The VAE's reparameterisation noise: `[E, B, latent]`.
+    vae: Tensor<3>,
+    /// Prior latents (clipped) of the n target samples per next state: `[E, B·n, latent]`.
+    target: Tensor<3>,
+    /// Prior latents of the perturbation step: `[E, B, latent]`.
+    actor: Tensor<3>,
+}
+
+impl MemberLatents {
+    fn draw(seeds: &[u64], step: u64, rows: usize, n: usize, l: usize, d: &Device) -> Self {
+        let e = seeds.len();
+        let mut parts: [Vec<f32>; 3] = Default::default();
+        for &seed in seeds {
+            // The order of `Bcq::update`'s draws.
+            let rng = &mut update_rng(seed, step);
+            parts[0].extend(normal_noise(rng, rows, l, 1.0, None));
+            parts[1].extend(normal_noise(rng, rows * n, l, 1.0, Some(0.5)));
+            parts[2].extend(normal_noise(rng, rows, l, 1.0, Some(0.5)));
+        }
+        let [vae, target, actor] = parts;
+        let up = |v: Vec<f32>, r: usize| Tensor::from_data(TensorData::new(v, [e, r, l]), d);
+        Self {
+            vae: up(vae, rows),
+            target: up(target, rows * n),
+            actor: up(actor, rows),
+        }
+    }
+}
+
+/// What one BCQ step trains: the networks and optimizers of one agent (E = 1) or of E
+/// batched members (`agents::batched::bcq`; heads 2e and 2e+1 are member e's twin).
+pub(in crate::agents) struct BcqTrained<'a> {
+    pub actor: &'a mut Slot<Perturbation>,
+    pub target_actor: &'a mut Slot<Perturbation>,
+    pub critic: &'a mut Slot<QEnsemble>,
+    pub target_critic: &'a mut Slot<QEnsemble>,
+    pub vae: &'a mut Slot<ConditionalVae>,
+    pub actor_optim: &'a mut Adam,
+    pub critic_optim: &'a mut Adam,
+    pub vae_optim: &'a mut Adam,
+}
+
+/// One BCQ step (the module docs' losses) for every member: member e on `batches[e]` with
+/// the latents of its (`seeds[e]`, `steps`) stream; every loss a per-member mean, each
+/// network minimising the sum over members. Each metric holds one value per member.
+#[allow(clippy::too_many_arguments)]
+pub(in crate::agents) fn bcq_step(
+    t: BcqTrained<'_>,
+    c: &BcqConfig,
+    seeds: &[u64],
+    steps: u64,
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    inner: &Device,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let e = seeds.len();
+    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let (rows, n) = (batches[0].batch_size, c.n_actions);
+    let z = MemberLatents::draw(seeds, steps, rows, n, latent_dim(c, dims), inner);
+    let goals = || b.goals.clone();
+
+    // VAE.
+    let out = t
+        .vae
+        .forward_members(b.obs.clone(), goals(), b.actions.clone(), z.vae);
+    let recon = mse_members(out.recon.clone(), b.actions.clone());
+    let kl = vae_kl_members(out.mean.clone(), out.log_std.clone());
+    let vae_l = vae_loss_members(
+        out.recon,
+        b.actions.clone(),
+        out.mean,
+        out.log_std,
+        c.kl_weight,
+    );
+
+    // Critic: n perturbed VAE samples per next state.
+    let next_n = repeat_rows_members(b.next_obs.clone(), n);
+    let goals_n = b.goals.clone().map(|g| repeat_rows_members(g, n));
+    let sampled = t
+        .vae
+        .valid()
+        .decode_members(next_n.clone(), goals_n.clone(), z.target);
+    let next_a = t
+        .target_actor
+        .forward_members(next_n.clone(), goals_n.clone(), sampled, c.phi);
+    let tq = soft_clipped_q_groups(
+        t.target_critic.forward_groups(next_n, goals_n, next_a),
+        c.lambda,
+    );
+    let tq = tq.reshape([e, rows, n]).max_dim(2).reshape([e, rows]);
+    let y = b.rewards.clone() + b.masks.clone() * tq.mul_scalar(c.discount);
+    let qs = t
+        .critic
+        .forward_groups(b.obs.clone(), goals(), b.actions.clone());
+    let critic_loss = ensemble_mse_groups(qs.clone(), y);
+
+    let mut grads = (vae_l.clone() + critic_loss.clone()).sum().backward();
+    let vae_grads = GradientsParams::from_module(&mut grads, &**t.vae);
+    let critic_grads = GradientsParams::from_module(&mut grads, &**t.critic);
+    drop(grads);
+    t.vae
+        .replace_with(|m| t.vae_optim.step(c.vae_lr, m, vae_grads));
+    t.critic
+        .replace_with(|m| t.critic_optim.step(c.critic_lr, m, critic_grads));
+
+    // Perturbation networks against the updated critics and VAEs: each member's Q_1
+    // (every head runs with frozen weights; the first of each twin is kept).
+    let sampled = t
+        .vae
+        .valid()
+        .decode_members(b.obs.clone(), goals(), z.actor);
+    let perturbed = t
+        .actor
+        .forward_members(b.obs.clone(), goals(), sampled, c.phi);
+    let q1 = t
+        .critic
+        .forward_groups_with(b.obs.clone(), goals(), perturbed, Params::Frozen)
+        .narrow(1, 0, 1)
+        .reshape([e, rows]);
+    let actor_loss = q1.mean_dim(1).reshape([e]).neg();
+    let mut grads = actor_loss.clone().sum().backward();
+    let actor_grads = GradientsParams::from_module(&mut grads, &**t.actor);
+    drop(grads);
+    t.actor
+        .replace_with(|m| t.actor_optim.step(c.actor_lr, m, actor_grads));
+    t.target_critic
+        .replace_with(|target| polyak_update(target, &**t.critic, c.tau));
+    t.target_actor
+        .replace_with(|target| polyak_update(target, &**t.actor, c.tau));
+
+    Ok(vec![
+        ("vae_loss", vae_l),
+        ("vae_recon", recon),
+        ("vae_kl", kl),
+        ("critic_loss", critic_loss),
+        ("actor_loss", actor_loss),
+        ("q_mean", qs.reshape([e, 2 * rows]).mean_dim(1).reshape([e])),
+    ])
+}
+
 /// The BCQ agent.
 pub struct Bcq {
     pub(in crate::agents) config: BcqConfig,
@@ -334,7 +479,6 @@ pub struct Bcq {
     pub(in crate::agents) critic_optim: Adam,
     pub(in crate::agents) vae_optim: Adam,
     pub(in crate::agents) steps: u64,
-    pub(in crate::agents) rng: SmallRng,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
@@ -359,7 +503,6 @@ impl Bcq {
         );
         let latent_dim = latent_dim(&config, dims);
         Ok(Self {
-            rng: update_rng(config.seed, 0),
             act_rng: act_rng(config.seed, 0),
             target_actor: Slot::new(target_copy(&actor)),
             target_critic: Slot::new(target_copy(&critic)),
@@ -397,17 +540,6 @@ impl Bcq {
     pub fn vae(&self) -> &ConditionalVae {
         &self.vae
     }
-
-    /// Prior latents N(0, 1) clipped to ±0.5, `[rows, latent]`.
-    fn latents(&mut self, rows: usize) -> Tensor<2> {
-        let l = self.latent_dim;
-        tensor2(
-            &normal_noise(&mut self.rng, rows, l, 1.0, Some(0.5)),
-            rows,
-            l,
-            &self.inner,
-        )
-    }
 }
 
 impl Agent for Bcq {
@@ -424,91 +556,29 @@ impl Agent for Bcq {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        // This update's noise comes from a stream seeded by (seed, step), the one `load`
-        // restores, so a resumed run draws what an uninterrupted one would have.
-        self.rng = update_rng(self.config.seed, self.steps);
-        let c = self.config.clone();
-        let (rows, n) = (batch.batch_size, c.n_actions);
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let goals = || b.goals.clone();
-
-        // VAE.
-        let l = self.latent_dim;
-        let noise = tensor2(
-            &normal_noise(&mut self.rng, rows, l, 1.0, None),
-            rows,
-            l,
+        // Latents from the (seed, step) stream `load` restores, so a resumed run draws what an
+        // uninterrupted one would have.
+        let values = bcq_step(
+            BcqTrained {
+                actor: &mut self.actor,
+                target_actor: &mut self.target_actor,
+                critic: &mut self.critic,
+                target_critic: &mut self.target_critic,
+                vae: &mut self.vae,
+                actor_optim: &mut self.actor_optim,
+                critic_optim: &mut self.critic_optim,
+                vae_optim: &mut self.vae_optim,
+            },
+            &self.config,
+            &[self.config.seed],
+            self.steps,
+            self.dims,
+            &self.norm,
             &self.inner,
-        );
-        let out = self
-            .vae
-            .forward(b.obs.clone(), goals(), b.actions.clone(), noise);
-        let recon = (out.recon.clone() - b.actions.clone()).square().mean();
-        let kl = vae_kl(out.mean.clone(), out.log_std.clone());
-        let vae_l = vae_loss(
-            out.recon,
-            b.actions.clone(),
-            out.mean,
-            out.log_std,
-            c.kl_weight,
-        );
-
-        // Critic: n perturbed VAE samples per next state.
-        let next_n = repeat_rows(b.next_obs.clone(), n);
-        let goals_n = b.goals.clone().map(|g| repeat_rows(g, n));
-        let z = self.latents(rows * n);
-        let sampled = self.vae.valid().decode(next_n.clone(), goals_n.clone(), z);
-        let next_a = self
-            .target_actor
-            .forward(next_n.clone(), goals_n.clone(), sampled, c.phi);
-        let tq = soft_clipped_q(
-            self.target_critic.forward(next_n, goals_n, next_a),
-            c.lambda,
-        );
-        let tq = tq.reshape([rows, n]).max_dim(1).reshape([rows]);
-        let y = b.rewards.clone() + b.masks.clone() * tq.mul_scalar(c.discount);
-        let qs = self
-            .critic
-            .forward(b.obs.clone(), goals(), b.actions.clone());
-        let critic_loss = ensemble_mse(qs.clone(), y);
-
-        let mut grads = (vae_l.clone() + critic_loss.clone()).backward();
-        let vae_grads = GradientsParams::from_module(&mut grads, &*self.vae);
-        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
-        drop(grads);
-        self.vae
-            .replace_with(|m| self.vae_optim.step(c.vae_lr, m, vae_grads));
-        self.critic
-            .replace_with(|m| self.critic_optim.step(c.critic_lr, m, critic_grads));
-
-        // Perturbation network against the updated critic and VAE.
-        let z = self.latents(rows);
-        let sampled = self.vae.valid().decode(b.obs.clone(), goals(), z);
-        let perturbed = self.actor.forward(b.obs.clone(), goals(), sampled, c.phi);
-        let q = self
-            .critic
-            .head_frozen(0, b.obs.clone(), goals(), perturbed);
-        let actor_loss = q.clone().mean().neg();
-        let mut grads = actor_loss.backward();
-        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-        drop(grads);
-        self.actor
-            .replace_with(|m| self.actor_optim.step(c.actor_lr, m, actor_grads));
-        self.target_critic
-            .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
-        self.target_actor
-            .replace_with(|t| polyak_update(t, &*self.actor, c.tau));
+            std::slice::from_ref(batch),
+        )?;
         self.steps += 1;
-
-        let mut m = Metrics::default();
-        m.push("vae_loss", vae_l);
-        m.push("vae_recon", recon);
-        m.push("vae_kl", kl);
-        m.push("critic_loss", critic_loss);
-        m.push("actor_loss", actor_loss);
-        m.push("q_mean", qs.mean());
-        Ok(m)
+        Ok(Metrics::of_member(values))
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
@@ -598,7 +668,6 @@ impl Agent for Bcq {
         self.config.seed = meta.seed;
         (self.actor_optim, self.critic_optim, self.vae_optim) =
             (actor_optim, critic_optim, vae_optim);
-        self.rng = update_rng(self.config.seed, self.steps);
         self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }

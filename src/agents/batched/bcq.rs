@@ -8,24 +8,15 @@
 //! twin critics are one 2E-head ensemble (heads 2e and 2e+1 are member e's); the VAE and the
 //! perturbation network E-member ones.
 
-use super::{
-    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
-};
-use crate::agents::bcq::{
-    Bcq, BcqConfig, Perturbation, bcq_networks, repeat_rows_members, soft_clipped_q_groups,
-};
-use crate::agents::{Batch, Metrics, Slot, act_rng, ensemble_mse_groups, normal_noise, update_rng};
+use super::{Core, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam};
+use crate::agents::bcq::{Bcq, BcqConfig, BcqTrained, Perturbation, bcq_networks, bcq_step};
+use crate::agents::{Batch, Metrics, Slot, act_rng};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
 use crate::nn::members::stack;
-use crate::nn::mlp::Params;
-use crate::nn::mse_members;
-use crate::nn::polyak::{polyak_update, target_copy};
-use crate::nn::vae::{ConditionalVae, vae_kl_members, vae_loss_members};
-use burn::module::Module;
-use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor, TensorData};
+use crate::nn::polyak::target_copy;
+use crate::nn::vae::ConditionalVae;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -34,7 +25,6 @@ pub const NAME: &str = crate::agents::bcq::NAME;
 /// E BCQ agents as one batched model.
 pub struct BatchedBcq {
     core: Core<BcqConfig>,
-    latent_dim: usize,
     actor: Slot<Perturbation>,
     target_actor: Slot<Perturbation>,
     critic: Slot<QEnsemble>,
@@ -43,37 +33,6 @@ pub struct BatchedBcq {
     actor_optim: Adam,
     critic_optim: Adam,
     vae_optim: Adam,
-}
-
-/// One update's host noise for every member, each drawn as the single agent draws it.
-struct MemberLatents {
-    /// The VAE's reparameterisation noise: `[E, B, latent]`.
-    vae: Tensor<3>,
-    /// Prior latents (clipped) of the n target samples per next state: `[E, B·n, latent]`.
-    target: Tensor<3>,
-    /// Prior latents of the perturbation step: `[E, B, latent]`.
-    actor: Tensor<3>,
-}
-
-impl MemberLatents {
-    fn draw(seeds: &[u64], step: u64, rows: usize, n: usize, l: usize, d: &Device) -> Self {
-        let e = seeds.len();
-        let mut parts: [Vec<f32>; 3] = Default::default();
-        for &seed in seeds {
-            // The order of `Bcq::update`'s draws.
-            let rng = &mut update_rng(seed, step);
-            parts[0].extend(normal_noise(rng, rows, l, 1.0, None));
-            parts[1].extend(normal_noise(rng, rows * n, l, 1.0, Some(0.5)));
-            parts[2].extend(normal_noise(rng, rows, l, 1.0, Some(0.5)));
-        }
-        let [vae, target, actor] = parts;
-        let up = |v: Vec<f32>, r: usize| Tensor::from_data(TensorData::new(v, [e, r, l]), d);
-        Self {
-            vae: up(vae, rows),
-            target: up(target, rows * n),
-            actor: up(actor, rows),
-        }
-    }
 }
 
 impl Stacked for BatchedBcq {
@@ -99,7 +58,6 @@ impl Stacked for BatchedBcq {
         let target_critic = stack(target_critic_t, &refs(&members, |m| &*m.target_critic));
         let vae = stack(vae_t, &refs(&members, |m| &*m.vae));
         Ok(Self {
-            latent_dim: members[0].latent_dim,
             actor_optim: stack_adam(&members, |m| (&m.actor_optim, &*m.actor), &actor, t),
             critic_optim: stack_adam(&members, |m| (&m.critic_optim, &*m.critic), &critic, t),
             vae_optim: stack_adam(&members, |m| (&m.vae_optim, &*m.vae), &vae, t),
@@ -117,108 +75,28 @@ impl Stacked for BatchedBcq {
     }
 
     fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let e = self.core.members();
-        let b = MemberBatch::upload(
-            NAME,
+        let c = &self.core;
+        let values = bcq_step(
+            BcqTrained {
+                actor: &mut self.actor,
+                target_actor: &mut self.target_actor,
+                critic: &mut self.critic,
+                target_critic: &mut self.target_critic,
+                vae: &mut self.vae,
+                actor_optim: &mut self.actor_optim,
+                critic_optim: &mut self.critic_optim,
+                vae_optim: &mut self.vae_optim,
+            },
+            &c.config,
+            &c.seeds,
+            c.steps,
+            c.dims,
+            &c.norm,
+            &c.inner,
             batches,
-            self.core.dims,
-            e,
-            &self.core.norm,
-            &self.core.inner,
         )?;
-        let c = self.core.config.clone();
-        let (rows, n) = (batches[0].batch_size, c.n_actions);
-        let z = MemberLatents::draw(
-            &self.core.seeds,
-            self.core.steps,
-            rows,
-            n,
-            self.latent_dim,
-            &self.core.inner,
-        );
-        let goals = || b.goals.clone();
-
-        // VAE.
-        let out = self
-            .vae
-            .forward_members(b.obs.clone(), goals(), b.actions.clone(), z.vae);
-        let recon = mse_members(out.recon.clone(), b.actions.clone());
-        let kl = vae_kl_members(out.mean.clone(), out.log_std.clone());
-        let vae_l = vae_loss_members(
-            out.recon,
-            b.actions.clone(),
-            out.mean,
-            out.log_std,
-            c.kl_weight,
-        );
-
-        // Critic: n perturbed VAE samples per next state.
-        let next_n = repeat_rows_members(b.next_obs.clone(), n);
-        let goals_n = b.goals.clone().map(|g| repeat_rows_members(g, n));
-        let sampled = self
-            .vae
-            .valid()
-            .decode_members(next_n.clone(), goals_n.clone(), z.target);
-        let next_a =
-            self.target_actor
-                .forward_members(next_n.clone(), goals_n.clone(), sampled, c.phi);
-        let tq = soft_clipped_q_groups(
-            self.target_critic.forward_groups(next_n, goals_n, next_a),
-            c.lambda,
-        );
-        let tq = tq.reshape([e, rows, n]).max_dim(2).reshape([e, rows]);
-        let y = b.rewards.clone() + b.masks.clone() * tq.mul_scalar(c.discount);
-        let qs = self
-            .critic
-            .forward_groups(b.obs.clone(), goals(), b.actions.clone());
-        let critic_loss = ensemble_mse_groups(qs.clone(), y);
-
-        let mut grads = (vae_l.clone() + critic_loss.clone()).sum().backward();
-        let vae_grads = GradientsParams::from_module(&mut grads, &*self.vae);
-        let critic_grads = GradientsParams::from_module(&mut grads, &*self.critic);
-        drop(grads);
-        self.vae
-            .replace_with(|m| self.vae_optim.step(c.vae_lr, m, vae_grads));
-        self.critic
-            .replace_with(|m| self.critic_optim.step(c.critic_lr, m, critic_grads));
-
-        // Perturbation networks against the updated critics and VAEs: each member's Q_1
-        // (every head runs with frozen weights; the first of each twin is kept).
-        let sampled = self
-            .vae
-            .valid()
-            .decode_members(b.obs.clone(), goals(), z.actor);
-        let perturbed = self
-            .actor
-            .forward_members(b.obs.clone(), goals(), sampled, c.phi);
-        let q1 = self
-            .critic
-            .forward_groups_with(b.obs.clone(), goals(), perturbed, Params::Frozen)
-            .narrow(1, 0, 1)
-            .reshape([e, rows]);
-        let actor_loss = q1.mean_dim(1).reshape([e]).neg();
-        let mut grads = actor_loss.clone().sum().backward();
-        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-        drop(grads);
-        self.actor
-            .replace_with(|m| self.actor_optim.step(c.actor_lr, m, actor_grads));
-        self.target_critic
-            .replace_with(|t| polyak_update(t, &*self.critic, c.tau));
-        self.target_actor
-            .replace_with(|t| polyak_update(t, &*self.actor, c.tau));
         self.core.steps += 1;
-
-        Ok(split_metrics(
-            e,
-            vec![
-                ("vae_loss", vae_l),
-                ("vae_recon", recon),
-                ("vae_kl", kl),
-                ("critic_loss", critic_loss),
-                ("actor_loss", actor_loss),
-                ("q_mean", qs.reshape([e, 2 * rows]).mean_dim(1).reshape([e])),
-            ],
-        ))
+        Ok(split_metrics(self.core.members(), values))
     }
 
     fn member_agent(&self, e: usize) -> Result<Bcq> {
@@ -242,7 +120,6 @@ impl Stacked for BatchedBcq {
         c.take_target(e, &*self.target_actor, &mut agent.target_actor);
         c.take_target(e, &*self.target_critic, &mut agent.target_critic);
         agent.steps = c.steps;
-        agent.rng = update_rng(c.seeds[e], c.steps);
         agent.act_rng = act_rng(c.seeds[e], c.steps);
         Ok(agent)
     }
