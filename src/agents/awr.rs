@@ -32,13 +32,16 @@
 //!   change, so plain AWR always does).
 //! - Actor: CORL IQL's Gaussian (μ = tanh(net), free log-std), so AWR and IQL differ only
 //!   in the advantage; both losses share one backward pass (no shared parameters).
+//! - The step is written once, for E members at a time ([`awr_step`]): the agent is its
+//!   E = 1 case and `agents::batched::awr` trains E seeds as one model with it.
 //! - Adam for both networks (the paper used SGD with momentum, policy 5e-5, value 1e-2); the
 //!   defaults here are Adam 5e-5 for the actor and 1e-3 for the value.
 
+use super::batched::MemberBatch;
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DatasetReturns, DeviceBatch, Metrics, Slot, act_rng,
-    check_norm, load_trained, normal_noise, param_norm, read_actions, read_meta, same_arch,
-    save_trained, upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, DatasetReturns, Metrics, Slot, act_rng, check_norm,
+    load_trained, normal_noise, param_norm, read_actions, read_meta, same_arch, save_trained,
+    upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::data::Dataset;
 use crate::error::{Error, Result};
@@ -47,7 +50,7 @@ use crate::nn::critic::ValueNet;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
-use crate::nn::{tensor1, tensor2};
+use crate::nn::tensor2;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -222,9 +225,9 @@ pub fn awr_weights<const D: usize>(advantage: Tensor<D>, beta: f64, clip: f64) -
     advantage.detach().div_scalar(beta).exp().clamp_max(clip)
 }
 
-/// −mean(w · log π(a|s)): `[B]`, `[B]` → `[1]`.
+/// −mean(w · log π(a|s)): `[B]`, `[B]` → `[1]` (one member's [`awr_actor_losses`]).
 pub fn awr_actor_loss(weights: Tensor<1>, log_probs: Tensor<1>) -> Tensor<1> {
-    (weights * log_probs).mean().neg()
+    awr_actor_losses(weights.unsqueeze(), log_probs.unsqueeze())
 }
 
 /// [`awr_actor_loss`] of each member's rows: `[E, B]`, `[E, B]` → `[E]`.
@@ -258,6 +261,71 @@ pub(in crate::agents) fn awr_networks(
     );
     let value = ValueNet::with_members(members, obs_dim, goal_dim, &config.value, device, rng);
     (actor, value)
+}
+
+/// What one AWR step trains: the networks and optimizers of one agent (E = 1) or of E
+/// batched members (`agents::batched::awr`).
+pub(in crate::agents) struct AwrTrained<'a> {
+    pub actor: &'a mut Slot<GaussianPolicy>,
+    pub value: &'a mut Slot<ValueNet>,
+    pub actor_optim: &'a mut Adam,
+    pub value_optim: &'a mut Adam,
+}
+
+/// One AWR step (the module docs' losses) for every member: member e on `batches[e]`,
+/// regressing on its returns ([`Batch::returns`]) or, without, on the one-step target
+/// r + γ·m·V_e(s'). Both networks minimise the sum over members in one backward pass. Each
+/// metric holds one value per member.
+pub(in crate::agents) fn awr_step(
+    t: AwrTrained<'_>,
+    c: &AwrConfig,
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    inner: &Device,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let e = batches.len();
+    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let returns: Tensor<2> = match b.returns {
+        Some(r) => r,
+        None => {
+            let next_v = t
+                .value
+                .valid()
+                .forward_members(b.next_obs.clone(), b.goals.clone());
+            b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount)
+        }
+    };
+    let v = t.value.forward_members(b.obs.clone(), b.goals.clone());
+    let value_loss = (returns.clone() - v.clone())
+        .square()
+        .mean_dim(1)
+        .reshape([e]);
+    let advantage = returns.clone() - v.clone().detach();
+    let weights = awr_weights(advantage.clone(), c.beta, c.weight_clip);
+    let log_probs = t.actor.log_prob_members(b.obs, b.goals, b.actions);
+    let actor_loss = awr_actor_losses(weights.clone(), log_probs);
+
+    let mut grads = (value_loss.clone() + actor_loss.clone()).sum().backward();
+    let value_grads = GradientsParams::from_module(&mut grads, &**t.value);
+    let actor_grads = GradientsParams::from_module(&mut grads, &**t.actor);
+    drop(grads);
+    let (value_lr, actor_lr) = (c.value_lr, c.actor_lr);
+    t.value
+        .replace_with(|m| t.value_optim.step(value_lr, m, value_grads));
+    t.actor
+        .replace_with(|m| t.actor_optim.step(actor_lr, m, actor_grads));
+
+    let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
+    Ok(vec![
+        ("value_loss", value_loss),
+        ("actor_loss", actor_loss),
+        ("v_mean", mean(v)),
+        ("return_mean", mean(returns)),
+        ("advantage_mean", mean(advantage)),
+        ("weight_mean", mean(weights.clone())),
+        ("weight_max", weights.max_dim(1).reshape([e])),
+    ])
 }
 
 /// The AWR agent.
@@ -383,49 +451,9 @@ impl Awr {
 
     /// One gradient step with the given per-row returns R (`[batch_size]`).
     pub fn update_with_returns(&mut self, batch: &Batch, returns: &[f32]) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        check_lengths(
-            "batch rows",
-            batch.batch_size,
-            &[("returns", returns.len())],
-        )?;
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let r = tensor1(returns, &self.inner);
-        self.step(b, r)
-    }
-
-    fn step(&mut self, b: DeviceBatch, returns: Tensor<1>) -> Result<Metrics> {
-        let c = &self.config;
-        let goals = || b.goals.clone();
-        let v = self.value.forward(b.obs.clone(), goals());
-        let value_loss = (returns.clone() - v.clone()).square().mean();
-        let advantage = returns.clone() - v.clone().detach();
-        let weights = awr_weights(advantage.clone(), c.beta, c.weight_clip);
-        let log_probs = self
-            .actor
-            .log_prob(b.obs.clone(), goals(), b.actions.clone());
-        let actor_loss = awr_actor_loss(weights.clone(), log_probs);
-
-        let mut grads = (value_loss.clone() + actor_loss.clone()).backward();
-        let value_grads = GradientsParams::from_module(&mut grads, &*self.value);
-        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-        drop(grads);
-        let (value_lr, actor_lr) = (c.value_lr, c.actor_lr);
-        self.value
-            .replace_with(|m| self.value_optim.step(value_lr, m, value_grads));
-        self.actor
-            .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
-        self.steps += 1;
-
-        let mut m = Metrics::default();
-        m.push("value_loss", value_loss);
-        m.push("actor_loss", actor_loss);
-        m.push("v_mean", v.mean());
-        m.push("return_mean", returns.mean());
-        m.push("advantage_mean", advantage.mean());
-        m.push("weight_mean", weights.clone().mean());
-        m.push("weight_max", weights.max());
-        Ok(m)
+        let mut batch = batch.clone();
+        batch.returns = Some(returns.to_vec());
+        self.update(&batch)
     }
 }
 
@@ -445,17 +473,21 @@ impl Agent for Awr {
     /// One step on the batch's returns, or else the one-step target R = r + γ·m·V(s') (see
     /// the module docs).
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        if let Some(returns) = &batch.returns {
-            return self.update_with_returns(batch, returns);
-        }
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let next_v = self
-            .value
-            .valid()
-            .forward(b.next_obs.clone(), b.goals.clone());
-        let returns = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(self.config.discount);
-        self.step(b, returns)
+        let values = awr_step(
+            AwrTrained {
+                actor: &mut self.actor,
+                value: &mut self.value,
+                actor_optim: &mut self.actor_optim,
+                value_optim: &mut self.value_optim,
+            },
+            &self.config,
+            self.dims,
+            &self.norm,
+            &self.inner,
+            std::slice::from_ref(batch),
+        )?;
+        self.steps += 1;
+        Ok(Metrics::of_member(values))
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {

@@ -13,19 +13,14 @@
 //!
 //! [`Agent::dataset_returns`]: crate::agents::Agent::dataset_returns
 
-use super::{
-    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
-};
-use crate::agents::awr::{Awr, AwrConfig, awr_actor_losses, awr_networks, awr_weights};
+use super::{Core, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam};
+use crate::agents::awr::{Awr, AwrConfig, AwrTrained, awr_networks, awr_step};
 use crate::agents::{Batch, Metrics, Slot, act_rng};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::ValueNet;
 use crate::nn::members::stack;
 use crate::nn::policy::GaussianPolicy;
-use burn::module::Module;
-use burn::optim::GradientsParams;
-use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -72,54 +67,22 @@ impl Stacked for BatchedAwr {
     }
 
     fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        let core = &self.core;
-        let e = core.members();
-        let b = MemberBatch::upload(NAME, batches, core.dims, e, &core.norm, &core.inner)?;
-        let c = &core.config;
-        let returns: Tensor<2> = match b.returns {
-            Some(r) => r,
-            None => {
-                let next_v = self
-                    .value
-                    .valid()
-                    .forward_members(b.next_obs.clone(), b.goals.clone());
-                b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount)
-            }
-        };
-        let v = self.value.forward_members(b.obs.clone(), b.goals.clone());
-        let value_loss = (returns.clone() - v.clone())
-            .square()
-            .mean_dim(1)
-            .reshape([e]);
-        let advantage = returns.clone() - v.clone().detach();
-        let weights = awr_weights(advantage.clone(), c.beta, c.weight_clip);
-        let log_probs = self.actor.log_prob_members(b.obs, b.goals, b.actions);
-        let actor_loss = awr_actor_losses(weights.clone(), log_probs);
-
-        let mut grads = (value_loss.clone() + actor_loss.clone()).sum().backward();
-        let value_grads = GradientsParams::from_module(&mut grads, &*self.value);
-        let actor_grads = GradientsParams::from_module(&mut grads, &*self.actor);
-        drop(grads);
-        let (value_lr, actor_lr) = (c.value_lr, c.actor_lr);
-        self.value
-            .replace_with(|m| self.value_optim.step(value_lr, m, value_grads));
-        self.actor
-            .replace_with(|m| self.actor_optim.step(actor_lr, m, actor_grads));
+        let c = &self.core;
+        let values = awr_step(
+            AwrTrained {
+                actor: &mut self.actor,
+                value: &mut self.value,
+                actor_optim: &mut self.actor_optim,
+                value_optim: &mut self.value_optim,
+            },
+            &c.config,
+            c.dims,
+            &c.norm,
+            &c.inner,
+            batches,
+        )?;
         self.core.steps += 1;
-
-        let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
-        Ok(split_metrics(
-            e,
-            vec![
-                ("value_loss", value_loss),
-                ("actor_loss", actor_loss),
-                ("v_mean", mean(v)),
-                ("return_mean", mean(returns)),
-                ("advantage_mean", mean(advantage)),
-                ("weight_mean", mean(weights.clone())),
-                ("weight_max", weights.max_dim(1).reshape([e])),
-            ],
-        ))
+        Ok(split_metrics(self.core.members(), values))
     }
 
     fn member_agent(&self, e: usize) -> Result<Awr> {
