@@ -10,10 +10,11 @@
 //!
 //! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
 
+use super::batched::MemberBatch;
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, check_norm,
-    load_trained, mse, normal_noise, param_norm, read_actions, read_meta, same_arch, save_trained,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm, load_trained,
+    normal_noise, param_norm, read_actions, read_meta, same_arch, save_trained, upload_act_inputs,
+    write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -102,6 +103,26 @@ impl BcPolicy {
                 .neg(),
         }
     }
+}
+
+/// One BC step for every member (member e on `batches[e]`): the policy minimises the sum of
+/// the members' losses. The single agent is E = 1, `agents::batched::bc` E members. Each
+/// metric holds one value per member.
+pub(in crate::agents) fn bc_step(
+    (policy, optim): (&mut Slot<BcPolicy>, &mut Adam),
+    config: &BcConfig,
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    inner: &Device,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let b = MemberBatch::upload(NAME, batches, dims, batches.len(), norm, inner)?;
+    let losses = policy.losses_members(b.obs, b.goals, b.actions);
+    let mut grads = losses.clone().sum().backward();
+    let g = GradientsParams::from_module(&mut grads, &**policy);
+    drop(grads);
+    policy.replace_with(|m| optim.step(config.lr, m, g));
+    Ok(vec![("bc_loss", losses)])
 }
 
 /// The policy of `config.loss` for `members` members (1: the single agent; more: a batched
@@ -210,22 +231,16 @@ impl Agent for Bc {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let loss = match &*self.policy {
-            BcPolicy::Deterministic(p) => mse(p.forward(b.obs, b.goals), b.actions),
-            BcPolicy::Gaussian(p) => p.log_prob(b.obs, b.goals, b.actions).mean().neg(),
-        };
-        let mut grads = loss.backward();
-        let grads_p = GradientsParams::from_module(&mut grads, &*self.policy);
-        drop(grads);
-        let lr = self.config.lr;
-        self.policy
-            .replace_with(|m| self.optim.step(lr, m, grads_p));
+        let values = bc_step(
+            (&mut self.policy, &mut self.optim),
+            &self.config,
+            self.dims,
+            &self.norm,
+            &self.inner,
+            std::slice::from_ref(batch),
+        )?;
         self.steps += 1;
-        let mut m = Metrics::default();
-        m.push("bc_loss", loss);
-        Ok(m)
+        Ok(Metrics::of_member(values))
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {

@@ -4,15 +4,12 @@
 //! Per member e, on its own batch: L^e = mean_{B, act} (π_e(s) − a)² (`mse`) or
 //! L^e = −mean_B log π_e(a|s) (`gaussian_nll`), and the policy minimises Σ_e L^e.
 
-use super::{
-    Core, MemberBatch, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam,
-};
-use crate::agents::bc::{Bc, BcConfig, BcPolicy, bc_policy};
+use super::{Core, Stacked, fields_view, refs, single_ctors, split_metrics, stack_adam};
+use crate::agents::bc::{Bc, BcConfig, BcPolicy, bc_policy, bc_step};
 use crate::agents::{Batch, Metrics, Slot, act_rng};
 use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::members::stack;
-use burn::optim::GradientsParams;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -56,16 +53,16 @@ impl Stacked for BatchedBc {
 
     fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
         let c = &self.core;
-        let e = c.members();
-        let b = MemberBatch::upload(NAME, batches, c.dims, e, &c.norm, &c.inner)?;
-        let losses = self.policy.losses_members(b.obs, b.goals, b.actions);
-        let mut grads = losses.clone().sum().backward();
-        let g = GradientsParams::from_module(&mut grads, &*self.policy);
-        drop(grads);
-        let lr = c.config.lr;
-        self.policy.replace_with(|m| self.optim.step(lr, m, g));
+        let values = bc_step(
+            (&mut self.policy, &mut self.optim),
+            &c.config,
+            c.dims,
+            &c.norm,
+            &c.inner,
+            batches,
+        )?;
         self.core.steps += 1;
-        Ok(split_metrics(e, vec![("bc_loss", losses)]))
+        Ok(split_metrics(self.core.members(), values))
     }
 
     fn member_agent(&self, e: usize) -> Result<Bc> {
