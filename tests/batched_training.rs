@@ -329,10 +329,17 @@ fn bad_members_and_batches_are_errors() {
     assert!(err.to_string().contains("except `seed`"), "{err}");
     assert!(BatchedIql::stack(Vec::new()).is_err());
 
+    // A batch count that is not the member count, for every kind.
+    for (kind, table) in cases() {
+        let mut two = stacked(kind, table, &[0, 1], d, &norm);
+        let err = two.update(&batches(kind, 1, 3, d)).unwrap_err();
+        assert!(
+            err.to_string().contains("one batch per member"),
+            "{kind}: {err}"
+        );
+    }
     let (kind, table) = cases()[0];
     let mut together = stacked(kind, table, &[0, 1], d, &norm);
-    let err = together.update(&batches(kind, 1, 3, d)).unwrap_err();
-    assert!(err.to_string().contains("one batch per member"), "{err}");
     let mut wrong = batches(kind, 1, 2, d);
     wrong[1] = random_batch(&mut SmallRng::seed_from_u64(7), d, BATCH / 2);
     let err = together.update(&wrong).unwrap_err();

@@ -278,13 +278,14 @@ pub(in crate::agents) struct AwrTrained<'a> {
 /// metric holds one value per member.
 pub(in crate::agents) fn awr_step(
     t: AwrTrained<'_>,
+    members: usize,
     c: &AwrConfig,
     dims: AgentDims,
     norm: &InputNormalizer,
     inner: &Device,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let e = batches.len();
+    let e = members;
     let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
     let returns: Tensor<2> = match b.returns {
         Some(r) => r,
@@ -480,6 +481,7 @@ impl Agent for Awr {
                 actor_optim: &mut self.actor_optim,
                 value_optim: &mut self.value_optim,
             },
+            1,
             &self.config,
             self.dims,
             &self.norm,

@@ -110,13 +110,14 @@ impl BcPolicy {
 /// metric holds one value per member.
 pub(in crate::agents) fn bc_step(
     (policy, optim): (&mut Slot<BcPolicy>, &mut Adam),
+    members: usize,
     config: &BcConfig,
     dims: AgentDims,
     norm: &InputNormalizer,
     inner: &Device,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let b = MemberBatch::upload(NAME, batches, dims, batches.len(), norm, inner)?;
+    let b = MemberBatch::upload(NAME, batches, dims, members, norm, inner)?;
     let losses = policy.losses_members(b.obs, b.goals, b.actions);
     let mut grads = losses.clone().sum().backward();
     let g = GradientsParams::from_module(&mut grads, &**policy);
@@ -233,6 +234,7 @@ impl Agent for Bc {
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         let values = bc_step(
             (&mut self.policy, &mut self.optim),
+            1,
             &self.config,
             self.dims,
             &self.norm,

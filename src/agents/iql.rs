@@ -15,6 +15,8 @@
 //! θ̂ ← (1 − α)θ̂ + αθ. Goals, when present, are extra inputs of every network.
 //!
 //! Implementation notes:
+//! - The step is written once, for E members at a time ([`iql_step`]): the agent is its
+//!   E = 1 case and `agents::batched::iql` trains E seeds as one model with it.
 //! - All three losses are computed from the parameters before the step (as in CORL, where
 //!   V(s') and the advantage are taken before the value update) and share no parameters or
 //!   graph, so each takes its own backward pass and the gradients are those of their sum.
@@ -29,9 +31,10 @@
 //! - expectile 0.7 for locomotion, 0.9 for antmaze ([`IqlConfig::antmaze`], β 3.0 as the
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
+use super::batched::MemberBatch;
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, branches,
-    check_norm, cosine_lr, ensemble_mse, load_module, load_trained, normal_noise, param_norm,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, branches, check_norm,
+    cosine_lr, ensemble_mse_groups, load_module, load_trained, normal_noise, param_norm,
     read_actions, read_meta, same_arch, save_module, save_trained, upload_act_inputs,
     write_checkpoint, write_meta,
 };
@@ -248,17 +251,6 @@ impl IqlActor {
                 .reshape([e, b]),
         }
     }
-
-    /// ℓ(s, a) per row: −log π(a|s) or ‖π(s) − a‖².
-    fn bc_losses(&self, obs: Tensor<2>, goal: Option<Tensor<2>>, actions: Tensor<2>) -> Tensor<1> {
-        match self {
-            Self::Gaussian(p) => p.log_prob(obs, goal, actions).neg(),
-            Self::Deterministic(p) => (p.forward(obs, goal) - actions)
-                .square()
-                .sum_dim(1)
-                .squeeze_dim::<1>(1),
-        }
-    }
 }
 
 /// The IQL agent.
@@ -282,6 +274,109 @@ pub struct Iql {
     pub(in crate::agents) value_optim: Adam,
     pub(in crate::agents) steps: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
+}
+
+/// What one IQL step trains: the networks and optimizers of one agent (E = 1) or of E
+/// batched members (`agents::batched::iql`; heads 2e and 2e+1 are member e's twin).
+pub(in crate::agents) struct IqlTrained<'a> {
+    pub actor: &'a mut Slot<IqlActor>,
+    pub critic: &'a mut Slot<QEnsemble>,
+    pub target_critic: &'a mut Slot<QEnsemble>,
+    pub value: &'a mut Slot<ValueNet>,
+    pub actor_optim: &'a mut Adam,
+    pub critic_optim: &'a mut Adam,
+    pub value_optim: &'a mut Adam,
+}
+
+/// One IQL step (the module docs' losses) for every member, member e on `batches[e]`, each
+/// loss a per-member mean. The critic's loss shares no graph with the value's and the
+/// actor's, so the two branches (critic | value then actor) run on two threads (CPU), each
+/// with its own backward pass. Each metric holds one value per member.
+#[allow(clippy::too_many_arguments)]
+pub(in crate::agents) fn iql_step(
+    t: IqlTrained<'_>,
+    members: usize,
+    c: &IqlConfig,
+    steps: u64,
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    inner: &Device,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let e = members;
+    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let rows = batches[0].batch_size;
+    let IqlTrained {
+        actor,
+        critic,
+        target_critic,
+        value,
+        actor_optim,
+        critic_optim,
+        value_optim,
+    } = t;
+
+    // Constants: target Q̂(s, a) (min over each member's twin) and V(s').
+    let (target_q, next_v) = branches(
+        inner,
+        || {
+            target_critic
+                .forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone())
+                .min_dim(1)
+                .reshape([e, rows])
+        },
+        || {
+            value
+                .valid()
+                .forward_members(b.next_obs.clone(), b.goals.clone())
+        },
+    );
+    let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
+    let actor_lr = c.actor_lr_at(steps);
+
+    // As in `Iql::update`: the critic branch and the value-then-actor branch share no
+    // graph, so they run on two threads with their own backward passes.
+    let b = &b;
+    let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = branches(
+        inner,
+        || {
+            let qs = critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone());
+            // Per member: Σ_i mean_B (Q_i − y)², halved (IQL averages its twin).
+            let per_member = ensemble_mse_groups(qs.clone(), q_target).div_scalar(2.0);
+            let mut grads = per_member.clone().sum().backward();
+            let g = GradientsParams::from_module(&mut grads, &**critic);
+            drop(grads);
+            critic.replace_with(|m| critic_optim.step(c.critic_lr, m, g));
+            target_critic.replace_with(|t| polyak_update(t, &**critic, c.tau));
+            (per_member, qs.mean_dim(2).mean_dim(1).reshape([e]))
+        },
+        || {
+            let v = value.forward_members(b.obs.clone(), b.goals.clone());
+            let advantage = target_q.clone() - v.clone().detach();
+            let value_loss = expectile_losses(target_q - v.clone(), c.expectile);
+            let mut grads = value_loss.clone().sum().backward();
+            let g = GradientsParams::from_module(&mut grads, &**value);
+            drop(grads);
+            value.replace_with(|m| value_optim.step(c.value_lr, m, g));
+
+            let bc = actor.bc_losses_members(b.obs.clone(), b.goals.clone(), b.actions.clone());
+            let actor_loss = awr_actor_losses(advantage.clone(), bc, c.beta, c.exp_adv_max);
+            let mut grads = actor_loss.clone().sum().backward();
+            let g = GradientsParams::from_module(&mut grads, &**actor);
+            drop(grads);
+            actor.replace_with(|m| actor_optim.step(actor_lr, m, g));
+            let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
+            (value_loss, mean(v), mean(advantage), actor_loss)
+        },
+    );
+    Ok(vec![
+        ("value_loss", value_loss),
+        ("critic_loss", critic_loss),
+        ("actor_loss", actor_loss),
+        ("v_mean", v_mean),
+        ("q_mean", q_mean),
+        ("advantage_mean", advantage_mean),
+    ])
 }
 
 /// IQL's three trained networks for `members` agents side by side (1: one agent), drawn from
@@ -401,82 +496,26 @@ impl Agent for Iql {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        batch.check(NAME, self.dims)?;
-        let c = &self.config;
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-
-        // Constants: target Q̂(s, a) and V(s') from a graph-free snapshot of V.
-        let (target_q, next_v) = branches(
+        let values = iql_step(
+            IqlTrained {
+                actor: &mut self.actor,
+                critic: &mut self.critic,
+                target_critic: &mut self.target_critic,
+                value: &mut self.value,
+                actor_optim: &mut self.actor_optim,
+                critic_optim: &mut self.critic_optim,
+                value_optim: &mut self.value_optim,
+            },
+            1,
+            &self.config,
+            self.steps,
+            self.dims,
+            &self.norm,
             &self.inner,
-            || {
-                self.target_critic
-                    .min(b.obs.clone(), b.goals.clone(), b.actions.clone())
-            },
-            || {
-                self.value
-                    .valid()
-                    .forward(b.next_obs.clone(), b.goals.clone())
-            },
-        );
-        let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
-        let actor_lr = c.actor_lr_at(self.steps);
-
-        // The critic's loss shares no graph with the value's and the actor's, so the two
-        // branches (critic | value then actor) run on two threads, each with its own
-        // backward pass; the gradients are those of the summed loss.
-        let (critic, critic_optim, target_critic) = (
-            &mut self.critic,
-            &mut self.critic_optim,
-            &mut self.target_critic,
-        );
-        let (value, value_optim, actor, actor_optim) = (
-            &mut self.value,
-            &mut self.value_optim,
-            &mut self.actor,
-            &mut self.actor_optim,
-        );
-        let b = &b;
-        let ((critic_loss, q_mean), (value_loss, v_mean, advantage_mean, actor_loss)) = branches(
-            &self.inner,
-            || {
-                let qs = critic.forward(b.obs.clone(), b.goals.clone(), b.actions.clone());
-                let members = critic.members() as f64;
-                let loss = ensemble_mse(qs.clone(), q_target).div_scalar(members);
-                let mut grads = loss.backward();
-                let g = GradientsParams::from_module(&mut grads, &**critic);
-                drop(grads);
-                critic.replace_with(|m| critic_optim.step(c.critic_lr, m, g));
-                target_critic.replace_with(|t| polyak_update(t, &**critic, c.tau));
-                (loss, qs.mean())
-            },
-            || {
-                let v = value.forward(b.obs.clone(), b.goals.clone());
-                let advantage = target_q.clone() - v.clone().detach();
-                let value_loss = expectile_loss(target_q - v.clone(), c.expectile);
-                let mut grads = value_loss.backward();
-                let g = GradientsParams::from_module(&mut grads, &**value);
-                drop(grads);
-                value.replace_with(|m| value_optim.step(c.value_lr, m, g));
-
-                let bc = actor.bc_losses(b.obs.clone(), b.goals.clone(), b.actions.clone());
-                let actor_loss = awr_actor_loss(advantage.clone(), bc, c.beta, c.exp_adv_max);
-                let mut grads = actor_loss.backward();
-                let g = GradientsParams::from_module(&mut grads, &**actor);
-                drop(grads);
-                actor.replace_with(|m| actor_optim.step(actor_lr, m, g));
-                (value_loss, v.mean(), advantage.mean(), actor_loss)
-            },
-        );
+            std::slice::from_ref(batch),
+        )?;
         self.steps += 1;
-
-        let mut m = Metrics::default();
-        m.push("value_loss", value_loss);
-        m.push("critic_loss", critic_loss);
-        m.push("actor_loss", actor_loss);
-        m.push("v_mean", v_mean);
-        m.push("q_mean", q_mean);
-        m.push("advantage_mean", advantage_mean);
-        Ok(m)
+        Ok(Metrics::of_member(values))
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {

@@ -75,6 +75,7 @@ impl Stacked for BatchedAwr {
                 actor_optim: &mut self.actor_optim,
                 value_optim: &mut self.value_optim,
             },
+            c.members(),
             &c.config,
             c.dims,
             &c.norm,

@@ -55,6 +55,7 @@ impl Stacked for BatchedBc {
         let c = &self.core;
         let values = bc_step(
             (&mut self.policy, &mut self.optim),
+            c.members(),
             &c.config,
             c.dims,
             &c.norm,
