@@ -7,8 +7,9 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use std::path::{Path, PathBuf};
 use subgoal::agents::hiro::{
-    Hiro, HiroConfig, Segment, best_candidate, candidate_goal_sequence, correction_candidates,
-    correction_log_likelihood, goal_transition, intrinsic_reward, relabel_goals,
+    Hiro, HiroConfig, LowTermination, Segment, best_candidate, candidate_goal_sequence,
+    correction_candidates, correction_log_likelihood, goal_transition, intrinsic_reward,
+    low_reward_and_mask, relabel_goals,
 };
 use subgoal::agents::td3::{Td3, Td3Config};
 use subgoal::agents::{Agent, AgentDims, Batch};
@@ -54,6 +55,44 @@ fn goal_transition_and_intrinsic_reward_by_hand() {
         1,
         "first of the tied best"
     );
+}
+
+/// What a termination means to the low level: bootstrap through it, mask it, or mask it and
+/// charge the worst intrinsic reward for the rest of the episode.
+#[test]
+fn low_level_terminations_by_hand() {
+    use LowTermination::*;
+    assert_eq!(
+        low_reward_and_mask(-0.5, false, WorstCase, -200.0),
+        (-0.5, 1.0)
+    );
+    assert_eq!(
+        low_reward_and_mask(-0.5, true, Bootstrap, -200.0),
+        (-0.5, 1.0)
+    );
+    assert_eq!(low_reward_and_mask(-0.5, true, Mask, -200.0), (-0.5, 0.0));
+    assert_eq!(
+        low_reward_and_mask(-0.5, true, WorstCase, -200.0),
+        (-200.5, 0.0)
+    );
+    // Bounds (1.0, 0.2), scale 1, γ 0.99: r_worst = −2·√1.04, value 0.99·r_worst / 0.01.
+    let config = HiroConfig {
+        goal_dims: vec![0, 1],
+        goal_bounds: vec![1.0, 0.2],
+        low_on_termination: WorstCase,
+        ..HiroConfig::default()
+    };
+    let hiro = Hiro::new(config, 4, 1, &Device::flex()).unwrap();
+    let want = 0.99 * -2.0 * 1.04f32.sqrt() / 0.01;
+    assert!(
+        (hiro.terminal_value() - want).abs() < 1e-2,
+        "{}",
+        hiro.terminal_value()
+    );
+    let text = "low_on_termination = \"worst_case\"\ngoal_dims = [0]";
+    let parsed: HiroConfig = toml::from_str(text).unwrap();
+    assert_eq!(parsed.low_on_termination, WorstCase);
+    assert!(toml::from_str::<HiroConfig>("low_on_termination = \"sometimes\"").is_err());
 }
 
 #[test]

@@ -33,8 +33,9 @@
 //!   ([`Td3Config::hiro_level`]), 200k-transition buffers.
 //! - A segment ends early when the episode does; its high transition then covers k < c steps
 //!   (mask 0 on termination, 1 on truncation) and the correction scores those k steps. The
-//!   low level bootstraps through env terminations unless `low_sees_termination` (see there:
-//!   with rewards ≤ 0 a terminal mask teaches it to end episodes).
+//!   low level bootstraps through env terminations unless `low_on_termination` says
+//!   otherwise ([`LowTermination`]: with rewards ≤ 0 a plain terminal mask teaches it to end
+//!   episodes; `worst_case` charges the rest of the episode the worst intrinsic reward).
 //! - One high-level update per `high_update_every` low-level updates (default c: one per
 //!   high-level transition collected, the low level's update-to-data ratio).
 //! - The correction scores every candidate of a whole batch in one batched forward of the
@@ -58,6 +59,42 @@ pub const NAME: &str = "hiro";
 const FORMAT: u32 = 1;
 const META_FILE: &str = "hiro.json";
 
+/// How the low level's TD target treats an env termination.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LowTermination {
+    /// Bootstrap through it (mask 1), the default: the intrinsic reward is ≤ 0, so a plain
+    /// terminal mask makes ending the episode the best thing the low level can do (on
+    /// inverted-pendulum it learns to drop the pole in three steps). The targets then read
+    /// Q at terminal next states that the buffer never trains: on inverted-pendulum that
+    /// extrapolation diverged after ~20k env steps.
+    #[default]
+    Bootstrap,
+    /// Mask 0: the episode's end is worth nothing more.
+    Mask,
+    /// Mask 0 and the rest of the episode charged the worst intrinsic reward forever:
+    /// r + γ·r_worst / (1 − γ), r_worst = −intrinsic_scale·2·‖b‖ (b the goal bounds, so
+    /// ‖s + g − s'‖ ≤ ‖g‖ + ‖s − s'‖ is at most about 2‖b‖). Falling is then the worst
+    /// outcome, and the target is anchored instead of extrapolated.
+    WorstCase,
+}
+
+/// The low level's (reward, mask) for a step with intrinsic reward `intrinsic` that
+/// `terminated` the episode or not, under `mode`; `terminal_value` is γ·r_worst / (1 − γ)
+/// ([`Hiro::terminal_value`]).
+pub fn low_reward_and_mask(
+    intrinsic: f32,
+    terminated: bool,
+    mode: LowTermination,
+    terminal_value: f32,
+) -> (f32, f32) {
+    match (terminated, mode) {
+        (false, _) | (true, LowTermination::Bootstrap) => (intrinsic, 1.0),
+        (true, LowTermination::Mask) => (intrinsic, 0.0),
+        (true, LowTermination::WorstCase) => (intrinsic + terminal_value, 0.0),
+    }
+}
+
 /// HIRO hyperparameters (paper defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -80,12 +117,10 @@ pub struct HiroConfig {
     pub intrinsic_scale: f32,
     /// Multiplies the summed env reward of a high-level transition.
     pub high_reward_scale: f32,
-    /// Whether an env termination ends the low level's bootstrap (mask 0). Off by default:
-    /// the intrinsic reward is ≤ 0, so a terminal mask makes ending the episode the best
-    /// thing the low level can do (on inverted-pendulum it learns to drop the pole in three
-    /// steps). HIRO's Ant tasks never terminate, so the paper does not meet this; the high
-    /// level, which sees the env reward, keeps the true terminal mask.
-    pub low_sees_termination: bool,
+    /// What an env termination means to the low level (the high level, which sees the env
+    /// reward, always keeps the true terminal mask). HIRO's Ant tasks never terminate, so
+    /// the paper does not meet this.
+    pub low_on_termination: LowTermination,
     pub low_buffer: usize,
     pub high_buffer: usize,
     /// One high-level update per this many low-level updates.
@@ -106,7 +141,7 @@ impl Default for HiroConfig {
             off_policy_correction: true,
             intrinsic_scale: 1.0,
             high_reward_scale: 1.0,
-            low_sees_termination: false,
+            low_on_termination: LowTermination::Bootstrap,
             low_buffer: 200_000,
             high_buffer: 200_000,
             high_update_every: 10,
@@ -435,6 +470,8 @@ pub struct Hiro {
     act_dim: usize,
     goal_idx: Vec<usize>,
     bounds: Vec<f32>,
+    /// γ·r_worst / (1 − γ), what [`LowTermination::WorstCase`] adds at a termination.
+    terminal_value: f32,
     pub low: Td3,
     pub high: Td3,
     low_buf: ReplayBuffer,
@@ -495,7 +532,12 @@ impl Hiro {
             device,
         )?;
         let c = config.c;
+        let worst =
+            -config.intrinsic_scale * 2.0 * bounds.iter().map(|b| b * b).sum::<f32>().sqrt();
+        let gamma = config.low.discount as f32;
+        let terminal_value = gamma * worst / (1.0 - gamma).max(1e-6);
         Ok(Self {
+            terminal_value,
             low_buf: ReplayBuffer::new(config.low_buffer, low_dims, level_seed(config.seed, 3))?,
             high_buf: ReplayBuffer::new(config.high_buffer, high_dims, level_seed(config.seed, 4))?,
             seg_obs: vec![0.0; config.high_buffer * c * obs_dim],
@@ -522,6 +564,12 @@ impl Hiro {
 
     pub fn goal_dims(&self) -> &[usize] {
         &self.goal_idx
+    }
+
+    /// γ·r_worst / (1 − γ) with r_worst = −intrinsic_scale·2·‖b‖: what
+    /// [`LowTermination::WorstCase`] adds to the low level's reward at a termination.
+    pub fn terminal_value(&self) -> f32 {
+        self.terminal_value
     }
 
     pub fn goal_bounds(&self) -> &[f32] {
@@ -656,15 +704,16 @@ impl Hiro {
             project(ni, &self.goal_idx, &mut s2);
             goal_transition(&s, gi, &s2, &mut g2);
             let mask = if terminated[i] { 0.0 } else { 1.0 };
-            let low_mask = if self.config.low_sees_termination {
-                mask
-            } else {
-                1.0
-            };
+            let (low_reward, low_mask) = low_reward_and_mask(
+                self.config.intrinsic_scale * intrinsic_reward(&s, gi, &s2),
+                terminated[i],
+                self.config.low_on_termination,
+                self.terminal_value,
+            );
             self.low_buf.push(Transition {
                 obs: oi,
                 action: ai,
-                reward: self.config.intrinsic_scale * intrinsic_reward(&s, gi, &s2),
+                reward: low_reward,
                 next_obs: ni,
                 mask: low_mask,
                 goal: Some(gi),
