@@ -119,7 +119,7 @@ fn compare_overlays_runs_and_summarises_each() {
     let dir = Scratch::new("report_charts", "compare");
     let (a, b) = (dir.join("td3-run"), dir.join("hiro-run"));
     write_run(&a, &[(100, 5.0), (200, 9.0), (300, 7.0)], &[1.0, 2.0, 3.0]);
-    write_run(&b, &[(100, 4.0), (200, 6.0), (300, 8.0)], &[3.0, 1.0]);
+    write_run(&b, &[(100, 4.0), (200, 8.0), (300, 8.0)], &[3.0, 1.0]);
     assert_eq!(parse_run("td3=x/y"), ("td3".to_string(), "x/y".into()));
     assert_eq!(parse_run("runs/hiro-ant").0, "hiro-ant");
     let runs = vec![
@@ -137,7 +137,8 @@ fn compare_overlays_runs_and_summarises_each() {
     );
     assert_eq!(
         (c.runs[1].last, c.runs[1].best),
-        ((300.0, 8.0), (300.0, 8.0))
+        ((300.0, 8.0), (200.0, 8.0)),
+        "best: where the largest value was first reached"
     );
     let text = c.table().render();
     assert!(text.contains("td3") && text.contains("9.000"), "{text}");

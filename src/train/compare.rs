@@ -19,7 +19,7 @@ pub struct Compared {
     pub points: usize,
     /// The last point (x, value).
     pub last: (f64, f64),
-    /// The largest value and its x.
+    /// The largest value and the x where it was first reached.
     pub best: (f64, f64),
 }
 
@@ -113,11 +113,11 @@ pub fn compare(runs: &[(String, PathBuf)], series: &str, out: &Path) -> Result<C
         .zip(&curves)
         .map(|((name, run), points)| {
             let last = *points.last().expect("non-empty");
+            // The first point that reaches the largest value.
             let best = points
                 .iter()
                 .copied()
-                .filter(|p| p.1.is_finite())
-                .fold(last, |b, p| if p.1 > b.1 { p } else { b });
+                .fold(points[0], |b, p| if p.1 > b.1 { p } else { b });
             Compared {
                 name: name.clone(),
                 run: run.clone(),
