@@ -22,7 +22,6 @@ mod common;
 
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
-use std::time::Instant;
 use subgoal::agents::{AgentDims, Batch, batched, registry};
 use subgoal::nn::device::{DeviceChoice, resolve_device};
 use subgoal::nn::normalizer::InputNormalizer;
@@ -33,52 +32,9 @@ const ACT: usize = 8;
 const GROUP: &str = "batched_update";
 /// Seconds of timed updates per E (after warm-up), both sides together.
 const BUDGET_S: f64 = 8.0;
-/// Alternating rounds per E, at least.
-const ROUNDS: usize = 5;
 
 fn batch(rng: &mut SmallRng) -> Batch {
     common::uniform_batch(rng, B, OBS, ACT)
-}
-
-/// Median seconds per call of `f` over `calls` calls (each call reads its metrics back, so
-/// device work is done).
-fn median_secs(calls: usize, f: &mut dyn FnMut()) -> f64 {
-    let mut t: Vec<f64> = (0..calls)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64()
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
-}
-
-/// Seconds per call of `separate` and of `batched`, measured in alternating rounds (so drift
-/// in the machine's speed hits both alike), and the median over rounds of their ratio
-/// `separate / batched`: (median separate s, median batched s, median ratio).
-fn paired(separate: &mut dyn FnMut(), batched: &mut dyn FnMut()) -> (f64, f64, f64) {
-    for _ in 0..2 {
-        separate();
-        batched();
-    }
-    // Calls per round: about a tenth of the budget per side, at least 3.
-    let probe = Instant::now();
-    batched();
-    let calls = ((BUDGET_S / 20.0 / probe.elapsed().as_secs_f64().max(1e-6)) as usize).clamp(3, 50);
-    let start = Instant::now();
-    let (mut s, mut b, mut r) = (Vec::new(), Vec::new(), Vec::new());
-    while r.len() < ROUNDS || (start.elapsed().as_secs_f64() < BUDGET_S && r.len() < 4 * ROUNDS) {
-        let (ts, tb) = (median_secs(calls, separate), median_secs(calls, batched));
-        s.push(ts);
-        b.push(tb);
-        r.push(ts / tb);
-    }
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    (median(s), median(b), median(r))
 }
 
 fn main() {
@@ -143,12 +99,13 @@ fn main() {
                     m.read().expect("read");
                 }
             };
-            let (single_s, batched_s, per_round) = paired(&mut separate, &mut batched);
+            let (single_s, batched_s, per_round) =
+                common::paired(BUDGET_S, &mut separate, &mut batched);
             // Member-updates/s: E per batched update against one per separate update.
             let ratio = e as f64 * per_round;
             let bar = match (e, gpu) {
-                (8, false) => format!("; bar ≥ 1.3× (CPU): {}", pass(ratio >= 1.3)),
-                (8, true) => format!("; bar ≥ 4× (GPU): {}", pass(ratio >= 4.0)),
+                (8, false) => format!("; bar ≥ 1.3× (CPU): {}", common::pass(ratio >= 1.3)),
+                (8, true) => format!("; bar ≥ 4× (GPU): {}", common::pass(ratio >= 4.0)),
                 _ => String::new(),
             };
             println!(
@@ -162,8 +119,4 @@ fn main() {
             );
         }
     }
-}
-
-fn pass(ok: bool) -> &'static str {
-    if ok { "PASS" } else { "FAIL" }
 }

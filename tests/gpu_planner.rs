@@ -30,14 +30,16 @@ fn every_shader_parses_and_validates_with_naga() {
         .collect();
     files.sort();
     assert!(files.len() >= 6, "expected the planner kernels in {dir:?}");
-    // Every kernel is compiled with the shared `Step` declaration in front (src/gpu/planner.rs).
+    // Every planner kernel is compiled with the shared `Step` declaration in front
+    // (src/gpu/planner.rs); the loss kernels (src/nn/fused.rs) stand alone.
     let step = std::fs::read_to_string(dir.join("planner_step.wgsl")).unwrap();
     for path in files {
         let own = std::fs::read_to_string(&path).unwrap();
-        let source = if path.ends_with("planner_step.wgsl") {
-            own
-        } else {
+        let name = path.file_name().unwrap().to_string_lossy();
+        let source = if name.starts_with("planner_") && name != "planner_step.wgsl" {
             format!("{step}{own}")
+        } else {
+            own
         };
         let module = naga::front::wgsl::parse_str(&source)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&source)));

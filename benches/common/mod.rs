@@ -4,6 +4,10 @@
 
 use criterion::Criterion;
 use std::path::PathBuf;
+use std::time::Instant;
+
+/// Alternating rounds of [`paired`], at least.
+const ROUNDS: usize = 5;
 
 pub fn criterion_dir() -> PathBuf {
     let target = std::env::var_os("CARGO_TARGET_DIR")
@@ -77,4 +81,54 @@ pub fn uniform_batch(
         goal_dim: 0,
         returns: None,
     }
+}
+
+/// Median seconds per call of `f` over `calls` calls (each call reads its metrics back, so
+/// device work is done).
+pub fn median_secs(calls: usize, f: &mut dyn FnMut()) -> f64 {
+    let mut t: Vec<f64> = (0..calls)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+/// Seconds per call of `baseline` and of `candidate` over about `budget_s` seconds, measured in
+/// alternating rounds (so drift
+/// in the machine's speed hits both alike), and the median over rounds of their ratio
+/// `baseline / candidate`: (median baseline s, median candidate s, median ratio).
+pub fn paired(
+    budget_s: f64,
+    baseline: &mut dyn FnMut(),
+    candidate: &mut dyn FnMut(),
+) -> (f64, f64, f64) {
+    for _ in 0..2 {
+        baseline();
+        candidate();
+    }
+    // Calls per round: about a tenth of the budget per side, at least 3.
+    let probe = Instant::now();
+    candidate();
+    let calls = ((budget_s / 20.0 / probe.elapsed().as_secs_f64().max(1e-6)) as usize).clamp(3, 50);
+    let start = Instant::now();
+    let (mut s, mut b, mut r) = (Vec::new(), Vec::new(), Vec::new());
+    while r.len() < ROUNDS || (start.elapsed().as_secs_f64() < budget_s && r.len() < 4 * ROUNDS) {
+        let (ts, tb) = (median_secs(calls, baseline), median_secs(calls, candidate));
+        s.push(ts);
+        b.push(tb);
+        r.push(ts / tb);
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    (median(s), median(b), median(r))
+}
+
+pub fn pass(ok: bool) -> &'static str {
+    if ok { "PASS" } else { "FAIL" }
 }

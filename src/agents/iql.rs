@@ -172,26 +172,15 @@ impl IqlConfig {
     }
 }
 
-/// |τ − 1(u < 0)| · u² per element, u = Q̂ − V.
-fn expectile_terms<const D: usize>(diff: Tensor<D>, expectile: f64) -> Tensor<D> {
-    // |τ − 1(u<0)| is 1 − τ where u < 0 and τ elsewhere: τ + (1 − 2τ)·1(u<0).
-    let below = diff.clone().lower_elem(0.0).float();
-    let weight = below
-        .mul_scalar(1.0 - 2.0 * expectile)
-        .add_scalar(expectile);
-    weight * diff.square()
-}
-
 /// L₂^τ(u) = mean(|τ − 1(u < 0)| · u²), u = Q̂ − V: `[B]` → `[1]`.
 pub fn expectile_loss(diff: Tensor<1>, expectile: f64) -> Tensor<1> {
-    expectile_terms(diff, expectile).mean()
+    let [b] = diff.dims();
+    expectile_losses(diff.reshape([1, b]), expectile)
 }
 
-/// [`expectile_loss`] of each member's rows: `[E, B]` → `[E]`.
-pub fn expectile_losses(diff: Tensor<2>, expectile: f64) -> Tensor<1> {
-    let [e, _] = diff.dims();
-    expectile_terms(diff, expectile).mean_dim(1).reshape([e])
-}
+/// [`expectile_loss`] of each member's rows: `[E, B]` → `[E]`. The fused loss of `nn::fused`
+/// (one WGSL kernel forward and one backward on wgpu).
+pub use crate::nn::fused::expectile_losses;
 
 /// min(exp(β·A), clip) · ℓ per element, with the advantage A treated as a constant.
 fn awr_terms<const D: usize>(

@@ -462,26 +462,17 @@ impl<M> std::ops::Deref for Slot<M> {
 }
 
 /// Σ over heads of the per-head mean squared error: `qs` `[E, B]` against `target` `[B]`.
-/// TD3 sums the heads' losses; IQL averages them (divide by E).
+/// TD3 sums the heads' losses; IQL averages them (divide by E). One group of
+/// [`ensemble_mse_groups`].
 pub fn ensemble_mse(qs: Tensor<2>, target: Tensor<1>) -> Tensor<1> {
-    let [_, b] = qs.dims();
-    (qs - target.reshape([1, b]))
-        .square()
-        .sum()
-        .div_scalar(b as f64)
+    let [e, b] = qs.dims();
+    ensemble_mse_groups(qs.reshape([1, e, b]), target.reshape([1, b]))
 }
 
 /// [`ensemble_mse`] per group of heads (batched agents: each member's twin): `qs`
-/// `[G, H, B]` against `target` `[G, B]` → `[G]`.
-pub fn ensemble_mse_groups(qs: Tensor<3>, target: Tensor<2>) -> Tensor<1> {
-    let [g, _, b] = qs.dims();
-    (qs - target.unsqueeze_dim::<3>(1))
-        .square()
-        .sum_dim(2)
-        .sum_dim(1)
-        .reshape([g])
-        .div_scalar(b as f64)
-}
+/// `[G, H, B]` against `target` `[G, B]` → `[G]`. The fused loss of `nn::fused` (one WGSL
+/// kernel forward and one backward on wgpu).
+pub use crate::nn::fused::ensemble_mse_groups;
 
 /// Mean over every element of (a − b)²: PyTorch's `F.mse_loss`.
 pub fn mse(a: Tensor<2>, b: Tensor<2>) -> Tensor<1> {

@@ -16,6 +16,7 @@
 pub mod adam;
 pub mod critic;
 pub mod device;
+pub mod fused;
 pub mod members;
 pub mod mlp;
 pub mod normalizer;

@@ -1,0 +1,517 @@
+//! Fused loss kernels: the per-member critic and value losses as one forward and one backward
+//! kernel each, instead of the chain of elementwise ops, reductions and their autodiff nodes
+//! that burn would otherwise launch (issue 6 §2).
+//!
+//! - [`ensemble_mse_groups`]: Σ_k mean_b (q[g, k, b] − y[g, b])² per group g, the TD loss of
+//!   every critic-based agent (CQL, BCQ, IQL, TD3+BC; a group is one member's heads).
+//! - [`expectile_losses`]: mean_b |τ − 1(u < 0)| · u² per member, IQL's value loss
+//!   (Kostrikov et al. 2021, eq. 5).
+//!
+//! They are a burn backend extension ([`FusedLosses`]): on a wgpu device the forward and the
+//! backward are the hand-written WGSL kernels in `shaders/loss_*.wgsl`, launched on burn's
+//! own buffers through its cubecl client (so no copy in or out, and burn's fusion queue runs
+//! them in order with the ops around them); on the CPU (burn flex) they are the same maths
+//! composed from burn's primitive ops. Under autodiff both backends get one graph node with the
+//! closed-form gradient below, so the backward is one kernel on wgpu as well:
+//!
+//! - ∂/∂q[g, k, b] = 2 (q − y) / B · ḡ[g],   ∂/∂y[g, b] = −Σ_k 2 (q − y) / B · ḡ[g]
+//! - ∂/∂u[e, b] = 2 |τ − 1(u < 0)| · u / B · ḡ[e]
+//!
+//! `tests/fused_losses.rs` checks values and gradients against the plain burn composition on the
+//! CPU, and the WGSL kernels against the CPU on lavapipe.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::fusion::custom::TensorSpec;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
+use burn::tensor::{DType, Shape, Tensor};
+use burn_cubecl::CubeBackend;
+use burn_cubecl::cubecl::ir::UIntKind;
+use burn_cubecl::cubecl::ir::metadata::Info;
+use burn_cubecl::cubecl::prelude::*;
+use burn_cubecl::cubecl::server::KernelArguments;
+use burn_cubecl::cubecl::{CubeKernel, PrecompiledSource};
+use burn_cubecl::tensor::CubeTensor;
+
+/// Σ_k mean_b (q[g, k, b] − y[g, b])² per group: qs `[G, K, B]`, targets `[G, B]` → `[G]`.
+pub fn ensemble_mse_groups(qs: Tensor<3>, targets: Tensor<2>) -> Tensor<1> {
+    let [g, _, b] = qs.dims();
+    assert_eq!(
+        targets.dims(),
+        [g, b],
+        "ensemble_mse_groups: targets must be [G, B]"
+    );
+    Tensor::from_dispatch(<Dispatch as FusedLosses>::ensemble_mse_groups(
+        qs.into_dispatch(),
+        targets.into_dispatch(),
+    ))
+}
+
+/// mean_b |τ − 1(u < 0)| · u² per member: diff `[E, B]` → `[E]`.
+pub fn expectile_losses(diff: Tensor<2>, expectile: f64) -> Tensor<1> {
+    Tensor::from_dispatch(<Dispatch as FusedLosses>::expectile_losses(
+        diff.into_dispatch(),
+        expectile as f32,
+    ))
+}
+
+/// The same losses as plain burn tensor ops (what the fused kernels replace): the reference
+/// `tests/fused_losses.rs` checks them against and `benches/fused_losses.rs` times them against.
+pub mod reference {
+    use burn::tensor::Tensor;
+
+    /// [`super::ensemble_mse_groups`] composed from burn ops.
+    pub fn ensemble_mse_groups(qs: Tensor<3>, targets: Tensor<2>) -> Tensor<1> {
+        let [g, _, b] = qs.dims();
+        (qs - targets.unsqueeze_dim::<3>(1))
+            .square()
+            .sum_dim(2)
+            .sum_dim(1)
+            .reshape([g])
+            .div_scalar(b as f64)
+    }
+
+    /// [`super::expectile_losses`] composed from burn ops.
+    pub fn expectile_losses(diff: Tensor<2>, expectile: f64) -> Tensor<1> {
+        let [e, _] = diff.dims();
+        // |τ − 1(u<0)| is 1 − τ where u < 0 and τ elsewhere: τ + (1 − 2τ)·1(u<0).
+        let below = diff.clone().lower_elem(0.0).float();
+        let weight = below
+            .mul_scalar(1.0 - 2.0 * expectile)
+            .add_scalar(expectile);
+        (weight * diff.square()).mean_dim(1).reshape([e])
+    }
+}
+
+/// The fused losses and their backward passes, per backend. The default bodies are the
+/// composed form (burn flex runs it; the autodiff backend overrides the forwards to record one
+/// node whose backward calls the `_grad` methods).
+#[backend_extension(Cube, Fusion, Flex, Autodiff)]
+pub trait FusedLosses: Backend {
+    /// qs `[G, K, B]`, targets `[G, B]` → `[G]`.
+    #[fusion(meta = |qs, _targets| per_row(qs))]
+    fn ensemble_mse_groups(qs: FloatTensor<Self>, targets: FloatTensor<Self>) -> FloatTensor<Self> {
+        composed::ensemble_mse_groups::<Self>(qs, targets)
+    }
+
+    /// (∂/∂qs, ∂/∂targets) of Σ_g grad[g] · loss[g].
+    #[fusion(meta = |qs, targets, _grad| (qs.clone(), targets.clone()))]
+    fn ensemble_mse_groups_grad(
+        qs: FloatTensor<Self>,
+        targets: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        composed::ensemble_mse_groups_grad::<Self>(qs, targets, grad)
+    }
+
+    /// diff `[E, B]` → `[E]`.
+    #[fusion(meta = |diff, _expectile| per_row(diff))]
+    fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
+        composed::expectile_losses::<Self>(diff, expectile)
+    }
+
+    /// ∂/∂diff of Σ_e grad[e] · loss[e].
+    #[fusion(dtype = diff, shape = diff)]
+    fn expectile_losses_grad(
+        diff: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        expectile: f32,
+    ) -> FloatTensor<Self> {
+        composed::expectile_losses_grad::<Self>(diff, grad, expectile)
+    }
+}
+
+/// The spec of a `[rows]` output for an input whose first dimension is `rows`.
+fn per_row(input: &TensorSpec) -> TensorSpec {
+    TensorSpec::new(Shape::new([input.shape[0]]), input.dtype)
+}
+
+impl FusedLosses for Flex {}
+
+/// The composed forms on any backend's primitives: the CPU path, and the fallback of the wgpu
+/// path for tensors that are not f32.
+mod composed {
+    use super::*;
+
+    /// `[G, B]` → `[G, 1, B]`, broadcast against the heads.
+    fn heads_axis<B: Backend>(targets: FloatTensor<B>) -> FloatTensor<B> {
+        let [g, b] = dims2(&targets);
+        B::float_reshape(targets, Shape::new([g, 1, b]))
+    }
+
+    pub fn ensemble_mse_groups<B: Backend>(
+        qs: FloatTensor<B>,
+        targets: FloatTensor<B>,
+    ) -> FloatTensor<B> {
+        let [g, _, b] = dims3(&qs);
+        let d = B::float_sub(qs, heads_axis::<B>(targets));
+        let sq = B::float_mul(d.clone(), d);
+        let per_group = B::float_sum_dim(B::float_sum_dim(sq, 2), 1);
+        B::float_mul_scalar(
+            B::float_reshape(per_group, Shape::new([g])),
+            (1.0 / b as f64).into(),
+        )
+    }
+
+    pub fn ensemble_mse_groups_grad<B: Backend>(
+        qs: FloatTensor<B>,
+        targets: FloatTensor<B>,
+        grad: FloatTensor<B>,
+    ) -> (FloatTensor<B>, FloatTensor<B>) {
+        let [g, k, b] = dims3(&qs);
+        let scale = B::float_mul_scalar(
+            B::float_reshape(grad, Shape::new([g, 1, 1])),
+            (2.0 / b as f64).into(),
+        );
+        let grad_qs = B::float_mul(B::float_sub(qs, heads_axis::<B>(targets)), scale);
+        let grad_targets = B::float_neg(B::float_reshape(
+            B::float_sum_dim(grad_qs.clone(), 1),
+            Shape::new([g, b]),
+        ));
+        debug_assert_eq!(dims3(&grad_qs), [g, k, b]);
+        (grad_qs, grad_targets)
+    }
+
+    /// |τ − 1(u < 0)| = τ + (1 − 2τ)·(1 − sign u)/2. At u = 0 this is ½ rather than τ, which
+    /// changes nothing: the weight multiplies u² in the loss and u in its gradient.
+    fn expectile_weight<B: Backend>(diff: FloatTensor<B>, expectile: f32) -> FloatTensor<B> {
+        let below = B::float_add_scalar(B::float_neg(B::float_sign(diff)), 1.0f32.into());
+        B::float_add_scalar(
+            B::float_mul_scalar(below, (0.5 - expectile).into()),
+            expectile.into(),
+        )
+    }
+
+    pub fn expectile_losses<B: Backend>(diff: FloatTensor<B>, expectile: f32) -> FloatTensor<B> {
+        let [e, _] = dims2(&diff);
+        let weight = expectile_weight::<B>(diff.clone(), expectile);
+        let terms = B::float_mul(weight, B::float_mul(diff.clone(), diff));
+        B::float_reshape(B::float_mean_dim(terms, 1), Shape::new([e]))
+    }
+
+    pub fn expectile_losses_grad<B: Backend>(
+        diff: FloatTensor<B>,
+        grad: FloatTensor<B>,
+        expectile: f32,
+    ) -> FloatTensor<B> {
+        let [e, b] = dims2(&diff);
+        let weight = expectile_weight::<B>(diff.clone(), expectile);
+        let scale = B::float_mul_scalar(
+            B::float_reshape(grad, Shape::new([e, 1])),
+            (2.0 / b as f64).into(),
+        );
+        B::float_mul(B::float_mul(weight, diff), scale)
+    }
+}
+
+fn dims2<T: burn::backend::TensorMetadata>(t: &T) -> [usize; 2] {
+    let s = t.shape();
+    [s[0], s[1]]
+}
+
+fn dims3<T: burn::backend::TensorMetadata>(t: &T) -> [usize; 3] {
+    let s = t.shape();
+    [s[0], s[1], s[2]]
+}
+
+// ---------------------------------------------------------------------------------------------
+// Autodiff: one node per loss, whose backward is the fused `_grad` call of the inner backend.
+
+#[derive(Debug)]
+struct EnsembleMseBackward;
+
+impl<B: FusedLosses> Backward<B, 2> for EnsembleMseBackward {
+    type State = (FloatTensor<B>, FloatTensor<B>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (qs, targets) = ops.state;
+        let grad = grads.consume::<B>(&ops.node);
+        let (grad_qs, grad_targets) = B::ensemble_mse_groups_grad(qs, targets, grad);
+        let [qs_node, targets_node] = ops.parents;
+        if let Some(node) = qs_node {
+            grads.register::<B>(node.id, grad_qs);
+        }
+        if let Some(node) = targets_node {
+            grads.register::<B>(node.id, grad_targets);
+        }
+    }
+}
+
+#[derive(Debug)]
+struct ExpectileBackward;
+
+impl<B: FusedLosses> Backward<B, 1> for ExpectileBackward {
+    type State = (FloatTensor<B>, f32);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (diff, expectile) = ops.state;
+        let grad = grads.consume::<B>(&ops.node);
+        let [diff_node] = ops.parents;
+        if let Some(node) = diff_node {
+            grads.register::<B>(node.id, B::expectile_losses_grad(diff, grad, expectile));
+        }
+    }
+}
+
+impl<B: FusedLosses, C: CheckpointStrategy> FusedLosses for Autodiff<B, C> {
+    fn ensemble_mse_groups(qs: FloatTensor<Self>, targets: FloatTensor<Self>) -> FloatTensor<Self> {
+        let (qs, qs_node) = qs.into_parts();
+        let (targets, targets_node) = targets.into_parts();
+        // Compute-bound: the backward keeps its inputs rather than recomputing them.
+        match EnsembleMseBackward
+            .prepare::<C>([qs_node, targets_node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let out = B::ensemble_mse_groups(qs.clone(), targets.clone());
+                prep.finish((qs, targets), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::ensemble_mse_groups(qs, targets)),
+        }
+    }
+
+    fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
+        let (diff, diff_node) = diff.into_parts();
+        match ExpectileBackward
+            .prepare::<C>([diff_node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let out = B::expectile_losses(diff.clone(), expectile);
+                prep.finish((diff, expectile), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::expectile_losses(diff, expectile)),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// wgpu: the WGSL kernels on burn's cubecl buffers.
+
+/// One hand-written WGSL kernel (entry point `main`, workgroup size 256 in the text).
+#[derive(Clone, Copy)]
+struct WgslKernel {
+    name: &'static str,
+    source: &'static str,
+}
+
+const MSE: WgslKernel = WgslKernel {
+    name: "loss_ensemble_mse",
+    source: include_str!("../../shaders/loss_ensemble_mse.wgsl"),
+};
+const MSE_GRAD: WgslKernel = WgslKernel {
+    name: "loss_ensemble_mse_grad",
+    source: include_str!("../../shaders/loss_ensemble_mse_grad.wgsl"),
+};
+const EXPECTILE: WgslKernel = WgslKernel {
+    name: "loss_expectile",
+    source: include_str!("../../shaders/loss_expectile.wgsl"),
+};
+const EXPECTILE_GRAD: WgslKernel = WgslKernel {
+    name: "loss_expectile_grad",
+    source: include_str!("../../shaders/loss_expectile_grad.wgsl"),
+};
+
+/// Invocations per workgroup, as every `shaders/loss_*.wgsl` declares.
+const WORKGROUP: usize = 256;
+/// Workgroups per dispatch dimension (WebGPU's minimum limit, which every adapter allows).
+const MAX_GROUPS_PER_DIM: usize = 65_535;
+
+impl KernelMetadata for WgslKernel {
+    fn id(&self) -> KernelId {
+        // The compiled-pipeline cache is keyed by this id, so it names the kernel and its text.
+        KernelId::new::<Self>().info((self.name, self.source))
+    }
+
+    fn address_type(&self) -> ElemType {
+        ElemType::UInt(UIntKind::U32)
+    }
+}
+
+impl CubeKernel for WgslKernel {
+    fn define(&self) -> KernelDefinition {
+        // No IR: the text in `source` is the kernel. The definition only carries settings.
+        let settings = KernelSettings::new(
+            CubeDim::new_1d(WORKGROUP as u32).into(),
+            ExecutionMode::Checked,
+            AddressType::U32,
+        );
+        KernelDefinition {
+            body: Scope::root(settings.clone()),
+            settings,
+            info: Info::default(),
+        }
+    }
+
+    fn source(&self) -> Option<PrecompiledSource> {
+        Some(PrecompiledSource {
+            source: self.source.to_string(),
+            entrypoint_name: "main".to_string(),
+            lang: "wgsl",
+        })
+    }
+}
+
+impl WgslKernel {
+    /// Dispatch `groups` workgroups (spilling into y past the per-dimension limit) over the
+    /// buffers, in binding order.
+    fn launch(self, like: &CubeTensor, groups: usize, buffers: Vec<BufferBindingOf>) {
+        let x = groups.clamp(1, MAX_GROUPS_PER_DIM);
+        let y = groups.div_ceil(x).max(1);
+        let args = buffers
+            .into_iter()
+            .fold(KernelArguments::new(), |args, b| args.with_buffer(b));
+        like.client.launch(
+            Box::new(self),
+            CubeCount::Static(x as u32, y as u32, 1),
+            args,
+        );
+    }
+}
+
+type BufferBindingOf = burn_cubecl::cubecl::server::BufferBinding;
+
+fn contiguous(t: CubeTensor) -> CubeTensor {
+    burn_cubecl::kernel::into_contiguous(t)
+}
+
+fn binding(t: &CubeTensor) -> BufferBindingOf {
+    t.handle.clone().binding()
+}
+
+fn empty_like(like: &CubeTensor, shape: Shape) -> CubeTensor {
+    burn_cubecl::ops::numeric::empty_device_contiguous_dtype(
+        like.client.clone(),
+        like.device.clone(),
+        shape,
+        DType::F32,
+    )
+}
+
+/// Four u32 words of dimensions / parameters as a small storage buffer.
+fn params(like: &CubeTensor, words: [u32; 4]) -> BufferBindingOf {
+    like.client
+        .create_from_slice(bytemuck::cast_slice(&words))
+        .binding()
+}
+
+fn u32_dim(n: usize, what: &str) -> u32 {
+    u32::try_from(n).unwrap_or_else(|_| panic!("fused loss: {what} = {n} exceeds u32"))
+}
+
+impl FusedLosses for CubeBackend {
+    fn ensemble_mse_groups(qs: FloatTensor<Self>, targets: FloatTensor<Self>) -> FloatTensor<Self> {
+        if qs.dtype != DType::F32 || targets.dtype != DType::F32 {
+            return composed::ensemble_mse_groups::<Self>(qs, targets);
+        }
+        let [g, k, b] = dims3(&qs);
+        let (qs, targets) = (contiguous(qs), contiguous(targets));
+        let loss = empty_like(&qs, Shape::new([g]));
+        let dims = [
+            u32_dim(g, "groups"),
+            u32_dim(k, "heads"),
+            u32_dim(b, "batch"),
+            0,
+        ];
+        MSE.launch(
+            &qs,
+            g,
+            vec![
+                binding(&qs),
+                binding(&targets),
+                params(&qs, dims),
+                binding(&loss),
+            ],
+        );
+        loss
+    }
+
+    fn ensemble_mse_groups_grad(
+        qs: FloatTensor<Self>,
+        targets: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        if [qs.dtype, targets.dtype, grad.dtype] != [DType::F32; 3] {
+            return composed::ensemble_mse_groups_grad::<Self>(qs, targets, grad);
+        }
+        let [g, k, b] = dims3(&qs);
+        let (qs, targets, grad) = (contiguous(qs), contiguous(targets), contiguous(grad));
+        let grad_qs = empty_like(&qs, Shape::new([g, k, b]));
+        let grad_targets = empty_like(&qs, Shape::new([g, b]));
+        let dims = [
+            u32_dim(g, "groups"),
+            u32_dim(k, "heads"),
+            u32_dim(b, "batch"),
+            0,
+        ];
+        MSE_GRAD.launch(
+            &qs,
+            (g * b).div_ceil(WORKGROUP),
+            vec![
+                binding(&qs),
+                binding(&targets),
+                params(&qs, dims),
+                binding(&grad),
+                binding(&grad_qs),
+                binding(&grad_targets),
+            ],
+        );
+        (grad_qs, grad_targets)
+    }
+
+    fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
+        if diff.dtype != DType::F32 {
+            return composed::expectile_losses::<Self>(diff, expectile);
+        }
+        let [e, b] = dims2(&diff);
+        let diff = contiguous(diff);
+        let loss = empty_like(&diff, Shape::new([e]));
+        let words = [
+            u32_dim(e, "members"),
+            u32_dim(b, "batch"),
+            expectile.to_bits(),
+            0,
+        ];
+        EXPECTILE.launch(
+            &diff,
+            e,
+            vec![binding(&diff), params(&diff, words), binding(&loss)],
+        );
+        loss
+    }
+
+    fn expectile_losses_grad(
+        diff: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        expectile: f32,
+    ) -> FloatTensor<Self> {
+        if diff.dtype != DType::F32 || grad.dtype != DType::F32 {
+            return composed::expectile_losses_grad::<Self>(diff, grad, expectile);
+        }
+        let [e, b] = dims2(&diff);
+        let (diff, grad) = (contiguous(diff), contiguous(grad));
+        let grad_diff = empty_like(&diff, Shape::new([e, b]));
+        let words = [
+            u32_dim(e, "members"),
+            u32_dim(b, "batch"),
+            expectile.to_bits(),
+            0,
+        ];
+        EXPECTILE_GRAD.launch(
+            &diff,
+            (e * b).div_ceil(WORKGROUP),
+            vec![
+                binding(&diff),
+                params(&diff, words),
+                binding(&grad),
+                binding(&grad_diff),
+            ],
+        );
+        grad_diff
+    }
+}

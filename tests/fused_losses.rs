@@ -1,0 +1,263 @@
+//! The fused losses (`src/nn/fused.rs`): values and gradients of `ensemble_mse_groups` and
+//! `expectile_losses` against the plain burn composition of the same maths, on the CPU under
+//! autodiff (the extension's own backward node) and on a wgpu device (the WGSL kernels in
+//! `shaders/loss_*.wgsl`: lavapipe where there is no GPU) against the CPU, forward with and
+//! without autodiff. Sizes cross the 256-invocation workgroup so the strided sums, the tree
+//! reduction and the multi-workgroup gradient dispatch are all exercised. Machines with no wgpu
+//! adapter skip the wgpu half, saying so.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use subgoal::nn::device::{DeviceChoice, resolve_device};
+use subgoal::nn::fused::{ensemble_mse_groups, expectile_losses, reference};
+
+fn uniform(rng: &mut SmallRng, n: usize, scale: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
+}
+
+fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= tol * (1.0 + w.abs()),
+            "{what}[{i}]: got {g}, want {w} (tol {tol})"
+        );
+    }
+}
+
+/// The loss, ∂/∂qs and ∂/∂targets of Σ_g w[g]·loss[g] (w makes the upstream gradient
+/// non-uniform), computed with `loss`.
+struct MseRun {
+    loss: Vec<f32>,
+    grad_qs: Vec<f32>,
+    grad_targets: Vec<f32>,
+}
+
+fn mse_run(
+    device: &Device,
+    shape: [usize; 3],
+    qs: &[f32],
+    targets: &[f32],
+    weights: &[f32],
+    loss: impl Fn(Tensor<3>, Tensor<2>) -> Tensor<1>,
+) -> MseRun {
+    let [g, k, b] = shape;
+    let qs = Tensor::<3>::from_data(TensorData::new(qs.to_vec(), [g, k, b]), device).require_grad();
+    let targets =
+        Tensor::<2>::from_data(TensorData::new(targets.to_vec(), [g, b]), device).require_grad();
+    let w = Tensor::<1>::from_data(TensorData::new(weights.to_vec(), [g]), device);
+    let out = loss(qs.clone(), targets.clone());
+    let grads = (out.clone() * w).sum().backward();
+    MseRun {
+        loss: values(out),
+        grad_qs: values(qs.grad(&grads).unwrap()),
+        grad_targets: values(targets.grad(&grads).unwrap()),
+    }
+}
+
+fn expectile_run(
+    device: &Device,
+    shape: [usize; 2],
+    diff: &[f32],
+    weights: &[f32],
+    loss: impl Fn(Tensor<2>) -> Tensor<1>,
+) -> (Vec<f32>, Vec<f32>) {
+    let diff = Tensor::<2>::from_data(TensorData::new(diff.to_vec(), shape), device).require_grad();
+    let w = Tensor::<1>::from_data(TensorData::new(weights.to_vec(), [shape[0]]), device);
+    let out = loss(diff.clone());
+    let grads = (out.clone() * w).sum().backward();
+    (values(out), values(diff.grad(&grads).unwrap()))
+}
+
+struct Case {
+    mse_shape: [usize; 3],
+    qs: Vec<f32>,
+    targets: Vec<f32>,
+    mse_weights: Vec<f32>,
+    expectile_shape: [usize; 2],
+    diff: Vec<f32>,
+    expectile_weights: Vec<f32>,
+}
+
+fn cases() -> Vec<Case> {
+    let mut rng = SmallRng::seed_from_u64(7);
+    // (groups, heads, batch): one member's twin critic, a CQL-like 2E ensemble with a batch past
+    // one workgroup, and a tiny odd one.
+    [
+        ([1, 2, 64], [1, 64]),
+        ([6, 2, 300], [3, 700]),
+        ([3, 5, 7], [5, 3]),
+    ]
+    .into_iter()
+    .map(|(mse_shape, expectile_shape)| {
+        let [g, k, b] = mse_shape;
+        let [e, n] = expectile_shape;
+        let mut diff = uniform(&mut rng, e * n, 3.0);
+        diff[0] = 0.0; // the kink of the weight
+        Case {
+            mse_shape,
+            qs: uniform(&mut rng, g * k * b, 5.0),
+            targets: uniform(&mut rng, g * b, 5.0),
+            mse_weights: uniform(&mut rng, g, 2.0),
+            expectile_shape,
+            diff,
+            expectile_weights: uniform(&mut rng, e, 2.0),
+        }
+    })
+    .collect()
+}
+
+#[test]
+fn fused_losses_match_the_burn_composition_on_the_cpu() {
+    let device = Device::flex().autodiff();
+    for case in cases() {
+        let fused = mse_run(
+            &device,
+            case.mse_shape,
+            &case.qs,
+            &case.targets,
+            &case.mse_weights,
+            ensemble_mse_groups,
+        );
+        let composed = mse_run(
+            &device,
+            case.mse_shape,
+            &case.qs,
+            &case.targets,
+            &case.mse_weights,
+            reference::ensemble_mse_groups,
+        );
+        let at = format!("{:?}", case.mse_shape);
+        assert_close(&format!("mse loss {at}"), &fused.loss, &composed.loss, 1e-5);
+        assert_close(
+            &format!("mse ∂q {at}"),
+            &fused.grad_qs,
+            &composed.grad_qs,
+            1e-5,
+        );
+        assert_close(
+            &format!("mse ∂y {at}"),
+            &fused.grad_targets,
+            &composed.grad_targets,
+            1e-5,
+        );
+        for tau in [0.7, 0.9] {
+            let fused = expectile_run(
+                &device,
+                case.expectile_shape,
+                &case.diff,
+                &case.expectile_weights,
+                |d| expectile_losses(d, tau),
+            );
+            let composed = expectile_run(
+                &device,
+                case.expectile_shape,
+                &case.diff,
+                &case.expectile_weights,
+                |d| reference::expectile_losses(d, tau),
+            );
+            let at = format!("{:?} τ {tau}", case.expectile_shape);
+            assert_close(&format!("expectile loss {at}"), &fused.0, &composed.0, 1e-5);
+            assert_close(&format!("expectile ∂u {at}"), &fused.1, &composed.1, 1e-5);
+        }
+    }
+    // Hand numbers: q = [[1, 3], [2, 2]] (two heads, batch 2) against y = [1, 0]:
+    // (0 + 9)/2 + (1 + 4)/2 = 7; u = [−2, 1] at τ 0.7: (0.3·4 + 0.7·1)/2 = 0.95.
+    let plain = Device::flex();
+    let qs = Tensor::<3>::from_data(
+        TensorData::new(vec![1.0f32, 3.0, 2.0, 2.0], [1, 2, 2]),
+        &plain,
+    );
+    let y = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2]), &plain);
+    assert_close(
+        "mse by hand",
+        &values(ensemble_mse_groups(qs, y)),
+        &[7.0],
+        1e-6,
+    );
+    let u = Tensor::<2>::from_data(TensorData::new(vec![-2.0f32, 1.0], [1, 2]), &plain);
+    assert_close(
+        "expectile by hand",
+        &values(expectile_losses(u, 0.7)),
+        &[0.95],
+        1e-6,
+    );
+}
+
+#[test]
+fn wgsl_loss_kernels_agree_with_the_cpu() {
+    let wgpu = match resolve_device(DeviceChoice::Wgpu) {
+        Ok(w) => w,
+        Err(e) => {
+            println!("skipped: {e}");
+            return;
+        }
+    };
+    println!("{}", wgpu.reason);
+    let cpu = Device::flex().autodiff();
+    let gpu = wgpu.train_device();
+    for case in cases() {
+        let on = |device: &Device| {
+            mse_run(
+                device,
+                case.mse_shape,
+                &case.qs,
+                &case.targets,
+                &case.mse_weights,
+                ensemble_mse_groups,
+            )
+        };
+        let (want, got) = (on(&cpu), on(&gpu));
+        let at = format!("{:?}", case.mse_shape);
+        assert_close(&format!("wgsl mse loss {at}"), &got.loss, &want.loss, 1e-4);
+        assert_close(
+            &format!("wgsl mse ∂q {at}"),
+            &got.grad_qs,
+            &want.grad_qs,
+            1e-4,
+        );
+        assert_close(
+            &format!("wgsl mse ∂y {at}"),
+            &got.grad_targets,
+            &want.grad_targets,
+            1e-4,
+        );
+        // Without autodiff the forward runs alone (the untracked path of the extension).
+        let [g, k, b] = case.mse_shape;
+        let plain = |device: &Device| {
+            values(ensemble_mse_groups(
+                Tensor::<3>::from_data(TensorData::new(case.qs.clone(), [g, k, b]), device),
+                Tensor::<2>::from_data(TensorData::new(case.targets.clone(), [g, b]), device),
+            ))
+        };
+        assert_close(
+            &format!("wgsl mse inference {at}"),
+            &plain(&wgpu.device),
+            &want.loss,
+            1e-4,
+        );
+
+        let tau = 0.7;
+        let on = |device: &Device| {
+            expectile_run(
+                device,
+                case.expectile_shape,
+                &case.diff,
+                &case.expectile_weights,
+                |d| expectile_losses(d, tau),
+            )
+        };
+        let (want, got) = (on(&cpu), on(&gpu));
+        let at = format!("{:?}", case.expectile_shape);
+        assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
+        assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
+    }
+}
