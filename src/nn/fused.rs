@@ -26,7 +26,10 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::fusion::custom::TensorSpec;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
+use burn::backend::{
+    Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension,
+    get_or_init_device_settings,
+};
 use burn::tensor::{DType, Shape, Tensor};
 use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl::ir::UIntKind;
@@ -175,12 +178,13 @@ mod composed {
         (grad_qs, grad_targets)
     }
 
-    /// |τ − 1(u < 0)| = τ + (1 − 2τ)·(1 − sign u)/2. At u = 0 this is ½ rather than τ, which
-    /// changes nothing: the weight multiplies u² in the loss and u in its gradient.
+    /// |τ − 1(u < 0)| = τ + (1 − 2τ)·1(u < 0).
     fn expectile_weight<B: Backend>(diff: FloatTensor<B>, expectile: f32) -> FloatTensor<B> {
-        let below = B::float_add_scalar(B::float_neg(B::float_sign(diff)), 1.0f32.into());
+        let dtype = diff.dtype();
+        let bool_dtype = get_or_init_device_settings::<B>(&diff.device()).bool_dtype;
+        let below = B::float_lower_elem(diff, 0.0f32.into(), bool_dtype);
         B::float_add_scalar(
-            B::float_mul_scalar(below, (0.5 - expectile).into()),
+            B::float_mul_scalar(B::bool_into_float(below, dtype.into()), (1.0 - 2.0 * expectile).into()),
             expectile.into(),
         )
     }
@@ -207,12 +211,12 @@ mod composed {
     }
 }
 
-fn dims2<T: burn::backend::TensorMetadata>(t: &T) -> [usize; 2] {
+fn dims2<T: TensorMetadata>(t: &T) -> [usize; 2] {
     let s = t.shape();
     [s[0], s[1]]
 }
 
-fn dims3<T: burn::backend::TensorMetadata>(t: &T) -> [usize; 3] {
+fn dims3<T: TensorMetadata>(t: &T) -> [usize; 3] {
     let s = t.shape();
     [s[0], s[1], s[2]]
 }
