@@ -37,7 +37,6 @@ use burn::tensor::{Device, Distribution, Tensor};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use std::hint::black_box;
-use std::time::Instant;
 use subgoal::agents::bc::{Bc, BcConfig};
 use subgoal::agents::iql::{Iql, IqlConfig};
 use subgoal::agents::td3_bc::{Td3Bc, Td3BcConfig};
@@ -99,15 +98,7 @@ fn median_secs(warm: usize, reps: usize, mut f: impl FnMut()) -> f64 {
     for _ in 0..warm {
         f();
     }
-    let mut t: Vec<f64> = (0..reps)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64()
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[reps / 2]
+    common::median_secs(reps, &mut f)
 }
 
 /// Time of a plain burn matmul `[batch, m, k] × [batch, k, n]` on flex.

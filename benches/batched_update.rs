@@ -23,7 +23,6 @@ mod common;
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use subgoal::agents::{AgentDims, Batch, batched, registry};
-use subgoal::nn::device::{DeviceChoice, resolve_device};
 use subgoal::nn::normalizer::InputNormalizer;
 
 const B: usize = 256;
@@ -38,19 +37,9 @@ fn batch(rng: &mut SmallRng) -> Batch {
 }
 
 fn main() {
-    let choice: DeviceChoice = std::env::var("SUBGOAL_BENCH_DEVICE")
-        .unwrap_or_else(|_| "cpu".into())
-        .parse()
-        .expect("SUBGOAL_BENCH_DEVICE: cpu, wgpu or auto");
-    let chosen = resolve_device(choice).expect("device");
+    let chosen = common::bench_device(GROUP);
     let device = chosen.device.clone();
     let gpu = chosen.backend != "cpu";
-    println!(
-        "[setup] {GROUP}: {} ({}); rayon threads: {}",
-        chosen.adapter.as_deref().unwrap_or(chosen.backend),
-        chosen.reason,
-        rayon::current_num_threads()
-    );
     let dims = AgentDims {
         obs_dim: OBS,
         act_dim: ACT,

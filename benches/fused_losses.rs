@@ -15,7 +15,6 @@ mod common;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
-use subgoal::nn::device::{DeviceChoice, resolve_device};
 use subgoal::nn::fused::{ensemble_mse_groups, expectile_losses, reference};
 
 const B: usize = 256;
@@ -37,17 +36,8 @@ fn step<const D: usize>(x: &Tensor<D>, loss: &dyn Fn(Tensor<D>) -> Tensor<1>) {
 }
 
 fn main() {
-    let choice: DeviceChoice = std::env::var("SUBGOAL_BENCH_DEVICE")
-        .unwrap_or_else(|_| "cpu".into())
-        .parse()
-        .expect("SUBGOAL_BENCH_DEVICE: cpu, wgpu or auto");
-    let chosen = resolve_device(choice).expect("device");
+    let chosen = common::bench_device(GROUP);
     let device = chosen.train_device();
-    println!(
-        "[setup] {GROUP}: {} ({})",
-        chosen.adapter.as_deref().unwrap_or(chosen.backend),
-        chosen.reason
-    );
     let mut rng = SmallRng::seed_from_u64(0);
     for e in [1, 8, 32] {
         let qs = tensor(&mut rng, [e, HEADS, B], &device);

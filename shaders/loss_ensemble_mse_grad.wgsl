@@ -3,15 +3,6 @@
 // each scaled by the upstream gradient grad[g]. One invocation per (g, b) row of the batch,
 // looping over the K heads, so the target's sum over heads needs no atomics.
 
-struct Dims {
-    groups: u32,
-    heads: u32,
-    batch: u32,
-    _pad: u32,
-}
-
-// Every binding is read_write: burn sub-allocates tensors from shared buffers, and wgpu refuses
-// one buffer bound both read-only and read-write in a dispatch.
 @group(0) @binding(0) var<storage, read_write> qs: array<f32>;
 @group(0) @binding(1) var<storage, read_write> targets: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dims: Dims;
@@ -19,26 +10,22 @@ struct Dims {
 @group(0) @binding(4) var<storage, read_write> grad_qs: array<f32>;
 @group(0) @binding(5) var<storage, read_write> grad_targets: array<f32>;
 
-const WORKGROUP: u32 = 256u;
-
 @compute @workgroup_size(256)
 fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(num_workgroups) count: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    // Rows past 65535 workgroups spill into the y dimension of the dispatch.
-    let row = (wg.y * count.x + wg.x) * WORKGROUP + lid;
+    let row = flat_index(wg, count, lid);
     if row >= dims.groups * dims.batch {
         return;
     }
     let g = row / dims.batch;
-    let b = row % dims.batch;
     let scale = 2.0 * grad[g] / f32(dims.batch);
     let y = targets[row];
     var sum = 0.0;
     for (var k = 0u; k < dims.heads; k++) {
-        let at = (g * dims.heads + k) * dims.batch + b;
+        let at = (g * dims.heads + k) * dims.batch + row % dims.batch;
         let d = scale * (qs[at] - y);
         grad_qs[at] = d;
         sum += d;

@@ -6,15 +6,17 @@
 //! `SUBGOAL_WGPU_TRAIN=1`; on a real GPU it always runs. Machines with no wgpu adapter at all
 //! skip, saying so.
 
+#[path = "common/wgpu.rs"]
+mod wgpu_device;
 use burn::tensor::Device;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use subgoal::agents::iql::{Iql, IqlConfig};
 use subgoal::agents::td3_bc::Td3Bc;
 use subgoal::agents::{Agent, AgentDims, Batch};
-use subgoal::nn::device::{DeviceChoice, resolve_device};
 use subgoal::nn::mlp::MlpConfig;
 use subgoal::nn::normalizer::InputNormalizer;
+use wgpu_device::wgpu_or_skip;
 
 const DIMS: AgentDims = AgentDims {
     obs_dim: 4,
@@ -41,14 +43,9 @@ fn batch(rng: &mut SmallRng, b: usize) -> Batch {
 
 #[test]
 fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
-    let wgpu = match resolve_device(DeviceChoice::Wgpu) {
-        Ok(w) => w,
-        Err(e) => {
-            println!("skipped: {e}");
-            return;
-        }
+    let Some(wgpu) = wgpu_or_skip() else {
+        return;
     };
-    println!("{}", wgpu.reason);
     let net = MlpConfig::new(&[8, 8]);
     let config = IqlConfig {
         actor: net.clone(),
@@ -129,12 +126,8 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
 #[test]
 fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
     use subgoal::agents::batched;
-    let wgpu = match resolve_device(DeviceChoice::Wgpu) {
-        Ok(w) => w,
-        Err(e) => {
-            println!("skipped: {e}");
-            return;
-        }
+    let Some(wgpu) = wgpu_or_skip() else {
+        return;
     };
     if wgpu.software && std::env::var_os("SUBGOAL_WGPU_TRAIN").is_none() {
         println!("training on the software adapter skipped (set SUBGOAL_WGPU_TRAIN=1 to run it)");

@@ -6,11 +6,13 @@
 //! reduction and the multi-workgroup gradient dispatch are all exercised. Machines with no wgpu
 //! adapter skip the wgpu half, saying so.
 
+#[path = "common/wgpu.rs"]
+mod wgpu_device;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
-use subgoal::nn::device::{DeviceChoice, resolve_device};
 use subgoal::nn::fused::{ensemble_mse_groups, expectile_losses, reference};
+use wgpu_device::wgpu_or_skip;
 
 fn uniform(rng: &mut SmallRng, n: usize, scale: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-scale..scale)).collect()
@@ -194,14 +196,9 @@ fn fused_losses_match_the_burn_composition_on_the_cpu() {
 
 #[test]
 fn wgsl_loss_kernels_agree_with_the_cpu() {
-    let wgpu = match resolve_device(DeviceChoice::Wgpu) {
-        Ok(w) => w,
-        Err(e) => {
-            println!("skipped: {e}");
-            return;
-        }
+    let Some(wgpu) = wgpu_or_skip() else {
+        return;
     };
-    println!("{}", wgpu.reason);
     let cpu = Device::flex().autodiff();
     let gpu = wgpu.train_device();
     for case in cases() {

@@ -30,16 +30,18 @@ fn every_shader_parses_and_validates_with_naga() {
         .collect();
     files.sort();
     assert!(files.len() >= 6, "expected the planner kernels in {dir:?}");
-    // Every planner kernel is compiled with the shared `Step` declaration in front
-    // (src/gpu/planner.rs); the loss kernels (src/nn/fused.rs) stand alone.
-    let step = std::fs::read_to_string(dir.join("planner_step.wgsl")).unwrap();
+    // Each kernel is compiled with its family's shared declarations in front: the planner's
+    // `Step` (src/gpu/planner.rs), the losses' `Dims` and reduction (src/nn/fused.rs).
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap();
+    let (step, loss) = (read("planner_step.wgsl"), read("loss_common.wgsl"));
     for path in files {
         let own = std::fs::read_to_string(&path).unwrap();
         let name = path.file_name().unwrap().to_string_lossy();
-        let source = if name.starts_with("planner_") && name != "planner_step.wgsl" {
-            format!("{step}{own}")
-        } else {
-            own
+        let source = match name.as_ref() {
+            "planner_step.wgsl" | "loss_common.wgsl" => own,
+            n if n.starts_with("planner_") => format!("{step}{own}"),
+            n if n.starts_with("loss_") => format!("{loss}{own}"),
+            _ => own,
         };
         let module = naga::front::wgsl::parse_str(&source)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&source)));

@@ -132,3 +132,20 @@ pub fn paired(
 pub fn pass(ok: bool) -> &'static str {
     if ok { "PASS" } else { "FAIL" }
 }
+
+/// The device `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` names (default cpu), announced as
+/// `[setup] GROUP: adapter (why; rayon threads)`.
+pub fn bench_device(group: &str) -> subgoal::nn::device::ChosenDevice {
+    let choice: subgoal::nn::device::DeviceChoice = std::env::var("SUBGOAL_BENCH_DEVICE")
+        .unwrap_or_else(|_| "cpu".into())
+        .parse()
+        .expect("SUBGOAL_BENCH_DEVICE: cpu, wgpu or auto");
+    let chosen = subgoal::nn::device::resolve_device(choice).expect("device");
+    println!(
+        "[setup] {group}: {} ({}); rayon threads: {}",
+        chosen.adapter.as_deref().unwrap_or(chosen.backend),
+        chosen.reason,
+        rayon::current_num_threads()
+    );
+    chosen
+}

@@ -184,7 +184,10 @@ mod composed {
         let bool_dtype = get_or_init_device_settings::<B>(&diff.device()).bool_dtype;
         let below = B::float_lower_elem(diff, 0.0f32.into(), bool_dtype);
         B::float_add_scalar(
-            B::float_mul_scalar(B::bool_into_float(below, dtype.into()), (1.0 - 2.0 * expectile).into()),
+            B::float_mul_scalar(
+                B::bool_into_float(below, dtype.into()),
+                (1.0 - 2.0 * expectile).into(),
+            ),
             expectile.into(),
         )
     }
@@ -304,22 +307,23 @@ struct WgslKernel {
     source: &'static str,
 }
 
-const MSE: WgslKernel = WgslKernel {
-    name: "loss_ensemble_mse",
-    source: include_str!("../../shaders/loss_ensemble_mse.wgsl"),
-};
-const MSE_GRAD: WgslKernel = WgslKernel {
-    name: "loss_ensemble_mse_grad",
-    source: include_str!("../../shaders/loss_ensemble_mse_grad.wgsl"),
-};
-const EXPECTILE: WgslKernel = WgslKernel {
-    name: "loss_expectile",
-    source: include_str!("../../shaders/loss_expectile.wgsl"),
-};
-const EXPECTILE_GRAD: WgslKernel = WgslKernel {
-    name: "loss_expectile_grad",
-    source: include_str!("../../shaders/loss_expectile_grad.wgsl"),
-};
+/// The kernel in `shaders/<name>.wgsl`, after the declarations all of them share.
+macro_rules! wgsl_kernel {
+    ($name:literal) => {
+        WgslKernel {
+            name: $name,
+            source: concat!(
+                include_str!("../../shaders/loss_common.wgsl"),
+                include_str!(concat!("../../shaders/", $name, ".wgsl"))
+            ),
+        }
+    };
+}
+
+const MSE: WgslKernel = wgsl_kernel!("loss_ensemble_mse");
+const MSE_GRAD: WgslKernel = wgsl_kernel!("loss_ensemble_mse_grad");
+const EXPECTILE: WgslKernel = wgsl_kernel!("loss_expectile");
+const EXPECTILE_GRAD: WgslKernel = wgsl_kernel!("loss_expectile_grad");
 
 /// Invocations per workgroup, as every `shaders/loss_*.wgsl` declares.
 const WORKGROUP: usize = 256;
@@ -397,8 +401,15 @@ fn empty_like(like: &CubeTensor, shape: Shape) -> CubeTensor {
     )
 }
 
-/// Four u32 words of dimensions / parameters as a small storage buffer.
-fn params(like: &CubeTensor, words: [u32; 4]) -> BufferBindingOf {
+/// The `Dims` of `shaders/loss_common.wgsl` (groups, heads, batch and the f32 parameter) as a
+/// small storage buffer.
+fn dims(like: &CubeTensor, [groups, heads, batch]: [usize; 3], param: f32) -> BufferBindingOf {
+    let words = [
+        u32_dim(groups, "groups"),
+        u32_dim(heads, "heads"),
+        u32_dim(batch, "batch"),
+        param.to_bits(),
+    ];
     like.client
         .create_from_slice(bytemuck::cast_slice(&words))
         .binding()
@@ -416,19 +427,13 @@ impl FusedLosses for CubeBackend {
         let [g, k, b] = dims3(&qs);
         let (qs, targets) = (contiguous(qs), contiguous(targets));
         let loss = empty_like(&qs, Shape::new([g]));
-        let dims = [
-            u32_dim(g, "groups"),
-            u32_dim(k, "heads"),
-            u32_dim(b, "batch"),
-            0,
-        ];
         MSE.launch(
             &qs,
             g,
             vec![
                 binding(&qs),
                 binding(&targets),
-                params(&qs, dims),
+                dims(&qs, [g, k, b], 0.0),
                 binding(&loss),
             ],
         );
@@ -447,19 +452,13 @@ impl FusedLosses for CubeBackend {
         let (qs, targets, grad) = (contiguous(qs), contiguous(targets), contiguous(grad));
         let grad_qs = empty_like(&qs, Shape::new([g, k, b]));
         let grad_targets = empty_like(&qs, Shape::new([g, b]));
-        let dims = [
-            u32_dim(g, "groups"),
-            u32_dim(k, "heads"),
-            u32_dim(b, "batch"),
-            0,
-        ];
         MSE_GRAD.launch(
             &qs,
             (g * b).div_ceil(WORKGROUP),
             vec![
                 binding(&qs),
                 binding(&targets),
-                params(&qs, dims),
+                dims(&qs, [g, k, b], 0.0),
                 binding(&grad),
                 binding(&grad_qs),
                 binding(&grad_targets),
@@ -475,16 +474,14 @@ impl FusedLosses for CubeBackend {
         let [e, b] = dims2(&diff);
         let diff = contiguous(diff);
         let loss = empty_like(&diff, Shape::new([e]));
-        let words = [
-            u32_dim(e, "members"),
-            u32_dim(b, "batch"),
-            expectile.to_bits(),
-            0,
-        ];
         EXPECTILE.launch(
             &diff,
             e,
-            vec![binding(&diff), params(&diff, words), binding(&loss)],
+            vec![
+                binding(&diff),
+                dims(&diff, [e, 1, b], expectile),
+                binding(&loss),
+            ],
         );
         loss
     }
@@ -500,18 +497,12 @@ impl FusedLosses for CubeBackend {
         let [e, b] = dims2(&diff);
         let (diff, grad) = (contiguous(diff), contiguous(grad));
         let grad_diff = empty_like(&diff, Shape::new([e, b]));
-        let words = [
-            u32_dim(e, "members"),
-            u32_dim(b, "batch"),
-            expectile.to_bits(),
-            0,
-        ];
         EXPECTILE_GRAD.launch(
             &diff,
             (e * b).div_ceil(WORKGROUP),
             vec![
                 binding(&diff),
-                params(&diff, words),
+                dims(&diff, [e, 1, b], expectile),
                 binding(&grad),
                 binding(&grad_diff),
             ],
