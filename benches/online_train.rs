@@ -11,7 +11,9 @@
 //! Printed: env steps/s of the loop, updates/s, and `[ratio]` lines: the env's share of the
 //! loop (rollout time / total) and HIRO's loop rate against TD3's. A pure-env baseline
 //! (random actions, no learner) runs first in the same process, so the ratio of each loop to
-//! it is the slow-down learning costs. Run with `cargo bench --bench online_train`.
+//! it is the slow-down learning costs. HIRO runs a second time with `nn::adam`'s portable
+//! one-thread loop (`use_portable_adam`), for the speed-up of the vectorised, chunked host
+//! Adam on the update time. Run with `cargo bench --bench online_train`.
 
 use burn::tensor::Device;
 use std::time::Instant;
@@ -108,8 +110,17 @@ fn main() {
         ],
         ..HiroConfig::default()
     };
-    let mut hiro = HiroLearner::new(Hiro::new(hiro_cfg, 29, 8, &device).unwrap());
-    let (hiro_rate, _) = measure("hiro", &mut hiro, 100);
+    let mut hiro = HiroLearner::new(Hiro::new(hiro_cfg.clone(), 29, 8, &device).unwrap());
+    let (hiro_rate, hiro_timing) = measure("hiro", &mut hiro, 100);
+    // The same HIRO run with the host Adam as it was (the portable loop on one thread).
+    subgoal::nn::adam::use_portable_adam(true);
+    let mut baseline = HiroLearner::new(Hiro::new(hiro_cfg, 29, 8, &device).unwrap());
+    let (_, portable_timing) = measure("hiro, portable Adam", &mut baseline, 100);
+    subgoal::nn::adam::use_portable_adam(false);
+    println!(
+        "[ratio] hiro update time, portable Adam loop / adam_update: {:.3}",
+        portable_timing.update.as_secs_f64() / hiro_timing.update.as_secs_f64()
+    );
     println!("[ratio] td3 loop vs env alone: {:.4}", td3_rate / env_rate);
     println!(
         "[ratio] hiro loop vs env alone: {:.4}",

@@ -419,3 +419,37 @@ fn fused_host_adam_matches_burns_adam() {
     // The fused step keeps the parameters trainable leaves.
     assert_eq!(grads(&a, 1.0).len(), 4);
 }
+
+#[test]
+fn host_adam_paths_are_bit_identical_to_the_portable_loop() {
+    use rand::Rng;
+    use subgoal::nn::adam::{adam_update, adam_update_portable};
+    let mut rng = SmallRng::seed_from_u64(3);
+    // A small tensor (one chunk, the widest vectors) and one past the chunking threshold with a
+    // ragged tail; a few steps so the moments carry state.
+    for n in [7, 70_001] {
+        let mut u =
+            |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let (p0, m0) = (u(n), u(n));
+        let v0: Vec<f32> = u(n).iter().map(|x| x * x).collect();
+        let start = p0.clone();
+        let (mut a, mut b) = ((p0.clone(), m0.clone(), v0.clone()), (p0, m0, v0));
+        for t in 1..=3 {
+            let g = u(n);
+            let (step, bc2) = (
+                1e-3 / (1.0 - 0.9f32.powi(t)),
+                1.0 / (1.0 - 0.999f32.powi(t)).sqrt(),
+            );
+            adam_update(&mut a.0, &g, &mut a.1, &mut a.2, step, bc2);
+            adam_update_portable(&mut b.0, &g, &mut b.1, &mut b.2, step, bc2);
+        }
+        let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a.0), bits(&b.0), "parameters, n = {n}");
+        assert_eq!(bits(&a.1), bits(&b.1), "first moments, n = {n}");
+        assert_eq!(bits(&a.2), bits(&b.2), "second moments, n = {n}");
+        assert!(
+            a.0.iter().zip(&start).all(|(x, y)| x != y),
+            "every parameter moved"
+        );
+    }
+}

@@ -14,6 +14,7 @@ use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 pub const BETA_1: f32 = 0.9;
 pub const BETA_2: f32 = 0.999;
@@ -93,12 +94,6 @@ impl ModuleMapper for HostStep<'_> {
         let grad = grad.without_autodiff().into_data().convert::<f32>();
         let g = grad.as_slice::<f32>().expect("Adam: f32 gradient");
         let p = data.as_mut_slice::<f32>().expect("Adam: f32 parameter");
-        assert_eq!(
-            p.len(),
-            g.len(),
-            "Adam: gradient and parameter sizes differ"
-        );
-
         let s = self.state.entry(id).or_insert_with(|| Moments {
             m: vec![0.0; p.len()],
             v: vec![0.0; p.len()],
@@ -107,11 +102,7 @@ impl ModuleMapper for HostStep<'_> {
         s.t += 1;
         let step_size = self.lr / (1.0 - BETA_1.powi(s.t));
         let inv_bc2_sqrt = 1.0 / (1.0 - BETA_2.powi(s.t)).sqrt();
-        for (((p, g), m), v) in p.iter_mut().zip(g).zip(s.m.iter_mut()).zip(s.v.iter_mut()) {
-            *m = BETA_1 * *m + (1.0 - BETA_1) * g;
-            *v = BETA_2 * *v + (1.0 - BETA_2) * g * g;
-            *p -= step_size * *m / (v.sqrt() * inv_bc2_sqrt + EPSILON);
-        }
+        adam_update(p, g, &mut s.m, &mut s.v, step_size, inv_bc2_sqrt);
 
         let updated = Tensor::<D>::from_data(data, &device);
         let mut updated = if autodiff {
@@ -123,6 +114,98 @@ impl ModuleMapper for HostStep<'_> {
             updated = updated.require_grad();
         }
         Param::from_mapped_value(id, updated, mapper)
+    }
+}
+
+/// The benchmarks' baseline switch: when set, [`adam_update`] runs the portable loop on one
+/// thread, as before it picked vector widths and threads (`benches/online_train.rs` times
+/// both in one run). Off unless a bench turns it on.
+static PORTABLE_ONLY: AtomicBool = AtomicBool::new(false);
+
+/// Sets the baseline switch above.
+pub fn use_portable_adam(on: bool) {
+    PORTABLE_ONLY.store(on, Ordering::Relaxed);
+}
+
+/// One Adam step over a parameter's elements in place: m, v and p as in the module docs, with
+/// the bias corrections folded into `step_size` = lr / (1 − β₁ᵗ) and `inv_bc2_sqrt` =
+/// 1 / √(1 − β₂ᵗ). Every element's arithmetic is the same on every path (no FMA contraction,
+/// so the results are bit-identical); what differs is the vector width and the threads:
+/// - AVX-512 where the CPU has it (picked at run time: the default x86-64 target compiles
+///   the loop to 4-lane SSE; `perf` put this loop at about a fifth of a HIRO run's time);
+/// - tensors of 64k elements or more in chunks on the rayon pool (its workers are awake
+///   during an update; timed alone, with them asleep, the chunking costs more than it gains).
+pub fn adam_update(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    step_size: f32,
+    inv_bc2_sqrt: f32,
+) {
+    use rayon::prelude::*;
+    const CHUNK: usize = 32 * 1024;
+    assert!(
+        g.len() == p.len() && m.len() == p.len() && v.len() == p.len(),
+        "Adam: parameter, gradient and moment sizes differ"
+    );
+    if PORTABLE_ONLY.load(Ordering::Relaxed) {
+        return adam_update_portable(p, g, m, v, step_size, inv_bc2_sqrt);
+    }
+    if p.len() < 2 * CHUNK {
+        return adam_update_widest(p, g, m, v, step_size, inv_bc2_sqrt);
+    }
+    p.par_chunks_mut(CHUNK)
+        .zip(g.par_chunks(CHUNK))
+        .zip(m.par_chunks_mut(CHUNK))
+        .zip(v.par_chunks_mut(CHUNK))
+        .for_each(|(((p, g), m), v)| adam_update_widest(p, g, m, v, step_size, inv_bc2_sqrt));
+}
+
+/// [`adam_update_portable`] compiled for the widest vectors this CPU has.
+fn adam_update_widest(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    step_size: f32,
+    inv_bc2_sqrt: f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (just checked), all that this function requires.
+        return unsafe { adam_update_avx512(p, g, m, v, step_size, inv_bc2_sqrt) };
+    }
+    adam_update_portable(p, g, m, v, step_size, inv_bc2_sqrt)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn adam_update_avx512(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    step_size: f32,
+    inv_bc2_sqrt: f32,
+) {
+    adam_update_portable(p, g, m, v, step_size, inv_bc2_sqrt)
+}
+
+/// The element loop, for the target the caller is compiled for.
+#[inline(always)]
+pub fn adam_update_portable(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    step_size: f32,
+    inv_bc2_sqrt: f32,
+) {
+    for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        *m = BETA_1 * *m + (1.0 - BETA_1) * g;
+        *v = BETA_2 * *v + (1.0 - BETA_2) * g * g;
+        *p -= step_size * *m / (v.sqrt() * inv_bc2_sqrt + EPSILON);
     }
 }
 
