@@ -149,47 +149,37 @@ pub fn adam_update(
         g.len() == p.len() && m.len() == p.len() && v.len() == p.len(),
         "Adam: parameter, gradient and moment sizes differ"
     );
+    let k = (step_size, inv_bc2_sqrt);
     if PORTABLE_ONLY.load(Ordering::Relaxed) {
         return adam_update_portable(p, g, m, v, step_size, inv_bc2_sqrt);
     }
     if p.len() < 2 * CHUNK {
-        return adam_update_widest(p, g, m, v, step_size, inv_bc2_sqrt);
+        return widest((p, g, m, v), k);
     }
     p.par_chunks_mut(CHUNK)
         .zip(g.par_chunks(CHUNK))
         .zip(m.par_chunks_mut(CHUNK))
         .zip(v.par_chunks_mut(CHUNK))
-        .for_each(|(((p, g), m), v)| adam_update_widest(p, g, m, v, step_size, inv_bc2_sqrt));
+        .for_each(|(((p, g), m), v)| widest((p, g, m, v), k));
 }
 
+/// A parameter's (p, g, m, v) slices, and the step's (step size, 1 / √(1 − β₂ᵗ)).
+type Slices<'a> = (&'a mut [f32], &'a [f32], &'a mut [f32], &'a mut [f32]);
+
 /// [`adam_update_portable`] compiled for the widest vectors this CPU has.
-fn adam_update_widest(
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    step_size: f32,
-    inv_bc2_sqrt: f32,
-) {
+fn widest(s: Slices<'_>, k: (f32, f32)) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F (just checked), all that this function requires.
-        return unsafe { adam_update_avx512(p, g, m, v, step_size, inv_bc2_sqrt) };
+        return unsafe { avx512(s, k) };
     }
-    adam_update_portable(p, g, m, v, step_size, inv_bc2_sqrt)
+    adam_update_portable(s.0, s.1, s.2, s.3, k.0, k.1)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn adam_update_avx512(
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    step_size: f32,
-    inv_bc2_sqrt: f32,
-) {
-    adam_update_portable(p, g, m, v, step_size, inv_bc2_sqrt)
+fn avx512(s: Slices<'_>, k: (f32, f32)) {
+    adam_update_portable(s.0, s.1, s.2, s.3, k.0, k.1)
 }
 
 /// The element loop, for the target the caller is compiled for.
