@@ -83,8 +83,8 @@ pub fn uniform_batch(
     }
 }
 
-/// Median seconds per call of `f` over `calls` calls (each call reads its metrics back, so
-/// device work is done).
+/// Median seconds per call of `f` over `calls` calls (`f` must wait for its device work, e.g.
+/// by reading a result back).
 pub fn median_secs(calls: usize, f: &mut dyn FnMut()) -> f64 {
     let mut t: Vec<f64> = (0..calls)
         .map(|_| {
@@ -98,9 +98,9 @@ pub fn median_secs(calls: usize, f: &mut dyn FnMut()) -> f64 {
 }
 
 /// Seconds per call of `baseline` and of `candidate` over about `budget_s` seconds, measured in
-/// alternating rounds (so drift
-/// in the machine's speed hits both alike), and the median over rounds of their ratio
-/// `baseline / candidate`: (median baseline s, median candidate s, median ratio).
+/// alternating rounds (so drift in the machine's speed hits both alike), and the median over
+/// rounds of their ratio `baseline / candidate`: (median baseline s, median candidate s,
+/// median ratio).
 pub fn paired(
     budget_s: f64,
     baseline: &mut dyn FnMut(),
