@@ -36,7 +36,7 @@ use burn_cubecl::cubecl::ir::UIntKind;
 use burn_cubecl::cubecl::ir::metadata::Info;
 use burn_cubecl::cubecl::prelude::*;
 use burn_cubecl::cubecl::server::KernelArguments;
-use burn_cubecl::cubecl::{CubeKernel, PrecompiledSource};
+use burn_cubecl::cubecl::{CubeKernel, PrecompiledSource, RuntimeId};
 use burn_cubecl::tensor::CubeTensor;
 
 /// Σ_k mean_b (q[g, k, b] − y[g, b])² per group: qs `[G, K, B]`, targets `[G, B]` → `[G]`.
@@ -134,8 +134,8 @@ fn per_row(input: &TensorSpec) -> TensorSpec {
 
 impl FusedLosses for Flex {}
 
-/// The composed forms on any backend's primitives: the CPU path, and the fallback of the wgpu
-/// path for tensors that are not f32.
+/// The composed forms on any backend's primitives: the CPU path, and the fallback of the cubecl
+/// path where the WGSL kernels cannot run (tensors that are not f32, runtimes other than wgpu).
 mod composed {
     use super::*;
 
@@ -415,13 +415,22 @@ fn dims(like: &CubeTensor, [groups, heads, batch]: [usize; 3], param: f32) -> Bu
         .binding()
 }
 
+/// Whether the WGSL kernels can take these tensors: f32, on the wgpu runtime (the cubecl
+/// backend also covers CUDA, ROCm, Metal and the CPU runtime, which cannot run WGSL text).
+/// Anything else takes the composed form.
+fn wgsl_runs(tensors: &[&CubeTensor]) -> bool {
+    tensors
+        .iter()
+        .all(|t| t.dtype == DType::F32 && t.device.runtime() == RuntimeId::Wgpu)
+}
+
 fn u32_dim(n: usize, what: &str) -> u32 {
     u32::try_from(n).unwrap_or_else(|_| panic!("fused loss: {what} = {n} exceeds u32"))
 }
 
 impl FusedLosses for CubeBackend {
     fn ensemble_mse_groups(qs: FloatTensor<Self>, targets: FloatTensor<Self>) -> FloatTensor<Self> {
-        if qs.dtype != DType::F32 || targets.dtype != DType::F32 {
+        if !wgsl_runs(&[&qs, &targets]) {
             return composed::ensemble_mse_groups::<Self>(qs, targets);
         }
         let [g, k, b] = dims3(&qs);
@@ -445,7 +454,7 @@ impl FusedLosses for CubeBackend {
         targets: FloatTensor<Self>,
         grad: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        if [qs.dtype, targets.dtype, grad.dtype] != [DType::F32; 3] {
+        if !wgsl_runs(&[&qs, &targets, &grad]) {
             return composed::ensemble_mse_groups_grad::<Self>(qs, targets, grad);
         }
         let [g, k, b] = dims3(&qs);
@@ -468,7 +477,7 @@ impl FusedLosses for CubeBackend {
     }
 
     fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
-        if diff.dtype != DType::F32 {
+        if !wgsl_runs(&[&diff]) {
             return composed::expectile_losses::<Self>(diff, expectile);
         }
         let [e, b] = dims2(&diff);
@@ -491,7 +500,7 @@ impl FusedLosses for CubeBackend {
         grad: FloatTensor<Self>,
         expectile: f32,
     ) -> FloatTensor<Self> {
-        if diff.dtype != DType::F32 || grad.dtype != DType::F32 {
+        if !wgsl_runs(&[&diff, &grad]) {
             return composed::expectile_losses_grad::<Self>(diff, grad, expectile);
         }
         let [e, b] = dims2(&diff);
