@@ -8,11 +8,11 @@ use burn::tensor::Device;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use subgoal::agents::awr::AwrConfig;
-use subgoal::agents::batched::{self, BatchedAgent, iql::BatchedIql};
+use subgoal::agents::batched::{self, BatchedAgent};
 use subgoal::agents::bc::{BcConfig, BcLoss};
 use subgoal::agents::bcq::BcqConfig;
 use subgoal::agents::cql::CqlConfig;
-use subgoal::agents::iql::{Iql, IqlConfig};
+use subgoal::agents::iql::IqlConfig;
 use subgoal::agents::td3_bc::Td3BcConfig;
 use subgoal::agents::{Agent, AgentDims, Batch, registry};
 use subgoal::nn::normalizer::InputNormalizer;
@@ -316,18 +316,20 @@ fn members_round_trip_through_checkpoints_and_continue_exactly() {
 fn bad_members_and_batches_are_errors() {
     let d = PLAIN;
     let norm = normalizer(&mut SmallRng::seed_from_u64(3), d);
-    let iql = |c: IqlConfig| Iql::new(c, d, norm.clone(), &Device::flex()).unwrap();
+    let build =
+        |tables: &[toml::Value]| batched::build("iql", tables, d, norm.clone(), &Device::flex());
     // Configs that differ in more than the seed.
-    let members = vec![
-        iql(iql_config(0, false)),
-        iql(IqlConfig {
+    let mixed = [
+        toml::Value::try_from(iql_config(0, false)).unwrap(),
+        toml::Value::try_from(IqlConfig {
             expectile: 0.9,
             ..iql_config(1, false)
-        }),
+        })
+        .unwrap(),
     ];
-    let err = BatchedIql::stack(members).err().expect("mixed configs");
+    let err = build(&mixed).err().expect("mixed configs");
     assert!(err.to_string().contains("except `seed`"), "{err}");
-    assert!(BatchedIql::stack(Vec::new()).is_err());
+    assert!(build(&[]).is_err());
 
     // A batch count that is not the member count, for every kind.
     for (kind, table) in cases() {

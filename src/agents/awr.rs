@@ -33,15 +33,18 @@
 //! - Actor: CORL IQL's Gaussian (μ = tanh(net), free log-std), so AWR and IQL differ only
 //!   in the advantage; both losses share one backward pass (no shared parameters).
 //! - The step is written once, for E members at a time ([`awr_step`]): the agent is its
-//!   E = 1 case and `agents::batched::awr` trains E seeds as one model with it.
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 //! - Adam for both networks (the paper used SGD with momentum, policy 5e-5, value 1e-2); the
 //!   defaults here are Adam 5e-5 for the actor and 1e-3 for the value.
 
 use super::batched::MemberBatch;
+use super::batched::member_agent::{
+    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+};
 use super::{
     Agent, AgentDims, Batch, CheckpointMeta, DatasetReturns, Metrics, Slot, act_rng, check_norm,
-    load_trained, normal_noise, param_norm, read_actions, read_meta, same_arch, save_trained,
-    upload_act_inputs, write_checkpoint, write_meta,
+    normal_noise, param_norm, read_actions, read_meta, same_arch, upload_act_inputs,
+    write_checkpoint, write_meta,
 };
 use crate::data::Dataset;
 use crate::error::{Error, Result};
@@ -236,15 +239,15 @@ pub fn awr_actor_losses(weights: Tensor<2>, log_probs: Tensor<2>) -> Tensor<1> {
     (weights * log_probs).mean_dim(1).reshape([e]).neg()
 }
 
-/// The actor and V for `members` members (1: the single agent; more: a batched one,
-/// `agents::batched::awr`), initialised from `rng` in that order.
-pub(in crate::agents) fn awr_networks(
+/// The actor and V for `members` members (1: the single agent; more: a batched one),
+/// initialised from `rng` in that order, with fresh optimizers.
+fn awr_networks(
     config: &AwrConfig,
     dims: AgentDims,
     members: usize,
     device: &Device,
     rng: &mut SmallRng,
-) -> (GaussianPolicy, ValueNet) {
+) -> AwrNets {
     let AgentDims {
         obs_dim,
         act_dim,
@@ -260,16 +263,23 @@ pub(in crate::agents) fn awr_networks(
         rng,
     );
     let value = ValueNet::with_members(members, obs_dim, goal_dim, &config.value, device, rng);
-    (actor, value)
+    AwrNets {
+        actor: Slot::new(actor),
+        value: Slot::new(value),
+        actor_optim: Adam::new(device),
+        value_optim: Adam::new(device),
+    }
 }
 
-/// What one AWR step trains: the networks and optimizers of one agent (E = 1) or of E
-/// batched members (`agents::batched::awr`).
-pub(in crate::agents) struct AwrTrained<'a> {
-    pub actor: &'a mut Slot<GaussianPolicy>,
-    pub value: &'a mut Slot<ValueNet>,
-    pub actor_optim: &'a mut Adam,
-    pub value_optim: &'a mut Adam,
+member_nets! {
+    /// What one AWR step trains: the networks and optimizers of one agent (E = 1) or of E
+    /// batched members.
+    pub(in crate::agents) struct AwrNets {
+        trained {
+            actor: GaussianPolicy => actor_optim,
+            value: ValueNet => value_optim,
+        }
+    }
 }
 
 /// One AWR step (the module docs' losses) for every member: member e on `batches[e]`,
@@ -277,15 +287,18 @@ pub(in crate::agents) struct AwrTrained<'a> {
 /// r + γ·m·V_e(s'). Both networks minimise the sum over members in one backward pass. Each
 /// metric holds one value per member.
 pub(in crate::agents) fn awr_step(
-    t: AwrTrained<'_>,
-    members: usize,
-    c: &AwrConfig,
-    dims: AgentDims,
-    norm: &InputNormalizer,
-    inner: &Device,
+    t: &mut AwrNets,
+    inputs: &StepInputs<'_, AwrConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let e = members;
+    let StepInputs {
+        config: c,
+        dims,
+        norm,
+        inner,
+        ..
+    } = *inputs;
+    let e = inputs.members();
     let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
     let returns: Tensor<2> = match b.returns {
         Some(r) => r,
@@ -308,8 +321,8 @@ pub(in crate::agents) fn awr_step(
     let actor_loss = awr_actor_losses(weights.clone(), log_probs);
 
     let mut grads = (value_loss.clone() + actor_loss.clone()).sum().backward();
-    let value_grads = GradientsParams::from_module(&mut grads, &**t.value);
-    let actor_grads = GradientsParams::from_module(&mut grads, &**t.actor);
+    let value_grads = GradientsParams::from_module(&mut grads, &*t.value);
+    let actor_grads = GradientsParams::from_module(&mut grads, &*t.actor);
     drop(grads);
     let (value_lr, actor_lr) = (c.value_lr, c.actor_lr);
     t.value
@@ -336,10 +349,7 @@ pub struct Awr {
     pub(in crate::agents) norm: InputNormalizer,
     pub(in crate::agents) inner: Device,
     pub(in crate::agents) train: Device,
-    pub(in crate::agents) actor: Slot<GaussianPolicy>,
-    pub(in crate::agents) value: Slot<ValueNet>,
-    pub(in crate::agents) actor_optim: Adam,
-    pub(in crate::agents) value_optim: Adam,
+    pub(in crate::agents) nets: AwrNets,
     pub(in crate::agents) steps: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
@@ -354,7 +364,7 @@ impl Awr {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let (actor, value) = awr_networks(
+        let nets = awr_networks(
             &config,
             dims,
             1,
@@ -363,15 +373,12 @@ impl Awr {
         );
         Ok(Self {
             act_rng: act_rng(config.seed, 0),
-            actor: Slot::new(actor),
-            value: Slot::new(value),
+            nets,
             config,
             dims,
             norm,
             inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            actor_optim: Adam::new(&train),
-            value_optim: Adam::new(&train),
+            train,
             steps: 0,
         })
     }
@@ -388,7 +395,7 @@ impl Awr {
     }
 
     pub fn value(&self) -> &ValueNet {
-        &self.value
+        &self.nets.value
     }
 
     /// V(s, g) for `obs` `[B, obs_dim]` (raw, normalised here), e.g. to refresh
@@ -396,7 +403,7 @@ impl Awr {
     pub fn values(&self, obs: &[f32], goals: Option<&[f32]>) -> Result<Vec<f32>> {
         let (_, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let v = self.value.valid().forward(obs, goals);
+        let v = self.nets.value.valid().forward(obs, goals);
         v.try_into_vec_as::<f32>().map_err(|e| Error::Readback {
             what: "values",
             message: format!("{e:?}"),
@@ -458,6 +465,8 @@ impl Awr {
     }
 }
 
+impl_member_agent!(Awr, NAME, AwrConfig, AwrNets, awr_networks, awr_step);
+
 impl Agent for Awr {
     fn name(&self) -> &'static str {
         NAME
@@ -474,28 +483,13 @@ impl Agent for Awr {
     /// One step on the batch's returns, or else the one-step target R = r + γ·m·V(s') (see
     /// the module docs).
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        let values = awr_step(
-            AwrTrained {
-                actor: &mut self.actor,
-                value: &mut self.value,
-                actor_optim: &mut self.actor_optim,
-                value_optim: &mut self.value_optim,
-            },
-            1,
-            &self.config,
-            self.dims,
-            &self.norm,
-            &self.inner,
-            std::slice::from_ref(batch),
-        )?;
-        self.steps += 1;
-        Ok(Metrics::of_member(values))
+        update_member(self, batch)
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
         let (rows, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let actor = self.actor.valid();
+        let actor = self.nets.actor.valid();
         let actions = if deterministic {
             actor.deterministic(obs, goals)
         } else {
@@ -525,8 +519,7 @@ impl Agent for Awr {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
-            save_trained(&*self.value, &self.value_optim, tmp, "value")
+            self.nets.save(tmp)
         })
     }
 
@@ -535,16 +528,11 @@ impl Agent for Awr {
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
         same_arch(dir, "value", &self.config.value, &meta.config.value)?;
         // Read everything before replacing anything: a failed load changes nothing.
-        let t = &self.train;
-        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
-        let (value, value_optim) = load_trained((*self.value).clone(), t, dir, "value")?;
-        self.actor = Slot::new(actor);
-        self.value = Slot::new(value);
+        self.nets = self.nets.load(dir, &self.train)?;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
         // The checkpoint's seed drives the restored noise streams.
         self.config.seed = meta.seed;
-        (self.actor_optim, self.value_optim) = (actor_optim, value_optim);
         self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
@@ -557,8 +545,8 @@ impl Agent for Awr {
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.actor)),
-            ("value", param_norm(&*self.value)),
+            ("actor", param_norm(&*self.nets.actor)),
+            ("value", param_norm(&*self.nets.value)),
         ]
     }
 }

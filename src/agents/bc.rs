@@ -11,10 +11,13 @@
 //! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
 
 use super::batched::MemberBatch;
+use super::batched::member_agent::{
+    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+};
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm, load_trained,
-    normal_noise, param_norm, read_actions, read_meta, same_arch, save_trained, upload_act_inputs,
-    write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm, normal_noise,
+    param_norm, read_actions, read_meta, same_arch, upload_act_inputs, write_checkpoint,
+    write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -105,19 +108,31 @@ impl BcPolicy {
     }
 }
 
+member_nets! {
+    /// What one BC step trains: the policy and its optimizer, of one agent (E = 1) or of E
+    /// batched members.
+    pub(in crate::agents) struct BcNets {
+        trained { policy: BcPolicy => optim }
+    }
+}
+
 /// One BC step for every member (member e on `batches[e]`): the policy minimises the sum of
-/// the members' losses. The single agent is E = 1, `agents::batched::bc` E members. Each
-/// metric holds one value per member.
+/// the members' losses. The single agent is E = 1, a batched one E members. Each metric
+/// holds one value per member.
 pub(in crate::agents) fn bc_step(
-    (policy, optim): (&mut Slot<BcPolicy>, &mut Adam),
-    members: usize,
-    config: &BcConfig,
-    dims: AgentDims,
-    norm: &InputNormalizer,
-    inner: &Device,
+    nets: &mut BcNets,
+    inputs: &StepInputs<'_, BcConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let b = MemberBatch::upload(NAME, batches, dims, members, norm, inner)?;
+    let StepInputs {
+        config,
+        dims,
+        norm,
+        inner,
+        ..
+    } = *inputs;
+    let BcNets { policy, optim } = nets;
+    let b = MemberBatch::upload(NAME, batches, dims, inputs.members(), norm, inner)?;
     let losses = policy.losses_members(b.obs, b.goals, b.actions);
     let mut grads = losses.clone().sum().backward();
     let g = GradientsParams::from_module(&mut grads, &**policy);
@@ -127,8 +142,21 @@ pub(in crate::agents) fn bc_step(
 }
 
 /// The policy of `config.loss` for `members` members (1: the single agent; more: a batched
-/// one, `agents::batched::bc`).
-pub(in crate::agents) fn bc_policy(
+/// one) with a fresh optimizer.
+fn bc_nets(
+    config: &BcConfig,
+    dims: AgentDims,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> BcNets {
+    BcNets {
+        policy: Slot::new(bc_policy(config, dims, members, device, rng)),
+        optim: Adam::new(device),
+    }
+}
+
+fn bc_policy(
     config: &BcConfig,
     dims: AgentDims,
     members: usize,
@@ -170,8 +198,7 @@ pub struct Bc {
     pub(in crate::agents) inner: Device,
     /// Autodiff device the networks train on.
     pub(in crate::agents) train: Device,
-    pub(in crate::agents) policy: Slot<BcPolicy>,
-    pub(in crate::agents) optim: Adam,
+    pub(in crate::agents) nets: BcNets,
     pub(in crate::agents) steps: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
@@ -186,7 +213,7 @@ impl Bc {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let policy = bc_policy(
+        let nets = bc_nets(
             &config,
             dims,
             1,
@@ -199,9 +226,8 @@ impl Bc {
             dims,
             norm,
             inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            policy: Slot::new(policy),
-            optim: Adam::new(&train),
+            train,
+            nets,
             steps: 0,
         })
     }
@@ -218,6 +244,8 @@ impl Bc {
     }
 }
 
+impl_member_agent!(Bc, NAME, BcConfig, BcNets, bc_nets, bc_step);
+
 impl Agent for Bc {
     fn name(&self) -> &'static str {
         NAME
@@ -232,23 +260,13 @@ impl Agent for Bc {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        let values = bc_step(
-            (&mut self.policy, &mut self.optim),
-            1,
-            &self.config,
-            self.dims,
-            &self.norm,
-            &self.inner,
-            std::slice::from_ref(batch),
-        )?;
-        self.steps += 1;
-        Ok(Metrics::of_member(values))
+        update_member(self, batch)
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
         let (rows, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let policy = self.policy.valid();
+        let policy = self.nets.policy.valid();
         let actions = match (&policy, deterministic) {
             (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
             (BcPolicy::Gaussian(p), true) => p.deterministic(obs, goals),
@@ -279,7 +297,7 @@ impl Agent for Bc {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_trained(&*self.policy, &self.optim, tmp, "policy")
+            self.nets.save(tmp)
         })
     }
 
@@ -288,9 +306,7 @@ impl Agent for Bc {
         same_arch(dir, "loss", &self.config.loss, &meta.config.loss)?;
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
         // Read everything before replacing anything: a failed load changes nothing.
-        let (policy, optim) = load_trained((*self.policy).clone(), &self.train, dir, "policy")?;
-        self.policy = Slot::new(policy);
-        self.optim = optim;
+        self.nets = self.nets.load(dir, &self.train)?;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
         // The checkpoint's seed drives the restored noise streams.
@@ -300,6 +316,6 @@ impl Agent for Bc {
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![("policy", param_norm(&*self.policy))]
+        vec![("policy", param_norm(&*self.nets.policy))]
     }
 }

@@ -29,14 +29,16 @@
 //!   when acting; `act_samples` defaults to the paper's n = 10.
 //! - Network widths as the authors' code: VAE 750×750, perturbation and critics 400×300.
 //! - The step is written once, for E members at a time ([`bcq_step`]): the agent is its
-//!   E = 1 case and `agents::batched::bcq` trains E seeds as one model with it.
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 
 use super::batched::MemberBatch;
+use super::batched::member_agent::{
+    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+};
 use super::{
     Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm,
-    ensemble_mse_groups, load_module, load_trained, normal_noise, param_norm, read_actions,
-    read_meta, same_arch, save_module, save_trained, update_rng, upload_act_inputs,
-    write_checkpoint, write_meta,
+    ensemble_mse_groups, normal_noise, param_norm, read_actions, read_meta, same_arch, update_rng,
+    upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -275,15 +277,15 @@ pub(in crate::agents) fn repeat_rows_members(x: Tensor<3>, n: usize) -> Tensor<3
 }
 
 /// The VAE, the perturbation network and the twin critics (2·`members` heads) for `members`
-/// members (1: the single agent; more: `agents::batched::bcq`), initialised from `rng` in
-/// the order the single agent always used.
-pub(in crate::agents) fn bcq_networks(
+/// members (1: the single agent; more: batched), initialised from `rng` in the order the
+/// single agent always used, with fresh optimizers and the target copies.
+fn bcq_networks(
     config: &BcqConfig,
     dims: AgentDims,
     members: usize,
     device: &Device,
     rng: &mut SmallRng,
-) -> (Perturbation, QEnsemble, ConditionalVae) {
+) -> BcqNets {
     let AgentDims {
         obs_dim,
         act_dim,
@@ -311,7 +313,16 @@ pub(in crate::agents) fn bcq_networks(
         device,
         rng,
     );
-    (actor, critic, vae)
+    BcqNets {
+        target_actor: Slot::new(target_copy(&actor)),
+        target_critic: Slot::new(target_copy(&critic)),
+        actor: Slot::new(actor),
+        critic: Slot::new(critic),
+        vae: Slot::new(vae),
+        actor_optim: Adam::new(device),
+        critic_optim: Adam::new(device),
+        vae_optim: Adam::new(device),
+    }
 }
 
 /// The VAE's latent width: `latent_dim`, or 2·act_dim as in the authors' code.
@@ -350,33 +361,35 @@ impl MemberLatents {
     }
 }
 
-/// What one BCQ step trains: the networks and optimizers of one agent (E = 1) or of E
-/// batched members (`agents::batched::bcq`; heads 2e and 2e+1 are member e's twin).
-pub(in crate::agents) struct BcqTrained<'a> {
-    pub actor: &'a mut Slot<Perturbation>,
-    pub target_actor: &'a mut Slot<Perturbation>,
-    pub critic: &'a mut Slot<QEnsemble>,
-    pub target_critic: &'a mut Slot<QEnsemble>,
-    pub vae: &'a mut Slot<ConditionalVae>,
-    pub actor_optim: &'a mut Adam,
-    pub critic_optim: &'a mut Adam,
-    pub vae_optim: &'a mut Adam,
+member_nets! {
+    /// What one BCQ step trains: the networks and optimizers of one agent (E = 1) or of E
+    /// batched members (heads 2e and 2e+1 of the critics are member e's twin).
+    pub(in crate::agents) struct BcqNets {
+        trained {
+            actor: Perturbation => actor_optim,
+            critic: QEnsemble => critic_optim,
+            vae: ConditionalVae => vae_optim,
+        }
+        targets { target_actor: Perturbation, target_critic: QEnsemble }
+    }
 }
 
 /// One BCQ step (the module docs' losses) for every member: member e on `batches[e]` with
 /// the latents of its (`seeds[e]`, `steps`) stream; every loss a per-member mean, each
 /// network minimising the sum over members. Each metric holds one value per member.
-#[allow(clippy::too_many_arguments)]
 pub(in crate::agents) fn bcq_step(
-    t: BcqTrained<'_>,
-    c: &BcqConfig,
-    seeds: &[u64],
-    steps: u64,
-    dims: AgentDims,
-    norm: &InputNormalizer,
-    inner: &Device,
+    t: &mut BcqNets,
+    inputs: &StepInputs<'_, BcqConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let StepInputs {
+        config: c,
+        seeds,
+        steps,
+        dims,
+        norm,
+        inner,
+    } = *inputs;
     let e = seeds.len();
     let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
     let (rows, n) = (batches[0].batch_size, c.n_actions);
@@ -419,8 +432,8 @@ pub(in crate::agents) fn bcq_step(
     let critic_loss = ensemble_mse_groups(qs.clone(), y);
 
     let mut grads = (vae_l.clone() + critic_loss.clone()).sum().backward();
-    let vae_grads = GradientsParams::from_module(&mut grads, &**t.vae);
-    let critic_grads = GradientsParams::from_module(&mut grads, &**t.critic);
+    let vae_grads = GradientsParams::from_module(&mut grads, &*t.vae);
+    let critic_grads = GradientsParams::from_module(&mut grads, &*t.critic);
     drop(grads);
     t.vae
         .replace_with(|m| t.vae_optim.step(c.vae_lr, m, vae_grads));
@@ -443,14 +456,14 @@ pub(in crate::agents) fn bcq_step(
         .reshape([e, rows]);
     let actor_loss = q1.mean_dim(1).reshape([e]).neg();
     let mut grads = actor_loss.clone().sum().backward();
-    let actor_grads = GradientsParams::from_module(&mut grads, &**t.actor);
+    let actor_grads = GradientsParams::from_module(&mut grads, &*t.actor);
     drop(grads);
     t.actor
         .replace_with(|m| t.actor_optim.step(c.actor_lr, m, actor_grads));
     t.target_critic
-        .replace_with(|target| polyak_update(target, &**t.critic, c.tau));
+        .replace_with(|target| polyak_update(target, &*t.critic, c.tau));
     t.target_actor
-        .replace_with(|target| polyak_update(target, &**t.actor, c.tau));
+        .replace_with(|target| polyak_update(target, &*t.actor, c.tau));
 
     Ok(vec![
         ("vae_loss", vae_l),
@@ -470,14 +483,7 @@ pub struct Bcq {
     pub(in crate::agents) norm: InputNormalizer,
     pub(in crate::agents) inner: Device,
     pub(in crate::agents) train: Device,
-    pub(in crate::agents) actor: Slot<Perturbation>,
-    pub(in crate::agents) target_actor: Slot<Perturbation>,
-    pub(in crate::agents) critic: Slot<QEnsemble>,
-    pub(in crate::agents) target_critic: Slot<QEnsemble>,
-    pub(in crate::agents) vae: Slot<ConditionalVae>,
-    pub(in crate::agents) actor_optim: Adam,
-    pub(in crate::agents) critic_optim: Adam,
-    pub(in crate::agents) vae_optim: Adam,
+    pub(in crate::agents) nets: BcqNets,
     pub(in crate::agents) steps: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
@@ -494,7 +500,7 @@ impl Bcq {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let (actor, critic, vae) = bcq_networks(
+        let nets = bcq_networks(
             &config,
             dims,
             1,
@@ -504,20 +510,13 @@ impl Bcq {
         let latent_dim = latent_dim(&config, dims);
         Ok(Self {
             act_rng: act_rng(config.seed, 0),
-            target_actor: Slot::new(target_copy(&actor)),
-            target_critic: Slot::new(target_copy(&critic)),
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
-            vae: Slot::new(vae),
+            nets,
             config,
             dims,
             latent_dim,
             norm,
             inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            actor_optim: Adam::new(&train),
-            critic_optim: Adam::new(&train),
-            vae_optim: Adam::new(&train),
+            train,
             steps: 0,
         })
     }
@@ -534,13 +533,15 @@ impl Bcq {
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.critic
+        &self.nets.critic
     }
 
     pub fn vae(&self) -> &ConditionalVae {
-        &self.vae
+        &self.nets.vae
     }
 }
+
+impl_member_agent!(Bcq, NAME, BcqConfig, BcqNets, bcq_networks, bcq_step);
 
 impl Agent for Bcq {
     fn name(&self) -> &'static str {
@@ -556,29 +557,7 @@ impl Agent for Bcq {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        // Latents from the (seed, step) stream `load` restores, so a resumed run draws what an
-        // uninterrupted one would have.
-        let values = bcq_step(
-            BcqTrained {
-                actor: &mut self.actor,
-                target_actor: &mut self.target_actor,
-                critic: &mut self.critic,
-                target_critic: &mut self.target_critic,
-                vae: &mut self.vae,
-                actor_optim: &mut self.actor_optim,
-                critic_optim: &mut self.critic_optim,
-                vae_optim: &mut self.vae_optim,
-            },
-            &self.config,
-            &[self.config.seed],
-            self.steps,
-            self.dims,
-            &self.norm,
-            &self.inner,
-            std::slice::from_ref(batch),
-        )?;
-        self.steps += 1;
-        Ok(Metrics::of_member(values))
+        update_member(self, batch)
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
@@ -600,16 +579,19 @@ impl Agent for Bcq {
         };
         let obs_n = repeat_rows(obs, n);
         let goals_n = goals.map(|g| repeat_rows(g, n));
-        let sampled = self.vae.valid().decode(
+        let sampled = self.nets.vae.valid().decode(
             obs_n.clone(),
             goals_n.clone(),
             tensor2(&z, rows * n, l, &self.inner),
         );
-        let candidates =
-            self.actor
-                .valid()
-                .forward(obs_n.clone(), goals_n.clone(), sampled, self.config.phi);
+        let candidates = self.nets.actor.valid().forward(
+            obs_n.clone(),
+            goals_n.clone(),
+            sampled,
+            self.config.phi,
+        );
         let q1 = self
+            .nets
             .critic
             .valid()
             .forward(obs_n, goals_n, candidates.clone())
@@ -635,11 +617,7 @@ impl Agent for Bcq {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
-            save_module(&*self.target_actor, tmp, "target_actor.bpk")?;
-            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
-            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            save_trained(&*self.vae, &self.vae_optim, tmp, "vae")
+            self.nets.save(tmp)
         })
     }
 
@@ -651,34 +629,22 @@ impl Agent for Bcq {
         same_arch(dir, "vae", &c.vae, &meta.config.vae)?;
         same_arch(dir, "latent_dim", &c.latent_dim, &meta.config.latent_dim)?;
         // Load everything before replacing anything, so a failed load leaves the agent as it was.
-        let t = &self.train;
-        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
-        let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
-        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
-        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        let (vae, vae_optim) = load_trained((*self.vae).clone(), t, dir, "vae")?;
-        self.actor = Slot::new(actor);
-        self.target_actor = Slot::new(target_actor);
-        self.critic = Slot::new(critic);
-        self.target_critic = Slot::new(target_critic);
-        self.vae = Slot::new(vae);
+        self.nets = self.nets.load(dir, &self.train)?;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
         // The checkpoint's seed drives the restored noise streams.
         self.config.seed = meta.seed;
-        (self.actor_optim, self.critic_optim, self.vae_optim) =
-            (actor_optim, critic_optim, vae_optim);
         self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.actor)),
-            ("target_actor", param_norm(&*self.target_actor)),
-            ("critic", param_norm(&*self.critic)),
-            ("target_critic", param_norm(&*self.target_critic)),
-            ("vae", param_norm(&*self.vae)),
+            ("actor", param_norm(&*self.nets.actor)),
+            ("target_actor", param_norm(&*self.nets.target_actor)),
+            ("critic", param_norm(&*self.nets.critic)),
+            ("target_critic", param_norm(&*self.nets.target_critic)),
+            ("vae", param_norm(&*self.nets.vae)),
         ]
     }
 }

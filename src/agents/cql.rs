@@ -33,18 +33,20 @@
 //!   on its own gradients; every loss uses the parameters from before the step, as in CORL.
 //! - Target networks live off autodiff; all noise comes from the agent's seeded host RNG.
 //! - The step is written once, for E members at a time ([`cql_step`]): the agent is its
-//!   E = 1 case and `agents::batched::cql` trains E seeds as one model with it.
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 //! - `act(.., deterministic = true)` returns tanh(μ(s)), otherwise a sample.
 //! - [`CqlConfig::antmaze`] gives CORL's antmaze settings as this module reads them (reward
 //!   10·r − 5, max backup, cql_alpha 5, 5×256 critics, actor lr 1e-4): check against the
 //!   CORL yaml of the run you reproduce.
 
 use super::batched::MemberBatch;
+use super::batched::member_agent::{
+    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+};
 use super::{
     Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm,
-    ensemble_mse_groups, load_module, load_trained, normal_noise, param_norm, read_actions,
-    read_meta, same_arch, save_module, save_trained, update_rng, upload_act_inputs,
-    write_checkpoint, write_meta,
+    ensemble_mse_groups, normal_noise, param_norm, read_actions, read_meta, same_arch, update_rng,
+    upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -361,36 +363,38 @@ impl MemberNoise {
     }
 }
 
-/// What one CQL step trains: the networks and optimizers of one agent (E = 1) or of E
-/// batched members (`agents::batched::cql`; heads 2e and 2e+1 are member e's twin, log α and
-/// log α' hold one value per member).
-pub(in crate::agents) struct CqlTrained<'a> {
-    pub actor: &'a mut Slot<GaussianPolicy>,
-    pub critic: &'a mut Slot<QEnsemble>,
-    pub target_critic: &'a mut Slot<QEnsemble>,
-    pub log_alpha: &'a mut Slot<LogScalar>,
-    pub log_alpha_prime: &'a mut Slot<LogScalar>,
-    pub actor_optim: &'a mut Adam,
-    pub critic_optim: &'a mut Adam,
-    pub alpha_optim: &'a mut Adam,
-    pub alpha_prime_optim: &'a mut Adam,
+member_nets! {
+    /// What one CQL step trains: the networks and optimizers of one agent (E = 1) or of E
+    /// batched members (heads 2e and 2e+1 of the critics are member e's twin; log α and log α'
+    /// hold one value per member).
+    pub(in crate::agents) struct CqlNets {
+        trained {
+            actor: GaussianPolicy => actor_optim,
+            critic: QEnsemble => critic_optim,
+            log_alpha: LogScalar => alpha_optim,
+            log_alpha_prime: LogScalar => alpha_prime_optim,
+        }
+        targets { target_critic: QEnsemble }
+    }
 }
 
 /// One CQL step (the module docs' losses) for every member: member e on `batches[e]` with the
 /// noise of its (`seeds[e]`, `steps`) stream. Every loss is a per-member mean (per-head gaps
 /// summed over the member's two heads) and all networks minimise the sum over members in one
 /// backward pass. Each metric holds one value per member.
-#[allow(clippy::too_many_arguments)]
 pub(in crate::agents) fn cql_step(
-    t: CqlTrained<'_>,
-    c: &CqlConfig,
-    seeds: &[u64],
-    steps: u64,
-    dims: AgentDims,
-    norm: &InputNormalizer,
-    inner: &Device,
+    t: &mut CqlNets,
+    inputs: &StepInputs<'_, CqlConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let StepInputs {
+        config: c,
+        seeds,
+        steps,
+        dims,
+        norm,
+        inner,
+    } = *inputs;
     let e = seeds.len();
     let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
     let (rows, act_dim, n) = (batches[0].batch_size, dims.act_dim, c.n_actions);
@@ -515,14 +519,14 @@ pub(in crate::agents) fn cql_step(
         total = total + l.clone();
     }
     let mut grads = total.sum().backward();
-    let critic_grads = GradientsParams::from_module(&mut grads, &**t.critic);
-    let actor_grads = GradientsParams::from_module(&mut grads, &**t.actor);
+    let critic_grads = GradientsParams::from_module(&mut grads, &*t.critic);
+    let actor_grads = GradientsParams::from_module(&mut grads, &*t.actor);
     let alpha_grads = alpha_loss
         .is_some()
-        .then(|| GradientsParams::from_module(&mut grads, &**t.log_alpha));
+        .then(|| GradientsParams::from_module(&mut grads, &*t.log_alpha));
     let alpha_prime_grads = alpha_prime_loss
         .is_some()
-        .then(|| GradientsParams::from_module(&mut grads, &**t.log_alpha_prime));
+        .then(|| GradientsParams::from_module(&mut grads, &*t.log_alpha_prime));
     drop(grads);
     t.critic
         .replace_with(|m| t.critic_optim.step(c.critic_lr, m, critic_grads));
@@ -537,7 +541,7 @@ pub(in crate::agents) fn cql_step(
             .replace_with(|m| t.alpha_prime_optim.step(c.alpha_lr, m, g));
     }
     t.target_critic
-        .replace_with(|target| polyak_update(target, &**t.critic, c.tau));
+        .replace_with(|target| polyak_update(target, &*t.critic, c.tau));
 
     let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
     let mut metrics = vec![
@@ -565,29 +569,21 @@ pub struct Cql {
     pub(in crate::agents) norm: InputNormalizer,
     pub(in crate::agents) inner: Device,
     pub(in crate::agents) train: Device,
-    pub(in crate::agents) actor: Slot<GaussianPolicy>,
-    pub(in crate::agents) critic: Slot<QEnsemble>,
-    pub(in crate::agents) target_critic: Slot<QEnsemble>,
-    pub(in crate::agents) log_alpha: Slot<LogScalar>,
-    pub(in crate::agents) log_alpha_prime: Slot<LogScalar>,
-    pub(in crate::agents) actor_optim: Adam,
-    pub(in crate::agents) critic_optim: Adam,
-    pub(in crate::agents) alpha_optim: Adam,
-    pub(in crate::agents) alpha_prime_optim: Adam,
+    pub(in crate::agents) nets: CqlNets,
     pub(in crate::agents) steps: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
 /// The actor and the twin critics (2·`members` heads: member e's are 2e and 2e + 1) for
-/// `members` members (1: the single agent; more: `agents::batched::cql`), initialised from
-/// `rng` in that order.
-pub(in crate::agents) fn cql_networks(
+/// `members` members (1: the single agent; more: batched), initialised from `rng` in that
+/// order, with log α = log α' = 0, fresh optimizers and the target copy of the critic.
+fn cql_networks(
     config: &CqlConfig,
     dims: AgentDims,
     members: usize,
     device: &Device,
     rng: &mut SmallRng,
-) -> (GaussianPolicy, QEnsemble) {
+) -> CqlNets {
     let AgentDims {
         obs_dim,
         act_dim,
@@ -611,7 +607,17 @@ pub(in crate::agents) fn cql_networks(
         device,
         rng,
     );
-    (actor, critic)
+    CqlNets {
+        target_critic: Slot::new(target_copy(&critic)),
+        actor: Slot::new(actor),
+        critic: Slot::new(critic),
+        log_alpha: Slot::new(LogScalar::with_members(members, 0.0, device)),
+        log_alpha_prime: Slot::new(LogScalar::with_members(members, 0.0, device)),
+        actor_optim: Adam::new(device),
+        critic_optim: Adam::new(device),
+        alpha_optim: Adam::new(device),
+        alpha_prime_optim: Adam::new(device),
+    }
 }
 
 impl Cql {
@@ -624,7 +630,7 @@ impl Cql {
         config.check()?;
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
-        let (actor, critic) = cql_networks(
+        let nets = cql_networks(
             &config,
             dims,
             1,
@@ -633,20 +639,12 @@ impl Cql {
         );
         Ok(Self {
             act_rng: act_rng(config.seed, 0),
-            target_critic: Slot::new(target_copy(&critic)),
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
-            log_alpha: Slot::new(LogScalar::new(0.0, &train)),
-            log_alpha_prime: Slot::new(LogScalar::new(0.0, &train)),
+            nets,
             config,
             dims,
             norm,
             inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            actor_optim: Adam::new(&train),
-            critic_optim: Adam::new(&train),
-            alpha_optim: Adam::new(&train),
-            alpha_prime_optim: Adam::new(&train),
+            train,
             steps: 0,
         })
     }
@@ -663,9 +661,11 @@ impl Cql {
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.critic
+        &self.nets.critic
     }
 }
+
+impl_member_agent!(Cql, NAME, CqlConfig, CqlNets, cql_networks, cql_step);
 
 impl Agent for Cql {
     fn name(&self) -> &'static str {
@@ -681,40 +681,22 @@ impl Agent for Cql {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        // Noise from the (seed, step) stream `load` restores, so a resumed run draws what an
-        // uninterrupted one would have.
-        let values = cql_step(
-            CqlTrained {
-                actor: &mut self.actor,
-                critic: &mut self.critic,
-                target_critic: &mut self.target_critic,
-                log_alpha: &mut self.log_alpha,
-                log_alpha_prime: &mut self.log_alpha_prime,
-                actor_optim: &mut self.actor_optim,
-                critic_optim: &mut self.critic_optim,
-                alpha_optim: &mut self.alpha_optim,
-                alpha_prime_optim: &mut self.alpha_prime_optim,
-            },
-            &self.config,
-            &[self.config.seed],
-            self.steps,
-            self.dims,
-            &self.norm,
-            &self.inner,
-            std::slice::from_ref(batch),
-        )?;
-        self.steps += 1;
-        Ok(Metrics::of_member(values))
+        update_member(self, batch)
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        super::export_policy_value(&self.norm, &self.actor.net, self.dims.act_dim, &self.critic)
+        super::export_policy_value(
+            &self.norm,
+            &self.nets.actor.net,
+            self.dims.act_dim,
+            &self.nets.critic,
+        )
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
         let (rows, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let actor = self.actor.valid();
+        let actor = self.nets.actor.valid();
         let actions = if deterministic {
             actor.deterministic(obs, goals)
         } else {
@@ -744,16 +726,7 @@ impl Agent for Cql {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
-            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
-            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            save_trained(&*self.log_alpha, &self.alpha_optim, tmp, "log_alpha")?;
-            save_trained(
-                &*self.log_alpha_prime,
-                &self.alpha_prime_optim,
-                tmp,
-                "log_alpha_prime",
-            )
+            self.nets.save(tmp)
         })
     }
 
@@ -762,25 +735,11 @@ impl Agent for Cql {
         same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
         same_arch(dir, "critic", &self.config.critic, &meta.config.critic)?;
         // Load everything before replacing anything, so a failed load leaves the agent as it was.
-        let t = &self.train;
-        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
-        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
-        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        let (log_alpha, alpha_optim) =
-            load_trained((*self.log_alpha).clone(), t, dir, "log_alpha")?;
-        let (log_alpha_prime, alpha_prime_optim) =
-            load_trained((*self.log_alpha_prime).clone(), t, dir, "log_alpha_prime")?;
-        self.actor = Slot::new(actor);
-        self.critic = Slot::new(critic);
-        self.target_critic = Slot::new(target_critic);
-        self.log_alpha = Slot::new(log_alpha);
-        self.log_alpha_prime = Slot::new(log_alpha_prime);
+        self.nets = self.nets.load(dir, &self.train)?;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
         // The checkpoint's seed drives the restored noise streams.
         self.config.seed = meta.seed;
-        (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
-        (self.alpha_optim, self.alpha_prime_optim) = (alpha_optim, alpha_prime_optim);
         self.act_rng = act_rng(self.config.seed, self.steps);
         Ok(())
     }
@@ -789,15 +748,15 @@ impl Agent for Cql {
     /// log α' only with `lagrange`.
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         let mut v = vec![
-            ("actor", param_norm(&*self.actor)),
-            ("critic", param_norm(&*self.critic)),
-            ("target_critic", param_norm(&*self.target_critic)),
+            ("actor", param_norm(&*self.nets.actor)),
+            ("critic", param_norm(&*self.nets.critic)),
+            ("target_critic", param_norm(&*self.nets.target_critic)),
         ];
         if self.config.automatic_entropy_tuning {
-            v.push(("log_alpha", param_norm(&*self.log_alpha)));
+            v.push(("log_alpha", param_norm(&*self.nets.log_alpha)));
         }
         if self.config.lagrange {
-            v.push(("log_alpha_prime", param_norm(&*self.log_alpha_prime)));
+            v.push(("log_alpha_prime", param_norm(&*self.nets.log_alpha_prime)));
         }
         v
     }

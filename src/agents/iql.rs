@@ -16,7 +16,7 @@
 //!
 //! Implementation notes:
 //! - The step is written once, for E members at a time ([`iql_step`]): the agent is its
-//!   E = 1 case and `agents::batched::iql` trains E seeds as one model with it.
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 //! - All three losses are computed from the parameters before the step (as in CORL, where
 //!   V(s') and the advantage are taken before the value update) and share no parameters or
 //!   graph, so each takes its own backward pass and the gradients are those of their sum.
@@ -32,11 +32,13 @@
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
 use super::batched::MemberBatch;
+use super::batched::member_agent::{
+    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+};
 use super::{
     Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, branches, check_norm,
-    cosine_lr, ensemble_mse_groups, load_module, load_trained, normal_noise, param_norm,
-    read_actions, read_meta, same_arch, save_module, save_trained, upload_act_inputs,
-    write_checkpoint, write_meta,
+    cosine_lr, ensemble_mse_groups, normal_noise, param_norm, read_actions, read_meta, same_arch,
+    upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -254,48 +256,45 @@ pub struct Iql {
     pub(in crate::agents) inner: Device,
     /// Autodiff device the networks train on.
     pub(in crate::agents) train: Device,
-    pub(in crate::agents) actor: Slot<IqlActor>,
-    pub(in crate::agents) critic: Slot<QEnsemble>,
-    pub(in crate::agents) target_critic: Slot<QEnsemble>,
-    pub(in crate::agents) value: Slot<ValueNet>,
-    pub(in crate::agents) actor_optim: Adam,
-    pub(in crate::agents) critic_optim: Adam,
-    pub(in crate::agents) value_optim: Adam,
+    pub(in crate::agents) nets: IqlNets,
     pub(in crate::agents) steps: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
-/// What one IQL step trains: the networks and optimizers of one agent (E = 1) or of E
-/// batched members (`agents::batched::iql`; heads 2e and 2e+1 are member e's twin).
-pub(in crate::agents) struct IqlTrained<'a> {
-    pub actor: &'a mut Slot<IqlActor>,
-    pub critic: &'a mut Slot<QEnsemble>,
-    pub target_critic: &'a mut Slot<QEnsemble>,
-    pub value: &'a mut Slot<ValueNet>,
-    pub actor_optim: &'a mut Adam,
-    pub critic_optim: &'a mut Adam,
-    pub value_optim: &'a mut Adam,
+member_nets! {
+    /// What one IQL step trains: the networks and optimizers of one agent (E = 1) or of E
+    /// batched members (heads 2e and 2e+1 of the critics are member e's twin).
+    pub(in crate::agents) struct IqlNets {
+        trained {
+            actor: IqlActor => actor_optim,
+            critic: QEnsemble => critic_optim,
+            value: ValueNet => value_optim,
+        }
+        targets { target_critic: QEnsemble }
+    }
 }
 
 /// One IQL step (the module docs' losses) for every member, member e on `batches[e]`, each
 /// loss a per-member mean. The critic's loss shares no graph with the value's and the
 /// actor's, so the two branches (critic | value then actor) run on two threads (CPU), each
 /// with its own backward pass. Each metric holds one value per member.
-#[allow(clippy::too_many_arguments)]
 pub(in crate::agents) fn iql_step(
-    t: IqlTrained<'_>,
-    members: usize,
-    c: &IqlConfig,
-    steps: u64,
-    dims: AgentDims,
-    norm: &InputNormalizer,
-    inner: &Device,
+    nets: &mut IqlNets,
+    inputs: &StepInputs<'_, IqlConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let e = members;
+    let StepInputs {
+        config: c,
+        steps,
+        dims,
+        norm,
+        inner,
+        ..
+    } = *inputs;
+    let e = inputs.members();
     let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
     let rows = batches[0].batch_size;
-    let IqlTrained {
+    let IqlNets {
         actor,
         critic,
         target_critic,
@@ -303,7 +302,7 @@ pub(in crate::agents) fn iql_step(
         actor_optim,
         critic_optim,
         value_optim,
-    } = t;
+    } = nets;
 
     // Constants: target Q̂(s, a) (min over each member's twin) and V(s').
     let (target_q, next_v) = branches(
@@ -369,14 +368,15 @@ pub(in crate::agents) fn iql_step(
 }
 
 /// IQL's three trained networks for `members` agents side by side (1: one agent), drawn from
-/// `rng` in the order a single agent draws them (critic, value, actor).
-pub(in crate::agents) fn iql_networks(
+/// `rng` in the order a single agent draws them (critic, value, actor), with fresh
+/// optimizers and the target copy of the critic.
+fn iql_networks(
     config: &IqlConfig,
     dims: AgentDims,
     members: usize,
     device: &Device,
     rng: &mut SmallRng,
-) -> (QEnsemble, ValueNet, IqlActor) {
+) -> IqlNets {
     let AgentDims {
         obs_dim,
         act_dim,
@@ -413,7 +413,15 @@ pub(in crate::agents) fn iql_networks(
             rng,
         ))
     };
-    (critic, value, actor)
+    IqlNets {
+        target_critic: Slot::new(target_copy(&critic)),
+        actor: Slot::new(actor),
+        critic: Slot::new(critic),
+        value: Slot::new(value),
+        actor_optim: Adam::new(device),
+        critic_optim: Adam::new(device),
+        value_optim: Adam::new(device),
+    }
 }
 
 impl Iql {
@@ -428,22 +436,15 @@ impl Iql {
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
         let mut rng = SmallRng::seed_from_u64(config.seed);
-        let (critic, value, actor) = iql_networks(&config, dims, 1, &train, &mut rng);
-        let target_critic = target_copy(&critic);
+        let nets = iql_networks(&config, dims, 1, &train, &mut rng);
         Ok(Self {
             act_rng: act_rng(config.seed, 0),
             config,
             dims,
             norm,
             inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
-            target_critic: Slot::new(target_critic),
-            value: Slot::new(value),
-            actor_optim: Adam::new(&train),
-            critic_optim: Adam::new(&train),
-            value_optim: Adam::new(&train),
+            train,
+            nets,
             steps: 0,
         })
     }
@@ -462,14 +463,16 @@ impl Iql {
 
     /// The critic (for planners that score with Q, and for tests).
     pub fn critic(&self) -> &QEnsemble {
-        &self.critic
+        &self.nets.critic
     }
 
     /// V(s, g), e.g. for HiGOC's subgoal scoring.
     pub fn value(&self) -> &ValueNet {
-        &self.value
+        &self.nets.value
     }
 }
+
+impl_member_agent!(Iql, NAME, IqlConfig, IqlNets, iql_networks, iql_step);
 
 impl Agent for Iql {
     fn name(&self) -> &'static str {
@@ -485,33 +488,14 @@ impl Agent for Iql {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        let values = iql_step(
-            IqlTrained {
-                actor: &mut self.actor,
-                critic: &mut self.critic,
-                target_critic: &mut self.target_critic,
-                value: &mut self.value,
-                actor_optim: &mut self.actor_optim,
-                critic_optim: &mut self.critic_optim,
-                value_optim: &mut self.value_optim,
-            },
-            1,
-            &self.config,
-            self.steps,
-            self.dims,
-            &self.norm,
-            &self.inner,
-            std::slice::from_ref(batch),
-        )?;
-        self.steps += 1;
-        Ok(Metrics::of_member(values))
+        update_member(self, batch)
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
         let (mean, std) = super::obs_goal_affine(&self.norm);
         Ok(crate::planner::ValueModel::State(
             crate::planner::export::export_mlp(
-                &self.value.net,
+                &self.nets.value.net,
                 0,
                 Some(crate::planner::export::InputAffine {
                     mean: &mean,
@@ -525,7 +509,7 @@ impl Agent for Iql {
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
         let (rows, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let actor = self.actor.valid();
+        let actor = self.nets.actor.valid();
         let actions = match (&actor, deterministic) {
             (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
             (IqlActor::Gaussian(p), true) => p.deterministic(obs, goals),
@@ -556,10 +540,7 @@ impl Agent for Iql {
                 &self.norm,
             );
             write_meta(tmp, &meta)?;
-            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
-            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
-            save_module(&*self.target_critic, tmp, "target_critic.bpk")?;
-            save_trained(&*self.value, &self.value_optim, tmp, "value")
+            self.nets.save(tmp)
         })
     }
 
@@ -576,17 +557,7 @@ impl Agent for Iql {
             &meta.config.deterministic_actor,
         )?;
         // Load everything before replacing anything, so a failed load leaves the agent as it was.
-        let t = &self.train;
-        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
-        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
-        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        let (value, value_optim) = load_trained((*self.value).clone(), t, dir, "value")?;
-        self.actor = Slot::new(actor);
-        self.critic = Slot::new(critic);
-        self.target_critic = Slot::new(target_critic);
-        self.value = Slot::new(value);
-        (self.actor_optim, self.critic_optim, self.value_optim) =
-            (actor_optim, critic_optim, value_optim);
+        self.nets = self.nets.load(dir, &self.train)?;
         self.norm = meta.normalizer;
         self.steps = meta.steps;
         // The checkpoint's seed drives the restored noise streams.
@@ -598,10 +569,10 @@ impl Agent for Iql {
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.actor)),
-            ("critic", param_norm(&*self.critic)),
-            ("target_critic", param_norm(&*self.target_critic)),
-            ("value", param_norm(&*self.value)),
+            ("actor", param_norm(&*self.nets.actor)),
+            ("critic", param_norm(&*self.nets.critic)),
+            ("target_critic", param_norm(&*self.nets.target_critic)),
+            ("value", param_norm(&*self.nets.value)),
         ]
     }
 }

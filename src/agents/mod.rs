@@ -443,6 +443,11 @@ impl<M> Slot<M> {
         Self(Some(m))
     }
 
+    pub(crate) fn into_inner(self) -> M {
+        self.0
+            .expect("network lost after a panic in an earlier update")
+    }
+
     pub(crate) fn replace_with(&mut self, f: impl FnOnce(M) -> M) {
         let m = self
             .0

@@ -15,18 +15,19 @@
 //! large-matrix speed here), and most of an update's cost is per-op overhead — launches,
 //! autodiff nodes, optimizer passes — that E members share.
 //!
+//! IQL, BC, AWR, CQL and BCQ write their update once, for E members, and share one batched
+//! form ([`member_agent::Batched`]); TD3+BC, whose single agent shares TD3's step, has its
+//! own ([`td3_bc`]).
+//!
 //! Members must differ only in their seed (per-member learning rates would need per-member
 //! optimizer settings); [`build`] says so otherwise.
 
-pub mod awr;
-pub mod bc;
-pub mod bcq;
-pub mod cql;
-pub mod iql;
+pub mod member_agent;
 pub mod td3_bc;
 
 use super::registry::parse;
 use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot};
+use super::{awr, bc, bcq, cql, iql};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -34,6 +35,7 @@ use crate::nn::members::member;
 use crate::nn::normalizer::InputNormalizer;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
+use member_agent::Batched;
 use std::path::{Path, PathBuf};
 
 /// Agent kinds with a batched form.
@@ -208,22 +210,6 @@ pub(crate) struct MemberView<'a, C> {
     pub train: &'a Device,
 }
 
-/// The [`MemberView`] of a single agent that keeps its state in fields named as the view's
-/// (`config`, `steps`, `dims`, `norm`, `inner`, `train`).
-macro_rules! fields_view {
-    () => {
-        |m| $crate::agents::batched::MemberView {
-            config: &m.config,
-            steps: m.steps,
-            dims: m.dims,
-            norm: &m.norm,
-            inner: &m.inner,
-            train: &m.train,
-        }
-    };
-}
-pub(crate) use fields_view;
-
 impl<C: Seeded> Core<C> {
     /// The shared state of `members`; errors unless there is at least one and all differ
     /// only in their seed (same config otherwise, dims, normaliser and step count).
@@ -277,6 +263,18 @@ impl<C: Seeded> Core<C> {
 
     pub fn members(&self) -> usize {
         self.seeds.len()
+    }
+
+    /// The inputs of the members' next step.
+    pub(in crate::agents) fn inputs(&self) -> member_agent::StepInputs<'_, C> {
+        member_agent::StepInputs {
+            config: &self.config,
+            seeds: &self.seeds,
+            steps: self.steps,
+            dims: self.dims,
+            norm: &self.norm,
+            inner: &self.inner,
+        }
     }
 
     /// Member `e`'s config: member 0's with seed `seeds[e]`.
@@ -335,12 +333,12 @@ pub fn build(
     device: &Device,
 ) -> Result<Box<dyn BatchedAgent>> {
     match kind {
-        iql::NAME => build_as::<iql::BatchedIql>(configs, dims, norm, device),
+        iql::NAME => build_as::<Batched<iql::Iql>>(configs, dims, norm, device),
         td3_bc::NAME => build_as::<td3_bc::BatchedTd3Bc>(configs, dims, norm, device),
-        bc::NAME => build_as::<bc::BatchedBc>(configs, dims, norm, device),
-        awr::NAME => build_as::<awr::BatchedAwr>(configs, dims, norm, device),
-        cql::NAME => build_as::<cql::BatchedCql>(configs, dims, norm, device),
-        bcq::NAME => build_as::<bcq::BatchedBcq>(configs, dims, norm, device),
+        bc::NAME => build_as::<Batched<bc::Bc>>(configs, dims, norm, device),
+        awr::NAME => build_as::<Batched<awr::Awr>>(configs, dims, norm, device),
+        cql::NAME => build_as::<Batched<cql::Cql>>(configs, dims, norm, device),
+        bcq::NAME => build_as::<Batched<bcq::Bcq>>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -348,12 +346,12 @@ pub fn build(
 /// E members loaded from their checkpoint folders (a resumed batched run).
 pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     match kind {
-        iql::NAME => load_as::<iql::BatchedIql>(dirs, device),
+        iql::NAME => load_as::<Batched<iql::Iql>>(dirs, device),
         td3_bc::NAME => load_as::<td3_bc::BatchedTd3Bc>(dirs, device),
-        bc::NAME => load_as::<bc::BatchedBc>(dirs, device),
-        awr::NAME => load_as::<awr::BatchedAwr>(dirs, device),
-        cql::NAME => load_as::<cql::BatchedCql>(dirs, device),
-        bcq::NAME => load_as::<bcq::BatchedBcq>(dirs, device),
+        bc::NAME => load_as::<Batched<bc::Bc>>(dirs, device),
+        awr::NAME => load_as::<Batched<awr::Awr>>(dirs, device),
+        cql::NAME => load_as::<Batched<cql::Cql>>(dirs, device),
+        bcq::NAME => load_as::<Batched<bcq::Bcq>>(dirs, device),
         _ => Err(unsupported(kind)),
     }
 }

@@ -1,0 +1,369 @@
+//! The one batched form of every agent whose update is written for E members.
+//!
+//! Such an agent keeps everything it trains, networks and their optimizers, in one `*Nets`
+//! struct declared with [`member_nets!`], and its update as a step function of those nets and
+//! the [`StepInputs`]. The single agent runs the step with E = 1 ([`update_member`]);
+//! [`Batched`] stacks E agents' nets into one E-member set ([`MemberNets::stack`]) and runs
+//! the same step with E, so there is one copy of each algorithm, and member e comes back out
+//! as a standalone agent with its own weights, moments and acting stream
+//! ([`MemberNets::member_into`]).
+
+use super::{Core, MemberView, Seeded, Stacked, split_metrics};
+use crate::agents::{Agent, AgentDims, Batch, Metrics};
+use crate::error::Result;
+use crate::nn::normalizer::InputNormalizer;
+use burn::tensor::{Device, Tensor};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use std::path::Path;
+
+/// What a member step reads besides the nets: member 0's config (the members differ only in
+/// `seed`), the members' seeds (E = `seeds.len()`; member e draws its noise from the
+/// (`seeds[e]`, `steps`) stream), the steps taken so far, the dims, the normaliser and the
+/// plain device that batches and targets live on.
+pub(in crate::agents) struct StepInputs<'a, C> {
+    pub config: &'a C,
+    pub seeds: &'a [u64],
+    pub steps: u64,
+    pub dims: AgentDims,
+    pub norm: &'a InputNormalizer,
+    pub inner: &'a Device,
+}
+
+impl<C> StepInputs<'_, C> {
+    /// E.
+    pub fn members(&self) -> usize {
+        self.seeds.len()
+    }
+}
+
+/// An agent's networks and optimizers for E members (E = 1: the single agent); written by
+/// [`member_nets!`], which knows the fields.
+pub(in crate::agents) trait MemberNets: Sized + Send {
+    /// Single-member `members` as one set in the shapes of `template` (built for E members).
+    fn stack(template: Self, members: &[&Self], train: &Device) -> Self;
+    /// Member `e` of `count` (with its optimizer moments) into `single`, whose current
+    /// networks give the shapes.
+    fn member_into(&self, e: usize, count: usize, single: &mut Self, train: &Device);
+    /// Every network into the checkpoint folder `dir` (trained ones with their moments), one
+    /// file per field name.
+    fn save(&self, dir: &Path) -> Result<()>;
+    /// The nets [`MemberNets::save`] wrote to `dir`, in the shapes of `self`; `self` is
+    /// untouched, so a failed load changes nothing.
+    fn load(&self, dir: &Path, train: &Device) -> Result<Self>;
+}
+
+/// Declares an agent's `*Nets` struct and its [`MemberNets`] impl from one list of fields:
+/// `trained { net: Type => its_optimizer, … }` (a `Slot<Type>` and its `Adam` each) and
+/// optionally `targets { net: Type, … }` (Polyak copies, no optimizer). Checkpoint files are
+/// named after the fields (`actor.bpk` with `actor.adam…`, `target_critic.bpk`).
+macro_rules! member_nets {
+    (
+        $(#[$doc:meta])*
+        $vis:vis struct $name:ident {
+            trained { $($net:ident: $net_ty:ty => $optim:ident),+ $(,)? }
+            $(targets { $($target:ident: $target_ty:ty),+ $(,)? })?
+        }
+    ) => {
+        $(#[$doc])*
+        $vis struct $name {
+            $(
+                pub $net: $crate::agents::Slot<$net_ty>,
+                pub $optim: $crate::nn::adam::Adam,
+            )+
+            $($(pub $target: $crate::agents::Slot<$target_ty>,)+)?
+        }
+
+        impl $crate::agents::batched::member_agent::MemberNets for $name {
+            fn stack(template: Self, members: &[&Self], train: &burn::tensor::Device) -> Self {
+                use $crate::nn::members::stack;
+                $(
+                    let $net = stack(
+                        template.$net.into_inner(),
+                        &members.iter().map(|m| &*m.$net).collect::<Vec<_>>(),
+                    );
+                    let $optim = $crate::nn::adam::Adam::stack(
+                        &members.iter().map(|m| (&m.$optim, &*m.$net)).collect::<Vec<_>>(),
+                        &$net,
+                        train,
+                    );
+                )+
+                $($(
+                    let $target = stack(
+                        template.$target.into_inner(),
+                        &members.iter().map(|m| &*m.$target).collect::<Vec<_>>(),
+                    );
+                )+)?
+                Self {
+                    $($net: $crate::agents::Slot::new($net), $optim,)+
+                    $($($target: $crate::agents::Slot::new($target),)+)?
+                }
+            }
+
+            fn member_into(
+                &self,
+                e: usize,
+                count: usize,
+                single: &mut Self,
+                train: &burn::tensor::Device,
+            ) {
+                use $crate::nn::members::member;
+                $(
+                    let net = member(&*self.$net, (*single.$net).clone(), e, count);
+                    single.$optim = self.$optim.member(&*self.$net, &net, e, count, train);
+                    single.$net = $crate::agents::Slot::new(net);
+                )+
+                $($(
+                    single.$target = $crate::agents::Slot::new(member(
+                        &*self.$target,
+                        (*single.$target).clone(),
+                        e,
+                        count,
+                    ));
+                )+)?
+            }
+
+            fn save(&self, dir: &std::path::Path) -> $crate::error::Result<()> {
+                $($crate::agents::save_trained(&*self.$net, &self.$optim, dir, stringify!($net))?;)+
+                $($(
+                    $crate::agents::save_module(
+                        &*self.$target,
+                        dir,
+                        concat!(stringify!($target), ".bpk"),
+                    )?;
+                )+)?
+                Ok(())
+            }
+
+            fn load(
+                &self,
+                dir: &std::path::Path,
+                train: &burn::tensor::Device,
+            ) -> $crate::error::Result<Self> {
+                $(
+                    let ($net, $optim) = $crate::agents::load_trained(
+                        (*self.$net).clone(),
+                        train,
+                        dir,
+                        stringify!($net),
+                    )?;
+                )+
+                $($(
+                    let $target = $crate::agents::load_module(
+                        (*self.$target).clone(),
+                        dir,
+                        concat!(stringify!($target), ".bpk"),
+                    )?;
+                )+)?
+                Ok(Self {
+                    $($net: $crate::agents::Slot::new($net), $optim,)+
+                    $($($target: $crate::agents::Slot::new($target),)+)?
+                })
+            }
+        }
+    };
+}
+pub(in crate::agents) use member_nets;
+
+/// A single agent whose update is its E-member step at E = 1, so that E of them stack into
+/// one [`Batched`] model; [`impl_member_agent!`] writes the impl.
+pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
+    const NAME: &'static str;
+    type Config: Seeded + serde::de::DeserializeOwned + Send;
+    type Nets: MemberNets;
+
+    fn build(
+        config: Self::Config,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<Self>;
+    fn build_from_checkpoint(dir: &Path, device: &Device) -> Result<Self>;
+    /// Fresh nets for `members` members on `train`, initialised from `rng` (the single agent
+    /// seeds it with its `seed`; stacking only takes the shapes).
+    fn networks(
+        config: &Self::Config,
+        dims: AgentDims,
+        members: usize,
+        train: &Device,
+        rng: &mut SmallRng,
+    ) -> Self::Nets;
+    /// One gradient step of every member, member e on `batches[e]`; each metric `[E]`.
+    fn step(
+        nets: &mut Self::Nets,
+        inputs: &StepInputs<'_, Self::Config>,
+        batches: &[Batch],
+    ) -> Result<Vec<(&'static str, Tensor<1>)>>;
+
+    fn view(&self) -> MemberView<'_, Self::Config>;
+    fn nets(&self) -> &Self::Nets;
+    /// The nets to train and the inputs of this agent's next step (E = 1).
+    fn split(&mut self) -> (&mut Self::Nets, StepInputs<'_, Self::Config>);
+    /// Counts one step taken.
+    fn count_step(&mut self);
+    /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
+    /// `steps` would (a member taken out of a stack).
+    fn restart_at(&mut self, steps: u64);
+}
+
+/// `impl MemberAgent for $agent` with the networks and the step of the functions `$networks`
+/// and `$step` (the trait's signatures), for an agent with `new(config, dims, norm, device)`,
+/// `from_checkpoint(dir, device)` and the fields `config` (with `seed`), `steps`, `dims`,
+/// `norm`, `inner`, `train`, `nets` and `act_rng`.
+macro_rules! impl_member_agent {
+    ($agent:ty, $name:expr, $config:ty, $nets:ty, $networks:path, $step:path) => {
+        impl $crate::agents::batched::member_agent::MemberAgent for $agent {
+            const NAME: &'static str = $name;
+            type Config = $config;
+            type Nets = $nets;
+
+            fn networks(
+                config: &$config,
+                dims: $crate::agents::AgentDims,
+                members: usize,
+                train: &burn::tensor::Device,
+                rng: &mut rand::rngs::SmallRng,
+            ) -> $nets {
+                $networks(config, dims, members, train, rng)
+            }
+
+            fn step(
+                nets: &mut $nets,
+                inputs: &$crate::agents::batched::member_agent::StepInputs<'_, $config>,
+                batches: &[$crate::agents::Batch],
+            ) -> $crate::error::Result<Vec<(&'static str, burn::tensor::Tensor<1>)>> {
+                $step(nets, inputs, batches)
+            }
+
+            fn build(
+                config: $config,
+                dims: $crate::agents::AgentDims,
+                norm: $crate::nn::normalizer::InputNormalizer,
+                device: &burn::tensor::Device,
+            ) -> $crate::error::Result<Self> {
+                Self::new(config, dims, norm, device)
+            }
+
+            fn build_from_checkpoint(
+                dir: &std::path::Path,
+                device: &burn::tensor::Device,
+            ) -> $crate::error::Result<Self> {
+                Self::from_checkpoint(dir, device)
+            }
+
+            fn view(&self) -> $crate::agents::batched::MemberView<'_, $config> {
+                $crate::agents::batched::MemberView {
+                    config: &self.config,
+                    steps: self.steps,
+                    dims: self.dims,
+                    norm: &self.norm,
+                    inner: &self.inner,
+                    train: &self.train,
+                }
+            }
+
+            fn nets(&self) -> &$nets {
+                &self.nets
+            }
+
+            fn split(
+                &mut self,
+            ) -> (
+                &mut $nets,
+                $crate::agents::batched::member_agent::StepInputs<'_, $config>,
+            ) {
+                (
+                    &mut self.nets,
+                    $crate::agents::batched::member_agent::StepInputs {
+                        config: &self.config,
+                        seeds: std::slice::from_ref(&self.config.seed),
+                        steps: self.steps,
+                        dims: self.dims,
+                        norm: &self.norm,
+                        inner: &self.inner,
+                    },
+                )
+            }
+
+            fn count_step(&mut self) {
+                self.steps += 1;
+            }
+
+            fn restart_at(&mut self, steps: u64) {
+                self.steps = steps;
+                self.act_rng = $crate::agents::act_rng(self.config.seed, steps);
+            }
+        }
+    };
+}
+pub(in crate::agents) use impl_member_agent;
+
+/// [`Agent::update`] of a [`MemberAgent`]: its step with E = 1.
+pub(in crate::agents) fn update_member<A: MemberAgent>(
+    agent: &mut A,
+    batch: &Batch,
+) -> Result<Metrics> {
+    let (nets, inputs) = agent.split();
+    let values = A::step(nets, &inputs, std::slice::from_ref(batch))?;
+    agent.count_step();
+    Ok(Metrics::of_member(values))
+}
+
+/// E agents of kind `A` as one model: every network an E-member one (member e's chunk of
+/// each parameter, twin critics as 2E heads), one step for all.
+pub(in crate::agents) struct Batched<A: MemberAgent> {
+    core: Core<A::Config>,
+    nets: A::Nets,
+}
+
+impl<A: MemberAgent> Stacked for Batched<A> {
+    const NAME: &'static str = A::NAME;
+    type Single = A;
+    type Config = A::Config;
+
+    fn single(
+        config: A::Config,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+    ) -> Result<A> {
+        A::build(config, dims, norm, device)
+    }
+
+    fn single_from_checkpoint(dir: &Path, device: &Device) -> Result<A> {
+        A::build_from_checkpoint(dir, device)
+    }
+
+    fn stack(members: Vec<A>) -> Result<Self> {
+        let core = Core::new(A::NAME, &members, A::view)?;
+        let template = A::networks(
+            &core.config,
+            core.dims,
+            core.members(),
+            &core.train,
+            &mut SmallRng::seed_from_u64(0),
+        );
+        let parts: Vec<&A::Nets> = members.iter().map(A::nets).collect();
+        let nets = A::Nets::stack(template, &parts, &core.train);
+        Ok(Self { core, nets })
+    }
+
+    fn core(&self) -> &Core<A::Config> {
+        &self.core
+    }
+
+    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+        let values = A::step(&mut self.nets, &self.core.inputs(), batches)?;
+        self.core.steps += 1;
+        Ok(split_metrics(self.core.members(), values))
+    }
+
+    fn member_agent(&self, e: usize) -> Result<A> {
+        let c = &self.core;
+        let mut agent = A::build(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        self.nets
+            .member_into(e, c.members(), agent.split().0, &c.train);
+        agent.restart_at(c.steps);
+        Ok(agent)
+    }
+}
