@@ -39,12 +39,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
+    update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DatasetReturns, Metrics, Slot, act_rng, check_norm,
-    normal_noise, param_norm, read_actions, read_meta, same_arch, upload_act_inputs,
-    write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot, act_rng, check_norm, gaussian_actions,
+    param_norm, read_actions, same_arch, upload_act_inputs,
 };
 use crate::data::Dataset;
 use crate::error::{Error, Result};
@@ -53,7 +53,6 @@ use crate::nn::critic::ValueNet;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
-use crate::nn::tensor2;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -384,10 +383,7 @@ impl Awr {
     }
 
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let meta: CheckpointMeta<AwrConfig> = read_meta(dir, NAME, None)?;
-        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
-        agent.load(dir)?;
-        Ok(agent)
+        member_from_checkpoint(dir, device)
     }
 
     pub fn config(&self) -> &AwrConfig {
@@ -487,54 +483,29 @@ impl Agent for Awr {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (rows, obs, goals) =
+        let (_, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
         let actor = self.nets.actor.valid();
-        let actions = if deterministic {
-            actor.deterministic(obs, goals)
-        } else {
-            let noise = {
-                let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-                normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
-            };
-            actor
-                .sample(
-                    obs,
-                    goals,
-                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
-                )
-                .0
-        };
-        read_actions(actions)
+        read_actions(gaussian_actions(
+            &actor,
+            obs,
+            goals,
+            self.dims.act_dim,
+            deterministic,
+            &self.act_rng,
+        ))
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        write_checkpoint(dir, |tmp| {
-            let meta = CheckpointMeta::new(
-                NAME,
-                self.dims,
-                self.steps,
-                self.config.seed,
-                &self.config,
-                &self.norm,
-            );
-            write_meta(tmp, &meta)?;
-            self.nets.save(tmp)
-        })
+        save_member(self, dir)
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let meta: CheckpointMeta<AwrConfig> = read_meta(dir, NAME, Some(self.dims))?;
-        same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
-        same_arch(dir, "value", &self.config.value, &meta.config.value)?;
-        // Read everything before replacing anything: a failed load changes nothing.
-        self.nets = self.nets.load(dir, &self.train)?;
-        self.norm = meta.normalizer;
-        self.steps = meta.steps;
-        // The checkpoint's seed drives the restored noise streams.
-        self.config.seed = meta.seed;
-        self.act_rng = act_rng(self.config.seed, self.steps);
-        Ok(())
+        load_member(self, dir, |dir, ours, theirs| {
+            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
+            same_arch(dir, "value", &ours.value, &theirs.value)?;
+            Ok(())
+        })
     }
 
     /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled

@@ -12,19 +12,19 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
+    update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm, normal_noise,
-    param_norm, read_actions, read_meta, same_arch, upload_act_inputs, write_checkpoint,
-    write_meta,
+    Agent, AgentDims, Batch, Metrics, Slot, act_rng, check_norm, gaussian_actions, param_norm,
+    read_actions, same_arch, upload_act_inputs,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::mlp::MlpConfig;
+use crate::nn::mse_members;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squash};
-use crate::nn::{mse_members, tensor2};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -233,10 +233,7 @@ impl Bc {
     }
 
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let meta: CheckpointMeta<BcConfig> = read_meta(dir, NAME, None)?;
-        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
-        agent.load(dir)?;
-        Ok(agent)
+        member_from_checkpoint(dir, device)
     }
 
     pub fn config(&self) -> &BcConfig {
@@ -264,55 +261,33 @@ impl Agent for Bc {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (rows, obs, goals) =
+        let (_, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
         let policy = self.nets.policy.valid();
         let actions = match (&policy, deterministic) {
             (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
-            (BcPolicy::Gaussian(p), true) => p.deterministic(obs, goals),
-            (BcPolicy::Gaussian(p), false) => {
-                let noise = {
-                    let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-                    normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
-                };
-                p.sample(
-                    obs,
-                    goals,
-                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
-                )
-                .0
-            }
+            (BcPolicy::Gaussian(p), _) => gaussian_actions(
+                p,
+                obs,
+                goals,
+                self.dims.act_dim,
+                deterministic,
+                &self.act_rng,
+            ),
         };
         read_actions(actions)
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        write_checkpoint(dir, |tmp| {
-            let meta = CheckpointMeta::new(
-                NAME,
-                self.dims,
-                self.steps,
-                self.config.seed,
-                &self.config,
-                &self.norm,
-            );
-            write_meta(tmp, &meta)?;
-            self.nets.save(tmp)
-        })
+        save_member(self, dir)
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let meta: CheckpointMeta<BcConfig> = read_meta(dir, NAME, Some(self.dims))?;
-        same_arch(dir, "loss", &self.config.loss, &meta.config.loss)?;
-        same_arch(dir, "actor", &self.config.actor, &meta.config.actor)?;
-        // Read everything before replacing anything: a failed load changes nothing.
-        self.nets = self.nets.load(dir, &self.train)?;
-        self.norm = meta.normalizer;
-        self.steps = meta.steps;
-        // The checkpoint's seed drives the restored noise streams.
-        self.config.seed = meta.seed;
-        self.act_rng = act_rng(self.config.seed, self.steps);
-        Ok(())
+        load_member(self, dir, |dir, ours, theirs| {
+            same_arch(dir, "loss", &ours.loss, &theirs.loss)?;
+            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
+            Ok(())
+        })
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {

@@ -33,12 +33,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
+    update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, check_norm,
-    ensemble_mse_groups, normal_noise, param_norm, read_actions, read_meta, same_arch, update_rng,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, Metrics, Slot, act_rng, check_norm, ensemble_mse_groups, normal_noise,
+    param_norm, read_actions, same_arch, update_rng, upload_act_inputs,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -522,10 +522,7 @@ impl Bcq {
     }
 
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let meta: CheckpointMeta<BcqConfig> = read_meta(dir, NAME, None)?;
-        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
-        agent.load(dir)?;
-        Ok(agent)
+        member_from_checkpoint(dir, device)
     }
 
     pub fn config(&self) -> &BcqConfig {
@@ -607,35 +604,17 @@ impl Agent for Bcq {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        write_checkpoint(dir, |tmp| {
-            let meta = CheckpointMeta::new(
-                NAME,
-                self.dims,
-                self.steps,
-                self.config.seed,
-                &self.config,
-                &self.norm,
-            );
-            write_meta(tmp, &meta)?;
-            self.nets.save(tmp)
-        })
+        save_member(self, dir)
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let meta: CheckpointMeta<BcqConfig> = read_meta(dir, NAME, Some(self.dims))?;
-        let c = &self.config;
-        same_arch(dir, "actor", &c.actor, &meta.config.actor)?;
-        same_arch(dir, "critic", &c.critic, &meta.config.critic)?;
-        same_arch(dir, "vae", &c.vae, &meta.config.vae)?;
-        same_arch(dir, "latent_dim", &c.latent_dim, &meta.config.latent_dim)?;
-        // Load everything before replacing anything, so a failed load leaves the agent as it was.
-        self.nets = self.nets.load(dir, &self.train)?;
-        self.norm = meta.normalizer;
-        self.steps = meta.steps;
-        // The checkpoint's seed drives the restored noise streams.
-        self.config.seed = meta.seed;
-        self.act_rng = act_rng(self.config.seed, self.steps);
-        Ok(())
+        load_member(self, dir, |dir, ours, theirs| {
+            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
+            same_arch(dir, "critic", &ours.critic, &theirs.critic)?;
+            same_arch(dir, "vae", &ours.vae, &theirs.vae)?;
+            same_arch(dir, "latent_dim", &ours.latent_dim, &theirs.latent_dim)?;
+            Ok(())
+        })
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {

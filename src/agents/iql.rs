@@ -33,12 +33,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberNets, StepInputs, impl_member_agent, member_nets, update_member,
+    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
+    update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, Metrics, Slot, act_rng, branches, check_norm,
-    cosine_lr, ensemble_mse_groups, normal_noise, param_norm, read_actions, read_meta, same_arch,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches, check_norm, cosine_lr,
+    ensemble_mse_groups, gaussian_actions, param_norm, read_actions, same_arch, upload_act_inputs,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -47,7 +47,6 @@ use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squash};
 use crate::nn::polyak::{polyak_update, target_copy};
-use crate::nn::tensor2;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -451,10 +450,7 @@ impl Iql {
 
     /// An agent built from a checkpoint's own config and loaded from it.
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let meta: CheckpointMeta<IqlConfig> = read_meta(dir, NAME, None)?;
-        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
-        agent.load(dir)?;
-        Ok(agent)
+        member_from_checkpoint(dir, device)
     }
 
     pub fn config(&self) -> &IqlConfig {
@@ -507,64 +503,40 @@ impl Agent for Iql {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (rows, obs, goals) =
+        let (_, obs, goals) =
             upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
         let actor = self.nets.actor.valid();
         let actions = match (&actor, deterministic) {
             (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
-            (IqlActor::Gaussian(p), true) => p.deterministic(obs, goals),
-            (IqlActor::Gaussian(p), false) => {
-                let noise = {
-                    let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-                    normal_noise(&mut *rng, rows, self.dims.act_dim, 1.0, None)
-                };
-                p.sample(
-                    obs,
-                    goals,
-                    tensor2(&noise, rows, self.dims.act_dim, &self.inner),
-                )
-                .0
-            }
+            (IqlActor::Gaussian(p), _) => gaussian_actions(
+                p,
+                obs,
+                goals,
+                self.dims.act_dim,
+                deterministic,
+                &self.act_rng,
+            ),
         };
         read_actions(actions)
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        write_checkpoint(dir, |tmp| {
-            let meta = CheckpointMeta::new(
-                NAME,
-                self.dims,
-                self.steps,
-                self.config.seed,
-                &self.config,
-                &self.norm,
-            );
-            write_meta(tmp, &meta)?;
-            self.nets.save(tmp)
-        })
+        save_member(self, dir)
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let meta: CheckpointMeta<IqlConfig> = read_meta(dir, NAME, Some(self.dims))?;
-        let c = &self.config;
-        same_arch(dir, "actor", &c.actor, &meta.config.actor)?;
-        same_arch(dir, "critic", &c.critic, &meta.config.critic)?;
-        same_arch(dir, "value", &c.value, &meta.config.value)?;
-        same_arch(
-            dir,
-            "deterministic_actor",
-            &c.deterministic_actor,
-            &meta.config.deterministic_actor,
-        )?;
-        // Load everything before replacing anything, so a failed load leaves the agent as it was.
-        self.nets = self.nets.load(dir, &self.train)?;
-        self.norm = meta.normalizer;
-        self.steps = meta.steps;
-        // The checkpoint's seed drives the restored noise streams.
-        self.config.seed = meta.seed;
-        // Resumed acting noise depends on the seed and the step count only.
-        self.act_rng = act_rng(self.config.seed, self.steps);
-        Ok(())
+        load_member(self, dir, |dir, ours, theirs| {
+            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
+            same_arch(dir, "critic", &ours.critic, &theirs.critic)?;
+            same_arch(dir, "value", &ours.value, &theirs.value)?;
+            same_arch(
+                dir,
+                "deterministic_actor",
+                &ours.deterministic_actor,
+                &theirs.deterministic_actor,
+            )?;
+            Ok(())
+        })
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {

@@ -9,7 +9,9 @@
 //! ([`MemberNets::member_into`]).
 
 use super::{Core, MemberView, Seeded, Stacked, split_metrics};
-use crate::agents::{Agent, AgentDims, Batch, Metrics};
+use crate::agents::{
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, read_meta, write_checkpoint, write_meta,
+};
 use crate::error::Result;
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::{Device, Tensor};
@@ -169,7 +171,7 @@ pub(in crate::agents) use member_nets;
 /// one [`Batched`] model; [`impl_member_agent!`] writes the impl.
 pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
     const NAME: &'static str;
-    type Config: Seeded + serde::de::DeserializeOwned + Send;
+    type Config: Seeded + serde::Serialize + serde::de::DeserializeOwned + Send;
     type Nets: MemberNets;
 
     fn build(
@@ -204,6 +206,8 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
     /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
     /// `steps` would (a member taken out of a stack).
     fn restart_at(&mut self, steps: u64);
+    /// Takes a checkpoint's nets, normaliser, seed and step count.
+    fn restore(&mut self, nets: Self::Nets, norm: InputNormalizer, seed: u64, steps: u64);
 }
 
 /// `impl MemberAgent for $agent` with the networks and the step of the functions `$networks`
@@ -293,6 +297,20 @@ macro_rules! impl_member_agent {
                 self.steps = steps;
                 self.act_rng = $crate::agents::act_rng(self.config.seed, steps);
             }
+
+            fn restore(
+                &mut self,
+                nets: $nets,
+                norm: $crate::nn::normalizer::InputNormalizer,
+                seed: u64,
+                steps: u64,
+            ) {
+                self.nets = nets;
+                self.norm = norm;
+                self.config.seed = seed;
+                self.steps = steps;
+                self.act_rng = $crate::agents::act_rng(seed, steps);
+            }
         }
     };
 }
@@ -307,6 +325,45 @@ pub(in crate::agents) fn update_member<A: MemberAgent>(
     let values = A::step(nets, &inputs, std::slice::from_ref(batch))?;
     agent.count_step();
     Ok(Metrics::of_member(values))
+}
+
+/// [`Agent::save`] of a [`MemberAgent`]: its checkpoint meta and every net, written
+/// atomically.
+pub(in crate::agents) fn save_member<A: MemberAgent>(agent: &A, dir: &Path) -> Result<()> {
+    let v = agent.view();
+    write_checkpoint(dir, |tmp| {
+        let meta = CheckpointMeta::new(A::NAME, v.dims, v.steps, v.config.seed(), v.config, v.norm);
+        write_meta(tmp, &meta)?;
+        agent.nets().save(tmp)
+    })
+}
+
+/// [`Agent::load`] of a [`MemberAgent`]. `same_arch(dir, ours, theirs)` checks that the
+/// checkpoint's networks have this agent's shapes; everything is read before anything is
+/// replaced, so a failed load changes nothing, and the checkpoint's seed and step count then
+/// drive the restored noise streams.
+pub(in crate::agents) fn load_member<A: MemberAgent>(
+    agent: &mut A,
+    dir: &Path,
+    same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
+) -> Result<()> {
+    let v = agent.view();
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(v.dims))?;
+    same_arch(dir, v.config, &meta.config)?;
+    let nets = agent.nets().load(dir, v.train)?;
+    agent.restore(nets, meta.normalizer, meta.seed, meta.steps);
+    Ok(())
+}
+
+/// A [`MemberAgent`] built from a checkpoint's own config and loaded from it.
+pub(in crate::agents) fn member_from_checkpoint<A: MemberAgent>(
+    dir: &Path,
+    device: &Device,
+) -> Result<A> {
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, None)?;
+    let mut agent = A::build(meta.config, meta.dims, meta.normalizer, device)?;
+    agent.load(dir)?;
+    Ok(agent)
 }
 
 /// E agents of kind `A` as one model: every network an E-member one (member e's chunk of
