@@ -11,6 +11,10 @@
 //! member-updates/s is E / (seconds per batched update). Each member's batch is uploaded
 //! every update in both cases; batch sampling is not timed.
 //!
+//! First, the hidden layer's product alone (E × [256, 256] · [256, 256], one batched product
+//! against E separate ones): the gain batching can give the GEMM share of an update, which
+//! bounds the whole update's gain where the rest of it scales with the data.
+//!
 //! Bars: E = 8 gives ≥ 1.3× the separate runs' member-updates/s on the CPU and ≥ 4× on a GPU.
 //! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu) and
 //! `SUBGOAL_BENCH_KINDS=iql,cql` the agents (default: every batched one) and
@@ -36,6 +40,39 @@ fn batch(rng: &mut SmallRng) -> Batch {
     common::uniform_batch(rng, B, OBS, ACT)
 }
 
+/// The hidden layer's product alone, E members' `[256, 256] × [256, 256]` as one batched
+/// product against E separate ones: what batching gains on the GEMM share of an update (the
+/// rest of an update scales with the data, not with the number of ops, on the CPU).
+fn layer_products(device: &burn::tensor::Device, members: &[usize]) {
+    use burn::tensor::{Distribution, Tensor};
+    for &e in members {
+        let lhs: Tensor<3> = Tensor::random([e, B, 256], Distribution::Default, device);
+        let rhs: Tensor<3> = Tensor::random([e, 256, 256], Distribution::Default, device);
+        let split = |t: &Tensor<3>, rows: usize| -> Vec<Tensor<2>> {
+            (0..e)
+                .map(|i| t.clone().narrow(0, i, 1).reshape([rows, 256]))
+                .collect()
+        };
+        let (lhs_e, rhs_e) = (split(&lhs, B), split(&rhs, 256));
+        let mut batched = || {
+            lhs.clone().matmul(rhs.clone()).into_data();
+        };
+        let mut separate = || {
+            for (l, r) in lhs_e.iter().zip(&rhs_e) {
+                l.clone().matmul(r.clone()).into_data();
+            }
+        };
+        let (separate_s, batched_s, ratio) = common::paired(2.0, &mut separate, &mut batched);
+        let gflop = 2.0 * (B * 256 * 256 * e) as f64 / 1e9;
+        println!(
+            "[ratio] {GROUP}: layer product {B}×256×256: E = {e}: batched {:.0} GFLOP/s, \
+             separate {:.0} GFLOP/s; {ratio:.2}× separate products (median over alternating rounds)",
+            gflop / batched_s,
+            gflop / separate_s,
+        );
+    }
+}
+
 fn main() {
     let chosen = common::bench_device(GROUP);
     let device = chosen.device.clone();
@@ -57,6 +94,7 @@ fn main() {
                 .expect("SUBGOAL_BENCH_MEMBERS: a list like 1,8,32")
         })
         .collect();
+    layer_products(&device, &members);
     let wanted = std::env::var("SUBGOAL_BENCH_KINDS").ok();
     let kinds = subgoal::agents::batched::KINDS.iter().filter(|k| {
         wanted
