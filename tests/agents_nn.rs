@@ -14,7 +14,7 @@ use subgoal::agents::{cosine_lr, ensemble_mse, mse};
 use subgoal::nn::adam::Adam;
 use subgoal::nn::critic::QEnsemble;
 use subgoal::nn::device::{AdapterClass, DeviceChoice, probe_adapters, resolve_device};
-use subgoal::nn::mlp::{Mlp, MlpConfig, Params};
+use subgoal::nn::mlp::{Members, Mlp, MlpConfig, Params};
 use subgoal::nn::policy::{
     GaussianConfig, GaussianPolicy, Squash, gaussian_log_prob, tanh_gaussian_log_prob, tanh_log_det,
 };
@@ -221,7 +221,7 @@ fn ensemble_members_are_independent_networks_and_frozen_params_get_no_gradient()
     );
     let all = net.forward(x.clone());
     assert_eq!(all.dims(), [2, 5, 3]);
-    let m1 = net.forward_with(x.clone(), Some(1), Params::Train);
+    let m1 = net.forward_with(x.clone(), Members::One(1), Params::Train);
     let (a, b) = (
         all.clone()
             .narrow(0, 1, 1)
@@ -239,10 +239,70 @@ fn ensemble_members_are_independent_networks_and_frozen_params_get_no_gradient()
 
     // Frozen: the input gets a gradient, no parameter does.
     let xg = x.require_grad();
-    let out = net.forward_with(xg.clone(), Some(0), Params::Frozen).sum();
+    let out = net
+        .forward_with(xg.clone(), Members::One(0), Params::Frozen)
+        .sum();
     let mut grads = out.backward();
     assert!(xg.grad(&grads).is_some());
     assert!(GradientsParams::from_module(&mut grads, &net).is_empty());
+}
+
+/// `Members::FirstOf(k)` runs members 0, k, 2k, … and nothing else: its rows are those of
+/// the full forward, and a twin critic's first heads per group are `forward_groups`' head 0.
+#[test]
+fn first_of_each_group_runs_exactly_those_members() {
+    let d = cpu().autodiff();
+    let mut rng = SmallRng::seed_from_u64(9);
+    let cfg = MlpConfig {
+        layer_norm: true,
+        ..MlpConfig::new(&[8, 8])
+    };
+    let net = Mlp::new(4, 3, &cfg, 6, &d, &mut rng);
+    let data: Vec<f32> = (0..6 * 5 * 4).map(|i| (i as f32 * 0.37).sin()).collect();
+    let x = Tensor::<3>::from_data(TensorData::new(data, [6, 5, 4]), &d);
+    let all = vec_of(net.forward(x.clone()));
+    let firsts = net.forward_with(
+        Tensor::cat(
+            vec![x.clone().narrow(0, 0, 1), x.clone().narrow(0, 3, 1)],
+            0,
+        ),
+        Members::FirstOf(3),
+        Params::Frozen,
+    );
+    assert_eq!(firsts.dims(), [2, 5, 3]);
+    let firsts = vec_of(firsts);
+    // Member 0's rows, then member 3's: rows 0..15 and 45..60 of the full output.
+    let want: Vec<f32> = all[..15].iter().chain(&all[45..60]).copied().collect();
+    assert!(
+        firsts.iter().zip(&want).all(|(p, q)| (p - q).abs() < 1e-6),
+        "{firsts:?} vs {want:?}"
+    );
+
+    // A batched twin critic: 3 groups (members) of 2 heads.
+    let critic = QEnsemble::new(6, 3, 1, 2, &MlpConfig::new(&[8]), &d, &mut rng);
+    let rows = |n: usize, w: usize, seed: f32| {
+        let v: Vec<f32> = (0..3 * n * w).map(|i| (i as f32 * seed).cos()).collect();
+        Tensor::<3>::from_data(TensorData::new(v, [3, n, w]), &d)
+    };
+    let (obs, goal, act) = (rows(4, 3, 0.3), rows(4, 1, 0.7), rows(4, 2, 1.1));
+    let head0 = critic
+        .forward_groups(obs.clone(), Some(goal.clone()), act.clone())
+        .narrow(1, 0, 1)
+        .reshape([3, 4]);
+    let act = act.require_grad();
+    let first = critic.first_heads_frozen(obs, Some(goal), act.clone());
+    let (a, b) = (vec_of(head0), vec_of(first.clone()));
+    assert!(
+        a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-6),
+        "{a:?} vs {b:?}"
+    );
+    let mut grads = first.sum().backward();
+    assert!(act.grad(&grads).is_some(), "the actions get a gradient");
+    assert!(GradientsParams::from_module(&mut grads, &critic).is_empty());
+}
+
+fn vec_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
 }
 
 struct Collect(Vec<f32>);

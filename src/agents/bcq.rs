@@ -43,7 +43,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
-use crate::nn::mlp::{Mlp, MlpConfig, Params};
+use crate::nn::mlp::{Mlp, MlpConfig};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::polyak::{polyak_update, target_copy};
 use crate::nn::vae::{ConditionalVae, vae_kl_members, vae_loss_members};
@@ -440,8 +440,8 @@ pub(in crate::agents) fn bcq_step(
     t.critic
         .replace_with(|m| t.critic_optim.step(c.critic_lr, m, critic_grads));
 
-    // Perturbation networks against the updated critics and VAEs: each member's Q_1
-    // (every head runs with frozen weights; the first of each twin is kept).
+    // Perturbation networks against the updated critics and VAEs: each member's Q_1 through
+    // frozen weights (the second head of each twin is not run).
     let sampled = t
         .vae
         .valid()
@@ -451,9 +451,7 @@ pub(in crate::agents) fn bcq_step(
         .forward_members(b.obs.clone(), goals(), sampled, c.phi);
     let q1 = t
         .critic
-        .forward_groups_with(b.obs.clone(), goals(), perturbed, Params::Frozen)
-        .narrow(1, 0, 1)
-        .reshape([e, rows]);
+        .first_heads_frozen(b.obs.clone(), goals(), perturbed);
     let actor_loss = q1.mean_dim(1).reshape([e]).neg();
     let mut grads = actor_loss.clone().sum().backward();
     let actor_grads = GradientsParams::from_module(&mut grads, &*t.actor);

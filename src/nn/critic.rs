@@ -4,7 +4,7 @@
 //! The ensemble is one [`Mlp`] with an ensemble axis, so both twin heads are evaluated by one
 //! batched matrix product per layer rather than two networks (see `mlp.rs`).
 
-use super::mlp::{Mlp, MlpConfig, Params};
+use super::mlp::{Members, Mlp, MlpConfig, Params};
 use super::net_input;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -108,8 +108,31 @@ impl QEnsemble {
             .expand([g, heads, b, d])
             .reshape([g * heads, b, d]);
         self.net
-            .forward_with(x, None, params)
+            .forward_with(x, Members::All, params)
             .reshape([g, heads, b])
+    }
+
+    /// The first head of each group with frozen weights: obs `[G, B, ·]` → `[G, B]`, group g
+    /// on its own rows (Q_{e,1} of every member of a batched agent). Gradients reach `act` but
+    /// not the critic; the other heads are not run.
+    pub fn first_heads_frozen(
+        &self,
+        obs: Tensor<3>,
+        goal: Option<Tensor<3>>,
+        act: Tensor<3>,
+    ) -> Tensor<2> {
+        let [g, b, _] = obs.dims();
+        let heads = self.members() / g;
+        assert_eq!(
+            heads * g,
+            self.members(),
+            "QEnsemble: {g} groups of {}",
+            self.members()
+        );
+        let x = net_input(obs, goal, Some(act), self.goal_dim);
+        self.net
+            .forward_with(x, Members::FirstOf(heads), Params::Frozen)
+            .reshape([g, b])
     }
 
     /// One head with frozen weights: `[B]`. Gradients reach `act` but not the critic.
@@ -123,7 +146,7 @@ impl QEnsemble {
         let [b, _] = obs.dims();
         let x = net_input(obs, goal, Some(act), self.goal_dim).unsqueeze::<3>();
         self.net
-            .forward_with(x, Some(member), Params::Frozen)
+            .forward_with(x, Members::One(member), Params::Frozen)
             .reshape([b])
     }
 }

@@ -80,6 +80,34 @@ impl MlpConfig {
     }
 }
 
+/// Which members of an ensemble a forward pass runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Members {
+    /// Every member: `[E, B, ·]` out.
+    All,
+    /// Member e alone: `[1, B, ·]` out.
+    One(usize),
+    /// The first member of every group of k consecutive ones (members 0, k, 2k, …):
+    /// `[E / k, B, ·]` out. The first head of each member's twin critic in a batched agent.
+    FirstOf(usize),
+}
+
+impl Members {
+    /// The chosen members' rows of a per-member parameter `[E, ·, ·]`.
+    fn pick(self, p: Tensor<3>) -> Tensor<3> {
+        match self {
+            Self::All => p,
+            Self::One(e) => p.narrow(0, e, 1),
+            Self::FirstOf(k) => {
+                let [e, r, c] = p.dims();
+                p.reshape([e / k, k, r, c])
+                    .narrow(1, 0, 1)
+                    .reshape([e / k, r, c])
+            }
+        }
+    }
+}
+
 /// One linear layer of an ensemble: `y[e] = x[e] · W[e] + b[e]`.
 #[derive(Module, Debug)]
 pub struct Dense {
@@ -125,12 +153,11 @@ impl Dense {
         }
     }
 
-    fn forward(&self, x: Tensor<3>, member: Option<usize>, params: Params) -> Tensor<3> {
-        let (mut w, mut b) = (self.weight.val(), self.bias.val());
-        if let Some(e) = member {
-            w = w.narrow(0, e, 1);
-            b = b.narrow(0, e, 1);
-        }
+    fn forward(&self, x: Tensor<3>, members: Members, params: Params) -> Tensor<3> {
+        let (mut w, mut b) = (
+            members.pick(self.weight.val()),
+            members.pick(self.bias.val()),
+        );
         if params == Params::Frozen {
             w = w.detach();
             b = b.detach();
@@ -164,12 +191,11 @@ impl EnsembleLayerNorm {
         }
     }
 
-    fn forward(&self, x: Tensor<3>, member: Option<usize>, params: Params) -> Tensor<3> {
-        let (mut g, mut b) = (self.gamma.val(), self.beta.val());
-        if let Some(e) = member {
-            g = g.narrow(0, e, 1);
-            b = b.narrow(0, e, 1);
-        }
+    fn forward(&self, x: Tensor<3>, members: Members, params: Params) -> Tensor<3> {
+        let (mut g, mut b) = (
+            members.pick(self.gamma.val()),
+            members.pick(self.beta.val()),
+        );
         if params == Params::Frozen {
             g = g.detach();
             b = b.detach();
@@ -236,20 +262,25 @@ impl Mlp {
 
     /// `[1 or E, B, d_in]` → `[E, B, d_out]` (a leading 1 is broadcast to every member).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.run(x, None, Params::Train)
+        self.run(x, Members::All, Params::Train)
     }
 
-    /// Full control: one member only (`Some(e)`, output `[1, B, d_out]`) and/or frozen
-    /// parameters.
-    pub fn forward_with(&self, x: Tensor<3>, member: Option<usize>, params: Params) -> Tensor<3> {
-        if let Some(e) = member {
-            assert!(
+    /// Full control: a subset of the members ([`Members`]) and/or frozen parameters.
+    pub fn forward_with(&self, x: Tensor<3>, members: Members, params: Params) -> Tensor<3> {
+        match members {
+            Members::All => {}
+            Members::One(e) => assert!(
                 e < self.ensemble,
                 "Mlp: member {e} of an ensemble of {}",
                 self.ensemble
-            );
+            ),
+            Members::FirstOf(k) => assert!(
+                k > 0 && self.ensemble % k == 0,
+                "Mlp: groups of {k} in an ensemble of {}",
+                self.ensemble
+            ),
         }
-        self.run(x, member, params)
+        self.run(x, members, params)
     }
 
     /// `[B, d_in]` → `[B, d_out]` for a single-member network.
@@ -262,13 +293,13 @@ impl Mlp {
         self.forward(x.unsqueeze::<3>()).reshape([b, self.d_out])
     }
 
-    fn run(&self, mut x: Tensor<3>, member: Option<usize>, params: Params) -> Tensor<3> {
+    fn run(&self, mut x: Tensor<3>, members: Members, params: Params) -> Tensor<3> {
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(x, member, params);
+            x = layer.forward(x, members, params);
             if i < last {
                 if let Some(norm) = self.norms.get(i) {
-                    x = norm.forward(x, member, params);
+                    x = norm.forward(x, members, params);
                 }
                 x = self.activation.apply(x);
             }

@@ -10,8 +10,8 @@
 //!   mean (π_e(s) − a)², λ_e = α / mean_B |Q_{e,1}(s, π_e(s))| (a constant)
 //!
 //! and each network minimises Σ_e L^e. The twin critics are one 2E-head ensemble (heads 2e
-//! and 2e+1 are member e's); the actor loss runs every head with frozen weights and keeps
-//! each member's first.
+//! and 2e+1 are member e's); the actor loss runs each member's first head with frozen
+//! weights.
 
 use super::{
     Core, MemberBatch, MemberView, Stacked, refs, single_ctors, split_metrics, stack_adam,
@@ -25,7 +25,6 @@ use crate::error::Result;
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
 use crate::nn::members::stack;
-use crate::nn::mlp::Params;
 use crate::nn::mse_members;
 use crate::nn::policy::DeterministicPolicy;
 use crate::nn::polyak::{polyak_update, target_copy};
@@ -183,16 +182,9 @@ impl Stacked for BatchedTd3Bc {
                 &self.core.inner,
                 || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
                 || {
-                    // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each pair.
-                    let q1 = critic
-                        .forward_groups_with(
-                            b.obs.clone(),
-                            b.goals.clone(),
-                            pi.clone(),
-                            Params::Frozen,
-                        )
-                        .narrow(1, 0, 1)
-                        .reshape([e, rows]);
+                    // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each pair
+                    // only (the second would be computed and thrown away).
+                    let q1 = critic.first_heads_frozen(b.obs.clone(), b.goals.clone(), pi.clone());
                     let lambda = q1
                         .clone()
                         .abs()
