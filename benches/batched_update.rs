@@ -11,9 +11,9 @@
 //! member-updates/s is E / (seconds per batched update). Each member's batch is uploaded
 //! every update in both cases; batch sampling is not timed.
 //!
-//! First, the hidden layer's product alone (E × [256, 256] · [256, 256], one batched product
-//! against E separate ones): the gain batching can give the GEMM share of an update, which
-//! bounds the whole update's gain where the rest of it scales with the data.
+//! First, on the CPU, the hidden layer's product alone (E × [256, 256] · [256, 256], one
+//! batched product against E separate ones): the gain batching can give the GEMM share of an
+//! update, which bounds the whole update's gain where the rest of it scales with the data.
 //!
 //! Bars: E = 8 gives ≥ 1.3× the separate runs' member-updates/s on the CPU and ≥ 4× on a GPU.
 //! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu) and
@@ -94,7 +94,11 @@ fn main() {
                 .expect("SUBGOAL_BENCH_MEMBERS: a list like 1,8,32")
         })
         .collect();
-    layer_products(&device, &members);
+    // CPU only: on wgpu the product is one more launch in a lazily fused queue, and what the
+    // paired timing measures there is not the product (lavapipe gave an impossible 1 TFLOP/s).
+    if !gpu {
+        layer_products(&device, &members);
+    }
     let wanted = std::env::var("SUBGOAL_BENCH_KINDS").ok();
     let kinds = subgoal::agents::batched::KINDS.iter().filter(|k| {
         wanted
