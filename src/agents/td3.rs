@@ -25,14 +25,15 @@
 //! explicitly; [`Agent::update`] uses g' = g (the convention of [`Batch`]).
 //!
 //! Implementation: the networks, optimizers, update schedule, noise streams and checkpoint
-//! layout are [`Td3Core`], shared with TD3+BC (`td3_bc.rs`), which differs only in its actor
+//! layout are [`Td3Core`] (also HIRO's two levels); the networks ([`Td3Nets`]), acting and
+//! checkpoint files are shared with TD3+BC (`td3_bc.rs`), which differs only in its actor
 //! loss; see that file's notes on threading, frozen-critic actor gradients and seeding.
 
+use super::batched::member_agent::{MemberNets, member_nets};
 use super::{
     Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, branches,
-    check_norm, ensemble_mse, load_module, load_trained, normal_noise, param_norm, read_actions,
-    read_meta, same_arch, save_module, save_trained, update_rng, upload_act_inputs,
-    write_checkpoint, write_meta,
+    check_norm, ensemble_mse, normal_noise, param_norm, read_actions, read_meta, same_arch,
+    update_rng, upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -210,26 +211,35 @@ pub(crate) type ActorLoss<'a> = &'a (
     );
 
 /// TD3's machinery: actor, twin critic, their targets and optimizers, the step counter and the
-/// seeded noise streams. TD3 and TD3+BC are this plus a config and an actor loss.
+/// seeded noise streams. TD3 (and so HIRO's levels) is this plus a config and an actor loss.
 pub(crate) struct Td3Core {
     pub dims: AgentDims,
     pub norm: InputNormalizer,
     pub inner: Device,
     /// Autodiff device the networks train on.
     pub train: Device,
-    pub actor: Slot<DeterministicPolicy>,
-    pub target_actor: Slot<DeterministicPolicy>,
-    pub critic: Slot<QEnsemble>,
-    pub target_critic: Slot<QEnsemble>,
-    pub(in crate::agents) actor_optim: Adam,
-    pub(in crate::agents) critic_optim: Adam,
+    pub nets: Td3Nets,
     pub steps: u64,
     pub(in crate::agents) seed: u64,
     pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
+member_nets! {
+    /// What a TD3 step trains (TD3, HIRO's levels, TD3+BC): the actor and the twin critic
+    /// with their optimizers and target copies, of one agent or of E batched members (heads
+    /// 2e and 2e+1 of the critics are member e's twin).
+    pub(crate) struct Td3Nets {
+        trained {
+            actor: DeterministicPolicy => actor_optim,
+            critic: QEnsemble => critic_optim,
+        }
+        targets { target_actor: DeterministicPolicy, target_critic: QEnsemble }
+    }
+}
+
 /// TD3's actor and twin critic for `members` agents side by side (1: one agent), drawn from
-/// `rng` in the order a single agent draws them (actor, then critic).
+/// `rng` in the order a single agent draws them (actor, then critic), with fresh optimizers
+/// and the target copies.
 pub(in crate::agents) fn td3_networks(
     dims: AgentDims,
     actor_cfg: &MlpConfig,
@@ -237,7 +247,7 @@ pub(in crate::agents) fn td3_networks(
     members: usize,
     device: &Device,
     rng: &mut SmallRng,
-) -> (DeterministicPolicy, QEnsemble) {
+) -> Td3Nets {
     let AgentDims {
         obs_dim,
         act_dim,
@@ -255,7 +265,37 @@ pub(in crate::agents) fn td3_networks(
         device,
         rng,
     );
-    (actor, critic)
+    Td3Nets {
+        target_actor: Slot::new(target_copy(&actor)),
+        target_critic: Slot::new(target_copy(&critic)),
+        actor: Slot::new(actor),
+        critic: Slot::new(critic),
+        actor_optim: Adam::new(device),
+        critic_optim: Adam::new(device),
+    }
+}
+
+/// A deterministic policy's `[B, act_dim]` actions: π(s) when `deterministic`, otherwise with
+/// N(0, `expl_noise`²) from the agent's acting stream `act_rng` added and clipped to [−1, 1].
+pub(in crate::agents) fn td3_actions(
+    actor: &DeterministicPolicy,
+    obs: Tensor<2>,
+    goals: Option<Tensor<2>>,
+    act_dim: usize,
+    deterministic: bool,
+    expl_noise: f64,
+    act_rng: &Mutex<SmallRng>,
+) -> Tensor<2> {
+    let actions = actor.forward(obs, goals);
+    if deterministic || expl_noise <= 0.0 {
+        return actions;
+    }
+    let [rows, _] = actions.dims();
+    let noise = {
+        let mut rng = act_rng.lock().unwrap_or_else(|e| e.into_inner());
+        normal_noise(&mut *rng, rows, act_dim, expl_noise as f32, None)
+    };
+    (actions.clone() + tensor2(&noise, rows, act_dim, &actions.device())).clamp(-1.0, 1.0)
 }
 
 impl Td3Core {
@@ -270,19 +310,14 @@ impl Td3Core {
         check_norm(&norm, dims)?;
         let train = device.clone().autodiff();
         let mut rng = SmallRng::seed_from_u64(seed);
-        let (actor, critic) = td3_networks(dims, actor_cfg, critic_cfg, 1, &train, &mut rng);
+        let nets = td3_networks(dims, actor_cfg, critic_cfg, 1, &train, &mut rng);
         Ok(Self {
             act_rng: act_rng(seed, 0),
-            target_actor: Slot::new(target_copy(&actor)),
-            target_critic: Slot::new(target_copy(&critic)),
-            actor: Slot::new(actor),
-            critic: Slot::new(critic),
+            nets,
             dims,
             norm,
             inner: device.clone().without_autodiff(),
-            train: train.clone(),
-            actor_optim: Adam::new(&train),
-            critic_optim: Adam::new(&train),
+            train,
             steps: 0,
             seed,
         })
@@ -336,14 +371,14 @@ impl Td3Core {
         let noise = tensor2(&noise, rows, act_dim, &self.inner);
 
         let (actor, actor_optim, target_actor) = (
-            &mut self.actor,
-            &mut self.actor_optim,
-            &mut self.target_actor,
+            &mut self.nets.actor,
+            &mut self.nets.actor_optim,
+            &mut self.nets.target_actor,
         );
         let (critic, critic_optim, target_critic) = (
-            &mut self.critic,
-            &mut self.critic_optim,
-            &mut self.target_critic,
+            &mut self.nets.critic,
+            &mut self.nets.critic_optim,
+            &mut self.nets.target_critic,
         );
         let b = &b;
 
@@ -417,18 +452,17 @@ impl Td3Core {
         goals: Option<&[f32]>,
         deterministic: bool,
     ) -> Result<Vec<f32>> {
-        let (rows, obs, goals) =
+        let (_, obs, goals) =
             upload_act_inputs(name, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let mut actions = self.actor.valid().forward(obs, goals);
-        if !deterministic && expl_noise > 0.0 {
-            let noise = {
-                let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-                normal_noise(&mut *rng, rows, self.dims.act_dim, expl_noise as f32, None)
-            };
-            actions =
-                (actions + tensor2(&noise, rows, self.dims.act_dim, &self.inner)).clamp(-1.0, 1.0);
-        }
-        read_actions(actions)
+        read_actions(td3_actions(
+            &self.nets.actor.valid(),
+            obs,
+            goals,
+            self.dims.act_dim,
+            deterministic,
+            expl_noise,
+            &self.act_rng,
+        ))
     }
 
     pub(crate) fn save<C: Serialize + Clone>(
@@ -441,10 +475,7 @@ impl Td3Core {
             let meta =
                 CheckpointMeta::new(name, self.dims, self.steps, self.seed, config, &self.norm);
             write_meta(tmp, &meta)?;
-            save_trained(&*self.actor, &self.actor_optim, tmp, "actor")?;
-            save_module(&*self.target_actor, tmp, "target_actor.bpk")?;
-            save_trained(&*self.critic, &self.critic_optim, tmp, "critic")?;
-            save_module(&*self.target_critic, tmp, "target_critic.bpk")
+            self.nets.save(tmp)
         })
     }
 
@@ -463,16 +494,7 @@ impl Td3Core {
         same_arch(dir, "actor", actor_cfg, a)?;
         same_arch(dir, "critic", critic_cfg, c)?;
         // Everything is read before anything is replaced: a failed load changes nothing.
-        let t = &self.train;
-        let (actor, actor_optim) = load_trained((*self.actor).clone(), t, dir, "actor")?;
-        let target_actor = load_module((*self.target_actor).clone(), dir, "target_actor.bpk")?;
-        let (critic, critic_optim) = load_trained((*self.critic).clone(), t, dir, "critic")?;
-        let target_critic = load_module((*self.target_critic).clone(), dir, "target_critic.bpk")?;
-        self.actor = Slot::new(actor);
-        self.target_actor = Slot::new(target_actor);
-        self.critic = Slot::new(critic);
-        self.target_critic = Slot::new(target_critic);
-        (self.actor_optim, self.critic_optim) = (actor_optim, critic_optim);
+        self.nets = self.nets.load(dir, &self.train)?;
         self.norm = meta.normalizer.clone();
         self.steps = meta.steps;
         // The checkpoint's seed drives the restored noise streams.
@@ -483,10 +505,10 @@ impl Td3Core {
 
     pub(crate) fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.actor)),
-            ("target_actor", param_norm(&*self.target_actor)),
-            ("critic", param_norm(&*self.critic)),
-            ("target_critic", param_norm(&*self.target_critic)),
+            ("actor", param_norm(&*self.nets.actor)),
+            ("target_actor", param_norm(&*self.nets.target_actor)),
+            ("critic", param_norm(&*self.nets.critic)),
+            ("target_critic", param_norm(&*self.nets.target_critic)),
         ]
     }
 }
@@ -528,7 +550,7 @@ impl Td3 {
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.core.critic
+        &self.core.nets.critic
     }
 
     /// One TD3 step where s' is conditioned on `next_goals` (`[B, goal_dim]`) rather than on
@@ -565,9 +587,9 @@ impl Agent for Td3 {
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
         super::export_policy_value(
             &self.core.norm,
-            &self.core.actor.net,
+            &self.core.nets.actor.net,
             self.core.dims.act_dim,
-            &self.core.critic,
+            &self.core.nets.critic,
         )
     }
 

@@ -17,7 +17,11 @@
 //! - θ'_i ← (1 − τ)θ'_i + τθ_i, φ' ← (1 − τ)φ' + τφ   (τ = 0.005)
 //!
 //! Implementation notes (the networks, update schedule, noise streams and checkpoint layout
-//! are `td3::Td3Core`, shared with online TD3, which differs only in its actor loss):
+//! are online TD3's, `td3::Td3Nets`; TD3 differs only in its actor loss):
+//! - The step is written once, for E members at a time ([`td3_bc_step`]): the agent is its
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it (member e's twin is
+//!   heads 2e and 2e+1 of one 2E-head critic; each member draws its own target-policy noise
+//!   from its (seed, step) stream, as alone).
 //! - Independent work runs on two threads (`rayon::join`): the target y beside the online
 //!   Q forward, π(s) beside the critic step, and the critic's Polyak update beside the actor
 //!   step. burn's autodiff keeps disjoint graphs apart, and many of an update's small
@@ -33,15 +37,29 @@
 //! - The step counter is incremented before the delay test, as in the reference code, so the
 //!   first actor update happens on the second step.
 
-use super::td3::{Td3Core, Td3Hyper};
-use super::{Agent, AgentDims, Batch, CheckpointMeta, Metrics, mse, read_meta};
+use super::batched::MemberBatch;
+use super::batched::member_agent::{
+    StepInputs, impl_member_agent, load_member, member_from_checkpoint, save_member, update_member,
+};
+use super::td3::{Td3Hyper, Td3Nets, td3_actions, td3_networks};
+use super::{
+    Agent, AgentDims, Batch, Metrics, act_rng, branches, check_norm, ensemble_mse_groups, mse,
+    normal_noise, param_norm, read_actions, same_arch, update_rng, upload_act_inputs,
+};
 use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
 use crate::nn::mlp::MlpConfig;
+use crate::nn::mse_members;
 use crate::nn::normalizer::InputNormalizer;
-use burn::tensor::{Device, Tensor};
+use crate::nn::polyak::polyak_update;
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::sync::Mutex;
 
 pub const NAME: &str = "td3_bc";
 
@@ -126,10 +144,140 @@ pub fn td3_bc_actor_loss(q: Tensor<1>, pi: Tensor<2>, actions: Tensor<2>, alpha:
     mse(pi, actions) - q.mean() * lambda
 }
 
+/// One TD3+BC step (the module docs' losses) for every member, member e on `batches[e]` with
+/// the target-policy noise of its (`seeds[e]`, `steps`) stream; every loss a per-member mean,
+/// each network minimising the sum over members. Each metric holds one value per member.
+pub(in crate::agents) fn td3_bc_step(
+    nets: &mut Td3Nets,
+    inputs: &StepInputs<'_, Td3BcConfig>,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let StepInputs {
+        config,
+        seeds,
+        steps,
+        dims,
+        norm,
+        inner,
+    } = *inputs;
+    let e = seeds.len();
+    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let (rows, act_dim) = (batches[0].batch_size, dims.act_dim);
+    let h = config.hyper();
+    let noise: Vec<f32> = seeds
+        .iter()
+        .flat_map(|&seed| {
+            let mut rng = update_rng(seed, steps);
+            normal_noise(
+                &mut rng,
+                rows,
+                act_dim,
+                h.policy_noise as f32,
+                Some(h.noise_clip as f32),
+            )
+        })
+        .collect();
+    let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), inner);
+    // The step being taken is number steps + 1 (the delay test counts it, as the reference).
+    let actor_turn = (steps + 1) % h.policy_freq == 0;
+    let Td3Nets {
+        actor,
+        critic,
+        target_actor,
+        target_critic,
+        actor_optim,
+        critic_optim,
+    } = nets;
+    let b = &b;
+    // The critic step (target y beside the online Q forward), with π(s) for the actor step
+    // alongside.
+    let ((critic_loss, q_mean), pi) = branches(
+        inner,
+        || {
+            let (y, qs) = branches(
+                inner,
+                || {
+                    let next = (target_actor.forward_members(b.next_obs.clone(), b.goals.clone())
+                        + noise)
+                        .clamp(-1.0, 1.0);
+                    let target_q = target_critic
+                        .forward_groups(b.next_obs.clone(), b.goals.clone(), next)
+                        .min_dim(1)
+                        .reshape([e, rows]);
+                    b.rewards.clone() + b.masks.clone() * target_q.mul_scalar(h.discount)
+                },
+                || critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone()),
+            );
+            // Per member: Σ_i mean_B (Q_i − y)² (TD3 sums its twin's losses).
+            let per_member = ensemble_mse_groups(qs.clone(), y);
+            let mut grads = per_member.clone().sum().backward();
+            let g = GradientsParams::from_module(&mut grads, &**critic);
+            drop(grads);
+            critic.replace_with(|m| critic_optim.step(h.critic_lr, m, g));
+            (per_member, qs.mean_dim(2).mean_dim(1).reshape([e]))
+        },
+        || actor_turn.then(|| actor.forward_members(b.obs.clone(), b.goals.clone())),
+    );
+    let mut values = vec![("critic_loss", critic_loss), ("q_mean", q_mean)];
+    if let Some(pi) = pi {
+        let critic = &**critic;
+        let ((), (actor_loss, bc_mse, pi_q_mean)) = branches(
+            inner,
+            || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
+            || {
+                // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each pair
+                // only (the second would be computed and thrown away).
+                let q1 = critic.first_heads_frozen(b.obs.clone(), b.goals.clone(), pi.clone());
+                let lambda = q1
+                    .clone()
+                    .abs()
+                    .mean_dim(1)
+                    .detach()
+                    .recip()
+                    .mul_scalar(config.alpha);
+                let bc = mse_members(pi, b.actions.clone());
+                let q_mean = q1.mean_dim(1).reshape([e]);
+                let loss = bc.clone() - q_mean.clone() * lambda.reshape([e]);
+                let mut grads = loss.clone().sum().backward();
+                let g = GradientsParams::from_module(&mut grads, &**actor);
+                drop(grads);
+                actor.replace_with(|m| actor_optim.step(h.actor_lr, m, g));
+                target_actor.replace_with(|t| polyak_update(t, &**actor, h.tau));
+                (loss, bc, q_mean)
+            },
+        );
+        values.extend([
+            ("actor_loss", actor_loss),
+            ("bc_mse", bc_mse),
+            ("pi_q_mean", pi_q_mean),
+        ]);
+    }
+    Ok(values)
+}
+
+/// TD3's networks for TD3+BC's config.
+fn td3_bc_networks(
+    config: &Td3BcConfig,
+    dims: AgentDims,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> Td3Nets {
+    td3_networks(dims, &config.actor, &config.critic, members, device, rng)
+}
+
 /// The TD3+BC agent.
 pub struct Td3Bc {
     pub(in crate::agents) config: Td3BcConfig,
-    pub(in crate::agents) core: Td3Core,
+    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) norm: InputNormalizer,
+    /// Plain device: batches, targets, acting.
+    pub(in crate::agents) inner: Device,
+    /// Autodiff device the networks train on.
+    pub(in crate::agents) train: Device,
+    pub(in crate::agents) nets: Td3Nets,
+    pub(in crate::agents) steps: u64,
+    pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
 impl Td3Bc {
@@ -140,22 +288,29 @@ impl Td3Bc {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        let core = Td3Core::new(
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let nets = td3_bc_networks(
+            &config,
+            dims,
+            1,
+            &train,
+            &mut SmallRng::seed_from_u64(config.seed),
+        );
+        Ok(Self {
+            act_rng: act_rng(config.seed, 0),
+            nets,
+            config,
             dims,
             norm,
-            &config.actor,
-            &config.critic,
-            config.seed,
-            device,
-        )?;
-        Ok(Self { config, core })
+            inner: device.clone().without_autodiff(),
+            train,
+            steps: 0,
+        })
     }
 
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let meta: CheckpointMeta<Td3BcConfig> = read_meta(dir, NAME, None)?;
-        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
-        agent.load(dir)?;
-        Ok(agent)
+        member_from_checkpoint(dir, device)
     }
 
     pub fn config(&self) -> &Td3BcConfig {
@@ -163,9 +318,18 @@ impl Td3Bc {
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.core.critic
+        &self.nets.critic
     }
 }
+
+impl_member_agent!(
+    Td3Bc,
+    NAME,
+    Td3BcConfig,
+    Td3Nets,
+    td3_bc_networks,
+    td3_bc_step
+);
 
 impl Agent for Td3Bc {
     fn name(&self) -> &'static str {
@@ -173,51 +337,57 @@ impl Agent for Td3Bc {
     }
 
     fn dims(&self) -> AgentDims {
-        self.core.dims
+        self.dims
     }
 
     fn steps(&self) -> u64 {
-        self.core.steps
+        self.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        let (h, alpha) = (self.config.hyper(), self.config.alpha);
-        self.core.update(NAME, &h, batch, None, &|q, pi, actions| {
-            let loss = td3_bc_actor_loss(q, pi.clone(), actions.clone(), alpha);
-            (loss, vec![("bc_mse", mse(pi, actions))])
-        })
+        update_member(self, batch)
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
         super::export_policy_value(
-            &self.core.norm,
-            &self.core.actor.net,
-            self.core.dims.act_dim,
-            &self.core.critic,
+            &self.norm,
+            &self.nets.actor.net,
+            self.dims.act_dim,
+            &self.nets.critic,
         )
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        self.core
-            .act(NAME, self.config.expl_noise, obs, goals, deterministic)
+        let (_, obs, goals) =
+            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        read_actions(td3_actions(
+            &self.nets.actor.valid(),
+            obs,
+            goals,
+            self.dims.act_dim,
+            deterministic,
+            self.config.expl_noise,
+            &self.act_rng,
+        ))
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(NAME, &self.config, dir)
+        save_member(self, dir)
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        self.core.load::<Td3BcConfig>(
-            NAME,
-            dir,
-            |c| (&c.actor, &c.critic),
-            &self.config.actor,
-            &self.config.critic,
-        )?;
-        Ok(())
+        load_member(self, dir, |dir, ours, theirs| {
+            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
+            same_arch(dir, "critic", &ours.critic, &theirs.critic)
+        })
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        self.core.param_norms()
+        vec![
+            ("actor", param_norm(&*self.nets.actor)),
+            ("target_actor", param_norm(&*self.nets.target_actor)),
+            ("critic", param_norm(&*self.nets.critic)),
+            ("target_critic", param_norm(&*self.nets.target_critic)),
+        ]
     }
 }

@@ -84,6 +84,18 @@ impl QEnsemble {
         self.forward_groups_with(obs, goal, act, Params::Train)
     }
 
+    /// Heads per group when the heads are split into `groups` equal groups.
+    fn heads_per_group(&self, groups: usize) -> usize {
+        let heads = self.members() / groups;
+        assert_eq!(
+            heads * groups,
+            self.members(),
+            "QEnsemble: {groups} groups of {}",
+            self.members()
+        );
+        heads
+    }
+
     /// [`QEnsemble::forward_groups`] with trainable or frozen parameters.
     pub fn forward_groups_with(
         &self,
@@ -93,13 +105,7 @@ impl QEnsemble {
         params: Params,
     ) -> Tensor<3> {
         let [g, b, _] = obs.dims();
-        let heads = self.members() / g;
-        assert_eq!(
-            heads * g,
-            self.members(),
-            "QEnsemble: {g} groups of {}",
-            self.members()
-        );
+        let heads = self.heads_per_group(g);
         let x = net_input(obs, goal, Some(act), self.goal_dim);
         let d = x.dims()[2];
         // Each group's rows feed each of its heads: [G, B, d] → [G·heads, B, d].
@@ -122,13 +128,7 @@ impl QEnsemble {
         act: Tensor<3>,
     ) -> Tensor<2> {
         let [g, b, _] = obs.dims();
-        let heads = self.members() / g;
-        assert_eq!(
-            heads * g,
-            self.members(),
-            "QEnsemble: {g} groups of {}",
-            self.members()
-        );
+        let heads = self.heads_per_group(g);
         let x = net_input(obs, goal, Some(act), self.goal_dim);
         self.net
             .forward_with(x, Members::FirstOf(heads), Params::Frozen)

@@ -15,25 +15,20 @@
 //! large-matrix speed here), and most of an update's cost is per-op overhead — launches,
 //! autodiff nodes, optimizer passes — that E members share.
 //!
-//! IQL, BC, AWR, CQL and BCQ write their update once, for E members, and share one batched
-//! form ([`member_agent::Batched`]); TD3+BC, whose single agent shares TD3's step, has its
-//! own ([`td3_bc`]).
+//! Every offline agent with a batched form (IQL, TD3+BC, BC, AWR, CQL, BCQ) writes its update
+//! once, for E members, and they share one batched form ([`member_agent::Batched`]).
 //!
 //! Members must differ only in their seed (per-member learning rates would need per-member
 //! optimizer settings); [`build`] says so otherwise.
 
 pub mod member_agent;
-pub mod td3_bc;
 
 use super::registry::parse;
-use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot};
-use super::{awr, bc, bcq, cql, iql};
+use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics};
+use super::{awr, bc, bcq, cql, iql, td3_bc};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::nn::adam::Adam;
-use crate::nn::members::member;
 use crate::nn::normalizer::InputNormalizer;
-use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use member_agent::Batched;
 use std::path::{Path, PathBuf};
@@ -133,29 +128,6 @@ impl<S: Stacked> BatchedAgent for S {
         Ok(Box::new(self.member_agent(e)?))
     }
 }
-
-/// `Stacked::single` and `Stacked::single_from_checkpoint` for a single agent type with the
-/// usual `new(config, dims, norm, device)` and `from_checkpoint(dir, device)`.
-macro_rules! single_ctors {
-    ($single:ty, $config:ty) => {
-        fn single(
-            config: $config,
-            dims: $crate::agents::AgentDims,
-            norm: $crate::nn::normalizer::InputNormalizer,
-            device: &burn::tensor::Device,
-        ) -> $crate::error::Result<$single> {
-            <$single>::new(config, dims, norm, device)
-        }
-
-        fn single_from_checkpoint(
-            dir: &std::path::Path,
-            device: &burn::tensor::Device,
-        ) -> $crate::error::Result<$single> {
-            <$single>::from_checkpoint(dir, device)
-        }
-    };
-}
-pub(crate) use single_ctors;
 
 /// A config with a `seed`: what batched members may differ in.
 pub trait Seeded: Clone + PartialEq {
@@ -281,25 +253,6 @@ impl<C: Seeded> Core<C> {
     pub fn member_config(&self, e: usize) -> C {
         self.config.with_seed(self.seeds[e])
     }
-
-    /// Member `e` of a `stacked` network, and its optimizer moments, into a single agent's
-    /// network and optimizer (whose shapes the single network gives).
-    pub(crate) fn take<M: Module>(
-        &self,
-        e: usize,
-        stacked: (&M, &Adam),
-        single: (&mut Slot<M>, &mut Adam),
-    ) {
-        let n = self.members();
-        let net = member(stacked.0, (**single.0).clone(), e, n);
-        *single.1 = stacked.1.member(stacked.0, &net, e, n, &self.train);
-        *single.0 = Slot::new(net);
-    }
-
-    /// Member `e` of a stacked target network (no optimizer) into a single agent's.
-    pub(crate) fn take_target<M: Module>(&self, e: usize, stacked: &M, single: &mut Slot<M>) {
-        *single = Slot::new(member(stacked, (**single).clone(), e, self.members()));
-    }
 }
 
 fn build_as<S: Stacked>(
@@ -334,7 +287,7 @@ pub fn build(
 ) -> Result<Box<dyn BatchedAgent>> {
     match kind {
         iql::NAME => build_as::<Batched<iql::Iql>>(configs, dims, norm, device),
-        td3_bc::NAME => build_as::<td3_bc::BatchedTd3Bc>(configs, dims, norm, device),
+        td3_bc::NAME => build_as::<Batched<td3_bc::Td3Bc>>(configs, dims, norm, device),
         bc::NAME => build_as::<Batched<bc::Bc>>(configs, dims, norm, device),
         awr::NAME => build_as::<Batched<awr::Awr>>(configs, dims, norm, device),
         cql::NAME => build_as::<Batched<cql::Cql>>(configs, dims, norm, device),
@@ -347,7 +300,7 @@ pub fn build(
 pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     match kind {
         iql::NAME => load_as::<Batched<iql::Iql>>(dirs, device),
-        td3_bc::NAME => load_as::<td3_bc::BatchedTd3Bc>(dirs, device),
+        td3_bc::NAME => load_as::<Batched<td3_bc::Td3Bc>>(dirs, device),
         bc::NAME => load_as::<Batched<bc::Bc>>(dirs, device),
         awr::NAME => load_as::<Batched<awr::Awr>>(dirs, device),
         cql::NAME => load_as::<Batched<cql::Cql>>(dirs, device),
@@ -436,22 +389,6 @@ impl MemberBatch {
             goals,
         })
     }
-}
-
-/// One reference per member, e.g. to each member's critic for [`crate::nn::members::stack`].
-pub(crate) fn refs<'a, T, M: ?Sized>(items: &'a [T], pick: impl Fn(&'a T) -> &'a M) -> Vec<&'a M> {
-    items.iter().map(pick).collect()
-}
-
-/// The members' optimizers of one network stacked for the `stacked` network
-/// ([`Adam::stack`]); `pick` gives each member's optimizer and network.
-pub(crate) fn stack_adam<'a, T, M: burn::module::Module + 'a>(
-    items: &'a [T],
-    pick: impl Fn(&'a T) -> (&'a Adam, &'a M),
-    stacked: &M,
-    device: &Device,
-) -> Adam {
-    Adam::stack(&items.iter().map(pick).collect::<Vec<_>>(), stacked, device)
 }
 
 /// Errors unless `e` is a member index.
