@@ -8,7 +8,7 @@
 //! as a standalone agent with its own weights, moments and acting stream
 //! ([`MemberNets::member_into`]).
 
-use super::{Core, MemberView, Seeded, Stacked, split_metrics};
+use super::{BatchedAgent, Core, MemberView, Seeded, member_index, split_metrics};
 use crate::agents::{
     Agent, AgentDims, Batch, CheckpointMeta, Metrics, read_meta, write_checkpoint, write_meta,
 };
@@ -373,25 +373,9 @@ pub(in crate::agents) struct Batched<A: MemberAgent> {
     nets: A::Nets,
 }
 
-impl<A: MemberAgent> Stacked for Batched<A> {
-    const NAME: &'static str = A::NAME;
-    type Single = A;
-    type Config = A::Config;
-
-    fn single(
-        config: A::Config,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<A> {
-        A::build(config, dims, norm, device)
-    }
-
-    fn single_from_checkpoint(dir: &Path, device: &Device) -> Result<A> {
-        A::build_from_checkpoint(dir, device)
-    }
-
-    fn stack(members: Vec<A>) -> Result<Self> {
+impl<A: MemberAgent> Batched<A> {
+    /// Errors unless the members differ only in their seed ([`Core::new`]).
+    pub(in crate::agents) fn stack(members: Vec<A>) -> Result<Self> {
         let core = Core::new(A::NAME, &members, A::view)?;
         let template = A::networks(
             &core.config,
@@ -404,23 +388,38 @@ impl<A: MemberAgent> Stacked for Batched<A> {
         let nets = A::Nets::stack(template, &parts, &core.train);
         Ok(Self { core, nets })
     }
+}
 
-    fn core(&self) -> &Core<A::Config> {
-        &self.core
+impl<A: MemberAgent> BatchedAgent for Batched<A> {
+    fn name(&self) -> &'static str {
+        A::NAME
     }
 
-    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
+    fn members(&self) -> usize {
+        self.core.members()
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.core.dims
+    }
+
+    fn steps(&self) -> u64 {
+        self.core.steps
+    }
+
+    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
         let values = A::step(&mut self.nets, &self.core.inputs(), batches)?;
         self.core.steps += 1;
         Ok(split_metrics(self.core.members(), values))
     }
 
-    fn member_agent(&self, e: usize) -> Result<A> {
+    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
         let c = &self.core;
+        member_index(A::NAME, e, c.members())?;
         let mut agent = A::build(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
         self.nets
             .member_into(e, c.members(), agent.split().0, &c.train);
         agent.restart_at(c.steps);
-        Ok(agent)
+        Ok(Box::new(agent))
     }
 }

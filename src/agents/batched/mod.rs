@@ -30,8 +30,8 @@ use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::{Device, Tensor, TensorData};
-use member_agent::Batched;
-use std::path::{Path, PathBuf};
+use member_agent::{Batched, MemberAgent};
+use std::path::PathBuf;
 
 /// Agent kinds with a batched form.
 pub const KINDS: &[&str] = &[
@@ -77,55 +77,6 @@ fn unsupported(kind: &str) -> Error {
         fix: "train that agent's seeds as separate runs (one `subgoal train` per seed), or \
               use a sweep"
             .into(),
-    }
-}
-
-/// A batched agent built by stacking single agents of one kind; every such agent is a
-/// [`BatchedAgent`] through the blanket impl below.
-pub trait Stacked: Send + Sized + 'static {
-    const NAME: &'static str;
-    type Single: Agent + 'static;
-    type Config: Seeded + serde::de::DeserializeOwned;
-    fn single(
-        config: Self::Config,
-        dims: AgentDims,
-        norm: InputNormalizer,
-        device: &Device,
-    ) -> Result<Self::Single>;
-    fn single_from_checkpoint(dir: &Path, device: &Device) -> Result<Self::Single>;
-    /// Errors unless the members differ only in their seed ([`Core::new`]).
-    fn stack(members: Vec<Self::Single>) -> Result<Self>;
-    fn core(&self) -> &Core<Self::Config>;
-    /// [`BatchedAgent::update`].
-    fn step(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>>;
-    /// Member `e` (checked) as a standalone agent.
-    fn member_agent(&self, e: usize) -> Result<Self::Single>;
-}
-
-impl<S: Stacked> BatchedAgent for S {
-    fn name(&self) -> &'static str {
-        S::NAME
-    }
-
-    fn members(&self) -> usize {
-        self.core().seeds.len()
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.core().dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.core().steps
-    }
-
-    fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>> {
-        self.step(batches)
-    }
-
-    fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
-        member_index(S::NAME, e, self.members())?;
-        Ok(Box::new(self.member_agent(e)?))
     }
 }
 
@@ -255,7 +206,7 @@ impl<C: Seeded> Core<C> {
     }
 }
 
-fn build_as<S: Stacked>(
+fn build_as<A: MemberAgent>(
     configs: &[toml::Value],
     dims: AgentDims,
     norm: InputNormalizer,
@@ -263,17 +214,17 @@ fn build_as<S: Stacked>(
 ) -> Result<Box<dyn BatchedAgent>> {
     let members = configs
         .iter()
-        .map(|t| S::single(parse(t.clone())?, dims, norm.clone(), device))
+        .map(|t| A::build(parse(t.clone())?, dims, norm.clone(), device))
         .collect::<Result<Vec<_>>>()?;
-    Ok(Box::new(S::stack(members)?))
+    Ok(Box::new(Batched::stack(members)?))
 }
 
-fn load_as<S: Stacked>(dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
+fn load_as<A: MemberAgent>(dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     let members = dirs
         .iter()
-        .map(|d| S::single_from_checkpoint(d, device))
+        .map(|d| A::build_from_checkpoint(d, device))
         .collect::<Result<Vec<_>>>()?;
-    Ok(Box::new(S::stack(members)?))
+    Ok(Box::new(Batched::stack(members)?))
 }
 
 /// E members of `kind` with the agent configs `configs` (one table per member, equal except
@@ -286,12 +237,12 @@ pub fn build(
     device: &Device,
 ) -> Result<Box<dyn BatchedAgent>> {
     match kind {
-        iql::NAME => build_as::<Batched<iql::Iql>>(configs, dims, norm, device),
-        td3_bc::NAME => build_as::<Batched<td3_bc::Td3Bc>>(configs, dims, norm, device),
-        bc::NAME => build_as::<Batched<bc::Bc>>(configs, dims, norm, device),
-        awr::NAME => build_as::<Batched<awr::Awr>>(configs, dims, norm, device),
-        cql::NAME => build_as::<Batched<cql::Cql>>(configs, dims, norm, device),
-        bcq::NAME => build_as::<Batched<bcq::Bcq>>(configs, dims, norm, device),
+        iql::NAME => build_as::<iql::Iql>(configs, dims, norm, device),
+        td3_bc::NAME => build_as::<td3_bc::Td3Bc>(configs, dims, norm, device),
+        bc::NAME => build_as::<bc::Bc>(configs, dims, norm, device),
+        awr::NAME => build_as::<awr::Awr>(configs, dims, norm, device),
+        cql::NAME => build_as::<cql::Cql>(configs, dims, norm, device),
+        bcq::NAME => build_as::<bcq::Bcq>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
 }
@@ -299,12 +250,12 @@ pub fn build(
 /// E members loaded from their checkpoint folders (a resumed batched run).
 pub fn load(kind: &str, dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     match kind {
-        iql::NAME => load_as::<Batched<iql::Iql>>(dirs, device),
-        td3_bc::NAME => load_as::<Batched<td3_bc::Td3Bc>>(dirs, device),
-        bc::NAME => load_as::<Batched<bc::Bc>>(dirs, device),
-        awr::NAME => load_as::<Batched<awr::Awr>>(dirs, device),
-        cql::NAME => load_as::<Batched<cql::Cql>>(dirs, device),
-        bcq::NAME => load_as::<Batched<bcq::Bcq>>(dirs, device),
+        iql::NAME => load_as::<iql::Iql>(dirs, device),
+        td3_bc::NAME => load_as::<td3_bc::Td3Bc>(dirs, device),
+        bc::NAME => load_as::<bc::Bc>(dirs, device),
+        awr::NAME => load_as::<awr::Awr>(dirs, device),
+        cql::NAME => load_as::<cql::Cql>(dirs, device),
+        bcq::NAME => load_as::<bcq::Bcq>(dirs, device),
         _ => Err(unsupported(kind)),
     }
 }
