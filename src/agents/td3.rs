@@ -203,13 +203,6 @@ pub fn td3_actor_loss(q: Tensor<1>) -> Tensor<1> {
     q.mean().neg()
 }
 
-/// An actor loss for [`Td3Core::update`]: (Q_1(s, π(s)) `[B]`, π(s), dataset actions) → the
-/// loss and any extra metrics it reports (pushed after `actor_loss`).
-pub(crate) type ActorLoss<'a> = &'a (
-        dyn Fn(Tensor<1>, Tensor<2>, Tensor<2>) -> (Tensor<1>, Vec<(&'static str, Tensor<1>)>)
-            + Sync
-    );
-
 /// TD3's machinery: actor, twin critic, their targets and optimizers, the step counter and the
 /// seeded noise streams. TD3 (and so HIRO's levels) is this plus a config and an actor loss.
 pub(crate) struct Td3Core {
@@ -323,8 +316,8 @@ impl Td3Core {
         })
     }
 
-    /// One TD3 step: the critic on every call, `actor_loss` and the targets every
-    /// `policy_freq` calls. `next_goals` (`[B, goal_dim]`, raw) condition s' when given, else
+    /// One TD3 step: the critic on every call, the actor ([`td3_actor_loss`]) and the targets
+    /// every `policy_freq` calls. `next_goals` (`[B, goal_dim]`, raw) condition s' when given, else
     /// the batch's goals do.
     pub(crate) fn update(
         &mut self,
@@ -332,7 +325,6 @@ impl Td3Core {
         h: &Td3Hyper,
         batch: &Batch,
         next_goals: Option<&[f32]>,
-        actor_loss: ActorLoss<'_>,
     ) -> Result<Metrics> {
         batch.check(name, self.dims)?;
         let (rows, act_dim, goal_dim) = (batch.batch_size, self.dims.act_dim, self.dims.goal_dim);
@@ -421,24 +413,21 @@ impl Td3Core {
         // critic's target runs beside the actor step).
         if let Some(pi) = pi {
             let critic = &**critic;
-            let ((), (loss, extra, pi_q_mean)) = branches(
+            let ((), (loss, pi_q_mean)) = branches(
                 &self.inner,
                 || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
                 || {
-                    let q = critic.head_frozen(0, b.obs.clone(), b.goals.clone(), pi.clone());
-                    let (loss, extra) = actor_loss(q.clone(), pi, b.actions.clone());
+                    let q = critic.head_frozen(0, b.obs.clone(), b.goals.clone(), pi);
+                    let loss = td3_actor_loss(q.clone());
                     let mut grads = loss.backward();
                     let g = GradientsParams::from_module(&mut grads, &**actor);
                     drop(grads);
                     actor.replace_with(|m| actor_optim.step(h.actor_lr, m, g));
                     target_actor.replace_with(|t| polyak_update(t, &**actor, h.tau));
-                    (loss, extra, q.mean())
+                    (loss, q.mean())
                 },
             );
             m.push("actor_loss", loss);
-            for (name, v) in extra {
-                m.push(name, v);
-            }
             m.push("pi_q_mean", pi_q_mean);
         }
         Ok(m)
@@ -557,10 +546,7 @@ impl Td3 {
     /// the batch's goals: HIRO's low level, whose goal moves with the state.
     pub fn update_with_next_goals(&mut self, batch: &Batch, next_goals: &[f32]) -> Result<Metrics> {
         let h = self.config.hyper();
-        self.core
-            .update(NAME, &h, batch, Some(next_goals), &|q, _, _| {
-                (td3_actor_loss(q), Vec::new())
-            })
+        self.core.update(NAME, &h, batch, Some(next_goals))
     }
 }
 
@@ -579,9 +565,7 @@ impl Agent for Td3 {
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         let h = self.config.hyper();
-        self.core.update(NAME, &h, batch, None, &|q, _, _| {
-            (td3_actor_loss(q), Vec::new())
-        })
+        self.core.update(NAME, &h, batch, None)
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
