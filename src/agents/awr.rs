@@ -39,12 +39,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
-    update_member,
+    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
+    save_member, update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot, act_rng, check_norm, gaussian_actions,
-    param_norm, read_actions, same_arch, upload_act_inputs,
+    Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot, gaussian_actions, param_norm,
+    read_actions, same_arch,
 };
 use crate::data::Dataset;
 use crate::error::{Error, Result};
@@ -56,11 +56,9 @@ use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "awr";
 
@@ -343,14 +341,7 @@ pub(in crate::agents) fn awr_step(
 
 /// The AWR agent.
 pub struct Awr {
-    pub(in crate::agents) config: AwrConfig,
-    pub(in crate::agents) dims: AgentDims,
-    pub(in crate::agents) norm: InputNormalizer,
-    pub(in crate::agents) inner: Device,
-    pub(in crate::agents) train: Device,
-    pub(in crate::agents) nets: AwrNets,
-    pub(in crate::agents) steps: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) state: MemberState<AwrConfig, AwrNets>,
 }
 
 impl Awr {
@@ -361,24 +352,8 @@ impl Awr {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let nets = awr_networks(
-            &config,
-            dims,
-            1,
-            &train,
-            &mut SmallRng::seed_from_u64(config.seed),
-        );
         Ok(Self {
-            act_rng: act_rng(config.seed, 0),
-            nets,
-            config,
-            dims,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            steps: 0,
+            state: MemberState::new(config, dims, norm, device, awr_networks)?,
         })
     }
 
@@ -387,19 +362,18 @@ impl Awr {
     }
 
     pub fn config(&self) -> &AwrConfig {
-        &self.config
+        &self.state.config
     }
 
     pub fn value(&self) -> &ValueNet {
-        &self.nets.value
+        &self.state.nets.value
     }
 
     /// V(s, g) for `obs` `[B, obs_dim]` (raw, normalised here), e.g. to refresh
     /// [`bootstrapped_returns`] on a dataset.
     pub fn values(&self, obs: &[f32], goals: Option<&[f32]>) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let v = self.nets.value.valid().forward(obs, goals);
+        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+        let v = self.state.nets.value.valid().forward(obs, goals);
         v.try_into_vec_as::<f32>().map_err(|e| Error::Readback {
             what: "values",
             message: format!("{e:?}"),
@@ -416,7 +390,7 @@ impl Awr {
         for e in ds.episodes() {
             ends[e.last()] = true;
         }
-        let (gamma, w) = (self.config.discount, self.config.bootstrap_w);
+        let (gamma, w) = (self.state.config.discount, self.state.config.bootstrap_w);
         if w == 0.0 {
             return Ok(DatasetReturns {
                 per_row: discounted_returns(ds.rewards(), &ends, gamma)?,
@@ -449,7 +423,7 @@ impl Awr {
                 gamma,
                 w,
             )?,
-            refresh_every: Some(self.config.returns_refresh_every),
+            refresh_every: Some(self.state.config.returns_refresh_every),
         })
     }
 
@@ -469,11 +443,11 @@ impl Agent for Awr {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.state.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.state.steps
     }
 
     /// One step on the batch's returns, or else the one-step target R = r + γ·m·V(s') (see
@@ -483,16 +457,15 @@ impl Agent for Awr {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let actor = self.nets.actor.valid();
+        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+        let actor = self.state.nets.actor.valid();
         read_actions(gaussian_actions(
             &actor,
             obs,
             goals,
-            self.dims.act_dim,
+            self.state.dims.act_dim,
             deterministic,
-            &self.act_rng,
+            &self.state.act_rng,
         ))
     }
 
@@ -511,13 +484,13 @@ impl Agent for Awr {
     /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled
     /// goals change the rewards, so per-row returns would not apply).
     fn dataset_returns(&self, ds: &Dataset) -> Option<Result<DatasetReturns>> {
-        (self.dims.goal_dim == 0).then(|| self.returns_over(ds))
+        (self.state.dims.goal_dim == 0).then(|| self.returns_over(ds))
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.nets.actor)),
-            ("value", param_norm(&*self.nets.value)),
+            ("actor", param_norm(&*self.state.nets.actor)),
+            ("value", param_norm(&*self.state.nets.value)),
         ]
     }
 }

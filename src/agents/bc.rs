@@ -12,12 +12,11 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
-    update_member,
+    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
+    save_member, update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, check_norm, gaussian_actions, param_norm,
-    read_actions, same_arch, upload_act_inputs,
+    Agent, AgentDims, Batch, Metrics, Slot, gaussian_actions, param_norm, read_actions, same_arch,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -28,11 +27,9 @@ use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squ
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "bc";
 
@@ -192,15 +189,7 @@ fn bc_policy(
 }
 
 pub struct Bc {
-    pub(in crate::agents) config: BcConfig,
-    pub(in crate::agents) dims: AgentDims,
-    pub(in crate::agents) norm: InputNormalizer,
-    pub(in crate::agents) inner: Device,
-    /// Autodiff device the networks train on.
-    pub(in crate::agents) train: Device,
-    pub(in crate::agents) nets: BcNets,
-    pub(in crate::agents) steps: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) state: MemberState<BcConfig, BcNets>,
 }
 
 impl Bc {
@@ -211,24 +200,8 @@ impl Bc {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let nets = bc_nets(
-            &config,
-            dims,
-            1,
-            &train,
-            &mut SmallRng::seed_from_u64(config.seed),
-        );
         Ok(Self {
-            act_rng: act_rng(config.seed, 0),
-            config,
-            dims,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            nets,
-            steps: 0,
+            state: MemberState::new(config, dims, norm, device, bc_nets)?,
         })
     }
 
@@ -237,7 +210,7 @@ impl Bc {
     }
 
     pub fn config(&self) -> &BcConfig {
-        &self.config
+        &self.state.config
     }
 }
 
@@ -249,11 +222,11 @@ impl Agent for Bc {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.state.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.state.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
@@ -261,18 +234,17 @@ impl Agent for Bc {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let policy = self.nets.policy.valid();
+        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+        let policy = self.state.nets.policy.valid();
         let actions = match (&policy, deterministic) {
             (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
             (BcPolicy::Gaussian(p), _) => gaussian_actions(
                 p,
                 obs,
                 goals,
-                self.dims.act_dim,
+                self.state.dims.act_dim,
                 deterministic,
-                &self.act_rng,
+                &self.state.act_rng,
             ),
         };
         read_actions(actions)
@@ -291,6 +263,6 @@ impl Agent for Bc {
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![("policy", param_norm(&*self.nets.policy))]
+        vec![("policy", param_norm(&*self.state.nets.policy))]
     }
 }

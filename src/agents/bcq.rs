@@ -33,12 +33,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
-    update_member,
+    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
+    save_member, update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, check_norm, ensemble_mse_groups, normal_noise,
-    param_norm, read_actions, same_arch, update_rng, upload_act_inputs,
+    Agent, AgentDims, Batch, Metrics, Slot, ensemble_mse_groups, normal_noise, param_norm,
+    read_actions, same_arch, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -56,7 +56,6 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "bcq";
 
@@ -475,15 +474,9 @@ pub(in crate::agents) fn bcq_step(
 
 /// The BCQ agent.
 pub struct Bcq {
-    pub(in crate::agents) config: BcqConfig,
-    pub(in crate::agents) dims: AgentDims,
+    pub(in crate::agents) state: MemberState<BcqConfig, BcqNets>,
+    /// The VAE's latent width.
     pub(in crate::agents) latent_dim: usize,
-    pub(in crate::agents) norm: InputNormalizer,
-    pub(in crate::agents) inner: Device,
-    pub(in crate::agents) train: Device,
-    pub(in crate::agents) nets: BcqNets,
-    pub(in crate::agents) steps: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
 }
 
 const FIXED_STREAM: u64 = 0x2545_f491_4f6c_dd1d;
@@ -496,26 +489,10 @@ impl Bcq {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let nets = bcq_networks(
-            &config,
-            dims,
-            1,
-            &train,
-            &mut SmallRng::seed_from_u64(config.seed),
-        );
         let latent_dim = latent_dim(&config, dims);
         Ok(Self {
-            act_rng: act_rng(config.seed, 0),
-            nets,
-            config,
-            dims,
+            state: MemberState::new(config, dims, norm, device, bcq_networks)?,
             latent_dim,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            steps: 0,
         })
     }
 
@@ -524,15 +501,15 @@ impl Bcq {
     }
 
     pub fn config(&self) -> &BcqConfig {
-        &self.config
+        &self.state.config
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.nets.critic
+        &self.state.nets.critic
     }
 
     pub fn vae(&self) -> &ConditionalVae {
-        &self.nets.vae
+        &self.state.nets.vae
     }
 }
 
@@ -544,11 +521,11 @@ impl Agent for Bcq {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.state.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.state.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
@@ -556,9 +533,12 @@ impl Agent for Bcq {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (rows, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let (n, l, a) = (self.config.act_samples, self.latent_dim, self.dims.act_dim);
+        let (rows, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+        let (n, l, a) = (
+            self.state.config.act_samples,
+            self.latent_dim,
+            self.state.dims.act_dim,
+        );
         // Row-major [rows, n, latent]: a row's latents do not depend on the batch size.
         let z = if deterministic {
             normal_noise(
@@ -569,23 +549,24 @@ impl Agent for Bcq {
                 Some(0.5),
             )
         } else {
-            let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+            let mut rng = self.state.act_rng.lock().unwrap_or_else(|e| e.into_inner());
             normal_noise(&mut *rng, rows * n, l, 1.0, Some(0.5))
         };
         let obs_n = repeat_rows(obs, n);
         let goals_n = goals.map(|g| repeat_rows(g, n));
-        let sampled = self.nets.vae.valid().decode(
+        let sampled = self.state.nets.vae.valid().decode(
             obs_n.clone(),
             goals_n.clone(),
-            tensor2(&z, rows * n, l, &self.inner),
+            tensor2(&z, rows * n, l, &self.state.inner),
         );
-        let candidates = self.nets.actor.valid().forward(
+        let candidates = self.state.nets.actor.valid().forward(
             obs_n.clone(),
             goals_n.clone(),
             sampled,
-            self.config.phi,
+            self.state.config.phi,
         );
         let q1 = self
+            .state
             .nets
             .critic
             .valid()
@@ -617,11 +598,11 @@ impl Agent for Bcq {
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.nets.actor)),
-            ("target_actor", param_norm(&*self.nets.target_actor)),
-            ("critic", param_norm(&*self.nets.critic)),
-            ("target_critic", param_norm(&*self.nets.target_critic)),
-            ("vae", param_norm(&*self.nets.vae)),
+            ("actor", param_norm(&*self.state.nets.actor)),
+            ("target_actor", param_norm(&*self.state.nets.target_actor)),
+            ("critic", param_norm(&*self.state.nets.critic)),
+            ("target_critic", param_norm(&*self.state.nets.target_critic)),
+            ("vae", param_norm(&*self.state.nets.vae)),
         ]
     }
 }

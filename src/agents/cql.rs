@@ -41,13 +41,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
-    update_member,
+    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
+    save_member, update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, check_norm, ensemble_mse_groups,
-    gaussian_actions, normal_noise, param_norm, read_actions, same_arch, update_rng,
-    upload_act_inputs,
+    Agent, AgentDims, Batch, Metrics, Slot, ensemble_mse_groups, gaussian_actions, normal_noise,
+    param_norm, read_actions, same_arch, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -59,11 +58,10 @@ use crate::nn::polyak::{polyak_update, target_copy};
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
 use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "cql";
 
@@ -564,14 +562,7 @@ pub(in crate::agents) fn cql_step(
 
 /// The CQL agent.
 pub struct Cql {
-    pub(in crate::agents) config: CqlConfig,
-    pub(in crate::agents) dims: AgentDims,
-    pub(in crate::agents) norm: InputNormalizer,
-    pub(in crate::agents) inner: Device,
-    pub(in crate::agents) train: Device,
-    pub(in crate::agents) nets: CqlNets,
-    pub(in crate::agents) steps: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) state: MemberState<CqlConfig, CqlNets>,
 }
 
 /// The actor and the twin critics (2·`members` heads: member e's are 2e and 2e + 1) for
@@ -628,24 +619,8 @@ impl Cql {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let nets = cql_networks(
-            &config,
-            dims,
-            1,
-            &train,
-            &mut SmallRng::seed_from_u64(config.seed),
-        );
         Ok(Self {
-            act_rng: act_rng(config.seed, 0),
-            nets,
-            config,
-            dims,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            steps: 0,
+            state: MemberState::new(config, dims, norm, device, cql_networks)?,
         })
     }
 
@@ -654,11 +629,11 @@ impl Cql {
     }
 
     pub fn config(&self) -> &CqlConfig {
-        &self.config
+        &self.state.config
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.nets.critic
+        &self.state.nets.critic
     }
 }
 
@@ -670,11 +645,11 @@ impl Agent for Cql {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.state.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.state.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
@@ -683,24 +658,23 @@ impl Agent for Cql {
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
         super::export_policy_value(
-            &self.norm,
-            &self.nets.actor.net,
-            self.dims.act_dim,
-            &self.nets.critic,
+            &self.state.norm,
+            &self.state.nets.actor.net,
+            self.state.dims.act_dim,
+            &self.state.nets.critic,
         )
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let actor = self.nets.actor.valid();
+        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+        let actor = self.state.nets.actor.valid();
         read_actions(gaussian_actions(
             &actor,
             obs,
             goals,
-            self.dims.act_dim,
+            self.state.dims.act_dim,
             deterministic,
-            &self.act_rng,
+            &self.state.act_rng,
         ))
     }
 
@@ -720,15 +694,18 @@ impl Agent for Cql {
     /// log α' only with `lagrange`.
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         let mut v = vec![
-            ("actor", param_norm(&*self.nets.actor)),
-            ("critic", param_norm(&*self.nets.critic)),
-            ("target_critic", param_norm(&*self.nets.target_critic)),
+            ("actor", param_norm(&*self.state.nets.actor)),
+            ("critic", param_norm(&*self.state.nets.critic)),
+            ("target_critic", param_norm(&*self.state.nets.target_critic)),
         ];
-        if self.config.automatic_entropy_tuning {
-            v.push(("log_alpha", param_norm(&*self.nets.log_alpha)));
+        if self.state.config.automatic_entropy_tuning {
+            v.push(("log_alpha", param_norm(&*self.state.nets.log_alpha)));
         }
-        if self.config.lagrange {
-            v.push(("log_alpha_prime", param_norm(&*self.nets.log_alpha_prime)));
+        if self.state.config.lagrange {
+            v.push((
+                "log_alpha_prime",
+                param_norm(&*self.state.nets.log_alpha_prime),
+            ));
         }
         v
     }

@@ -33,12 +33,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets, save_member,
-    update_member,
+    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
+    save_member, update_member,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, act_rng, branches, check_norm, cosine_lr,
-    ensemble_mse_groups, gaussian_actions, param_norm, read_actions, same_arch, upload_act_inputs,
+    Agent, AgentDims, Batch, Metrics, Slot, branches, cosine_lr, ensemble_mse_groups,
+    gaussian_actions, param_norm, read_actions, same_arch,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -50,11 +50,9 @@ use crate::nn::polyak::{polyak_update, target_copy};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "iql";
 
@@ -245,19 +243,10 @@ impl IqlActor {
 
 /// The IQL agent.
 ///
-/// The fields are open to `agents::batched`, which stacks E of these into one batched model
+/// Its state is open to `agents::batched`, which stacks E of these into one batched model
 /// and takes members back out.
 pub struct Iql {
-    pub(in crate::agents) config: IqlConfig,
-    pub(in crate::agents) dims: AgentDims,
-    pub(in crate::agents) norm: InputNormalizer,
-    /// Plain device: batches, targets, acting.
-    pub(in crate::agents) inner: Device,
-    /// Autodiff device the networks train on.
-    pub(in crate::agents) train: Device,
-    pub(in crate::agents) nets: IqlNets,
-    pub(in crate::agents) steps: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) state: MemberState<IqlConfig, IqlNets>,
 }
 
 member_nets! {
@@ -432,19 +421,8 @@ impl Iql {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(config.seed);
-        let nets = iql_networks(&config, dims, 1, &train, &mut rng);
         Ok(Self {
-            act_rng: act_rng(config.seed, 0),
-            config,
-            dims,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            nets,
-            steps: 0,
+            state: MemberState::new(config, dims, norm, device, iql_networks)?,
         })
     }
 
@@ -454,17 +432,17 @@ impl Iql {
     }
 
     pub fn config(&self) -> &IqlConfig {
-        &self.config
+        &self.state.config
     }
 
     /// The critic (for planners that score with Q, and for tests).
     pub fn critic(&self) -> &QEnsemble {
-        &self.nets.critic
+        &self.state.nets.critic
     }
 
     /// V(s, g), e.g. for HiGOC's subgoal scoring.
     pub fn value(&self) -> &ValueNet {
-        &self.nets.value
+        &self.state.nets.value
     }
 }
 
@@ -476,11 +454,11 @@ impl Agent for Iql {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.state.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.state.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
@@ -488,10 +466,10 @@ impl Agent for Iql {
     }
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        let (mean, std) = super::obs_goal_affine(&self.norm);
+        let (mean, std) = super::obs_goal_affine(&self.state.norm);
         Ok(crate::planner::ValueModel::State(
             crate::planner::export::export_mlp(
-                &self.nets.value.net,
+                &self.state.nets.value.net,
                 0,
                 Some(crate::planner::export::InputAffine {
                     mean: &mean,
@@ -503,18 +481,17 @@ impl Agent for Iql {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
-        let actor = self.nets.actor.valid();
+        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+        let actor = self.state.nets.actor.valid();
         let actions = match (&actor, deterministic) {
             (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
             (IqlActor::Gaussian(p), _) => gaussian_actions(
                 p,
                 obs,
                 goals,
-                self.dims.act_dim,
+                self.state.dims.act_dim,
                 deterministic,
-                &self.act_rng,
+                &self.state.act_rng,
             ),
         };
         read_actions(actions)
@@ -541,10 +518,10 @@ impl Agent for Iql {
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.nets.actor)),
-            ("critic", param_norm(&*self.nets.critic)),
-            ("target_critic", param_norm(&*self.nets.target_critic)),
-            ("value", param_norm(&*self.nets.value)),
+            ("actor", param_norm(&*self.state.nets.actor)),
+            ("critic", param_norm(&*self.state.nets.critic)),
+            ("target_critic", param_norm(&*self.state.nets.target_critic)),
+            ("value", param_norm(&*self.state.nets.value)),
         ]
     }
 }

@@ -39,12 +39,13 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    StepInputs, impl_member_agent, load_member, member_from_checkpoint, save_member, update_member,
+    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, save_member,
+    update_member,
 };
 use super::td3::{Td3Hyper, Td3Nets, td3_actions, td3_networks};
 use super::{
-    Agent, AgentDims, Batch, Metrics, act_rng, branches, check_norm, ensemble_mse_groups, mse,
-    normal_noise, param_norm, read_actions, same_arch, update_rng, upload_act_inputs,
+    Agent, AgentDims, Batch, Metrics, branches, ensemble_mse_groups, mse, normal_noise, param_norm,
+    read_actions, same_arch, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
@@ -55,11 +56,9 @@ use crate::nn::polyak::polyak_update;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "td3_bc";
 
@@ -268,16 +267,7 @@ fn td3_bc_networks(
 
 /// The TD3+BC agent.
 pub struct Td3Bc {
-    pub(in crate::agents) config: Td3BcConfig,
-    pub(in crate::agents) dims: AgentDims,
-    pub(in crate::agents) norm: InputNormalizer,
-    /// Plain device: batches, targets, acting.
-    pub(in crate::agents) inner: Device,
-    /// Autodiff device the networks train on.
-    pub(in crate::agents) train: Device,
-    pub(in crate::agents) nets: Td3Nets,
-    pub(in crate::agents) steps: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+    pub(in crate::agents) state: MemberState<Td3BcConfig, Td3Nets>,
 }
 
 impl Td3Bc {
@@ -288,24 +278,8 @@ impl Td3Bc {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let nets = td3_bc_networks(
-            &config,
-            dims,
-            1,
-            &train,
-            &mut SmallRng::seed_from_u64(config.seed),
-        );
         Ok(Self {
-            act_rng: act_rng(config.seed, 0),
-            nets,
-            config,
-            dims,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            steps: 0,
+            state: MemberState::new(config, dims, norm, device, td3_bc_networks)?,
         })
     }
 
@@ -314,11 +288,11 @@ impl Td3Bc {
     }
 
     pub fn config(&self) -> &Td3BcConfig {
-        &self.config
+        &self.state.config
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.nets.critic
+        &self.state.nets.critic
     }
 }
 
@@ -337,11 +311,11 @@ impl Agent for Td3Bc {
     }
 
     fn dims(&self) -> AgentDims {
-        self.dims
+        self.state.dims
     }
 
     fn steps(&self) -> u64 {
-        self.steps
+        self.state.steps
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
@@ -350,24 +324,23 @@ impl Agent for Td3Bc {
 
     fn export_value(&self) -> Result<crate::planner::ValueModel> {
         super::export_policy_value(
-            &self.norm,
-            &self.nets.actor.net,
-            self.dims.act_dim,
-            &self.nets.critic,
+            &self.state.norm,
+            &self.state.nets.actor.net,
+            self.state.dims.act_dim,
+            &self.state.nets.critic,
         )
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(NAME, self.dims, &self.norm, obs, goals, &self.inner)?;
+        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
         read_actions(td3_actions(
-            &self.nets.actor.valid(),
+            &self.state.nets.actor.valid(),
             obs,
             goals,
-            self.dims.act_dim,
+            self.state.dims.act_dim,
             deterministic,
-            self.config.expl_noise,
-            &self.act_rng,
+            self.state.config.expl_noise,
+            &self.state.act_rng,
         ))
     }
 
@@ -384,10 +357,10 @@ impl Agent for Td3Bc {
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
-            ("actor", param_norm(&*self.nets.actor)),
-            ("target_actor", param_norm(&*self.nets.target_actor)),
-            ("critic", param_norm(&*self.nets.critic)),
-            ("target_critic", param_norm(&*self.nets.target_critic)),
+            ("actor", param_norm(&*self.state.nets.actor)),
+            ("target_actor", param_norm(&*self.state.nets.target_actor)),
+            ("critic", param_norm(&*self.state.nets.critic)),
+            ("target_critic", param_norm(&*self.state.nets.target_critic)),
         ]
     }
 }

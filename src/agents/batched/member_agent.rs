@@ -10,7 +10,8 @@
 
 use super::{BatchedAgent, Core, MemberView, Seeded, member_index, split_metrics};
 use crate::agents::{
-    Agent, AgentDims, Batch, CheckpointMeta, Metrics, read_meta, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, act_rng, check_norm, read_meta,
+    upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::Result;
 use crate::nn::normalizer::InputNormalizer;
@@ -18,6 +19,7 @@ use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use std::path::Path;
+use std::sync::Mutex;
 
 /// What a member step reads besides the nets: member 0's config (the members differ only in
 /// `seed`), the members' seeds (E = `seeds.len()`; member e draws its noise from the
@@ -167,6 +169,96 @@ macro_rules! member_nets {
 }
 pub(in crate::agents) use member_nets;
 
+/// What every member agent keeps besides its own extras: its config (with `seed`), dims,
+/// normaliser, the plain and autodiff devices, its nets, the steps taken and its acting
+/// stream. The single agent's fields, and what [`Batched`] reads of each member.
+pub(in crate::agents) struct MemberState<C, N> {
+    pub config: C,
+    pub dims: AgentDims,
+    pub norm: InputNormalizer,
+    /// Plain device: batches, targets, acting.
+    pub inner: Device,
+    /// Autodiff device the networks train on.
+    pub train: Device,
+    pub nets: N,
+    pub steps: u64,
+    pub act_rng: Mutex<SmallRng>,
+}
+
+/// The networks a [`MemberAgent`] starts from ([`MemberAgent::networks`]).
+pub(in crate::agents) type Networks<C, N> = fn(&C, AgentDims, usize, &Device, &mut SmallRng) -> N;
+
+impl<C: Seeded, N> MemberState<C, N> {
+    /// A fresh single agent: `norm` checked against `dims`, the nets drawn by `networks` from
+    /// the config's seed on the autodiff form of `device`.
+    pub fn new(
+        config: C,
+        dims: AgentDims,
+        norm: InputNormalizer,
+        device: &Device,
+        networks: Networks<C, N>,
+    ) -> Result<Self> {
+        check_norm(&norm, dims)?;
+        let train = device.clone().autodiff();
+        let mut rng = SmallRng::seed_from_u64(config.seed());
+        let nets = networks(&config, dims, 1, &train, &mut rng);
+        Ok(Self {
+            act_rng: act_rng(config.seed(), 0),
+            nets,
+            config,
+            dims,
+            norm,
+            inner: device.clone().without_autodiff(),
+            train,
+            steps: 0,
+        })
+    }
+
+    pub fn view(&self) -> MemberView<'_, C> {
+        MemberView {
+            config: &self.config,
+            steps: self.steps,
+            dims: self.dims,
+            norm: &self.norm,
+            inner: &self.inner,
+            train: &self.train,
+        }
+    }
+
+    /// The nets to train and the inputs of this agent's next step (E = 1).
+    fn split(&mut self) -> (&mut N, StepInputs<'_, C>) {
+        (
+            &mut self.nets,
+            StepInputs {
+                config: &self.config,
+                seeds: self.config.seeds(),
+                steps: self.steps,
+                dims: self.dims,
+                norm: &self.norm,
+                inner: &self.inner,
+            },
+        )
+    }
+
+    /// Acting inputs checked, normalised and uploaded ([`upload_act_inputs`]): (rows, obs,
+    /// goals).
+    pub fn act_inputs(
+        &self,
+        agent: &'static str,
+        obs: &[f32],
+        goals: Option<&[f32]>,
+    ) -> Result<(usize, Tensor<2>, Option<Tensor<2>>)> {
+        upload_act_inputs(agent, self.dims, &self.norm, obs, goals, &self.inner)
+    }
+
+    /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
+    /// `steps` would.
+    fn restart_at(&mut self, steps: u64) {
+        self.steps = steps;
+        self.act_rng = act_rng(self.config.seed(), steps);
+    }
+}
+
 /// A single agent whose update is its E-member step at E = 1, so that E of them stack into
 /// one [`Batched`] model; [`impl_member_agent!`] writes the impl.
 pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
@@ -180,7 +272,6 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
         norm: InputNormalizer,
         device: &Device,
     ) -> Result<Self>;
-    fn build_from_checkpoint(dir: &Path, device: &Device) -> Result<Self>;
     /// Fresh nets for `members` members on `train`, initialised from `rng` (the single agent
     /// seeds it with its `seed`; stacking only takes the shapes).
     fn networks(
@@ -196,30 +287,28 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
         inputs: &StepInputs<'_, Self::Config>,
         batches: &[Batch],
     ) -> Result<Vec<(&'static str, Tensor<1>)>>;
-
-    fn view(&self) -> MemberView<'_, Self::Config>;
-    fn nets(&self) -> &Self::Nets;
-    /// The nets to train and the inputs of this agent's next step (E = 1).
-    fn split(&mut self) -> (&mut Self::Nets, StepInputs<'_, Self::Config>);
-    /// Counts one step taken.
-    fn count_step(&mut self);
-    /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
-    /// `steps` would (a member taken out of a stack).
-    fn restart_at(&mut self, steps: u64);
-    /// Takes a checkpoint's nets, normaliser, seed and step count.
-    fn restore(&mut self, nets: Self::Nets, norm: InputNormalizer, seed: u64, steps: u64);
+    fn state(&self) -> &MemberState<Self::Config, Self::Nets>;
+    fn state_mut(&mut self) -> &mut MemberState<Self::Config, Self::Nets>;
 }
 
-/// `impl MemberAgent for $agent` with the networks and the step of the functions `$networks`
-/// and `$step` (the trait's signatures), for an agent with `new(config, dims, norm, device)`,
-/// `from_checkpoint(dir, device)` and the fields `config` (with `seed`), `steps`, `dims`,
-/// `norm`, `inner`, `train`, `nets` and `act_rng`.
+/// `impl MemberAgent for $agent` (whose `state` field is its [`MemberState`] and whose
+/// `new(config, dims, norm, device)` builds it) with the networks and the step of the
+/// functions `$networks` and `$step` (the trait's signatures).
 macro_rules! impl_member_agent {
     ($agent:ty, $name:expr, $config:ty, $nets:ty, $networks:path, $step:path) => {
         impl $crate::agents::batched::member_agent::MemberAgent for $agent {
             const NAME: &'static str = $name;
             type Config = $config;
             type Nets = $nets;
+
+            fn build(
+                config: $config,
+                dims: $crate::agents::AgentDims,
+                norm: $crate::nn::normalizer::InputNormalizer,
+                device: &burn::tensor::Device,
+            ) -> $crate::error::Result<Self> {
+                Self::new(config, dims, norm, device)
+            }
 
             fn networks(
                 config: &$config,
@@ -239,77 +328,14 @@ macro_rules! impl_member_agent {
                 $step(nets, inputs, batches)
             }
 
-            fn build(
-                config: $config,
-                dims: $crate::agents::AgentDims,
-                norm: $crate::nn::normalizer::InputNormalizer,
-                device: &burn::tensor::Device,
-            ) -> $crate::error::Result<Self> {
-                Self::new(config, dims, norm, device)
+            fn state(&self) -> &$crate::agents::batched::member_agent::MemberState<$config, $nets> {
+                &self.state
             }
 
-            fn build_from_checkpoint(
-                dir: &std::path::Path,
-                device: &burn::tensor::Device,
-            ) -> $crate::error::Result<Self> {
-                Self::from_checkpoint(dir, device)
-            }
-
-            fn view(&self) -> $crate::agents::batched::MemberView<'_, $config> {
-                $crate::agents::batched::MemberView {
-                    config: &self.config,
-                    steps: self.steps,
-                    dims: self.dims,
-                    norm: &self.norm,
-                    inner: &self.inner,
-                    train: &self.train,
-                }
-            }
-
-            fn nets(&self) -> &$nets {
-                &self.nets
-            }
-
-            fn split(
+            fn state_mut(
                 &mut self,
-            ) -> (
-                &mut $nets,
-                $crate::agents::batched::member_agent::StepInputs<'_, $config>,
-            ) {
-                (
-                    &mut self.nets,
-                    $crate::agents::batched::member_agent::StepInputs {
-                        config: &self.config,
-                        seeds: std::slice::from_ref(&self.config.seed),
-                        steps: self.steps,
-                        dims: self.dims,
-                        norm: &self.norm,
-                        inner: &self.inner,
-                    },
-                )
-            }
-
-            fn count_step(&mut self) {
-                self.steps += 1;
-            }
-
-            fn restart_at(&mut self, steps: u64) {
-                self.steps = steps;
-                self.act_rng = $crate::agents::act_rng(self.config.seed, steps);
-            }
-
-            fn restore(
-                &mut self,
-                nets: $nets,
-                norm: $crate::nn::normalizer::InputNormalizer,
-                seed: u64,
-                steps: u64,
-            ) {
-                self.nets = nets;
-                self.norm = norm;
-                self.config.seed = seed;
-                self.steps = steps;
-                self.act_rng = $crate::agents::act_rng(seed, steps);
+            ) -> &mut $crate::agents::batched::member_agent::MemberState<$config, $nets> {
+                &mut self.state
             }
         }
     };
@@ -321,20 +347,28 @@ pub(in crate::agents) fn update_member<A: MemberAgent>(
     agent: &mut A,
     batch: &Batch,
 ) -> Result<Metrics> {
-    let (nets, inputs) = agent.split();
+    let state = agent.state_mut();
+    let (nets, inputs) = state.split();
     let values = A::step(nets, &inputs, std::slice::from_ref(batch))?;
-    agent.count_step();
+    state.steps += 1;
     Ok(Metrics::of_member(values))
 }
 
 /// [`Agent::save`] of a [`MemberAgent`]: its checkpoint meta and every net, written
 /// atomically.
 pub(in crate::agents) fn save_member<A: MemberAgent>(agent: &A, dir: &Path) -> Result<()> {
-    let v = agent.view();
+    let s = agent.state();
     write_checkpoint(dir, |tmp| {
-        let meta = CheckpointMeta::new(A::NAME, v.dims, v.steps, v.config.seed(), v.config, v.norm);
+        let meta = CheckpointMeta::new(
+            A::NAME,
+            s.dims,
+            s.steps,
+            s.config.seed(),
+            &s.config,
+            &s.norm,
+        );
         write_meta(tmp, &meta)?;
-        agent.nets().save(tmp)
+        s.nets.save(tmp)
     })
 }
 
@@ -347,11 +381,13 @@ pub(in crate::agents) fn load_member<A: MemberAgent>(
     dir: &Path,
     same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
 ) -> Result<()> {
-    let v = agent.view();
-    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(v.dims))?;
-    same_arch(dir, v.config, &meta.config)?;
-    let nets = agent.nets().load(dir, v.train)?;
-    agent.restore(nets, meta.normalizer, meta.seed, meta.steps);
+    let s = agent.state_mut();
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims))?;
+    same_arch(dir, &s.config, &meta.config)?;
+    s.nets = s.nets.load(dir, &s.train)?;
+    s.norm = meta.normalizer;
+    s.config = s.config.with_seed(meta.seed);
+    s.restart_at(meta.steps);
     Ok(())
 }
 
@@ -376,7 +412,7 @@ pub(in crate::agents) struct Batched<A: MemberAgent> {
 impl<A: MemberAgent> Batched<A> {
     /// Errors unless the members differ only in their seed ([`Core::new`]).
     pub(in crate::agents) fn stack(members: Vec<A>) -> Result<Self> {
-        let core = Core::new(A::NAME, &members, A::view)?;
+        let core = Core::new(A::NAME, &members, |m| m.state().view())?;
         let template = A::networks(
             &core.config,
             core.dims,
@@ -384,7 +420,7 @@ impl<A: MemberAgent> Batched<A> {
             &core.train,
             &mut SmallRng::seed_from_u64(0),
         );
-        let parts: Vec<&A::Nets> = members.iter().map(A::nets).collect();
+        let parts: Vec<&A::Nets> = members.iter().map(|m| &m.state().nets).collect();
         let nets = A::Nets::stack(template, &parts, &core.train);
         Ok(Self { core, nets })
     }
@@ -417,9 +453,10 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
         let c = &self.core;
         member_index(A::NAME, e, c.members())?;
         let mut agent = A::build(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
+        let state = agent.state_mut();
         self.nets
-            .member_into(e, c.members(), agent.split().0, &c.train);
-        agent.restart_at(c.steps);
+            .member_into(e, c.members(), &mut state.nets, &c.train);
+        state.restart_at(c.steps);
         Ok(Box::new(agent))
     }
 }

@@ -83,6 +83,8 @@ fn unsupported(kind: &str) -> Error {
 /// A config with a `seed`: what batched members may differ in.
 pub trait Seeded: Clone + PartialEq {
     fn seed(&self) -> u64;
+    /// The seed as the one-member seed list of a step.
+    fn seeds(&self) -> &[u64];
     fn with_seed(&self, seed: u64) -> Self;
 }
 
@@ -91,6 +93,10 @@ macro_rules! seeded {
         $(impl Seeded for $config {
             fn seed(&self) -> u64 {
                 self.seed
+            }
+
+            fn seeds(&self) -> &[u64] {
+                std::slice::from_ref(&self.seed)
             }
 
             fn with_seed(&self, seed: u64) -> Self {
@@ -222,7 +228,7 @@ fn build_as<A: MemberAgent>(
 fn load_as<A: MemberAgent>(dirs: &[PathBuf], device: &Device) -> Result<Box<dyn BatchedAgent>> {
     let members = dirs
         .iter()
-        .map(|d| A::build_from_checkpoint(d, device))
+        .map(|d| member_agent::member_from_checkpoint::<A>(d, device))
         .collect::<Result<Vec<_>>>()?;
     Ok(Box::new(Batched::stack(members)?))
 }
