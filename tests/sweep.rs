@@ -1,6 +1,8 @@
 //! Sweeps: expansion and stable ids, an end-to-end local sweep of 8 CI-sized trials with its
 //! report, and a trial killed mid-run that the rerun completes alone.
 
+#[path = "common/children.rs"]
+mod children;
 #[path = "common/scratch.rs"]
 mod scratch;
 
@@ -155,6 +157,7 @@ fn expansion_is_deterministic_and_ids_depend_only_on_settings() {
 
 #[test]
 fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
+    let _hdf5 = children::writing_hdf5();
     let dir = Scratch::new("sweep", "local");
     let base = write(&dir, "base.toml", BASE);
     let spec = write(
@@ -223,6 +226,7 @@ fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
 /// gets the result (and the run folder) its separate run gives.
 #[test]
 fn batched_seed_groups_give_the_results_of_separate_trials() {
+    let _hdf5 = children::writing_hdf5();
     let dir = Scratch::new("sweep", "batch-seeds");
     let base = write(
         &dir,
@@ -307,6 +311,7 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
 
 #[test]
 fn a_trial_killed_mid_run_is_rerun_alone() {
+    let _children = children::spawning();
     let dir = Scratch::new("sweep", "fault");
     // Slow enough that the kill lands inside a trial: 1000 steps each, one job.
     let base = write(
@@ -437,6 +442,7 @@ fn every_sweep_spec_in_configs_parses_and_train_specs_expand() {
 
 #[test]
 fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
+    let _hdf5 = children::writing_hdf5();
     // A tiny HiGOC run, then 3 planner settings × 2 seeds on it: the worker runs all six
     // trials' episodes side by side, and every trial measures what `subgoal plan` with
     // the same settings and seed measures alone.

@@ -6,6 +6,8 @@ use subgoal::train::checkpoint::{checkpoint_dir, load_state};
 use subgoal::train::{TrainOptions, train};
 
 /// A scratch folder, removed when the test passes (kept for inspection when it fails).
+#[path = "common/children.rs"]
+mod children;
 #[path = "common/scratch.rs"]
 mod scratch;
 
@@ -76,6 +78,7 @@ fn lines(run: &Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn short_run_writes_config_metrics_checkpoint_and_plots() {
+    let _hdf5 = children::writing_hdf5();
     let dir = scratch("short");
     let cfg = experiment(&dir, "iql", COLLECT, "", 20);
     let run = dir.join("run");
@@ -126,6 +129,7 @@ fn short_run_writes_config_metrics_checkpoint_and_plots() {
 
 #[test]
 fn goal_conditioned_run_evaluates_with_the_env_goal() {
+    let _hdf5 = children::writing_hdf5();
     let dir = scratch("goal");
     let sampler = "[sampler]\nkind = \"goal\"\n[sampler.goal]\nreward = { kind = \"sparse\", epsilon = 0.5 }\nnoisy = { eta = 0.0 }";
     let cfg = experiment(&dir, "td3_bc", COLLECT, sampler, 10);
@@ -201,6 +205,7 @@ fn resume_matches_an_uninterrupted_run(agent: &str) {
 
 #[test]
 fn resume_bc_matches_an_uninterrupted_run() {
+    let _hdf5 = children::writing_hdf5();
     resume_matches_an_uninterrupted_run("bc");
     // Control: without the saved Adam moments the resumed run does differ, so the check
     // above has teeth.
@@ -225,11 +230,13 @@ fn resume_bc_matches_an_uninterrupted_run() {
 
 #[test]
 fn resume_iql_matches_an_uninterrupted_run() {
+    let _hdf5 = children::writing_hdf5();
     resume_matches_an_uninterrupted_run("iql");
 }
 
 #[test]
 fn resume_of_agents_that_draw_update_noise_matches_an_uninterrupted_run() {
+    let _hdf5 = children::writing_hdf5();
     // Their update noise comes from (seed, step) streams; AWR also regresses on the
     // dataset's Monte Carlo returns, which the loop recomputes on resume.
     for agent in ["td3_bc", "cql", "bcq", "awr"] {
@@ -239,6 +246,7 @@ fn resume_of_agents_that_draw_update_noise_matches_an_uninterrupted_run() {
 
 #[test]
 fn resume_without_a_checkpoint_is_an_error() {
+    let _hdf5 = children::writing_hdf5();
     let dir = scratch("resume-none");
     let cfg = experiment(&dir, "bc", COLLECT, "", 20);
     let e = train(&TrainOptions {
@@ -251,6 +259,7 @@ fn resume_without_a_checkpoint_is_an_error() {
 
 #[test]
 fn nan_guard_stops_and_keeps_the_last_good_checkpoint() {
+    let _hdf5 = children::writing_hdf5();
     use subgoal::data::{Dataset, d4rl};
     let dir = scratch("nan");
     // A good dataset file, trained on for 10 steps (checkpoint at 10) …
@@ -315,6 +324,7 @@ fn nan_guard_stops_and_keeps_the_last_good_checkpoint() {
 
 #[test]
 fn eval_cli_prints_table_and_json() {
+    let _children = children::spawning();
     let dir = scratch("eval");
     let cfg = experiment(&dir, "bc", COLLECT, "", 10);
     let run = dir.join("run");
@@ -340,6 +350,7 @@ fn eval_cli_prints_table_and_json() {
 
 #[test]
 fn collect_rolls_out_a_trained_policy() {
+    let _children = children::spawning();
     let dir = scratch("collect-policy");
     let cfg = experiment(&dir, "bc", COLLECT, "", 10);
     let run = dir.join("run");
@@ -395,6 +406,7 @@ fn collect_rolls_out_a_trained_policy() {
 /// seed would give alone; resumable exactly; clear errors where it does not apply.
 #[test]
 fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
+    let _hdf5 = children::writing_hdf5();
     use subgoal::train::members::{member_dir, parse_seeds, train_seeds};
     assert_eq!(parse_seeds("3..5").unwrap(), [3, 4]);
     assert_eq!(parse_seeds("0..=2").unwrap(), [0, 1, 2]);
