@@ -39,12 +39,11 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
-    save_member, update_member,
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
 use super::{
     Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot, gaussian_actions, param_norm,
-    read_actions, same_arch,
+    read_actions,
 };
 use crate::data::Dataset;
 use crate::error::{Error, Result};
@@ -435,62 +434,34 @@ impl Awr {
     }
 }
 
-impl_member_agent!(Awr, NAME, AwrConfig, AwrNets, awr_networks, awr_step);
+impl_member_agent! {
+    Awr, NAME, AwrConfig, AwrNets, awr_networks, awr_step,
+    same_arch(actor, value),
+    impl Agent {
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+            let actor = self.state.nets.actor.valid();
+            read_actions(gaussian_actions(
+                &actor,
+                obs,
+                goals,
+                self.state.dims.act_dim,
+                deterministic,
+                &self.state.act_rng,
+            ))
+        }
 
-impl Agent for Awr {
-    fn name(&self) -> &'static str {
-        NAME
-    }
+        /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled
+        /// goals change the rewards, so per-row returns would not apply).
+        fn dataset_returns(&self, ds: &Dataset) -> Option<Result<DatasetReturns>> {
+            (self.state.dims.goal_dim == 0).then(|| self.returns_over(ds))
+        }
 
-    fn dims(&self) -> AgentDims {
-        self.state.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.state.steps
-    }
-
-    /// One step on the batch's returns, or else the one-step target R = r + γ·m·V(s') (see
-    /// the module docs).
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        update_member(self, batch)
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        let actor = self.state.nets.actor.valid();
-        read_actions(gaussian_actions(
-            &actor,
-            obs,
-            goals,
-            self.state.dims.act_dim,
-            deterministic,
-            &self.state.act_rng,
-        ))
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        save_member(self, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        load_member(self, dir, |dir, ours, theirs| {
-            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
-            same_arch(dir, "value", &ours.value, &theirs.value)?;
-            Ok(())
-        })
-    }
-
-    /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled
-    /// goals change the rewards, so per-row returns would not apply).
-    fn dataset_returns(&self, ds: &Dataset) -> Option<Result<DatasetReturns>> {
-        (self.state.dims.goal_dim == 0).then(|| self.returns_over(ds))
-    }
-
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![
-            ("actor", param_norm(&*self.state.nets.actor)),
-            ("value", param_norm(&*self.state.nets.value)),
-        ]
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            vec![
+                ("actor", param_norm(&*self.state.nets.actor)),
+                ("value", param_norm(&*self.state.nets.value)),
+            ]
+        }
     }
 }

@@ -12,12 +12,9 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
-    save_member, update_member,
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
-use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, gaussian_actions, param_norm, read_actions, same_arch,
-};
+use super::{AgentDims, Batch, Slot, gaussian_actions, param_norm, read_actions};
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::mlp::MlpConfig;
@@ -214,55 +211,29 @@ impl Bc {
     }
 }
 
-impl_member_agent!(Bc, NAME, BcConfig, BcNets, bc_nets, bc_step);
+impl_member_agent! {
+    Bc, NAME, BcConfig, BcNets, bc_nets, bc_step,
+    same_arch(loss, actor),
+    impl Agent {
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+            let policy = self.state.nets.policy.valid();
+            let actions = match (&policy, deterministic) {
+                (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
+                (BcPolicy::Gaussian(p), _) => gaussian_actions(
+                    p,
+                    obs,
+                    goals,
+                    self.state.dims.act_dim,
+                    deterministic,
+                    &self.state.act_rng,
+                ),
+            };
+            read_actions(actions)
+        }
 
-impl Agent for Bc {
-    fn name(&self) -> &'static str {
-        NAME
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.state.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.state.steps
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        update_member(self, batch)
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        let policy = self.state.nets.policy.valid();
-        let actions = match (&policy, deterministic) {
-            (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
-            (BcPolicy::Gaussian(p), _) => gaussian_actions(
-                p,
-                obs,
-                goals,
-                self.state.dims.act_dim,
-                deterministic,
-                &self.state.act_rng,
-            ),
-        };
-        read_actions(actions)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        save_member(self, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        load_member(self, dir, |dir, ours, theirs| {
-            same_arch(dir, "loss", &ours.loss, &theirs.loss)?;
-            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
-            Ok(())
-        })
-    }
-
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![("policy", param_norm(&*self.state.nets.policy))]
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            vec![("policy", param_norm(&*self.state.nets.policy))]
+        }
     }
 }

@@ -33,12 +33,10 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
-    save_member, update_member,
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, ensemble_mse_groups, normal_noise, param_norm,
-    read_actions, same_arch, update_rng,
+    AgentDims, Batch, Slot, ensemble_mse_groups, normal_noise, param_norm, read_actions, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -513,96 +511,68 @@ impl Bcq {
     }
 }
 
-impl_member_agent!(Bcq, NAME, BcqConfig, BcqNets, bcq_networks, bcq_step);
-
-impl Agent for Bcq {
-    fn name(&self) -> &'static str {
-        NAME
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.state.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.state.steps
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        update_member(self, batch)
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (rows, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        let (n, l, a) = (
-            self.state.config.act_samples,
-            self.latent_dim,
-            self.state.dims.act_dim,
-        );
-        // Row-major [rows, n, latent]: a row's latents do not depend on the batch size.
-        let z = if deterministic {
-            normal_noise(
-                &mut SmallRng::seed_from_u64(FIXED_STREAM),
-                rows * n,
-                l,
-                1.0,
-                Some(0.5),
+impl_member_agent! {
+    Bcq, NAME, BcqConfig, BcqNets, bcq_networks, bcq_step,
+    same_arch(actor, critic, vae, latent_dim),
+    impl Agent {
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let (rows, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+            let (n, l, a) = (
+                self.state.config.act_samples,
+                self.latent_dim,
+                self.state.dims.act_dim,
+            );
+            // Row-major [rows, n, latent]: a row's latents do not depend on the batch size.
+            let z = if deterministic {
+                normal_noise(
+                    &mut SmallRng::seed_from_u64(FIXED_STREAM),
+                    rows * n,
+                    l,
+                    1.0,
+                    Some(0.5),
+                )
+            } else {
+                let mut rng = self.state.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+                normal_noise(&mut *rng, rows * n, l, 1.0, Some(0.5))
+            };
+            let obs_n = repeat_rows(obs, n);
+            let goals_n = goals.map(|g| repeat_rows(g, n));
+            let sampled = self.state.nets.vae.valid().decode(
+                obs_n.clone(),
+                goals_n.clone(),
+                tensor2(&z, rows * n, l, &self.state.inner),
+            );
+            let candidates = self.state.nets.actor.valid().forward(
+                obs_n.clone(),
+                goals_n.clone(),
+                sampled,
+                self.state.config.phi,
+            );
+            let q1 = self
+                .state
+                .nets
+                .critic
+                .valid()
+                .forward(obs_n, goals_n, candidates.clone())
+                .narrow(0, 0, 1)
+                .reshape([rows, n]);
+            let best = q1.argmax(1).reshape([rows, 1, 1]).repeat_dim(2, a);
+            read_actions(
+                candidates
+                    .reshape([rows, n, a])
+                    .gather(1, best)
+                    .reshape([rows, a]),
             )
-        } else {
-            let mut rng = self.state.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-            normal_noise(&mut *rng, rows * n, l, 1.0, Some(0.5))
-        };
-        let obs_n = repeat_rows(obs, n);
-        let goals_n = goals.map(|g| repeat_rows(g, n));
-        let sampled = self.state.nets.vae.valid().decode(
-            obs_n.clone(),
-            goals_n.clone(),
-            tensor2(&z, rows * n, l, &self.state.inner),
-        );
-        let candidates = self.state.nets.actor.valid().forward(
-            obs_n.clone(),
-            goals_n.clone(),
-            sampled,
-            self.state.config.phi,
-        );
-        let q1 = self
-            .state
-            .nets
-            .critic
-            .valid()
-            .forward(obs_n, goals_n, candidates.clone())
-            .narrow(0, 0, 1)
-            .reshape([rows, n]);
-        let best = q1.argmax(1).reshape([rows, 1, 1]).repeat_dim(2, a);
-        read_actions(
-            candidates
-                .reshape([rows, n, a])
-                .gather(1, best)
-                .reshape([rows, a]),
-        )
-    }
+        }
 
-    fn save(&self, dir: &Path) -> Result<()> {
-        save_member(self, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        load_member(self, dir, |dir, ours, theirs| {
-            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
-            same_arch(dir, "critic", &ours.critic, &theirs.critic)?;
-            same_arch(dir, "vae", &ours.vae, &theirs.vae)?;
-            same_arch(dir, "latent_dim", &ours.latent_dim, &theirs.latent_dim)?;
-            Ok(())
-        })
-    }
-
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![
-            ("actor", param_norm(&*self.state.nets.actor)),
-            ("target_actor", param_norm(&*self.state.nets.target_actor)),
-            ("critic", param_norm(&*self.state.nets.critic)),
-            ("target_critic", param_norm(&*self.state.nets.target_critic)),
-            ("vae", param_norm(&*self.state.nets.vae)),
-        ]
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            vec![
+                ("actor", param_norm(&*self.state.nets.actor)),
+                ("target_actor", param_norm(&*self.state.nets.target_actor)),
+                ("critic", param_norm(&*self.state.nets.critic)),
+                ("target_critic", param_norm(&*self.state.nets.target_critic)),
+                ("vae", param_norm(&*self.state.nets.vae)),
+            ]
+        }
     }
 }

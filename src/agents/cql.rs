@@ -41,12 +41,11 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
-    save_member, update_member,
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, ensemble_mse_groups, gaussian_actions, normal_noise,
-    param_norm, read_actions, same_arch, update_rng,
+    AgentDims, Batch, Slot, ensemble_mse_groups, gaussian_actions, normal_noise, param_norm,
+    read_actions, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -637,76 +636,50 @@ impl Cql {
     }
 }
 
-impl_member_agent!(Cql, NAME, CqlConfig, CqlNets, cql_networks, cql_step);
-
-impl Agent for Cql {
-    fn name(&self) -> &'static str {
-        NAME
-    }
-
-    fn dims(&self) -> AgentDims {
-        self.state.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.state.steps
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        update_member(self, batch)
-    }
-
-    fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        super::export_policy_value(
-            &self.state.norm,
-            &self.state.nets.actor.net,
-            self.state.dims.act_dim,
-            &self.state.nets.critic,
-        )
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        let actor = self.state.nets.actor.valid();
-        read_actions(gaussian_actions(
-            &actor,
-            obs,
-            goals,
-            self.state.dims.act_dim,
-            deterministic,
-            &self.state.act_rng,
-        ))
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        save_member(self, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        load_member(self, dir, |dir, ours, theirs| {
-            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
-            same_arch(dir, "critic", &ours.critic, &theirs.critic)?;
-            Ok(())
-        })
-    }
-
-    /// Networks that train under this config: log α only with automatic entropy tuning,
-    /// log α' only with `lagrange`.
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        let mut v = vec![
-            ("actor", param_norm(&*self.state.nets.actor)),
-            ("critic", param_norm(&*self.state.nets.critic)),
-            ("target_critic", param_norm(&*self.state.nets.target_critic)),
-        ];
-        if self.state.config.automatic_entropy_tuning {
-            v.push(("log_alpha", param_norm(&*self.state.nets.log_alpha)));
+impl_member_agent! {
+    Cql, NAME, CqlConfig, CqlNets, cql_networks, cql_step,
+    same_arch(actor, critic),
+    impl Agent {
+        fn export_value(&self) -> Result<crate::planner::ValueModel> {
+            super::export_policy_value(
+                &self.state.norm,
+                &self.state.nets.actor.net,
+                self.state.dims.act_dim,
+                &self.state.nets.critic,
+            )
         }
-        if self.state.config.lagrange {
-            v.push((
-                "log_alpha_prime",
-                param_norm(&*self.state.nets.log_alpha_prime),
-            ));
+
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+            let actor = self.state.nets.actor.valid();
+            read_actions(gaussian_actions(
+                &actor,
+                obs,
+                goals,
+                self.state.dims.act_dim,
+                deterministic,
+                &self.state.act_rng,
+            ))
         }
-        v
+
+        /// Networks that train under this config: log α only with automatic entropy tuning,
+        /// log α' only with `lagrange`.
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            let mut v = vec![
+                ("actor", param_norm(&*self.state.nets.actor)),
+                ("critic", param_norm(&*self.state.nets.critic)),
+                ("target_critic", param_norm(&*self.state.nets.target_critic)),
+            ];
+            if self.state.config.automatic_entropy_tuning {
+                v.push(("log_alpha", param_norm(&*self.state.nets.log_alpha)));
+            }
+            if self.state.config.lagrange {
+                v.push((
+                    "log_alpha_prime",
+                    param_norm(&*self.state.nets.log_alpha_prime),
+                ));
+            }
+            v
+        }
     }
 }

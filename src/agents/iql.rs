@@ -33,12 +33,11 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, member_nets,
-    save_member, update_member,
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
 use super::{
-    Agent, AgentDims, Batch, Metrics, Slot, branches, cosine_lr, ensemble_mse_groups,
-    gaussian_actions, param_norm, read_actions, same_arch,
+    AgentDims, Batch, Slot, branches, cosine_lr, ensemble_mse_groups, gaussian_actions, param_norm,
+    read_actions,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -446,82 +445,49 @@ impl Iql {
     }
 }
 
-impl_member_agent!(Iql, NAME, IqlConfig, IqlNets, iql_networks, iql_step);
+impl_member_agent! {
+    Iql, NAME, IqlConfig, IqlNets, iql_networks, iql_step,
+    same_arch(actor, critic, value, deterministic_actor),
+    impl Agent {
+        fn export_value(&self) -> Result<crate::planner::ValueModel> {
+            let (mean, std) = super::obs_goal_affine(&self.state.norm);
+            Ok(crate::planner::ValueModel::State(
+                crate::planner::export::export_mlp(
+                    &self.state.nets.value.net,
+                    0,
+                    Some(crate::planner::export::InputAffine {
+                        mean: &mean,
+                        std: &std,
+                    }),
+                    crate::planner::mlp::Activation::Identity,
+                )?,
+            ))
+        }
 
-impl Agent for Iql {
-    fn name(&self) -> &'static str {
-        NAME
-    }
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+            let actor = self.state.nets.actor.valid();
+            let actions = match (&actor, deterministic) {
+                (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
+                (IqlActor::Gaussian(p), _) => gaussian_actions(
+                    p,
+                    obs,
+                    goals,
+                    self.state.dims.act_dim,
+                    deterministic,
+                    &self.state.act_rng,
+                ),
+            };
+            read_actions(actions)
+        }
 
-    fn dims(&self) -> AgentDims {
-        self.state.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.state.steps
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        update_member(self, batch)
-    }
-
-    fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        let (mean, std) = super::obs_goal_affine(&self.state.norm);
-        Ok(crate::planner::ValueModel::State(
-            crate::planner::export::export_mlp(
-                &self.state.nets.value.net,
-                0,
-                Some(crate::planner::export::InputAffine {
-                    mean: &mean,
-                    std: &std,
-                }),
-                crate::planner::mlp::Activation::Identity,
-            )?,
-        ))
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        let actor = self.state.nets.actor.valid();
-        let actions = match (&actor, deterministic) {
-            (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
-            (IqlActor::Gaussian(p), _) => gaussian_actions(
-                p,
-                obs,
-                goals,
-                self.state.dims.act_dim,
-                deterministic,
-                &self.state.act_rng,
-            ),
-        };
-        read_actions(actions)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        save_member(self, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        load_member(self, dir, |dir, ours, theirs| {
-            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
-            same_arch(dir, "critic", &ours.critic, &theirs.critic)?;
-            same_arch(dir, "value", &ours.value, &theirs.value)?;
-            same_arch(
-                dir,
-                "deterministic_actor",
-                &ours.deterministic_actor,
-                &theirs.deterministic_actor,
-            )?;
-            Ok(())
-        })
-    }
-
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![
-            ("actor", param_norm(&*self.state.nets.actor)),
-            ("critic", param_norm(&*self.state.nets.critic)),
-            ("target_critic", param_norm(&*self.state.nets.target_critic)),
-            ("value", param_norm(&*self.state.nets.value)),
-        ]
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            vec![
+                ("actor", param_norm(&*self.state.nets.actor)),
+                ("critic", param_norm(&*self.state.nets.critic)),
+                ("target_critic", param_norm(&*self.state.nets.target_critic)),
+                ("value", param_norm(&*self.state.nets.value)),
+            ]
+        }
     }
 }

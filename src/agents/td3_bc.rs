@@ -39,13 +39,12 @@
 
 use super::batched::MemberBatch;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, load_member, member_from_checkpoint, save_member,
-    update_member,
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
 };
 use super::td3::{Td3Hyper, Td3Nets, td3_actions, td3_networks};
 use super::{
-    Agent, AgentDims, Batch, Metrics, branches, ensemble_mse_groups, mse, normal_noise, param_norm,
-    read_actions, same_arch, update_rng,
+    AgentDims, Batch, branches, ensemble_mse_groups, mse, normal_noise, param_norm, read_actions,
+    update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
@@ -296,71 +295,39 @@ impl Td3Bc {
     }
 }
 
-impl_member_agent!(
-    Td3Bc,
-    NAME,
-    Td3BcConfig,
-    Td3Nets,
-    td3_bc_networks,
-    td3_bc_step
-);
+impl_member_agent! {
+    Td3Bc, NAME, Td3BcConfig, Td3Nets, td3_bc_networks, td3_bc_step,
+    same_arch(actor, critic),
+    impl Agent {
+        fn export_value(&self) -> Result<crate::planner::ValueModel> {
+            super::export_policy_value(
+                &self.state.norm,
+                &self.state.nets.actor.net,
+                self.state.dims.act_dim,
+                &self.state.nets.critic,
+            )
+        }
 
-impl Agent for Td3Bc {
-    fn name(&self) -> &'static str {
-        NAME
-    }
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
+            read_actions(td3_actions(
+                &self.state.nets.actor.valid(),
+                obs,
+                goals,
+                self.state.dims.act_dim,
+                deterministic,
+                self.state.config.expl_noise,
+                &self.state.act_rng,
+            ))
+        }
 
-    fn dims(&self) -> AgentDims {
-        self.state.dims
-    }
-
-    fn steps(&self) -> u64 {
-        self.state.steps
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        update_member(self, batch)
-    }
-
-    fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        super::export_policy_value(
-            &self.state.norm,
-            &self.state.nets.actor.net,
-            self.state.dims.act_dim,
-            &self.state.nets.critic,
-        )
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        read_actions(td3_actions(
-            &self.state.nets.actor.valid(),
-            obs,
-            goals,
-            self.state.dims.act_dim,
-            deterministic,
-            self.state.config.expl_noise,
-            &self.state.act_rng,
-        ))
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        save_member(self, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        load_member(self, dir, |dir, ours, theirs| {
-            same_arch(dir, "actor", &ours.actor, &theirs.actor)?;
-            same_arch(dir, "critic", &ours.critic, &theirs.critic)
-        })
-    }
-
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        vec![
-            ("actor", param_norm(&*self.state.nets.actor)),
-            ("target_actor", param_norm(&*self.state.nets.target_actor)),
-            ("critic", param_norm(&*self.state.nets.critic)),
-            ("target_critic", param_norm(&*self.state.nets.target_critic)),
-        ]
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            vec![
+                ("actor", param_norm(&*self.state.nets.actor)),
+                ("target_actor", param_norm(&*self.state.nets.target_actor)),
+                ("critic", param_norm(&*self.state.nets.critic)),
+                ("target_critic", param_norm(&*self.state.nets.target_critic)),
+            ]
+        }
     }
 }

@@ -293,9 +293,16 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
 
 /// `impl MemberAgent for $agent` (whose `state` field is its [`MemberState`] and whose
 /// `new(config, dims, norm, device)` builds it) with the networks and the step of the
-/// functions `$networks` and `$step` (the trait's signatures).
+/// functions `$networks` and `$step` (the trait's signatures), and `impl Agent` with what every
+/// member agent does the same way (name, dims, steps, update, save, load) around the agent's
+/// own methods (`act`, `param_norms`, …). `same_arch(fields)` names the config fields a
+/// checkpoint must match to load (the network shapes).
 macro_rules! impl_member_agent {
-    ($agent:ty, $name:expr, $config:ty, $nets:ty, $networks:path, $step:path) => {
+    (
+        $agent:ty, $name:expr, $config:ty, $nets:ty, $networks:path, $step:path,
+        same_arch($($arch:ident),+ $(,)?),
+        impl Agent { $($methods:tt)* }
+    ) => {
         impl $crate::agents::batched::member_agent::MemberAgent for $agent {
             const NAME: &'static str = $name;
             type Config = $config;
@@ -337,6 +344,47 @@ macro_rules! impl_member_agent {
             ) -> &mut $crate::agents::batched::member_agent::MemberState<$config, $nets> {
                 &mut self.state
             }
+        }
+
+        impl $crate::agents::Agent for $agent {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn dims(&self) -> $crate::agents::AgentDims {
+                self.state.dims
+            }
+
+            fn steps(&self) -> u64 {
+                self.state.steps
+            }
+
+            fn update(
+                &mut self,
+                batch: &$crate::agents::Batch,
+            ) -> $crate::error::Result<$crate::agents::Metrics> {
+                $crate::agents::batched::member_agent::update_member(self, batch)
+            }
+
+            fn save(&self, dir: &std::path::Path) -> $crate::error::Result<()> {
+                $crate::agents::batched::member_agent::save_member(self, dir)
+            }
+
+            fn load(&mut self, dir: &std::path::Path) -> $crate::error::Result<()> {
+                $crate::agents::batched::member_agent::load_member(self, dir, |dir, ours, theirs| {
+                    $(
+                        $crate::agents::same_arch(
+                            dir,
+                            stringify!($arch),
+                            &ours.$arch,
+                            &theirs.$arch,
+                        )?;
+                    )+
+                    Ok(())
+                })
+            }
+
+            $($methods)*
         }
     };
 }
