@@ -151,37 +151,6 @@ impl Batch {
     }
 }
 
-/// A [`Batch`] normalised and uploaded to a device (no autodiff: batch data are constants).
-pub struct DeviceBatch {
-    pub obs: Tensor<2>,
-    pub actions: Tensor<2>,
-    pub rewards: Tensor<1>,
-    pub next_obs: Tensor<2>,
-    pub masks: Tensor<1>,
-    pub goals: Option<Tensor<2>>,
-}
-
-impl DeviceBatch {
-    pub fn upload(batch: &Batch, norm: &InputNormalizer, device: &Device) -> Self {
-        let b = batch.batch_size;
-        let obs = norm.obs.normalized(&batch.obs);
-        let next_obs = norm.obs.normalized(&batch.next_obs);
-        let goals = batch
-            .goals
-            .as_ref()
-            .filter(|_| batch.goal_dim > 0)
-            .map(|g| norm.goal.normalized(g));
-        Self {
-            obs: tensor2(&obs, b, batch.obs_dim, device),
-            actions: tensor2(&batch.actions, b, batch.act_dim, device),
-            rewards: crate::nn::tensor1(&batch.rewards, device),
-            next_obs: tensor2(&next_obs, b, batch.obs_dim, device),
-            masks: crate::nn::tensor1(&batch.masks, device),
-            goals: goals.map(|g| tensor2(&g, b, batch.goal_dim, device)),
-        }
-    }
-}
-
 /// Checks and uploads acting inputs: `obs` `[B, obs_dim]`, `goals` `[B, goal_dim]`.
 pub(crate) fn upload_act_inputs(
     agent: &'static str,

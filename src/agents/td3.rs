@@ -24,16 +24,21 @@
 //! the transitioned goal g' = h(s, g, s'). [`Td3::update_with_next_goals`] takes g'
 //! explicitly; [`Agent::update`] uses g' = g (the convention of [`Batch`]).
 //!
-//! Implementation: the networks, optimizers, update schedule, noise streams and checkpoint
-//! layout are [`Td3Core`] (also HIRO's two levels); the networks ([`Td3Nets`]), acting and
-//! checkpoint files are shared with TD3+BC (`td3_bc.rs`), which differs only in its actor
-//! loss; see that file's notes on threading, frozen-critic actor gradients and seeding.
+//! Implementation: TD3 and TD3+BC (`td3_bc.rs`) share one step, [`td3_family_step`], which
+//! differs between them only in the actor loss ([`ActorLoss`]), and one set of networks
+//! ([`Td3Nets`]), acting and checkpoint layout; TD3 is a member agent
+//! (`batched::member_agent`) like the offline ones, so its update is that step at E = 1.
+//! See `td3_bc.rs` for the notes on threading, frozen-critic actor gradients and seeding.
 
-use super::batched::member_agent::{MemberNets, member_nets};
+use super::batched::MemberBatch;
+use super::batched::Seeded;
+use super::batched::member_agent::{
+    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+};
+use super::td3_bc::td3_bc_actor_losses;
 use super::{
-    Agent, AgentDims, Batch, CheckpointMeta, DeviceBatch, Metrics, Slot, act_rng, branches,
-    check_norm, ensemble_mse, normal_noise, param_norm, read_actions, read_meta, same_arch,
-    update_rng, upload_act_inputs, write_checkpoint, write_meta,
+    AgentDims, Batch, Metrics, Slot, branches, ensemble_mse_groups, normal_noise, param_norm,
+    read_actions, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -42,16 +47,13 @@ use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::DeterministicPolicy;
 use crate::nn::polyak::{polyak_update, target_copy};
-use crate::nn::tensor2;
+use crate::nn::{mse_members, tensor2};
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
-use rand::SeedableRng;
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::SmallRng;
-use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 
 pub const NAME: &str = "td3";
 
@@ -180,45 +182,39 @@ impl Td3Hyper {
     }
 }
 
-/// y = r + γ·m·min_i Q'_i(s', g', clip(π'(s', g') + ε, −1, 1)): TD3's clipped double-Q
-/// target with target-policy smoothing (`noise` is ε, already clipped). `[B]`.
-pub fn td3_target(
+/// y = r + γ·m·min_i Q'_i(s', g', clip(π'(s', g') + ε, −1, 1)) for every member: TD3's
+/// clipped double-Q target with target-policy smoothing (`noise` is ε, already clipped; member
+/// e's twin is heads 2e, 2e + 1 of `target_critic`). `next_obs`, `next_goals`, `noise`
+/// `[E, B, ·]`, `rewards`, `masks` `[E, B]` → `[E, B]`.
+#[allow(clippy::too_many_arguments)]
+pub fn td3_targets(
     target_actor: &DeterministicPolicy,
     target_critic: &QEnsemble,
-    next_obs: Tensor<2>,
-    next_goals: Option<Tensor<2>>,
-    rewards: Tensor<1>,
-    masks: Tensor<1>,
-    noise: Tensor<2>,
+    next_obs: Tensor<3>,
+    next_goals: Option<Tensor<3>>,
+    rewards: Tensor<2>,
+    masks: Tensor<2>,
+    noise: Tensor<3>,
     discount: f64,
-) -> Tensor<1> {
-    let next_action =
-        (target_actor.forward(next_obs.clone(), next_goals.clone()) + noise).clamp(-1.0, 1.0);
-    let target_q = target_critic.min(next_obs, next_goals, next_action);
+) -> Tensor<2> {
+    let [e, rows, _] = next_obs.dims();
+    let next_action = (target_actor.forward_members(next_obs.clone(), next_goals.clone()) + noise)
+        .clamp(-1.0, 1.0);
+    let target_q = target_critic
+        .forward_groups(next_obs, next_goals, next_action)
+        .min_dim(1)
+        .reshape([e, rows]);
     rewards + masks * target_q.mul_scalar(discount)
 }
 
-/// TD3's actor loss −mean Q_1(s, π(s)): `q` `[B]` → `[1]`.
-pub fn td3_actor_loss(q: Tensor<1>) -> Tensor<1> {
-    q.mean().neg()
-}
-
-/// TD3's machinery: actor, twin critic, their targets and optimizers, the step counter and the
-/// seeded noise streams. TD3 (and so HIRO's levels) is this plus a config and an actor loss.
-pub(crate) struct Td3Core {
-    pub dims: AgentDims,
-    pub norm: InputNormalizer,
-    pub inner: Device,
-    /// Autodiff device the networks train on.
-    pub train: Device,
-    pub nets: Td3Nets,
-    pub steps: u64,
-    pub(in crate::agents) seed: u64,
-    pub(in crate::agents) act_rng: Mutex<SmallRng>,
+/// TD3's actor loss −mean_B Q_1(s, π(s)) per member: `q1` `[E, B]` → `[E]`.
+pub fn td3_actor_losses(q1: Tensor<2>) -> Tensor<1> {
+    let [e, _] = q1.dims();
+    q1.mean_dim(1).reshape([e]).neg()
 }
 
 member_nets! {
-    /// What a TD3 step trains (TD3, HIRO's levels, TD3+BC): the actor and the twin critic
+    /// What a TD3-family step trains (TD3, HIRO's levels, TD3+BC): the actor and the twin critic
     /// with their optimizers and target copies, of one agent or of E batched members (heads
     /// 2e and 2e+1 of the critics are member e's twin).
     pub(crate) struct Td3Nets {
@@ -268,231 +264,42 @@ pub(in crate::agents) fn td3_networks(
     }
 }
 
-/// A deterministic policy's `[B, act_dim]` actions: π(s) when `deterministic`, otherwise with
-/// N(0, `expl_noise`²) from the agent's acting stream `act_rng` added and clipped to [−1, 1].
-pub(in crate::agents) fn td3_actions(
-    actor: &DeterministicPolicy,
-    obs: Tensor<2>,
-    goals: Option<Tensor<2>>,
-    act_dim: usize,
-    deterministic: bool,
-    expl_noise: f64,
-    act_rng: &Mutex<SmallRng>,
-) -> Tensor<2> {
-    let actions = actor.forward(obs, goals);
-    if deterministic || expl_noise <= 0.0 {
-        return actions;
-    }
-    let [rows, _] = actions.dims();
-    let noise = {
-        let mut rng = act_rng.lock().unwrap_or_else(|e| e.into_inner());
-        normal_noise(&mut *rng, rows, act_dim, expl_noise as f32, None)
-    };
-    (actions.clone() + tensor2(&noise, rows, act_dim, &actions.device())).clamp(-1.0, 1.0)
-}
-
-impl Td3Core {
-    pub(crate) fn new(
-        dims: AgentDims,
-        norm: InputNormalizer,
-        actor_cfg: &MlpConfig,
-        critic_cfg: &MlpConfig,
-        seed: u64,
-        device: &Device,
-    ) -> Result<Self> {
-        check_norm(&norm, dims)?;
-        let train = device.clone().autodiff();
-        let mut rng = SmallRng::seed_from_u64(seed);
-        let nets = td3_networks(dims, actor_cfg, critic_cfg, 1, &train, &mut rng);
-        Ok(Self {
-            act_rng: act_rng(seed, 0),
-            nets,
-            dims,
-            norm,
-            inner: device.clone().without_autodiff(),
-            train,
-            steps: 0,
-            seed,
-        })
+/// What TD3 and TD3+BC agents do alike outside their step.
+impl<C: Seeded> MemberState<C, Td3Nets> {
+    /// Q(s, g, π(s, g)) for the planner ([`super::export_policy_value`]).
+    pub(in crate::agents) fn td3_value(&self) -> Result<crate::planner::ValueModel> {
+        super::export_policy_value(
+            &self.norm,
+            &self.nets.actor.net,
+            self.dims.act_dim,
+            &self.nets.critic,
+        )
     }
 
-    /// One TD3 step: the critic on every call, the actor ([`td3_actor_loss`]) and the targets
-    /// every `policy_freq` calls. `next_goals` (`[B, goal_dim]`, raw) condition s' when given, else
-    /// the batch's goals do.
-    pub(crate) fn update(
-        &mut self,
-        name: &'static str,
-        h: &Td3Hyper,
-        batch: &Batch,
-        next_goals: Option<&[f32]>,
-    ) -> Result<Metrics> {
-        batch.check(name, self.dims)?;
-        let (rows, act_dim, goal_dim) = (batch.batch_size, self.dims.act_dim, self.dims.goal_dim);
-        let next_goals = match next_goals {
-            Some(g) if goal_dim > 0 && g.len() == rows * goal_dim => Some(tensor2(
-                &self.norm.goal.normalized(g),
-                rows,
-                goal_dim,
-                &self.inner,
-            )),
-            Some(g) => {
-                return Err(Error::AgentInput {
-                    agent: name,
-                    field: "next_goals",
-                    expected: rows * goal_dim,
-                    got: g.len(),
-                    what: format!("{rows} rows of {goal_dim} (the goals that condition s')"),
-                });
-            }
-            None => None,
-        };
-        let b = DeviceBatch::upload(batch, &self.norm, &self.inner);
-        let next_goals = next_goals.or_else(|| b.goals.clone());
-        // The target-policy noise of update k comes from a stream seeded by (seed, k), the
-        // same stream `load` restores, so a resumed run draws exactly the noise it would have.
-        let mut rng = update_rng(self.seed, self.steps);
-        self.steps += 1;
-        let actor_turn = self.steps % h.policy_freq == 0;
-        let noise = normal_noise(
-            &mut rng,
-            rows,
-            act_dim,
-            h.policy_noise as f32,
-            Some(h.noise_clip as f32),
-        );
-        let noise = tensor2(&noise, rows, act_dim, &self.inner);
-
-        let (actor, actor_optim, target_actor) = (
-            &mut self.nets.actor,
-            &mut self.nets.actor_optim,
-            &mut self.nets.target_actor,
-        );
-        let (critic, critic_optim, target_critic) = (
-            &mut self.nets.critic,
-            &mut self.nets.critic_optim,
-            &mut self.nets.target_critic,
-        );
-        let b = &b;
-
-        // Critic step, with the target y and the online Q forward on two threads; alongside
-        // it, π(s) for the actor step (the actor loss needs the updated critic, π does not).
-        let ((critic_loss, q_mean), pi) = branches(
-            &self.inner,
-            || {
-                let (y, qs) = branches(
-                    &self.inner,
-                    || {
-                        td3_target(
-                            target_actor,
-                            target_critic,
-                            b.next_obs.clone(),
-                            next_goals,
-                            b.rewards.clone(),
-                            b.masks.clone(),
-                            noise,
-                            h.discount,
-                        )
-                    },
-                    || critic.forward(b.obs.clone(), b.goals.clone(), b.actions.clone()),
-                );
-                let loss = ensemble_mse(qs.clone(), y);
-                let mut grads = loss.backward();
-                let g = GradientsParams::from_module(&mut grads, &**critic);
-                drop(grads);
-                critic.replace_with(|m| critic_optim.step(h.critic_lr, m, g));
-                (loss, qs.mean())
-            },
-            || actor_turn.then(|| actor.forward(b.obs.clone(), b.goals.clone())),
-        );
-
-        let mut m = Metrics::default();
-        m.push("critic_loss", critic_loss);
-        m.push("q_mean", q_mean);
-
-        // Delayed actor step through the updated critic's Q1, and the target updates (the
-        // critic's target runs beside the actor step).
-        if let Some(pi) = pi {
-            let critic = &**critic;
-            let ((), (loss, pi_q_mean)) = branches(
-                &self.inner,
-                || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
-                || {
-                    let q = critic.head_frozen(0, b.obs.clone(), b.goals.clone(), pi);
-                    let loss = td3_actor_loss(q.clone());
-                    let mut grads = loss.backward();
-                    let g = GradientsParams::from_module(&mut grads, &**actor);
-                    drop(grads);
-                    actor.replace_with(|m| actor_optim.step(h.actor_lr, m, g));
-                    target_actor.replace_with(|t| polyak_update(t, &**actor, h.tau));
-                    (loss, q.mean())
-                },
-            );
-            m.push("actor_loss", loss);
-            m.push("pi_q_mean", pi_q_mean);
-        }
-        Ok(m)
-    }
-
-    pub(crate) fn act(
+    /// π(s) when `deterministic`, otherwise with N(0, `expl_noise`²) from the agent's acting
+    /// stream added and clipped to [−1, 1].
+    pub(in crate::agents) fn td3_act(
         &self,
-        name: &'static str,
-        expl_noise: f64,
+        agent: &'static str,
         obs: &[f32],
         goals: Option<&[f32]>,
         deterministic: bool,
+        expl_noise: f64,
     ) -> Result<Vec<f32>> {
-        let (_, obs, goals) =
-            upload_act_inputs(name, self.dims, &self.norm, obs, goals, &self.inner)?;
-        read_actions(td3_actions(
-            &self.nets.actor.valid(),
-            obs,
-            goals,
-            self.dims.act_dim,
-            deterministic,
-            expl_noise,
-            &self.act_rng,
-        ))
+        let (rows, obs, goals) = self.act_inputs(agent, obs, goals)?;
+        let actions = self.nets.actor.valid().forward(obs, goals);
+        if deterministic || expl_noise <= 0.0 {
+            return read_actions(actions);
+        }
+        let act_dim = self.dims.act_dim;
+        let noise = {
+            let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+            normal_noise(&mut *rng, rows, act_dim, expl_noise as f32, None)
+        };
+        read_actions((actions + tensor2(&noise, rows, act_dim, &self.inner)).clamp(-1.0, 1.0))
     }
 
-    pub(crate) fn save<C: Serialize + Clone>(
-        &self,
-        name: &'static str,
-        config: &C,
-        dir: &Path,
-    ) -> Result<()> {
-        write_checkpoint(dir, |tmp| {
-            let meta =
-                CheckpointMeta::new(name, self.dims, self.steps, self.seed, config, &self.norm);
-            write_meta(tmp, &meta)?;
-            self.nets.save(tmp)
-        })
-    }
-
-    /// Loads a checkpoint written by [`Td3Core::save`] under `name`, after checking that its
-    /// network shapes are `actor_cfg` / `critic_cfg`. Returns its metadata.
-    pub(crate) fn load<C: DeserializeOwned>(
-        &mut self,
-        name: &'static str,
-        dir: &Path,
-        shapes: impl Fn(&C) -> (&MlpConfig, &MlpConfig),
-        actor_cfg: &MlpConfig,
-        critic_cfg: &MlpConfig,
-    ) -> Result<CheckpointMeta<C>> {
-        let meta: CheckpointMeta<C> = read_meta(dir, name, Some(self.dims))?;
-        let (a, c) = shapes(&meta.config);
-        same_arch(dir, "actor", actor_cfg, a)?;
-        same_arch(dir, "critic", critic_cfg, c)?;
-        // Everything is read before anything is replaced: a failed load changes nothing.
-        self.nets = self.nets.load(dir, &self.train)?;
-        self.norm = meta.normalizer.clone();
-        self.steps = meta.steps;
-        // The checkpoint's seed drives the restored noise streams.
-        self.seed = meta.seed;
-        self.act_rng = act_rng(self.seed, self.steps);
-        Ok(meta)
-    }
-
-    pub(crate) fn param_norms(&self) -> Vec<(&'static str, f32)> {
+    pub(in crate::agents) fn td3_param_norms(&self) -> Vec<(&'static str, f32)> {
         vec![
             ("actor", param_norm(&*self.nets.actor)),
             ("target_actor", param_norm(&*self.nets.target_actor)),
@@ -502,10 +309,165 @@ impl Td3Core {
     }
 }
 
+/// How a TD3-family step trains its actor through Q_1 of the critic it has just updated.
+#[derive(Clone, Copy, Debug)]
+pub(in crate::agents) enum ActorLoss {
+    /// TD3: [`td3_actor_losses`].
+    Td3,
+    /// TD3+BC with this α: `td3_bc::td3_bc_actor_losses`, with the behaviour-cloning term
+    /// reported as `bc_mse`.
+    Td3Bc { alpha: f64 },
+}
+
+/// One step of TD3 or TD3+BC (their module docs' losses) for the E members of `b`: the
+/// critic on every call, the actor and both targets every `policy_freq`-th step (number
+/// `steps + 1`, as the reference code counts), member e drawing its target-policy noise from
+/// its (`seeds[e]`, `steps`) stream, the stream a resumed run restores. `next_goals`
+/// `[E, B, goal_dim]` (normalised) condition s' when given, else the batch's goals do. Every
+/// loss is a per-member mean and each network minimises their sum; each metric holds one
+/// value per member.
+///
+/// Independent work runs on two threads ([`branches`]): the target y beside the online Q
+/// forward, π(s) beside the critic step, and the critic's Polyak update beside the actor step.
+/// The actor loss runs through Q_1 with frozen weights, so the critic's weight gradients,
+/// which nothing would use, are not computed.
+#[allow(clippy::too_many_arguments)]
+pub(in crate::agents) fn td3_family_step(
+    nets: &mut Td3Nets,
+    h: &Td3Hyper,
+    actor_loss: ActorLoss,
+    seeds: &[u64],
+    steps: u64,
+    b: &MemberBatch,
+    next_goals: Option<Tensor<3>>,
+    inner: &Device,
+) -> Vec<(&'static str, Tensor<1>)> {
+    let [e, rows, act_dim] = b.actions.dims();
+    let noise: Vec<f32> = seeds
+        .iter()
+        .flat_map(|&seed| {
+            normal_noise(
+                &mut update_rng(seed, steps),
+                rows,
+                act_dim,
+                h.policy_noise as f32,
+                Some(h.noise_clip as f32),
+            )
+        })
+        .collect();
+    let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), inner);
+    let next_goals = next_goals.or_else(|| b.goals.clone());
+    let actor_turn = (steps + 1) % h.policy_freq == 0;
+    let Td3Nets {
+        actor,
+        critic,
+        target_actor,
+        target_critic,
+        actor_optim,
+        critic_optim,
+    } = nets;
+    let ((critic_loss, q_mean), pi) = branches(
+        inner,
+        || {
+            let (y, qs) = branches(
+                inner,
+                || {
+                    td3_targets(
+                        target_actor,
+                        target_critic,
+                        b.next_obs.clone(),
+                        next_goals,
+                        b.rewards.clone(),
+                        b.masks.clone(),
+                        noise,
+                        h.discount,
+                    )
+                },
+                || critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone()),
+            );
+            // Per member: Σ_i mean_B (Q_i − y)² (TD3 sums its twin's losses).
+            let per_member = ensemble_mse_groups(qs.clone(), y);
+            let mut grads = per_member.clone().sum().backward();
+            let g = GradientsParams::from_module(&mut grads, &**critic);
+            drop(grads);
+            critic.replace_with(|m| critic_optim.step(h.critic_lr, m, g));
+            (per_member, qs.mean_dim(2).mean_dim(1).reshape([e]))
+        },
+        || actor_turn.then(|| actor.forward_members(b.obs.clone(), b.goals.clone())),
+    );
+    let mut values = vec![("critic_loss", critic_loss), ("q_mean", q_mean)];
+    let Some(pi) = pi else {
+        return values;
+    };
+    let critic = &**critic;
+    let ((), (loss, bc_mse, pi_q_mean)) = branches(
+        inner,
+        || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
+        || {
+            // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each twin only
+            // (the second would be computed and thrown away).
+            let q1 = critic.first_heads_frozen(b.obs.clone(), b.goals.clone(), pi.clone());
+            let (loss, bc_mse) = match actor_loss {
+                ActorLoss::Td3 => (td3_actor_losses(q1.clone()), None),
+                ActorLoss::Td3Bc { alpha } => {
+                    let bc = mse_members(pi, b.actions.clone());
+                    (td3_bc_actor_losses(q1.clone(), bc.clone(), alpha), Some(bc))
+                }
+            };
+            let mut grads = loss.clone().sum().backward();
+            let g = GradientsParams::from_module(&mut grads, &**actor);
+            drop(grads);
+            actor.replace_with(|m| actor_optim.step(h.actor_lr, m, g));
+            target_actor.replace_with(|t| polyak_update(t, &**actor, h.tau));
+            (loss, bc_mse, q1.mean_dim(1).reshape([e]))
+        },
+    );
+    values.push(("actor_loss", loss));
+    values.extend(bc_mse.map(|bc| ("bc_mse", bc)));
+    values.push(("pi_q_mean", pi_q_mean));
+    values
+}
+
+/// TD3's networks for TD3's config.
+fn td3_config_networks(
+    config: &Td3Config,
+    dims: AgentDims,
+    members: usize,
+    device: &Device,
+    rng: &mut SmallRng,
+) -> Td3Nets {
+    td3_networks(dims, &config.actor, &config.critic, members, device, rng)
+}
+
+/// One TD3 step of every member, s' conditioned on the batches' goals.
+fn td3_step(
+    nets: &mut Td3Nets,
+    inputs: &StepInputs<'_, Td3Config>,
+    batches: &[Batch],
+) -> Result<Vec<(&'static str, Tensor<1>)>> {
+    let b = MemberBatch::upload(
+        NAME,
+        batches,
+        inputs.dims,
+        inputs.members(),
+        inputs.norm,
+        inputs.inner,
+    )?;
+    Ok(td3_family_step(
+        nets,
+        &inputs.config.hyper(),
+        ActorLoss::Td3,
+        inputs.seeds,
+        inputs.steps,
+        &b,
+        None,
+        inputs.inner,
+    ))
+}
+
 /// The online TD3 agent.
 pub struct Td3 {
-    config: Td3Config,
-    core: Td3Core,
+    pub(in crate::agents) state: MemberState<Td3Config, Td3Nets>,
 }
 
 impl Td3 {
@@ -516,88 +478,79 @@ impl Td3 {
         device: &Device,
     ) -> Result<Self> {
         config.check()?;
-        let core = Td3Core::new(
-            dims,
-            norm,
-            &config.actor,
-            &config.critic,
-            config.seed,
-            device,
-        )?;
-        Ok(Self { config, core })
+        Ok(Self {
+            state: MemberState::new(config, dims, norm, device, td3_config_networks)?,
+        })
     }
 
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
-        let meta: CheckpointMeta<Td3Config> = read_meta(dir, NAME, None)?;
-        let mut agent = Self::new(meta.config, meta.dims, meta.normalizer, device)?;
-        agent.load(dir)?;
-        Ok(agent)
+        member_from_checkpoint(dir, device)
     }
 
     pub fn config(&self) -> &Td3Config {
-        &self.config
+        &self.state.config
     }
 
     pub fn critic(&self) -> &QEnsemble {
-        &self.core.nets.critic
+        &self.state.nets.critic
     }
 
-    /// One TD3 step where s' is conditioned on `next_goals` (`[B, goal_dim]`) rather than on
-    /// the batch's goals: HIRO's low level, whose goal moves with the state.
+    /// One TD3 step where s' is conditioned on `next_goals` (`[B, goal_dim]`, raw) rather than
+    /// on the batch's goals: HIRO's low level, whose goal moves with the state.
     pub fn update_with_next_goals(&mut self, batch: &Batch, next_goals: &[f32]) -> Result<Metrics> {
-        let h = self.config.hyper();
-        self.core.update(NAME, &h, batch, Some(next_goals))
+        let s = &mut self.state;
+        let (rows, goal_dim) = (batch.batch_size, s.dims.goal_dim);
+        if goal_dim == 0 || next_goals.len() != rows * goal_dim {
+            return Err(Error::AgentInput {
+                agent: NAME,
+                field: "next_goals",
+                expected: rows * goal_dim,
+                got: next_goals.len(),
+                what: format!("{rows} rows of {goal_dim} (the goals that condition s')"),
+            });
+        }
+        let b = MemberBatch::upload(
+            NAME,
+            std::slice::from_ref(batch),
+            s.dims,
+            1,
+            &s.norm,
+            &s.inner,
+        )?;
+        let next_goals = Tensor::<3>::from_data(
+            TensorData::new(s.norm.goal.normalized(next_goals), [1, rows, goal_dim]),
+            &s.inner,
+        );
+        let values = td3_family_step(
+            &mut s.nets,
+            &s.config.hyper(),
+            ActorLoss::Td3,
+            s.config.seeds(),
+            s.steps,
+            &b,
+            Some(next_goals),
+            &s.inner,
+        );
+        s.steps += 1;
+        Ok(Metrics::of_member(values))
     }
 }
 
-impl Agent for Td3 {
-    fn name(&self) -> &'static str {
-        NAME
-    }
+impl_member_agent! {
+    Td3, NAME, Td3Config, Td3Nets, td3_config_networks, td3_step,
+    same_arch(actor, critic),
+    impl Agent {
+        fn export_value(&self) -> Result<crate::planner::ValueModel> {
+            self.state.td3_value()
+        }
 
-    fn dims(&self) -> AgentDims {
-        self.core.dims
-    }
+        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+            let noise = self.state.config.expl_noise;
+            self.state.td3_act(NAME, obs, goals, deterministic, noise)
+        }
 
-    fn steps(&self) -> u64 {
-        self.core.steps
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        let h = self.config.hyper();
-        self.core.update(NAME, &h, batch, None)
-    }
-
-    fn export_value(&self) -> Result<crate::planner::ValueModel> {
-        super::export_policy_value(
-            &self.core.norm,
-            &self.core.nets.actor.net,
-            self.core.dims.act_dim,
-            &self.core.nets.critic,
-        )
-    }
-
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        self.core
-            .act(NAME, self.config.expl_noise, obs, goals, deterministic)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(NAME, &self.config, dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        self.core.load::<Td3Config>(
-            NAME,
-            dir,
-            |c| (&c.actor, &c.critic),
-            &self.config.actor,
-            &self.config.critic,
-        )?;
-        Ok(())
-    }
-
-    fn param_norms(&self) -> Vec<(&'static str, f32)> {
-        self.core.param_norms()
+        fn param_norms(&self) -> Vec<(&'static str, f32)> {
+            self.state.td3_param_norms()
+        }
     }
 }

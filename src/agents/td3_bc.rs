@@ -18,7 +18,8 @@
 //!
 //! Implementation notes (the networks, update schedule, noise streams and checkpoint layout
 //! are online TD3's, `td3::Td3Nets`; TD3 differs only in its actor loss):
-//! - The step is written once, for E members at a time ([`td3_bc_step`]): the agent is its
+//! - The step is written once, for E members at a time, and shared with TD3
+//!   ([`td3_family_step`], which takes the actor loss): the agent is its
 //!   E = 1 case and `agents::batched` trains E seeds as one model with it (member e's twin is
 //!   heads 2e and 2e+1 of one 2E-head critic; each member draws its own target-policy noise
 //!   from its (seed, step) stream, as alone).
@@ -41,20 +42,13 @@ use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
 };
-use super::td3::{Td3Hyper, Td3Nets, td3_actions, td3_networks};
-use super::{
-    AgentDims, Batch, branches, ensemble_mse_groups, mse, normal_noise, param_norm, read_actions,
-    update_rng,
-};
+use super::td3::{ActorLoss, Td3Hyper, Td3Nets, td3_family_step, td3_networks};
+use super::{AgentDims, Batch, mse};
 use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
 use crate::nn::mlp::MlpConfig;
-use crate::nn::mse_members;
 use crate::nn::normalizer::InputNormalizer;
-use crate::nn::polyak::polyak_update;
-use burn::module::Module;
-use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -135,122 +129,53 @@ impl Td3BcConfig {
     }
 }
 
-/// −λ·mean(Q) + mean((π − a)²) with λ = α / mean|Q| taken as a constant: `q` `[B]`,
-/// `pi`, `actions` `[B, A]` → `[1]`.
-pub fn td3_bc_actor_loss(q: Tensor<1>, pi: Tensor<2>, actions: Tensor<2>, alpha: f64) -> Tensor<1> {
-    let lambda = q.clone().abs().mean().detach().recip().mul_scalar(alpha);
-    mse(pi, actions) - q.mean() * lambda
+/// TD3+BC's actor loss per member, mean_B (π − a)² − λ·mean_B Q_1 with
+/// λ = α / mean_B |Q_1| taken as a constant: `q1` `[E, B]` and the behaviour-cloning terms
+/// `bc` (mean_B (π − a)²) `[E]` → `[E]`.
+pub fn td3_bc_actor_losses(q1: Tensor<2>, bc: Tensor<1>, alpha: f64) -> Tensor<1> {
+    let [e, _] = q1.dims();
+    let lambda = q1
+        .clone()
+        .abs()
+        .mean_dim(1)
+        .detach()
+        .recip()
+        .mul_scalar(alpha)
+        .reshape([e]);
+    bc - q1.mean_dim(1).reshape([e]) * lambda
 }
 
-/// One TD3+BC step (the module docs' losses) for every member, member e on `batches[e]` with
-/// the target-policy noise of its (`seeds[e]`, `steps`) stream; every loss a per-member mean,
-/// each network minimising the sum over members. Each metric holds one value per member.
+/// [`td3_bc_actor_losses`] for one agent: `q` `[B]`, `pi`, `actions` `[B, A]` → `[1]`.
+pub fn td3_bc_actor_loss(q: Tensor<1>, pi: Tensor<2>, actions: Tensor<2>, alpha: f64) -> Tensor<1> {
+    td3_bc_actor_losses(q.unsqueeze(), mse(pi, actions), alpha)
+}
+
+/// One TD3+BC step (the module docs' losses) for every member, member e on `batches[e]`: the
+/// TD3 step with TD3+BC's actor loss ([`td3_family_step`]).
 pub(in crate::agents) fn td3_bc_step(
     nets: &mut Td3Nets,
     inputs: &StepInputs<'_, Td3BcConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let StepInputs {
-        config,
-        seeds,
-        steps,
-        dims,
-        norm,
-        inner,
-    } = *inputs;
-    let e = seeds.len();
-    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
-    let (rows, act_dim) = (batches[0].batch_size, dims.act_dim);
-    let h = config.hyper();
-    let noise: Vec<f32> = seeds
-        .iter()
-        .flat_map(|&seed| {
-            let mut rng = update_rng(seed, steps);
-            normal_noise(
-                &mut rng,
-                rows,
-                act_dim,
-                h.policy_noise as f32,
-                Some(h.noise_clip as f32),
-            )
-        })
-        .collect();
-    let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), inner);
-    // The step being taken is number steps + 1 (the delay test counts it, as the reference).
-    let actor_turn = (steps + 1) % h.policy_freq == 0;
-    let Td3Nets {
-        actor,
-        critic,
-        target_actor,
-        target_critic,
-        actor_optim,
-        critic_optim,
-    } = nets;
-    let b = &b;
-    // The critic step (target y beside the online Q forward), with π(s) for the actor step
-    // alongside.
-    let ((critic_loss, q_mean), pi) = branches(
-        inner,
-        || {
-            let (y, qs) = branches(
-                inner,
-                || {
-                    let next = (target_actor.forward_members(b.next_obs.clone(), b.goals.clone())
-                        + noise)
-                        .clamp(-1.0, 1.0);
-                    let target_q = target_critic
-                        .forward_groups(b.next_obs.clone(), b.goals.clone(), next)
-                        .min_dim(1)
-                        .reshape([e, rows]);
-                    b.rewards.clone() + b.masks.clone() * target_q.mul_scalar(h.discount)
-                },
-                || critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone()),
-            );
-            // Per member: Σ_i mean_B (Q_i − y)² (TD3 sums its twin's losses).
-            let per_member = ensemble_mse_groups(qs.clone(), y);
-            let mut grads = per_member.clone().sum().backward();
-            let g = GradientsParams::from_module(&mut grads, &**critic);
-            drop(grads);
-            critic.replace_with(|m| critic_optim.step(h.critic_lr, m, g));
-            (per_member, qs.mean_dim(2).mean_dim(1).reshape([e]))
-        },
-        || actor_turn.then(|| actor.forward_members(b.obs.clone(), b.goals.clone())),
-    );
-    let mut values = vec![("critic_loss", critic_loss), ("q_mean", q_mean)];
-    if let Some(pi) = pi {
-        let critic = &**critic;
-        let ((), (actor_loss, bc_mse, pi_q_mean)) = branches(
-            inner,
-            || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
-            || {
-                // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each pair
-                // only (the second would be computed and thrown away).
-                let q1 = critic.first_heads_frozen(b.obs.clone(), b.goals.clone(), pi.clone());
-                let lambda = q1
-                    .clone()
-                    .abs()
-                    .mean_dim(1)
-                    .detach()
-                    .recip()
-                    .mul_scalar(config.alpha);
-                let bc = mse_members(pi, b.actions.clone());
-                let q_mean = q1.mean_dim(1).reshape([e]);
-                let loss = bc.clone() - q_mean.clone() * lambda.reshape([e]);
-                let mut grads = loss.clone().sum().backward();
-                let g = GradientsParams::from_module(&mut grads, &**actor);
-                drop(grads);
-                actor.replace_with(|m| actor_optim.step(h.actor_lr, m, g));
-                target_actor.replace_with(|t| polyak_update(t, &**actor, h.tau));
-                (loss, bc, q_mean)
-            },
-        );
-        values.extend([
-            ("actor_loss", actor_loss),
-            ("bc_mse", bc_mse),
-            ("pi_q_mean", pi_q_mean),
-        ]);
-    }
-    Ok(values)
+    let b = MemberBatch::upload(
+        NAME,
+        batches,
+        inputs.dims,
+        inputs.members(),
+        inputs.norm,
+        inputs.inner,
+    )?;
+    let alpha = inputs.config.alpha;
+    Ok(td3_family_step(
+        nets,
+        &inputs.config.hyper(),
+        ActorLoss::Td3Bc { alpha },
+        inputs.seeds,
+        inputs.steps,
+        &b,
+        None,
+        inputs.inner,
+    ))
 }
 
 /// TD3's networks for TD3+BC's config.
@@ -300,34 +225,16 @@ impl_member_agent! {
     same_arch(actor, critic),
     impl Agent {
         fn export_value(&self) -> Result<crate::planner::ValueModel> {
-            super::export_policy_value(
-                &self.state.norm,
-                &self.state.nets.actor.net,
-                self.state.dims.act_dim,
-                &self.state.nets.critic,
-            )
+            self.state.td3_value()
         }
 
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-            read_actions(td3_actions(
-                &self.state.nets.actor.valid(),
-                obs,
-                goals,
-                self.state.dims.act_dim,
-                deterministic,
-                self.state.config.expl_noise,
-                &self.state.act_rng,
-            ))
+            let noise = self.state.config.expl_noise;
+            self.state.td3_act(NAME, obs, goals, deterministic, noise)
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {
-            vec![
-                ("actor", param_norm(&*self.state.nets.actor)),
-                ("target_actor", param_norm(&*self.state.nets.target_actor)),
-                ("critic", param_norm(&*self.state.nets.critic)),
-                ("target_critic", param_norm(&*self.state.nets.target_critic)),
-            ]
+            self.state.td3_param_norms()
         }
     }
 }

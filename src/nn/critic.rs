@@ -134,21 +134,6 @@ impl QEnsemble {
             .forward_with(x, Members::FirstOf(heads), Params::Frozen)
             .reshape([g, b])
     }
-
-    /// One head with frozen weights: `[B]`. Gradients reach `act` but not the critic.
-    pub fn head_frozen(
-        &self,
-        member: usize,
-        obs: Tensor<2>,
-        goal: Option<Tensor<2>>,
-        act: Tensor<2>,
-    ) -> Tensor<1> {
-        let [b, _] = obs.dims();
-        let x = net_input(obs, goal, Some(act), self.goal_dim).unsqueeze::<3>();
-        self.net
-            .forward_with(x, Members::One(member), Params::Frozen)
-            .reshape([b])
-    }
 }
 
 /// State value V(s, g) over the input `[obs | goal]`.

@@ -109,6 +109,7 @@ seeded!(
     crate::agents::bc::BcConfig,
     crate::agents::iql::IqlConfig,
     crate::agents::td3_bc::Td3BcConfig,
+    crate::agents::td3::Td3Config,
     crate::agents::cql::CqlConfig,
     crate::agents::bcq::BcqConfig,
     crate::agents::awr::AwrConfig
