@@ -37,7 +37,6 @@
 //! - Adam for both networks (the paper used SGD with momentum, policy 5e-5, value 1e-2); the
 //!   defaults here are Adam 5e-5 for the actor and 1e-3 for the value.
 
-use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
@@ -287,15 +286,9 @@ pub(in crate::agents) fn awr_step(
     inputs: &StepInputs<'_, AwrConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let StepInputs {
-        config: c,
-        dims,
-        norm,
-        inner,
-        ..
-    } = *inputs;
+    let c = inputs.config;
     let e = inputs.members();
-    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let b = inputs.upload(NAME, batches)?;
     let returns: Tensor<2> = match b.returns {
         Some(r) => r,
         None => {

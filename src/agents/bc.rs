@@ -10,7 +10,6 @@
 //!
 //! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
 
-use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
@@ -118,15 +117,9 @@ pub(in crate::agents) fn bc_step(
     inputs: &StepInputs<'_, BcConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let StepInputs {
-        config,
-        dims,
-        norm,
-        inner,
-        ..
-    } = *inputs;
+    let config = inputs.config;
     let BcNets { policy, optim } = nets;
-    let b = MemberBatch::upload(NAME, batches, dims, inputs.members(), norm, inner)?;
+    let b = inputs.upload(NAME, batches)?;
     let losses = policy.losses_members(b.obs, b.goals, b.actions);
     let mut grads = losses.clone().sum().backward();
     let g = GradientsParams::from_module(&mut grads, &**policy);

@@ -31,7 +31,6 @@
 //! - The step is written once, for E members at a time ([`bcq_step`]): the agent is its
 //!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 
-use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
@@ -384,11 +383,11 @@ pub(in crate::agents) fn bcq_step(
         seeds,
         steps,
         dims,
-        norm,
         inner,
+        ..
     } = *inputs;
     let e = seeds.len();
-    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let b = inputs.upload(NAME, batches)?;
     let (rows, n) = (batches[0].batch_size, c.n_actions);
     let z = MemberLatents::draw(seeds, steps, rows, n, latent_dim(c, dims), inner);
     let goals = || b.goals.clone();

@@ -39,7 +39,6 @@
 //!   10·r − 5, max backup, cql_alpha 5, 5×256 critics, actor lr 1e-4): check against the
 //!   CORL yaml of the run you reproduce.
 
-use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
@@ -389,11 +388,11 @@ pub(in crate::agents) fn cql_step(
         seeds,
         steps,
         dims,
-        norm,
         inner,
+        ..
     } = *inputs;
     let e = seeds.len();
-    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let b = inputs.upload(NAME, batches)?;
     let (rows, act_dim, n) = (batches[0].batch_size, dims.act_dim, c.n_actions);
     let noise = MemberNoise::draw(seeds, steps, c, rows, act_dim, inner);
     let goals = || b.goals.clone();

@@ -31,7 +31,6 @@
 //! - expectile 0.7 for locomotion, 0.9 for antmaze ([`IqlConfig::antmaze`], β 3.0 as the
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
-use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
@@ -273,13 +272,11 @@ pub(in crate::agents) fn iql_step(
     let StepInputs {
         config: c,
         steps,
-        dims,
-        norm,
         inner,
         ..
     } = *inputs;
     let e = inputs.members();
-    let b = MemberBatch::upload(NAME, batches, dims, e, norm, inner)?;
+    let b = inputs.upload(NAME, batches)?;
     let rows = batches[0].batch_size;
     let IqlNets {
         actor,

@@ -445,14 +445,7 @@ fn td3_step(
     inputs: &StepInputs<'_, Td3Config>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let b = MemberBatch::upload(
-        NAME,
-        batches,
-        inputs.dims,
-        inputs.members(),
-        inputs.norm,
-        inputs.inner,
-    )?;
+    let b = inputs.upload(NAME, batches)?;
     Ok(td3_family_step(
         nets,
         &inputs.config.hyper(),

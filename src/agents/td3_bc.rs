@@ -38,7 +38,6 @@
 //! - The step counter is incremented before the delay test, as in the reference code, so the
 //!   first actor update happens on the second step.
 
-use super::batched::MemberBatch;
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
 };
@@ -157,14 +156,7 @@ pub(in crate::agents) fn td3_bc_step(
     inputs: &StepInputs<'_, Td3BcConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let b = MemberBatch::upload(
-        NAME,
-        batches,
-        inputs.dims,
-        inputs.members(),
-        inputs.norm,
-        inputs.inner,
-    )?;
+    let b = inputs.upload(NAME, batches)?;
     let alpha = inputs.config.alpha;
     Ok(td3_family_step(
         nets,

@@ -8,7 +8,7 @@
 //! as a standalone agent with its own weights, moments and acting stream
 //! ([`MemberNets::member_into`]).
 
-use super::{BatchedAgent, Core, MemberView, Seeded, member_index, split_metrics};
+use super::{BatchedAgent, Core, MemberBatch, MemberView, Seeded, member_index, split_metrics};
 use crate::agents::{
     Agent, AgentDims, Batch, CheckpointMeta, Metrics, act_rng, check_norm, read_meta,
     upload_act_inputs, write_checkpoint, write_meta,
@@ -38,6 +38,19 @@ impl<C> StepInputs<'_, C> {
     /// E.
     pub fn members(&self) -> usize {
         self.seeds.len()
+    }
+
+    /// The members' batches, one per member, checked against the dims, normalised and
+    /// uploaded ([`MemberBatch::upload`]).
+    pub fn upload(&self, agent: &'static str, batches: &[Batch]) -> Result<MemberBatch> {
+        MemberBatch::upload(
+            agent,
+            batches,
+            self.dims,
+            self.members(),
+            self.norm,
+            self.inner,
+        )
     }
 }
 
