@@ -157,8 +157,9 @@ fn main() {
     let tuned = std::env::var_os("SUBGOAL_UNTUNED_MALLOC").is_none()
         && subgoal::nn::device::tune_host_allocator();
     println!(
-        "[setup] {GROUP}: host allocator tuned: {tuned}; rayon threads: {}",
-        rayon::current_num_threads()
+        "[setup] {GROUP}: host allocator tuned: {tuned}; rayon threads: {}; host CPU: {}",
+        rayon::current_num_threads(),
+        common::cpu_line()
     );
     let mut c = common::criterion();
     let device = Device::flex();

@@ -133,8 +133,38 @@ pub fn pass(ok: bool) -> &'static str {
     if ok { "PASS" } else { "FAIL" }
 }
 
+/// The host CPU as `/proc/cpuinfo` names it, with its family/model (which tell apart CPUs that
+/// share a marketing name, e.g. a Zen 1 and a Zen 4 "AMD EPYC") and its widest SIMD: CPU
+/// figures from two machines of one class can differ by 2× on these alone.
+pub fn cpu_line() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+            .unwrap_or_else(|| "?".into())
+    };
+    #[cfg(target_arch = "x86_64")]
+    let simd = if std::arch::is_x86_feature_detected!("avx512f") {
+        "AVX-512"
+    } else if std::arch::is_x86_feature_detected!("avx2") {
+        "AVX2"
+    } else {
+        "SSE"
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let simd = std::env::consts::ARCH;
+    format!(
+        "{} (family {}, model {}), {simd}",
+        field("model name"),
+        field("cpu family"),
+        field("model")
+    )
+}
+
 /// The device `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` names (default cpu), announced as
-/// `[setup] GROUP: adapter (why; rayon threads)`.
+/// `[setup] GROUP: adapter (why; rayon threads; host CPU)`.
 pub fn bench_device(group: &str) -> subgoal::nn::device::ChosenDevice {
     let choice: subgoal::nn::device::DeviceChoice = std::env::var("SUBGOAL_BENCH_DEVICE")
         .unwrap_or_else(|_| "cpu".into())
@@ -142,10 +172,11 @@ pub fn bench_device(group: &str) -> subgoal::nn::device::ChosenDevice {
         .expect("SUBGOAL_BENCH_DEVICE: cpu, wgpu or auto");
     let chosen = subgoal::nn::device::resolve_device(choice).expect("device");
     println!(
-        "[setup] {group}: {} ({}); rayon threads: {}",
+        "[setup] {group}: {} ({}); rayon threads: {}; host CPU: {}",
         chosen.adapter.as_deref().unwrap_or(chosen.backend),
         chosen.reason,
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        cpu_line()
     );
     chosen
 }
