@@ -492,6 +492,15 @@ impl Td3 {
     /// on the batch's goals: HIRO's low level, whose goal moves with the state.
     pub fn update_with_next_goals(&mut self, batch: &Batch, next_goals: &[f32]) -> Result<Metrics> {
         let s = &mut self.state;
+        // The batch first (its errors name what is wrong with it), then the goals of s'.
+        let b = MemberBatch::upload(
+            NAME,
+            std::slice::from_ref(batch),
+            s.dims,
+            1,
+            &s.norm,
+            &s.inner,
+        )?;
         let (rows, goal_dim) = (batch.batch_size, s.dims.goal_dim);
         if goal_dim == 0 || next_goals.len() != rows * goal_dim {
             return Err(Error::AgentInput {
@@ -502,14 +511,6 @@ impl Td3 {
                 what: format!("{rows} rows of {goal_dim} (the goals that condition s')"),
             });
         }
-        let b = MemberBatch::upload(
-            NAME,
-            std::slice::from_ref(batch),
-            s.dims,
-            1,
-            &s.norm,
-            &s.inner,
-        )?;
         let next_goals = Tensor::<3>::from_data(
             TensorData::new(s.norm.goal.normalized(next_goals), [1, rows, goal_dim]),
             &s.inner,
