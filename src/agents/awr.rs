@@ -38,12 +38,9 @@
 //!   defaults here are Adam 5e-5 for the actor and 1e-3 for the value.
 
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
-use super::{
-    Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot, gaussian_actions, param_norm,
-    read_actions,
-};
+use super::{Agent, AgentDims, Batch, DatasetReturns, Metrics, Slot, param_norm};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -432,16 +429,9 @@ impl_member_agent! {
     same_arch(actor, value),
     impl Agent {
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
             let actor = self.state.nets.actor.valid();
-            read_actions(gaussian_actions(
-                &actor,
-                obs,
-                goals,
-                self.state.dims.act_dim,
-                deterministic,
-                &self.state.act_rng,
-            ))
+            let policy = ActingPolicy::Gaussian(&actor);
+            self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
         /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled

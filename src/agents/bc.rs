@@ -11,9 +11,9 @@
 //! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
 
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
-use super::{AgentDims, Batch, Slot, gaussian_actions, param_norm, read_actions};
+use super::{AgentDims, Batch, Slot, param_norm};
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::mlp::MlpConfig;
@@ -209,20 +209,12 @@ impl_member_agent! {
     same_arch(loss, actor),
     impl Agent {
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-            let policy = self.state.nets.policy.valid();
-            let actions = match (&policy, deterministic) {
-                (BcPolicy::Deterministic(p), _) => p.forward(obs, goals),
-                (BcPolicy::Gaussian(p), _) => gaussian_actions(
-                    p,
-                    obs,
-                    goals,
-                    self.state.dims.act_dim,
-                    deterministic,
-                    &self.state.act_rng,
-                ),
+            let valid = self.state.nets.policy.valid();
+            let policy = match &valid {
+                BcPolicy::Deterministic(p) => ActingPolicy::Deterministic(p),
+                BcPolicy::Gaussian(p) => ActingPolicy::Gaussian(p),
             };
-            read_actions(actions)
+            self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

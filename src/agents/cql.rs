@@ -40,12 +40,9 @@
 //!   CORL yaml of the run you reproduce.
 
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
-use super::{
-    AgentDims, Batch, Slot, ensemble_mse_groups, gaussian_actions, normal_noise, param_norm,
-    read_actions, update_rng,
-};
+use super::{AgentDims, Batch, Slot, ensemble_mse_groups, normal_noise, param_norm, update_rng};
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
@@ -649,16 +646,9 @@ impl_member_agent! {
         }
 
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
             let actor = self.state.nets.actor.valid();
-            read_actions(gaussian_actions(
-                &actor,
-                obs,
-                goals,
-                self.state.dims.act_dim,
-                deterministic,
-                &self.state.act_rng,
-            ))
+            let policy = ActingPolicy::Gaussian(&actor);
+            self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
         /// Networks that train under this config: log α only with automatic entropy tuning,

@@ -32,12 +32,9 @@
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
-use super::{
-    AgentDims, Batch, Slot, branches, cosine_lr, ensemble_mse_groups, gaussian_actions, param_norm,
-    read_actions,
-};
+use super::{AgentDims, Batch, Slot, branches, cosine_lr, ensemble_mse_groups, param_norm};
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::{QEnsemble, ValueNet};
@@ -462,20 +459,12 @@ impl_member_agent! {
         }
 
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-            let actor = self.state.nets.actor.valid();
-            let actions = match (&actor, deterministic) {
-                (IqlActor::Deterministic(p), _) => p.forward(obs, goals),
-                (IqlActor::Gaussian(p), _) => gaussian_actions(
-                    p,
-                    obs,
-                    goals,
-                    self.state.dims.act_dim,
-                    deterministic,
-                    &self.state.act_rng,
-                ),
+            let valid = self.state.nets.actor.valid();
+            let policy = match &valid {
+                IqlActor::Deterministic(p) => ActingPolicy::Deterministic(p),
+                IqlActor::Gaussian(p) => ActingPolicy::Gaussian(p),
             };
-            read_actions(actions)
+            self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

@@ -212,28 +212,6 @@ pub(crate) fn check_norm(norm: &InputNormalizer, dims: AgentDims) -> Result<()> 
     Ok(())
 }
 
-/// A Gaussian policy's `[B, act_dim]` actions: tanh(μ) when `deterministic`, otherwise a
-/// sample whose standard-normal noise comes from the agent's acting stream `act_rng`.
-pub(crate) fn gaussian_actions(
-    policy: &crate::nn::policy::GaussianPolicy,
-    obs: Tensor<2>,
-    goals: Option<Tensor<2>>,
-    act_dim: usize,
-    deterministic: bool,
-    act_rng: &std::sync::Mutex<rand::rngs::SmallRng>,
-) -> Tensor<2> {
-    if deterministic {
-        return policy.deterministic(obs, goals);
-    }
-    let [rows, _] = obs.dims();
-    let noise = {
-        let mut rng = act_rng.lock().unwrap_or_else(|e| e.into_inner());
-        normal_noise(&mut *rng, rows, act_dim, 1.0, None)
-    };
-    let noise = tensor2(&noise, rows, act_dim, &obs.device());
-    policy.sample(obs, goals, noise).0
-}
-
 /// Reads a `[B, act]` action tensor back to the host.
 pub(crate) fn read_actions(actions: Tensor<2>) -> Result<Vec<f32>> {
     actions

@@ -33,21 +33,21 @@
 use super::batched::MemberBatch;
 use super::batched::Seeded;
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
 };
 use super::td3_bc::td3_bc_actor_losses;
 use super::{
     AgentDims, Batch, Metrics, Slot, branches, ensemble_mse_groups, normal_noise, param_norm,
-    read_actions, update_rng,
+    update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
 use crate::nn::mlp::MlpConfig;
+use crate::nn::mse_members;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::DeterministicPolicy;
 use crate::nn::polyak::{polyak_update, target_copy};
-use crate::nn::{mse_members, tensor2};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -274,29 +274,6 @@ impl<C: Seeded> MemberState<C, Td3Nets> {
             self.dims.act_dim,
             &self.nets.critic,
         )
-    }
-
-    /// π(s) when `deterministic`, otherwise with N(0, `expl_noise`²) from the agent's acting
-    /// stream added and clipped to [−1, 1].
-    pub(in crate::agents) fn td3_act(
-        &self,
-        agent: &'static str,
-        obs: &[f32],
-        goals: Option<&[f32]>,
-        deterministic: bool,
-        expl_noise: f64,
-    ) -> Result<Vec<f32>> {
-        let (rows, obs, goals) = self.act_inputs(agent, obs, goals)?;
-        let actions = self.nets.actor.valid().forward(obs, goals);
-        if deterministic || expl_noise <= 0.0 {
-            return read_actions(actions);
-        }
-        let act_dim = self.dims.act_dim;
-        let noise = {
-            let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
-            normal_noise(&mut *rng, rows, act_dim, expl_noise as f32, None)
-        };
-        read_actions((actions + tensor2(&noise, rows, act_dim, &self.inner)).clamp(-1.0, 1.0))
     }
 
     pub(in crate::agents) fn td3_param_norms(&self) -> Vec<(&'static str, f32)> {
@@ -539,8 +516,9 @@ impl_member_agent! {
         }
 
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let noise = self.state.config.expl_noise;
-            self.state.td3_act(NAME, obs, goals, deterministic, noise)
+            let actor = self.state.nets.actor.valid();
+            let policy = ActingPolicy::Exploring(&actor, self.state.config.expl_noise);
+            self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

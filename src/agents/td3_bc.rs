@@ -39,7 +39,7 @@
 //!   first actor update happens on the second step.
 
 use super::batched::member_agent::{
-    MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
+    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
 };
 use super::td3::{ActorLoss, Td3Hyper, Td3Nets, td3_family_step, td3_networks};
 use super::{AgentDims, Batch, mse};
@@ -47,6 +47,7 @@ use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
+use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
@@ -221,8 +222,9 @@ impl_member_agent! {
         }
 
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let noise = self.state.config.expl_noise;
-            self.state.td3_act(NAME, obs, goals, deterministic, noise)
+            let actor = self.state.nets.actor.valid();
+            let policy = ActingPolicy::Exploring(&actor, self.state.config.expl_noise);
+            self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

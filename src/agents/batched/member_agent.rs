@@ -10,11 +10,13 @@
 
 use super::{BatchedAgent, Core, MemberBatch, MemberView, Seeded, member_index, split_metrics};
 use crate::agents::{
-    Agent, AgentDims, Batch, CheckpointMeta, Metrics, act_rng, check_norm, read_meta,
-    upload_act_inputs, write_checkpoint, write_meta,
+    Agent, AgentDims, Batch, CheckpointMeta, Metrics, act_rng, check_norm, normal_noise,
+    read_actions, read_meta, upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::Result;
 use crate::nn::normalizer::InputNormalizer;
+use crate::nn::policy::{DeterministicPolicy, GaussianPolicy};
+use crate::nn::tensor2;
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
@@ -264,12 +266,54 @@ impl<C: Seeded, N> MemberState<C, N> {
         upload_act_inputs(agent, self.dims, &self.norm, obs, goals, &self.inner)
     }
 
+    /// [`Agent::act`] with `policy`: `obs` (and `goals`) checked, normalised and uploaded, the
+    /// actions read back; exploration and Gaussian noise come from this agent's acting stream.
+    pub fn act_with(
+        &self,
+        agent: &'static str,
+        policy: ActingPolicy<'_>,
+        obs: &[f32],
+        goals: Option<&[f32]>,
+        deterministic: bool,
+    ) -> Result<Vec<f32>> {
+        let (rows, obs, goals) = self.act_inputs(agent, obs, goals)?;
+        let act_dim = self.dims.act_dim;
+        let noise = |sigma: f32| {
+            let mut rng = self.act_rng.lock().unwrap_or_else(|e| e.into_inner());
+            let noise = normal_noise(&mut *rng, rows, act_dim, sigma, None);
+            tensor2(&noise, rows, act_dim, &self.inner)
+        };
+        let actions = match policy {
+            ActingPolicy::Deterministic(p) => p.forward(obs, goals),
+            ActingPolicy::Exploring(p, sigma) if deterministic || sigma <= 0.0 => {
+                p.forward(obs, goals)
+            }
+            ActingPolicy::Exploring(p, sigma) => {
+                (p.forward(obs, goals) + noise(sigma as f32)).clamp(-1.0, 1.0)
+            }
+            ActingPolicy::Gaussian(p) if deterministic => p.deterministic(obs, goals),
+            ActingPolicy::Gaussian(p) => p.sample(obs, goals, noise(1.0)).0,
+        };
+        read_actions(actions)
+    }
+
     /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
     /// `steps` would.
     fn restart_at(&mut self, steps: u64) {
         self.steps = steps;
         self.act_rng = act_rng(self.config.seed(), steps);
     }
+}
+
+/// The policy a member agent acts with ([`MemberState::act_with`]) and what `deterministic`
+/// means for it.
+pub(in crate::agents) enum ActingPolicy<'a> {
+    /// π(s) either way (BC-MSE, deterministic IQL).
+    Deterministic(&'a DeterministicPolicy),
+    /// π(s) when deterministic, else π(s) + N(0, σ²) clipped to [−1, 1] (TD3, TD3+BC; σ given).
+    Exploring(&'a DeterministicPolicy, f64),
+    /// tanh(μ) when deterministic, else a sample (BC, IQL, AWR, CQL).
+    Gaussian(&'a GaussianPolicy),
 }
 
 /// A single agent whose update is its E-member step at E = 1, so that E of them stack into
