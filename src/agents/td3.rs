@@ -22,7 +22,8 @@
 //! The goal g is optional (goal_dim 0: plain TD3). When goal-conditioned, the goal that
 //! conditions s' may differ from the one that conditions s: HIRO's low level bootstraps from
 //! the transitioned goal g' = h(s, g, s'). [`Td3::update_with_next_goals`] takes g'
-//! explicitly; [`Agent::update`] uses g' = g (the convention of [`Batch`]).
+//! explicitly; [`Agent::update`](super::Agent::update) uses g' = g (the convention of
+//! [`Batch`]).
 //!
 //! Implementation: TD3 and TD3+BC (`td3_bc.rs`) share one step, [`td3_family_step`], which
 //! differs between them only in the actor loss ([`ActorLoss`]), and one set of networks
