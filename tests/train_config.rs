@@ -85,6 +85,29 @@ fn resolved_config_round_trips() {
     assert_eq!(again.train, cfg.train);
 }
 
+/// IQL's actor schedule anneals over the run it is trained in, unless the file sets its length.
+#[test]
+fn schedules_follow_the_run_length_unless_set() {
+    let text = BASE.replace("kind = \"bc\"", "kind = \"iql\"") + "\n[train]\nsteps = 30000\n";
+    let key = "actor_lr_cosine_steps";
+    let resolved = |text: &str| -> toml::Table {
+        let cfg = ExperimentConfig::parse(text, Path::new("exp.toml")).unwrap();
+        let mut t: toml::Table = cfg.resolved_toml().unwrap().parse().unwrap();
+        t.remove("agent").unwrap().as_table().unwrap()["config"]
+            .as_table()
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(resolved(&text)[key].as_integer(), Some(30_000));
+    let set = text.replace(
+        "kind = \"iql\"",
+        "kind = \"iql\"\n[agent.config]\nactor_lr_cosine_steps = 500",
+    );
+    assert_eq!(resolved(&set)[key].as_integer(), Some(500));
+    // Agents without such a schedule get no such key (it would be an unknown field).
+    assert!(!resolved(BASE).contains_key(key));
+}
+
 fn toml_files(dir: &Path, out: &mut Vec<PathBuf>) {
     for entry in std::fs::read_dir(dir).unwrap() {
         let p = entry.unwrap().path();
@@ -105,21 +128,25 @@ fn every_config_file_parses() {
     let mut checked = 0;
     for f in &files {
         let text = std::fs::read_to_string(f).unwrap();
-        let kind = text
+        let table = text
             .parse::<toml::Table>()
-            .unwrap_or_else(|e| panic!("{}: {e}", f.display()))
+            .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        // Sweep specs (tests/sweep.rs) and online TD3/HIRO configs (tests/hiro.rs) are
+        // checked where their formats are; every other file must name a registered agent.
+        if f.starts_with(root.join("sweeps")) || table.contains_key("online") {
+            continue;
+        }
+        let kind = table
             .get("agent")
             .and_then(|a| a.get("kind"))
             .and_then(|k| k.as_str())
-            .map(str::to_string)
-            .unwrap_or_default();
-        if !registry::KINDS.contains(&kind.as_str()) {
-            eprintln!(
-                "skipping {} (agent kind `{kind}` not registered yet)",
-                f.display()
-            );
-            continue;
-        }
+            .unwrap_or_else(|| panic!("{}: no [agent] kind", f.display()));
+        assert!(
+            registry::KINDS.contains(&kind),
+            "{}: agent kind `{kind}` is not registered ({:?})",
+            f.display(),
+            registry::KINDS
+        );
         let cfg = ExperimentConfig::load(f).unwrap_or_else(|e| panic!("{e}"));
         cfg.resolved_toml()
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()));

@@ -27,7 +27,8 @@
 //!   off autodiff altogether. The advantage is a constant for the actor loss.
 //! - The twin critic is one ensemble network (one batched product per layer).
 //! - Actor: CORL's Gaussian policy (μ = tanh(net(s)), state-independent log-std clamped to
-//!   [−20, 2]); its learning rate is cosine-annealed over `actor_lr_cosine_steps` steps.
+//!   [−20, 2]); its learning rate is cosine-annealed over `actor_lr_cosine_steps` steps (a run's
+//!   length unless its config says otherwise).
 //! - expectile 0.7 for locomotion, 0.9 for antmaze ([`IqlConfig::antmaze`], β 3.0 as the
 //!   HiGOC report ran it; CORL's antmaze configs use β 10).
 
@@ -69,7 +70,8 @@ pub struct IqlConfig {
     pub critic_lr: f64,
     pub value_lr: f64,
     /// Cosine-anneal the actor learning rate to 0 over this many steps (CORL: the run
-    /// length, 1e6); `None` keeps it constant.
+    /// length, 1e6). A training run sets it to its `train.steps` unless the config does;
+    /// `0` (or `None` in code) keeps the rate constant.
     pub actor_lr_cosine_steps: Option<u64>,
     /// Deterministic tanh actor with an MSE behaviour term instead of the Gaussian.
     pub deterministic_actor: bool,

@@ -89,6 +89,16 @@ pub fn checkpoint_kind(dir: &Path) -> Result<String> {
         })
 }
 
+/// Config keys of `kind` that a run fills with its own length (`train.steps`) unless the file
+/// sets them: schedules meant to anneal over the whole of training (CORL anneals IQL's actor
+/// rate over `max_timesteps`), which a fixed default would leave unfinished in a shorter run.
+pub fn run_length_keys(kind: &str) -> &'static [&'static str] {
+    match kind {
+        "iql" => &["actor_lr_cosine_steps"],
+        _ => &[],
+    }
+}
+
 macro_rules! registry {
     ($($kind:literal => $agent:ty, $config:ty;)*) => {
         /// Every agent kind the registry knows.

@@ -521,12 +521,18 @@ impl ExperimentConfig {
         })
     }
 
-    /// The agent config with the run's seed filled in (unless the file sets one).
+    /// The agent config with the run's seed and length filled in (unless the file sets them):
+    /// `seed`, and the schedule lengths of `registry::run_length_keys`.
     pub fn agent_table(&self) -> toml::Value {
         let mut table = self.agent.config.clone();
         table
             .entry("seed")
             .or_insert_with(|| toml::Value::Integer(self.train.seed as i64));
+        for key in registry::run_length_keys(&self.agent.kind) {
+            table
+                .entry(*key)
+                .or_insert_with(|| toml::Value::Integer(self.train.steps as i64));
+        }
         toml::Value::Table(table)
     }
 
