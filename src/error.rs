@@ -59,7 +59,7 @@ pub enum Error {
     #[error("sweep: {message}; fix: {fix}")]
     Sweep { message: String, fix: String },
 
-    #[error("I/O error on {}: {source}", path.display())]
+    #[error("I/O error on {}: {source}{}", path.display(), io_fix(source))]
     Io {
         path: PathBuf,
         #[source]
@@ -76,6 +76,10 @@ pub enum Error {
         message: String,
         fix: String,
     },
+
+    /// A command would replace a file the user already has (a dataset, a report).
+    #[error("{} already exists; fix: pass {flag} to replace it, or write to another path", path.display())]
+    OutputExists { path: PathBuf, flag: &'static str },
 
     /// A data-layer config value (sampler, filter) that is out of range.
     #[error("data config `{key}`: {message}; fix: {fix}")]
@@ -169,6 +173,23 @@ pub enum Error {
 /// " row N" for errors that point at a row, "" otherwise.
 fn at_row(row: &Option<usize>) -> String {
     row.map(|r| format!(" row {r}")).unwrap_or_default()
+}
+
+/// The usual fix for an I/O error of this kind ("" where there is no general one).
+fn io_fix(e: &std::io::Error) -> &'static str {
+    use std::io::ErrorKind::*;
+    match e.kind() {
+        NotFound => "; fix: check the path (relative paths start at the current folder)",
+        PermissionDenied | ReadOnlyFilesystem => {
+            "; fix: check the permissions of the path and its folder"
+        }
+        AlreadyExists | NotADirectory => {
+            "; fix: a file is in the way: move it or choose another path"
+        }
+        IsADirectory => "; fix: pass a file, not a folder",
+        StorageFull | QuotaExceeded => "; fix: free disk space",
+        _ => "",
+    }
 }
 
 /// ":N" for errors that point at a line, "" otherwise.

@@ -90,6 +90,9 @@ enum Command {
         /// Gaussian action noise σ (D4RL's noisy maze2d used 0.5).
         #[arg(long)]
         noise: Option<f64>,
+        /// Replace `--out` if it exists (otherwise an existing file is an error).
+        #[arg(long)]
+        force: bool,
     },
     /// Inspect or refine offline datasets (D4RL HDF5 files or Minari folders).
     Dataset {
@@ -211,14 +214,33 @@ enum DatasetCommand {
         quantile: f64,
         input: PathBuf,
         output: PathBuf,
+        /// Replace OUTPUT if it exists (otherwise an existing file is an error).
+        #[arg(long)]
+        force: bool,
     },
+}
+
+/// The error and its causes, each cause once: a crate error names its cause in its own
+/// message, so anyhow's `{:#}` would print that cause twice.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if !out.contains(&text) {
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
+            out.push_str(&text);
+        }
+    }
+    out
 }
 
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
         }
     }
@@ -328,14 +350,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             policy,
             noise,
-        } => collect(&env, steps, seed, &out, &policy, noise)?,
+            force,
+        } => {
+            subgoal::data::d4rl::check_output(&out, force)?;
+            collect(&env, steps, seed, &out, &policy, noise)?
+        }
         Command::Dataset { command } => match command {
             DatasetCommand::Info { file } => print!("{}", subgoal::data::info_report(&file)?),
             DatasetCommand::Filter {
                 quantile,
                 input,
                 output,
+                force,
             } => {
+                subgoal::data::d4rl::check_output(&output, force)?;
                 print!("{}", subgoal::data::filter_file(&input, &output, quantile)?);
             }
         },

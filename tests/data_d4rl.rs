@@ -500,10 +500,33 @@ fn writes_are_atomic() {
         format!("out.hdf5.tmp{}", std::process::id())
     );
 
-    // A failing write (the target folder is a file) leaves nothing under either name.
-    let blocker = dir.join("blocker");
-    std::fs::write(&blocker, b"x").unwrap();
-    let target = blocker.join("out.hdf5");
-    assert!(d4rl::save(&target, &full_dataset(), "t").is_err());
-    assert!(!d4rl::temp_path(&target).exists() && !target.exists());
+    // A write that fails leaves the file already there as it was: here the temporary name is
+    // taken (by a folder), so only a save that wrote in place could succeed.
+    let before = std::fs::read(&path).unwrap();
+    std::fs::create_dir(d4rl::temp_path(&path)).unwrap();
+    let other = full_dataset().select_episodes(&[0]).unwrap();
+    assert!(d4rl::save(&path, &other, "t").is_err());
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        before,
+        "the old file is untouched"
+    );
+    assert_eq!(d4rl::load(&path).unwrap().len(), 7);
+    std::fs::remove_dir(d4rl::temp_path(&path)).unwrap();
+
+    // An existing dataset is only replaced on request (the CLI's --force), and filtering a
+    // file into itself is refused under any spelling of its path.
+    let err = d4rl::check_output(&path, false).unwrap_err().to_string();
+    assert!(
+        err.contains("out.hdf5 already exists") && err.contains("--force"),
+        "{err}"
+    );
+    d4rl::check_output(&path, true).unwrap();
+    d4rl::check_output(&dir.join("new.hdf5"), false).unwrap();
+    let respelled = dir.join(".").join("out.hdf5");
+    let err = subgoal::data::filter_file(&path, &respelled, 0.5)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("is the input file"), "{err}");
+    assert_eq!(std::fs::read(&path).unwrap(), before);
 }

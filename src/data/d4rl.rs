@@ -168,6 +168,18 @@ pub fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
+/// Refuses a dataset path that already holds a file unless `replace` (the CLI's `--force`):
+/// a collection or a filter run must not silently replace data the user has.
+pub fn check_output(path: &Path, replace: bool) -> Result<()> {
+    if path.exists() && !replace {
+        return Err(Error::OutputExists {
+            path: path.to_path_buf(),
+            flag: "--force",
+        });
+    }
+    Ok(())
+}
+
 /// Writes `ds` in the D4RL layout, atomically, with `metadata/source` = `source`.
 pub fn save(path: &Path, ds: &Dataset, source: &str) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {

@@ -275,7 +275,12 @@ impl fmt::Display for FilterSummary {
 /// `quantile`-quantile, and writes them to `output` as a D4RL file (atomically).
 pub fn filter_file(input: &Path, output: &Path, quantile: f64) -> Result<FilterSummary> {
     check_quantile(quantile)?;
-    if input == output {
+    // The same file under another spelling (`./a.hdf5`, an absolute path, a link) too.
+    let same = |a: &Path, b: &Path| match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    };
+    if same(input, output) {
         return Err(Error::DataConfig {
             key: "output".into(),
             message: format!("is the input file {}", input.display()),
