@@ -158,6 +158,134 @@ fn awr_trains_on_bootstrapped_returns_refreshed_from_its_value() {
     assert_eq!(agent.steps(), 3);
 }
 
+/// 4 episodes of 16 rows on PLAIN dims (obs 5, act 3): episodes 0 and 2 end in a terminal,
+/// 1 and 3 in a time limit; the file has next_observations.
+fn four_episode_dataset(rng: &mut SmallRng) -> subgoal::data::Dataset {
+    use subgoal::data::{Dataset, DatasetParts, Rows};
+    let n = 4 * 16;
+    let terminals: Vec<bool> = (0..n).map(|t| t % 16 == 15 && (t / 16) % 2 == 0).collect();
+    let timeouts: Vec<bool> = (0..n).map(|t| t % 16 == 15 && (t / 16) % 2 == 1).collect();
+    Dataset::new(DatasetParts {
+        origin: "<memory>".into(),
+        observations: Rows::new(uniform(rng, n * 5, -2.0, 3.0), 5),
+        actions: Rows::new(uniform(rng, n * 3, -1.0, 1.0), 3),
+        rewards: uniform(rng, n, -1.0, 1.0),
+        terminals,
+        timeouts,
+        next_observations: Some(Rows::new(uniform(rng, n * 5, -2.0, 3.0), 5)),
+        infos: Default::default(),
+        source: None,
+    })
+    .unwrap()
+}
+
+#[test]
+fn awr_value_loss_falls_and_refreshed_returns_follow_the_current_value() {
+    // The training loop's cycle: returns over the dataset from the current V
+    // (`dataset_returns`), a block of updates regressing on them, refresh, repeat.
+    let mut rng = SmallRng::seed_from_u64(16);
+    let ds = four_episode_dataset(&mut rng);
+    let n = ds.len();
+    let config = AwrConfig {
+        bootstrap_w: 0.5,
+        ..awr_config(16)
+    };
+    let mut agent = Awr::new(config, PLAIN, normalizer(&mut rng, PLAIN), &Device::flex()).unwrap();
+    // V(s_{t+1}) per row, assembled here: the next row inside an episode, the file's
+    // next_observations at an episode end.
+    let (obs, file_next) = (
+        ds.observations().as_slice(),
+        ds.next_observations().unwrap().as_slice(),
+    );
+    let ends: Vec<bool> = (0..n).map(|t| t % 16 == 15).collect();
+    let mut next_obs = Vec::with_capacity(n * 5);
+    for (t, &end) in ends.iter().enumerate() {
+        let (src, row) = if end { (file_next, t) } else { (obs, t + 1) };
+        next_obs.extend_from_slice(&src[row * 5..(row + 1) * 5]);
+    }
+    let batch = Batch {
+        obs: obs.to_vec(),
+        actions: ds.actions().as_slice().to_vec(),
+        rewards: ds.rewards().to_vec(),
+        next_obs: next_obs.clone(),
+        masks: ds
+            .terminals()
+            .iter()
+            .map(|&t| if t { 0.0 } else { 1.0 })
+            .collect(),
+        goals: None,
+        batch_size: n,
+        obs_dim: 5,
+        act_dim: 3,
+        goal_dim: 0,
+        returns: None,
+    };
+    let mut refreshes: Vec<Vec<f32>> = Vec::new();
+    let mut losses = Vec::new();
+    for _ in 0..4 {
+        let r = agent.dataset_returns(&ds).unwrap().unwrap();
+        assert_eq!(r.refresh_every, Some(agent.config().returns_refresh_every));
+        // The refresh is the recursion over the *current* V.
+        let v = agent.values(&next_obs, None).unwrap();
+        let want =
+            awr::bootstrapped_returns(ds.rewards(), &ends, ds.terminals(), &v, 0.99, 0.5).unwrap();
+        for (t, (a, b)) in r.per_row.iter().zip(&want).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-5,
+                "row {t}: refreshed {a} vs recursion {b}"
+            );
+        }
+        for _ in 0..100 {
+            let m = agent
+                .update_with_returns(&batch, &r.per_row)
+                .unwrap()
+                .read()
+                .unwrap();
+            losses.push(m.get("value_loss").unwrap());
+        }
+        refreshes.push(r.per_row);
+    }
+    assert_eq!(agent.steps(), 400);
+    for k in 1..refreshes.len() {
+        let (prev, cur) = (&refreshes[k - 1], &refreshes[k]);
+        let moved = prev
+            .iter()
+            .zip(cur)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            moved > 0.05,
+            "refresh {k} left the returns where they were (max change {moved})"
+        );
+        // A terminal end never bootstraps: R_T = r_T on every refresh.
+        for (t, (&terminal, (&got, &r))) in ds
+            .terminals()
+            .iter()
+            .zip(cur.iter().zip(ds.rewards()))
+            .enumerate()
+        {
+            if terminal {
+                assert_eq!(got, r, "terminal row {t}");
+            }
+        }
+        // Rows that bootstrap (all but the terminal ends) moved with V.
+        let moved_rows = (0..n)
+            .filter(|&t| !ds.terminals()[t] && (prev[t] - cur[t]).abs() > 1e-4)
+            .count();
+        assert!(
+            moved_rows > n / 2,
+            "refresh {k}: only {moved_rows} rows moved"
+        );
+    }
+    let first: f32 = losses[..5].iter().sum::<f32>() / 5.0;
+    let last: f32 = losses[losses.len() - 5..].iter().sum::<f32>() / 5.0;
+    println!("value loss {first:.4} → {last:.4}");
+    assert!(
+        last < 0.3 * first,
+        "value loss did not fall: first {first}, last {last}"
+    );
+}
+
 // ---------------------------------------------------------------- loss functions
 
 fn t2(v: &[f32], r: usize, c: usize) -> Tensor<2> {
@@ -333,6 +461,104 @@ fn awr_weights_and_both_return_recursions_match_hand_numbers() {
             .to_string()
             .contains("episode_ends")
     );
+}
+
+#[test]
+fn awr_return_recursions_on_a_terminal_and_a_timeout_episode() {
+    // Episode A: rows 0..3, ends in a terminal at row 2. Episode B: rows 3..6, ends in a
+    // time limit at row 5. γ = 0.9, w = 0.5. next_v[t] = V(s_{t+1}); row 2's 50 must be
+    // ignored (terminal), row 5's 5 must be used (time limit).
+    let r = [1.0, 2.0, 3.0, -1.0, 0.0, 2.0];
+    let ends = [false, false, true, false, false, true];
+    let terminals = [false, false, true, false, false, false];
+    let next_v = [4.0, 6.0, 50.0, 10.0, -2.0, 5.0];
+    // Monte Carlo: R2 = 3, R1 = 2 + 0.9·3 = 4.7, R0 = 1 + 0.9·4.7 = 5.23;
+    //              R5 = 2, R4 = 0 + 0.9·2 = 1.8, R3 = −1 + 0.9·1.8 = 0.62.
+    let mc = awr::discounted_returns(&r, &ends, 0.9).unwrap();
+    close(&mc, &[5.23, 4.7, 3.0, 0.62, 1.8, 2.0], 1e-5);
+    // The final row always ends an episode, flagged or not.
+    let mut unflagged = ends;
+    unflagged[5] = false;
+    close(
+        &awr::discounted_returns(&r, &unflagged, 0.9).unwrap(),
+        &[5.23, 4.7, 3.0, 0.62, 1.8, 2.0],
+        1e-5,
+    );
+    // Bootstrapped, ends: R_T = r_T + γ·(1 − terminal)·V(s_{T+1}):
+    //   R2 = 3 + 0 = 3 (terminal), R5 = 2 + 0.9·5 = 6.5 (time limit).
+    // Inside: R_t = r_t + γ·((1 − w)·R_{t+1} + w·V(s_{t+1})):
+    //   R1 = 2 + 0.9·(0.5·3 + 0.5·6) = 2 + 0.9·4.5 = 6.05
+    //   R0 = 1 + 0.9·(0.5·6.05 + 0.5·4) = 1 + 0.9·5.025 = 5.5225
+    //   R4 = 0 + 0.9·(0.5·6.5 + 0.5·(−2)) = 0.9·2.25 = 2.025
+    //   R3 = −1 + 0.9·(0.5·2.025 + 0.5·10) = −1 + 0.9·6.0125 = 4.41125
+    let boot = awr::bootstrapped_returns(&r, &ends, &terminals, &next_v, 0.9, 0.5).unwrap();
+    close(&boot, &[5.5225, 6.05, 3.0, 4.41125, 2.025, 6.5], 1e-5);
+    let boot = awr::bootstrapped_returns(&r, &unflagged, &terminals, &next_v, 0.9, 0.5).unwrap();
+    close(&boot, &[5.5225, 6.05, 3.0, 4.41125, 2.025, 6.5], 1e-5);
+    // Had episode A ended in a time limit instead: R2 = 3 + 0.9·50 = 48,
+    // R1 = 2 + 0.9·(0.5·48 + 0.5·6) = 26.3, R0 = 1 + 0.9·(0.5·26.3 + 0.5·4) = 14.635.
+    let no_terminal = [false; 6];
+    let boot = awr::bootstrapped_returns(&r, &ends, &no_terminal, &next_v, 0.9, 0.5).unwrap();
+    close(&boot, &[14.635, 26.3, 48.0, 4.41125, 2.025, 6.5], 1e-4);
+}
+
+// ---------------------------------------------------------------- TD3 target
+
+#[test]
+fn td3_targets_clamp_the_smoothed_action_take_the_twin_min_and_mask() {
+    use burn::module::Param;
+    use subgoal::agents::td3::td3_targets;
+    use subgoal::nn::critic::QEnsemble;
+    use subgoal::nn::mlp::MlpConfig;
+    use subgoal::nn::policy::DeterministicPolicy;
+    let d = Device::flex();
+    let mut rng = SmallRng::seed_from_u64(0);
+    // Linear networks (no hidden layer), 2 batched members, obs 1, act 1, B = 3.
+    let linear = MlpConfig::new(&[]);
+    let param = |v: Vec<f32>, shape: [usize; 3]| Param::from_data(TensorData::new(v, shape), &d);
+    // π'_0(s) = tanh(s), π'_1(s) = tanh(2s).
+    let mut actor = DeterministicPolicy::with_members(2, 1, 0, 1, &linear, &d, &mut rng);
+    actor.net.layers[0].weight = param(vec![1.0, 2.0], [2, 1, 1]);
+    actor.net.layers[0].bias = param(vec![0.0, 0.0], [2, 1, 1]);
+    // Heads over [s | a]: member 0's twin Q1 = s + 2a, Q2 = −s + a + 0.5;
+    // member 1's twin Q3 = s + a + 1, Q4 = 2.
+    let mut critic = QEnsemble::new(4, 1, 0, 1, &linear, &d, &mut rng);
+    critic.net.layers[0].weight = param(vec![1.0, 2.0, -1.0, 1.0, 1.0, 1.0, 0.0, 0.0], [4, 2, 1]);
+    critic.net.layers[0].bias = param(vec![0.0, 0.5, 1.0, 2.0], [4, 1, 1]);
+    let next_obs = t3(&[0.0, 2.0, -1.0, 1.0, -3.0, 0.5], [2, 3, 1]);
+    let noise = t3(&[0.3, 0.5, -0.5, -0.2, -0.4, 0.1], [2, 3, 1]);
+    let rewards = t2(&[1.0, -0.5, 2.0, 0.0, 1.0, -1.0], 2, 3);
+    let masks = t2(&[1.0, 1.0, 0.0, 1.0, 1.0, 1.0], 2, 3);
+    let y = vec2(td3_targets(
+        &actor, &critic, next_obs, None, rewards, masks, noise, 0.9,
+    ));
+    let tanh = |x: f64| x.tanh();
+    // Member 0:
+    //  row 0: a = tanh 0 + 0.3 = 0.3; Q1 = 0.6, Q2 = 0.8 → min Q1; y = 1 + 0.9·0.6 = 1.54.
+    //  row 1: a = tanh 2 + 0.5 = 1.464 → clamped to 1; Q1 = 4, Q2 = −0.5 → min Q2;
+    //         y = −0.5 + 0.9·(−0.5) = −0.95 (unclamped it would be −0.5324).
+    //  row 2: mask 0 → y = r = 2 (the masked min is Q1 = −1 − 2 = −3, which would give −0.7).
+    // Member 1 (heads 2 and 3):
+    //  row 0: a = tanh 2 − 0.2 = 0.764; Q3 = 2.764, Q4 = 2 → min Q4; y = 0 + 0.9·2 = 1.8.
+    //  row 1: a = tanh(−6) − 0.4 = −1.39999 → clamped to −1; Q3 = −3 − 1 + 1 = −3, Q4 = 2;
+    //         y = 1 + 0.9·(−3) = −1.7 (unclamped: −2.06).
+    //  row 2: a = tanh 1 + 0.1 = 0.862; Q3 = 2.362, Q4 = 2; y = −1 + 0.9·2 = 0.8.
+    let want = [1.54, -0.95, 2.0, 1.8, -1.7, 0.8];
+    close(&y, &want, 1e-5);
+    // The inputs of the clamped rows really leave [−1, 1]: the clamp is what the test sees.
+    assert!(tanh(2.0) + 0.5 > 1.0 && tanh(-6.0) - 0.4 < -1.0);
+    // Discount 0: y = r whatever the critic says.
+    let y0 = vec2(td3_targets(
+        &actor,
+        &critic,
+        t3(&[0.0, 2.0, -1.0, 1.0, -3.0, 0.5], [2, 3, 1]),
+        None,
+        t2(&[1.0, -0.5, 2.0, 0.0, 1.0, -1.0], 2, 3),
+        t2(&[1.0; 6], 2, 3),
+        t3(&[0.0; 6], [2, 3, 1]),
+        0.0,
+    ));
+    close(&y0, &[1.0, -0.5, 2.0, 0.0, 1.0, -1.0], 1e-6);
 }
 
 // ---------------------------------------------------------------- it learns

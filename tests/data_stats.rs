@@ -167,3 +167,104 @@ fn info_report_and_filter_file() {
     assert!(filter_file(&input, &output, 1.2).is_err());
     assert!(info_report(&dir.0.join("missing.hdf5")).is_err());
 }
+
+// ---------------------------------------------------------------- D4RL normalised score
+
+fn close(got: f64, want: f64, what: &str) {
+    assert!((got - want).abs() < 1e-9, "{what}: {got} vs {want}");
+}
+
+#[test]
+fn d4rl_normalized_score_by_hand() {
+    use subgoal::eval::{normalized_score, reference_scores};
+    // ../shared/reference/d4rl-and-envs.md: score = 100·(return − REF_MIN)/(REF_MAX − REF_MIN),
+    //   hopper-*-v2        REF_MIN −20.272305  REF_MAX 3234.3
+    //   maze2d-medium-v1   REF_MIN 13.13       REF_MAX 277.39
+    assert_eq!(reference_scores("hopper"), Some((-20.272305, 3234.3)));
+    assert_eq!(reference_scores("maze2d-medium-v1"), Some((13.13, 277.39)));
+    let hopper = |r: f64| normalized_score("hopper", r).unwrap();
+    // The references themselves map to 0 and 100.
+    close(hopper(-20.272305), 0.0, "hopper REF_MIN");
+    close(hopper(3234.3), 100.0, "hopper REF_MAX");
+    // 1000: 100·(1000 + 20.272305)/(3234.3 + 20.272305) = 102027.2305/3254.572305 = 31.348890.
+    close(hopper(1000.0), 31.348890403588, "hopper 1000");
+    // 3000: 100·3020.272305/3254.572305 = 92.800897.
+    close(hopper(3000.0), 92.800897382429, "hopper 3000");
+    // A return of 0 is above REF_MIN: 100·20.272305/3254.572305 = 0.622887.
+    close(hopper(0.0), 0.622886914169, "hopper 0");
+    let medium = |r: f64| normalized_score("maze2d-medium-v1", r).unwrap();
+    // Half way, (13.13 + 277.39)/2 = 145.26 → 50.
+    close(medium(145.26), 50.0, "maze2d-medium midpoint");
+    close(medium(13.13), 0.0, "maze2d-medium REF_MIN");
+    // 100: 100·(100 − 13.13)/(277.39 − 13.13) = 8687/264.26 = 32.872928.
+    close(medium(100.0), 32.872928176796, "maze2d-medium 100");
+    // Not clipped: 1000 → 100·986.87/264.26 = 373.446606; below REF_MIN → negative.
+    close(medium(1000.0), 373.446605615682, "maze2d-medium 1000");
+    close(medium(0.0), -100.0 * 13.13 / 264.26, "maze2d-medium 0");
+    // The other layouts have their own references (umaze 23.85 → 0).
+    close(
+        normalized_score("maze2d-umaze", 23.85).unwrap(),
+        0.0,
+        "umaze",
+    );
+    // Envs without D4RL references have no score.
+    assert_eq!(normalized_score("reacher", 1.0), None);
+    assert_eq!(normalized_score("no-such-env", 1.0), None);
+}
+
+#[test]
+fn eval_report_scores_and_success_rate_by_hand() {
+    use subgoal::env::{EnvSpec, GoalSpec};
+    use subgoal::eval::EvalReport;
+    let spec = |name: &'static str, goal: Option<GoalSpec>| EnvSpec {
+        name,
+        reference: "hand",
+        obs_dim: 4,
+        act_dim: 2,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+        max_episode_steps: 600,
+        dt: 0.01,
+        goal,
+    };
+    let goal = GoalSpec {
+        obs_indices: vec![0, 1],
+        success_radius: 0.5,
+    };
+    let maze = spec("maze2d-medium", Some(goal.clone()));
+    // Returns 145.26, 13.13, 277.39, 100 → scores 50, 0, 100, 32.872928:
+    // mean 182.872928/4 = 45.718232, population std 36.124792.
+    let r = EvalReport::from_episodes(
+        &maze,
+        vec![145.26, 13.13, 277.39, 100.0],
+        &[true, false, true, true],
+        &[600, 600, 250, 100],
+    );
+    assert_eq!(r.episodes, 4);
+    close(r.score_mean.unwrap(), 45.718232044199, "score mean");
+    close(r.score_std.unwrap(), 36.124792186004, "score std");
+    // Return mean (145.26 + 13.13 + 277.39 + 100)/4 = 133.945.
+    close(r.return_mean, 133.945, "return mean");
+    // Success: 3 of 4 episodes reached the goal.
+    assert_eq!(r.success_rate, Some(0.75));
+    close(r.mean_length, 387.5, "mean length");
+    // Locomotion: a score but no success rate, whatever the flags say.
+    let hop = EvalReport::from_episodes(
+        &spec("hopper", None),
+        vec![1000.0, 3234.3],
+        &[true, true],
+        &[1000, 1000],
+    );
+    // Scores 31.348890 and 100: mean 65.674445, std 34.325555.
+    close(hop.score_mean.unwrap(), 65.674445201794, "hopper mean");
+    close(hop.score_std.unwrap(), 34.325554798206, "hopper std");
+    assert_eq!(hop.success_rate, None);
+    let none = EvalReport::from_episodes(&spec("reacher", None), vec![1.0], &[false], &[50]);
+    assert_eq!((none.score_mean, none.score_std), (None, None));
+    // The success rule: ||achieved − goal|| ≤ 0.5, the boundary included (goal (6, 6), the
+    // medium maze's fixed target).
+    assert!(goal.is_success(&[6.5, 6.0], &[6.0, 6.0]));
+    assert!(goal.is_success(&[6.0, 5.5], &[6.0, 6.0]));
+    assert!(!goal.is_success(&[6.5, 6.01], &[6.0, 6.0]));
+    assert!(!goal.is_success(&[5.49, 6.0], &[6.0, 6.0]));
+}

@@ -3,6 +3,7 @@
 
 use subgoal::planner::cpu::CpuPlanner;
 use subgoal::planner::mlp::{Activation, Dense, FlatMlp};
+use subgoal::planner::rng;
 use subgoal::planner::{
     ObjectiveKind, PlanRequest, PlannerBackend, PlannerConfig, PlannerModel, log_prior,
 };
@@ -360,7 +361,21 @@ fn state_values_match_full_rows_through_the_whole_mlp() {
         .collect();
     let mut cpu = CpuPlanner::new();
     let scores = cpu.evaluate(&model, &config, &req, &latents, k).to_vec();
-    let subgoals = cpu.subgoals().to_vec();
+    // The subgoal chains recomputed here, g_i = D(g_{i−1}, z_i) from g_0 = start_goal through
+    // the naive loop, not read back from the planner.
+    let mut subgoals = Vec::with_capacity(k * 3 * gd);
+    for c in 0..k {
+        let mut prev = req.start_goal.to_vec();
+        for slot in 0..3 {
+            let mut x = prev.clone();
+            x.extend_from_slice(&latents[(c * 3 + slot) * l..(c * 3 + slot + 1) * l]);
+            prev = naive_forward(&model.decoder, &x, true);
+            subgoals.extend_from_slice(&prev);
+        }
+    }
+    for (i, (a, b)) in cpu.subgoals().iter().zip(&subgoals).enumerate() {
+        assert!((a - b).abs() < 1e-5, "subgoal entry {i}: {a} vs {b}");
+    }
     for c in 0..k {
         let g = |i: usize| &subgoals[(c * 3 + i) * gd..(c * 3 + i + 1) * gd];
         let mut want = 0.0;
@@ -386,4 +401,162 @@ fn state_values_match_full_rows_through_the_whole_mlp() {
             scores[c]
         );
     }
+}
+
+/// Decoder g_1 = g_0 + z[0] (1-d goal, 2-d latent), value V(s, g) = g: with s_0 = g_0 = 0,
+/// goal 3, H = 1 and λ = 1 a candidate z scores
+/// J(z) = V(0, z0) + V(lift(z0), 3) + log N(z) = z0 + 3 − ½(z0² + z1²) − ln 2π.
+fn elite_model() -> PlannerModel {
+    let decoder = FlatMlp::new(
+        vec![dense(3, 1, vec![1.0, 1.0, 0.0], vec![0.0])],
+        Activation::Relu,
+        Activation::Identity,
+    )
+    .unwrap();
+    let value = FlatMlp::new(
+        vec![dense(2, 1, vec![0.0, 1.0], vec![0.0])],
+        Activation::Relu,
+        Activation::Identity,
+    )
+    .unwrap();
+    PlannerModel::new(decoder, value, 1, 1, 2, vec![0]).unwrap()
+}
+
+fn elite_objective(z: &[f32]) -> f32 {
+    z[0] + 3.0 - 0.5 * (z[0] * z[0] + z[1] * z[1]) - std::f32::consts::TAU.ln()
+}
+
+#[test]
+fn cem_refits_mean_and_floored_population_std_on_the_top_elites() {
+    // K = 8, ρ = 0.25 → 2 elites; min_std 0.3. Iteration i draws candidate c's latent d as
+    // μ_d + σ_d·normal(seed, i·K·n + c·n + d), n = H·latent = 2.
+    let model = elite_model();
+    let (k, n, seed) = (8usize, 2usize, 3u64);
+    let config = PlannerConfig {
+        samples: k,
+        elite_fraction: 0.25,
+        horizon: 1,
+        iterations: 1,
+        prior_weight: 1.0,
+        min_std: 0.3,
+        ..Default::default()
+    };
+    assert_eq!(config.elites(), 2);
+    let req = PlanRequest {
+        state: &[0.0],
+        start_goal: &[0.0],
+        goal: &[3.0],
+        horizon: 1,
+        seed,
+        warm_mean: None,
+    };
+    // Iteration 0 (μ = 0, σ = 1), seed 3, by hand from the generator:
+    //   c   z0        z1         J − 3 + ln 2π = z0 − ½|z|²
+    //   0   0.862739  0.138274    0.481020   ← best
+    //   1   1.613450 −2.275746   −2.277670
+    //   2  −0.763362 −0.876158   −1.438549
+    //   3   0.070024 −0.866165   −0.307548
+    //   4   1.442289  1.922765   −1.446323
+    //   5   0.336861  0.997167   −0.217047   ← second
+    //   6  −1.865895  0.995682   −4.102367
+    //   7  −1.033707  1.033879   −2.102434
+    // Elites {0, 5}: μ = ((0.862739 + 0.336861)/2, (0.138274 + 0.997167)/2)
+    //                  = (0.599800, 0.567721);
+    // population σ = |difference|/2 = (0.262939, 0.429446) → floored: (0.3, 0.429446)
+    // (sample σ would be √2 larger: 0.371851, 0.607324).
+    let z0: Vec<f32> = (0..k * n).map(|i| rng::normal(seed, i as u64)).collect();
+    let table = [
+        [0.862739, 0.138274],
+        [1.61345, -2.275746],
+        [-0.763362, -0.876158],
+        [0.070024, -0.866165],
+        [1.442289, 1.922765],
+        [0.336861, 0.997167],
+        [-1.865895, 0.995682],
+        [-1.033707, 1.033879],
+    ];
+    for c in 0..k {
+        for d in 0..n {
+            assert!(
+                (z0[c * n + d] - table[c][d]).abs() < 1e-5,
+                "draw ({c}, {d}) = {} vs {}",
+                z0[c * n + d],
+                table[c][d]
+            );
+        }
+    }
+    // The planner scores them as J above.
+    let scores = CpuPlanner::new()
+        .evaluate(&model, &config, &req, &z0, k)
+        .to_vec();
+    for c in 0..k {
+        let want = elite_objective(&z0[c * n..(c + 1) * n]);
+        assert!(
+            (scores[c] - want).abs() < 1e-5,
+            "J({c}) = {} vs {want}",
+            scores[c]
+        );
+    }
+    let mu1 = [0.599800f32, 0.567721];
+    let sigma1 = [0.3f32, 0.429446];
+    let plan = CpuPlanner::new().plan(&model, &config, &req).unwrap();
+    for d in 0..n {
+        assert!(
+            (plan.mean[d] - mu1[d]).abs() < 1e-5,
+            "μ after one iteration {:?}, want {mu1:?}",
+            plan.mean
+        );
+    }
+    // The plan is the best candidate seen: c = 0.
+    assert!((plan.latents[0] - 0.862739).abs() < 1e-5 && (plan.latents[1] - 0.138274).abs() < 1e-5);
+    assert!(
+        (plan.subgoals[0] - 0.862739).abs() < 1e-5,
+        "{:?}",
+        plan.subgoals
+    );
+    assert!((plan.objective - elite_objective(&table[0])).abs() < 1e-5);
+
+    // σ is only visible through the next iteration's draws: z = μ¹ + σ¹·ε with
+    // ε = normal(seed, K·n + c·n + d). Refit it here with population σ floored at min_std,
+    // and check the planner's second mean against it and against the wrong refits.
+    let refit = |sigma: [f32; 2]| -> Vec<f32> {
+        let z: Vec<f32> = (0..k * n)
+            .map(|i| mu1[i % n] + sigma[i % n] * rng::normal(seed, (k * n + i) as u64))
+            .collect();
+        let mut order: Vec<usize> = (0..k).collect();
+        order.sort_by(|&a, &b| {
+            elite_objective(&z[b * n..(b + 1) * n])
+                .total_cmp(&elite_objective(&z[a * n..(a + 1) * n]))
+        });
+        (0..n)
+            .map(|d| (z[order[0] * n + d] + z[order[1] * n + d]) / 2.0)
+            .collect()
+    };
+    let two = PlannerConfig {
+        iterations: 2,
+        ..config.clone()
+    };
+    let plan2 = CpuPlanner::new().plan(&model, &two, &req).unwrap();
+    // By hand (iteration 1's elites are its candidates 3 and 2): μ² ≈ (0.581070, 0.120132).
+    let want = refit(sigma1);
+    for d in 0..n {
+        assert!(
+            (plan2.mean[d] - want[d]).abs() < 1e-4,
+            "μ after two iterations {:?}, want {want:?}",
+            plan2.mean
+        );
+        assert!((want[d] - [0.581070, 0.120132][d]).abs() < 1e-4, "{want:?}");
+    }
+    // Neither the sample σ nor an unfloored σ gives that mean.
+    let sample = refit([0.3f32.max(0.262939 * 2f32.sqrt()), 0.429446 * 2f32.sqrt()]);
+    let unfloored = refit([0.262939, 0.429446]);
+    for wrong in [sample, unfloored] {
+        assert!(
+            (0..n).any(|d| (plan2.mean[d] - wrong[d]).abs() > 1e-3),
+            "the mean {:?} does not tell the σ refits apart ({wrong:?})",
+            plan2.mean
+        );
+    }
+    // Iteration 1's best (J − 3 + ln 2π = 0.4506) is below iteration 0's 0.4810: still c = 0.
+    assert_eq!(plan2.latents, plan.latents);
 }

@@ -739,3 +739,59 @@ pub(crate) fn same_arch<T: PartialEq + std::fmt::Debug>(
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::normal_noise;
+    use rand::SeedableRng;
+    use rand::rngs::SmallRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// TD3's target-policy smoothing noise: clip(σ·ε, −c, c), ε ~ N(0, 1) from the host RNG
+    /// (`td3_family_step` draws it with σ = policy_noise, c = noise_clip).
+    #[test]
+    fn normal_noise_scales_then_clips() {
+        let (sigma, c) = (0.2f32, 0.3f32);
+        let mut rng = SmallRng::seed_from_u64(11);
+        let mut same = rng.clone();
+        let noise = normal_noise(&mut rng, 100, 2, sigma, Some(c));
+        assert_eq!(noise.len(), 200);
+        let raw: Vec<f32> = (0..200).map(|_| StandardNormal.sample(&mut same)).collect();
+        let (mut above, mut below, mut inside) = (0, 0, 0);
+        for (i, (&n, &e)) in noise.iter().zip(&raw).enumerate() {
+            let scaled = sigma * e;
+            let want = if scaled > c {
+                above += 1;
+                c
+            } else if scaled < -c {
+                below += 1;
+                -c
+            } else {
+                inside += 1;
+                scaled
+            };
+            assert_eq!(n, want, "draw {i}: ε = {e}");
+        }
+        // Both clip sides and the unclipped middle were exercised (|ε| > 1.5 has p ≈ 0.13).
+        assert!(
+            above > 0 && below > 0 && inside > 100,
+            "{above} {below} {inside}"
+        );
+        // Clip 0 or σ 0: no noise at all. No clip: σ·ε unchanged.
+        let mut r = SmallRng::seed_from_u64(11);
+        assert!(
+            normal_noise(&mut r, 10, 3, 0.2, Some(0.0))
+                .iter()
+                .all(|&x| x == 0.0)
+        );
+        assert!(
+            normal_noise(&mut r, 10, 3, 0.0, Some(0.5))
+                .iter()
+                .all(|&x| x == 0.0)
+        );
+        let mut r = SmallRng::seed_from_u64(11);
+        let unclipped = normal_noise(&mut r, 100, 2, sigma, None);
+        let scaled: Vec<f32> = raw.iter().map(|e| sigma * e).collect();
+        assert_eq!(unclipped, scaled);
+    }
+}
