@@ -168,6 +168,16 @@ pub enum Error {
         message: String,
         fix: String,
     },
+
+    /// `train --resume` refused before anything in the run was rewritten: names the file and
+    /// the key at fault (a checkpoint file, `train_state.json`'s `step`) and the fix.
+    #[error("cannot resume from {}: `{key}`: {message}; fix: {fix}", path.display())]
+    Resume {
+        path: PathBuf,
+        key: String,
+        message: String,
+        fix: String,
+    },
 }
 
 /// " row N" for errors that point at a row, "" otherwise.

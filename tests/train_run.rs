@@ -218,7 +218,12 @@ fn resume_bc_matches_an_uninterrupted_run() {
         ..opts(&cfg, &part)
     })
     .unwrap();
+    // A checkpoint without moments (as a wgpu run writes): the resume restarts them.
     std::fs::remove_file(part.join("checkpoint/policy.adam")).unwrap();
+    let state_file = part.join("checkpoint/train_state.json");
+    let mut state = load_state(&part.join("checkpoint")).unwrap();
+    state.optimizer_state = false;
+    std::fs::write(&state_file, serde_json::to_string(&state).unwrap()).unwrap();
     train(&TrainOptions {
         config: None,
         resume: true,
@@ -241,6 +246,171 @@ fn resume_of_agents_that_draw_update_noise_matches_an_uninterrupted_run() {
     // dataset's Monte Carlo returns, which the loop recomputes on resume.
     for agent in ["td3_bc", "cql", "bcq", "awr"] {
         resume_matches_an_uninterrupted_run(agent);
+    }
+}
+
+/// The bytes of the files a resume may rewrite: `config.toml`, `metrics.jsonl` and the
+/// checkpoint's `train_state.json`.
+fn run_files(run: &Path) -> Vec<Vec<u8>> {
+    [
+        "config.toml",
+        "metrics.jsonl",
+        "checkpoint/train_state.json",
+    ]
+    .iter()
+    .map(|f| std::fs::read(run.join(f)).unwrap())
+    .collect()
+}
+
+#[test]
+fn a_rejected_resume_leaves_the_run_untouched() {
+    let dir = scratch("resume-rejected");
+    let data = dir.join("data.hdf5");
+    let run = dir.join("run");
+    let resume = |steps| TrainOptions {
+        config: None,
+        resume: true,
+        steps: Some(steps),
+        ..opts(&data, &run)
+    };
+    {
+        let _hdf5 = children::writing_hdf5();
+        let bar = indicatif::ProgressBar::hidden();
+        let umaze = subgoal::env::maze::MazeLayout::from_name("umaze").unwrap();
+        let ds = subgoal::data::collect::collect_maze2d(umaze, 2000, 1, None, &bar).unwrap();
+        subgoal::data::d4rl::save(&data, &ds, "test").unwrap();
+        let path = format!("path = {:?}", data.display().to_string());
+        let cfg = experiment(&dir, "bc", &path, "", 10);
+        train(&opts(&cfg, &run)).unwrap();
+        let before = run_files(&run);
+
+        // A truncated network file.
+        let net = run.join("checkpoint/policy.bpk");
+        let bytes = std::fs::read(&net).unwrap();
+        std::fs::write(&net, &bytes[..bytes.len() / 2]).unwrap();
+        assert!(train(&resume(30)).is_err());
+        assert_eq!(
+            run_files(&run),
+            before,
+            "truncated policy.bpk: run rewritten"
+        );
+        std::fs::write(&net, &bytes).unwrap();
+
+        // A missing dataset.
+        let moved = dir.join("moved.hdf5");
+        std::fs::rename(&data, &moved).unwrap();
+        let e = train(&resume(30)).unwrap_err();
+        assert!(e.to_string().contains("data.hdf5"), "{e}");
+        assert_eq!(run_files(&run), before, "missing dataset: run rewritten");
+        std::fs::rename(&moved, &data).unwrap();
+    }
+    {
+        // `--device wgpu` where no adapter opens (the CLI with the Vulkan and EGL drivers
+        // hidden).
+        let _children = children::spawning();
+        let before = run_files(&run);
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+            .args([
+                "train", "--resume", "--device", "wgpu", "--steps", "30", "--out",
+            ])
+            .arg(&run)
+            .env("VK_ICD_FILENAMES", "/nonexistent.json")
+            .env("VK_DRIVER_FILES", "/nonexistent.json")
+            .env("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent.json")
+            .output()
+            .unwrap();
+        if out.status.success() {
+            eprintln!("an adapter opened without Vulkan and EGL drivers: device case skipped");
+        } else {
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert!(stderr.contains("wgpu"), "{stderr}");
+            assert_eq!(run_files(&run), before, "no wgpu adapter: run rewritten");
+        }
+    }
+}
+
+#[test]
+fn resume_to_at_most_the_checkpoint_step_trains_nothing() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("resume-steps");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let run = dir.join("run");
+    train(&opts(&cfg, &run)).unwrap();
+    let before = run_files(&run);
+    let resume = |steps| TrainOptions {
+        config: None,
+        resume: true,
+        steps: Some(steps),
+        ..opts(&cfg, &run)
+    };
+    let e = train(&resume(5)).unwrap_err();
+    assert!(matches!(e, Error::Resume { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("step 10") && msg.contains("--steps greater than 10"),
+        "{msg}"
+    );
+    assert_eq!(run_files(&run), before, "--steps 5: run rewritten");
+    let s = train(&resume(10)).unwrap();
+    assert_eq!((s.start_step, s.step), (10, 10));
+    assert_eq!(run_files(&run), before, "--steps 10: run rewritten");
+}
+
+#[test]
+fn resume_without_the_saved_adam_moments_is_an_error() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("resume-no-adam");
+    let cfg = experiment(&dir, "iql", COLLECT, "", 20);
+    let run = dir.join("run");
+    train(&TrainOptions {
+        stop_after: Some(10),
+        ..opts(&cfg, &run)
+    })
+    .unwrap();
+    assert!(load_state(&run.join("checkpoint")).unwrap().optimizer_state);
+    let before = run_files(&run);
+    let moments = run.join("checkpoint/value.adam");
+    std::fs::remove_file(&moments).unwrap();
+    let e = train(&TrainOptions {
+        config: None,
+        resume: true,
+        ..opts(&cfg, &run)
+    })
+    .unwrap_err();
+    match &e {
+        Error::Resume { path, key, .. } => {
+            assert_eq!(path, &moments, "{e}");
+            assert_eq!(key, "optimizer_state");
+        }
+        other => panic!("expected Resume, got {other}"),
+    }
+    let msg = e.to_string();
+    assert!(
+        msg.contains("value.adam") && msg.contains("restore"),
+        "{msg}"
+    );
+    assert!(!msg.contains("target_critic"), "{msg}");
+    assert_eq!(run_files(&run), before, "run rewritten");
+}
+
+#[test]
+fn seeds_are_capped_per_run() {
+    use subgoal::train::members::{MAX_MEMBERS, parse_seeds};
+    assert_eq!(
+        parse_seeds(&format!("0..{MAX_MEMBERS}")).unwrap().len(),
+        MAX_MEMBERS
+    );
+    for bad in [
+        "0..100000".to_string(),
+        format!("0..={MAX_MEMBERS}"),
+        "0..18446744073709551615".to_string(),
+        (0..=MAX_MEMBERS)
+            .map(|s| s.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+    ] {
+        let e = parse_seeds(&bad).unwrap_err();
+        assert!(e.contains("at most 1024") && e.contains("split"), "{e}");
     }
 }
 

@@ -101,3 +101,50 @@ pub fn load_state(dir: &Path) -> Result<TrainState> {
     }
     Ok(state)
 }
+
+/// On a resume that will use the saved Adam moments (`optimizer_state`, on the CPU): errors
+/// unless every trained network's moments file is there. Agents save `X.adam` beside every
+/// trained network `X.bpk` (target networks, `target_*.bpk`, have no optimizer); a missing
+/// one would otherwise restart that optimizer silently and break the exact resume.
+pub fn check_moments(dir: &Path, run: &Path) -> Result<()> {
+    let mut missing: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io(dir))?
+        .filter_map(|entry| {
+            let path = entry.ok()?.path();
+            let stem = path.file_stem()?.to_str()?;
+            let trained = path.extension()? == "bpk" && !stem.starts_with("target_");
+            let adam = path.with_extension("adam");
+            (trained && !adam.exists()).then_some(adam)
+        })
+        .collect();
+    missing.sort();
+    let Some(first) = missing.first() else {
+        return Ok(());
+    };
+    let names: Vec<String> = missing
+        .iter()
+        .map(|p| {
+            p.file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .into_owned()
+        })
+        .collect();
+    Err(Error::Resume {
+        path: first.clone(),
+        key: "optimizer_state".into(),
+        message: format!(
+            "{} says the Adam moments were saved, but {} {} missing, so the resumed run \
+             would not continue exactly",
+            dir.join(TRAIN_STATE_FILE).display(),
+            names.join(", "),
+            if names.len() == 1 { "is" } else { "are" }
+        ),
+        fix: format!(
+            "restore {} from a copy of the run and resume again; without it the run can \
+             only be retrained from the start (subgoal train --config {} --out NEW_FOLDER)",
+            names.join(", "),
+            run.join("config.toml").display()
+        ),
+    })
+}

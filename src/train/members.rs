@@ -19,8 +19,8 @@
 use super::checkpoint;
 use super::config::ExperimentConfig;
 use super::runner::{
-    RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, empty_batch, goal_space, io,
-    load_dataset, normalizer, progress_bar, run_err,
+    RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, already_done, empty_batch,
+    goal_space, io, load_dataset, normalizer, progress_bar, resume_is_done, run_err,
 };
 use crate::agents::AgentDims;
 use crate::agents::batched;
@@ -29,7 +29,27 @@ use crate::error::Result;
 use crate::nn::device::resolve_device;
 use std::path::{Path, PathBuf};
 
-/// Seeds from `A..B` (B excluded, as in Rust), `A..=B`, or a comma list `0,3,7`.
+/// The most seeds one `--seeds` run trains (one member folder and one slice of the batched
+/// model each).
+pub const MAX_MEMBERS: usize = 1024;
+
+/// "--seeds …: N seeds, more than one run trains", with the fix.
+fn too_many(text: &str, count: u128) -> String {
+    let text = match text.char_indices().nth(40) {
+        Some((at, _)) => format!("{}…", &text[..at]),
+        None => text.to_string(),
+    };
+    format!(
+        "--seeds {text:?}: {count} seeds, but one run trains at most {MAX_MEMBERS} (one \
+         member folder each); fix: split them into several runs, each with its own --out \
+         and at most {MAX_MEMBERS} seeds (e.g. --seeds 0..{MAX_MEMBERS}, then --seeds \
+         {MAX_MEMBERS}..{})",
+        2 * MAX_MEMBERS
+    )
+}
+
+/// Seeds from `A..B` (B excluded, as in Rust), `A..=B`, or a comma list `0,3,7`; at most
+/// [`MAX_MEMBERS`].
 pub fn parse_seeds(text: &str) -> std::result::Result<Vec<u64>, String> {
     let bad = |why: &str| format!("--seeds {text:?}: {why} (write 0..8, 0..=7 or 0,3,7)");
     let num = |s: &str| {
@@ -37,11 +57,22 @@ pub fn parse_seeds(text: &str) -> std::result::Result<Vec<u64>, String> {
             .parse::<u64>()
             .map_err(|_| bad("not a seed number"))
     };
+    let range = |a: u64, end: u128| {
+        let count = end.saturating_sub(u128::from(a));
+        if count > MAX_MEMBERS as u128 {
+            return Err(too_many(text, count));
+        }
+        Ok((0..count as u64).map(|i| a + i).collect::<Vec<u64>>())
+    };
     let seeds: Vec<u64> = if let Some((a, b)) = text.split_once("..=") {
-        (num(a)?..=num(b)?).collect()
+        range(num(a)?, u128::from(num(b)?) + 1)?
     } else if let Some((a, b)) = text.split_once("..") {
-        (num(a)?..num(b)?).collect()
+        range(num(a)?, u128::from(num(b)?))?
     } else {
+        let count = text.split(',').count();
+        if count > MAX_MEMBERS {
+            return Err(too_many(text, count as u128));
+        }
         text.split(',')
             .map(num)
             .collect::<std::result::Result<_, _>>()?
@@ -66,6 +97,16 @@ pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
 /// Trains (or resumes) every seed's run; see the module docs. One summary per seed.
 pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
     let root = opts.out.clone();
+    if seeds.len() > MAX_MEMBERS {
+        return Err(run_err(
+            &root,
+            format!(
+                "--seeds: {} seeds, but one run trains at most {MAX_MEMBERS}",
+                seeds.len()
+            ),
+            "split the seeds into several runs, each with its own --out",
+        ));
+    }
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&root, s)).collect();
     let ckpts: Vec<Option<PathBuf>> = runs.iter().map(|r| checkpoint::checkpoint_dir(r)).collect();
     let mut base = if opts.resume {
@@ -151,9 +192,23 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         None
     };
     let start = states.as_ref().map_or(0, |s| s[0].step);
-    for (run, cfg) in runs.iter().zip(&configs) {
+    if let Some(states) = &states {
+        // Every member is at the same step (checked above), so member 0 decides.
+        let dirs: Vec<&PathBuf> = ckpts.iter().flatten().collect();
+        let flag = opts.steps.is_some();
+        if resume_is_done(&runs[0], dirs[0], &states[0], base.train.steps, flag)? {
+            return Ok(runs
+                .iter()
+                .zip(dirs)
+                .zip(states)
+                .map(|((run, dir), state)| already_done(run, dir, state, opts.quiet))
+                .collect());
+        }
+    }
+    // Nothing in the member folders is rewritten until everything a resume needs (device,
+    // dataset, checkpoints, optimizer moments) has loaded and checked out.
+    for run in &runs {
         std::fs::create_dir_all(run).map_err(io(run))?;
-        crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
     }
 
     let chosen = resolve_device(base.train.device)?;
@@ -168,8 +223,13 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         goal_dim: space.as_ref().map_or(0, GoalSpace::dim),
     };
     let mut agent = match &states {
-        Some(_) => {
+        Some(states) => {
             let dirs: Vec<PathBuf> = ckpts.iter().flatten().cloned().collect();
+            for ((dir, state), run) in dirs.iter().zip(states).zip(&runs) {
+                if state.optimizer_state && chosen.backend == "cpu" {
+                    checkpoint::check_moments(dir, run)?;
+                }
+            }
             batched::load(&base.agent.kind, &dirs, &device)?
         }
         None => batched::build(
@@ -192,6 +252,9 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             ),
             "resume with the runs' own dataset",
         ));
+    }
+    for (run, cfg) in runs.iter().zip(&configs) {
+        crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
     }
     let cpu = chosen.backend == "cpu";
     let mut logs = runs

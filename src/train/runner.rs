@@ -388,6 +388,65 @@ pub fn headline(r: &EvalReport) -> f64 {
     r.score_mean.unwrap_or(r.return_mean)
 }
 
+/// On a resume: `Ok(true)` when the run already has its `steps` (nothing to train), an error
+/// when the checkpoint is past them (`flag`: they come from `--steps`, not `config.toml`).
+pub(super) fn resume_is_done(
+    run: &Path,
+    dir: &Path,
+    state: &TrainState,
+    steps: u64,
+    flag: bool,
+) -> Result<bool> {
+    let done = state.step;
+    if steps >= done {
+        return Ok(steps == done);
+    }
+    let asked = if flag {
+        format!("--steps {steps}")
+    } else {
+        format!(
+            "{}'s train.steps = {steps}",
+            run.join("config.toml").display()
+        )
+    };
+    Err(Error::Resume {
+        path: dir.join(checkpoint::TRAIN_STATE_FILE),
+        key: "step".into(),
+        message: format!(
+            "the checkpoint is at step {done}, past {asked} (a run cannot be shortened)"
+        ),
+        fix: format!("pass --steps greater than {done} to train further"),
+    })
+}
+
+/// The summary of a resume that had nothing to train (the run is at its `steps` already);
+/// says so unless `quiet`.
+pub(super) fn already_done(
+    run: &Path,
+    dir: &Path,
+    state: &TrainState,
+    quiet: bool,
+) -> TrainSummary {
+    let step = state.step;
+    if !quiet {
+        eprintln!(
+            "[train] {} is already at step {step}; nothing to train (pass --steps greater \
+             than {step} to train further)",
+            run.display()
+        );
+    }
+    TrainSummary {
+        run: run.to_path_buf(),
+        start_step: step,
+        step,
+        device: format!("no device (already at step {step}, nothing trained)"),
+        last_eval: None,
+        best_score: state.best_score,
+        checkpoint: Some(dir.to_path_buf()),
+        plots: Vec::new(),
+    }
+}
+
 /// Trains (or resumes) a run; see the module docs.
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let run = opts.out.clone();
@@ -451,8 +510,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             "restore the run's config.toml",
         ));
     }
+    if let (Some(s), Some(dir)) = (&state, &ckpt)
+        && resume_is_done(&run, dir, s, cfg.train.steps, opts.steps.is_some())?
+    {
+        return Ok(already_done(&run, dir, s, opts.quiet));
+    }
+    // Nothing in the run is rewritten until everything a resume needs (device, dataset,
+    // checkpoint, optimizer moments) has loaded and checked out.
     std::fs::create_dir_all(&run).map_err(io(&run))?;
-    crate::report::write_atomic(&resolved_path, cfg.resolved_toml()?.as_bytes())?;
 
     let chosen = resolve_device(cfg.train.device)?;
     let device = chosen.device.clone();
@@ -472,8 +537,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         act_dim: ds.act_dim(),
         goal_dim: space.as_ref().map_or(0, GoalSpace::dim),
     };
-    let mut agent: Box<dyn Agent> = match &ckpt {
-        Some(dir) if opts.resume => registry::load_checkpoint(dir, &device)?,
+    let mut agent: Box<dyn Agent> = match (&ckpt, &state) {
+        (Some(dir), Some(s)) => {
+            if s.optimizer_state && chosen.backend == "cpu" {
+                checkpoint::check_moments(dir, &run)?;
+            }
+            registry::load_checkpoint(dir, &device)?
+        }
         _ => registry::build(
             &cfg.agent.kind,
             cfg.agent_table(),
@@ -492,6 +562,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             "resume with the run's own dataset",
         ));
     }
+    crate::report::write_atomic(&resolved_path, cfg.resolved_toml()?.as_bytes())?;
 
     let mut log = RunLog::open(
         &run,
