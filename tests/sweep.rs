@@ -155,6 +155,203 @@ fn expansion_is_deterministic_and_ids_depend_only_on_settings() {
     assert!(err.contains("planner"), "{err}");
 }
 
+/// The error of `Sweep::create` for a spec with `extra` (after `base`, `seeds`) and the
+/// sweep folder it was given, which must not have been made: nothing ran.
+fn create_error(dir: &Path, name: &str, extra: &str) -> (std::path::PathBuf, String) {
+    let base = write(dir, "base.toml", BASE);
+    let spec = write(
+        dir,
+        name,
+        &format!(
+            "base = {:?}\nseeds = [0, 1]\n{extra}",
+            base.display().to_string()
+        ),
+    );
+    let out = dir.join(format!("{name}.out"));
+    let err = match Sweep::create(&spec, &out) {
+        Ok(s) => panic!("{name}: {} trials accepted", s.trials.len()),
+        Err(e) => e.to_string(),
+    };
+    assert!(!out.exists(), "{name}: the sweep folder was made: {err}");
+    assert!(
+        err.starts_with(&format!("{}:", spec.display())),
+        "{name}: names the spec file: {err}"
+    );
+    assert!(
+        !err.contains(&base.display().to_string()),
+        "{name}: does not blame the base config: {err}"
+    );
+    assert_eq!(err.matches("fix:").count(), 1, "{name}: one fix: {err}");
+    (spec, err)
+}
+
+#[test]
+fn an_unknown_metric_is_an_error_naming_the_metrics_the_trials_record() {
+    let dir = Scratch::new("sweep", "metric");
+    let axes = "[axes]\n\"agent.config.expectile\" = [0.7, 0.9]\n";
+    let (_, err) = create_error(&dir, "scorez.toml", &format!("metric = \"scorez\"\n{axes}"));
+    assert!(
+        err.contains(".toml:3: `metric`") && err.contains("\"scorez\""),
+        "{err}"
+    );
+    // maze2d-umaze's plain evaluation: return, D4RL score and success.
+    assert!(err.contains("return, score, success_rate"), "{err}");
+    // A planner metric needs a HiGOC ([cvae]) config.
+    let (_, err) = create_error(
+        &dir,
+        "planner.toml",
+        &format!("metric = \"higoc.success_rate\"\n{axes}"),
+    );
+    assert!(err.contains("return, score, success_rate"), "{err}");
+    let base = write(&dir, "base.toml", BASE);
+    let ok = write(
+        &dir,
+        "ok.toml",
+        &format!(
+            "base = {:?}\nmetric = \"success_rate\"\n{axes}",
+            base.display().to_string()
+        ),
+    );
+    let spec = LoadedSpec::load(&ok).unwrap();
+    assert_eq!(spec.check_metric(&spec.trials().unwrap()).unwrap(), 0);
+}
+
+#[test]
+fn out_of_range_agent_values_are_errors_before_any_trial_runs() {
+    let dir = Scratch::new("sweep", "ranges");
+    // The 0.7 trial is valid; the 1.5 one fails IQL's own check, which `subgoal train` runs
+    // only when it builds the agent.
+    let (_, err) = create_error(
+        &dir,
+        "expectile.toml",
+        "metric = \"score\"\n[axes]\n\"agent.config.expectile\" = [0.7, 1.5]\n",
+    );
+    assert!(
+        err.contains(".toml:5: axis `agent.config.expectile` = 1.5"),
+        "names the line, key and value: {err}"
+    );
+    assert!(
+        err.contains("strictly between 0 and 1"),
+        "the reason: {err}"
+    );
+    // Another axis beside it is not blamed.
+    let (_, err) = create_error(
+        &dir,
+        "two-axes.toml",
+        "metric = \"score\"\n[axes]\n\"agent.config.discount\" = [0.99, 2.0]\n\
+         \"train.batch_size\" = [8, 16]\n",
+    );
+    assert!(
+        err.contains("axis `agent.config.discount` = 2.0") && err.contains("discount"),
+        "{err}"
+    );
+    // A random draw out of range names the random axis and the value drawn.
+    let (_, err) = create_error(
+        &dir,
+        "random.toml",
+        "metric = \"score\"\n[random]\nbudget = 2\n[random.axes]\n\
+         \"agent.config.tau\" = { uniform = [1.5, 2.0] }\n",
+    );
+    assert!(
+        err.contains(".toml:7: axis `agent.config.tau` = 1.") && err.contains("(0, 1]"),
+        "{err}"
+    );
+    // A bad value in the base config is the base's fault, named as such.
+    let bad_base = write(
+        &dir,
+        "bad_base.toml",
+        &BASE.replace("[agent.config]\n", "[agent.config]\nexpectile = 1.5\n"),
+    );
+    let spec = write(
+        &dir,
+        "bad_base_spec.toml",
+        &format!(
+            "base = {:?}\nmetric = \"score\"\n[axes]\n\"train.batch_size\" = [8, 16]\n",
+            bad_base.display().to_string()
+        ),
+    );
+    let err = LoadedSpec::load(&spec)
+        .unwrap()
+        .trials()
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&format!("the base config {}", bad_base.display()))
+            && err.contains("expectile")
+            && !err.contains("axis `train.batch_size`"),
+        "{err}"
+    );
+}
+
+#[test]
+fn axis_errors_name_the_spec_file_the_key_the_forms_and_one_fix() {
+    let dir = Scratch::new("sweep", "axis-errors");
+    // A misspelt key: the spec's line of that axis, not the base config's.
+    let (_, err) = create_error(
+        &dir,
+        "key.toml",
+        "metric = \"score\"\n[axes]\n\"agent.config.expectilee\" = [0.7, 0.9]\n",
+    );
+    assert!(
+        err.contains(".toml:5: axis `agent.config.expectilee` = 0.7: unknown field `expectilee`"),
+        "{err}"
+    );
+    let (_, err) = create_error(
+        &dir,
+        "section.toml",
+        "metric = \"score\"\n[axes]\n\"nosuch.key\" = [1]\n",
+    );
+    assert!(
+        err.contains("axis `nosuch.key` = 1: unknown field `nosuch`"),
+        "{err}"
+    );
+    // A scalar axis, and a stray spec key under [axes]: the forms an axis takes.
+    for (name, line, key, value) in [
+        (
+            "scalar.toml",
+            "\"agent.config.expectile\" = 0.7",
+            "agent.config.expectile",
+            "0.7",
+        ),
+        ("stray.toml", "max_attempts = 3", "max_attempts", "3"),
+    ] {
+        let (_, err) = create_error(
+            &dir,
+            name,
+            &format!("metric = \"score\"\n[axes]\n\"train.batch_size\" = [8]\n{line}\n"),
+        );
+        assert!(
+            err.contains(&format!(
+                ".toml:6: axis `{key}` = {value}: expected a list of values"
+            )),
+            "{err}"
+        );
+        assert!(err.contains("linspace = [lo, hi, n]"), "{err}");
+        assert!(err.contains(&format!("\"{key}\" = [{value}]")), "{err}");
+        assert!(!err.contains("untagged"), "{err}");
+    }
+    let (_, err) = create_error(
+        &dir,
+        "linspace.toml",
+        "metric = \"score\"\n[axes]\n\"agent.config.expectile\" = { linspace = [0.7, 0.9] }\n",
+    );
+    assert!(
+        err.contains(".toml:5: axis `agent.config.expectile`") && err.contains("linspace"),
+        "{err}"
+    );
+    let (_, err) = create_error(
+        &dir,
+        "random.toml",
+        "metric = \"score\"\n[random]\nbudget = 2\n[random.axes]\n\"agent.config.tau\" = 0.5\n",
+    );
+    assert!(
+        err.contains(".toml:7: random axis `agent.config.tau` = 0.5")
+            && err.contains("uniform")
+            && err.contains("choice"),
+        "{err}"
+    );
+}
+
 #[test]
 fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
     let _hdf5 = children::writing_hdf5();
@@ -179,8 +376,39 @@ fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
     assert_eq!(r.rows.iter().filter(|row| row.best).count(), 1);
     for row in &r.rows {
         assert_eq!((row.seeds_done, row.seeds_total), (2, 2));
+        // The row's mean ± std is that of its two seeds' scores (population std: |a − b| / 2).
+        let scores: Vec<f64> = sweep
+            .trials
+            .iter()
+            .filter(|t| t.setting_id() == row.setting_id)
+            .map(|t| match sweep.state(t) {
+                TrialState::Done(r) => r.metrics["score"],
+                other => panic!("trial {} not done: {other:?}", t.id),
+            })
+            .collect();
+        let [a, b] = scores[..] else {
+            panic!("{scores:?}")
+        };
         let (m, s) = row.metrics["score"];
-        assert!(m.is_finite() && s >= 0.0);
+        assert!(m.is_finite(), "{m}");
+        assert!((m - (a + b) / 2.0).abs() <= 1e-12, "mean {m} of {a}, {b}");
+        assert!(
+            (s - (a - b).abs() / 2.0).abs() <= 1e-12,
+            "std {s} of {a}, {b}"
+        );
+    }
+    // Every trial recorded exactly the metrics `metric_names` predicts from its config.
+    let names = sweep.spec.metric_names(&sweep.trials).unwrap();
+    for (t, names) in sweep.trials.iter().zip(&names) {
+        let TrialState::Done(result) = sweep.state(t) else {
+            panic!("trial {} not done", t.id)
+        };
+        assert_eq!(
+            result.metrics.keys().collect::<Vec<_>>(),
+            names.iter().collect::<Vec<_>>(),
+            "trial {}",
+            t.label()
+        );
     }
     let best = r.rows.iter().find(|row| row.best).unwrap();
     assert!(
@@ -281,27 +509,16 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
         let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
         assert!(text.contains(&format!("seed = {}", g.seed)), "{text}");
     }
-    // One batched run per setting: its seeds share that run's wall time.
-    let walls = |s: &Sweep| {
-        s.trials
-            .iter()
-            .map(|t| match s.state(t) {
-                TrialState::Done(r) => r.wall_s,
-                _ => unreachable!(),
-            })
-            .collect::<Vec<f64>>()
-    };
-    let w = walls(&grouped);
-    assert!(
-        w[0] == w[1] && w[1] == w[2] && w[3] == w[4] && w[4] == w[5],
-        "{w:?}"
-    );
-    assert_ne!(w[0], w[3]);
-    let w = walls(&alone);
-    assert!(
-        w[0] != w[1] || w[1] != w[2],
-        "separate trials time themselves: {w:?}"
-    );
+    // One batched run per setting: every trial records the seeds it trained with, all of
+    // its setting's; the separate trials record none.
+    for (a, g) in alone.trials.iter().zip(&grouped.trials) {
+        let seeds = |s: &Sweep, t| match s.state(t) {
+            TrialState::Done(r) => r.batched_seeds,
+            other => panic!("trial {} not done: {other:?}", t.id),
+        };
+        assert_eq!(seeds(&grouped, g), [0, 1, 2], "trial {}", g.label());
+        assert!(seeds(&alone, a).is_empty(), "trial {}", a.label());
+    }
     assert!(
         !dir.join("grouped/groups")
             .read_dir()
@@ -336,8 +553,19 @@ fn a_trial_killed_mid_run_is_rerun_alone() {
         .spawn()
         .unwrap();
     // Kill it once the first trial has finished and the second has started.
+    let limit = std::time::Duration::from_secs(300);
+    let deadline = std::time::Instant::now() + limit;
     let sweep = loop {
         std::thread::sleep(std::time::Duration::from_millis(20));
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "after {limit:?} the sweep had not finished its first trial and started the second; \
+                 progress: {:?}",
+                Sweep::open(&out).map(|s| s.progress()).ok()
+            );
+        }
         if let Ok(s) = Sweep::open(&out) {
             let started = s
                 .trials
@@ -431,9 +659,19 @@ fn every_sweep_spec_in_configs_parses_and_train_specs_expand() {
             // Paths in specs are relative to the repository root.
             let cwd = std::env::current_dir().unwrap();
             std::env::set_current_dir(root).unwrap();
-            let trials = LoadedSpec::load(&path).and_then(|s| s.trials());
+            let trials = LoadedSpec::load(&path).and_then(|s| {
+                let trials = s.trials()?;
+                Ok((s.check_metric(&trials)?, trials))
+            });
             std::env::set_current_dir(cwd).unwrap();
-            assert!(!trials.unwrap_or_else(|e| panic!("{e}")).is_empty());
+            let (unranked, trials) = trials.unwrap_or_else(|e| panic!("{e}"));
+            assert!(!trials.is_empty());
+            assert_eq!(
+                unranked,
+                0,
+                "{}: every trial records the metric",
+                path.display()
+            );
         }
         n += 1;
     }
@@ -509,6 +747,19 @@ fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
         planned += result.metrics["higoc.plans_per_episode"];
     }
     assert!(planned > 0.0, "the trials planned");
+    // Every trial recorded exactly the metrics `metric_names` predicts from its config.
+    let names = sweep.spec.metric_names(&sweep.trials).unwrap();
+    for (t, names) in sweep.trials.iter().zip(&names) {
+        let TrialState::Done(result) = sweep.state(t) else {
+            panic!("trial {} not done", t.id)
+        };
+        assert_eq!(
+            result.metrics.keys().collect::<Vec<_>>(),
+            names.iter().collect::<Vec<_>>(),
+            "trial {}",
+            t.label()
+        );
+    }
     let r = report::build(&sweep);
     assert_eq!(r.rows.len(), 4);
     assert_eq!(r.rows.iter().filter(|row| row.best).count(), 1);

@@ -85,6 +85,21 @@ fn resolved_config_round_trips() {
     assert_eq!(again.train, cfg.train);
 }
 
+#[test]
+fn out_of_range_agent_values_name_file_and_line() {
+    let text = BASE.replace(
+        "kind = \"bc\"",
+        "kind = \"iql\"\n\n[agent.config]\nexpectile = 1.5",
+    );
+    let (line, msg) = parse_err(&text);
+    assert_eq!(line, Some(11), "{msg}");
+    assert!(
+        msg.contains("exp.toml") && msg.contains("`expectile` = 1.5"),
+        "{msg}"
+    );
+    assert!(msg.contains("fix: change `expectile`"), "{msg}");
+}
+
 /// IQL's actor schedule anneals over the run it is trained in, unless the file sets its length.
 #[test]
 fn schedules_follow_the_run_length_unless_set() {

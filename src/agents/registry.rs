@@ -139,6 +139,15 @@ macro_rules! registry {
             }
         }
 
+        /// Checks `kind`'s config table as building the agent would: keys, types and the
+        /// agent's own value checks (its config's `check`), without building anything.
+        pub fn check_config(kind: &str, agent_config: toml::Value) -> Result<()> {
+            match kind {
+                $($kind => parse::<$config>(agent_config)?.check(),)*
+                _ => Err(unknown_kind(kind)),
+            }
+        }
+
         /// Parses the `[agent]` section of a whole experiment file with `kind`'s config
         /// struct, so an error carries its span in `text`. `None` for an unknown kind.
         pub fn check_in_file(kind: &str, text: &str) -> Option<std::result::Result<(), toml::de::Error>> {

@@ -53,6 +53,10 @@ pub struct TrialResult {
     /// e.g. `higoc.success_rate`, `flat.normalized_score`, `score`.
     pub metrics: BTreeMap<String, f64>,
     pub wall_s: f64,
+    /// `batch_seeds`: the seeds this trial was trained with as one batched model, its own
+    /// among them; empty for a trial that ran alone.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub batched_seeds: Vec<u64>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -87,10 +91,18 @@ pub struct Sweep {
 
 impl Sweep {
     /// Expands `spec_path` into `dir` (writing `spec.toml` and `base.toml` there), checking
-    /// every trial's config first.
+    /// every trial's config and the spec's `metric` first.
     pub fn create(spec_path: &Path, dir: &Path) -> Result<Self> {
         let spec = LoadedSpec::load(spec_path)?;
         let trials = spec.trials()?;
+        let unranked = spec.check_metric(&trials)?;
+        if unranked > 0 {
+            eprintln!(
+                "note: {unranked} of {} trials do not record `{}`; their settings cannot rank best",
+                trials.len(),
+                spec.spec.metric
+            );
+        }
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let spec_text = std::fs::read_to_string(spec_path).map_err(io(spec_path))?;
         let existing = dir.join("spec.toml");
@@ -201,6 +213,7 @@ impl Sweep {
         started: Started,
         outcome: Result<BTreeMap<String, f64>>,
         wall_s: f64,
+        batched_seeds: &[u64],
     ) -> Result<()> {
         let Started {
             index,
@@ -227,6 +240,7 @@ impl Sweep {
                     seed: t.seed,
                     metrics,
                     wall_s,
+                    batched_seeds: batched_seeds.to_vec(),
                 };
                 write_atomic(
                     &dir.join("result.json"),
@@ -259,7 +273,7 @@ impl Sweep {
                 None => Err(missing_run(&started.dir)),
             },
         };
-        self.finish_trial(started, outcome, start.elapsed().as_secs_f64())
+        self.finish_trial(started, outcome, start.elapsed().as_secs_f64(), &[])
     }
 
     /// Runs plan trials `indexes` together on `run`: every trial's episodes side by side,
@@ -278,7 +292,7 @@ impl Sweep {
                 Ok(setting) => ready.push((started, setting)),
                 Err(e) => {
                     failed += 1;
-                    let _ = self.finish_trial(started, Err(e), 0.0);
+                    let _ = self.finish_trial(started, Err(e), 0.0, &[]);
                 }
             }
         }
@@ -291,7 +305,7 @@ impl Sweep {
         match outcome {
             Ok(reports) => {
                 for ((started, _), report) in ready.into_iter().zip(&reports) {
-                    self.finish_trial(started, Ok(report_metrics(report)), wall_s)?;
+                    self.finish_trial(started, Ok(report_metrics(report)), wall_s, &[])?;
                 }
             }
             Err(e) => {
@@ -304,6 +318,7 @@ impl Sweep {
                             message: message.clone(),
                         }),
                         wall_s,
+                        &[],
                     );
                 }
             }
@@ -409,7 +424,7 @@ impl Sweep {
                         std::fs::rename(&summary.run, &run).map_err(io(&summary.run))
                     })();
                     let outcome = moved.map(|()| eval_metrics(summary));
-                    if let Err(e) = self.finish_trial(s, outcome, wall_s) {
+                    if let Err(e) = self.finish_trial(s, outcome, wall_s, &seeds) {
                         errors.push((index, e));
                     }
                 }
@@ -425,7 +440,7 @@ impl Sweep {
                         fix: "fix the config, or set batch_seeds = false to run the seeds alone"
                             .into(),
                     };
-                    if let Err(e) = self.finish_trial(s, Err(e), wall_s) {
+                    if let Err(e) = self.finish_trial(s, Err(e), wall_s, &seeds) {
                         errors.push((index, e));
                     }
                 }

@@ -29,15 +29,17 @@
 //! Paths are relative to the working folder. Expansion is deterministic: grid axes in key order (sorted), the random draws from a
 //! seeded generator, then the seed axis innermost. A trial's id is a hash of its settings
 //! (seed included) written canonically, so reruns and reordered specs find earlier results.
-//! Every trial's config is built and checked before anything runs: an unknown key or bad
-//! value is an error naming the trial's settings and the key.
+//! Every trial's config is built and checked before anything runs, agent value ranges
+//! included: an unknown key or bad value is an error naming the spec file, the axis key, its
+//! value and the reason. `subgoal sweep run` also checks that the trials record `metric`.
 
 use crate::error::{Error, Result};
-use crate::train::config::ExperimentConfig;
+use crate::higoc::control::Method;
+use crate::train::config::{ExperimentConfig, key_line};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// What one trial does.
@@ -310,12 +312,14 @@ pub struct LoadedSpec {
     /// The base config as a TOML table.
     pub base: toml::Table,
     pub base_path: PathBuf,
+    /// The spec file's text, for the line numbers in messages.
+    text: String,
 }
 
 impl LoadedSpec {
     /// Reads a spec; its base config is `base` (train) or the run's `config.toml` (plan).
     pub fn load(path: &Path) -> Result<Self> {
-        let spec = Self::read_spec(path)?;
+        let (spec, text) = Self::read_spec(path)?;
         let base_path = match (spec.kind, &spec.base, &spec.run) {
             (SweepKind::Plan, None, Some(run)) => run.join("config.toml"),
             (_, Some(base), _) => base.clone(),
@@ -334,38 +338,54 @@ impl LoadedSpec {
                 ));
             }
         };
-        Self::with_base(path, spec, &base_path)
+        Self::with_base(path, spec, text, &base_path)
     }
 
     /// Reads a spec with its base config taken from `base_path` (a sweep folder's copy).
     pub fn load_with_base(path: &Path, base_path: &Path) -> Result<Self> {
-        let spec = Self::read_spec(path)?;
-        Self::with_base(path, spec, base_path)
+        let (spec, text) = Self::read_spec(path)?;
+        Self::with_base(path, spec, text, base_path)
     }
 
-    fn read_spec(path: &Path) -> Result<SweepSpec> {
+    fn read_spec(path: &Path) -> Result<(SweepSpec, String)> {
         let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        let spec: SweepSpec = toml::from_str(&text).map_err(|e| Error::Config {
+        let parse_err = |e: toml::de::Error| Error::Config {
             path: path.to_path_buf(),
             line: e
                 .span()
                 .map(|s| crate::train::config::line_of(&text, s.start)),
-            message: e.message().to_string(),
+            message: e.message().trim().to_string(),
             fix: "see src/sweep/spec.rs for the spec's keys".into(),
-        })?;
+        };
+        let table: toml::Table = toml::from_str(&text).map_err(parse_err)?;
+        check_axis_shapes(path, &text, &table)?;
+        let spec: SweepSpec = toml::from_str(&text).map_err(parse_err)?;
+        let err = |key: &str, message: String, fix: &str| Error::Config {
+            path: path.to_path_buf(),
+            line: key_line(&text, "", key),
+            message,
+            fix: fix.into(),
+        };
         if spec.seeds.is_empty() {
-            return Err(spec_err(
-                path,
+            return Err(err(
+                "seeds",
                 "`seeds` is empty".into(),
                 "give at least one seed",
             ));
         }
+        if let Some(s) = spec.seeds.iter().find(|&&s| s > i64::MAX as u64) {
+            return Err(err(
+                "seeds",
+                format!("`seeds`: {s} does not fit TOML's integers"),
+                "use seeds below 2^63",
+            ));
+        }
         if spec.max_attempts == 0 {
-            return Err(spec_err(
-                path,
+            return Err(err(
+                "max_attempts",
                 "`max_attempts` is 0".into(),
                 "use at least 1",
             ));
@@ -384,19 +404,22 @@ impl LoadedSpec {
                     .keys()
                     .chain(spec.random.iter().flat_map(|r| r.axes.keys()));
                 if let Some(k) = keys.into_iter().find(|k| !k.starts_with("planner.")) {
-                    return Err(spec_err(
-                        path,
-                        format!("plan sweeps vary planner settings only; `{k}` is not one"),
-                        "use kind = \"train\" to sweep training settings",
-                    ));
+                    return Err(Error::Config {
+                        path: path.to_path_buf(),
+                        line: axis_line(&text, k),
+                        message: format!(
+                            "plan sweeps vary planner settings only; `{k}` is not one"
+                        ),
+                        fix: "use kind = \"train\" to sweep training settings".into(),
+                    });
                 }
             }
             SweepKind::Train => {}
         }
-        Ok(spec)
+        Ok((spec, text))
     }
 
-    fn with_base(path: &Path, spec: SweepSpec, base_path: &Path) -> Result<Self> {
+    fn with_base(path: &Path, spec: SweepSpec, text: String, base_path: &Path) -> Result<Self> {
         let base_path = base_path.to_path_buf();
         let base_text = std::fs::read_to_string(&base_path).map_err(|source| Error::Io {
             path: base_path.clone(),
@@ -406,8 +429,10 @@ impl LoadedSpec {
             .parse()
             .map_err(|e: toml::de::Error| Error::Config {
                 path: base_path.clone(),
-                line: None,
-                message: e.message().to_string(),
+                line: e
+                    .span()
+                    .map(|s| crate::train::config::line_of(&base_text, s.start)),
+                message: e.message().trim().to_string(),
                 fix: "fix the base config".into(),
             })?;
         Ok(Self {
@@ -415,16 +440,21 @@ impl LoadedSpec {
             spec,
             base,
             base_path,
+            text,
         })
     }
 
-    /// Every trial, in expansion order, each config checked.
+    /// Every trial, in expansion order, each config checked as `subgoal train` (or, for a
+    /// plan sweep, `subgoal plan`) would check it, agent values included: an error names the
+    /// spec file, the axis key at fault, its value and the reason.
     pub fn trials(&self) -> Result<Vec<Trial>> {
         let s = &self.spec;
         // Grid: every combination, keys sorted (BTreeMap), last key fastest.
         let mut settings: Vec<BTreeMap<String, toml::Value>> = vec![BTreeMap::new()];
         for (key, axis) in &s.axes {
-            let values = axis.values(key, &self.path)?;
+            let values = axis
+                .values(key, &self.path)
+                .map_err(|e| self.at_axis(e, key))?;
             settings = settings
                 .into_iter()
                 .flat_map(|base| {
@@ -445,7 +475,7 @@ impl LoadedSpec {
                 ));
             }
             for (k, a) in &r.axes {
-                a.check(k, &self.path)?;
+                a.check(k, &self.path).map_err(|e| self.at_axis(e, k))?;
                 if s.axes.contains_key(k) {
                     return Err(spec_err(
                         &self.path,
@@ -473,30 +503,252 @@ impl LoadedSpec {
         let mut trials = Vec::with_capacity(settings.len() * s.seeds.len());
         for setting in settings {
             for &seed in &s.seeds {
-                let mut config = self.base.clone();
-                for (k, v) in &setting {
-                    set_dotted(&mut config, k, v.clone())?;
-                }
-                if s.kind == SweepKind::Train {
-                    set_dotted(&mut config, "train.seed", toml::Value::Integer(seed as i64))?;
-                }
-                let text = toml::to_string(&config).expect("a table serialises");
                 let trial = Trial {
                     id: stable_id(&setting, Some(seed)),
                     settings: setting.clone(),
                     seed,
-                    config,
+                    config: self.config_with(&setting, seed)?,
                 };
-                ExperimentConfig::parse(&text, &self.base_path).map_err(|e| {
-                    spec_err(
-                        &self.path,
-                        format!("trial {} ({}): {e}", trial.id, trial.label()),
-                        "fix the axis key or value",
-                    )
-                })?;
+                if let Err(e) = self.check_config(&trial.config) {
+                    return Err(self.trial_error(&trial, e));
+                }
                 trials.push(trial);
             }
         }
         Ok(trials)
     }
+
+    /// `e` pointing at the line of axis `key` in the spec.
+    fn at_axis(&self, e: Error, key: &str) -> Error {
+        match e {
+            Error::Config {
+                path,
+                line: None,
+                message,
+                fix,
+            } => Error::Config {
+                path,
+                line: axis_line(&self.text, key),
+                message,
+                fix,
+            },
+            other => other,
+        }
+    }
+
+    /// The base config with `setting` and (train sweeps) the seed written in.
+    fn config_with(
+        &self,
+        setting: &BTreeMap<String, toml::Value>,
+        seed: u64,
+    ) -> Result<toml::Table> {
+        let mut config = self.base.clone();
+        for (k, v) in setting {
+            set_dotted(&mut config, k, v.clone()).map_err(|e| {
+                let (reason, fix) = reason_and_fix(e);
+                Error::Config {
+                    path: self.path.clone(),
+                    line: axis_line(&self.text, k),
+                    message: format!("axis `{k}` = {v}: {reason}"),
+                    fix: fix.unwrap_or_else(|| "sweep over a key inside it instead".into()),
+                }
+            })?;
+        }
+        if self.spec.kind == SweepKind::Train {
+            set_dotted(&mut config, "train.seed", toml::Value::Integer(seed as i64)).map_err(
+                |e| Error::Config {
+                    path: self.base_path.clone(),
+                    line: None,
+                    message: format!("cannot set train.seed: {}", reason_and_fix(e).0),
+                    fix: "make [train] a section of the base config".into(),
+                },
+            )?;
+        }
+        Ok(config)
+    }
+
+    /// Checks one trial's full config as `subgoal train` would (`ExperimentConfig::parse`,
+    /// agent value ranges included).
+    fn check_config(&self, config: &toml::Table) -> Result<()> {
+        let text = toml::to_string(config).expect("a table serialises");
+        ExperimentConfig::parse(&text, &self.base_path).map(drop)
+    }
+
+    /// `e`, the error of `trial`'s config, as an error naming the spec file and the axis at
+    /// fault (the one whose removal makes the config valid), else the base config or the
+    /// whole combination.
+    fn trial_error(&self, trial: &Trial, e: Error) -> Error {
+        let (reason, fix) = reason_and_fix(e);
+        let valid = |setting: &BTreeMap<String, toml::Value>| {
+            self.config_with(setting, trial.seed)
+                .and_then(|c| self.check_config(&c))
+                .is_ok()
+        };
+        let culprit = trial.settings.iter().find(|(k, _)| {
+            let mut rest = trial.settings.clone();
+            rest.remove(*k);
+            valid(&rest)
+        });
+        if let Some((key, value)) = culprit {
+            return Error::Config {
+                path: self.path.clone(),
+                line: axis_line(&self.text, key),
+                message: format!("axis `{key}` = {value}: {reason}"),
+                fix: fix
+                    .unwrap_or_else(|| format!("change or remove the value {value} of `{key}`")),
+            };
+        }
+        if trial.settings.is_empty() || !valid(&BTreeMap::new()) {
+            return Error::Config {
+                path: self.path.clone(),
+                line: key_line(&self.text, "", "base").or_else(|| key_line(&self.text, "", "run")),
+                message: format!("the base config {}: {reason}", self.base_path.display()),
+                fix: fix.unwrap_or_else(|| "fix the base config".into()),
+            };
+        }
+        Error::Config {
+            path: self.path.clone(),
+            line: trial.settings.keys().find_map(|k| axis_line(&self.text, k)),
+            message: format!("axes {}: {reason}", trial.label()),
+            fix: fix.unwrap_or_else(|| "change the axis values so that they fit together".into()),
+        }
+    }
+
+    /// The metrics each of `trials` records when it finishes (the keys of its
+    /// `result.json`'s `metrics`), from its config: train trials without `[cvae]` those of the
+    /// plain evaluation, `return`, `score` (envs with D4RL reference scores) and
+    /// `success_rate` (goal envs); HiGOC train trials and plan trials, for each planner
+    /// method, `<method>.success_rate`, `.normalized_score` (reference scores),
+    /// `.episode_wall_s` and `.plans_per_episode`.
+    pub fn metric_names(&self, trials: &[Trial]) -> Result<Vec<BTreeSet<String>>> {
+        let mut has_goal: BTreeMap<String, bool> = BTreeMap::new();
+        trials
+            .iter()
+            .map(|t| {
+                let text = toml::to_string(&t.config).expect("a table serialises");
+                let cfg = ExperimentConfig::parse(&text, &self.base_path)?;
+                let scored = crate::eval::reference_scores(&cfg.env.name).is_some();
+                let mut names = BTreeSet::new();
+                if self.spec.kind == SweepKind::Plan || cfg.cvae.is_some() {
+                    let methods = cfg
+                        .planner
+                        .map_or_else(|| Method::ALL.to_vec(), |p| p.methods);
+                    for m in methods {
+                        let mut what = vec!["success_rate", "episode_wall_s", "plans_per_episode"];
+                        if scored {
+                            what.push("normalized_score");
+                        }
+                        names.extend(what.into_iter().map(|w| format!("{}.{w}", m.name())));
+                    }
+                } else {
+                    names.insert("return".to_string());
+                    if scored {
+                        names.insert("score".to_string());
+                    }
+                    let goal = match has_goal.get(&cfg.env.name) {
+                        Some(&g) => g,
+                        None => {
+                            let g = crate::env::make(&cfg.env.name)?.spec().goal.is_some();
+                            has_goal.insert(cfg.env.name.clone(), g);
+                            g
+                        }
+                    };
+                    if goal {
+                        names.insert("success_rate".to_string());
+                    }
+                }
+                Ok(names)
+            })
+            .collect()
+    }
+
+    /// Errors unless some of `trials` record the spec's `metric`, naming the spec file, the
+    /// key and the metrics they do record. Returns how many trials do not record it (their
+    /// report rows show "-" and are never ranked best).
+    pub fn check_metric(&self, trials: &[Trial]) -> Result<usize> {
+        let names = self.metric_names(trials)?;
+        let metric = &self.spec.metric;
+        let missing = names.iter().filter(|n| !n.contains(metric)).count();
+        if missing < names.len() {
+            return Ok(missing);
+        }
+        let known: BTreeSet<&String> = names.iter().flatten().collect();
+        Err(Error::Config {
+            path: self.path.clone(),
+            line: key_line(&self.text, "", "metric"),
+            message: format!(
+                "`metric` = {:?} is not a metric these trials record; they record: {}",
+                metric,
+                known.into_iter().cloned().collect::<Vec<_>>().join(", ")
+            ),
+            fix: "set `metric` to one of them".into(),
+        })
+    }
+}
+
+/// The message and (for config errors) the fix of `e`, without its path and line: a trial's
+/// config is checked as TOML written from the spec, whose lines are no file's.
+fn reason_and_fix(e: Error) -> (String, Option<String>) {
+    match e {
+        Error::Config { message, fix, .. } => (message, Some(fix)),
+        other => (other.to_string(), None),
+    }
+}
+
+/// The line of a grid or random axis in a spec's text.
+fn axis_line(text: &str, key: &str) -> Option<usize> {
+    key_line(text, "axes", key).or_else(|| key_line(text, "random.axes", key))
+}
+
+/// Checks the form of every `[axes]` and `[random.axes]` entry, naming the key and the forms
+/// a spec takes (serde's error for an untagged enum names neither).
+fn check_axis_shapes(path: &Path, text: &str, table: &toml::Table) -> Result<()> {
+    let err = |section: &str, key: &str, message: String, fix: String| Error::Config {
+        path: path.to_path_buf(),
+        line: key_line(text, section, key),
+        message,
+        fix,
+    };
+    if let Some(axes) = table.get("axes").and_then(|a| a.as_table()) {
+        for (key, value) in axes {
+            if value.clone().try_into::<GridAxis>().is_ok() {
+                continue;
+            }
+            let fix = match value {
+                toml::Value::Table(_) => {
+                    "write it as { linspace = [lo, hi, n] }, n a whole number of points".to_string()
+                }
+                v => format!(
+                    "write the values as a list, \"{key}\" = [{v}] (spec keys such as `metric` and `seeds` go above [axes])"
+                ),
+            };
+            return Err(err(
+                "axes",
+                key,
+                format!(
+                    "axis `{key}` = {value}: expected a list of values (e.g. [0.7, 0.9]) or {{ linspace = [lo, hi, n] }}"
+                ),
+                fix,
+            ));
+        }
+    }
+    if let Some(axes) = table
+        .get("random")
+        .and_then(|r| r.get("axes"))
+        .and_then(|a| a.as_table())
+    {
+        for (key, value) in axes {
+            if value.clone().try_into::<RandomAxis>().is_err() {
+                return Err(err(
+                    "random.axes",
+                    key,
+                    format!(
+                        "random axis `{key}` = {value}: expected {{ uniform = [lo, hi] }}, {{ log_uniform = [lo, hi] }} or {{ choice = [a, b, …] }}"
+                    ),
+                    "write the axis in one of these forms".into(),
+                ));
+            }
+        }
+    }
+    Ok(())
 }

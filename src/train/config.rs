@@ -215,14 +215,26 @@ fn section_line(text: &str, section: &str) -> Option<usize> {
         .map(|i| i + 1)
 }
 
-/// The line of `key = …` inside the `[section]` table of `text`, if written there.
-fn key_line(text: &str, section: &str, key: &str) -> Option<usize> {
-    let mut inside = false;
+/// The line of `key = …` inside the `[section]` table of `text` (`""`: the top level), the key
+/// written bare or quoted, if written there.
+pub(crate) fn key_line(text: &str, section: &str, key: &str) -> Option<usize> {
+    let mut current = "";
     for (i, line) in text.lines().enumerate() {
         let t = line.trim();
-        if t.starts_with('[') {
-            inside = t.trim_start_matches('[').trim_end_matches(']').trim() == section;
-        } else if inside && t.split('=').next().map(str::trim) == Some(key) {
+        if let Some(header) = t.strip_prefix('[') {
+            current = header.split(']').next().unwrap_or_default().trim();
+            continue;
+        }
+        let Some((k, _)) = t.split_once('=') else {
+            continue;
+        };
+        let k = k.trim();
+        let k = k
+            .strip_prefix('"')
+            .and_then(|k| k.strip_suffix('"'))
+            .or_else(|| k.strip_prefix('\'').and_then(|k| k.strip_suffix('\'')))
+            .unwrap_or(k);
+        if current == section && k == key {
             return Some(i + 1);
         }
     }
@@ -286,6 +298,25 @@ impl ExperimentConfig {
             }
             Some(Ok(())) => {}
         }
+        // The agent's value ranges, here rather than when the agent is built (after the data
+        // has loaded), so that the error can name this file and line.
+        registry::check_config(&cfg.agent.kind, cfg.agent_table()).map_err(|e| {
+            let key = match &e {
+                Error::AgentConfig { key, .. } => *key,
+                _ => "",
+            };
+            Error::Config {
+                path: path.to_path_buf(),
+                line: key_line(text, "agent.config", key)
+                    .or_else(|| section_line(text, &format!("agent.config.{key}")))
+                    .or_else(|| section_line(text, "agent")),
+                message: e.to_string(),
+                fix: format!(
+                    "change `{key}` in [agent.config] (the `{}` agent's config struct documents its range)",
+                    cfg.agent.kind
+                ),
+            }
+        })?;
         cfg.check(text, path)?;
         Ok(cfg)
     }
