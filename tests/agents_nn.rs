@@ -401,9 +401,23 @@ fn device_choice_resolves_consistently_with_the_adapters_found() {
         "auto never picks a software adapter: {}",
         auto.reason
     );
-    if !has_gpu {
+    assert!(auto.reason.starts_with("auto"), "{}", auto.reason);
+    if has_gpu {
+        // A GPU that is there but does not open falls back to the CPU and says so.
+        assert!(
+            auto.backend == "wgpu" || auto.reason.contains("did not open"),
+            "{}",
+            auto.reason
+        );
+    } else {
         assert_eq!(auto.backend, "cpu", "{}", auto.reason);
-        assert!(auto.reason.contains("auto"), "{}", auto.reason);
+        let software = adapters.iter().any(|a| a.class == AdapterClass::Software);
+        let why = if software {
+            "only software adapters"
+        } else {
+            "no wgpu adapter"
+        };
+        assert!(auto.reason.contains(why), "{}", auto.reason);
     }
     println!(
         "auto: {} ({} adapters: {:?})",
@@ -423,8 +437,14 @@ fn device_choice_resolves_consistently_with_the_adapters_found() {
             assert_eq!(s, 6.0);
         }
         Err(e) => {
-            assert!(adapters.is_empty() || !e.to_string().is_empty());
-            assert!(e.to_string().contains("--device cpu"), "{e}");
+            // An explicit wgpu fails only where nothing opens, and the error says what to do.
+            let msg = e.to_string();
+            if adapters.is_empty() {
+                assert!(msg.contains("no adapter"), "{msg}");
+            } else {
+                assert!(msg.contains("did not open"), "{msg}");
+            }
+            assert!(msg.contains("--device cpu"), "{msg}");
         }
     }
 }

@@ -43,7 +43,7 @@ fn batch(rng: &mut SmallRng, b: usize) -> Batch {
 
 #[test]
 fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
-    let Some(wgpu) = wgpu_or_skip() else {
+    let Some(wgpu) = wgpu_or_skip("a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu") else {
         return;
     };
     let net = MlpConfig::new(&[8, 8]);
@@ -126,7 +126,7 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
 #[test]
 fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
     use subgoal::agents::batched;
-    let Some(wgpu) = wgpu_or_skip() else {
+    let Some(wgpu) = wgpu_or_skip("batched_members_train_the_same_on_wgpu_as_on_the_cpu") else {
         return;
     };
     if wgpu.software && std::env::var_os("SUBGOAL_WGPU_TRAIN").is_none() {

@@ -196,9 +196,12 @@ fn fused_losses_match_the_burn_composition_on_the_cpu() {
 
 #[test]
 fn wgsl_loss_kernels_agree_with_the_cpu() {
-    let Some(wgpu) = wgpu_or_skip() else {
+    let Some(wgpu) = wgpu_or_skip("wgsl_loss_kernels_agree_with_the_cpu") else {
         return;
     };
+    // The kernels themselves must run: a silent fallback to the composed maths would compare
+    // the CPU's maths with itself.
+    let launches = subgoal::nn::fused::wgsl_launches();
     let cpu = Device::flex().autodiff();
     let gpu = wgpu.train_device();
     for case in cases() {
@@ -257,4 +260,12 @@ fn wgsl_loss_kernels_agree_with_the_cpu() {
         assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
         assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
     }
+    // Per case: the MSE forward and gradient, the MSE inference forward, the expectile
+    // forward and gradient.
+    let ran = subgoal::nn::fused::wgsl_launches() - launches;
+    assert!(
+        ran >= 5 * cases().len() as u64,
+        "only {ran} WGSL loss kernels ran for {} cases",
+        cases().len()
+    );
 }

@@ -6,6 +6,8 @@
 //! MLPs) because lavapipe runs the kernels on the CPU. With no adapter at all the GPU tests
 //! print that they are skipped and why, and pass.
 
+#[path = "common/wgpu.rs"]
+mod wgpu_device;
 use std::sync::Arc;
 use subgoal::gpu::{GpuContext, WgpuPlanner};
 use subgoal::nn::device::DeviceChoice;
@@ -55,18 +57,19 @@ fn every_shader_parses_and_validates_with_naga() {
     }
 }
 
-/// The wgpu device, or `None` (after saying so) where this machine has no adapter.
+/// The wgpu device, or `None` (after saying so) where this machine has no adapter; an
+/// adapter that does not open fails the test.
 fn gpu() -> Option<Arc<GpuContext>> {
-    match subgoal::gpu::select(DeviceChoice::Wgpu) {
-        Ok(sel) => {
-            println!("{}", sel.reason);
-            sel.context
-        }
-        Err(e) => {
-            println!("skipped: no Vulkan/wgpu adapter on this machine ({e})");
-            None
-        }
+    if wgpu_device::no_adapter("gpu_planner") {
+        return None;
     }
+    let sel = subgoal::gpu::select(DeviceChoice::Wgpu)
+        .unwrap_or_else(|e| panic!("a wgpu adapter was found but did not open: {e}"));
+    println!("{}", sel.reason);
+    Some(
+        sel.context
+            .expect("an explicit wgpu choice yields a context"),
+    )
 }
 
 /// Decoder [goal | latent] → goal with hidden widths 24 (GEMM path, partial tiles) and a

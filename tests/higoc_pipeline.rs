@@ -4,6 +4,8 @@
 
 #[path = "common/scratch.rs"]
 mod scratch;
+#[path = "common/wgpu.rs"]
+mod wgpu_device;
 
 use scratch::Scratch;
 use subgoal::agents::Agent;
@@ -419,14 +421,11 @@ cem = { samples = 32, horizon = 3, iterations = 2 }
             assert_eq!(r.planner_backend, "wgpu");
             assert!(r.rows[0].plans_per_episode >= 12.0);
         }
-        Err(e) => {
-            let msg = e.to_string();
-            assert!(
-                msg.contains("mesa-vulkan-drivers") || msg.contains("adapter"),
-                "{msg}"
-            );
-            eprintln!("skipped the wgpu planner run: {msg}");
-        }
+        // Only a machine without any adapter may skip this part.
+        Err(e) => assert!(
+            wgpu_device::no_adapter("the wgpu planner run of a tiny HiGOC run"),
+            "the wgpu planner run failed with an adapter present: {e}"
+        ),
     }
 
     // A resumed run reuses its CVAE; a changed [cvae] section is an error naming the fix.

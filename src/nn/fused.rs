@@ -365,6 +365,15 @@ impl CubeKernel for WgslKernel {
     }
 }
 
+/// WGSL loss kernels dispatched by this process: lets a test see that the kernels, not the
+/// composed fallback, ran.
+static WGSL_LAUNCHES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// How many fused-loss WGSL kernels this process has dispatched so far.
+pub fn wgsl_launches() -> u64 {
+    WGSL_LAUNCHES.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 impl WgslKernel {
     /// Dispatch `groups` workgroups (spilling into y past the per-dimension limit) over the
     /// buffers, in binding order.
@@ -379,6 +388,7 @@ impl WgslKernel {
             CubeCount::Static(x as u32, y as u32, 1),
             args,
         );
+        WGSL_LAUNCHES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 }
 
