@@ -188,10 +188,26 @@ fn correction_picks_the_generating_goal() {
     for (g, want) in goals.iter().zip(g_star.iter().cycle()) {
         assert!((g - want).abs() < 1e-5, "{goals:?}");
     }
-    // And with g* absent from the candidates, the best one is the closest to it in action
-    // space: every score is below the generating goal's (0).
-    let acts_stale = generate(&stale);
-    assert!(correction_log_likelihood(&actions, &acts_stale) < 0.0);
+    // The score is the actions' Gaussian log-likelihood up to a constant: 0 for the goal that
+    // generated them, lower the farther a goal's actions are from them.
+    let score = |g: &[f32]| correction_log_likelihood(&actions, &generate(g));
+    let near: Vec<f32> = g_star.iter().map(|x| x + 0.05).collect();
+    let (at, close, far) = (score(&g_star), score(&near), score(&stale));
+    assert_eq!(at, 0.0);
+    assert!(
+        far < close && close < at,
+        "g* {at}, near {close}, stale {far}"
+    );
+    let diff: f32 = actions
+        .iter()
+        .zip(generate(&stale))
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum();
+    assert!(
+        (far + 0.5 * diff).abs() < 1e-5,
+        "−½‖Δa‖²: {far} vs {}",
+        -0.5 * diff
+    );
 }
 
 #[test]
@@ -441,6 +457,11 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
         .unwrap()
     };
     assert_eq!(act(&a), act(&b));
+    // ... and holds the trained networks: a fresh agent from the run's own config (same seed)
+    // acts otherwise.
+    let cfg = ExperimentConfig::load(&run.join("config.toml")).unwrap();
+    let fresh = Hiro::new(cfg.online.unwrap().hiro, 4, 1, &Device::flex()).unwrap();
+    assert_ne!(act(&a), act(&fresh), "the checkpoint is the trained agent");
     // Online runs do not resume, and say so.
     let e = subgoal::train::train(&TrainOptions {
         out: run.clone(),
