@@ -199,6 +199,8 @@ fn bc_clones_noisy_expert_actions() {
         let c = BcConfig {
             loss,
             actor: tiny(),
+            // A faster rate than CORL's 3e-4 for the test's 1000 steps.
+            lr: 1e-3,
             seed: 1,
             ..BcConfig::default()
         };

@@ -686,6 +686,8 @@ fn cql_finds_the_best_actions_in_random_data() {
     let data = collect(None, &mut SmallRng::seed_from_u64(3));
     let c = CqlConfig {
         actor_lr: 1e-3,
+        // α at the policy's rate, as CORL couples them.
+        alpha_lr: 1e-3,
         critic_lr: 1e-3,
         cql_alpha: 1.0,
         ..cql_config(3)

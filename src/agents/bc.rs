@@ -8,7 +8,7 @@
 //! - `gaussian_nll`: a tanh-Gaussian policy, L(φ) = −E_D[log π_φ(a|s)] with the tanh
 //!   correction, the dataset action inverted through atanh after clamping to ±(1 − 1e-6).
 //!
-//! CORL defaults: actor 256×256 ReLU, Adam lr 1e-3.
+//! CORL defaults (`any_percent_bc.py`): actor 256×256 ReLU, Adam lr 3e-4.
 
 use super::batched::member_agent::{
     ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
@@ -54,7 +54,7 @@ impl Default for BcConfig {
         Self {
             loss: BcLoss::Mse,
             actor: MlpConfig::default(),
-            lr: 1e-3,
+            lr: 3e-4,
             seed: 0,
         }
     }

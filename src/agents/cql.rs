@@ -35,6 +35,9 @@
 //! - The step is written once, for E members at a time ([`cql_step`]): the agent is its
 //!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 //! - `act(.., deterministic = true)` returns tanh(μ(s)), otherwise a sample.
+//! - As in CORL: 3×256 actor and critics; log α learns at the policy's rate (3e-5) and log α'
+//!   at the critic's (3e-4), starting at 0 and 1. Unlike CORL, the actor's log-std is the
+//!   crate's Gaussian head (no −1 offset on it) and initialisation is burn's, not orthogonal.
 //! - [`CqlConfig::antmaze`] gives CORL's antmaze settings as this module reads them (reward
 //!   10·r − 5, max backup, cql_alpha 5, 5×256 critics, actor lr 1e-4): check against the
 //!   CORL yaml of the run you reproduce.
@@ -70,8 +73,10 @@ pub struct CqlConfig {
     pub tau: f64,
     pub actor_lr: f64,
     pub critic_lr: f64,
-    /// Learning rate of log α (and of log α' with `lagrange`).
+    /// Learning rate of log α (CORL: the policy's rate).
     pub alpha_lr: f64,
+    /// Learning rate of log α' with `lagrange` (CORL: the critic's rate).
+    pub alpha_prime_lr: f64,
     /// Learn α against the target entropy −act_dim; otherwise α = `alpha_multiplier`.
     pub automatic_entropy_tuning: bool,
     pub alpha_multiplier: f64,
@@ -111,7 +116,8 @@ impl Default for CqlConfig {
             tau: 5e-3,
             actor_lr: 3e-5,
             critic_lr: 3e-4,
-            alpha_lr: 3e-4,
+            alpha_lr: 3e-5,
+            alpha_prime_lr: 3e-4,
             automatic_entropy_tuning: true,
             alpha_multiplier: 1.0,
             backup_entropy: false,
@@ -127,7 +133,7 @@ impl Default for CqlConfig {
             max_target_backup: false,
             reward_scale: 1.0,
             reward_bias: 0.0,
-            actor: MlpConfig::default(),
+            actor: MlpConfig::new(&[256, 256, 256]),
             critic: MlpConfig::new(&[256, 256, 256]),
             seed: 0,
         }
@@ -139,6 +145,7 @@ impl CqlConfig {
     pub fn antmaze() -> Self {
         Self {
             actor_lr: 1e-4,
+            alpha_lr: 1e-4,
             cql_alpha: 5.0,
             max_target_backup: true,
             reward_scale: 10.0,
@@ -210,6 +217,7 @@ impl CqlConfig {
             ("actor_lr", self.actor_lr),
             ("critic_lr", self.critic_lr),
             ("alpha_lr", self.alpha_lr),
+            ("alpha_prime_lr", self.alpha_prime_lr),
         ] {
             if !(lr > 0.0 && lr.is_finite()) {
                 return bad(key, lr.to_string(), "learning rates must be positive");
@@ -531,7 +539,7 @@ pub(in crate::agents) fn cql_step(
     }
     if let Some(g) = alpha_prime_grads {
         t.log_alpha_prime
-            .replace_with(|m| t.alpha_prime_optim.step(c.alpha_lr, m, g));
+            .replace_with(|m| t.alpha_prime_optim.step(c.alpha_prime_lr, m, g));
     }
     t.target_critic
         .replace_with(|target| polyak_update(target, &*t.critic, c.tau));
@@ -598,7 +606,8 @@ fn cql_networks(
         actor: Slot::new(actor),
         critic: Slot::new(critic),
         log_alpha: Slot::new(LogScalar::with_members(members, 0.0, device)),
-        log_alpha_prime: Slot::new(LogScalar::with_members(members, 0.0, device)),
+        // CORL starts log α' at 1 (α' = e·cql_alpha at first).
+        log_alpha_prime: Slot::new(LogScalar::with_members(members, 1.0, device)),
         actor_optim: Adam::new(device),
         critic_optim: Adam::new(device),
         alpha_optim: Adam::new(device),
