@@ -11,7 +11,9 @@
 //! Returns R_t (per dataset row, computed over whole episodes by [`Agent::dataset_returns`],
 //! which the training loop calls before the first update and, for bootstrapped returns, every
 //! [`AwrConfig::returns_refresh_every`] updates):
-//! - Monte Carlo, [`discounted_returns`]: R_t = r_t + γ·R_{t+1}, R_T = r_T at an episode end.
+//! - Monte Carlo, [`discounted_returns`]: R_t = r_t + γ·R_{t+1}, R_T = r_T at an episode end,
+//!   a time-limit end included: the seed report's plain-AWR baseline, whose truncated tails
+//!   are part of what its bootstrapped variant fixes (so w → 0⁺ is not w = 0 at such ends).
 //! - Partially bootstrapped, [`bootstrapped_returns`]:
 //!   R_t = r_t + γ·((1 − w)·R_{t+1} + w·V(s_{t+1})), and at an episode end
 //!   R_T = r_T + γ·(1 − terminal_T)·V(s_{T+1}) (a time-limit end bootstraps, a terminal does
