@@ -95,7 +95,7 @@ pub enum Error {
 
     /// `wgpu` was asked for explicitly and no adapter could be opened.
     #[error(
-        "no usable wgpu adapter: {reason}; fix: install a Vulkan driver (Debian's mesa-vulkan-drivers gives the lavapipe software adapter) or pass --device cpu"
+        "no usable wgpu adapter: {reason}; fix: install a Vulkan driver (Debian's mesa-vulkan-drivers gives the lavapipe software adapter) or pass --device cpu (for `subgoal plan`: --planner-device cpu)"
     )]
     NoWgpuAdapter { reason: String },
 
@@ -124,7 +124,10 @@ pub enum Error {
     },
 
     /// A checkpoint folder that cannot be written or read, or that belongs to another agent.
-    #[error("checkpoint {}: `{key}`: {message}", path.display())]
+    #[error(
+        "checkpoint {}: `{key}`: {message}; fix: when loading, the folder is damaged, incomplete or another agent's: restore it from a copy or retrain the run; when saving, check free space and permissions",
+        path.display()
+    )]
     Checkpoint {
         path: PathBuf,
         key: String,

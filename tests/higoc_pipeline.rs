@@ -452,6 +452,19 @@ cem = { samples = 32, horizon = 3, iterations = 2 }
     .unwrap_err()
     .to_string();
     assert!(err.contains("config.toml"), "{err}");
+    // Another env must have the run's dims; hopper has no goal at all.
+    let err = plan_run(&PlanOptions {
+        run: run.clone(),
+        env: Some("hopper".into()),
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("--env hopper (obs 11, no goal) does not fit") && err.contains("fix:"),
+        "{err}"
+    );
 }
 
 #[test]

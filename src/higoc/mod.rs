@@ -192,6 +192,28 @@ impl HigocRun {
         let cvae = SubgoalCvae::load(&cvae_dir, &chosen.device)?.export()?;
         let env_name = env.map_or_else(|| cfg.env.name.clone(), str::to_string);
         let spec_env = crate::env::make(&env_name)?;
+        if env.is_some() {
+            // Another env than the run's: the low level and the CVAE need its dims.
+            let (theirs, ours) = (spec_env.spec(), crate::env::make(&cfg.env.name)?);
+            let ours = ours.spec();
+            let goal_dim = |s: &crate::env::EnvSpec| s.goal.as_ref().map(|g| g.dim());
+            if theirs.obs_dim != ours.obs_dim || goal_dim(theirs) != goal_dim(ours) {
+                let dims = |s: &crate::env::EnvSpec| match goal_dim(s) {
+                    Some(g) => format!("obs {}, goal {g}", s.obs_dim),
+                    None => format!("obs {}, no goal", s.obs_dim),
+                };
+                return Err(run_err(
+                    run,
+                    format!(
+                        "--env {env_name} ({}) does not fit the run, trained on {} ({})",
+                        dims(theirs),
+                        ours.name,
+                        dims(ours)
+                    ),
+                    "pass a goal env with the run's dims (e.g. another maze of the same family), or leave out --env",
+                ));
+            }
+        }
         let ds = crate::train::runner::load_dataset(&cfg, run, quiet)?;
         let model = planner_model(
             agent.as_ref(),
