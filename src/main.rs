@@ -375,6 +375,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             resume,
             seeds,
         } => {
+            if resume && config.is_some() {
+                eprintln!(
+                    "note: --resume continues with the run's own config.toml; --config is not read"
+                );
+            }
             let opts = subgoal::train::TrainOptions {
                 config,
                 out,
@@ -566,7 +571,9 @@ fn collect(
         }
         if agent.dims().obs_dim != subgoal::env::make(name)?.spec().obs_dim {
             anyhow::bail!(
-                "--policy {policy}: the agent was trained for another observation size than {name}'s"
+                "--policy {policy}: the agent takes {}-dim observations, {name}'s are {}; fix: pass a run trained on {name}, or the env it was trained on",
+                agent.dims().obs_dim,
+                subgoal::env::make(name)?.spec().obs_dim
             );
         }
         let mut act = |obs: &[f32]| agent.act(obs, None, true).expect("dims checked above");

@@ -566,7 +566,8 @@ fn collect_rolls_out_a_trained_policy() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(
-        String::from_utf8_lossy(&bad.stderr).contains("observation size"),
+        String::from_utf8_lossy(&bad.stderr)
+            .contains("the agent takes 4-dim observations, hopper's are 11; fix:"),
         "{}",
         String::from_utf8_lossy(&bad.stderr)
     );
@@ -685,6 +686,13 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
     }
 
     // Errors that say what to do.
+    let e = subgoal::train::eval_run(&part, Some(1), None).unwrap_err();
+    let first = member_dir(&part, seeds[0]);
+    assert!(
+        e.to_string()
+            .contains(&format!("--run {}", first.display())),
+        "eval of the parent folder points at a member: {e}"
+    );
     let e = train_seeds(&opts(&cfg, &part), &seeds).unwrap_err();
     assert!(e.to_string().contains("--resume"), "{e}");
     let e = train_seeds(

@@ -119,7 +119,9 @@ impl ControlConfig {
             return bad("patience = 0 (need ≥ 1 step per subgoal)".into());
         }
         if self.episodes == 0 {
-            return bad("episodes = 0 (need ≥ 1)".into());
+            return bad(
+                "episodes = 0 (need ≥ 1: pass --episodes N or set planner.episodes)".into(),
+            );
         }
         if self.methods.is_empty() {
             return bad("methods is empty (use flat, higoc, distance_higoc)".into());

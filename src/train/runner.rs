@@ -867,11 +867,27 @@ pub fn eval_run(
     device: Option<DeviceChoice>,
 ) -> Result<EvalReport> {
     let dir = checkpoint::checkpoint_dir(run).ok_or_else(|| {
-        run_err(
-            run,
-            "no checkpoint in this run folder",
-            "train it first (subgoal train --out RUN)",
-        )
+        // A `--seeds` run keeps one run folder per member.
+        let members: Vec<String> = std::fs::read_dir(run)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| checkpoint::checkpoint_dir(&e.path()).is_some())
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter(|n| n.starts_with("seed-"))
+            .collect();
+        match members.iter().min() {
+            Some(first) => run_err(
+                run,
+                format!("this is a --seeds run with {} member runs", members.len()),
+                format!("evaluate a member: --run {}", run.join(first).display()),
+            ),
+            None => run_err(
+                run,
+                "no checkpoint in this run folder",
+                "train it first (subgoal train --out RUN)",
+            ),
+        }
     })?;
     let cfg = ExperimentConfig::load(&run.join("config.toml"))?;
     let chosen = resolve_device(device.unwrap_or(cfg.train.device))?;
