@@ -117,11 +117,16 @@ fn short_run_writes_config_metrics_checkpoint_and_plots() {
         let bytes = std::fs::read(p).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{}", p.display());
     }
-    assert!(
-        run.join("plots/train_critic_loss.png").exists()
-            || run.join("plots/train_q_loss.png").exists()
-            || s.plots.len() >= 3
-    );
+    // One chart per logged series: every numeric train field of IQL's, and the eval score.
+    let last = ls.iter().rev().find(|l| l["kind"] == "train").unwrap();
+    for (k, v) in last.as_object().unwrap() {
+        if k != "step" && v.is_number() {
+            let chart = run.join(format!("plots/train_{k}.png"));
+            assert!(s.plots.contains(&chart), "{} not drawn", chart.display());
+        }
+    }
+    assert!(last.get("critic_loss").is_some() && last.get("value_loss").is_some());
+    assert!(s.plots.contains(&run.join("plots/eval_score_mean.png")));
     // A second fresh run into the same folder is refused.
     let e = train(&opts(&cfg, &run)).unwrap_err();
     assert!(e.to_string().contains("--resume"), "{e}");
@@ -137,7 +142,9 @@ fn goal_conditioned_run_evaluates_with_the_env_goal() {
     let s = train(&opts(&cfg, &run)).unwrap();
     let r = s.last_eval.unwrap();
     assert_eq!(r.episodes, 2);
-    assert!(r.success_rate.is_some());
+    // A goal env's evaluation reports successes, a fraction of its episodes.
+    let rate = r.success_rate.expect("a success rate for a goal env");
+    assert!([0.0, 0.5, 1.0].contains(&rate), "{rate}");
 }
 
 /// Train lines and eval lines without the timing field.
