@@ -217,6 +217,39 @@ fn an_unknown_metric_is_an_error_naming_the_metrics_the_trials_record() {
 }
 
 #[test]
+fn missing_datasets_are_an_error_before_any_trial_runs() {
+    let dir = Scratch::new("sweep", "nodata");
+    let data = dir.join("medium.hdf5");
+    let base = write(
+        &dir,
+        "base.toml",
+        &BASE.replace(
+            "collect = { steps = 1500, seed = 1 }",
+            &format!("path = {:?}", data.display().to_string()),
+        ),
+    );
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &format!(
+            "base = {:?}\nseeds = [0]\nmetric = \"score\"\n[axes]\n\"train.batch_size\" = [16, 32]\n",
+            base.display().to_string()
+        ),
+    );
+    let out = dir.join("out");
+    let Err(err) = Sweep::create(&spec, &out).map(drop) else {
+        panic!("a sweep over missing data was accepted");
+    };
+    let err = err.to_string();
+    assert!(
+        err.contains("do not exist") && err.contains(&data.display().to_string()),
+        "{err}"
+    );
+    assert!(err.contains("subgoal collect"), "{err}");
+    assert!(!out.exists(), "nothing was made");
+}
+
+#[test]
 fn out_of_range_agent_values_are_errors_before_any_trial_runs() {
     let dir = Scratch::new("sweep", "ranges");
     // The 0.7 trial is valid; the 1.5 one fails IQL's own check, which `subgoal train` runs

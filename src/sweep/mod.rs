@@ -96,6 +96,25 @@ impl Sweep {
         let spec = LoadedSpec::load(spec_path)?;
         let trials = spec.trials()?;
         let unranked = spec.check_metric(&trials)?;
+        // Data the trials read must be there before any of them runs (each would fail alone).
+        let missing: std::collections::BTreeSet<&str> = trials
+            .iter()
+            .filter_map(|t| t.config.get("dataset")?.get("path")?.as_str())
+            .filter(|p| !Path::new(p).exists())
+            .collect();
+        if let Some(first) = missing.first() {
+            return Err(Error::Config {
+                path: spec_path.to_path_buf(),
+                line: None,
+                message: format!(
+                    "the trials read datasets that do not exist: {}",
+                    missing.iter().copied().collect::<Vec<_>>().join(", ")
+                ),
+                fix: format!(
+                    "make them first (`subgoal collect ... --out {first}`, see the spec's comments), or fix `dataset.path`"
+                ),
+            });
+        }
         if unranked > 0 {
             eprintln!(
                 "note: {unranked} of {} trials do not record `{}`; their settings cannot rank best",
