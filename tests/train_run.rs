@@ -159,8 +159,13 @@ fn comparable(ls: &[serde_json::Value]) -> Vec<serde_json::Value> {
 }
 
 fn resume_matches_an_uninterrupted_run(agent: &str) {
-    let dir = scratch(&format!("resume-{agent}"));
-    let cfg = experiment(&dir, agent, COLLECT, "", 20);
+    resume_with_sampler_matches_an_uninterrupted_run(agent, "", agent);
+}
+
+/// As above, with `sampler` (a `[sampler]` section) in the config; `tag` names the scratch dir.
+fn resume_with_sampler_matches_an_uninterrupted_run(agent: &str, sampler: &str, tag: &str) {
+    let dir = scratch(&format!("resume-{tag}"));
+    let cfg = experiment(&dir, agent, COLLECT, sampler, 20);
     let whole = dir.join("whole");
     train(&opts(&cfg, &whole)).unwrap();
 
@@ -244,6 +249,22 @@ fn resume_bc_matches_an_uninterrupted_run() {
 fn resume_iql_matches_an_uninterrupted_run() {
     let _hdf5 = children::writing_hdf5();
     resume_matches_an_uninterrupted_run("iql");
+}
+
+#[test]
+fn resume_with_goal_relabeling_matches_an_uninterrupted_run() {
+    let _hdf5 = children::writing_hdf5();
+    // Relabelled batches (future and random dataset goals) with either reward: the batch
+    // stream after a resume is the one the uninterrupted run draws.
+    for (tag, reward) in [
+        ("goal-tdm", "{ kind = \"tdm\" }"),
+        ("goal-sparse", "{ kind = \"sparse\", epsilon = 0.5 }"),
+    ] {
+        let sampler = format!(
+            "[sampler]\nkind = \"goal\"\n[sampler.goal]\np_future = 0.8\np_random = 0.2\nreward = {reward}\nnoisy = {{ eta = 0.0 }}"
+        );
+        resume_with_sampler_matches_an_uninterrupted_run("iql", &sampler, tag);
+    }
 }
 
 #[test]
