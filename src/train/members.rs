@@ -212,6 +212,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     }
 
     let chosen = resolve_device(base.train.device)?;
+    super::runner::say_device(&chosen, opts.quiet);
     let device = chosen.device.clone();
     let ds = load_dataset(&base, &root, opts.quiet)?;
     let env = crate::env::make(&base.env.name)?;

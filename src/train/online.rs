@@ -714,13 +714,15 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
             "choose another --out",
         ));
     }
+    let t = cfg.train.clone();
+    // The device first: a run that cannot start leaves no folder behind.
+    let chosen = resolve_device(t.device)?;
+    super::runner::say_device(&chosen, opts.quiet);
     std::fs::create_dir_all(&run).map_err(|source| Error::Io {
         path: run.clone(),
         source,
     })?;
     crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
-    let t = cfg.train.clone();
-    let chosen = resolve_device(t.device)?;
     let mut venv = VecEnv::new(
         &cfg.env.name,
         online.envs,

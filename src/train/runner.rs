@@ -447,6 +447,14 @@ pub(super) fn already_done(
     }
 }
 
+/// Says which device a run trains on and why (a software adapter is slow: better known at
+/// the start than from the summary).
+pub(super) fn say_device(chosen: &crate::nn::device::ChosenDevice, quiet: bool) {
+    if !quiet {
+        eprintln!("[train] device: {} ({})", chosen.backend, chosen.reason);
+    }
+}
+
 /// Trains (or resumes) a run; see the module docs.
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let run = opts.out.clone();
@@ -520,6 +528,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     std::fs::create_dir_all(&run).map_err(io(&run))?;
 
     let chosen = resolve_device(cfg.train.device)?;
+    say_device(&chosen, opts.quiet);
     let device = chosen.device.clone();
     let ds = load_dataset(&cfg, &run, opts.quiet)?;
     let env = crate::env::make(&cfg.env.name)?;
