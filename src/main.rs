@@ -48,7 +48,7 @@ enum Command {
         /// Run folder of a `subgoal train` run whose config has a [cvae] section.
         #[arg(long)]
         run: PathBuf,
-        /// Report folder (default: the run folder).
+        /// Report folder (default: the run folder; RUN/plan-<env> with another --env).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Another goal env with the same dims (default: the run's env).

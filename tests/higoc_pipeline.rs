@@ -465,6 +465,22 @@ cem = { samples = 32, horizon = 3, iterations = 2 }
         err.contains("--env hopper (obs 11, no goal) does not fit") && err.contains("fix:"),
         "{err}"
     );
+    // A maze with the same dims plans, and its report goes beside the run's own.
+    let other = plan_run(&PlanOptions {
+        run: run.clone(),
+        env: Some("maze2d-medium".into()),
+        episodes: Some(1),
+        methods: Some(vec![Method::Flat]),
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap();
+    assert_eq!(other.rows.len(), 1);
+    assert!(run.join("plan-maze2d-medium/report.json").exists());
+    assert!(
+        !run.join("report.json").exists(),
+        "the run's own report is untouched"
+    );
 }
 
 #[test]

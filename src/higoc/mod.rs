@@ -113,7 +113,7 @@ pub fn planner_model(
 pub struct PlanOptions {
     /// A run folder with a low-level checkpoint and `cvae/`.
     pub run: PathBuf,
-    /// Where the report goes (default: the run folder).
+    /// Where the report goes (default: the run folder; `RUN/plan-<env>` for another env).
     pub out: Option<PathBuf>,
     /// Evaluate on another goal env with the same dims (default: the run's env).
     pub env: Option<String>,
@@ -330,6 +330,16 @@ pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
         opts.seed.unwrap_or(run.cfg.train.seed),
         opts.quiet,
     )?;
-    report.write(opts.out.as_deref().unwrap_or(&opts.run), opts.plots)?;
+    // Another env's report goes beside the run's own, not over it.
+    let out = match (&opts.out, &opts.env) {
+        (Some(out), _) => out.clone(),
+        (None, Some(_))
+            if crate::env::canonical_name(&run.cfg.env.name) != Some(run.env.as_str()) =>
+        {
+            opts.run.join(format!("plan-{}", run.env))
+        }
+        (None, _) => opts.run.clone(),
+    };
+    report.write(&out, opts.plots)?;
     Ok(report)
 }
