@@ -1,10 +1,9 @@
 //! The agents on a wgpu device (a real GPU, or lavapipe where there is none): a checkpoint
 //! trained on the CPU acts the same on wgpu, and updates there (burn's tensor-op Adam, the
 //! non-flex path) stay finite and track the CPU's fused Adam, for single agents and for the
-//! batched E-member model. Kept tiny. On lavapipe the training half compiles about a hundred
-//! kernels (about three minutes on two cores), so it runs there only with
-//! `SUBGOAL_WGPU_TRAIN=1`; on a real GPU it always runs. Machines with no wgpu adapter at all
-//! skip, saying so.
+//! batched E-member model. Kept tiny. On lavapipe, with the minimal autotuning the crate picks
+//! for software adapters, both tests take about 80 s on two cores (over 7 min with cubecl's
+//! default tuning). Machines with no wgpu adapter at all skip, saying so.
 
 #[path = "common/wgpu.rs"]
 mod wgpu_device;
@@ -78,12 +77,6 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
         "cpu {a:?} vs wgpu {b:?}"
     );
 
-    if wgpu.software && std::env::var_os("SUBGOAL_WGPU_TRAIN").is_none() {
-        println!("training on the software adapter skipped (set SUBGOAL_WGPU_TRAIN=1 to run it)");
-        std::fs::remove_dir_all(&dir).unwrap();
-        return;
-    }
-
     // Both resume with fresh Adam state, so the next two updates agree too.
     cpu.load(&dir).unwrap();
     for batch in &data[1..] {
@@ -129,10 +122,6 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
     let Some(wgpu) = wgpu_or_skip("batched_members_train_the_same_on_wgpu_as_on_the_cpu") else {
         return;
     };
-    if wgpu.software && std::env::var_os("SUBGOAL_WGPU_TRAIN").is_none() {
-        println!("training on the software adapter skipped (set SUBGOAL_WGPU_TRAIN=1 to run it)");
-        return;
-    }
     let net = toml::Value::try_from(MlpConfig::new(&[8, 8])).unwrap();
     for kind in batched::KINDS {
         // Every network of the agent 8×8 (each agent reads only its own keys).

@@ -320,6 +320,23 @@ pub fn auto_cpu_reason(adapters: &[AdapterReport]) -> String {
     }
 }
 
+/// Minimal kernel autotuning for the process (unless `CUBECL_AUTOTUNE_LEVEL` says otherwise,
+/// or cubecl's config was already read): on a software adapter every candidate kernel is one
+/// more LLVM compilation on the CPU and timing them measures the CPU, so tuning costs minutes
+/// (a small wgpu training test: 81 s minimal, over 7 min by default) and buys nothing.
+fn tune_minimally_on_software() {
+    use burn_cubecl::cubecl::config::{
+        CubeClRuntimeConfig, RuntimeConfig, autotune::AutotuneLevel,
+    };
+    if std::env::var_os("CUBECL_AUTOTUNE_LEVEL").is_some() {
+        return;
+    }
+    let mut config = CubeClRuntimeConfig::from_current_dir().override_from_env();
+    config.autotune.level = AutotuneLevel::Minimal;
+    // `false` when cubecl's config is already in use: then it stays as it is.
+    let _ = CubeClRuntimeConfig::try_set(config);
+}
+
 /// Opens (once per process and adapter) a burn wgpu device.
 fn open_wgpu(adapter: &AdapterReport) -> std::result::Result<Device, String> {
     type Opened = Vec<(
@@ -338,6 +355,9 @@ fn open_wgpu(adapter: &AdapterReport) -> std::result::Result<Device, String> {
         .unwrap_or_else(|e| e.into_inner());
     if let Some((_, result)) = opened.iter().find(|(k, _)| *k == key) {
         return result.clone();
+    }
+    if adapter.class == AdapterClass::Software {
+        tune_minimally_on_software();
     }
     let result = Device::wgpu_options()
         .device_kind(adapter.burn_kind())
