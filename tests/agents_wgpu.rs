@@ -84,7 +84,9 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
             cpu.update(batch).unwrap().read().unwrap(),
             gpu.update(batch).unwrap().read().unwrap(),
         );
-        for ((name, x), (_, y)) in mc.0.iter().zip(&mg.0) {
+        assert_eq!(mc.0.len(), mg.0.len(), "{mc:?} vs {mg:?}");
+        for ((name, x), (other, y)) in mc.0.iter().zip(&mg.0) {
+            assert_eq!(name, other);
             assert!(
                 y.is_finite() && (x - y).abs() < 1e-3 * (1.0 + x.abs()),
                 "{name}: cpu {x} vs wgpu {y}"
@@ -152,7 +154,9 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
             let (mc, mg) = (cpu.update(&batches).unwrap(), gpu.update(&batches).unwrap());
             for (e, (c, g)) in mc.into_iter().zip(mg).enumerate() {
                 let (c, g) = (c.read().unwrap(), g.read().unwrap());
-                for ((name, x), (_, y)) in c.0.iter().zip(&g.0) {
+                assert_eq!(c.0.len(), g.0.len(), "{kind}: {c:?} vs {g:?}");
+                for ((name, x), (other, y)) in c.0.iter().zip(&g.0) {
+                    assert_eq!(name, other, "{kind}");
                     assert!(
                         y.is_finite() && (x - y).abs() < 1e-3 * (1.0 + x.abs()),
                         "{kind} member {e} {name}: cpu {x} vs wgpu {y}"

@@ -272,6 +272,11 @@ fn success_fires_within_half_a_unit() {
         assert_eq!(s.info.success, Some(hit), "antmaze offset {dy}");
         assert_eq!(s.terminated, hit, "antmaze eval episodes end on success");
     }
+    // D4RL's antmaze radius, 0.5, at its edge.
+    let spec = ant.spec().goal.clone().unwrap();
+    assert!(spec.is_success(&[0.0, 8.49], &[0.0, 8.0]));
+    assert!(spec.is_success(&[0.0, 8.5], &[0.0, 8.0]));
+    assert!(!spec.is_success(&[0.0, 8.51], &[0.0, 8.0]));
 }
 
 #[test]

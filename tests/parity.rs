@@ -46,6 +46,7 @@ fn check(file: &str) {
     env.reset_to_state(&fx.qpos0, &fx.qvel0).unwrap();
     let mut obs = vec![0.0f32; env.spec().obs_dim];
     env.observe(&mut obs);
+    assert_eq!(obs.len(), fx.obs0.len(), "{file}: obs0 dim");
     for (i, (&a, &b)) in obs.iter().zip(&fx.obs0).enumerate() {
         assert!(close(a as f64, b), "{file}: obs0[{i}] = {a}, reference {b}");
     }

@@ -535,10 +535,16 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     ds.check_env(env.spec())?;
     let space = goal_space(&cfg)?;
     let codec = match (&cfg.cvae, &space) {
-        (Some(c), Some(s)) => Some(
+        (Some(c), Some(s)) => Some({
+            if state.is_some() && !opts.quiet && !run.join(crate::higoc::CVAE_DIR).exists() {
+                eprintln!(
+                    "[train] {} has no cvae/: training it again (seeded by the run's seed) before resuming",
+                    run.display()
+                );
+            }
             crate::higoc::train_or_load_cvae(&run, &ds, s, c, cfg.train.seed, &device, opts.quiet)?
-                .export()?,
-        ),
+                .export()?
+        }),
         _ => None,
     };
     let dims = AgentDims {
