@@ -284,6 +284,67 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
         .is_err()
     );
     assert!(ReplayBuffer::new(0, dims, 0).is_err());
+
+    let next = Transition {
+        obs: &[9.0, 9.0],
+        action: &[9.0],
+        reward: 9.0,
+        next_obs: &[9.0, 9.0],
+        mask: 0.0,
+        goal: Some(&[9.0]),
+        next_goal: None,
+    };
+    // Saved and restored (the wrapped ring, slot for slot), then pushed on from the same
+    // slot; a restored buffer samples from the stream of the seed it is given.
+    let dir = tmp("replay-file");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("replay.bin");
+    buf.save(&file).unwrap();
+    let mut back = ReplayBuffer::new(3, dims, 99).unwrap();
+    back.restore(&file, 5).unwrap();
+    assert_eq!((back.len(), back.pushed()), (3, 5));
+    let (mut b2, mut ng2) = (Batch::default(), Vec::new());
+    // (Sampling draws slot indices from the RNG and the row count alone.)
+    let mut reference = ReplayBuffer::new(3, dims, 5).unwrap();
+    for _ in 0..3 {
+        reference.push(next).unwrap();
+    }
+    let mut fresh = ReplayBuffer::new(3, dims, 99).unwrap();
+    fresh.restore(&file, 5).unwrap();
+    assert_eq!(
+        fresh.sample_into(50, &mut b2, &mut ng2).unwrap(),
+        reference.sample_slots(50).unwrap(),
+        "the seed given to restore drives sampling"
+    );
+    for slot in 0..3 {
+        assert_eq!(back.obs(slot), buf.obs(slot));
+        assert_eq!(back.action(slot), buf.action(slot));
+        assert_eq!(back.reward(slot), buf.reward(slot));
+    }
+    assert_eq!(
+        back.push(next).unwrap(),
+        buf.push(next).unwrap(),
+        "the ring goes on"
+    );
+    // A partly filled buffer round-trips too.
+    let mut part = ReplayBuffer::new(10, dims, 1).unwrap();
+    part.push(next).unwrap();
+    part.save(&file).unwrap();
+    let mut back = ReplayBuffer::new(10, dims, 1).unwrap();
+    back.restore(&file, 1).unwrap();
+    assert_eq!((back.len(), back.obs(0)), (1, &[9.0f32, 9.0][..]));
+    // Damage and mismatches are errors naming the file.
+    let err = |b: &mut ReplayBuffer| b.restore(&file, 0).unwrap_err().to_string();
+    let e = err(&mut ReplayBuffer::new(11, dims, 0).unwrap());
+    assert!(e.contains("replay.bin") && e.contains("capacity"), "{e}");
+    let bytes = std::fs::read(&file).unwrap();
+    std::fs::write(&file, &bytes[..bytes.len() - 4]).unwrap();
+    let e = err(&mut ReplayBuffer::new(10, dims, 0).unwrap());
+    assert!(e.contains("truncated"), "{e}");
+    std::fs::write(&file, b"not a buffer at all").unwrap();
+    let e = err(&mut ReplayBuffer::new(10, dims, 0).unwrap());
+    assert!(e.contains("replay.bin") && e.contains("magic"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 struct Uniform(SmallRng);
@@ -462,16 +523,226 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
     let cfg = ExperimentConfig::load(&run.join("config.toml")).unwrap();
     let fresh = Hiro::new(cfg.online.unwrap().hiro, 4, 1, &Device::flex()).unwrap();
     assert_ne!(act(&a), act(&fresh), "the checkpoint is the trained agent");
-    // Online runs do not resume, and say so.
-    let e = subgoal::train::train(&TrainOptions {
-        out: run.clone(),
+
+    // The run resumes to 900 steps with both levels' buffers: the low buffer holds one row
+    // per env step so far (600 restored + the new ones), and both levels' update counts go
+    // on from the checkpoint's.
+    let before = (a.low.steps(), a.high.steps());
+    let (lo, hi) = (
+        |v: &serde_json::Value| v["low_buffer"].as_f64().unwrap(),
+        |v: &serde_json::Value| v["high_buffer"].as_f64().unwrap(),
+    );
+    let high_at_600 = hi(train);
+    let resumed = resume(&run, Some(900));
+    assert_eq!((resumed.start_step, resumed.step), (600, 900));
+    let l = lines(&run);
+    let after: Vec<&serde_json::Value> = l
+        .iter()
+        .filter(|v| v["kind"] == "train" && v["step"].as_u64().unwrap() > 600)
+        .collect();
+    assert!(!after.is_empty());
+    for v in &after {
+        assert_eq!(
+            lo(v),
+            v["step"].as_f64().unwrap(),
+            "one low row per env step: {v}"
+        );
+        assert!(hi(v) > high_at_600, "the high buffer kept its rows: {v}");
+    }
+    let c = Hiro::from_checkpoint(&run.join("checkpoint"), &Device::flex()).unwrap();
+    assert_eq!(
+        c.low.steps(),
+        before.0 + 300,
+        "one low update per env step after warm-up"
+    );
+    assert!(c.high.steps() > before.1);
+    let steps: Vec<u64> = l.iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert!(
+        steps.windows(2).all(|w| w[0] <= w[1]),
+        "one history: {steps:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `subgoal train --resume` on `run` (optionally with `--steps`).
+fn resume(run: &Path, steps: Option<u64>) -> subgoal::train::TrainSummary {
+    try_resume(run, steps).unwrap()
+}
+
+fn try_resume(run: &Path, steps: Option<u64>) -> subgoal::Result<subgoal::train::TrainSummary> {
+    subgoal::train::train(&TrainOptions {
+        out: run.to_path_buf(),
         resume: true,
+        steps,
         quiet: true,
         ..TrainOptions::default()
     })
-    .unwrap_err();
-    assert!(e.to_string().contains("resume"), "{e}");
+}
+
+#[test]
+fn online_td3_resumes_with_its_buffer_and_recording() {
+    // One run stopped at step 400 as if killed, then resumed to 600, against the same run
+    // never stopped: the resumed one trains from its checkpoint's agent and 400-row buffer
+    // (every train line's buffer count is the env step), takes the same number of updates,
+    // logs one history, and its recording holds all 600 transitions.
+    let config = r#"[env]
+name = "inverted-pendulum"
+
+[online]
+algorithm = "td3"
+warmup = 100
+record_dataset = true
+[online.td3]
+actor = { hidden = [16, 16] }
+critic = { hidden = [16, 16] }
+
+[train]
+steps = 600
+batch_size = 32
+log_every = 100
+eval_every = 300
+eval_episodes = 2
+checkpoint_every = 200
+"#;
+    let dir = tmp("td3-resume");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("config.toml"), config).unwrap();
+    let train = |out: &Path, stop_after: Option<u64>| {
+        subgoal::train::train(&TrainOptions {
+            config: Some(dir.join("config.toml")),
+            out: out.to_path_buf(),
+            stop_after,
+            quiet: true,
+            ..TrainOptions::default()
+        })
+        .unwrap()
+    };
+    let (whole, run) = (dir.join("whole"), dir.join("run"));
+    train(&whole, None);
+    assert_eq!(train(&run, Some(400)).step, 400);
+    let kept = dir.join("kept");
+    copy_dir(&run, &kept);
+
+    let summary = resume(&run, None);
+    assert_eq!((summary.start_step, summary.step), (400, 600));
+    let l = lines(&run);
+    let steps: Vec<u64> = l.iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert!(
+        steps.windows(2).all(|w| w[0] <= w[1]),
+        "one history: {steps:?}"
+    );
+    let train_lines: Vec<&serde_json::Value> = l.iter().filter(|v| v["kind"] == "train").collect();
+    assert_eq!(
+        train_lines
+            .iter()
+            .map(|v| v["step"].as_u64().unwrap())
+            .collect::<Vec<_>>(),
+        vec![100, 200, 300, 400, 500, 600]
+    );
+    for v in &train_lines {
+        assert_eq!(
+            v["buffer"].as_f64(),
+            v["step"].as_f64(),
+            "the buffer holds every step so far: {v}"
+        );
+    }
+    // (`stop_after` ends a run as its last step, evaluation included.)
+    let evals: Vec<u64> = l
+        .iter()
+        .filter(|v| v["kind"] == "eval")
+        .map(|v| v["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(evals, vec![300, 400, 600]);
+    let load = |run: &Path| {
+        subgoal::agents::registry::load_checkpoint(&run.join("checkpoint"), &Device::flex())
+            .unwrap()
+    };
+    assert_eq!(
+        load(&run).steps(),
+        load(&whole).steps(),
+        "the same updates in all"
+    );
+    let ds = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
+    assert_eq!(ds.len(), 600, "the recording went on");
+    let first = subgoal::data::d4rl::load(&kept.join("replay.hdf5")).unwrap();
+    assert_eq!(
+        ds.observations().as_slice()[..first.len() * 4],
+        *first.observations().as_slice(),
+        "the first 400 rows are the stopped run's"
+    );
+    // At its steps already: nothing to train, nothing rewritten.
+    let done = resume(&run, None);
+    assert_eq!((done.start_step, done.step), (600, 600));
+
+    // Refusals name the file and the fix, and leave the run as it was.
+    let refused = |name: &str, damage: &dyn Fn(&Path), want: &[&str]| {
+        let case = dir.join(name);
+        copy_dir(&kept, &case);
+        damage(&case);
+        let config_before = std::fs::read(case.join("config.toml")).unwrap();
+        let metrics_before = std::fs::read(case.join("metrics.jsonl")).unwrap();
+        let e = try_resume(&case, None).unwrap_err().to_string();
+        for w in want {
+            assert!(e.contains(w), "{name}: {w:?} in {e}");
+        }
+        assert_eq!(
+            std::fs::read(case.join("config.toml")).unwrap(),
+            config_before,
+            "{name}"
+        );
+        assert_eq!(
+            std::fs::read(case.join("metrics.jsonl")).unwrap(),
+            metrics_before,
+            "{name}"
+        );
+    };
+    refused(
+        "no-buffer",
+        &|r| std::fs::remove_file(r.join("checkpoint/replay.bin")).unwrap(),
+        &["replay.bin", "init_from"],
+    );
+    refused(
+        "short-recording",
+        &|r| {
+            std::fs::copy(dir.join("whole/replay.hdf5"), r.join("replay.hdf5"))
+                .map(|_| ())
+                .unwrap()
+        },
+        &[
+            "replay.hdf5",
+            "600 transitions",
+            "step 400",
+            "record_dataset = false",
+        ],
+    );
+    refused(
+        "other-buffer-size",
+        &|r| {
+            let p = r.join("config.toml");
+            let text = std::fs::read_to_string(&p).unwrap();
+            assert!(text.contains("buffer_size = 1000000"), "{text}");
+            std::fs::write(
+                &p,
+                text.replace("buffer_size = 1000000", "buffer_size = 5000"),
+            )
+            .unwrap();
+        },
+        &["replay.bin", "capacity", "config.toml"],
+    );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
 }
 
 fn toml_files(dir: &Path) -> Vec<PathBuf> {

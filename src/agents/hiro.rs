@@ -45,7 +45,7 @@
 
 use super::td3::{Td3, Td3Config};
 use super::{Agent, AgentDims, Batch, Metrics, write_checkpoint};
-use crate::data::replay::{ReplayBuffer, Transition};
+use crate::data::replay::{ReplayBuffer, Transition, read_columns, take_column, write_columns};
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use burn::tensor::Device;
@@ -58,6 +58,11 @@ use std::path::Path;
 pub const NAME: &str = "hiro";
 const FORMAT: u32 = 1;
 const META_FILE: &str = "hiro.json";
+const LOW_REPLAY: &str = "low_replay.bin";
+const HIGH_REPLAY: &str = "high_replay.bin";
+const HIGH_SEGMENTS: &str = "high_segments.bin";
+/// What [`Hiro::save_replay`] writes beside the networks.
+pub const REPLAY_FILES: [&str; 3] = [LOW_REPLAY, HIGH_REPLAY, HIGH_SEGMENTS];
 
 /// How the low level's TD target treats an env termination.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -832,8 +837,8 @@ impl Hiro {
         Ok(())
     }
 
-    /// Writes `dir/hiro.json`, `dir/low/` and `dir/high/` (atomically as a whole). Replay
-    /// buffers are not saved.
+    /// Writes `dir/hiro.json`, `dir/low/` and `dir/high/` (atomically as a whole). The replay
+    /// buffers are [`Hiro::save_replay`]'s.
     pub fn save(&self, dir: &Path) -> Result<()> {
         write_checkpoint(dir, |tmp| {
             self.low.save(&tmp.join("low"))?;
@@ -883,6 +888,83 @@ impl Hiro {
         agent.low.load(&dir.join("low"))?;
         agent.high.load(&dir.join("high"))?;
         Ok(agent)
+    }
+
+    /// Writes both levels' replay buffers and the high level's c-step segments (what its
+    /// off-policy correction re-scores) beside the networks of a checkpoint, so an online run
+    /// resumes with its experience. Segments still open in a rollout are not kept: a resumed
+    /// run starts fresh episodes.
+    pub fn save_replay(&self, dir: &Path) -> Result<()> {
+        self.low_buf.save(&dir.join(LOW_REPLAY))?;
+        self.high_buf.save(&dir.join(HIGH_REPLAY))?;
+        let (n, c, o, a) = (
+            self.high_buf.len(),
+            self.config.c,
+            self.obs_dim,
+            self.act_dim,
+        );
+        // Lengths are at most c, so f32 holds them exactly.
+        let lengths: Vec<f32> = self.seg_len[..n].iter().map(|&k| k as f32).collect();
+        write_columns(
+            &dir.join(HIGH_SEGMENTS),
+            serde_json::json!({ "rows": n, "c": c }),
+            &[
+                ("obs", &self.seg_obs[..n * c * o]),
+                ("actions", &self.seg_act[..n * c * a]),
+                ("lengths", &lengths),
+            ],
+        )
+    }
+
+    /// Restores what [`Hiro::save_replay`] wrote into this agent (loaded from the same
+    /// checkpoint): the buffers and segments, the update counters (from the levels' steps,
+    /// so high-level updates keep their cadence), and fresh RNG streams from `seed`.
+    pub fn restore_replay(&mut self, dir: &Path, seed: u64) -> Result<()> {
+        self.low_buf
+            .restore(&dir.join(LOW_REPLAY), level_seed(seed, 3))?;
+        self.high_buf
+            .restore(&dir.join(HIGH_REPLAY), level_seed(seed, 4))?;
+        let path = dir.join(HIGH_SEGMENTS);
+        let (meta, mut columns) = read_columns(&path)?;
+        let (n, c, o, a) = (
+            self.high_buf.len(),
+            self.config.c,
+            self.obs_dim,
+            self.act_dim,
+        );
+        if meta["rows"].as_u64() != Some(n as u64) || meta["c"].as_u64() != Some(c as u64) {
+            return Err(Error::Checkpoint {
+                path,
+                key: "rows".into(),
+                message: format!(
+                    "segments for {} rows of c = {}, the high-level buffer holds {n} rows of c = {c}",
+                    meta["rows"], meta["c"]
+                ),
+            });
+        }
+        let obs = take_column(&path, &mut columns, "obs", n * c * o)?;
+        let actions = take_column(&path, &mut columns, "actions", n * c * a)?;
+        let lengths = take_column(&path, &mut columns, "lengths", n)?;
+        if let Some(k) = lengths
+            .iter()
+            .find(|&&k| !(k >= 0.0 && k <= c as f32 && k.fract() == 0.0))
+        {
+            return Err(Error::Checkpoint {
+                path,
+                key: "lengths".into(),
+                message: format!("a segment length of {k} (they are whole numbers up to c = {c})"),
+            });
+        }
+        self.seg_obs[..n * c * o].copy_from_slice(&obs);
+        self.seg_act[..n * c * a].copy_from_slice(&actions);
+        for (dst, &k) in self.seg_len.iter_mut().zip(&lengths) {
+            *dst = k as usize;
+        }
+        self.open.clear();
+        self.rng = SmallRng::seed_from_u64(level_seed(seed, 5));
+        self.low_updates = self.low.steps();
+        self.stats.high_updates = self.high.steps();
+        Ok(())
     }
 
     pub fn param_norms(&self) -> Vec<(&'static str, f32)> {

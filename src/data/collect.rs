@@ -25,7 +25,7 @@ use super::dataset::{Dataset, DatasetParts, Infos, Rows};
 use crate::env::antmaze::AntMaze;
 use crate::env::maze::{MazeFrame, MazeGrid, MazeLayout, bfs_path};
 use crate::env::{Env, StepOutcome, make};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use indicatif::ProgressBar;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -510,6 +510,28 @@ impl TrajectoryRecorder {
             open: (0..copies).map(|_| empty()).collect(),
             done: empty(),
         }
+    }
+
+    /// Continues a recording saved by [`TrajectoryRecorder::snapshot`] (its episodes all
+    /// closed, as a resumed run starts fresh ones), for `copies` env copies.
+    pub fn resume(recorded: Dataset, copies: usize) -> Result<Self> {
+        let (o, a) = (recorded.obs_dim(), recorded.act_dim());
+        let source = recorded.source().unwrap_or("the recording").to_string();
+        let parts = recorded.into_parts();
+        let next_obs = parts.next_observations.ok_or_else(|| Error::DataConfig {
+            key: "next_observations".into(),
+            message: format!("{source} has no next_observations, which a recording keeps"),
+            fix: "resume only from a replay.hdf5 that the run itself wrote".into(),
+        })?;
+        let mut done = Columns::empty(o, a);
+        done.obs = parts.observations.into_vec();
+        done.next_obs = Some(next_obs.into_vec());
+        done.actions = parts.actions.into_vec();
+        (done.rewards, done.terminals, done.timeouts) =
+            (parts.rewards, parts.terminals, parts.timeouts);
+        let mut recorder = Self::new(copies, o, a);
+        recorder.done = done;
+        Ok(recorder)
     }
 
     /// Rows recorded so far (finished episodes and open ones).

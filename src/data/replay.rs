@@ -7,11 +7,16 @@
 //! whole sample stream. Rows are addressed by slot index, so a caller can keep parallel
 //! per-row data (HIRO's c-step segments) in step with the buffer: [`ReplayBuffer::push`]
 //! returns the slot it wrote and [`ReplayBuffer::sample_into`] the slots it drew.
+//! [`ReplayBuffer::save`] / [`ReplayBuffer::restore`] carry the rows through a checkpoint, so
+//! an online run can resume with the experience it had.
 
 use crate::agents::{AgentDims, Batch};
 use crate::error::{Error, Result};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::Path;
 
 /// One transition, borrowed from the caller's buffers.
 #[derive(Clone, Copy, Debug)]
@@ -218,5 +223,224 @@ impl ReplayBuffer {
     /// The reward stored in `slot`.
     pub fn reward(&self, slot: usize) -> f32 {
         self.rewards[slot]
+    }
+}
+
+/// The start of every saved buffer file (version 1).
+const FILE_MAGIC: &[u8; 8] = b"SGRPLY1\0";
+
+/// Writes named f32 columns behind a JSON header: `FILE_MAGIC`, the header's length (u64
+/// little-endian), the header (`{"meta": meta, "columns": [[name, floats], …]}`), then each
+/// column's floats (little-endian) in order. What a checkpoint keeps of a replay buffer, and
+/// of HIRO's high-level segments beside its buffer. The checkpoint folder it goes into is
+/// made atomic as a whole by its writer, so the file is written in place.
+pub(crate) fn write_columns(
+    path: &Path,
+    meta: serde_json::Value,
+    columns: &[(&str, &[f32])],
+) -> Result<()> {
+    let io = |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let names: Vec<(&str, usize)> = columns.iter().map(|(n, c)| (*n, c.len())).collect();
+    let header = serde_json::to_vec(&serde_json::json!({ "meta": meta, "columns": names }))
+        .expect("a JSON value serialises");
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    out.write_all(FILE_MAGIC).map_err(io)?;
+    out.write_all(&(header.len() as u64).to_le_bytes())
+        .map_err(io)?;
+    out.write_all(&header).map_err(io)?;
+    for (_, column) in columns {
+        if cfg!(target_endian = "little") {
+            out.write_all(bytemuck::cast_slice(column)).map_err(io)?;
+        } else {
+            for x in *column {
+                out.write_all(&x.to_le_bytes()).map_err(io)?;
+            }
+        }
+    }
+    out.into_inner()
+        .map_err(|e| io(e.into_error()))?
+        .sync_all()
+        .map_err(io)
+}
+
+/// Reads a file written by [`write_columns`]: its `meta` and its columns by name, each
+/// checked for presence and length against what the header says.
+pub(crate) fn read_columns(path: &Path) -> Result<(serde_json::Value, Vec<(String, Vec<f32>)>)> {
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let bad = |message: String| Error::Checkpoint {
+        path: path.to_path_buf(),
+        key: "replay".into(),
+        message,
+    };
+    if bytes.get(..8) != Some(FILE_MAGIC.as_slice()) {
+        return Err(bad("not a subgoal replay file (wrong magic bytes)".into()));
+    }
+    let header_len = bytes
+        .get(8..16)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .ok_or_else(|| bad("the file is truncated in its header".into()))?;
+    let header: serde_json::Value = bytes
+        .get(16..16 + header_len)
+        .and_then(|b| serde_json::from_slice(b).ok())
+        .ok_or_else(|| bad("the header is truncated or not JSON".into()))?;
+    let names: Vec<(String, usize)> = serde_json::from_value(header["columns"].clone())
+        .map_err(|e| bad(format!("header `columns`: {e}")))?;
+    let mut at = 16 + header_len;
+    let mut columns = Vec::with_capacity(names.len());
+    for (name, len) in names {
+        let raw = bytes
+            .get(at..at + len * 4)
+            .ok_or_else(|| bad(format!("the file is truncated in column `{name}`")))?;
+        at += len * 4;
+        let floats = raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        columns.push((name, floats));
+    }
+    if at != bytes.len() {
+        return Err(bad(format!(
+            "{} bytes follow the last column",
+            bytes.len() - at
+        )));
+    }
+    Ok((header["meta"].clone(), columns))
+}
+
+/// Takes column `name` of `columns`, checking it holds `len` floats.
+pub(crate) fn take_column(
+    path: &Path,
+    columns: &mut Vec<(String, Vec<f32>)>,
+    name: &str,
+    len: usize,
+) -> Result<Vec<f32>> {
+    let bad = |message: String| Error::Checkpoint {
+        path: path.to_path_buf(),
+        key: name.into(),
+        message,
+    };
+    let i = columns
+        .iter()
+        .position(|(n, _)| n == name)
+        .ok_or_else(|| bad("the column is missing".into()))?;
+    let (_, column) = columns.swap_remove(i);
+    if column.len() != len {
+        return Err(bad(format!(
+            "the column holds {} floats, the header's rows need {len}",
+            column.len()
+        )));
+    }
+    Ok(column)
+}
+
+/// What a saved buffer records besides its rows.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SavedBuffer {
+    capacity: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    goal_dim: usize,
+    len: usize,
+    head: usize,
+    pushed: u64,
+}
+
+impl ReplayBuffer {
+    /// Writes the held rows (slots `0..len`, so a wrapped ring keeps its slot order and
+    /// HIRO's per-slot segments stay in step) and the ring position to `path`. The sampling
+    /// RNG is not saved: [`ReplayBuffer::restore`] reseeds it.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let AgentDims {
+            obs_dim: o,
+            act_dim: a,
+            goal_dim: g,
+        } = self.dims;
+        let n = self.len;
+        let meta = SavedBuffer {
+            capacity: self.capacity,
+            obs_dim: o,
+            act_dim: a,
+            goal_dim: g,
+            len: n,
+            head: self.head,
+            pushed: self.pushed,
+        };
+        write_columns(
+            path,
+            serde_json::to_value(meta).expect("plain fields serialise"),
+            &[
+                ("obs", &self.obs[..n * o]),
+                ("actions", &self.actions[..n * a]),
+                ("rewards", &self.rewards[..n]),
+                ("next_obs", &self.next_obs[..n * o]),
+                ("masks", &self.masks[..n]),
+                ("goals", &self.goals[..n * g]),
+                ("next_goals", &self.next_goals[..n * g]),
+            ],
+        )
+    }
+
+    /// Refills this buffer (same capacity and dims) with the rows saved at `path` and
+    /// reseeds its sampling RNG with `seed` (a resumed run's stream, not the original one).
+    pub fn restore(&mut self, path: &Path, seed: u64) -> Result<()> {
+        let (meta, mut columns) = read_columns(path)?;
+        let bad = |key: &str, message: String| Error::Checkpoint {
+            path: path.to_path_buf(),
+            key: key.into(),
+            message,
+        };
+        let saved: SavedBuffer =
+            serde_json::from_value(meta).map_err(|e| bad("meta", e.to_string()))?;
+        let AgentDims {
+            obs_dim: o,
+            act_dim: a,
+            goal_dim: g,
+        } = self.dims;
+        let want = (self.capacity, o, a, g);
+        let got = (saved.capacity, saved.obs_dim, saved.act_dim, saved.goal_dim);
+        if got != want {
+            return Err(bad(
+                "capacity",
+                format!(
+                    "saved (capacity, obs, act, goal dims) {got:?}, this buffer is {want:?}: \
+                     the run's config.toml no longer matches its checkpoint"
+                ),
+            ));
+        }
+        let n = saved.len;
+        if n > self.capacity
+            || saved.head >= self.capacity
+            || (n < self.capacity && saved.head != n)
+        {
+            return Err(bad(
+                "len",
+                format!(
+                    "{n} rows with the next write at slot {} do not fit a ring of {}",
+                    saved.head, self.capacity
+                ),
+            ));
+        }
+        let mut fill = |name: &str, dst: &mut Vec<f32>, w: usize| -> Result<()> {
+            let column = take_column(path, &mut columns, name, n * w)?;
+            dst[..n * w].copy_from_slice(&column);
+            Ok(())
+        };
+        fill("obs", &mut self.obs, o)?;
+        fill("actions", &mut self.actions, a)?;
+        fill("rewards", &mut self.rewards, 1)?;
+        fill("next_obs", &mut self.next_obs, o)?;
+        fill("masks", &mut self.masks, 1)?;
+        fill("goals", &mut self.goals, g)?;
+        fill("next_goals", &mut self.next_goals, g)?;
+        (self.len, self.head, self.pushed) = (n, saved.head, saved.pushed);
+        self.rng = SmallRng::seed_from_u64(seed);
+        Ok(())
     }
 }

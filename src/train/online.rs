@@ -31,7 +31,14 @@
 //! state is a success, HIRO's Ant Maze criterion). At the end: a checkpoint
 //! (`RUN/checkpoint/`, the agent plus `train_state.json`), the training-curve PNGs of every
 //! series and `plots/reward_per_episode.png` (return against episode number, seed 001's plot).
-//! Online runs do not resume: the replay buffers are not checkpointed.
+//! Every checkpoint also holds the replay buffer(s) (HIRO's with its c-step segments), so
+//! `train --resume` continues an online run from its last checkpoint with the agent, its
+//! optimizer moments and the experience it had, and a recording (`record_dataset`) goes on
+//! in the same `replay.hdf5`. What a resume does not restore: the env copies start fresh
+//! episodes (the episodes open at the checkpoint end there, as the recording's snapshot
+//! already closed them), and the random streams (replay sampling, warm-up actions, HIRO's
+//! goal draws, the env resets) are reseeded from the run seed and the checkpoint's step.
+//! So a resumed run is reproducible, but not bit-identical to one that was never stopped.
 
 use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
 use super::config::ExperimentConfig;
@@ -186,7 +193,13 @@ pub trait OnlineLearner {
     fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>>;
     /// A deterministic policy for `n` fresh copies.
     fn policy(&self, n: usize) -> Box<dyn RolloutPolicy + '_>;
+    /// Writes the agent and its replay buffer(s) into the checkpoint folder `dir`.
     fn save(&self, dir: &Path) -> Result<()>;
+    /// The replay files [`OnlineLearner::save`] writes beside the agent.
+    fn replay_files(&self) -> &'static [&'static str];
+    /// Refills the replay buffer(s) from checkpoint `dir` (this learner holds the agent
+    /// loaded from it) and reseeds the learner's random streams from `seed`.
+    fn restore(&mut self, dir: &Path, seed: u64) -> Result<()>;
     fn param_norms(&self) -> Vec<(&'static str, f32)>;
     /// Extra values for the `train` metrics line.
     fn extra_metrics(&self) -> Vec<(&'static str, f64)> {
@@ -213,6 +226,9 @@ pub fn next_observations(venv: &VecEnv) -> Vec<f32> {
     next
 }
 
+/// The TD3 learner's replay buffer in its checkpoint folder.
+const TD3_REPLAY: &str = "replay.bin";
+
 /// Flat TD3 with its replay buffer.
 pub struct Td3Learner {
     pub agent: Td3,
@@ -236,10 +252,16 @@ impl Td3Learner {
             act_dim,
             goal_dim: 0,
         };
+        let agent = Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?;
+        Self::with_agent(agent, buffer_size, seed)
+    }
+
+    /// `agent` (fresh, or loaded from a checkpoint) with an empty buffer of `buffer_size`.
+    pub fn with_agent(agent: Td3, buffer_size: usize, seed: u64) -> Result<Self> {
         Ok(Self {
-            agent: Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?,
-            buffer: ReplayBuffer::new(buffer_size, dims, episode_seed(seed, 11, 0))?,
+            buffer: ReplayBuffer::new(buffer_size, agent.dims(), episode_seed(seed, 11, 0))?,
             rng: SmallRng::seed_from_u64(episode_seed(seed, 12, 0)),
+            agent,
             batch: Batch::default(),
             next_goals: Vec::new(),
         })
@@ -324,7 +346,19 @@ impl OnlineLearner for Td3Learner {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        self.agent.save(dir)
+        self.agent.save(dir)?;
+        self.buffer.save(&dir.join(TD3_REPLAY))
+    }
+
+    fn replay_files(&self) -> &'static [&'static str] {
+        &[TD3_REPLAY]
+    }
+
+    fn restore(&mut self, dir: &Path, seed: u64) -> Result<()> {
+        self.buffer
+            .restore(&dir.join(TD3_REPLAY), episode_seed(seed, 11, 0))?;
+        self.rng = SmallRng::seed_from_u64(episode_seed(seed, 12, 0));
+        Ok(())
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
@@ -429,7 +463,17 @@ impl OnlineLearner for HiroLearner {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        self.agent.save(dir)
+        self.agent.save(dir)?;
+        self.agent.save_replay(dir)
+    }
+
+    fn replay_files(&self) -> &'static [&'static str] {
+        &crate::agents::hiro::REPLAY_FILES
+    }
+
+    fn restore(&mut self, dir: &Path, seed: u64) -> Result<()> {
+        self.rollout = None;
+        self.agent.restore_replay(dir, seed)
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
@@ -515,6 +559,113 @@ pub fn build_learner(
             device,
         )?)),
     })
+}
+
+/// The learner of a resumed run: the agent of checkpoint `dir` with the replay buffer(s) it
+/// saved, checked against the env's dims, its optimizer moments, and the config's buffer
+/// sizes. Errors name the file at fault and what to do.
+fn resume_learner(
+    run: &Path,
+    online: &OnlineSection,
+    dir: &Path,
+    state: &TrainState,
+    (obs_dim, act_dim): (usize, usize),
+    chosen: &crate::nn::device::ChosenDevice,
+) -> Result<Box<dyn OnlineLearner>> {
+    let device = &chosen.device;
+    let (mut learner, saved, agent_dirs): (Box<dyn OnlineLearner>, (usize, usize), Vec<PathBuf>) =
+        match online.algorithm {
+            OnlineAlgorithm::Td3 => {
+                let agent = Td3::from_checkpoint(dir, device)?;
+                let saved = (agent.dims().obs_dim, agent.dims().act_dim);
+                let learner = Td3Learner::with_agent(agent, online.buffer_size, state.seed)?;
+                (Box::new(learner), saved, vec![dir.to_path_buf()])
+            }
+            OnlineAlgorithm::Hiro => {
+                let agent = Hiro::from_checkpoint(dir, device)?;
+                let saved = (agent.obs_dim(), agent.act_dim());
+                let dirs = vec![dir.join("low"), dir.join("high")];
+                (Box::new(HiroLearner::new(agent)), saved, dirs)
+            }
+        };
+    if saved != (obs_dim, act_dim) {
+        return Err(Error::Resume {
+            path: dir.to_path_buf(),
+            key: "dims".into(),
+            message: format!(
+                "the checkpoint's agent has (obs, act) dims {saved:?}, the run's env needs \
+                 ({obs_dim}, {act_dim})"
+            ),
+            fix: format!(
+                "restore the env name in {} to the one the run trained on",
+                run.join("config.toml").display()
+            ),
+        });
+    }
+    if let Some(missing) = learner
+        .replay_files()
+        .iter()
+        .map(|f| dir.join(f))
+        .find(|p| !p.exists())
+    {
+        return Err(Error::Resume {
+            path: missing,
+            key: "replay".into(),
+            message: "the checkpoint has no replay buffer (it predates online resumes, or the \
+                      file was removed), and a resume without its experience would not \
+                      continue the run"
+                .into(),
+            fix: format!(
+                "start a new run (its `[online] init_from = {:?}` continues this agent)",
+                run.display().to_string()
+            ),
+        });
+    }
+    if state.optimizer_state && chosen.backend == "cpu" {
+        for agent_dir in &agent_dirs {
+            super::checkpoint::check_moments(agent_dir, run)?;
+        }
+    }
+    learner.restore(dir, episode_seed(state.seed, 14, state.step))?;
+    Ok(learner)
+}
+
+/// A resumed run's recording: `replay.hdf5` as the checkpoint left it, which must hold the
+/// checkpoint's `step` transitions (it is written just after the checkpoint; a run stopped
+/// between the two writes has an older one).
+fn resume_recording(
+    run: &Path,
+    path: &Path,
+    step: u64,
+    copies: usize,
+) -> Result<TrajectoryRecorder> {
+    let fix = format!(
+        "restore replay.hdf5 from a copy of the run, or set `record_dataset = false` under \
+         [online] in {} to resume without recording",
+        run.join("config.toml").display()
+    );
+    if !path.exists() {
+        return Err(Error::Resume {
+            path: path.to_path_buf(),
+            key: "record_dataset".into(),
+            message: "the run records its experience, but the recording is missing".into(),
+            fix,
+        });
+    }
+    let recorded = crate::data::d4rl::load(path)?;
+    if recorded.len() as u64 != step {
+        return Err(Error::Resume {
+            path: path.to_path_buf(),
+            key: "record_dataset".into(),
+            message: format!(
+                "the recording holds {} transitions, the checkpoint is at env step {step} \
+                 (the run stopped between writing the two)",
+                recorded.len()
+            ),
+            fix,
+        });
+    }
+    TrajectoryRecorder::resume(recorded, copies)
 }
 
 /// Runs `episodes` episodes (one per env copy) with `policy`; success is the final state's.
@@ -696,53 +847,65 @@ fn save_checkpoint(run: &Path, learner: &dyn OnlineLearner, state: &TrainState) 
     super::checkpoint::save_with(run, |dir| learner.save(dir), state)
 }
 
-/// `subgoal train` for a config with `[online]`; see the module docs.
-pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainSummary> {
+/// `subgoal train` for a config with `[online]`; see the module docs. `resume`: the run's
+/// checkpoint folder and train state, on `--resume`.
+pub fn train_online(
+    opts: &TrainOptions,
+    cfg: ExperimentConfig,
+    resume: Option<(PathBuf, TrainState)>,
+) -> Result<TrainSummary> {
     let run = opts.out.clone();
     let online = cfg.online.clone().expect("dispatched on [online]");
-    if opts.resume {
-        return Err(run_err(
-            &run,
-            "--resume: online runs cannot be resumed (their replay buffers are not checkpointed)",
-            "start a new run with another --out",
-        ));
-    }
-    if super::checkpoint::checkpoint_dir(&run).is_some() {
+    if resume.is_none() && super::checkpoint::checkpoint_dir(&run).is_some() {
         return Err(run_err(
             &run,
             "this run folder already has a checkpoint",
-            "choose another --out",
+            "pass --resume to continue it, or choose another --out",
         ));
     }
     let t = cfg.train.clone();
-    // The device first: a run that cannot start leaves no folder behind.
+    let start = resume.as_ref().map_or(0, |(_, s)| s.step);
+    // The device first: a run that cannot start leaves no folder behind. Nothing in the run
+    // is (re)written until the env copies, the learner and a resume's recording are in hand.
     let chosen = resolve_device(t.device)?;
     super::runner::say_device(&chosen, opts.quiet);
+    // Reseeded by the step on a resume: the copies start fresh episodes, not the first ones
+    // again.
+    let mut venv = VecEnv::new(
+        &cfg.env.name,
+        online.envs,
+        online.threads,
+        episode_seed(t.seed, 13, start),
+    )?;
+    let dims = (venv.obs_dim(), venv.act_dim());
+    let mut learner = match &resume {
+        None => build_learner(&online, dims.0, dims.1, t.seed, &chosen.device)?,
+        Some((dir, state)) => resume_learner(&run, &online, dir, state, dims, &chosen)?,
+    };
+    let replay_path = run.join("replay.hdf5");
+    let mut recorder = match (online.record_dataset, &resume) {
+        (false, _) => None,
+        (true, None) => Some(TrajectoryRecorder::new(venv.len(), dims.0, dims.1)),
+        (true, Some(_)) => Some(resume_recording(&run, &replay_path, start, venv.len())?),
+    };
     std::fs::create_dir_all(&run).map_err(|source| Error::Io {
         path: run.clone(),
         source,
     })?;
     crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
-    let mut venv = VecEnv::new(
-        &cfg.env.name,
-        online.envs,
-        online.threads,
-        episode_seed(t.seed, 13, 0),
-    )?;
-    let mut learner = build_learner(
-        &online,
-        venv.obs_dim(),
-        venv.act_dim(),
-        t.seed,
-        &chosen.device,
-    )?;
     let metrics_path = run.join("metrics.jsonl");
-    let _ = std::fs::remove_file(&metrics_path);
+    if resume.is_some() {
+        super::runner::truncate_metrics(&metrics_path, start)?;
+    } else {
+        let _ = std::fs::remove_file(&metrics_path);
+    }
     let log = std::cell::RefCell::new(MetricsLog::open(&metrics_path)?);
     let bar = if opts.quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        indicatif::ProgressBar::new(t.steps)
+        let bar = indicatif::ProgressBar::new(t.steps);
+        bar.set_position(start);
+        bar
     };
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -756,24 +919,33 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     // Returns of the episodes so far, for the progress bar's running mean.
     let episodes = std::cell::RefCell::new(Vec::<f64>::new());
     let mut timing = OnlineTiming::default();
-    let mut best: Option<(f64, u64)> = None;
+    let mut best: Option<(f64, u64)> = resume
+        .as_ref()
+        .and_then(|(_, s)| s.best_score.zip(s.best_step));
     let mut last_eval: Option<EvalReport> = None;
     let mut last_ckpt: Option<PathBuf> = None;
-    let (mut next_log, mut next_eval, mut next_ckpt) =
-        (t.log_every, t.eval_every, t.checkpoint_every);
-    let mut window = (Instant::now(), 0u64);
-    let stop = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
     let every = |x: u64| x.max(1);
+    // The first log / eval / checkpoint past `start` (all at their own cadence from 0).
+    let after = |x: u64| {
+        let mut next = x;
+        while next <= start {
+            next += every(x);
+        }
+        next
+    };
+    let (mut next_log, mut next_eval, mut next_ckpt) = (
+        after(t.log_every),
+        after(t.eval_every),
+        after(t.checkpoint_every),
+    );
+    let mut window = (Instant::now(), start);
+    let stop = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
     let mut eval_time = Duration::ZERO;
     let mut reached = false;
-    let replay_path = run.join("replay.hdf5");
     let origin = format!(
         "subgoal train {} ({name} online, seed {})",
         cfg.env.name, t.seed
     );
-    let mut recorder = online
-        .record_dataset
-        .then(|| TrajectoryRecorder::new(venv.len(), venv.obs_dim(), venv.act_dim()));
     let final_step = {
         let on_episode = |step: u64, ret: f64, len: usize, success: Option<bool>| {
             episodes.borrow_mut().push(ret);
@@ -880,7 +1052,7 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
             &mut venv,
             &online,
             t.batch_size,
-            0,
+            start,
             stop,
             &mut timing,
             recorder.as_mut(),
@@ -902,6 +1074,7 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     bar.finish_and_clear();
     // Where the time went (rollout vs updates vs evaluation), beside the metrics.
     let text = serde_json::to_string_pretty(&serde_json::json!({
+        "start_step": start,
         "env_steps": timing.env_steps,
         "updates": timing.updates,
         "rollout_s": timing.rollout.as_secs_f64(),
@@ -914,7 +1087,7 @@ pub fn train_online(opts: &TrainOptions, cfg: ExperimentConfig) -> Result<TrainS
     let plots = write_plots(&run)?;
     Ok(TrainSummary {
         run,
-        start_step: 0,
+        start_step: start,
         step: final_step,
         device: format!("{} ({})", chosen.backend, chosen.reason),
         last_eval,

@@ -327,7 +327,7 @@ impl<'a> Sampling<'a> {
 }
 
 /// Keeps the lines of `metrics.jsonl` with `step <= keep` (a resumed run rewrites the rest).
-fn truncate_metrics(path: &Path, keep: u64) -> Result<()> {
+pub(super) fn truncate_metrics(path: &Path, keep: u64) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
@@ -502,9 +502,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     if let Some(d) = opts.device {
         cfg.train.device = d;
     }
-    if cfg.online.is_some() {
-        return super::online::train_online(opts, cfg);
-    }
     let start = state.as_ref().map_or(0, |s| s.step);
     if let Some(s) = &state
         && s.seed != cfg.train.seed
@@ -522,6 +519,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         && resume_is_done(&run, dir, s, cfg.train.steps, opts.steps.is_some())?
     {
         return Ok(already_done(&run, dir, s, opts.quiet));
+    }
+    if cfg.online.is_some() {
+        let resume = ckpt.clone().zip(state.clone()).filter(|_| opts.resume);
+        return super::online::train_online(opts, cfg, resume);
     }
     // Nothing in the run is rewritten until everything a resume needs (device, dataset,
     // checkpoint, optimizer moments) has loaded and checked out.
