@@ -1,6 +1,6 @@
 //! Online TD3 and HIRO (issue 7): the goal algebra on hand-made numbers, the off-policy
 //! correction on synthetic data, the replay buffer, TD3 learning inverted-pendulum, and a tiny
-//! HIRO run from a config file through `subgoal train`'s entry point.
+//! HIRO run from a config file through `subgoal train`'s entry point, online runs resuming.
 
 use burn::tensor::Device;
 use rand::SeedableRng;
@@ -564,6 +564,28 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A TD3 online config with tiny networks: `online` and `train` are the sections' other
+/// lines.
+fn tiny_td3(env: &str, online: &str, train: &str) -> String {
+    format!(
+        r#"[env]
+name = "{env}"
+
+[online]
+algorithm = "td3"
+{online}
+[online.td3]
+actor = {{ hidden = [16, 16] }}
+critic = {{ hidden = [16, 16] }}
+
+[train]
+batch_size = 32
+eval_episodes = 2
+{train}
+"#
+    )
+}
+
 /// `subgoal train --resume` on `run` (optionally with `--steps`).
 fn resume(run: &Path, steps: Option<u64>) -> subgoal::train::TrainSummary {
     try_resume(run, steps).unwrap()
@@ -585,28 +607,14 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
     // never stopped: the resumed one trains from its checkpoint's agent and 400-row buffer
     // (every train line's buffer count is the env step), takes the same number of updates,
     // logs one history, and its recording holds all 600 transitions.
-    let config = r#"[env]
-name = "inverted-pendulum"
-
-[online]
-algorithm = "td3"
-warmup = 100
-record_dataset = true
-[online.td3]
-actor = { hidden = [16, 16] }
-critic = { hidden = [16, 16] }
-
-[train]
-steps = 600
-batch_size = 32
-log_every = 100
-eval_every = 300
-eval_episodes = 2
-checkpoint_every = 200
-"#;
+    let config = tiny_td3(
+        "inverted-pendulum",
+        "warmup = 100\nrecord_dataset = true",
+        "steps = 600\nlog_every = 100\neval_every = 300\ncheckpoint_every = 200",
+    );
     let dir = tmp("td3-resume");
     std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("config.toml"), config).unwrap();
+    std::fs::write(dir.join("config.toml"), &config).unwrap();
     let train = |out: &Path, stop_after: Option<u64>| {
         subgoal::train::train(&TrainOptions {
             config: Some(dir.join("config.toml")),
@@ -839,27 +847,11 @@ fn online_td3_records_its_experience_as_a_d4rl_dataset_and_stops_at_a_return() {
     let dir = tmp("record");
     let (run, summary) = train_config(
         &dir,
-        r#"[env]
-name = "hopper"
-
-[online]
-algorithm = "td3"
-envs = 2
-threads = 2
-warmup = 100
-record_dataset = true
-stop_at_return = -1000.0
-[online.td3]
-actor = { hidden = [16, 16] }
-critic = { hidden = [16, 16] }
-
-[train]
-steps = 2000
-batch_size = 32
-eval_every = 300
-eval_episodes = 2
-checkpoint_every = 100
-"#,
+        &tiny_td3(
+            "hopper",
+            "envs = 2\nthreads = 2\nwarmup = 100\nrecord_dataset = true\nstop_at_return = -1000.0",
+            "steps = 2000\neval_every = 300\ncheckpoint_every = 100",
+        ),
     );
     assert_eq!(summary.step, 300, "stopped at the first evaluation");
     assert!(
@@ -888,25 +880,10 @@ fn online_td3_continues_from_an_earlier_runs_agent() {
     // A short TD3 run, then one that starts from its agent and takes no updates (the whole
     // budget is warm-up): its checkpoint is the first run's agent, step count included.
     let config = |extra: &str, steps: u64, warmup: u64| {
-        format!(
-            r#"[env]
-name = "inverted-pendulum"
-
-[online]
-algorithm = "td3"
-warmup = {warmup}
-{extra}
-[online.td3]
-actor = {{ hidden = [16, 16] }}
-critic = {{ hidden = [16, 16] }}
-
-[train]
-steps = {steps}
-batch_size = 32
-eval_every = 0
-eval_episodes = 2
-checkpoint_every = 1000
-"#
+        tiny_td3(
+            "inverted-pendulum",
+            &format!("warmup = {warmup}\n{extra}"),
+            &format!("steps = {steps}\neval_every = 0\ncheckpoint_every = 1000"),
         )
     };
     let dir = tmp("init-from");
