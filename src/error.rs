@@ -164,6 +164,10 @@ pub enum Error {
         checkpoint: Option<PathBuf>,
     },
 
+    /// Training stopped on Ctrl-C / SIGTERM (`train::interrupt`) after saving what it had.
+    #[error("interrupted: {what}; to continue: {resume}")]
+    Interrupted { what: String, resume: String },
+
     /// A run folder that cannot be resumed or evaluated.
     #[error("run {}: {message}; fix: {fix}", path.display())]
     Run {

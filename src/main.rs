@@ -237,11 +237,25 @@ fn error_chain(e: &anyhow::Error) -> String {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // The commands that train stop cleanly on Ctrl-C / SIGTERM, with a checkpoint of the
+    // step they were on (train::interrupt; sweeps install it where they train in this
+    // process); the others keep the default action.
+    if matches!(
+        cli.command,
+        Command::Train { .. } | Command::Demo { .. } | Command::Collect { .. }
+    ) {
+        subgoal::train::interrupt::install();
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", error_chain(&e));
-            ExitCode::FAILURE
+            match e.downcast_ref::<subgoal::Error>() {
+                // 128 + SIGINT, as a shell reports a job stopped by Ctrl-C.
+                Some(subgoal::Error::Interrupted { .. }) => ExitCode::from(130),
+                _ => ExitCode::FAILURE,
+            }
         }
     }
 }
@@ -457,7 +471,10 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                 before.pending
             );
             let p = match backend.as_str() {
-                "local" => sweep.run_local(jobs, false)?,
+                "local" => {
+                    subgoal::train::interrupt::install();
+                    sweep.run_local(jobs, false)?
+                }
                 "slurm" => slurm::run_slurm(&sweep, false)?,
                 other => anyhow::bail!("unknown backend `{other}`: use local or slurm"),
             };
@@ -516,6 +533,7 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
         }
         SweepCommand::Task { out, list, task } => {
             let sweep = Sweep::open(&out)?;
+            subgoal::train::interrupt::install();
             slurm::run_task(&sweep, &list, task)?;
         }
     }

@@ -23,6 +23,9 @@ use subgoal::train::online::{
 };
 use subgoal::train::{ExperimentConfig, TrainOptions};
 
+#[path = "common/children.rs"]
+mod children;
+
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("subgoal-hiro-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -603,6 +606,7 @@ fn try_resume(run: &Path, steps: Option<u64>) -> subgoal::Result<subgoal::train:
 
 #[test]
 fn online_td3_resumes_with_its_buffer_and_recording() {
+    let _hdf5 = children::writing_hdf5();
     // One run stopped at step 400 as if killed, then resumed to 600, against the same run
     // never stopped: the resumed one trains from its checkpoint's agent and 400-row buffer
     // (every train line's buffer count is the env step), takes the same number of updates,
@@ -740,6 +744,79 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
+    // A long TD3 run under the CLI, Ctrl-C'd past 300 env steps: exit 130, a checkpoint of
+    // the step it stopped at with the buffer, and a recording of exactly that many steps;
+    // the resume goes on from there with all of it.
+    let dir = tmp("ctrl-c");
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("config.toml");
+    let config = tiny_td3(
+        "inverted-pendulum",
+        "warmup = 100\nrecord_dataset = true",
+        "steps = 10000000\nlog_every = 50\neval_every = 0\ncheckpoint_every = 10000000",
+    );
+    std::fs::write(&cfg, config).unwrap();
+    let run = dir.join("run");
+    let past_300 = || {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .any(|l| l["kind"] == "train" && l["step"].as_u64() >= Some(300))
+    };
+    let args = [
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+    let (status, stderr) = {
+        let _children = children::spawning();
+        children::interrupt_when(
+            &args,
+            &dir.join("stderr.txt"),
+            past_300,
+            std::time::Duration::from_secs(300),
+        )
+    };
+    let _hdf5 = children::writing_hdf5();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("--resume"), "{stderr}");
+    let stopped = subgoal::train::checkpoint::load_state(&run.join("checkpoint"))
+        .unwrap()
+        .step;
+    assert!(stopped >= 300, "{stopped}");
+    let recorded = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
+    assert_eq!(
+        recorded.len() as u64,
+        stopped,
+        "the recording holds every step"
+    );
+    let last = lines(&run)
+        .into_iter()
+        .rev()
+        .find(|l| l["kind"] == "train")
+        .unwrap();
+    assert_eq!(last["step"].as_u64(), Some(stopped));
+    assert_eq!(last["buffer"].as_f64(), Some(stopped as f64));
+
+    let resumed = resume(&run, Some(stopped + 100));
+    assert_eq!((resumed.start_step, resumed.step), (stopped, stopped + 100));
+    let last = lines(&run)
+        .into_iter()
+        .rev()
+        .find(|l| l["kind"] == "train")
+        .unwrap();
+    assert_eq!(last["buffer"].as_f64(), Some((stopped + 100) as f64));
+    let recorded = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
+    assert_eq!(recorded.len() as u64, stopped + 100);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for entry in std::fs::read_dir(from).unwrap() {
@@ -840,6 +917,7 @@ fn online_config_errors_name_the_key() {
 
 #[test]
 fn online_td3_records_its_experience_as_a_d4rl_dataset_and_stops_at_a_return() {
+    let _hdf5 = children::writing_hdf5();
     // Two hopper copies side by side, tiny networks: the recorded replay holds every step
     // (warm-up included) with each episode's rows contiguous (s' of a row is s of the next
     // inside an episode), ends marked as D4RL does, and the run stops at its first
@@ -877,6 +955,7 @@ fn online_td3_records_its_experience_as_a_d4rl_dataset_and_stops_at_a_return() {
 
 #[test]
 fn online_td3_continues_from_an_earlier_runs_agent() {
+    let _hdf5 = children::writing_hdf5();
     // A short TD3 run, then one that starts from its agent and takes no updates (the whole
     // budget is warm-up): its checkpoint is the first run's agent, step count included.
     let config = |extra: &str, steps: u64, warmup: u64| {

@@ -1,5 +1,6 @@
 //! Sweeps: expansion and stable ids, an end-to-end local sweep of 8 CI-sized trials with its
-//! report, and a trial killed mid-run that the rerun completes alone.
+//! report, a trial killed mid-run that the rerun completes alone, and a Ctrl-C'd sweep whose
+//! rerun resumes the stopped trial exactly.
 
 #[path = "common/children.rs"]
 mod children;
@@ -915,4 +916,137 @@ fn sweep_tables_pivot_two_axes_across_sweeps() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("share the cell"), "{e}");
+}
+
+#[test]
+fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
+    // Ctrl-C while the second of four trials trains: the sweep exits 130, that trial keeps
+    // a checkpoint of the step it stopped at and its attempt is not counted, no later trial
+    // starts; the rerun resumes it from that step (no scheduled checkpoint exists) and its
+    // result is the one a sweep never stopped gives.
+    let dir = Scratch::new("sweep", "ctrl-c");
+    let base = write(
+        &dir,
+        "base.toml",
+        &BASE
+            .replace("steps = 10\n", "steps = 3000\n")
+            .replace("checkpoint_every = 10\n", "checkpoint_every = 100000\n"),
+    );
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &spec_text(&base, "[axes]\n\"train.batch_size\" = [8, 16]\n"),
+    );
+    let out = dir.join("sweep");
+    let second_trains = || {
+        let Ok(s) = Sweep::open(&out) else {
+            return false;
+        };
+        let started: Vec<_> = s
+            .trials
+            .iter()
+            .filter(|t| s.trial_dir(t).join("attempts.json").exists())
+            .collect();
+        s.progress().done == 1
+            && started.len() == 2
+            && started.iter().any(|t| {
+                !matches!(s.state(t), TrialState::Done(_))
+                    && std::fs::read_to_string(s.trial_dir(t).join("run/metrics.jsonl"))
+                        .is_ok_and(|m| m.lines().count() >= 2)
+            })
+    };
+    let (status, stderr) = {
+        let _children = children::spawning();
+        let args = [
+            "sweep",
+            "run",
+            "--jobs",
+            "1",
+            "--spec",
+            spec.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+        children::interrupt_when(
+            &args,
+            &dir.join("stderr.txt"),
+            second_trains,
+            std::time::Duration::from_secs(300),
+        )
+    };
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("sweep run"), "{stderr}");
+    let sweep = Sweep::open(&out).unwrap();
+    let p = sweep.progress();
+    assert_eq!((p.done, p.failed, p.pending), (1, 0, 3), "{p:?}");
+    let stopped = sweep
+        .trials
+        .iter()
+        .find(|t| {
+            sweep.trial_dir(t).join("run/checkpoint").exists()
+                && !matches!(sweep.state(t), TrialState::Done(_))
+        })
+        .expect("the stopped trial kept a checkpoint");
+    let TrialState::Pending(a) = sweep.state(stopped) else {
+        panic!("the stopped trial is pending")
+    };
+    assert_eq!(a.attempts, 0, "a Ctrl-C is not a failed attempt");
+    assert!(
+        a.last_error
+            .as_deref()
+            .is_some_and(|e| e.contains("interrupted")),
+        "{a:?}"
+    );
+    let run = sweep.trial_dir(stopped).join("run");
+    let step = subgoal::train::checkpoint::load_state(&run.join("checkpoint"))
+        .unwrap()
+        .step;
+    assert!(step > 0 && step < 3000, "{step}");
+    let started = sweep
+        .trials
+        .iter()
+        .filter(|t| sweep.trial_dir(t).join("attempts.json").exists())
+        .count();
+    assert_eq!(started, 2, "no trial started after Ctrl-C");
+
+    let _hdf5 = children::writing_hdf5();
+    let again = Sweep::create(&spec, &out).unwrap();
+    let p = again.run_local(1, true).unwrap();
+    assert_eq!((p.done, p.failed), (again.trials.len(), 0));
+    // Resumed, not retrained: its history keeps the line of the step it stopped at.
+    let history =
+        std::fs::read_to_string(again.trial_dir(stopped).join("run/metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = history
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert!(steps.contains(&step), "{step} in {steps:?}");
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
+    let reference = Sweep::create(&spec, &dir.join("reference")).unwrap();
+    reference.run_local(1, true).unwrap();
+    let metrics = |s: &Sweep| {
+        let TrialState::Done(r) = s.state(stopped) else {
+            panic!("trial {} not done", stopped.id)
+        };
+        r.metrics
+    };
+    assert_eq!(
+        metrics(&again),
+        metrics(&reference),
+        "the resumed trial's result"
+    );
+    let norms = |s: &Sweep| {
+        subgoal::agents::registry::load_checkpoint(
+            &s.trial_dir(stopped).join("run/checkpoint"),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap()
+        .param_norms()
+    };
+    assert_eq!(norms(&again), norms(&reference), "the resumed trial's agent");
 }

@@ -358,6 +358,93 @@ fn a_rejected_resume_leaves_the_run_untouched() {
 }
 
 #[test]
+fn ctrl_c_checkpoints_its_step_and_the_resume_continues_exactly() {
+    // A long run under the CLI, Ctrl-C'd once it has trained 200 steps: it exits 130 saying
+    // how to resume, with a checkpoint of the very step it stopped at (none was scheduled)
+    // and that step logged; resumed for 10 more steps it equals a run never stopped.
+    let dir = scratch("interrupt");
+    let text = std::fs::read_to_string(experiment(&dir, "bc", COLLECT, "", 1_000_000))
+        .unwrap()
+        .replace("eval_every = 10", "eval_every = 0")
+        .replace("checkpoint_every = 10", "checkpoint_every = 1000000")
+        .replace("log_every = 5", "log_every = 100");
+    let cfg = dir.join("long.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let run = dir.join("run");
+    let trained_200 = || {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .any(|l| l["kind"] == "train" && l["step"].as_u64() >= Some(200))
+    };
+    let (status, stderr) = {
+        let _children = children::spawning();
+        let args = [
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+        children::interrupt_when(
+            &args,
+            &dir.join("stderr.txt"),
+            trained_200,
+            std::time::Duration::from_secs(300),
+        )
+    };
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(
+        stderr.contains("interrupted") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    let stopped = load_state(&run.join("checkpoint")).unwrap().step;
+    assert!((200..1_000_000).contains(&stopped), "{stopped}");
+    let l = lines(&run);
+    let last = l.iter().rev().find(|l| l["kind"] == "train").unwrap();
+    assert_eq!(
+        last["step"].as_u64(),
+        Some(stopped),
+        "the stop step is logged"
+    );
+    assert!(
+        l.iter().all(|l| l["kind"] != "eval"),
+        "no evaluation on Ctrl-C"
+    );
+
+    let _hdf5 = children::writing_hdf5();
+    let resumed = train(&TrainOptions {
+        config: None,
+        resume: true,
+        steps: Some(stopped + 10),
+        ..opts(&cfg, &run)
+    })
+    .unwrap();
+    assert_eq!((resumed.start_step, resumed.step), (stopped, stopped + 10));
+    let whole = dir.join("whole");
+    train(&TrainOptions {
+        steps: Some(stopped + 10),
+        ..opts(&cfg, &whole)
+    })
+    .unwrap();
+    let norms = |run: &Path| {
+        subgoal::agents::registry::load_checkpoint(
+            &run.join("checkpoint"),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap()
+        .param_norms()
+    };
+    assert_eq!(
+        norms(&run),
+        norms(&whole),
+        "the resumed run is the unstopped one"
+    );
+}
+
+#[test]
 fn resume_to_at_most_the_checkpoint_step_trains_nothing() {
     let _hdf5 = children::writing_hdf5();
     let dir = scratch("resume-steps");

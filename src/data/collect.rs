@@ -120,6 +120,18 @@ impl Columns {
     }
 }
 
+/// Ends a collection on Ctrl-C / SIGTERM (`train::interrupt`): nothing is written, as the
+/// dataset is only saved whole.
+fn check_interrupt(name: &str, row: usize, steps: usize) -> Result<()> {
+    if crate::train::interrupt::requested() {
+        return Err(crate::train::interrupt::stopped(
+            format!("collecting {name} stopped at row {row} of {steps}; nothing was written"),
+            "run the same command again (collection starts over)".into(),
+        ));
+    }
+    Ok(())
+}
+
 /// D4RL's maze2d waypoint controller: Q-iteration waypoints + PD control.
 pub struct MazeWaypointController {
     grid: MazeGrid,
@@ -290,7 +302,8 @@ pub fn collect_maze2d(
     let mut target = random_target(&grid, &mut rng);
     let mut obs = env.reset(seed);
     let mut ts = 0;
-    for _ in 0..steps {
+    for row in 0..steps {
+        check_interrupt(&name, row, steps)?;
         let (pos, vel) = (
             [obs[0] as f64, obs[1] as f64],
             [obs[2] as f64, obs[3] as f64],
@@ -343,6 +356,7 @@ pub fn collect_rollouts(
     let mut episode = 0u64;
     let mut obs = env.reset(seed);
     for t in 0..steps {
+        check_interrupt(env_name, t, steps)?;
         let mut action: Vec<f32> = match policy.as_mut() {
             Some(p) => p(&obs),
             None => (0..spec.act_dim)
@@ -427,6 +441,7 @@ pub fn collect_antmaze(
     let mut row = 0;
     let mut episode = 0u64;
     while row < steps {
+        check_interrupt(&name, row, steps)?;
         env.reset(crate::env::vector::episode_seed(seed, 0, episode));
         let start = match variant {
             AntmazeVariant::FixedGoal => (1, 1),

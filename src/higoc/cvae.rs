@@ -488,6 +488,13 @@ impl SubgoalCvae {
         for epoch in 0..c.epochs {
             let mut sums: Option<(Tensor<1>, Tensor<1>, Tensor<1>)> = None;
             for _ in 0..per_epoch {
+                if crate::train::interrupt::requested() {
+                    bar.abandon();
+                    return Err(crate::train::interrupt::stopped(
+                        format!("the CVAE stopped at step {step} of {total}, before it was saved"),
+                        "run the same command again (the CVAE trains again from its start)".into(),
+                    ));
+                }
                 pairs.sample_into(&mut batch);
                 self.goal_norm.apply(&mut batch.cond);
                 self.goal_norm.apply(&mut batch.target);

@@ -75,6 +75,23 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
         resume,
         stop_after: None,
         quiet: opts.quiet,
+    })
+    .map_err(|e| match e {
+        // The demo continues its own run when it is run again.
+        Error::Interrupted { what, .. } => Error::Interrupted {
+            what,
+            resume: format!(
+                "subgoal demo --out {}{}{} (the same flags) continues it",
+                out.display(),
+                if opts.quick { " --quick" } else { "" },
+                if opts.seed != 0 {
+                    format!(" --seed {}", opts.seed)
+                } else {
+                    String::new()
+                }
+            ),
+        },
+        e => e,
     })?;
     plan_run(&PlanOptions {
         run,

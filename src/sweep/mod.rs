@@ -10,8 +10,12 @@
 //!   when an attempt starts and when it fails);
 //! - `trials/<id>/result.json` — written atomically, last, only when the trial finished: a
 //!   trial killed mid-run has none and counts as missing;
-//! - `trials/<id>/run/` — train trials: the run folder (a killed attempt's partial folder is
-//!   removed before the next attempt starts).
+//! - `trials/<id>/run/` — train trials: the run folder. The next attempt of a trial that was
+//!   stopped (Ctrl-C / SIGTERM, which checkpoint the step they stop at, or a kill after a
+//!   scheduled checkpoint) resumes it from its checkpoint when that resume is exact (an
+//!   offline run whose checkpoint holds the Adam moments, as CPU runs' do: the result is the
+//!   one an unstopped run gives); otherwise the partial folder is removed and the trial starts
+//!   over. Seed groups trained as one batched model always start over.
 //!
 //! Local backend: `jobs` worker threads take pending trials in order. Plan trials share their
 //! trained run: each worker loads the checkpoint, CVAE and dataset once, and takes the
@@ -269,6 +273,10 @@ impl Sweep {
                 )
             }
             Err(e) => {
+                // A stop the user asked for (Ctrl-C / SIGTERM) is not a failed attempt.
+                if matches!(e, Error::Interrupted { .. }) {
+                    attempts.attempts = attempts.attempts.saturating_sub(1);
+                }
                 attempts.last_error = Some(e.to_string());
                 self.write_attempts(t, &attempts)?;
                 Err(e)
@@ -473,18 +481,26 @@ impl Sweep {
 /// HiGOC config (`[cvae]`), the plain evaluation otherwise.
 fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64>> {
     let run = dir.join("run");
-    if run.exists() {
-        // A killed attempt's partial run: start over, so the result is the fresh run's.
-        std::fs::remove_dir_all(&run).map_err(io(&run))?;
-    }
     let cfg_path = dir.join("config.toml");
     let cfg = ExperimentConfig::parse(config_text, &cfg_path)?;
-    let summary = crate::train::train(&crate::train::TrainOptions {
-        config: Some(cfg_path),
+    let resume = run.exists() && exact_resume(&run, &cfg);
+    if run.exists() && !resume {
+        // A stopped attempt's partial run that cannot continue exactly: start over, so the
+        // result is the fresh run's.
+        std::fs::remove_dir_all(&run).map_err(io(&run))?;
+    }
+    let mut summary = crate::train::train(&crate::train::TrainOptions {
+        config: (!resume).then_some(cfg_path),
         out: run.clone(),
+        resume,
         quiet: true,
         ..Default::default()
     })?;
+    if resume && summary.step == summary.start_step && summary.last_eval.is_none() {
+        // The stopped attempt had trained to the end: its final evaluation again (the
+        // policy and the evaluation episodes are deterministic, so it is the same one).
+        summary.last_eval = Some(crate::train::eval_run(&run, None, None)?);
+    }
     if cfg.cvae.is_some() {
         let report = crate::higoc::plan_run(&crate::higoc::PlanOptions {
             run,
@@ -496,6 +512,22 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
     } else {
         Ok(eval_metrics(&summary))
     }
+}
+
+/// Whether the partial `run` of a stopped attempt resumes to exactly what an unstopped run
+/// gives: an offline run (online runs reseed on resume) whose checkpoint holds the Adam
+/// moments, with the trial's config unchanged.
+fn exact_resume(run: &Path, cfg: &ExperimentConfig) -> bool {
+    let Some(dir) = crate::train::checkpoint::checkpoint_dir(run) else {
+        return false;
+    };
+    let same_config = ExperimentConfig::load(&run.join("config.toml"))
+        .ok()
+        .zip(cfg.resolved_toml().ok())
+        .is_some_and(|(saved, want)| saved.resolved_toml().ok() == Some(want));
+    cfg.online.is_none()
+        && same_config
+        && crate::train::checkpoint::load_state(&dir).is_ok_and(|s| s.optimizer_state)
 }
 
 /// A trial that has started: its attempt counted, its config written.
@@ -618,7 +650,9 @@ impl Sweep {
     }
 
     /// Runs every pending trial on `jobs` worker threads (0 = one per core). Failed attempts
-    /// are recorded and do not stop the others; the call errors only on I/O trouble.
+    /// are recorded and do not stop the others; the call errors only on I/O trouble, and on
+    /// Ctrl-C / SIGTERM (`train::interrupt`): the trials running then stop with a
+    /// checkpoint, no new ones start, and [`Error::Interrupted`] says how to go on.
     pub fn run_local(&self, jobs: usize, quiet: bool) -> Result<Progress> {
         let pending = self.pending();
         let jobs = if jobs == 0 {
@@ -656,6 +690,9 @@ impl Sweep {
                         }
                     };
                     loop {
+                        if crate::train::interrupt::requested() {
+                            break;
+                        }
                         let k = next.fetch_add(1, Ordering::SeqCst);
                         let Some(unit) = units.get(k) else { break };
                         running.fetch_add(unit.len(), Ordering::SeqCst);
@@ -675,6 +712,9 @@ impl Sweep {
                         };
                         running.fetch_sub(unit.len(), Ordering::SeqCst);
                         for (i, e) in errors {
+                            if matches!(e, Error::Interrupted { .. }) {
+                                continue;
+                            }
                             failed.fetch_add(1, Ordering::SeqCst);
                             if !quiet {
                                 bar.println(format!(
@@ -697,6 +737,20 @@ impl Sweep {
         bar.finish_and_clear();
         if let Some(e) = fatal.into_inner().expect("no poisoning") {
             return Err(e);
+        }
+        if crate::train::interrupt::requested() {
+            let left = self.pending().len();
+            return Err(crate::train::interrupt::stopped(
+                format!(
+                    "sweep {}: {left} of {} trials left to run",
+                    self.dir.display(),
+                    self.trials.len()
+                ),
+                format!(
+                    "the same `subgoal sweep run` command (--out {}) runs the trials left",
+                    self.dir.display()
+                ),
+            ));
         }
         Ok(self.progress())
     }

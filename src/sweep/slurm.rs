@@ -194,6 +194,14 @@ pub fn run_task(sweep: &Sweep, list: &Path, task: usize) -> Result<()> {
     let plan_run = sweep.open_plan_run()?;
     let mut first_err = None;
     for id in mine {
+        if crate::train::interrupt::requested() {
+            return Err(crate::train::interrupt::stopped(
+                format!("slurm task {task}: trial {id} and the ones after it did not start"),
+                "`subgoal sweep run --backend slurm` with the same --spec and --out submits \
+                 the trials left"
+                    .into(),
+            ));
+        }
         let Some(i) = sweep.trials.iter().position(|t| t.id == *id) else {
             return Err(slurm_err(
                 format!(
@@ -205,6 +213,10 @@ pub fn run_task(sweep: &Sweep, list: &Path, task: usize) -> Result<()> {
         };
         if let Err(e) = sweep.run_trial(i, plan_run.as_ref()) {
             eprintln!("trial {id} failed: {e}");
+            if matches!(e, crate::Error::Interrupted { .. }) {
+                // Slurm's SIGTERM before a time limit or preemption: start no more trials.
+                return Err(e);
+            }
             first_err.get_or_insert(e);
         }
     }

@@ -291,6 +291,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         ),
     );
     let mut step = start;
+    let mut interrupted = false;
     while step < t.steps {
         step += 1;
         for (e, (batch, &seed)) in batches.iter_mut().zip(seeds).enumerate() {
@@ -300,8 +301,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         }
         let metrics = agent.update(&batches)?;
         let last = step == t.steps || opts.stop_after == Some(step);
-        let log_now = step % t.log_every == 0 || last;
-        let ckpt_now = step % t.checkpoint_every == 0 || last;
+        // Ctrl-C / SIGTERM: log and checkpoint every member at this step, then stop.
+        interrupted = super::interrupt::requested();
+        let log_now = step % t.log_every == 0 || last || interrupted;
+        let ckpt_now = step % t.checkpoint_every == 0 || last || interrupted;
         if log_now || ckpt_now {
             for (log, m) in logs.iter_mut().zip(metrics) {
                 let values = m.read()?;
@@ -326,12 +329,19 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             }
         }
         bar.set_position(step);
-        if opts.stop_after == Some(step) {
+        if opts.stop_after == Some(step) || interrupted {
             break;
         }
     }
     bar.finish_and_clear();
-    logs.into_iter()
+    let summaries = logs
+        .into_iter()
         .map(|log| log.finish(start, step, &chosen))
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    if interrupted && step < t.steps {
+        let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+        let extra = format!(" --seeds {}", list.join(","));
+        return Err(super::runner::stopped_at(&opts.out, step, t.steps, &extra));
+    }
+    Ok(summaries)
 }

@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod compare;
 pub mod config;
+pub mod interrupt;
 pub mod members;
 pub mod online;
 pub mod runner;

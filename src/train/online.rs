@@ -962,7 +962,10 @@ pub fn train_online(
                        latest: &mut LatestMetrics,
                        recording: Option<&TrajectoryRecorder>| {
             let last = step >= stop;
-            if step >= next_log || last {
+            // Ctrl-C / SIGTERM: log and checkpoint this step (the recording too), skip the
+            // evaluation, stop.
+            let interrupted = super::interrupt::requested();
+            if step >= next_log || last || interrupted {
                 if !latest.is_empty() {
                     let (t0, s0) = window;
                     let mut line = serde_json::Map::new();
@@ -1025,7 +1028,7 @@ pub fn train_online(
                 }
                 eval_time += e0.elapsed();
             }
-            if step >= next_ckpt || last || reached {
+            if step >= next_ckpt || last || reached || interrupted {
                 let state = TrainState {
                     format: TRAIN_STATE_FORMAT,
                     step,
@@ -1045,7 +1048,7 @@ pub fn train_online(
                 }
             }
             bar.set_position(step.min(t.steps));
-            Ok(!reached)
+            Ok(!reached && !interrupted)
         };
         run_steps(
             learner.as_mut(),
@@ -1085,6 +1088,9 @@ pub fn train_online(
     crate::report::write_atomic(&run.join("timing.json"), text.as_bytes())?;
     drop(log);
     let plots = write_plots(&run)?;
+    if super::interrupt::requested() && !reached && final_step < stop {
+        return Err(super::runner::stopped_at(&run, final_step, t.steps, ""));
+    }
     Ok(TrainSummary {
         run,
         start_step: start,

@@ -600,6 +600,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
 
     let mut step = start;
     let mut returns = RowReturns::new(&sampling);
+    let mut interrupted = false;
     while step < t.steps {
         step += 1;
         returns.refresh(step, || agent.dataset_returns(&ds))?;
@@ -607,8 +608,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         returns.attach(&sampling, &mut batch);
         let metrics = agent.update(&batch)?;
         let last = step == t.steps || opts.stop_after == Some(step);
-        let log_now = step % t.log_every == 0 || last;
-        let ckpt_now = step % t.checkpoint_every == 0 || last;
+        // Ctrl-C / SIGTERM: log and checkpoint this step, skip the evaluation, stop.
+        interrupted = super::interrupt::requested();
+        let log_now = step % t.log_every == 0 || last || interrupted;
+        let ckpt_now = step % t.checkpoint_every == 0 || last || interrupted;
         if log_now || ckpt_now {
             let values = metrics.read()?;
             log.check_finite(&values, step)
@@ -632,12 +635,28 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                 .inspect_err(|_| bar.abandon())?;
         }
         bar.set_position(step);
-        if opts.stop_after == Some(step) {
+        if opts.stop_after == Some(step) || interrupted {
             break;
         }
     }
     bar.finish_and_clear();
-    log.finish(start, step, &chosen)
+    let summary = log.finish(start, step, &chosen)?;
+    if interrupted && step < t.steps {
+        return Err(stopped_at(&run, step, t.steps, ""));
+    }
+    Ok(summary)
+}
+
+/// The error of a run stopped by Ctrl-C / SIGTERM at `step` with its checkpoint written;
+/// `extra` goes into the resume command (`--seeds …`).
+pub(super) fn stopped_at(run: &Path, step: u64, steps: u64, extra: &str) -> Error {
+    super::interrupt::stopped(
+        format!(
+            "{} stopped at step {step} of {steps}, with a checkpoint of that step",
+            run.display()
+        ),
+        format!("subgoal train --out {}{extra} --resume", run.display()),
+    )
 }
 
 /// One run folder's bookkeeping during training: its `metrics.jsonl`, the best evaluation so

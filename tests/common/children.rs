@@ -21,3 +21,61 @@ pub fn spawning() -> RwLockWriteGuard<'static, ()> {
 pub fn writing_hdf5() -> RwLockReadGuard<'static, ()> {
     CHILDREN.read().unwrap_or_else(|e| e.into_inner())
 }
+
+/// Runs `subgoal` with `args` (stderr to `stderr_file`), waits until `ready()` holds, sends
+/// it SIGINT (Ctrl-C) and waits for it to exit; returns its exit status and stderr. Panics
+/// if the child ends before it is interrupted or does not stop within `limit`.
+#[allow(dead_code)] // not every test binary interrupts a child
+pub fn interrupt_when(
+    args: &[&std::ffi::OsStr],
+    stderr_file: &std::path::Path,
+    ready: impl Fn() -> bool,
+    limit: std::time::Duration,
+) -> (std::process::ExitStatus, String) {
+    use std::time::{Duration, Instant};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(stderr_file).unwrap())
+        .spawn()
+        .unwrap();
+    let stderr = || std::fs::read_to_string(stderr_file).unwrap_or_default();
+    let deadline = Instant::now() + limit;
+    while !ready() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!(
+                "the child ended ({status}) before it was interrupted: {}",
+                stderr()
+            );
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "after {limit:?} the child was not ready to interrupt: {}",
+                stderr()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let sent = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill -INT failed");
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return (status, stderr());
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "the child did not stop within {limit:?} of Ctrl-C: {}",
+                stderr()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
