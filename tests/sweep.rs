@@ -1048,5 +1048,9 @@ fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
         .unwrap()
         .param_norms()
     };
-    assert_eq!(norms(&again), norms(&reference), "the resumed trial's agent");
+    assert_eq!(
+        norms(&again),
+        norms(&reference),
+        "the resumed trial's agent"
+    );
 }

@@ -357,44 +357,61 @@ fn a_rejected_resume_leaves_the_run_untouched() {
     }
 }
 
-#[test]
-fn ctrl_c_checkpoints_its_step_and_the_resume_continues_exactly() {
-    // A long run under the CLI, Ctrl-C'd once it has trained 200 steps: it exits 130 saying
-    // how to resume, with a checkpoint of the very step it stopped at (none was scheduled)
-    // and that step logged; resumed for 10 more steps it equals a run never stopped.
-    let dir = scratch("interrupt");
-    let text = std::fs::read_to_string(experiment(&dir, "bc", COLLECT, "", 1_000_000))
+/// A BC run of a million steps with no scheduled evaluation or checkpoint.
+fn long_bc_config(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(experiment(dir, "bc", COLLECT, "", 1_000_000))
         .unwrap()
         .replace("eval_every = 10", "eval_every = 0")
         .replace("checkpoint_every = 10", "checkpoint_every = 1000000")
         .replace("log_every = 5", "log_every = 100");
     let cfg = dir.join("long.toml");
     std::fs::write(&cfg, text).unwrap();
-    let run = dir.join("run");
+    cfg
+}
+
+/// `subgoal train --config cfg --out out EXTRA`, Ctrl-C'd once `watch` (the run folder, or
+/// a member's) has logged step 200; its exit status and stderr.
+fn interrupt_train(
+    dir: &Path,
+    cfg: &Path,
+    out: &Path,
+    extra: &[&str],
+    watch: &Path,
+) -> (std::process::ExitStatus, String) {
     let trained_200 = || {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
+        std::fs::read_to_string(watch.join("metrics.jsonl"))
             .unwrap_or_default()
             .lines()
             .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
             .any(|l| l["kind"] == "train" && l["step"].as_u64() >= Some(200))
     };
-    let (status, stderr) = {
-        let _children = children::spawning();
-        let args = [
-            "train",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-        ];
-        let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
-        children::interrupt_when(
-            &args,
-            &dir.join("stderr.txt"),
-            trained_200,
-            std::time::Duration::from_secs(300),
-        )
-    };
+    let _children = children::spawning();
+    let mut args = vec![
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+    children::interrupt_when(
+        &args,
+        &dir.join("stderr.txt"),
+        trained_200,
+        std::time::Duration::from_secs(300),
+    )
+}
+
+#[test]
+fn ctrl_c_checkpoints_its_step_and_the_resume_continues_exactly() {
+    // A long run under the CLI, Ctrl-C'd once it has trained 200 steps: it exits 130 saying
+    // how to resume, with a checkpoint of the very step it stopped at (none was scheduled)
+    // and that step logged; resumed for 10 more steps it equals a run never stopped.
+    let dir = scratch("interrupt");
+    let cfg = long_bc_config(&dir);
+    let run = dir.join("run");
+    let (status, stderr) = interrupt_train(&dir, &cfg, &run, &[], &run);
     assert_eq!(status.code(), Some(130), "{stderr}");
     assert!(
         stderr.contains("interrupted") && stderr.contains("--resume"),
@@ -442,6 +459,43 @@ fn ctrl_c_checkpoints_its_step_and_the_resume_continues_exactly() {
         norms(&whole),
         "the resumed run is the unstopped one"
     );
+}
+
+#[test]
+fn ctrl_c_checkpoints_every_member_of_a_seeds_run() {
+    // `--seeds 3,4` Ctrl-C'd: both members keep a checkpoint of the same step, the message
+    // gives the resume command with the seeds, and that command goes on from there.
+    use subgoal::train::members::{member_dir, train_seeds};
+    let dir = scratch("interrupt-seeds");
+    let cfg = long_bc_config(&dir);
+    let out = dir.join("seeds");
+    let (status, stderr) =
+        interrupt_train(&dir, &cfg, &out, &["--seeds", "3,4"], &member_dir(&out, 3));
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("--seeds 3,4 --resume"), "{stderr}");
+    let step = |seed| {
+        load_state(&member_dir(&out, seed).join("checkpoint"))
+            .unwrap()
+            .step
+    };
+    let stopped = step(3);
+    assert!(stopped >= 200, "{stopped}");
+    assert_eq!(step(4), stopped, "every member stopped at one step");
+
+    let _hdf5 = children::writing_hdf5();
+    let resumed = train_seeds(
+        &TrainOptions {
+            config: None,
+            resume: true,
+            steps: Some(stopped + 10),
+            ..opts(&cfg, &out)
+        },
+        &[3, 4],
+    )
+    .unwrap();
+    for s in resumed {
+        assert_eq!((s.start_step, s.step), (stopped, stopped + 10));
+    }
 }
 
 #[test]
