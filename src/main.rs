@@ -113,7 +113,7 @@ enum Command {
         /// Overrides train.steps.
         #[arg(long)]
         steps: Option<u64>,
-        /// Continue the run in --out from its checkpoint.
+        /// Continue the run in --out from its checkpoint (Ctrl-C or SIGTERM stops a run with a checkpoint of the step it is on).
         #[arg(long)]
         resume: bool,
         /// Train these seeds at once as one batched model (`0..8`, `0..=7` or `0,3,7`), one
