@@ -918,13 +918,26 @@ fn sweep_tables_pivot_two_axes_across_sweeps() {
     assert!(e.contains("share the cell"), "{e}");
 }
 
-#[test]
-fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
-    // Ctrl-C while the second of four trials trains: the sweep exits 130, that trial keeps
-    // a checkpoint of the step it stopped at and its attempt is not counted, no later trial
-    // starts; the rerun resumes it from that step (no scheduled checkpoint exists) and its
-    // result is the one a sweep never stopped gives.
-    let dir = Scratch::new("sweep", "ctrl-c");
+/// The `metrics.jsonl` files under `dir`, at any depth.
+fn metrics_files(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            out.extend(metrics_files(&path));
+        } else if path.file_name().is_some_and(|n| n == "metrics.jsonl") {
+            out.push(path);
+        }
+    }
+    out
+}
+
+/// Ctrl-C while the second setting of a four-trial sweep (`extra` in its spec) trains: the
+/// sweep exits 130, the trials it stopped keep a checkpoint of the step they were on (none
+/// was scheduled) and no attempt is counted, no later trial starts; the rerun resumes them
+/// from that step and their results and agents are those of a sweep never stopped.
+fn ctrl_c_sweep(tag: &str, extra: &str, per_setting: usize) {
+    let dir = Scratch::new("sweep", tag);
     let base = write(
         &dir,
         "base.toml",
@@ -935,24 +948,27 @@ fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
     let spec = write(
         &dir,
         "spec.toml",
-        &spec_text(&base, "[axes]\n\"train.batch_size\" = [8, 16]\n"),
+        &spec_text(
+            &base,
+            &format!("{extra}[axes]\n\"train.batch_size\" = [8, 16]\n"),
+        ),
     );
     let out = dir.join("sweep");
+    // The first setting is done and a run of the second has logged a step.
     let second_trains = || {
         let Ok(s) = Sweep::open(&out) else {
             return false;
         };
-        let started: Vec<_> = s
+        let done: Vec<_> = s
             .trials
             .iter()
-            .filter(|t| s.trial_dir(t).join("attempts.json").exists())
+            .filter(|t| matches!(s.state(t), TrialState::Done(_)))
+            .map(|t| s.trial_dir(t))
             .collect();
-        s.progress().done == 1
-            && started.len() == 2
-            && started.iter().any(|t| {
-                !matches!(s.state(t), TrialState::Done(_))
-                    && std::fs::read_to_string(s.trial_dir(t).join("run/metrics.jsonl"))
-                        .is_ok_and(|m| m.lines().count() >= 2)
+        done.len() == per_setting
+            && metrics_files(&out).iter().any(|m| {
+                !done.iter().any(|d| m.starts_with(d))
+                    && std::fs::read_to_string(m).is_ok_and(|m| m.lines().count() >= 2)
             })
     };
     let (status, stderr) = {
@@ -979,78 +995,104 @@ fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
     assert!(stderr.contains("sweep run"), "{stderr}");
     let sweep = Sweep::open(&out).unwrap();
     let p = sweep.progress();
-    assert_eq!((p.done, p.failed, p.pending), (1, 0, 3), "{p:?}");
-    let stopped = sweep
-        .trials
-        .iter()
-        .find(|t| {
-            sweep.trial_dir(t).join("run/checkpoint").exists()
-                && !matches!(sweep.state(t), TrialState::Done(_))
-        })
-        .expect("the stopped trial kept a checkpoint");
-    let TrialState::Pending(a) = sweep.state(stopped) else {
-        panic!("the stopped trial is pending")
-    };
-    assert_eq!(a.attempts, 0, "a Ctrl-C is not a failed attempt");
-    assert!(
-        a.last_error
-            .as_deref()
-            .is_some_and(|e| e.contains("interrupted")),
-        "{a:?}"
+    assert_eq!(
+        (p.done, p.failed, p.pending),
+        (per_setting, 0, 4 - per_setting),
+        "{p:?}"
     );
-    let run = sweep.trial_dir(stopped).join("run");
-    let step = subgoal::train::checkpoint::load_state(&run.join("checkpoint"))
-        .unwrap()
-        .step;
-    assert!(step > 0 && step < 3000, "{step}");
-    let started = sweep
+    let stopped: Vec<_> = sweep
         .trials
         .iter()
-        .filter(|t| sweep.trial_dir(t).join("attempts.json").exists())
-        .count();
-    assert_eq!(started, 2, "no trial started after Ctrl-C");
+        .filter(|t| {
+            !matches!(sweep.state(t), TrialState::Done(_))
+                && sweep.trial_dir(t).join("attempts.json").exists()
+        })
+        .collect();
+    assert_eq!(stopped.len(), per_setting, "no trial started after Ctrl-C");
+    // Where each stopped trial's checkpoint is: its own run, or its seed group's member.
+    let checkpoint = |t: &subgoal::sweep::spec::Trial| {
+        let own = sweep.trial_dir(t).join("run/checkpoint");
+        let member = out
+            .join("groups")
+            .join(t.setting_id())
+            .join(format!("seed-{}/checkpoint", t.seed));
+        if own.exists() { own } else { member }
+    };
+    let mut steps = Vec::new();
+    let mut histories = Vec::new();
+    for t in &stopped {
+        let TrialState::Pending(a) = sweep.state(t) else {
+            panic!("trial {} is pending", t.id)
+        };
+        assert_eq!(a.attempts, 0, "a Ctrl-C is not a failed attempt");
+        assert!(
+            a.last_error
+                .as_deref()
+                .is_some_and(|e| e.contains("interrupted")),
+            "{a:?}"
+        );
+        let step = subgoal::train::checkpoint::load_state(&checkpoint(t))
+            .unwrap()
+            .step;
+        assert!(step > 0 && step < 3000, "{step}");
+        steps.push(step);
+        let run = checkpoint(t).parent().unwrap().to_path_buf();
+        histories.push(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap());
+    }
 
     let _hdf5 = children::writing_hdf5();
     let again = Sweep::create(&spec, &out).unwrap();
     let p = again.run_local(1, true).unwrap();
     assert_eq!((p.done, p.failed), (again.trials.len(), 0));
-    // Resumed, not retrained: its history keeps the line of the step it stopped at.
-    let history =
-        std::fs::read_to_string(again.trial_dir(stopped).join("run/metrics.jsonl")).unwrap();
-    let steps: Vec<u64> = history
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
-                .as_u64()
-                .unwrap()
-        })
-        .collect();
-    assert!(steps.contains(&step), "{step} in {steps:?}");
-    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
     let reference = Sweep::create(&spec, &dir.join("reference")).unwrap();
     reference.run_local(1, true).unwrap();
-    let metrics = |s: &Sweep| {
-        let TrialState::Done(r) = s.state(stopped) else {
-            panic!("trial {} not done", stopped.id)
+    for ((t, step), before) in stopped.iter().zip(steps).zip(histories) {
+        // Resumed, not retrained: its history starts with the stopped attempt's lines, byte
+        // for byte (their `steps_per_s` are wall-clock times a retraining would not repeat),
+        // the last of them the step it stopped at.
+        let run = again.trial_dir(t).join("run");
+        let history = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        assert!(history.starts_with(&before), "trial {}: {history}", t.id);
+        let logged: Vec<u64> = history
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect();
+        assert!(logged.contains(&step), "{step} in {logged:?}");
+        assert!(logged.windows(2).all(|w| w[0] <= w[1]), "{logged:?}");
+        let result = |s: &Sweep| {
+            let TrialState::Done(r) = s.state(t) else {
+                panic!("trial {} not done", t.id)
+            };
+            r.metrics
         };
-        r.metrics
-    };
-    assert_eq!(
-        metrics(&again),
-        metrics(&reference),
-        "the resumed trial's result"
-    );
-    let norms = |s: &Sweep| {
-        subgoal::agents::registry::load_checkpoint(
-            &s.trial_dir(stopped).join("run/checkpoint"),
-            &burn::tensor::Device::flex(),
-        )
-        .unwrap()
-        .param_norms()
-    };
-    assert_eq!(
-        norms(&again),
-        norms(&reference),
-        "the resumed trial's agent"
-    );
+        assert_eq!(
+            result(&again),
+            result(&reference),
+            "trial {}'s result",
+            t.id
+        );
+        let norms = |s: &Sweep| {
+            subgoal::agents::registry::load_checkpoint(
+                &s.trial_dir(t).join("run/checkpoint"),
+                &burn::tensor::Device::flex(),
+            )
+            .unwrap()
+            .param_norms()
+        };
+        assert_eq!(norms(&again), norms(&reference), "trial {}'s agent", t.id);
+    }
+}
+
+#[test]
+fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
+    ctrl_c_sweep("ctrl-c", "", 1);
+}
+
+#[test]
+fn ctrl_c_stops_a_batched_seed_group_and_the_rerun_resumes_it() {
+    ctrl_c_sweep("ctrl-c-grouped", "batch_seeds = true\n", 2);
 }

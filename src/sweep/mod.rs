@@ -15,7 +15,8 @@
 //!   scheduled checkpoint) resumes it from its checkpoint when that resume is exact (an
 //!   offline run whose checkpoint holds the Adam moments, as CPU runs' do: the result is the
 //!   one an unstopped run gives); otherwise the partial folder is removed and the trial starts
-//!   over. Seed groups trained as one batched model always start over.
+//!   over. A seed group trained as one batched model (`groups/<setting>/`) resumes the same
+//!   way when every member can, from one common step.
 //!
 //! Local backend: `jobs` worker threads take pending trials in order. Plan trials share their
 //! trained run: each worker loads the checkpoint, CVAE and dataset once, and takes the
@@ -397,6 +398,21 @@ fn eval_metrics(summary: &crate::train::TrainSummary) -> BTreeMap<String, f64> {
 }
 
 impl Sweep {
+    /// Whether a stopped attempt's partial seed group resumes exactly: every started seed's
+    /// member run resumes exactly (as [`exact_resume`] judges a trial's run), all from one
+    /// step.
+    fn exact_group_resume(&self, group: &Path, started: &[Started]) -> bool {
+        let steps: Option<Vec<u64>> = started
+            .iter()
+            .map(|s| {
+                let run = crate::train::members::member_dir(group, self.trials[s.index].seed);
+                let cfg = ExperimentConfig::parse(&s.config_text, &s.dir.join("config.toml"));
+                exact_resume(&run, &cfg.ok()?)
+            })
+            .collect();
+        steps.is_some_and(|s| s.windows(2).all(|w| w[0] == w[1]))
+    }
+
     /// Trains the pending seeds of one setting as one batched model
     /// ([`crate::train::members::train_seeds`]) in `groups/<setting>/`, then moves each
     /// member's run folder into its trial's `run/` and records its result. A failed group
@@ -421,8 +437,9 @@ impl Sweep {
             .join(self.trials[started[0].index].setting_id());
         let seeds: Vec<u64> = started.iter().map(|s| self.trials[s.index].seed).collect();
         let outcome = (|| {
-            if group.exists() {
-                // A killed attempt's partial group: start over.
+            let resume = group.exists() && self.exact_group_resume(&group, &started);
+            if group.exists() && !resume {
+                // A stopped attempt's partial group that cannot continue exactly: start over.
                 std::fs::remove_dir_all(&group).map_err(io(&group))?;
             }
             std::fs::create_dir_all(&group).map_err(io(&group))?;
@@ -430,13 +447,17 @@ impl Sweep {
             write_atomic(&cfg_path, started[0].config_text.as_bytes())?;
             crate::train::members::train_seeds(
                 &crate::train::TrainOptions {
-                    config: Some(cfg_path),
+                    config: (!resume).then_some(cfg_path),
                     out: group.clone(),
+                    resume,
                     quiet: true,
                     ..Default::default()
                 },
                 &seeds,
-            )
+            )?
+            .into_iter()
+            .map(with_last_eval)
+            .collect::<Result<Vec<_>>>()
         })();
         let wall_s = start.elapsed().as_secs_f64() / started.len() as f64;
         match outcome {
@@ -456,6 +477,20 @@ impl Sweep {
                     }
                 }
                 let _ = std::fs::remove_dir_all(&group);
+            }
+            Err(Error::Interrupted { what, resume }) => {
+                // Ctrl-C: every member has a checkpoint of the step it stopped at; the
+                // rerun resumes the group from there.
+                for s in started {
+                    let index = s.index;
+                    let e = Error::Interrupted {
+                        what: what.clone(),
+                        resume: resume.clone(),
+                    };
+                    if let Err(e) = self.finish_trial(s, Err(e), wall_s, &seeds) {
+                        errors.push((index, e));
+                    }
+                }
             }
             Err(e) => {
                 let message = e.to_string();
@@ -483,24 +518,19 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
     let run = dir.join("run");
     let cfg_path = dir.join("config.toml");
     let cfg = ExperimentConfig::parse(config_text, &cfg_path)?;
-    let resume = run.exists() && exact_resume(&run, &cfg);
+    let resume = run.exists() && exact_resume(&run, &cfg).is_some();
     if run.exists() && !resume {
         // A stopped attempt's partial run that cannot continue exactly: start over, so the
         // result is the fresh run's.
         std::fs::remove_dir_all(&run).map_err(io(&run))?;
     }
-    let mut summary = crate::train::train(&crate::train::TrainOptions {
+    let summary = with_last_eval(crate::train::train(&crate::train::TrainOptions {
         config: (!resume).then_some(cfg_path),
         out: run.clone(),
         resume,
         quiet: true,
         ..Default::default()
-    })?;
-    if resume && summary.step == summary.start_step && summary.last_eval.is_none() {
-        // The stopped attempt had trained to the end: its final evaluation again (the
-        // policy and the evaluation episodes are deterministic, so it is the same one).
-        summary.last_eval = Some(crate::train::eval_run(&run, None, None)?);
-    }
+    })?)?;
     if cfg.cvae.is_some() {
         let report = crate::higoc::plan_run(&crate::higoc::PlanOptions {
             run,
@@ -517,17 +547,23 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
 /// Whether the partial `run` of a stopped attempt resumes to exactly what an unstopped run
 /// gives: an offline run (online runs reseed on resume) whose checkpoint holds the Adam
 /// moments, with the trial's config unchanged.
-fn exact_resume(run: &Path, cfg: &ExperimentConfig) -> bool {
-    let Some(dir) = crate::train::checkpoint::checkpoint_dir(run) else {
-        return false;
-    };
-    let same_config = ExperimentConfig::load(&run.join("config.toml"))
-        .ok()
-        .zip(cfg.resolved_toml().ok())
-        .is_some_and(|(saved, want)| saved.resolved_toml().ok() == Some(want));
-    cfg.online.is_none()
-        && same_config
-        && crate::train::checkpoint::load_state(&dir).is_ok_and(|s| s.optimizer_state)
+/// Its checkpoint's step when it does.
+fn exact_resume(run: &Path, cfg: &ExperimentConfig) -> Option<u64> {
+    let dir = crate::train::checkpoint::checkpoint_dir(run)?;
+    let saved = ExperimentConfig::load(&run.join("config.toml")).ok()?;
+    let same_config = saved.resolved_toml().ok()? == cfg.resolved_toml().ok()?;
+    let state = crate::train::checkpoint::load_state(&dir).ok()?;
+    (cfg.online.is_none() && same_config && state.optimizer_state).then_some(state.step)
+}
+
+/// A run that a stopped attempt had trained to the end has no last evaluation in its
+/// resume's summary: its final one again (policy and episodes are deterministic, so it is
+/// the same evaluation).
+fn with_last_eval(mut summary: crate::train::TrainSummary) -> Result<crate::train::TrainSummary> {
+    if summary.step == summary.start_step && summary.last_eval.is_none() {
+        summary.last_eval = Some(crate::train::eval_run(&summary.run, None, None)?);
+    }
+    Ok(summary)
 }
 
 /// A trial that has started: its attempt counted, its config written.
