@@ -45,6 +45,62 @@ pub struct EvalReport {
     pub returns: Vec<f64>,
 }
 
+/// The evaluations of a `--seeds` run's members, with the across-seed summary that papers
+/// report: mean ± std over seeds of each seed's mean.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SeedsReport {
+    /// (seed, its evaluation), by seed.
+    pub members: Vec<(u64, EvalReport)>,
+    /// Over seeds: (mean, std) of the seeds' mean returns.
+    pub return_over_seeds: (f64, f64),
+    pub score_over_seeds: Option<(f64, f64)>,
+    pub success_over_seeds: Option<(f64, f64)>,
+}
+
+impl SeedsReport {
+    pub fn new(members: Vec<(u64, EvalReport)>) -> Self {
+        let over = |f: &dyn Fn(&EvalReport) -> Option<f64>| {
+            let xs: Option<Vec<f64>> = members.iter().map(|(_, r)| f(r)).collect();
+            xs.filter(|x| !x.is_empty()).map(|x| mean_std(&x))
+        };
+        Self {
+            return_over_seeds: over(&|r| Some(r.return_mean)).unwrap_or((f64::NAN, f64::NAN)),
+            score_over_seeds: over(&|r| r.score_mean),
+            success_over_seeds: over(&|r| r.success_rate),
+            members,
+        }
+    }
+
+    /// One row per seed, then the across-seed row.
+    pub fn table(&self) -> crate::report::table::Table {
+        let mut t = crate::report::table::Table::new([
+            "seed", "episodes", "return", "score", "success", "length",
+        ]);
+        let pm = |(m, s): (f64, f64)| format!("{m:.2} ± {s:.2}");
+        let pct = |x: f64| format!("{:.0}%", 100.0 * x);
+        for (seed, r) in &self.members {
+            t.row([
+                seed.to_string(),
+                r.episodes.to_string(),
+                pm((r.return_mean, r.return_std)),
+                r.score_mean.zip(r.score_std).map_or("-".into(), pm),
+                r.success_rate.map_or("-".into(), pct),
+                format!("{:.1}", r.mean_length),
+            ]);
+        }
+        t.row([
+            format!("{} seeds", self.members.len()),
+            "-".into(),
+            pm(self.return_over_seeds),
+            self.score_over_seeds.map_or("-".into(), pm),
+            self.success_over_seeds
+                .map_or("-".into(), |(m, s)| format!("{} ± {}", pct(m), pct(s))),
+            "-".into(),
+        ]);
+        t
+    }
+}
+
 /// Agents act in [-1, 1]; maps rows of such actions onto the env's box in place (identity
 /// for [-1, 1] envs).
 pub fn to_env_actions(spec: &crate::env::EnvSpec, actions: &mut [f32]) {

@@ -140,9 +140,9 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Evaluate a run's checkpoint; prints a table and JSON.
+    /// Evaluate a run's checkpoint (a --seeds run: every member and the mean ± std over seeds); prints a table and JSON.
     Eval {
-        /// Run folder written by `subgoal train`.
+        /// Run folder written by `subgoal train` (or `subgoal train --seeds`).
         #[arg(long)]
         run: PathBuf,
         /// Episodes (default: the run's train.eval_episodes).
@@ -443,9 +443,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             device,
         } => {
             let device = device.map(|d| d.parse()).transpose()?;
-            let r = subgoal::train::eval_run(&run, episodes, device)?;
-            print!("{}", r.table().render());
-            println!("{}", serde_json::to_string(&r)?);
+            // A `--seeds` run folder: every member, and the mean ± std over seeds.
+            let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
+                && !subgoal::train::runner::member_runs(&run).is_empty();
+            if seeds_run {
+                let r = subgoal::train::runner::eval_seeds(&run, episodes, device)?;
+                print!("{}", r.table().render());
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                let r = subgoal::train::eval_run(&run, episodes, device)?;
+                print!("{}", r.table().render());
+                println!("{}", serde_json::to_string(&r)?);
+            }
         }
     }
     Ok(())

@@ -563,6 +563,54 @@ fn resume_without_the_saved_adam_moments_is_an_error() {
 }
 
 #[test]
+fn eval_of_a_seeds_run_reports_every_member_and_the_spread_over_seeds() {
+    use subgoal::train::members::{member_dir, train_seeds};
+    let dir = scratch("eval-seeds");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let out = dir.join("seeds");
+    {
+        let _hdf5 = children::writing_hdf5();
+        train_seeds(&opts(&cfg, &out), &[4, 3]).unwrap();
+    }
+    let r = subgoal::train::runner::eval_seeds(&out, Some(2), None).unwrap();
+    let seeds: Vec<u64> = r.members.iter().map(|(s, _)| *s).collect();
+    assert_eq!(seeds, [3, 4], "by seed");
+    for (seed, report) in &r.members {
+        let alone = subgoal::train::eval_run(&member_dir(&out, *seed), Some(2), None).unwrap();
+        assert_eq!(*report, alone, "seed {seed}: as evaluated alone");
+    }
+    // Mean and population std over the two seeds' mean returns, by hand.
+    let (a, b) = (r.members[0].1.return_mean, r.members[1].1.return_mean);
+    let (m, sd) = r.return_over_seeds;
+    assert!((m - (a + b) / 2.0).abs() < 1e-9 && (sd - (a - b).abs() / 2.0).abs() < 1e-9);
+    assert!(r.score_over_seeds.is_some() && r.success_over_seeds.is_some());
+    let table = r.table().render();
+    assert!(table.contains("2 seeds"), "{table}");
+    // eval_run on the parent names both ways out.
+    let e = subgoal::train::eval_run(&out, None, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("2 member runs") && e.contains("seed-3"), "{e}");
+    // The CLI evaluates the parent as a seeds run.
+    let _children = children::spawning();
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(["eval", "--episodes", "2", "--run"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&cli.stdout);
+    assert!(
+        cli.status.success(),
+        "{}",
+        String::from_utf8_lossy(&cli.stderr)
+    );
+    assert!(
+        stdout.contains("2 seeds") && stdout.contains("return_over_seeds"),
+        "{stdout}"
+    );
+}
+
+#[test]
 fn seeds_are_capped_per_run() {
     use subgoal::train::members::{MAX_MEMBERS, parse_seeds};
     assert_eq!(

@@ -896,26 +896,65 @@ pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
 
 /// `subgoal eval`: loads `RUN/checkpoint` and `RUN/config.toml`, evaluates over `episodes`
 /// (default: the config's `eval_episodes`).
+/// The member runs of a `--seeds` run folder (`seed-<s>/` with a checkpoint), by seed.
+pub fn member_runs(run: &Path) -> Vec<(u64, PathBuf)> {
+    let mut members: Vec<(u64, PathBuf)> = std::fs::read_dir(run)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| checkpoint::checkpoint_dir(&e.path()).is_some())
+        .filter_map(|e| {
+            let seed = e
+                .file_name()
+                .to_str()?
+                .strip_prefix("seed-")?
+                .parse()
+                .ok()?;
+            Some((seed, e.path()))
+        })
+        .collect();
+    members.sort();
+    members
+}
+
+/// `subgoal eval` on a `--seeds` run folder: every member on its own seed's episodes (as
+/// [`eval_run`] evaluates it alone), with the mean ± std over seeds.
+pub fn eval_seeds(
+    run: &Path,
+    episodes: Option<usize>,
+    device: Option<DeviceChoice>,
+) -> Result<crate::eval::SeedsReport> {
+    let members = member_runs(run);
+    if members.is_empty() {
+        return Err(run_err(
+            run,
+            "no seed-<s>/ member runs with a checkpoint here",
+            "pass the --out folder of `subgoal train --seeds`, or evaluate one run with eval",
+        ));
+    }
+    let reports = members
+        .into_iter()
+        .map(|(seed, dir)| Ok((seed, eval_run(&dir, episodes, device)?)))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(crate::eval::SeedsReport::new(reports))
+}
+
 pub fn eval_run(
     run: &Path,
     episodes: Option<usize>,
     device: Option<DeviceChoice>,
 ) -> Result<EvalReport> {
     let dir = checkpoint::checkpoint_dir(run).ok_or_else(|| {
-        // A `--seeds` run keeps one run folder per member.
-        let members: Vec<String> = std::fs::read_dir(run)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter(|e| checkpoint::checkpoint_dir(&e.path()).is_some())
-            .filter_map(|e| e.file_name().into_string().ok())
-            .filter(|n| n.starts_with("seed-"))
-            .collect();
-        match members.iter().min() {
-            Some(first) => run_err(
+        let members = member_runs(run);
+        match members.first() {
+            Some((_, first)) => run_err(
                 run,
                 format!("this is a --seeds run with {} member runs", members.len()),
-                format!("evaluate a member: --run {}", run.join(first).display()),
+                format!(
+                    "evaluate them all with `subgoal eval --run {}` (eval_seeds), or one: --run {}",
+                    run.display(),
+                    first.display()
+                ),
             ),
             None => run_err(
                 run,
