@@ -3,7 +3,7 @@
 //! and clear errors.
 
 use subgoal::report::plot::{PALETTE, Series, chart, tick_label};
-use subgoal::train::compare::{compare, parse_run};
+use subgoal::train::compare::{compare, mean_over_seeds, parse_run};
 
 #[path = "common/scratch.rs"]
 mod scratch;
@@ -56,6 +56,7 @@ fn charts_draw_a_title_every_series_and_a_legend_for_several() {
         &[Series {
             name: "up",
             points: &up,
+            band: &[],
         }],
     )
     .unwrap();
@@ -69,10 +70,12 @@ fn charts_draw_a_title_every_series_and_a_legend_for_several() {
             Series {
                 name: "up",
                 points: &up,
+                band: &[],
             },
             Series {
                 name: "down",
                 points: &down,
+                band: &[],
             },
         ],
     )
@@ -90,7 +93,8 @@ fn charts_draw_a_title_every_series_and_a_legend_for_several() {
             "none",
             &[Series {
                 name: "x",
-                points: &empty
+                points: &empty,
+                band: &[],
             }]
         )
         .is_none()
@@ -160,4 +164,77 @@ fn compare_overlays_runs_and_summarises_each() {
         .to_string();
     assert!(e.contains("no metrics.jsonl"), "{e}");
     assert!(compare(&[], "eval_return_mean", &dir.join("x.png")).is_err());
+}
+
+#[test]
+fn seeds_runs_compare_as_their_mean_over_a_std_band() {
+    // By hand: the x values both members have, their mean, ± the population std.
+    let a = vec![(1.0, 1.0), (2.0, 3.0), (3.0, 5.0)];
+    let b = vec![(1.0, 3.0), (2.0, 5.0)];
+    let (mean, band) = mean_over_seeds(&[a.clone(), b.clone()]);
+    assert_eq!(mean, [(1.0, 2.0), (2.0, 4.0)]);
+    assert_eq!(band, [(1.0, 1.0, 3.0), (2.0, 3.0, 5.0)]);
+
+    // The band is drawn in a light shade of the line's colour, inside the chart's range.
+    let shade = PALETTE[0].map(|c| ((c as u16 + 3 * 255) / 4) as u8);
+    let (with_band, r) = chart(
+        "band",
+        &[Series {
+            name: "mean",
+            points: &mean,
+            band: &band,
+        }],
+    )
+    .unwrap();
+    assert_eq!((r.y_min, r.y_max), (1.0, 5.0), "band edges set the range");
+    assert!(
+        count(&with_band, shade, 0..400) > 1000,
+        "the band is shaded"
+    );
+    let (without, _) = chart(
+        "band",
+        &[Series {
+            name: "mean",
+            points: &mean,
+            band: &[],
+        }],
+    )
+    .unwrap();
+    assert_eq!(count(&without, shade, 0..400), 0);
+
+    // `compare` takes a --seeds folder (seed-<s>/ members with checkpoints) as one line.
+    let dir = Scratch::new("report_charts", "compare-seeds");
+    let parent = dir.join("iql-seeds");
+    for (seed, evals) in [
+        (0, [(100, 4.0), (200, 6.0)]),
+        (1, [(100, 2.0), (200, 10.0)]),
+    ] {
+        let member = parent.join(format!("seed-{seed}"));
+        write_run(&member, &evals, &[1.0]);
+        std::fs::create_dir_all(member.join("checkpoint")).unwrap();
+        std::fs::write(member.join("checkpoint/train_state.json"), "{}").unwrap();
+    }
+    let single = dir.join("single");
+    write_run(&single, &[(100, 1.0), (200, 2.0)], &[1.0]);
+    let runs = vec![
+        parse_run(&format!("iql={}", parent.display())),
+        parse_run(single.to_str().unwrap()),
+    ];
+    let c = compare(&runs, "eval_return_mean", &dir.join("seeds.png")).unwrap();
+    assert_eq!((c.runs[0].seeds, c.runs[1].seeds), (2, 1));
+    assert_eq!(
+        (c.runs[0].last, c.runs[0].best),
+        ((200.0, 8.0), (200.0, 8.0))
+    );
+    assert!(c.table().render().contains("iql"));
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = compare(
+        &[parse_run(empty.to_str().unwrap())],
+        "eval_return_mean",
+        &dir.join("x.png"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("seed-<s>"), "{e}");
 }

@@ -1,5 +1,6 @@
 //! Line charts on the [`Canvas`]: a title, five labelled ticks per axis, one line per series
-//! and a legend when there are several (`subgoal compare` overlays runs). Text uses the
+//! (optionally over a shaded band, e.g. ± std over seeds) and a legend when there are several
+//! (`subgoal compare` overlays runs). Text uses the
 //! built-in bitmap font (`font.rs`); the data ranges behind the ticks are also returned (and
 //! written by the trainer next to each PNG) for exact values.
 
@@ -43,6 +44,14 @@ pub struct ChartRange {
 pub struct Series<'a> {
     pub name: &'a str,
     pub points: &'a [(f64, f64)],
+    /// A band `(x, low, high)` shaded under the line in a light shade of its colour (empty:
+    /// none).
+    pub band: &'a [(f64, f64, f64)],
+}
+
+/// `color` mixed with white: a band's shade.
+fn light(color: Rgb) -> Rgb {
+    color.map(|c| (c as u16 + 3 * 255).div_euclid(4) as u8)
 }
 
 /// A tick value as short text: `k`/`M` suffixes for large magnitudes, and as many decimals as
@@ -84,8 +93,14 @@ pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)>
                 .collect()
         })
         .collect();
-    let all = || finite.iter().flatten();
-    all().next()?;
+    // Band edges count towards the range like points do.
+    let edges: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|s| s.band.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]))
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .collect();
+    let all = || finite.iter().flatten().chain(&edges);
+    finite.iter().flatten().next()?;
     let fold = |f: fn(f64, f64) -> f64, init: f64, pick: fn(&(f64, f64)) -> f64| {
         all().map(pick).fold(init, f)
     };
@@ -138,6 +153,29 @@ pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)>
     c.line((x0, y0), (x1, y0), 2.0, AXIS);
     c.line((x0, y0), (x0, y1), 2.0, AXIS);
     c.text(x0 as i64, 8, title, s, AXIS);
+    // Bands first, so every line stays visible over them: one vertical stroke per pixel
+    // column between the interpolated edges.
+    for (i, band) in series.iter().map(|s| s.band).enumerate() {
+        let shade = light(PALETTE[i % PALETTE.len()]);
+        for pair in band.windows(2) {
+            let [(xa, la, ha), (xb, lb, hb)] = [pair[0], pair[1]];
+            if ![xa, la, ha, xb, lb, hb].iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            let (ca, cb) = (px(xa), px(xb));
+            let mut col = ca.floor();
+            while col <= cb {
+                let t = if cb > ca {
+                    ((col - ca) / (cb - ca)).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                let (lo, hi) = (la + t * (lb - la), ha + t * (hb - ha));
+                c.line((col, py(lo)), (col, py(hi)), 1.0, shade);
+                col += 1.0;
+            }
+        }
+    }
     for (i, pts) in finite.iter().enumerate() {
         let color = PALETTE[i % PALETTE.len()];
         if pts.len() == 1 {
@@ -190,6 +228,7 @@ pub fn save_line_chart(
         &[Series {
             name: title,
             points,
+            band: &[],
         }],
         path,
     )

@@ -3,8 +3,11 @@
 //!
 //! Series are those of [`run_series`] — the names of the PNGs in `RUN/plots/`:
 //! `eval_return_mean`, `reward_per_episode`, `episode_return`, `train_<metric>`, …
+//!
+//! A `--seeds` run folder (`seed-<s>/` members) is one line: the mean over its members at
+//! the x values they all have, over a band of ± one standard deviation across them.
 
-use super::runner::{io, run_err, run_series, x_axis};
+use super::runner::{io, member_runs, run_err, run_series, x_axis};
 use crate::error::{Error, Result};
 use crate::report::plot::{Series, save_chart};
 use crate::report::table::Table;
@@ -21,6 +24,8 @@ pub struct Compared {
     pub last: (f64, f64),
     /// The largest value and the x where it was first reached.
     pub best: (f64, f64),
+    /// Members averaged (1 for a single run).
+    pub seeds: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -32,10 +37,13 @@ pub struct Comparison {
 
 impl Comparison {
     pub fn table(&self) -> Table {
-        let mut t = Table::new(["run", "points", "last at", "last", "best at", "best"]);
+        let mut t = Table::new([
+            "run", "seeds", "points", "last at", "last", "best at", "best",
+        ]);
         for r in &self.runs {
             t.row([
                 r.name.clone(),
+                r.seeds.to_string(),
                 r.points.to_string(),
                 format!("{}", r.last.0),
                 format!("{:.3}", r.last.1),
@@ -63,6 +71,76 @@ pub fn parse_run(arg: &str) -> (String, PathBuf) {
     }
 }
 
+/// The mean of `curves` at the x values every one of them has (in the first's order, a
+/// repeated x taken at its first point), and the band of ± one population standard
+/// deviation around it: a `--seeds` run's line.
+pub fn mean_over_seeds(curves: &[Vec<(f64, f64)>]) -> (Vec<(f64, f64)>, Vec<(f64, f64, f64)>) {
+    let at = |curve: &[(f64, f64)], x: f64| curve.iter().find(|p| p.0 == x).map(|p| p.1);
+    let Some(first) = curves.first() else {
+        return (Vec::new(), Vec::new());
+    };
+    let mut xs: Vec<f64> = Vec::new();
+    for &(x, _) in first {
+        if !xs.contains(&x) {
+            xs.push(x);
+        }
+    }
+    let (mut mean, mut band) = (Vec::new(), Vec::new());
+    for x in xs {
+        let ys: Option<Vec<f64>> = curves.iter().map(|c| at(c, x)).collect();
+        if let Some(ys) = ys {
+            let (m, sd) = crate::eval::mean_std(&ys);
+            mean.push((x, m));
+            band.push((x, m - sd, m + sd));
+        }
+    }
+    (mean, band)
+}
+
+/// `series` of one run folder.
+fn series_of(name: &str, dir: &Path, series: &str) -> Result<Vec<(f64, f64)>> {
+    let mut all = run_series(dir)?;
+    all.remove(series).filter(|p| !p.is_empty()).ok_or_else(|| {
+        let names: Vec<&str> = all.keys().map(String::as_str).collect();
+        run_err(
+            dir,
+            format!("run `{name}` has no series `{series}`"),
+            format!("choose --series from: {}", names.join(", ")),
+        )
+    })
+}
+
+/// One `--run`'s line: its series, or the mean over a `--seeds` folder's members with the
+/// ± std band; and how many members went in.
+type Curve = (Vec<(f64, f64)>, Vec<(f64, f64, f64)>, usize);
+
+fn run_curve(name: &str, dir: &Path, series: &str) -> Result<Curve> {
+    if dir.join("metrics.jsonl").exists() {
+        return Ok((series_of(name, dir, series)?, Vec::new(), 1));
+    }
+    let members = member_runs(dir);
+    if members.is_empty() {
+        return Err(run_err(
+            dir,
+            "no metrics.jsonl here (nor seed-<s>/ member runs)",
+            "pass run folders written by `subgoal train` (or its --seeds)",
+        ));
+    }
+    let curves = members
+        .iter()
+        .map(|(_, m)| series_of(name, m, series))
+        .collect::<Result<Vec<_>>>()?;
+    let (mean, band) = mean_over_seeds(&curves);
+    if mean.is_empty() {
+        return Err(run_err(
+            dir,
+            format!("the members of `{name}` share no x value of `{series}`"),
+            "compare the members one by one (--run NAME=DIR/seed-<s>)",
+        ));
+    }
+    Ok((mean, band, members.len()))
+}
+
 /// Draws `series` of every run into `out` (PNG) and summarises each.
 pub fn compare(runs: &[(String, PathBuf)], series: &str, out: &Path) -> Result<Comparison> {
     if runs.is_empty() {
@@ -72,30 +150,22 @@ pub fn compare(runs: &[(String, PathBuf)], series: &str, out: &Path) -> Result<C
             "pass --run NAME=DIR once per run",
         ));
     }
-    let mut curves = Vec::with_capacity(runs.len());
-    for (name, dir) in runs {
-        if !dir.join("metrics.jsonl").exists() {
-            return Err(run_err(
-                dir,
-                "no metrics.jsonl here",
-                "pass run folders written by `subgoal train`",
-            ));
-        }
-        let mut all = run_series(dir)?;
-        let Some(points) = all.remove(series).filter(|p| !p.is_empty()) else {
-            let names: Vec<&str> = all.keys().map(String::as_str).collect();
-            return Err(run_err(
-                dir,
-                format!("run `{name}` has no series `{series}`"),
-                format!("choose --series from: {}", names.join(", ")),
-            ));
-        };
-        curves.push(points);
-    }
-    let named: Vec<Series<'_>> = runs
+    let lines = runs
         .iter()
-        .zip(&curves)
-        .map(|((name, _), points)| Series { name, points })
+        .map(|(name, dir)| run_curve(name, dir, series))
+        .collect::<Result<Vec<Curve>>>()?;
+    let labels: Vec<String> = runs
+        .iter()
+        .zip(&lines)
+        .map(|((name, _), (_, _, seeds))| match seeds {
+            1 => name.clone(),
+            n => format!("{name} ({n} seeds)"),
+        })
+        .collect();
+    let named: Vec<Series<'_>> = labels
+        .iter()
+        .zip(&lines)
+        .map(|(name, (points, band, _))| Series { name, points, band })
         .collect();
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
@@ -110,8 +180,8 @@ pub fn compare(runs: &[(String, PathBuf)], series: &str, out: &Path) -> Result<C
     }
     let runs = runs
         .iter()
-        .zip(&curves)
-        .map(|((name, run), points)| {
+        .zip(&lines)
+        .map(|((name, run), (points, _, seeds))| {
             let last = *points.last().expect("non-empty");
             // The first point that reaches the largest value.
             let best = points
@@ -124,6 +194,7 @@ pub fn compare(runs: &[(String, PathBuf)], series: &str, out: &Path) -> Result<C
                 points: points.len(),
                 last,
                 best,
+                seeds: *seeds,
             }
         })
         .collect();
