@@ -243,7 +243,10 @@ fn main() -> ExitCode {
     // process); the others keep the default action.
     if matches!(
         cli.command,
-        Command::Train { .. } | Command::Demo { .. } | Command::Collect { .. }
+        Command::Train { .. }
+            | Command::Demo { .. }
+            | Command::Collect { .. }
+            | Command::Plan { .. }
     ) {
         subgoal::train::interrupt::install();
     }

@@ -450,6 +450,16 @@ pub fn run_episodes_lockstep(
         if live.is_empty() {
             break;
         }
+        if crate::train::interrupt::requested() {
+            return Err(crate::train::interrupt::stopped(
+                format!(
+                    "the evaluation stopped with {} of {} episodes unfinished; nothing was written",
+                    live.len(),
+                    episodes.len()
+                ),
+                "run the same command again".into(),
+            ));
+        }
         let due: Vec<usize> = live
             .iter()
             .copied()
@@ -634,6 +644,18 @@ pub fn evaluate_methods(
         }
         let mut traces = Vec::with_capacity(control.episodes);
         for episode in 0..control.episodes {
+            if crate::train::interrupt::requested() {
+                bar.abandon();
+                return Err(crate::train::interrupt::stopped(
+                    format!(
+                        "the evaluation stopped before {} episode {episode} of {}; nothing \
+                         was written",
+                        method.name(),
+                        control.episodes
+                    ),
+                    "run the same command again".into(),
+                ));
+            }
             let planning = match (&config, model) {
                 (Some(c), Some(m)) => Some(Planning {
                     model: m,

@@ -331,6 +331,16 @@ impl Sweep {
         let outcome = run.evaluate_many(&settings);
         let wall_s = start.elapsed().as_secs_f64() / ready.len() as f64;
         match outcome {
+            Err(Error::Interrupted { what, resume }) => {
+                // Ctrl-C: these trials stay pending, their attempts uncounted.
+                for (started, _) in ready {
+                    let e = Error::Interrupted {
+                        what: what.clone(),
+                        resume: resume.clone(),
+                    };
+                    let _ = self.finish_trial(started, Err(e), wall_s, &[]);
+                }
+            }
             Ok(reports) => {
                 for ((started, _), report) in ready.into_iter().zip(&reports) {
                     self.finish_trial(started, Ok(report_metrics(report)), wall_s, &[])?;
