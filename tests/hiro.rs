@@ -759,13 +759,6 @@ fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
     );
     std::fs::write(&cfg, config).unwrap();
     let run = dir.join("run");
-    let past_300 = || {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap_or_default()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .any(|l| l["kind"] == "train" && l["step"].as_u64() >= Some(300))
-    };
     let args = [
         "train",
         "--config",
@@ -773,13 +766,12 @@ fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
         "--out",
         run.to_str().unwrap(),
     ];
-    let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
     let (status, stderr) = {
         let _children = children::spawning();
         children::interrupt_when(
             &args,
             &dir.join("stderr.txt"),
-            past_300,
+            || children::trained_to(&run, 300),
             std::time::Duration::from_secs(300),
         )
     };

@@ -983,7 +983,6 @@ fn ctrl_c_sweep(tag: &str, extra: &str, per_setting: usize) {
             "--out",
             out.to_str().unwrap(),
         ];
-        let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
         children::interrupt_when(
             &args,
             &dir.join("stderr.txt"),

@@ -68,6 +68,33 @@ fn opts(config: &Path, out: &Path) -> TrainOptions {
     }
 }
 
+/// The parameter norms of the agent in `run`'s checkpoint (equal norms: the same weights,
+/// as far as tests need to tell runs apart).
+fn norms(run: &Path) -> Vec<(&'static str, f32)> {
+    subgoal::agents::registry::load_checkpoint(
+        &run.join("checkpoint"),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap()
+    .param_norms()
+}
+
+/// `subgoal eval --run RUN --episodes N`, which must succeed; its stdout.
+fn eval_cli(run: &Path, episodes: usize) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(["eval", "--episodes", &episodes.to_string(), "--run"])
+        .arg(run)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 fn lines(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
@@ -204,14 +231,6 @@ fn resume_with_sampler_matches_an_uninterrupted_run(agent: &str, sampler: &str, 
         comparable(&b),
         "{agent}: resumed run differs"
     );
-    let norms = |run: &Path| {
-        subgoal::agents::registry::load_checkpoint(
-            &run.join("checkpoint"),
-            &burn::tensor::Device::flex(),
-        )
-        .unwrap()
-        .param_norms()
-    };
     assert_eq!(norms(&whole), norms(&part));
 }
 
@@ -378,13 +397,6 @@ fn interrupt_train(
     extra: &[&str],
     watch: &Path,
 ) -> (std::process::ExitStatus, String) {
-    let trained_200 = || {
-        std::fs::read_to_string(watch.join("metrics.jsonl"))
-            .unwrap_or_default()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .any(|l| l["kind"] == "train" && l["step"].as_u64() >= Some(200))
-    };
     let _children = children::spawning();
     let mut args = vec![
         "train",
@@ -394,11 +406,10 @@ fn interrupt_train(
         out.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
-    let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
     children::interrupt_when(
         &args,
         &dir.join("stderr.txt"),
-        trained_200,
+        || children::trained_to(watch, 200),
         std::time::Duration::from_secs(300),
     )
 }
@@ -446,14 +457,6 @@ fn ctrl_c_checkpoints_its_step_and_the_resume_continues_exactly() {
         ..opts(&cfg, &whole)
     })
     .unwrap();
-    let norms = |run: &Path| {
-        subgoal::agents::registry::load_checkpoint(
-            &run.join("checkpoint"),
-            &burn::tensor::Device::flex(),
-        )
-        .unwrap()
-        .param_norms()
-    };
     assert_eq!(
         norms(&run),
         norms(&whole),
@@ -593,17 +596,7 @@ fn eval_of_a_seeds_run_reports_every_member_and_the_spread_over_seeds() {
     assert!(e.contains("2 member runs") && e.contains("seed-3"), "{e}");
     // The CLI evaluates the parent as a seeds run.
     let _children = children::spawning();
-    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
-        .args(["eval", "--episodes", "2", "--run"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&cli.stdout);
-    assert!(
-        cli.status.success(),
-        "{}",
-        String::from_utf8_lossy(&cli.stderr)
-    );
+    let stdout = eval_cli(&out, 2);
     assert!(
         stdout.contains("2 seeds") && stdout.contains("return_over_seeds"),
         "{stdout}"
@@ -716,16 +709,7 @@ fn eval_cli_prints_table_and_json() {
     let cfg = experiment(&dir, "bc", COLLECT, "", 10);
     let run = dir.join("run");
     train(&opts(&cfg, &run)).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
-        .args(["eval", "--run", run.to_str().unwrap(), "--episodes", "3"])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = eval_cli(&run, 3);
     assert!(
         stdout.contains("score") && stdout.contains("maze2d-umaze"),
         "{stdout}"

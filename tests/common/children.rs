@@ -27,7 +27,7 @@ pub fn writing_hdf5() -> RwLockReadGuard<'static, ()> {
 /// if the child ends before it is interrupted or does not stop within `limit`.
 #[allow(dead_code)] // not every test binary interrupts a child
 pub fn interrupt_when(
-    args: &[&std::ffi::OsStr],
+    args: &[&str],
     stderr_file: &std::path::Path,
     ready: impl Fn() -> bool,
     limit: std::time::Duration,
@@ -76,4 +76,15 @@ pub fn interrupt_when(
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Whether the run folder `run` has logged a `train` line of step `step` or later (a child
+/// that has been training for a while).
+#[allow(dead_code)]
+pub fn trained_to(run: &std::path::Path, step: u64) -> bool {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .any(|l| l["kind"] == "train" && l["step"].as_u64() >= Some(step))
 }
