@@ -564,6 +564,34 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
         steps.windows(2).all(|w| w[0] <= w[1]),
         "one history: {steps:?}"
     );
+
+    // Refused, naming what to fix: an edited [online.hiro] (a resume would silently keep
+    // the checkpoint's settings), and damaged segments (a length-0 one would panic the
+    // off-policy correction).
+    let edited = dir.join("edited");
+    copy_dir(&run, &edited);
+    let config = edited.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    assert!(text.contains("high_buffer = 1000"), "{text}");
+    std::fs::write(
+        &config,
+        text.replace("high_buffer = 1000", "high_buffer = 400"),
+    )
+    .unwrap();
+    let e = try_resume(&edited, Some(1200)).unwrap_err().to_string();
+    assert!(e.contains("online.hiro") && e.contains("hiro.json"), "{e}");
+    let damaged = dir.join("damaged");
+    copy_dir(&run, &damaged);
+    let segments = damaged.join("checkpoint/high_segments.bin");
+    let mut bytes = std::fs::read(&segments).unwrap();
+    let n = bytes.len();
+    bytes[n - 4..].copy_from_slice(&0.0f32.to_le_bytes()); // the last segment's length
+    std::fs::write(&segments, bytes).unwrap();
+    let e = try_resume(&damaged, Some(1200)).unwrap_err().to_string();
+    assert!(
+        e.contains("high_segments.bin") && e.contains("lengths"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -685,6 +713,27 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
     // At its steps already: nothing to train, nothing rewritten.
     let done = resume(&run, None);
     assert_eq!((done.start_step, done.step), (600, 600));
+    // The recording lives in the checkpoint (written with it, atomically) and the run
+    // folder's replay.hdf5 is the same file, linked: a stop between the checkpoint's rename
+    // and that link leaves a stale run-folder copy, and the resume still goes on from the
+    // checkpoint's.
+    use std::os::unix::fs::MetadataExt;
+    let ino = |p: PathBuf| std::fs::metadata(p).unwrap().ino();
+    assert_eq!(
+        ino(run.join("replay.hdf5")),
+        ino(run.join("checkpoint/replay.hdf5"))
+    );
+    let stale = dir.join("stale");
+    copy_dir(&kept, &stale);
+    std::fs::copy(dir.join("whole/replay.hdf5"), stale.join("replay.hdf5")).unwrap();
+    resume(&stale, None);
+    let ds = subgoal::data::d4rl::load(&stale.join("replay.hdf5")).unwrap();
+    assert_eq!(ds.len(), 600);
+    assert_eq!(
+        ds.observations().as_slice()[..first.len() * 4],
+        *first.observations().as_slice(),
+        "the stopped run's rows, from its checkpoint"
+    );
 
     // Refusals name the file and the fix, and leave the run as it was.
     let refused = |name: &str, damage: &dyn Fn(&Path), want: &[&str]| {
@@ -716,9 +765,12 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
     refused(
         "short-recording",
         &|r| {
-            std::fs::copy(dir.join("whole/replay.hdf5"), r.join("replay.hdf5"))
-                .map(|_| ())
-                .unwrap()
+            std::fs::copy(
+                dir.join("whole/replay.hdf5"),
+                r.join("checkpoint/replay.hdf5"),
+            )
+            .map(|_| ())
+            .unwrap()
         },
         &[
             "replay.hdf5",
@@ -741,6 +793,28 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
         },
         &["replay.bin", "capacity", "config.toml"],
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_finished_run_of_several_env_copies_resumes_as_done() {
+    // Three copies step together, so a 301-step run ends at step 303: resuming it (as a
+    // requeued job always does) trains nothing rather than calling the run too long.
+    let dir = tmp("copies-done");
+    let (run, summary) = train_config(
+        &dir,
+        &tiny_td3(
+            "inverted-pendulum",
+            "envs = 3\nwarmup = 30",
+            "steps = 301\neval_every = 0\ncheckpoint_every = 1000",
+        ),
+    );
+    assert_eq!(summary.step, 303);
+    let again = resume(&run, None);
+    assert_eq!((again.start_step, again.step), (303, 303));
+    // A --steps well below the checkpoint is still an error.
+    let e = try_resume(&run, Some(100)).unwrap_err().to_string();
+    assert!(e.contains("step 303"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -942,6 +1016,18 @@ fn online_td3_records_its_experience_as_a_d4rl_dataset_and_stops_at_a_return() {
         ends += 1;
     }
     assert!(ends >= 2, "both copies' episodes are in the file");
+    // The run reached its stop_at_return: a resume has nothing to train and keeps that
+    // checkpoint (the policy at that level).
+    let state =
+        |run: &Path| subgoal::train::checkpoint::load_state(&run.join("checkpoint")).unwrap();
+    assert!(state(&run).reached_return.is_some());
+    let before = std::fs::read(run.join("checkpoint/train_state.json")).unwrap();
+    let again = resume(&run, None);
+    assert_eq!((again.start_step, again.step), (300, 300));
+    assert_eq!(
+        std::fs::read(run.join("checkpoint/train_state.json")).unwrap(),
+        before
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -945,14 +945,17 @@ impl Hiro {
         let obs = take_column(&path, &mut columns, "obs", n * c * o)?;
         let actions = take_column(&path, &mut columns, "actions", n * c * a)?;
         let lengths = take_column(&path, &mut columns, "lengths", n)?;
+        // A stored segment has at least one step (the correction reads its first state).
         if let Some(k) = lengths
             .iter()
-            .find(|&&k| !(k >= 0.0 && k <= c as f32 && k.fract() == 0.0))
+            .find(|&&k| !(k >= 1.0 && k <= c as f32 && k.fract() == 0.0))
         {
             return Err(Error::Checkpoint {
                 path,
                 key: "lengths".into(),
-                message: format!("a segment length of {k} (they are whole numbers up to c = {c})"),
+                message: format!(
+                    "a segment length of {k} (they are whole numbers from 1 to c = {c})"
+                ),
             });
         }
         self.seg_obs[..n * c * o].copy_from_slice(&obs);

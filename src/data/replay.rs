@@ -283,21 +283,28 @@ pub(crate) fn read_columns(path: &Path) -> Result<(serde_json::Value, Vec<(Strin
     }
     let header_len = bytes
         .get(8..16)
-        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
         .ok_or_else(|| bad("the file is truncated in its header".into()))?;
-    let header: serde_json::Value = bytes
-        .get(16..16 + header_len)
-        .and_then(|b| serde_json::from_slice(b).ok())
-        .ok_or_else(|| bad("the header is truncated or not JSON".into()))?;
+    // Lengths come from the file: checked arithmetic, so a damaged one is an error.
+    let header_end = usize::try_from(header_len)
+        .ok()
+        .and_then(|n| n.checked_add(16))
+        .filter(|&end| end <= bytes.len())
+        .ok_or_else(|| bad("the header is truncated".into()))?;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[16..header_end])
+        .map_err(|e| bad(format!("the header is not JSON: {e}")))?;
     let names: Vec<(String, usize)> = serde_json::from_value(header["columns"].clone())
         .map_err(|e| bad(format!("header `columns`: {e}")))?;
-    let mut at = 16 + header_len;
+    let mut at = header_end;
     let mut columns = Vec::with_capacity(names.len());
     for (name, len) in names {
-        let raw = bytes
-            .get(at..at + len * 4)
+        let end = len
+            .checked_mul(4)
+            .and_then(|n| n.checked_add(at))
+            .filter(|&end| end <= bytes.len())
             .ok_or_else(|| bad(format!("the file is truncated in column `{name}`")))?;
-        at += len * 4;
+        let raw = &bytes[at..end];
+        at = end;
         let floats = raw
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
@@ -403,16 +410,28 @@ impl ReplayBuffer {
             act_dim: a,
             goal_dim: g,
         } = self.dims;
-        let want = (self.capacity, o, a, g);
-        let got = (saved.capacity, saved.obs_dim, saved.act_dim, saved.goal_dim);
+        let want = (o, a, g);
+        let got = (saved.obs_dim, saved.act_dim, saved.goal_dim);
         if got != want {
             return Err(bad(
-                "capacity",
-                format!(
-                    "saved (capacity, obs, act, goal dims) {got:?}, this buffer is {want:?}: \
-                     the run's config.toml no longer matches its checkpoint"
-                ),
+                "dims",
+                format!("saved rows of (obs, act, goal) dims {got:?}, this buffer's are {want:?}"),
             ));
+        }
+        if saved.capacity != self.capacity {
+            return Err(Error::Resume {
+                path: path.to_path_buf(),
+                key: "capacity".into(),
+                message: format!(
+                    "the saved buffer holds up to {} rows, the run's config.toml now asks for {}",
+                    saved.capacity, self.capacity
+                ),
+                fix: format!(
+                    "set the buffer size in the run's config.toml back to {} (`buffer_size`, \
+                     or HIRO's `low_buffer` / `high_buffer`)",
+                    saved.capacity
+                ),
+            });
         }
         let n = saved.len;
         if n > self.capacity

@@ -29,6 +29,10 @@ pub struct TrainState {
     pub best_step: Option<u64>,
     /// Whether Adam's moments were saved with the agent (false: a resumed run restarts them).
     pub optimizer_state: bool,
+    /// An online run that ended because an evaluation reached `stop_at_return`: that
+    /// evaluation's mean return (a resume then has nothing to train).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reached_return: Option<f64>,
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {

@@ -13,12 +13,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 static REQUESTED: AtomicBool = AtomicBool::new(false);
 
+/// Said on the first signal: a phase that does not poll (loading data, an evaluation in
+/// progress) may take a while to reach the next step.
+const NOTICE: &[u8] =
+    b"\n[subgoal] stopping after the step in progress, with a checkpoint (again: quit at once)\n";
+
 extern "C" fn on_signal(_signal: libc::c_int) {
-    // Only async-signal-safe work here: an atomic swap, and _exit on the second signal.
+    // Only async-signal-safe work here: an atomic swap, write(2), and _exit on the second
+    // signal.
     if REQUESTED.swap(true, Ordering::SeqCst) {
         // SAFETY: _exit is async-signal-safe and takes no pointers.
         unsafe { libc::_exit(130) };
     }
+    // SAFETY: write(2) is async-signal-safe; the buffer is a static of the given length.
+    unsafe { libc::write(libc::STDERR_FILENO, NOTICE.as_ptr().cast(), NOTICE.len()) };
 }
 
 /// Routes SIGINT and SIGTERM to the stop request (idempotent).

@@ -196,7 +196,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         // Every member is at the same step (checked above), so member 0 decides.
         let dirs: Vec<&PathBuf> = ckpts.iter().flatten().collect();
         let flag = opts.steps.is_some();
-        if resume_is_done(&runs[0], dirs[0], &states[0], base.train.steps, flag)? {
+        if resume_is_done(&runs[0], dirs[0], &states[0], base.train.steps, flag, 0)? {
             return Ok(runs
                 .iter()
                 .zip(dirs)

@@ -33,8 +33,10 @@
 //! series and `plots/reward_per_episode.png` (return against episode number, seed 001's plot).
 //! Every checkpoint also holds the replay buffer(s) (HIRO's with its c-step segments), so
 //! `train --resume` continues an online run from its last checkpoint with the agent, its
-//! optimizer moments and the experience it had, and a recording (`record_dataset`) goes on
-//! in the same `replay.hdf5`. What a resume does not restore: the env copies start fresh
+//! optimizer moments and the experience it had. A recording (`record_dataset`) is saved
+//! into each checkpoint too (`checkpoint/replay.hdf5`, atomically with it; `RUN/replay.hdf5`
+//! is a hard link to the last one), so it goes on from exactly the checkpoint's step. A run
+//! that ended at its `stop_at_return` resumes as done. What a resume does not restore: the env copies start fresh
 //! episodes (the episodes open at the checkpoint end there, as the recording's snapshot
 //! already closed them), and the random streams (replay sampling, warm-up actions, HIRO's
 //! goal draws, the env resets) are reseeded from the run seed and the checkpoint's step.
@@ -577,12 +579,28 @@ fn resume_learner(
         match online.algorithm {
             OnlineAlgorithm::Td3 => {
                 let agent = Td3::from_checkpoint(dir, device)?;
+                // A run that started from another's agent (`init_from`) has that agent's
+                // hyperparameters, not its own section's.
+                let want = Td3Config {
+                    seed: state.seed,
+                    ..online.td3.clone()
+                };
+                if online.init_from.is_none() && agent.config() != &want {
+                    return Err(edited_section(run, dir, "td3", "agent.json"));
+                }
                 let saved = (agent.dims().obs_dim, agent.dims().act_dim);
                 let learner = Td3Learner::with_agent(agent, online.buffer_size, state.seed)?;
                 (Box::new(learner), saved, vec![dir.to_path_buf()])
             }
             OnlineAlgorithm::Hiro => {
                 let agent = Hiro::from_checkpoint(dir, device)?;
+                let want = HiroConfig {
+                    seed: state.seed,
+                    ..online.hiro.clone()
+                };
+                if agent.config() != &want {
+                    return Err(edited_section(run, dir, "hiro", "hiro.json"));
+                }
                 let saved = (agent.obs_dim(), agent.act_dim());
                 let dirs = vec![dir.join("low"), dir.join("high")];
                 (Box::new(HiroLearner::new(agent)), saved, dirs)
@@ -615,10 +633,13 @@ fn resume_learner(
                       file was removed), and a resume without its experience would not \
                       continue the run"
                 .into(),
-            fix: format!(
-                "start a new run (its `[online] init_from = {:?}` continues this agent)",
-                run.display().to_string()
-            ),
+            fix: match online.algorithm {
+                OnlineAlgorithm::Td3 => format!(
+                    "start a new run (its `[online] init_from = {:?}` continues this agent)",
+                    run.display().to_string()
+                ),
+                OnlineAlgorithm::Hiro => "start a new run".into(),
+            },
         });
     }
     if state.optimizer_state && chosen.backend == "cpu" {
@@ -630,18 +651,40 @@ fn resume_learner(
     Ok(learner)
 }
 
-/// A resumed run's recording: `replay.hdf5` as the checkpoint left it, which must hold the
-/// checkpoint's `step` transitions (it is written just after the checkpoint; a run stopped
-/// between the two writes has an older one).
+/// A resume whose `[online.<section>]` in the run's config.toml differs from what the
+/// checkpoint trained with (which a resume would otherwise use silently).
+fn edited_section(run: &Path, dir: &Path, section: &str, file: &str) -> Error {
+    Error::Resume {
+        path: run.join("config.toml"),
+        key: format!("online.{section}"),
+        message: format!(
+            "[online.{section}] differs from the settings the checkpoint trained with ({})",
+            dir.join(file).display()
+        ),
+        fix: format!(
+            "restore [online.{section}] in {} (a resume keeps the agent's settings; start a \
+             new run to change them)",
+            run.join("config.toml").display()
+        ),
+    }
+}
+
+/// A resumed run's recording: the checkpoint's `replay.hdf5` (saved with it), or for a
+/// checkpoint written before recordings went into checkpoints, the run folder's, which must
+/// then hold the checkpoint's `step` transitions.
 fn resume_recording(
     run: &Path,
-    path: &Path,
+    dir: &Path,
     step: u64,
     copies: usize,
 ) -> Result<TrajectoryRecorder> {
+    let path = &[dir.join(RECORDING), run.join(RECORDING)]
+        .into_iter()
+        .find(|p| p.exists())
+        .unwrap_or_else(|| dir.join(RECORDING));
     let fix = format!(
-        "restore replay.hdf5 from a copy of the run, or set `record_dataset = false` under \
-         [online] in {} to resume without recording",
+        "set `record_dataset = false` under [online] in {} to resume without recording (the \
+         recording so far stays where it is)",
         run.join("config.toml").display()
     );
     if !path.exists() {
@@ -830,8 +873,33 @@ fn check_finite(values: &MetricValues, step: u64, ckpt: &Option<PathBuf>) -> Res
     Ok(())
 }
 
-/// Saves `learner` as `RUN/checkpoint/` with `train_state.json`, atomically.
-fn save_checkpoint(run: &Path, learner: &dyn OnlineLearner, state: &TrainState) -> Result<PathBuf> {
+/// A recording's file, in each checkpoint and (the last checkpoint's) in the run folder.
+const RECORDING: &str = "replay.hdf5";
+
+/// Makes `to` the file `from` is: a hard link (no second copy on disk), or a copy on a
+/// filesystem without links; atomically either way.
+fn publish(from: &Path, to: &Path) -> Result<()> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Io { path, source }
+    };
+    let tmp = to.with_extension("hdf5.tmp");
+    let _ = std::fs::remove_file(&tmp);
+    if std::fs::hard_link(from, &tmp).is_err() {
+        std::fs::copy(from, &tmp).map_err(io(&tmp))?;
+    }
+    std::fs::rename(&tmp, to).map_err(io(to))
+}
+
+/// Saves `learner` as `RUN/checkpoint/` with `train_state.json`, atomically, with the
+/// recording so far (`recorded`: the dataset and its origin) inside it, then publishes that
+/// recording as `RUN/replay.hdf5`.
+fn save_checkpoint(
+    run: &Path,
+    learner: &dyn OnlineLearner,
+    state: &TrainState,
+    recorded: Option<(&crate::data::Dataset, &str)>,
+) -> Result<PathBuf> {
     if let Some((name, v)) = learner
         .param_norms()
         .into_iter()
@@ -844,7 +912,21 @@ fn save_checkpoint(run: &Path, learner: &dyn OnlineLearner, state: &TrainState) 
             checkpoint: None,
         });
     }
-    super::checkpoint::save_with(run, |dir| learner.save(dir), state)
+    let dir = super::checkpoint::save_with(
+        run,
+        |dir| {
+            learner.save(dir)?;
+            match recorded {
+                Some((ds, origin)) => crate::data::d4rl::save(&dir.join(RECORDING), ds, origin),
+                None => Ok(()),
+            }
+        },
+        state,
+    )?;
+    if recorded.is_some() {
+        publish(&dir.join(RECORDING), &run.join(RECORDING))?;
+    }
+    Ok(dir)
 }
 
 /// `subgoal train` for a config with `[online]`; see the module docs. `resume`: the run's
@@ -865,6 +947,22 @@ pub fn train_online(
     }
     let t = cfg.train.clone();
     let start = resume.as_ref().map_or(0, |(_, s)| s.step);
+    // A run that ended at its `stop_at_return` has nothing to train: its checkpoint is the
+    // policy at that level, which training on would replace.
+    if let Some((dir, state)) = &resume
+        && let (Some(got), Some(target)) = (state.reached_return, online.stop_at_return)
+        && got >= target
+    {
+        if !opts.quiet {
+            eprintln!(
+                "[train] {} reached stop_at_return = {target} at step {start} (mean return \
+                 {got:.1}); nothing to train (remove stop_at_return from its config.toml to \
+                 train on)",
+                run.display()
+            );
+        }
+        return Ok(super::runner::already_done(&run, dir, state, true));
+    }
     // The device first: a run that cannot start leaves no folder behind. Nothing in the run
     // is (re)written until the env copies, the learner and a resume's recording are in hand.
     let chosen = resolve_device(t.device)?;
@@ -882,11 +980,10 @@ pub fn train_online(
         None => build_learner(&online, dims.0, dims.1, t.seed, &chosen.device)?,
         Some((dir, state)) => resume_learner(&run, &online, dir, state, dims, &chosen)?,
     };
-    let replay_path = run.join("replay.hdf5");
     let mut recorder = match (online.record_dataset, &resume) {
         (false, _) => None,
         (true, None) => Some(TrajectoryRecorder::new(venv.len(), dims.0, dims.1)),
-        (true, Some(_)) => Some(resume_recording(&run, &replay_path, start, venv.len())?),
+        (true, Some((dir, _))) => Some(resume_recording(&run, dir, start, venv.len())?),
     };
     std::fs::create_dir_all(&run).map_err(|source| Error::Io {
         path: run.clone(),
@@ -1036,13 +1133,16 @@ pub fn train_online(
                     best_score: best.map(|b| b.0),
                     best_step: best.map(|b| b.1),
                     optimizer_state: chosen.backend == "cpu",
+                    reached_return: last_eval
+                        .as_ref()
+                        .map(|r| r.return_mean)
+                        .filter(|_| reached),
                 };
-                last_ckpt = Some(save_checkpoint(&run, &*learner, &state)?);
-                // The recording so far goes beside each checkpoint (atomically), so a run
-                // that is stopped keeps its data up to there.
-                if let Some(r) = recording {
-                    crate::data::d4rl::save(&replay_path, &r.snapshot(&origin)?, &origin)?;
-                }
+                // The recording so far goes into each checkpoint (atomically with it), so a
+                // run that is stopped keeps its data up to there and resumes with it.
+                let snapshot = recording.map(|r| r.snapshot(&origin)).transpose()?;
+                let recorded = snapshot.as_ref().map(|ds| (ds, origin.as_str()));
+                last_ckpt = Some(save_checkpoint(&run, &*learner, &state, recorded)?);
                 while next_ckpt <= step {
                     next_ckpt += every(t.checkpoint_every);
                 }
@@ -1063,22 +1163,25 @@ pub fn train_online(
             on_episode,
         )?
     };
-    if let Some(r) = recorder {
-        let rows = r.len();
-        crate::data::d4rl::save(&replay_path, &r.finish(&origin)?, &origin)?;
-        if !opts.quiet {
-            eprintln!(
-                "[train] wrote {rows} transitions to {}",
-                replay_path.display()
-            );
-        }
+    // The last tick checkpointed the whole recording (its snapshot closes the open episodes
+    // as `finish` does) and published it as RUN/replay.hdf5.
+    if let Some(r) = recorder
+        && !opts.quiet
+    {
+        eprintln!(
+            "[train] wrote {} transitions to {}",
+            r.len(),
+            run.join(RECORDING).display()
+        );
     }
     timing.eval = eval_time;
     bar.finish_and_clear();
     // Where the time went (rollout vs updates vs evaluation), beside the metrics.
     let text = serde_json::to_string_pretty(&serde_json::json!({
+        // This invocation's: a resumed run's times cover its env steps since `start_step`.
         "start_step": start,
-        "env_steps": timing.env_steps,
+        "end_step": timing.env_steps,
+        "env_steps": timing.env_steps - start,
         "updates": timing.updates,
         "rollout_s": timing.rollout.as_secs_f64(),
         "update_s": timing.update.as_secs_f64(),

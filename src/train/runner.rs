@@ -390,16 +390,22 @@ pub fn headline(r: &EvalReport) -> f64 {
 
 /// On a resume: `Ok(true)` when the run already has its `steps` (nothing to train), an error
 /// when the checkpoint is past them (`flag`: they come from `--steps`, not `config.toml`).
+/// `slack`: how far past `steps` a finished run may be (an online run's last iteration steps
+/// every env copy, so it ends up to `envs − 1` steps past them).
 pub(super) fn resume_is_done(
     run: &Path,
     dir: &Path,
     state: &TrainState,
     steps: u64,
     flag: bool,
+    slack: u64,
 ) -> Result<bool> {
     let done = state.step;
     if steps >= done {
         return Ok(steps == done);
+    }
+    if done - steps <= slack {
+        return Ok(true);
     }
     let asked = if flag {
         format!("--steps {steps}")
@@ -515,8 +521,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             "restore the run's config.toml",
         ));
     }
+    let slack = cfg.online.as_ref().map_or(0, |o| o.envs.max(1) as u64 - 1);
     if let (Some(s), Some(dir)) = (&state, &ckpt)
-        && resume_is_done(&run, dir, s, cfg.train.steps, opts.steps.is_some())?
+        && resume_is_done(&run, dir, s, cfg.train.steps, opts.steps.is_some(), slack)?
     {
         return Ok(already_done(&run, dir, s, opts.quiet));
     }
@@ -781,6 +788,7 @@ impl RunLog {
             best_score: self.best,
             best_step: self.best_step,
             optimizer_state: self.optimizer_state,
+            reached_return: None,
         };
         self.last_ckpt = Some(checkpoint::save(&self.run, agent, &state)?);
         Ok(())
@@ -894,8 +902,6 @@ pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// `subgoal eval`: loads `RUN/checkpoint` and `RUN/config.toml`, evaluates over `episodes`
-/// (default: the config's `eval_episodes`).
 /// The member runs of a `--seeds` run folder (`seed-<s>/` with a checkpoint), by seed.
 pub fn member_runs(run: &Path) -> Vec<(u64, PathBuf)> {
     let mut members: Vec<(u64, PathBuf)> = std::fs::read_dir(run)
@@ -939,6 +945,8 @@ pub fn eval_seeds(
     Ok(crate::eval::SeedsReport::new(reports))
 }
 
+/// `subgoal eval`: loads `RUN/checkpoint` and `RUN/config.toml`, evaluates over `episodes`
+/// (default: the config's `eval_episodes`).
 pub fn eval_run(
     run: &Path,
     episodes: Option<usize>,
