@@ -110,14 +110,23 @@ pub fn paired(
         baseline();
         candidate();
     }
-    // Calls per round: about a tenth of the budget per side, at least 3.
-    let probe = Instant::now();
-    candidate();
-    let calls = ((budget_s / 20.0 / probe.elapsed().as_secs_f64().max(1e-6)) as usize).clamp(3, 50);
+    // Calls per round, per side: about a twentieth of the budget each, at least 3. Sized per
+    // side, since the two can differ 30× (E = 32 members against one): with the slow side's
+    // count a fast baseline got 3 calls a round, the first of them on caches the candidate
+    // had just flushed, and its per-round medians (so the median ratio) swung by half.
+    let calls_for = |f: &mut dyn FnMut()| {
+        let probe = Instant::now();
+        f();
+        ((budget_s / 20.0 / probe.elapsed().as_secs_f64().max(1e-6)) as usize).clamp(3, 50)
+    };
+    let (calls_baseline, calls_candidate) = (calls_for(baseline), calls_for(candidate));
     let start = Instant::now();
     let (mut s, mut b, mut r) = (Vec::new(), Vec::new(), Vec::new());
     while r.len() < ROUNDS || (start.elapsed().as_secs_f64() < budget_s && r.len() < 4 * ROUNDS) {
-        let (ts, tb) = (median_secs(calls, baseline), median_secs(calls, candidate));
+        let (ts, tb) = (
+            median_secs(calls_baseline, baseline),
+            median_secs(calls_candidate, candidate),
+        );
         s.push(ts);
         b.push(tb);
         r.push(ts / tb);
