@@ -570,14 +570,7 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
     // off-policy correction).
     let edited = dir.join("edited");
     copy_dir(&run, &edited);
-    let config = edited.join("config.toml");
-    let text = std::fs::read_to_string(&config).unwrap();
-    assert!(text.contains("high_buffer = 1000"), "{text}");
-    std::fs::write(
-        &config,
-        text.replace("high_buffer = 1000", "high_buffer = 400"),
-    )
-    .unwrap();
+    edit_config(&edited, "high_buffer = 1000", "high_buffer = 400");
     let e = try_resume(&edited, Some(1200)).unwrap_err().to_string();
     assert!(e.contains("online.hiro") && e.contains("hiro.json"), "{e}");
     let damaged = dir.join("damaged");
@@ -781,16 +774,7 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
     );
     refused(
         "other-buffer-size",
-        &|r| {
-            let p = r.join("config.toml");
-            let text = std::fs::read_to_string(&p).unwrap();
-            assert!(text.contains("buffer_size = 1000000"), "{text}");
-            std::fs::write(
-                &p,
-                text.replace("buffer_size = 1000000", "buffer_size = 5000"),
-            )
-            .unwrap();
-        },
+        &|r| edit_config(r, "buffer_size = 1000000", "buffer_size = 5000"),
         &["replay.bin", "capacity", "config.toml"],
     );
     let _ = std::fs::remove_dir_all(&dir);
@@ -881,6 +865,14 @@ fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
     let recorded = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
     assert_eq!(recorded.len() as u64, stopped + 100);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Replaces `from` (which must be there) by `to` in `run`'s config.toml.
+fn edit_config(run: &Path, from: &str, to: &str) {
+    let path = run.join("config.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains(from), "{from:?} in {text}");
+    std::fs::write(&path, text.replace(from, to)).unwrap();
 }
 
 fn copy_dir(from: &Path, to: &Path) {
