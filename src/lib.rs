@@ -3,7 +3,7 @@
 //! Layout: `env` (MuJoCo environments, mazes, vectorised runner), `data` (datasets,
 //! samplers, collectors), `nn` (burn modules), `agents` (one file per algorithm), `train`
 //! (configs, training loop, checkpoints), `planner` (CEM over CVAE latents, backends),
-//! `higoc` (CVAE, replanning control, the demo), `report` (tables and pictures), `tour` (the
+//! `higoc` (CVAE, replanning control, the demo), `report` (tables and pictures), `rng` (random streams checkpoints save), `tour` (the
 //! environment tour behind `subgoal tour`).
 
 pub mod agents;
@@ -16,6 +16,7 @@ pub mod higoc;
 pub mod nn;
 pub mod planner;
 pub mod report;
+pub mod rng;
 pub mod sweep;
 pub mod tour;
 pub mod train;
