@@ -360,3 +360,105 @@ fn missing_model_files_say_how_to_get_them() {
     );
     assert!(err.contains("tools/setup"), "{err}");
 }
+
+/// Steps `env` with `actions`, returning every observation's bits, reward and ending.
+fn trace(env: &mut dyn Env, actions: &[Vec<f32>]) -> Vec<(Vec<u32>, u32, bool, bool)> {
+    actions
+        .iter()
+        .map(|a| {
+            let s = env.step(a).unwrap();
+            let bits = s.obs.iter().map(|x| x.to_bits()).collect();
+            (bits, s.reward.to_bits(), s.terminated, s.truncated)
+        })
+        .collect()
+}
+
+#[test]
+fn a_saved_env_state_continues_bit_for_bit_in_another_copy() {
+    // Mid-episode, with the solver warm-started and the bodies moving: a fresh copy given the
+    // saved state takes the very steps the original takes (observations, rewards, endings,
+    // the step counter's time limit). Ant's and reacher's rewards read body positions from
+    // before the step, which a state of qpos and qvel alone would get wrong.
+    let mut rng = SmallRng::seed_from_u64(8);
+    for &name in ENV_NAMES {
+        let mut env = make(name).unwrap();
+        env.reset(21);
+        let max = env.spec().max_episode_steps;
+        let before = 25.min(max - 10);
+        for _ in 0..before {
+            let a = random_action(env.as_ref(), &mut rng);
+            if env.step(&a).unwrap().terminated {
+                env.reset(22);
+            }
+        }
+        let saved = env.save_state();
+        assert_eq!(saved.elapsed, env.elapsed_steps(), "{name}");
+        let mut copy = make(name).unwrap();
+        copy.reset(99);
+        copy.restore_state(&saved).unwrap();
+        assert_eq!(copy.save_state(), saved, "{name}: restored as saved");
+        // Up to the time limit where it is near (reacher, inverted pendulum); a copy that
+        // terminates early ends the comparison at the same step in both.
+        let actions: Vec<Vec<f32>> = (0..(max - env.elapsed_steps()).min(60))
+            .map(|_| random_action(env.as_ref(), &mut rng))
+            .collect();
+        let (ours, theirs) = (
+            trace(env.as_mut(), &actions),
+            trace(copy.as_mut(), &actions),
+        );
+        let end = ours
+            .iter()
+            .position(|s| s.2)
+            .map_or(actions.len(), |i| i + 1);
+        assert_eq!(ours[..end], theirs[..end], "{name}");
+        assert_eq!(env.desired_goal(), copy.desired_goal(), "{name}");
+    }
+    // Another env's state is refused, naming what does not fit.
+    let hopper = make("hopper").unwrap().save_state();
+    let e = make("walker2d")
+        .unwrap()
+        .restore_state(&hopper)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("physics state") && e.contains("walker2d"), "{e}");
+}
+
+#[test]
+fn a_saved_runner_continues_its_episodes_and_resets() {
+    // Three pendulum copies through several auto-resets: a runner restored from the saved
+    // state (same seed) steps exactly as the original, resets included (each copy's episode
+    // index is part of the state).
+    let mut rng = SmallRng::seed_from_u64(4);
+    let mut venv = VecEnv::new("inverted-pendulum", 3, 2, 5).unwrap();
+    let act = |rng: &mut SmallRng| {
+        (0..3)
+            .map(|_| rng.random_range(-3.0..=3.0))
+            .collect::<Vec<f32>>()
+    };
+    for _ in 0..37 {
+        venv.step(&act(&mut rng)).unwrap();
+    }
+    let saved = venv.save_state();
+    assert!(
+        saved.episodes.iter().any(|&k| k > 0),
+        "{:?}",
+        saved.episodes
+    );
+    let mut back = VecEnv::new("inverted-pendulum", 3, 1, 5).unwrap();
+    back.restore_state(&saved).unwrap();
+    assert_eq!(back.obs, venv.obs);
+    let mut resets = 0;
+    for _ in 0..80 {
+        let a = act(&mut rng);
+        venv.step(&a).unwrap();
+        back.step(&a).unwrap();
+        assert_eq!(back.obs, venv.obs);
+        assert_eq!(back.outcomes, venv.outcomes);
+        resets += (0..3).filter(|&i| venv.done(i)).count();
+    }
+    assert!(resets >= 3, "the comparison crosses resets: {resets}");
+    // Another number of copies is refused.
+    let mut two = VecEnv::new("inverted-pendulum", 2, 1, 5).unwrap();
+    let e = two.restore_state(&saved).unwrap_err().to_string();
+    assert!(e.contains("3 env copies") && e.contains("2 copies"), "{e}");
+}

@@ -30,6 +30,26 @@ macro_rules! sim_state_methods {
             self.elapsed = 0;
             Ok(())
         }
+
+        fn save_state(&self) -> $crate::env::EnvState {
+            $crate::env::EnvState {
+                physics: self.sim.physics_state(),
+                elapsed: self.elapsed,
+                goal: self.desired_goal().map(<[f32]>::to_vec),
+            }
+        }
+
+        fn restore_state(&mut self, state: &$crate::env::EnvState) -> $crate::error::Result<()> {
+            self.sim.set_physics_state(&state.physics)?;
+            self.elapsed = state.elapsed;
+            // Only a goal that differs is set: hiro-antmaze's is fixed and refuses a set.
+            match &state.goal {
+                Some(goal) if self.desired_goal() != Some(goal.as_slice()) => {
+                    self.set_desired_goal(goal)
+                }
+                _ => Ok(()),
+            }
+        }
     };
 }
 
@@ -44,6 +64,18 @@ pub mod vector;
 
 use crate::error::{Error, Result};
 use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+
+/// Where an env stands mid-episode, for a checkpoint: its physics
+/// ([`sim::Sim::physics_state`]), its step counter and its goal. Restored into an env of the
+/// same kind, its next step is the one it would have taken.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvState {
+    pub physics: Vec<f64>,
+    pub elapsed: usize,
+    pub goal: Option<Vec<f32>>,
+}
 
 /// Static facts about an environment.
 #[derive(Debug, Clone)]
@@ -156,6 +188,13 @@ pub trait Env: Send {
     /// the step counter zeroed. Replaying a recorded episode must start this way to reproduce
     /// it bit for bit.
     fn reset_to_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()>;
+
+    /// Where the env stands now, mid-episode included.
+    fn save_state(&self) -> EnvState;
+
+    /// Puts the env back where [`Env::save_state`] found it (an env of the same kind): the
+    /// steps that follow are, bit for bit, the ones it would have taken from there.
+    fn restore_state(&mut self, state: &EnvState) -> Result<()>;
 
     fn reset(&mut self, seed: u64) -> Vec<f32> {
         let mut obs = vec![0.0; self.spec().obs_dim];

@@ -128,6 +128,48 @@ impl Sim {
         Ok(())
     }
 
+    /// MuJoCo's integration state (time, qpos, qvel, activations, solver warm start, ctrl,
+    /// applied forces, …: `mjSTATE_INTEGRATION`) followed by every body's `xpos`. The
+    /// positions are in because the envs read them before a step (forward progress, reacher's
+    /// distance) and after a step they hold the last sub-step's kinematics, which a forward
+    /// pass at the restored state would not reproduce.
+    pub fn physics_state(&self) -> Vec<f64> {
+        let spec = MjtState::mjSTATE_INTEGRATION as u32;
+        let mut state = vec![0.0; self.model.state_size(spec)];
+        self.data.read_state_into(spec, &mut state);
+        state.extend(self.data.xpos().iter().flatten());
+        state
+    }
+
+    /// Restores what [`Sim::physics_state`] returned (for the same model).
+    pub fn set_physics_state(&mut self, state: &[f64]) -> Result<()> {
+        let spec = MjtState::mjSTATE_INTEGRATION as u32;
+        let integration = self.model.state_size(spec);
+        let bodies = self.model.ffi().nbody as usize * 3;
+        if state.len() != integration + bodies {
+            return Err(Error::StateDim {
+                env: self.env,
+                what: "physics state",
+                expected: integration + bodies,
+                got: state.len(),
+            });
+        }
+        self.data
+            .set_state(&state[..integration], spec)
+            .map_err(|e| Error::Model {
+                env: self.env,
+                message: format!("cannot restore the physics state: {e:?}"),
+            })?;
+        // The derived quantities of the restored state, then the saved body positions over
+        // the forward pass's (see `physics_state`); the next `mj_step` recomputes them all.
+        self.data.forward();
+        // SAFETY: MuJoCo allocates `xpos` as nbody × 3 doubles for this data's model, and
+        // nothing else borrows the data here.
+        let xpos = unsafe { std::slice::from_raw_parts_mut(self.data.ffi_mut().xpos, bodies) };
+        xpos.copy_from_slice(&state[integration..]);
+        Ok(())
+    }
+
     /// Resets MuJoCo's data to the model defaults (time, warm starts, activations), then sets
     /// the given state.
     pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {

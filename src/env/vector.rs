@@ -3,11 +3,24 @@
 //! Determinism does not depend on the thread count: every copy owns its state, and the seed
 //! of copy i's k-th episode is `episode_seed(seed, i, k)`, so scheduling cannot change a
 //! single number. Finished copies auto-reset; their last observation is kept in
-//! `final_obs` so learners can bootstrap from it.
+//! `final_obs` so learners can bootstrap from it. [`VecEnv::save_state`] captures every copy
+//! mid-episode, so a checkpointed online run continues its episodes exactly.
 
-use super::{Env, StepOutcome, make};
+use super::{Env, EnvState, StepOutcome, make};
 use crate::error::{Error, Result};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Where every copy stands: what [`VecEnv::restore_state`] continues from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VecEnvState {
+    /// Each copy's episode index (its next reset's seed is `episode_seed(seed, i, k + 1)`).
+    pub episodes: Vec<u64>,
+    pub envs: Vec<EnvState>,
+    /// The current observations, `[n, obs_dim]`.
+    pub obs: Vec<f32>,
+}
 
 pub struct VecEnv {
     envs: Vec<Box<dyn Env>>,
@@ -167,6 +180,38 @@ impl VecEnv {
             None => Ok(()),
             Some((i, e)) => Err(Error::VecEnv(format!("env copy {i}: {e}"))),
         }
+    }
+
+    /// Every copy's state, episode index and observation.
+    pub fn save_state(&self) -> VecEnvState {
+        VecEnvState {
+            episodes: self.episodes.clone(),
+            envs: self.envs.iter().map(|e| e.save_state()).collect(),
+            obs: self.obs.clone(),
+        }
+    }
+
+    /// Puts every copy back where `state` (of a runner of as many copies of the same env,
+    /// built with the same seed) found it.
+    pub fn restore_state(&mut self, state: &VecEnvState) -> Result<()> {
+        let n = self.envs.len();
+        if state.envs.len() != n || state.episodes.len() != n || state.obs.len() != n * self.obs_dim
+        {
+            return Err(Error::VecEnv(format!(
+                "the saved state is of {} env copies ({} observation values), this runner has \
+                 {n} copies of {} values",
+                state.envs.len(),
+                state.obs.len(),
+                self.obs_dim
+            )));
+        }
+        for (i, (env, saved)) in self.envs.iter_mut().zip(&state.envs).enumerate() {
+            env.restore_state(saved)
+                .map_err(|e| Error::VecEnv(format!("env copy {i}: {e}")))?;
+        }
+        self.episodes.clone_from(&state.episodes);
+        self.obs.clone_from(&state.obs);
+        Ok(())
     }
 
     /// Whether copy `i`'s last step ended its episode.
