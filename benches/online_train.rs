@@ -21,7 +21,7 @@ use subgoal::agents::hiro::{Hiro, HiroConfig};
 use subgoal::agents::td3::Td3Config;
 use subgoal::env::vector::VecEnv;
 use subgoal::train::online::{
-    HiroLearner, OnlineLearner, OnlineSection, OnlineTiming, Td3Learner, run_steps,
+    Episodes, HiroLearner, OnlineLearner, OnlineSection, OnlineTiming, Td3Learner, Tick, run_steps,
 };
 
 const ENV: &str = "hiro-antmaze";
@@ -35,13 +35,15 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
     };
     let mut venv = VecEnv::new(ENV, 1, 1, 0).unwrap();
     let mut timing = OnlineTiming::default();
-    let tick = |_: &mut dyn OnlineLearner, _: u64, latest: &mut Vec<_>, _: Option<&_>| {
-        latest.clear();
+    let mut episodes = Episodes::new(venv.len());
+    let tick = |tick: Tick<'_>| {
+        tick.latest.clear();
         Ok(true)
     };
     run_steps(
         learner,
         &mut venv,
+        &mut episodes,
         &online,
         batch,
         0,
@@ -57,6 +59,7 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
     run_steps(
         learner,
         &mut venv,
+        &mut episodes,
         &online,
         batch,
         WARM,

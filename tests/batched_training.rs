@@ -244,8 +244,8 @@ fn stacked_members_follow_separate_agents_with_the_same_seeds() {
                         "{case} member {e} ‖{name}‖: separate {w}, batched {g}"
                     );
                 }
-                // Acting noise is the member's own stream: that of the separate agent's
-                // checkpoint loaded after 6 steps (noise depends on seed and step count only).
+                // Acting noise is the member's own stream: that of the separate agent (which
+                // has not acted either), as its checkpoint saved it.
                 let dir = scratch(&format!("noise-{kind}-{}-{e}", d.goal_dim));
                 agent.save(&dir).unwrap();
                 let loaded = registry::load_checkpoint(&dir, &Device::flex()).unwrap();

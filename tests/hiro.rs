@@ -18,8 +18,8 @@ use subgoal::env::vector::VecEnv;
 use subgoal::nn::mlp::MlpConfig;
 use subgoal::nn::normalizer::InputNormalizer;
 use subgoal::train::online::{
-    OnlineLearner, OnlineSection, OnlineTiming, RolloutPolicy, Td3Learner, evaluate_policy,
-    run_steps,
+    Episodes, OnlineLearner, OnlineSection, OnlineTiming, RolloutPolicy, Td3Learner,
+    evaluate_policy, run_steps,
 };
 use subgoal::train::{ExperimentConfig, TrainOptions};
 
@@ -298,7 +298,7 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
         next_goal: None,
     };
     // Saved and restored (the wrapped ring, slot for slot), then pushed on from the same
-    // slot; a restored buffer samples from the stream of the seed it is given.
+    // slot; a restored buffer samples on from the saved stream.
     let dir = tmp("replay-file");
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("replay.bin");
@@ -307,17 +307,12 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
     back.restore(&file, 5).unwrap();
     assert_eq!((back.len(), back.pushed()), (3, 5));
     let (mut b2, mut ng2) = (Batch::default(), Vec::new());
-    // (Sampling draws slot indices from the RNG and the row count alone.)
-    let mut reference = ReplayBuffer::new(3, dims, 5).unwrap();
-    for _ in 0..3 {
-        reference.push(next).unwrap();
-    }
     let mut fresh = ReplayBuffer::new(3, dims, 99).unwrap();
     fresh.restore(&file, 5).unwrap();
     assert_eq!(
         fresh.sample_into(50, &mut b2, &mut ng2).unwrap(),
-        reference.sample_slots(50).unwrap(),
-        "the seed given to restore drives sampling"
+        buf.sample_slots(50).unwrap(),
+        "the saved stream drives sampling, not the seed given to restore"
     );
     for slot in 0..3 {
         assert_eq!(back.obs(slot), buf.obs(slot));
@@ -381,14 +376,15 @@ fn td3_balances_inverted_pendulum() {
     run_steps(
         &mut learner,
         &mut venv,
+        &mut Episodes::new(1),
         &online,
         64,
         0,
         8000,
         &mut timing,
         None,
-        |_, _, latest, _| {
-            latest.clear();
+        |tick| {
+            tick.latest.clear();
             Ok(true)
         },
         |_, r, _, _| {
@@ -564,6 +560,13 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
         steps.windows(2).all(|w| w[0] <= w[1]),
         "one history: {steps:?}"
     );
+    // ... and it trained exactly as a run of 900 steps never stopped: both copies went on
+    // with their episodes, goals and open segments, every stream where it stood.
+    let (whole, _) = train_config(
+        &dir.join("whole"),
+        &TINY_HIRO.replace("steps = 600", "steps = 900"),
+    );
+    assert_same_run(&run, &whole, None);
 
     // Refused, naming what to fix: an edited [online.hiro] (a resume would silently keep
     // the checkpoint's settings), and damaged segments (a length-0 one would panic the
@@ -625,6 +628,93 @@ fn try_resume(run: &Path, steps: Option<u64>) -> subgoal::Result<subgoal::train:
     })
 }
 
+/// A file's bytes with burn's parameter ids (`param_id`, a random CBOR u64: marker 0x1b,
+/// then 8 bytes) zeroed: a module loaded from a checkpoint gets fresh ids, and they are all
+/// that differs between two `.bpk` files of the same weights.
+fn without_param_ids(mut bytes: Vec<u8>) -> Vec<u8> {
+    let key = b"param_id";
+    let mut i = 0;
+    while i + key.len() + 9 <= bytes.len() {
+        if &bytes[i..i + key.len()] == key {
+            let at = i + key.len() + 1;
+            bytes[at..at + 8].fill(0);
+            i = at + 8;
+        } else {
+            i += 1;
+        }
+    }
+    bytes
+}
+
+/// Asserts that `run` (stopped and resumed) trained exactly as `whole` (never stopped): the
+/// same episode and train lines (throughput aside), the same checkpoint files byte for byte
+/// (`train_state.json` aside: a stopped run also evaluates where it stopped, which can move
+/// its best score), and the same recording. `interrupted_at`: the step a Ctrl-C stopped
+/// `run` at, whose extra train line (logged off the cadence) is not compared.
+fn assert_same_run(run: &Path, whole: &Path, interrupted_at: Option<u64>) {
+    let history = |run: &Path| -> Vec<serde_json::Value> {
+        lines(run)
+            .into_iter()
+            .filter(|v| v["kind"] != "eval")
+            .map(|mut v| {
+                v.as_object_mut().unwrap().remove("env_steps_per_s");
+                v
+            })
+            .collect()
+    };
+    let (mut ours, theirs) = (history(run), history(whole));
+    if let Some(step) = interrupted_at {
+        let at = |v: &serde_json::Value| v["kind"] == "train" && v["step"] == step;
+        if !theirs.iter().any(at) {
+            ours.retain(|v| !at(v));
+        }
+    }
+    assert_eq!(ours.len(), theirs.len(), "as many lines");
+    for (a, b) in ours.iter().zip(&theirs) {
+        assert_eq!(a, b, "the resumed run's history is the unstopped one's");
+    }
+    let mut compared = 0;
+    let mut files = vec![whole.join("checkpoint")];
+    while let Some(dir) = files.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                files.push(path);
+                continue;
+            }
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            if name == "train_state.json" || name == "replay.hdf5" {
+                continue;
+            }
+            let mine = run.join(path.strip_prefix(whole).unwrap());
+            assert!(
+                without_param_ids(std::fs::read(&mine).unwrap())
+                    == without_param_ids(std::fs::read(&path).unwrap()),
+                "{} differs from the unstopped run's",
+                mine.display()
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared >= 5, "{compared} checkpoint files compared");
+    let recording = whole.join("replay.hdf5");
+    if recording.exists() {
+        let (a, b) = (
+            subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap(),
+            subgoal::data::d4rl::load(&recording).unwrap(),
+        );
+        assert_eq!(a.observations().as_slice(), b.observations().as_slice());
+        assert_eq!(a.actions().as_slice(), b.actions().as_slice());
+        assert_eq!(a.rewards(), b.rewards());
+        assert_eq!(a.terminals(), b.terminals());
+        assert_eq!(a.timeouts(), b.timeouts(), "the episodes in flight went on");
+        assert_eq!(
+            a.next_observations().unwrap().as_slice(),
+            b.next_observations().unwrap().as_slice()
+        );
+    }
+}
+
 #[test]
 fn online_td3_resumes_with_its_buffer_and_recording() {
     let _hdf5 = children::writing_hdf5();
@@ -658,6 +748,7 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
 
     let summary = resume(&run, None);
     assert_eq!((summary.start_step, summary.step), (400, 600));
+    assert_same_run(&run, &whole, None);
     let l = lines(&run);
     let steps: Vec<u64> = l.iter().map(|v| v["step"].as_u64().unwrap()).collect();
     assert!(
@@ -806,7 +897,7 @@ fn a_finished_run_of_several_env_copies_resumes_as_done() {
 fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
     // A long TD3 run under the CLI, Ctrl-C'd past 300 env steps: exit 130, a checkpoint of
     // the step it stopped at with the buffer, and a recording of exactly that many steps;
-    // the resume goes on from there with all of it.
+    // the resume goes on from there with all of it, exactly.
     let dir = tmp("ctrl-c");
     std::fs::create_dir_all(&dir).unwrap();
     let cfg = dir.join("config.toml");
@@ -864,6 +955,18 @@ fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
     assert_eq!(last["buffer"].as_f64(), Some((stopped + 100) as f64));
     let recorded = subgoal::data::d4rl::load(&run.join("replay.hdf5")).unwrap();
     assert_eq!(recorded.len() as u64, stopped + 100);
+    // Wherever the Ctrl-C landed (mid-episode, as a rule), the resumed run is the run that
+    // was never stopped.
+    let whole = dir.join("whole");
+    subgoal::train::train(&TrainOptions {
+        config: Some(cfg.clone()),
+        out: whole.clone(),
+        stop_after: Some(stopped + 100),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    assert_same_run(&run, &whole, Some(stopped));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

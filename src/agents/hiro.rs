@@ -48,8 +48,8 @@ use super::{Agent, AgentDims, Batch, Metrics, write_checkpoint};
 use crate::data::replay::{ReplayBuffer, Transition, read_columns, take_column, write_columns};
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
+use crate::rng::StreamRng;
 use burn::tensor::Device;
-use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -415,7 +415,8 @@ pub enum ActMode {
 
 /// The per-env-copy state of a running hierarchy: the current goal and the steps into the
 /// current c-step segment.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct HiroRollout {
     n: usize,
     goal_dim: usize,
@@ -440,7 +441,8 @@ impl HiroRollout {
 }
 
 /// A segment being collected in one env copy.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 struct OpenSegment {
     obs: Vec<f32>,
     actions: Vec<f32>,
@@ -448,12 +450,23 @@ struct OpenSegment {
 }
 
 /// HIRO's training-side counters, read by the online loop.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct HiroStats {
     pub high_updates: u64,
     /// Share of corrected goals that kept the original goal / took s_{t+c} − s_t.
     pub kept_original: f64,
     pub took_delta: f64,
+}
+
+/// [`Hiro::in_flight`]: what an exact resume needs beyond the checkpoint's weights and
+/// buffers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HiroInFlight {
+    rng: StreamRng,
+    open: Vec<OpenSegment>,
+    stats: HiroStats,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -486,7 +499,7 @@ pub struct Hiro {
     seg_act: Vec<f32>,
     seg_len: Vec<usize>,
     open: Vec<OpenSegment>,
-    rng: SmallRng,
+    rng: StreamRng,
     low_updates: u64,
     stats: HiroStats,
     scratch: (Batch, Vec<f32>),
@@ -549,7 +562,7 @@ impl Hiro {
             seg_act: vec![0.0; config.high_buffer * c * act_dim],
             seg_len: vec![0; config.high_buffer],
             open: Vec::new(),
-            rng: SmallRng::seed_from_u64(level_seed(config.seed, 5)),
+            rng: StreamRng::seed_from_u64(level_seed(config.seed, 5)),
             low_updates: 0,
             stats: HiroStats::default(),
             scratch: (Batch::default(), Vec::new()),
@@ -606,7 +619,7 @@ impl Hiro {
     /// Low-level actions `[n, act_dim]` for `obs` `[n, obs_dim]`; copies whose segment starts
     /// now first get a new goal from the high level (uniform in the bounds in `Random` mode).
     pub fn act(&mut self, r: &mut HiroRollout, obs: &[f32], mode: ActMode) -> Result<Vec<f32>> {
-        let mut rng = std::mem::replace(&mut self.rng, SmallRng::seed_from_u64(0));
+        let mut rng = std::mem::replace(&mut self.rng, StreamRng::seed_from_u64(0));
         let out = self.act_with(r, obs, mode, &mut rng);
         self.rng = rng;
         out
@@ -892,8 +905,8 @@ impl Hiro {
 
     /// Writes both levels' replay buffers and the high level's c-step segments (what its
     /// off-policy correction re-scores) beside the networks of a checkpoint, so an online run
-    /// resumes with its experience. Segments still open in a rollout are not kept: a resumed
-    /// run starts fresh episodes.
+    /// resumes with its experience. Segments still open in a rollout are in
+    /// [`Hiro::in_flight`].
     pub fn save_replay(&self, dir: &Path) -> Result<()> {
         self.low_buf.save(&dir.join(LOW_REPLAY))?;
         self.high_buf.save(&dir.join(HIGH_REPLAY))?;
@@ -964,10 +977,32 @@ impl Hiro {
             *dst = k as usize;
         }
         self.open.clear();
-        self.rng = SmallRng::seed_from_u64(level_seed(seed, 5));
+        self.rng = StreamRng::seed_from_u64(level_seed(seed, 5));
         self.low_updates = self.low.steps();
         self.stats.high_updates = self.high.steps();
         Ok(())
+    }
+
+    /// What a checkpoint needs besides the weights and buffers to continue the run exactly:
+    /// the goal-relabeling stream, the segments collected so far in the episodes in flight,
+    /// and the counters.
+    pub fn in_flight(&self) -> HiroInFlight {
+        HiroInFlight {
+            rng: self.rng.clone(),
+            open: self.open.clone(),
+            stats: self.stats,
+        }
+    }
+
+    /// Takes back what [`Hiro::in_flight`] saved, after [`Hiro::restore_replay`]. The open
+    /// segments only where the env copies continue their episodes (`episodes`; else they
+    /// start fresh ones and the segments stay closed), for the same number of copies.
+    pub fn resume_in_flight(&mut self, saved: HiroInFlight, episodes: bool) {
+        self.rng = saved.rng;
+        self.stats = saved.stats;
+        if episodes {
+            self.open = saved.open;
+        }
     }
 
     pub fn param_norms(&self) -> Vec<(&'static str, f32)> {

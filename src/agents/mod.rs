@@ -508,6 +508,10 @@ pub(crate) struct CheckpointMeta<C> {
     pub seed: u64,
     pub config: C,
     pub normalizer: InputNormalizer,
+    /// The acting-noise stream where it stood, so that an online run resumed from here
+    /// explores as it would have (absent in checkpoints written before it was kept).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub act_stream: Option<crate::rng::StreamRng>,
 }
 
 impl<C: Clone> CheckpointMeta<C> {
@@ -528,6 +532,7 @@ impl<C: Clone> CheckpointMeta<C> {
             seed,
             config: config.clone(),
             normalizer: normalizer.clone(),
+            act_stream: None,
         }
     }
 }
@@ -650,10 +655,11 @@ pub(crate) fn update_rng(seed: u64, step: u64) -> rand::rngs::SmallRng {
     rand::rngs::SmallRng::seed_from_u64(seed ^ TRAIN_STREAM ^ step)
 }
 
-/// The acting-noise stream after `step` updates (restored by `load`).
-pub(crate) fn act_rng(seed: u64, step: u64) -> std::sync::Mutex<rand::rngs::SmallRng> {
+/// The acting-noise stream an agent starts at after `step` updates: a fresh agent's, and a
+/// loaded one's when its checkpoint did not save the stream itself.
+pub(crate) fn act_rng(seed: u64, step: u64) -> std::sync::Mutex<crate::rng::StreamRng> {
     use rand::SeedableRng;
-    std::sync::Mutex::new(rand::rngs::SmallRng::seed_from_u64(
+    std::sync::Mutex::new(crate::rng::StreamRng::seed_from_u64(
         seed ^ ACT_STREAM ^ step,
     ))
 }

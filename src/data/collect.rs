@@ -93,6 +93,25 @@ impl Columns {
         self.qvel.append(&mut other.qvel);
     }
 
+    /// Takes the last `rows` rows off into columns of their own (the inverse of `append`,
+    /// for columns without physics states).
+    fn split_off_rows(&mut self, rows: usize) -> Columns {
+        let (o, a, _, _) = self.dims;
+        let at = self.rewards.len() - rows;
+        Columns {
+            obs: self.obs.split_off(at * o),
+            next_obs: self.next_obs.as_mut().map(|n| n.split_off(at * o)),
+            actions: self.actions.split_off(at * a),
+            rewards: self.rewards.split_off(at),
+            terminals: self.terminals.split_off(at),
+            timeouts: self.timeouts.split_off(at),
+            goals: None,
+            qpos: Vec::new(),
+            qvel: Vec::new(),
+            dims: self.dims,
+        }
+    }
+
     /// Records the state *before* the action, as D4RL does.
     fn push_state(&mut self, env: &dyn Env, obs: &[f32]) {
         self.obs.extend_from_slice(obs);
@@ -527,9 +546,11 @@ impl TrajectoryRecorder {
         }
     }
 
-    /// Continues a recording saved by [`TrajectoryRecorder::snapshot`] (its episodes all
-    /// closed, as a resumed run starts fresh ones), for `copies` env copies.
-    pub fn resume(recorded: Dataset, copies: usize) -> Result<Self> {
+    /// Continues a recording saved by [`TrajectoryRecorder::snapshot`], for `copies` env
+    /// copies. `open`: the row counts of the copies' episodes in flight, which the snapshot
+    /// closed (as time-limit ends, appended in copy order) and which go on now; `None` where
+    /// the copies start fresh episodes, so the closed ones stay closed.
+    pub fn resume(recorded: Dataset, copies: usize, open: Option<&[usize]>) -> Result<Self> {
         let (o, a) = (recorded.obs_dim(), recorded.act_dim());
         let source = recorded.source().unwrap_or("the recording").to_string();
         let parts = recorded.into_parts();
@@ -545,6 +566,45 @@ impl TrajectoryRecorder {
         (done.rewards, done.terminals, done.timeouts) =
             (parts.rewards, parts.terminals, parts.timeouts);
         let mut recorder = Self::new(copies, o, a);
+        if let Some(lengths) = open {
+            let held = done.rewards.len();
+            let in_flight: usize = lengths.iter().sum();
+            if lengths.len() != copies || in_flight > held {
+                return Err(Error::DataConfig {
+                    key: "timeouts".into(),
+                    message: format!(
+                        "{source}: {in_flight} rows of {} episodes in flight do not fit its \
+                         {held} rows for {copies} env copies",
+                        lengths.len()
+                    ),
+                    fix: "resume only from a replay.hdf5 that the run itself wrote, with \
+                          the checkpoint it was saved with"
+                        .into(),
+                });
+            }
+            // Last copy first: its rows are the last ones.
+            for (i, &rows) in lengths.iter().enumerate().rev() {
+                let mut episode = done.split_off_rows(rows);
+                // The snapshot marked the end of each open episode as a time limit; an
+                // episode in flight had neither ended nor timed out.
+                if let Some(t) = episode.timeouts.last_mut() {
+                    if !*t {
+                        return Err(Error::DataConfig {
+                            key: "timeouts".into(),
+                            message: format!(
+                                "{source}: the episode in flight of env copy {i} ({rows} rows) \
+                                 does not end where the checkpoint's snapshot closed it"
+                            ),
+                            fix: "resume only from a replay.hdf5 that the run itself wrote, \
+                                  with the checkpoint it was saved with"
+                                .into(),
+                        });
+                    }
+                    *t = false;
+                }
+                recorder.open[i] = episode;
+            }
+        }
         recorder.done = done;
         Ok(recorder)
     }

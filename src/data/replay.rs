@@ -7,12 +7,13 @@
 //! whole sample stream. Rows are addressed by slot index, so a caller can keep parallel
 //! per-row data (HIRO's c-step segments) in step with the buffer: [`ReplayBuffer::push`]
 //! returns the slot it wrote and [`ReplayBuffer::sample_into`] the slots it drew.
-//! [`ReplayBuffer::save`] / [`ReplayBuffer::restore`] carry the rows through a checkpoint, so
-//! an online run can resume with the experience it had.
+//! [`ReplayBuffer::save`] / [`ReplayBuffer::restore`] carry the rows and the sampling stream
+//! through a checkpoint, so an online run resumes with the experience it had and draws the
+//! batches it would have drawn.
 
 use crate::agents::{AgentDims, Batch};
 use crate::error::{Error, Result};
-use rand::rngs::SmallRng;
+use crate::rng::StreamRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -47,7 +48,7 @@ pub struct ReplayBuffer {
     masks: Vec<f32>,
     goals: Vec<f32>,
     next_goals: Vec<f32>,
-    rng: SmallRng,
+    rng: StreamRng,
 }
 
 fn bad(field: &'static str, expected: usize, got: usize, what: &str) -> Error {
@@ -84,7 +85,7 @@ impl ReplayBuffer {
             masks: vec![0.0; capacity],
             goals: vec![0.0; capacity * g],
             next_goals: vec![0.0; capacity * g],
-            rng: SmallRng::seed_from_u64(seed),
+            rng: StreamRng::seed_from_u64(seed),
         })
     }
 
@@ -357,12 +358,15 @@ struct SavedBuffer {
     len: usize,
     head: usize,
     pushed: u64,
+    /// The sampling stream where it stood (absent in buffers saved before it was kept).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    rng: Option<StreamRng>,
 }
 
 impl ReplayBuffer {
     /// Writes the held rows (slots `0..len`, so a wrapped ring keeps its slot order and
-    /// HIRO's per-slot segments stay in step) and the ring position to `path`. The sampling
-    /// RNG is not saved: [`ReplayBuffer::restore`] reseeds it.
+    /// HIRO's per-slot segments stay in step), the ring position and the sampling stream to
+    /// `path`.
     pub fn save(&self, path: &Path) -> Result<()> {
         let AgentDims {
             obs_dim: o,
@@ -378,6 +382,7 @@ impl ReplayBuffer {
             len: n,
             head: self.head,
             pushed: self.pushed,
+            rng: Some(self.rng.clone()),
         };
         write_columns(
             path,
@@ -394,8 +399,9 @@ impl ReplayBuffer {
         )
     }
 
-    /// Refills this buffer (same capacity and dims) with the rows saved at `path` and
-    /// reseeds its sampling RNG with `seed` (a resumed run's stream, not the original one).
+    /// Refills this buffer (same capacity and dims) with the rows saved at `path`, and its
+    /// sampling stream with the saved one; a buffer saved without its stream (older
+    /// checkpoints) samples from a stream seeded with `seed` instead.
     pub fn restore(&mut self, path: &Path, seed: u64) -> Result<()> {
         let (meta, mut columns) = read_columns(path)?;
         let bad = |key: &str, message: String| Error::Checkpoint {
@@ -459,7 +465,62 @@ impl ReplayBuffer {
         fill("goals", &mut self.goals, g)?;
         fill("next_goals", &mut self.next_goals, g)?;
         (self.len, self.head, self.pushed) = (n, saved.head, saved.pushed);
-        self.rng = SmallRng::seed_from_u64(seed);
+        self.rng = saved.rng.unwrap_or_else(|| StreamRng::seed_from_u64(seed));
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_buffer_saved_with_its_stream_samples_on_and_an_older_one_from_the_seed() {
+        let dims = AgentDims {
+            obs_dim: 1,
+            act_dim: 1,
+            goal_dim: 0,
+        };
+        let mut buf = ReplayBuffer::new(8, dims, 3).unwrap();
+        for i in 0..6 {
+            let x = [i as f32];
+            buf.push(Transition {
+                obs: &x,
+                action: &x,
+                reward: 0.0,
+                next_obs: &x,
+                mask: 1.0,
+                goal: None,
+                next_goal: None,
+            })
+            .unwrap();
+        }
+        buf.sample_slots(7).unwrap();
+        let dir =
+            std::env::temp_dir().join(format!("subgoal-replay-stream-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("replay.bin");
+        buf.save(&file).unwrap();
+        let mut back = ReplayBuffer::new(8, dims, 99).unwrap();
+        back.restore(&file, 5).unwrap();
+        assert_eq!(
+            back.sample_slots(40).unwrap(),
+            buf.sample_slots(40).unwrap(),
+            "the saved stream, where it stood"
+        );
+        // A file written before the stream was kept: the seed given to restore.
+        let (mut meta, columns) = read_columns(&file).unwrap();
+        assert!(meta.as_object_mut().unwrap().remove("rng").is_some());
+        let columns: Vec<(&str, &[f32])> = columns
+            .iter()
+            .map(|(name, values)| (name.as_str(), values.as_slice()))
+            .collect();
+        write_columns(&file, meta, &columns).unwrap();
+        let mut older = ReplayBuffer::new(8, dims, 99).unwrap();
+        older.restore(&file, 5).unwrap();
+        let mut seeded = StreamRng::seed_from_u64(5);
+        let want: Vec<usize> = (0..40).map(|_| seeded.random_range(0..6)).collect();
+        assert_eq!(older.sample_slots(40).unwrap(), want);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -36,11 +36,16 @@
 //! optimizer moments and the experience it had. A recording (`record_dataset`) is saved
 //! into each checkpoint too (`checkpoint/replay.hdf5`, atomically with it; `RUN/replay.hdf5`
 //! is a hard link to the last one), so it goes on from exactly the checkpoint's step. A run
-//! that ended at its `stop_at_return` resumes as done. What a resume does not restore: the env copies start fresh
-//! episodes (the episodes open at the checkpoint end there, as the recording's snapshot
-//! already closed them), and the random streams (replay sampling, warm-up actions, HIRO's
-//! goal draws, the env resets) are reseeded from the run seed and the checkpoint's step.
-//! So a resumed run is reproducible, but not bit-identical to one that was never stopped.
+//! that ended at its `stop_at_return` resumes as done.
+//!
+//! A resume is exact: a run stopped and resumed writes the metrics, weights and recording
+//! of a run never stopped, bit for bit. Each checkpoint holds, besides the agent and the
+//! buffers, the env copies mid-episode (`rollout.json`: MuJoCo's integration state, step
+//! counters, goals, the episodes' returns so far) and every random stream where it stood
+//! (`learner.json`, the buffers' headers, `agent.json`'s acting stream; HIRO's open segments
+//! and goals). A checkpoint written before those were kept, or a resume with another number
+//! of env copies (`envs`), continues reproducibly but not exactly: the copies start fresh
+//! episodes from reseeded streams.
 
 use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
 use super::config::ExperimentConfig;
@@ -50,11 +55,13 @@ use crate::agents::td3::{Td3, Td3Config};
 use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
 use crate::data::collect::TrajectoryRecorder;
 use crate::data::replay::{ReplayBuffer, Transition};
+use crate::env::vector::VecEnvState;
 use crate::env::vector::{VecEnv, episode_seed};
 use crate::error::{Error, Result};
 use crate::eval::{EvalReport, to_env_actions};
 use crate::nn::device::resolve_device;
 use crate::nn::normalizer::InputNormalizer;
+use crate::rng::StreamRng;
 use burn::tensor::Device;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -195,13 +202,17 @@ pub trait OnlineLearner {
     fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>>;
     /// A deterministic policy for `n` fresh copies.
     fn policy(&self, n: usize) -> Box<dyn RolloutPolicy + '_>;
-    /// Writes the agent and its replay buffer(s) into the checkpoint folder `dir`.
+    /// Writes the agent, its replay buffer(s) and its random streams and rollout state
+    /// (`learner.json`) into the checkpoint folder `dir`.
     fn save(&self, dir: &Path) -> Result<()>;
     /// The replay files [`OnlineLearner::save`] writes beside the agent.
     fn replay_files(&self) -> &'static [&'static str];
     /// Refills the replay buffer(s) from checkpoint `dir` (this learner holds the agent
-    /// loaded from it) and reseeds the learner's random streams from `seed`.
-    fn restore(&mut self, dir: &Path, seed: u64) -> Result<()>;
+    /// loaded from it) and restores its random streams, or reseeds them from `seed` where
+    /// the checkpoint predates their saving. `episodes`: the env copies continue the
+    /// episodes they were in (their state was restored), so the rollout state in flight
+    /// (HIRO's goals and open segments) is restored too; else it starts afresh.
+    fn restore(&mut self, dir: &Path, seed: u64, episodes: bool) -> Result<()>;
     fn param_norms(&self) -> Vec<(&'static str, f32)>;
     /// Extra values for the `train` metrics line.
     fn extra_metrics(&self) -> Vec<(&'static str, f64)> {
@@ -230,12 +241,45 @@ pub fn next_observations(venv: &VecEnv) -> Vec<f32> {
 
 /// The TD3 learner's replay buffer in its checkpoint folder.
 const TD3_REPLAY: &str = "replay.bin";
+/// A learner's random streams and rollout state in flight, in its checkpoint folder.
+const LEARNER_FILE: &str = "learner.json";
+/// The env copies and their episodes in flight, in a checkpoint folder.
+const ROLLOUT_FILE: &str = "rollout.json";
+
+/// Writes `value` as JSON into a checkpoint's staging folder (atomic with the checkpoint).
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string(value).expect("plain fields serialise");
+    std::fs::write(path, text).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Reads a checkpoint's JSON file, `None` where it is absent (checkpoints written before it
+/// was kept).
+fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let bad = |message: String| Error::Checkpoint {
+        path: path.to_path_buf(),
+        key: path
+            .file_name()
+            .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| bad(e.to_string()))
+}
 
 /// Flat TD3 with its replay buffer.
 pub struct Td3Learner {
     pub agent: Td3,
     buffer: ReplayBuffer,
-    rng: SmallRng,
+    /// The warm-up's random actions.
+    rng: StreamRng,
     batch: Batch,
     next_goals: Vec<f32>,
 }
@@ -262,7 +306,7 @@ impl Td3Learner {
     pub fn with_agent(agent: Td3, buffer_size: usize, seed: u64) -> Result<Self> {
         Ok(Self {
             buffer: ReplayBuffer::new(buffer_size, agent.dims(), episode_seed(seed, 11, 0))?,
-            rng: SmallRng::seed_from_u64(episode_seed(seed, 12, 0)),
+            rng: StreamRng::seed_from_u64(episode_seed(seed, 12, 0)),
             agent,
             batch: Batch::default(),
             next_goals: Vec::new(),
@@ -349,17 +393,26 @@ impl OnlineLearner for Td3Learner {
 
     fn save(&self, dir: &Path) -> Result<()> {
         self.agent.save(dir)?;
-        self.buffer.save(&dir.join(TD3_REPLAY))
+        self.buffer.save(&dir.join(TD3_REPLAY))?;
+        write_json(
+            &dir.join(LEARNER_FILE),
+            &Td3InFlight {
+                rng: self.rng.clone(),
+            },
+        )
     }
 
     fn replay_files(&self) -> &'static [&'static str] {
         &[TD3_REPLAY]
     }
 
-    fn restore(&mut self, dir: &Path, seed: u64) -> Result<()> {
+    fn restore(&mut self, dir: &Path, seed: u64, _episodes: bool) -> Result<()> {
         self.buffer
             .restore(&dir.join(TD3_REPLAY), episode_seed(seed, 11, 0))?;
-        self.rng = SmallRng::seed_from_u64(episode_seed(seed, 12, 0));
+        self.rng = match read_json_if_present::<Td3InFlight>(&dir.join(LEARNER_FILE))? {
+            Some(saved) => saved.rng,
+            None => StreamRng::seed_from_u64(episode_seed(seed, 12, 0)),
+        };
         Ok(())
     }
 
@@ -370,6 +423,22 @@ impl OnlineLearner for Td3Learner {
     fn extra_metrics(&self) -> Vec<(&'static str, f64)> {
         vec![("buffer", self.buffer.len() as f64)]
     }
+}
+
+/// [`Td3Learner`]'s `learner.json`.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Td3InFlight {
+    rng: StreamRng,
+}
+
+/// [`HiroLearner`]'s `learner.json`.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HiroLearnerInFlight {
+    agent: crate::agents::hiro::HiroInFlight,
+    /// The goals and segment positions of the copies (none before the first step).
+    rollout: Option<HiroRollout>,
 }
 
 /// HIRO with its training rollout state.
@@ -466,16 +535,28 @@ impl OnlineLearner for HiroLearner {
 
     fn save(&self, dir: &Path) -> Result<()> {
         self.agent.save(dir)?;
-        self.agent.save_replay(dir)
+        self.agent.save_replay(dir)?;
+        let in_flight = HiroLearnerInFlight {
+            agent: self.agent.in_flight(),
+            rollout: self.rollout.clone(),
+        };
+        write_json(&dir.join(LEARNER_FILE), &in_flight)
     }
 
     fn replay_files(&self) -> &'static [&'static str] {
         &crate::agents::hiro::REPLAY_FILES
     }
 
-    fn restore(&mut self, dir: &Path, seed: u64) -> Result<()> {
+    fn restore(&mut self, dir: &Path, seed: u64, episodes: bool) -> Result<()> {
         self.rollout = None;
-        self.agent.restore_replay(dir, seed)
+        self.agent.restore_replay(dir, seed)?;
+        if let Some(saved) = read_json_if_present::<HiroLearnerInFlight>(&dir.join(LEARNER_FILE))? {
+            self.agent.resume_in_flight(saved.agent, episodes);
+            if episodes {
+                self.rollout = saved.rollout;
+            }
+        }
+        Ok(())
     }
 
     fn param_norms(&self) -> Vec<(&'static str, f32)> {
@@ -573,6 +654,7 @@ fn resume_learner(
     state: &TrainState,
     (obs_dim, act_dim): (usize, usize),
     chosen: &crate::nn::device::ChosenDevice,
+    episodes: bool,
 ) -> Result<Box<dyn OnlineLearner>> {
     let device = &chosen.device;
     let (mut learner, saved, agent_dirs): (Box<dyn OnlineLearner>, (usize, usize), Vec<PathBuf>) =
@@ -647,7 +729,7 @@ fn resume_learner(
             super::checkpoint::check_moments(agent_dir, run)?;
         }
     }
-    learner.restore(dir, episode_seed(state.seed, 14, state.step))?;
+    learner.restore(dir, episode_seed(state.seed, 14, state.step), episodes)?;
     Ok(learner)
 }
 
@@ -669,14 +751,46 @@ fn edited_section(run: &Path, dir: &Path, section: &str, file: &str) -> Error {
     }
 }
 
+/// The env copies and episodes in flight that a resume from checkpoint `dir` continues:
+/// `None` for a checkpoint written before they were kept, or one of another number of env
+/// copies than the config's `copies` (said on stderr: those copies start fresh episodes).
+fn continued_rollout(dir: &Path, copies: usize, quiet: bool) -> Result<Option<RolloutState>> {
+    let path = dir.join(ROLLOUT_FILE);
+    let Some(saved) = read_json_if_present::<RolloutState>(&path)? else {
+        return Ok(None);
+    };
+    let (n, counts) = (saved.envs.envs.len(), saved.episodes.lengths.len());
+    if n != counts || saved.episodes.returns.len() != n {
+        return Err(Error::Checkpoint {
+            path,
+            key: "episodes".into(),
+            message: format!("{n} env copies but {counts} episodes in flight"),
+        });
+    }
+    if n != copies {
+        if !quiet {
+            eprintln!(
+                "[train] the checkpoint has {n} env copies and the config {copies}: the copies \
+                 start fresh episodes (a resume continues them exactly only with the same \
+                 `envs`)"
+            );
+        }
+        return Ok(None);
+    }
+    Ok(Some(saved))
+}
+
 /// A resumed run's recording: the checkpoint's `replay.hdf5` (saved with it), or for a
 /// checkpoint written before recordings went into checkpoints, the run folder's, which must
-/// then hold the checkpoint's `step` transitions.
+/// then hold the checkpoint's `step` transitions. `open`: the lengths of the copies'
+/// episodes in flight, which the recording's snapshot closed and the resume reopens (`None`
+/// where the copies start fresh episodes).
 fn resume_recording(
     run: &Path,
     dir: &Path,
     step: u64,
     copies: usize,
+    open: Option<&[usize]>,
 ) -> Result<TrajectoryRecorder> {
     let path = &[dir.join(RECORDING), run.join(RECORDING)]
         .into_iter()
@@ -708,7 +822,7 @@ fn resume_recording(
             fix,
         });
     }
-    TrajectoryRecorder::resume(recorded, copies)
+    TrajectoryRecorder::resume(recorded, copies, open)
 }
 
 /// Runs `episodes` episodes (one per env copy) with `policy`; success is the final state's.
@@ -775,32 +889,70 @@ fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Er
 /// The latest update metrics of each part (prefix), kept until read.
 pub type LatestMetrics = Vec<(&'static str, Metrics)>;
 
-/// Steps `learner` through `steps` env steps of `venv` (warm-up, rollouts, updates), calling
-/// `on_episode(env_step, return, length, success)` per finished episode and `on_tick` after
-/// every iteration with the env steps so far and the latest metrics of each part (which it
-/// may drain), and the recording so far; `on_tick` returning false ends the run there.
-/// `recorder` keeps every transition (env actions) for a dataset. What the CLI loop and the
-/// bench share.
+/// The return and length so far of every copy's episode in flight.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Episodes {
+    pub returns: Vec<f64>,
+    pub lengths: Vec<usize>,
+}
+
+impl Episodes {
+    /// `copies` episodes at their start.
+    pub fn new(copies: usize) -> Self {
+        Self {
+            returns: vec![0.0; copies],
+            lengths: vec![0; copies],
+        }
+    }
+}
+
+/// A checkpoint's `rollout.json`: the env copies and their episodes in flight.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RolloutState {
+    envs: VecEnvState,
+    episodes: Episodes,
+}
+
+/// What [`run_steps`] hands its `on_tick` after every iteration.
+pub struct Tick<'a> {
+    pub learner: &'a mut dyn OnlineLearner,
+    /// Env steps so far.
+    pub step: u64,
+    /// The latest metrics of each part, which the tick may drain.
+    pub latest: &'a mut LatestMetrics,
+    pub recording: Option<&'a TrajectoryRecorder>,
+    pub venv: &'a VecEnv,
+    pub episodes: &'a Episodes,
+}
+
+/// Steps `learner` through `steps` env steps of `venv` (warm-up, rollouts, updates), from
+/// the copies' `episodes` in flight, calling `on_episode(env_step, return, length, success)`
+/// per finished episode and `on_tick` after every iteration ([`Tick`]); `on_tick` returning
+/// false ends the run there. `recorder` keeps every transition (env actions) for a dataset.
+/// What the CLI loop and the bench share.
+#[allow(clippy::too_many_arguments)]
 pub fn run_steps(
     learner: &mut dyn OnlineLearner,
     venv: &mut VecEnv,
+    episodes: &mut Episodes,
     online: &OnlineSection,
     batch_size: usize,
     start: u64,
     steps: u64,
     timing: &mut OnlineTiming,
     mut recorder: Option<&mut TrajectoryRecorder>,
-    mut on_tick: impl FnMut(
-        &mut dyn OnlineLearner,
-        u64,
-        &mut LatestMetrics,
-        Option<&TrajectoryRecorder>,
-    ) -> Result<bool>,
+    mut on_tick: impl FnMut(Tick<'_>) -> Result<bool>,
     mut on_episode: impl FnMut(u64, f64, usize, Option<bool>) -> Result<()>,
 ) -> Result<u64> {
     let n = venv.len();
-    let mut returns = vec![0.0f64; n];
-    let mut lengths = vec![0usize; n];
+    if episodes.returns.len() != n || episodes.lengths.len() != n {
+        return Err(Error::VecEnv(format!(
+            "{} episodes in flight for {n} env copies",
+            episodes.returns.len()
+        )));
+    }
     let mut step = start;
     let mut latest: LatestMetrics = Vec::new();
     let spec = venv.envs()[0].spec().clone();
@@ -829,6 +981,7 @@ pub fn run_steps(
             }
         }
         step += n as u64;
+        let Episodes { returns, lengths } = &mut *episodes;
         for i in 0..n {
             let out = venv.outcomes[i];
             returns[i] += out.reward as f64;
@@ -854,7 +1007,15 @@ pub fn run_steps(
         }
         timing.update += t1.elapsed();
         timing.env_steps = step;
-        if !on_tick(learner, step, &mut latest, recorder.as_deref())? {
+        let tick = Tick {
+            learner: &mut *learner,
+            step,
+            latest: &mut latest,
+            recording: recorder.as_deref(),
+            venv,
+            episodes,
+        };
+        if !on_tick(tick)? {
             break;
         }
     }
@@ -891,13 +1052,14 @@ fn publish(from: &Path, to: &Path) -> Result<()> {
     std::fs::rename(&tmp, to).map_err(io(to))
 }
 
-/// Saves `learner` as `RUN/checkpoint/` with `train_state.json`, atomically, with the
-/// recording so far (`recorded`: the dataset and its origin) inside it, then publishes that
-/// recording as `RUN/replay.hdf5`.
+/// Saves `learner` as `RUN/checkpoint/` with `train_state.json`, atomically, with the env
+/// copies and episodes in flight (`rollout`) and the recording so far (`recorded`: the
+/// dataset and its origin) inside it, then publishes that recording as `RUN/replay.hdf5`.
 fn save_checkpoint(
     run: &Path,
     learner: &dyn OnlineLearner,
     state: &TrainState,
+    rollout: &RolloutState,
     recorded: Option<(&crate::data::Dataset, &str)>,
 ) -> Result<PathBuf> {
     if let Some((name, v)) = learner
@@ -916,6 +1078,7 @@ fn save_checkpoint(
         run,
         |dir| {
             learner.save(dir)?;
+            write_json(&dir.join(ROLLOUT_FILE), rollout)?;
             match recorded {
                 Some((ds, origin)) => crate::data::d4rl::save(&dir.join(RECORDING), ds, origin),
                 None => Ok(()),
@@ -967,23 +1130,42 @@ pub fn train_online(
     // is (re)written until the env copies, the learner and a resume's recording are in hand.
     let chosen = resolve_device(t.device)?;
     super::runner::say_device(&chosen, opts.quiet);
-    // Reseeded by the step on a resume: the copies start fresh episodes, not the first ones
-    // again.
-    let mut venv = VecEnv::new(
-        &cfg.env.name,
-        online.envs,
-        online.threads,
-        episode_seed(t.seed, 13, start),
-    )?;
+    // A resume continues the copies' episodes where the checkpoint saved them; one that
+    // cannot (an older checkpoint, another number of copies) starts fresh episodes, reseeded
+    // by the step so that they are not the first ones again.
+    let rollout = match &resume {
+        Some((dir, _)) => continued_rollout(dir, online.envs, opts.quiet)?,
+        None => None,
+    };
+    let venv_seed = match (&resume, &rollout) {
+        (Some(_), None) => episode_seed(t.seed, 13, start),
+        _ => episode_seed(t.seed, 13, 0),
+    };
+    let mut venv = VecEnv::new(&cfg.env.name, online.envs, online.threads, venv_seed)?;
+    let mut episodes = Episodes::new(venv.len());
+    if let (Some((dir, _)), Some(saved)) = (&resume, &rollout) {
+        venv.restore_state(&saved.envs).map_err(|e| Error::Resume {
+            path: dir.join(ROLLOUT_FILE),
+            key: "envs".into(),
+            message: e.to_string(),
+            fix: format!(
+                "restore the env in {} to the one the run trained on",
+                run.join("config.toml").display()
+            ),
+        })?;
+        episodes = saved.episodes.clone();
+    }
     let dims = (venv.obs_dim(), venv.act_dim());
+    let continues = rollout.is_some();
     let mut learner = match &resume {
         None => build_learner(&online, dims.0, dims.1, t.seed, &chosen.device)?,
-        Some((dir, state)) => resume_learner(&run, &online, dir, state, dims, &chosen)?,
+        Some((dir, state)) => resume_learner(&run, &online, dir, state, dims, &chosen, continues)?,
     };
+    let open = continues.then_some(episodes.lengths.as_slice());
     let mut recorder = match (online.record_dataset, &resume) {
         (false, _) => None,
         (true, None) => Some(TrajectoryRecorder::new(venv.len(), dims.0, dims.1)),
-        (true, Some((dir, _))) => Some(resume_recording(&run, dir, start, venv.len())?),
+        (true, Some((dir, _))) => Some(resume_recording(&run, dir, start, venv.len(), open)?),
     };
     std::fs::create_dir_all(&run).map_err(|source| Error::Io {
         path: run.clone(),
@@ -1014,7 +1196,7 @@ pub fn train_online(
     let name = online.algorithm.name();
     bar.set_message(format!("{name} online on {}", chosen.backend));
     // Returns of the episodes so far, for the progress bar's running mean.
-    let episodes = std::cell::RefCell::new(Vec::<f64>::new());
+    let finished = std::cell::RefCell::new(Vec::<f64>::new());
     let mut timing = OnlineTiming::default();
     let mut best: Option<(f64, u64)> = resume
         .as_ref()
@@ -1045,7 +1227,7 @@ pub fn train_online(
     );
     let final_step = {
         let on_episode = |step: u64, ret: f64, len: usize, success: Option<bool>| {
-            episodes.borrow_mut().push(ret);
+            finished.borrow_mut().push(ret);
             let mut line = serde_json::json!({
                 "step": step, "kind": "episode", "return": ret, "length": len,
             });
@@ -1054,10 +1236,15 @@ pub fn train_online(
             }
             log.borrow_mut().write(&line)
         };
-        let on_tick = |learner: &mut dyn OnlineLearner,
-                       step: u64,
-                       latest: &mut LatestMetrics,
-                       recording: Option<&TrajectoryRecorder>| {
+        let on_tick = |tick: Tick<'_>| {
+            let Tick {
+                learner,
+                step,
+                latest,
+                recording,
+                venv,
+                episodes,
+            } = tick;
             let last = step >= stop;
             // Ctrl-C / SIGTERM: log and checkpoint this step (the recording too), skip the
             // evaluation, stop.
@@ -1087,7 +1274,7 @@ pub fn train_online(
                     log.borrow_mut().write(&serde_json::Value::Object(line))?;
                     window = (Instant::now(), step);
                 }
-                let eps = episodes.borrow();
+                let eps = finished.borrow();
                 let recent = &eps[eps.len().saturating_sub(10)..];
                 if !recent.is_empty() {
                     bar.set_message(format!(
@@ -1142,7 +1329,13 @@ pub fn train_online(
                 // run that is stopped keeps its data up to there and resumes with it.
                 let snapshot = recording.map(|r| r.snapshot(&origin)).transpose()?;
                 let recorded = snapshot.as_ref().map(|ds| (ds, origin.as_str()));
-                last_ckpt = Some(save_checkpoint(&run, &*learner, &state, recorded)?);
+                let rollout = RolloutState {
+                    envs: venv.save_state(),
+                    episodes: episodes.clone(),
+                };
+                last_ckpt = Some(save_checkpoint(
+                    &run, &*learner, &state, &rollout, recorded,
+                )?);
                 while next_ckpt <= step {
                     next_ckpt += every(t.checkpoint_every);
                 }
@@ -1153,6 +1346,7 @@ pub fn train_online(
         run_steps(
             learner.as_mut(),
             &mut venv,
+            &mut episodes,
             &online,
             t.batch_size,
             start,

@@ -197,7 +197,7 @@ pub(in crate::agents) struct MemberState<C, N> {
     pub train: Device,
     pub nets: N,
     pub steps: u64,
-    pub act_rng: Mutex<SmallRng>,
+    pub act_rng: Mutex<crate::rng::StreamRng>,
 }
 
 /// The networks a [`MemberAgent`] starts from ([`MemberAgent::networks`]).
@@ -298,7 +298,7 @@ impl<C: Seeded, N> MemberState<C, N> {
     }
 
     /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
-    /// `steps` would.
+    /// `steps` does where it did not save the stream itself.
     fn restart_at(&mut self, steps: u64) {
         self.steps = steps;
         self.act_rng = act_rng(self.config.seed(), steps);
@@ -464,7 +464,7 @@ pub(in crate::agents) fn update_member<A: MemberAgent>(
 pub(in crate::agents) fn save_member<A: MemberAgent>(agent: &A, dir: &Path) -> Result<()> {
     let s = agent.state();
     write_checkpoint(dir, |tmp| {
-        let meta = CheckpointMeta::new(
+        let mut meta = CheckpointMeta::new(
             A::NAME,
             s.dims,
             s.steps,
@@ -472,6 +472,7 @@ pub(in crate::agents) fn save_member<A: MemberAgent>(agent: &A, dir: &Path) -> R
             &s.config,
             &s.norm,
         );
+        meta.act_stream = Some(s.act_rng.lock().unwrap_or_else(|e| e.into_inner()).clone());
         write_meta(tmp, &meta)?;
         s.nets.save(tmp)
     })
@@ -493,6 +494,9 @@ pub(in crate::agents) fn load_member<A: MemberAgent>(
     s.norm = meta.normalizer;
     s.config = s.config.with_seed(meta.seed);
     s.restart_at(meta.steps);
+    if let Some(stream) = meta.act_stream {
+        s.act_rng = Mutex::new(stream);
+    }
     Ok(())
 }
 
@@ -561,7 +565,9 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
         let state = agent.state_mut();
         self.nets
             .member_into(e, c.members(), &mut state.nets, &c.train);
-        state.restart_at(c.steps);
+        // The acting stream stays the fresh one of the member's seed: the batched model never
+        // acts, so the separate agent it stands for has not drawn from its stream either.
+        state.steps = c.steps;
         Ok(Box::new(agent))
     }
 }
