@@ -819,6 +819,35 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
         "the stopped run's rows, from its checkpoint"
     );
 
+    // A checkpoint without the episodes in flight and the learner's streams (written by an
+    // earlier version), or a resume with another number of env copies, still continues:
+    // fresh episodes from reseeded streams, the experience and recording kept.
+    let older = |r: &Path| {
+        for f in ["rollout.json", "learner.json"] {
+            std::fs::remove_file(r.join("checkpoint").join(f)).unwrap();
+        }
+    };
+    let two_copies = |r: &Path| edit_config(r, "envs = 1", "envs = 2");
+    let cases: [(&str, &dyn Fn(&Path)); 2] = [("older", &older), ("two-copies", &two_copies)];
+    for (name, change) in cases {
+        let case = dir.join(name);
+        copy_dir(&kept, &case);
+        change(&case);
+        let summary = resume(&case, None);
+        assert_eq!((summary.start_step, summary.step), (400, 600), "{name}");
+        let ds = subgoal::data::d4rl::load(&case.join("replay.hdf5")).unwrap();
+        assert_eq!(ds.len(), 600, "{name}");
+        assert_eq!(
+            ds.observations().as_slice()[..first.len() * 4],
+            *first.observations().as_slice(),
+            "{name}: the stopped run's rows"
+        );
+        assert!(
+            lines(&case) != lines(&run),
+            "{name}: fresh episodes, not the exact continuation"
+        );
+    }
+
     // Refusals name the file and the fix, and leave the run as it was.
     let refused = |name: &str, damage: &dyn Fn(&Path), want: &[&str]| {
         let case = dir.join(name);
