@@ -932,27 +932,49 @@ fn metrics_files(dir: &Path) -> Vec<std::path::PathBuf> {
     out
 }
 
-/// Ctrl-C while the second setting of a four-trial sweep (`extra` in its spec) trains: the
-/// sweep exits 130, the trials it stopped keep a checkpoint of the step they were on (none
-/// was scheduled) and no attempt is counted, no later trial starts; the rerun resumes them
-/// from that step and their results and agents are those of a sweep never stopped.
-fn ctrl_c_sweep(tag: &str, extra: &str, per_setting: usize) {
+/// A 3000-step base config for the Ctrl-C sweeps: `BASE`'s offline IQL, or an online TD3.
+fn long_base(online: bool) -> String {
+    if online {
+        return r#"[env]
+name = "inverted-pendulum"
+[online]
+algorithm = "td3"
+warmup = 100
+[online.td3]
+actor = { hidden = [8] }
+critic = { hidden = [8] }
+[train]
+steps = 3000
+batch_size = 16
+log_every = 5
+eval_every = 0
+eval_episodes = 1
+checkpoint_every = 100000
+"#
+        .into();
+    }
+    BASE.replace("steps = 10\n", "steps = 3000\n")
+        .replace("checkpoint_every = 10\n", "checkpoint_every = 100000\n")
+}
+
+/// Ctrl-C while the second setting of a four-trial sweep of `base` (`extra` in its spec)
+/// trains: the sweep exits 130, the trials it stopped keep a checkpoint of the step they were
+/// on (none was scheduled) and no attempt is counted, no later trial starts; the rerun
+/// resumes them from that step and their results and agents are those of a sweep never
+/// stopped.
+fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
     let dir = Scratch::new("sweep", tag);
-    let base = write(
-        &dir,
-        "base.toml",
-        &BASE
-            .replace("steps = 10\n", "steps = 3000\n")
-            .replace("checkpoint_every = 10\n", "checkpoint_every = 100000\n"),
+    let online = base.contains("[online]");
+    let base = write(&dir, "base.toml", base);
+    let mut spec = spec_text(
+        &base,
+        &format!("{extra}[axes]\n\"train.batch_size\" = [8, 16]\n"),
     );
-    let spec = write(
-        &dir,
-        "spec.toml",
-        &spec_text(
-            &base,
-            &format!("{extra}[axes]\n\"train.batch_size\" = [8, 16]\n"),
-        ),
-    );
+    if online {
+        // (Inverted pendulum has no normalised score.)
+        spec = spec.replace("metric = \"score\"", "metric = \"return\"");
+    }
+    let spec = write(&dir, "spec.toml", &spec);
     let out = dir.join("sweep");
     // The first setting is done and a run of the second has logged a step.
     let second_trains = || {
@@ -1088,10 +1110,20 @@ fn ctrl_c_sweep(tag: &str, extra: &str, per_setting: usize) {
 
 #[test]
 fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
-    ctrl_c_sweep("ctrl-c", "", 1);
+    ctrl_c_sweep("ctrl-c", &long_base(false), "", 1);
 }
 
 #[test]
 fn ctrl_c_stops_a_batched_seed_group_and_the_rerun_resumes_it() {
-    ctrl_c_sweep("ctrl-c-grouped", "batch_seeds = true\n", 2);
+    ctrl_c_sweep(
+        "ctrl-c-grouped",
+        &long_base(false),
+        "batch_seeds = true\n",
+        2,
+    );
+}
+
+#[test]
+fn ctrl_c_stops_an_online_sweep_and_the_rerun_resumes_the_stopped_trial() {
+    ctrl_c_sweep("ctrl-c-online", &long_base(true), "", 1);
 }

@@ -555,15 +555,15 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
 }
 
 /// Whether the partial `run` of a stopped attempt resumes to exactly what an unstopped run
-/// gives: an offline run (online runs reseed on resume) whose checkpoint holds the Adam
-/// moments, with the trial's config unchanged.
-/// Its checkpoint's step when it does.
+/// gives: a checkpoint that holds the Adam moments (and for an online run, its env copies
+/// mid-episode), with the trial's config unchanged. Its checkpoint's step when it does.
 fn exact_resume(run: &Path, cfg: &ExperimentConfig) -> Option<u64> {
     let dir = crate::train::checkpoint::checkpoint_dir(run)?;
     let saved = ExperimentConfig::load(&run.join("config.toml")).ok()?;
     let same_config = saved.resolved_toml().ok()? == cfg.resolved_toml().ok()?;
     let state = crate::train::checkpoint::load_state(&dir).ok()?;
-    (cfg.online.is_none() && same_config && state.optimizer_state).then_some(state.step)
+    let continues = cfg.online.is_none() || crate::train::online::resumes_exactly(&dir);
+    (continues && same_config && state.optimizer_state).then_some(state.step)
 }
 
 /// A run that a stopped attempt had trained to the end has no last evaluation in its

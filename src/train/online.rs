@@ -751,6 +751,12 @@ fn edited_section(run: &Path, dir: &Path, section: &str, file: &str) -> Error {
     }
 }
 
+/// Whether a resume from checkpoint `dir` (with its run's config unchanged) continues the
+/// run exactly: the checkpoint holds the env copies mid-episode.
+pub fn resumes_exactly(dir: &Path) -> bool {
+    dir.join(ROLLOUT_FILE).exists()
+}
+
 /// The env copies and episodes in flight that a resume from checkpoint `dir` continues:
 /// `None` for a checkpoint written before they were kept, or one of another number of env
 /// copies than the config's `copies` (said on stderr: those copies start fresh episodes).
