@@ -274,15 +274,31 @@ impl Sweep {
                 )
             }
             Err(e) => {
-                // A stop the user asked for (Ctrl-C / SIGTERM) is not a failed attempt.
-                if matches!(e, Error::Interrupted { .. }) {
-                    attempts.attempts = attempts.attempts.saturating_sub(1);
-                }
-                attempts.last_error = Some(e.to_string());
-                self.write_attempts(t, &attempts)?;
+                self.record_error(index, &mut attempts, &e)?;
                 Err(e)
             }
         }
+    }
+
+    /// Records a started trial's error in its attempts (a stop the user asked for, Ctrl-C /
+    /// SIGTERM, is not a failed attempt); errors only where that cannot be written.
+    fn record_error(&self, index: usize, attempts: &mut Attempts, e: &Error) -> Result<()> {
+        if matches!(e, Error::Interrupted { .. }) {
+            attempts.attempts = attempts.attempts.saturating_sub(1);
+        }
+        attempts.last_error = Some(e.to_string());
+        self.write_attempts(&self.trials[index], attempts)
+    }
+
+    /// [`Sweep::finish_trial`] for a trial that failed (or was stopped) where the caller
+    /// goes on with the others: its error recorded, only a failure to record it returned.
+    fn fail_trial(&self, started: Started, e: &Error) -> Result<()> {
+        let Started {
+            index,
+            mut attempts,
+            ..
+        } = started;
+        self.record_error(index, &mut attempts, e)
     }
 
     /// Runs one trial attempt (counting it first) and records its result or error.
@@ -320,7 +336,7 @@ impl Sweep {
                 Ok(setting) => ready.push((started, setting)),
                 Err(e) => {
                     failed += 1;
-                    let _ = self.finish_trial(started, Err(e), 0.0, &[]);
+                    self.fail_trial(started, &e)?;
                 }
             }
         }
@@ -338,7 +354,7 @@ impl Sweep {
                         what: what.clone(),
                         resume: resume.clone(),
                     };
-                    let _ = self.finish_trial(started, Err(e), wall_s, &[]);
+                    self.fail_trial(started, &e)?;
                 }
             }
             Ok(reports) => {
@@ -350,14 +366,10 @@ impl Sweep {
                 let message = e.to_string();
                 for (started, _) in ready {
                     failed += 1;
-                    let _ = self.finish_trial(
-                        started,
-                        Err(Error::Planner {
-                            message: message.clone(),
-                        }),
-                        wall_s,
-                        &[],
-                    );
+                    let e = Error::Planner {
+                        message: message.clone(),
+                    };
+                    self.fail_trial(started, &e)?;
                 }
             }
         }
