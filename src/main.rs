@@ -151,6 +151,10 @@ enum Command {
         /// cpu | wgpu | auto (default: the run's train.device).
         #[arg(long)]
         device: Option<String>,
+        /// Evaluate the best evaluation's agent (RUN/best/, `train.keep_best`) instead of
+        /// the last checkpoint.
+        #[arg(long)]
+        best: bool,
     },
 }
 
@@ -444,17 +448,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             run,
             episodes,
             device,
+            best,
         } => {
             let device = device.map(|d| d.parse()).transpose()?;
+            let saved = if best {
+                subgoal::train::checkpoint::Saved::Best
+            } else {
+                subgoal::train::checkpoint::Saved::Last
+            };
             // A `--seeds` run folder: every member, and the mean ± std over seeds.
             let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
                 && !subgoal::train::runner::member_runs(&run).is_empty();
             if seeds_run {
-                let r = subgoal::train::runner::eval_seeds(&run, episodes, device)?;
+                let r = subgoal::train::runner::eval_seeds(&run, saved, episodes, device)?;
                 print!("{}", r.table().render());
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                let r = subgoal::train::eval_run(&run, episodes, device)?;
+                let r = subgoal::train::runner::eval_saved(&run, saved, episodes, device)?;
                 print!("{}", r.table().render());
                 println!("{}", serde_json::to_string(&r)?);
             }

@@ -749,6 +749,18 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
     let summary = resume(&run, None);
     assert_eq!((summary.start_step, summary.step), (400, 600));
     assert_same_run(&run, &whole, None);
+    // The best evaluation's policy is kept apart from the checkpoint (no buffers) and
+    // evaluates to its score again.
+    let best = subgoal::train::checkpoint::load_best(&whole.join("best")).unwrap();
+    assert!(!whole.join("best/replay.bin").exists());
+    let again = subgoal::train::runner::eval_saved(
+        &whole,
+        subgoal::train::checkpoint::Saved::Best,
+        None,
+        None,
+    )
+    .unwrap();
+    assert_eq!(again.return_mean, best.score);
     let l = lines(&run);
     let steps: Vec<u64> = l.iter().map(|v| v["step"].as_u64().unwrap()).collect();
     assert!(

@@ -575,7 +575,7 @@ fn eval_of_a_seeds_run_reports_every_member_and_the_spread_over_seeds() {
         let _hdf5 = children::writing_hdf5();
         train_seeds(&opts(&cfg, &out), &[4, 3]).unwrap();
     }
-    let r = subgoal::train::runner::eval_seeds(&out, Some(2), None).unwrap();
+    let r = subgoal::train::runner::eval_seeds(&out, Default::default(), Some(2), None).unwrap();
     let seeds: Vec<u64> = r.members.iter().map(|(s, _)| *s).collect();
     assert_eq!(seeds, [3, 4], "by seed");
     for (seed, report) in &r.members {
@@ -909,4 +909,145 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
     let td3 = experiment(&dir, "td3", COLLECT, "", 20);
     let e = train_seeds(&opts(&td3, &dir.join("td3")), &seeds).unwrap_err();
     assert!(e.to_string().contains("no batched form"), "{e}");
+}
+
+/// `subgoal eval ARGS…` on `run`: its exit status, stdout and stderr.
+fn eval_with(run: &Path, args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .arg("eval")
+        .args(args)
+        .arg("--run")
+        .arg(run)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn the_best_evaluations_agent_is_kept_and_evaluates_to_its_score() {
+    let _children = children::spawning();
+    let dir = scratch("best");
+    let text = std::fs::read_to_string(experiment(&dir, "bc", COLLECT, "", 200))
+        .unwrap()
+        .replace("eval_every = 10", "eval_every = 20")
+        .replace("eval_episodes = 2", "eval_episodes = 4");
+    let cfg = dir.join("best.toml");
+    std::fs::write(&cfg, &text).unwrap();
+    let run = dir.join("run");
+    let summary = train(&opts(&cfg, &run)).unwrap();
+    // The first evaluation of the highest score (a later tie does not replace it).
+    let evals: Vec<(u64, f64)> = lines(&run)
+        .iter()
+        .filter(|v| v["kind"] == "eval")
+        .map(|v| {
+            (
+                v["step"].as_u64().unwrap(),
+                v["score_mean"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(evals.len(), 10, "{evals:?}");
+    let top = evals.iter().map(|e| e.1).fold(f64::MIN, f64::max);
+    let first_top = evals.iter().find(|e| e.1 == top).unwrap();
+    let best = subgoal::train::checkpoint::load_best(&run.join("best")).unwrap();
+    assert_eq!((best.step, best.score), *first_top, "{evals:?}");
+    assert_eq!(summary.best_score, Some(top));
+    // It is that step's agent: evaluated again (the same fixed episodes) it scores the same,
+    // from the library and the CLI; the last checkpoint is another agent unless the best
+    // came last.
+    let again = subgoal::train::runner::eval_saved(
+        &run,
+        subgoal::train::checkpoint::Saved::Best,
+        None,
+        None,
+    )
+    .unwrap();
+    assert_eq!(again.score_mean, Some(best.score));
+    let (ok, stdout, stderr) = eval_with(&run, &["--best"]);
+    assert!(ok, "{stderr}");
+    let json: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(json["score_mean"].as_f64(), Some(best.score));
+    let best_norms = subgoal::agents::registry::load_checkpoint(
+        &run.join("best"),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap()
+    .param_norms();
+    assert_eq!(best_norms != norms(&run), best.step != 200, "{evals:?}");
+
+    // Stopped at 100 and resumed: the best agent is the unstopped run's. One saved after the
+    // checkpoint (a crash lost the steps between) stays until a better one replaces it; a
+    // fresh run in the folder starts without an earlier run's.
+    let stopped = dir.join("stopped");
+    train(&TrainOptions {
+        stop_after: Some(100),
+        ..opts(&cfg, &stopped)
+    })
+    .unwrap();
+    train(&TrainOptions {
+        resume: true,
+        ..opts(&cfg, &stopped)
+    })
+    .unwrap();
+    let resumed = subgoal::train::checkpoint::load_best(&stopped.join("best")).unwrap();
+    assert_eq!(resumed, best);
+    let crashed = dir.join("crashed");
+    train(&TrainOptions {
+        stop_after: Some(20),
+        ..opts(&cfg, &crashed)
+    })
+    .unwrap();
+    let kept = subgoal::train::checkpoint::BestState {
+        step: 150,
+        score: 1e9,
+    };
+    std::fs::write(
+        crashed.join("best/best.json"),
+        serde_json::to_string(&kept).unwrap(),
+    )
+    .unwrap();
+    let summary = train(&TrainOptions {
+        resume: true,
+        ..opts(&cfg, &crashed)
+    })
+    .unwrap();
+    assert_eq!(summary.best_score, Some(1e9));
+    assert_eq!(
+        subgoal::train::checkpoint::load_best(&crashed.join("best")).unwrap(),
+        kept
+    );
+    // Switched off: no best/ (a fresh run also removes an earlier run's), and `eval --best`
+    // says why.
+    let off = dir.join("off.toml");
+    std::fs::write(
+        &off,
+        text.replace(
+            "checkpoint_every = 10",
+            "checkpoint_every = 10\nkeep_best = false",
+        ),
+    )
+    .unwrap();
+    std::fs::remove_dir_all(crashed.join("checkpoint")).unwrap();
+    train(&TrainOptions {
+        steps: Some(10),
+        ..opts(&off, &crashed)
+    })
+    .unwrap();
+    assert!(
+        !crashed.join("best").exists(),
+        "an earlier run's best agent"
+    );
+    let run_off = dir.join("run-off");
+    train(&TrainOptions {
+        steps: Some(40),
+        ..opts(&off, &run_off)
+    })
+    .unwrap();
+    assert!(!run_off.join("best").exists());
+    let (ok, _, stderr) = eval_with(&run_off, &["--best"]);
+    assert!(!ok && stderr.contains("keep_best"), "{stderr}");
 }

@@ -5,6 +5,11 @@
 //! added there, and the staging folder is renamed over `checkpoint/` (the old one moved aside
 //! first and deleted after). A crash between those two renames leaves `.checkpoint.old`,
 //! which [`checkpoint_dir`] falls back to.
+//!
+//! `RUN/best/` (`train.keep_best`, on by default) holds the agent of the best evaluation so
+//! far, with `best.json` (its step and headline score), written the same way at each new
+//! best: what `subgoal eval --run RUN --best` evaluates. It holds only the policy's files
+//! (an online run's buffers stay in `checkpoint/`).
 
 use crate::agents::Agent;
 use crate::error::{Error, Result};
@@ -64,17 +69,30 @@ pub fn save_with(
     save_into: impl FnOnce(&Path) -> Result<()>,
     state: &TrainState,
 ) -> Result<PathBuf> {
-    let staging = run.join(".checkpoint.new");
-    let old = run.join(".checkpoint.old");
-    let dir = run.join("checkpoint");
+    replace_folder(run, "checkpoint", save_into, TRAIN_STATE_FILE, state)
+}
+
+/// Writes `RUN/<name>/` atomically: `save_into` fills a staging folder, `file` (`value` as
+/// JSON) is added, and the staging folder is renamed over the old one (moved aside to
+/// `.<name>.old` first, deleted after).
+fn replace_folder(
+    run: &Path,
+    name: &str,
+    save_into: impl FnOnce(&Path) -> Result<()>,
+    file: &str,
+    value: &impl Serialize,
+) -> Result<PathBuf> {
+    let staging = run.join(format!(".{name}.new"));
+    let old = run.join(format!(".{name}.old"));
+    let dir = run.join(name);
     let _ = std::fs::remove_dir_all(&staging);
     save_into(&staging)?;
-    let text = serde_json::to_string_pretty(state).map_err(|e| Error::Checkpoint {
-        path: staging.join(TRAIN_STATE_FILE),
-        key: "train_state".into(),
+    let text = serde_json::to_string_pretty(value).map_err(|e| Error::Checkpoint {
+        path: staging.join(file),
+        key: file.into(),
         message: e.to_string(),
     })?;
-    crate::report::write_atomic(&staging.join(TRAIN_STATE_FILE), text.as_bytes())?;
+    crate::report::write_atomic(&staging.join(file), text.as_bytes())?;
     if dir.exists() {
         let _ = std::fs::remove_dir_all(&old);
         std::fs::rename(&dir, &old).map_err(io(&dir))?;
@@ -82,6 +100,95 @@ pub fn save_with(
     std::fs::rename(&staging, &dir).map_err(io(&dir))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(dir)
+}
+
+pub const BEST_FILE: &str = "best.json";
+
+/// What `RUN/best/best.json` records: the evaluation that made the agent the best so far.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BestState {
+    /// The training step it was evaluated at.
+    pub step: u64,
+    /// Its headline: the normalised score, or the mean return where the env has none.
+    pub score: f64,
+}
+
+/// Saves the run's best agent so far as `RUN/best/` (atomically), `save_into` writing the
+/// agent's files.
+pub fn save_best(
+    run: &Path,
+    save_into: impl FnOnce(&Path) -> Result<()>,
+    best: &BestState,
+) -> Result<PathBuf> {
+    replace_folder(run, "best", save_into, BEST_FILE, best)
+}
+
+/// The run's best-agent folder, falling back to the moved-aside one after a crash.
+pub fn best_dir(run: &Path) -> Option<PathBuf> {
+    ["best", ".best.old"]
+        .into_iter()
+        .map(|name| run.join(name))
+        .find(|dir| dir.join(BEST_FILE).exists())
+}
+
+/// Reads `best.json` from a best-agent folder.
+pub fn load_best(dir: &Path) -> Result<BestState> {
+    let path = dir.join(BEST_FILE);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path: path.clone(),
+        key: "best".into(),
+        message: e.to_string(),
+    })
+}
+
+/// The best agent a run starts with: on a resume (`resuming`), the one in `RUN/best/` (it
+/// may be from after the checkpoint resumed from, a crash having lost the steps between: it
+/// stays until something beats it); on a fresh run none, and an earlier run's `best/` in the
+/// folder is removed.
+pub fn prior_best(run: &Path, resuming: bool) -> Result<Option<BestState>> {
+    if resuming {
+        return best_dir(run).map(|dir| load_best(&dir)).transpose();
+    }
+    for name in ["best", ".best.old", ".best.new"] {
+        let path = run.join(name);
+        if path.exists() {
+            std::fs::remove_dir_all(&path).map_err(io(&path))?;
+        }
+    }
+    Ok(None)
+}
+
+/// The better of the best evaluation a checkpoint recorded and the saved best agent's
+/// (score, step).
+pub fn better_best(state: Option<&TrainState>, kept: Option<BestState>) -> Option<(f64, u64)> {
+    let recorded = state.and_then(|s| s.best_score.zip(s.best_step));
+    let kept = kept.map(|b| (b.score, b.step));
+    match (recorded, kept) {
+        (Some(r), Some(k)) => Some(if k.0 > r.0 { k } else { r }),
+        (r, k) => r.or(k),
+    }
+}
+
+/// Which of a run's saved agents to use.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Saved {
+    /// `checkpoint/`: where training stopped.
+    #[default]
+    Last,
+    /// `best/`: the best evaluation's agent (`train.keep_best`).
+    Best,
+}
+
+impl Saved {
+    /// The folder of this agent in `run`, if the run has it.
+    pub fn dir(self, run: &Path) -> Option<PathBuf> {
+        match self {
+            Saved::Last => checkpoint_dir(run),
+            Saved::Best => best_dir(run),
+        }
+    }
 }
 
 /// Reads `train_state.json` from a checkpoint folder.

@@ -168,6 +168,8 @@ pub struct TrainSection {
     pub device: DeviceChoice,
     /// Normalise observations (and goals) with the dataset's mean and std.
     pub normalize_obs: bool,
+    /// Keep the agent of the best evaluation so far in `RUN/best/` (`train::checkpoint`).
+    pub keep_best: bool,
 }
 
 impl Default for TrainSection {
@@ -183,6 +185,7 @@ impl Default for TrainSection {
             checkpoint_every: 10_000,
             device: DeviceChoice::Cpu,
             normalize_obs: true,
+            keep_best: true,
         }
     }
 }

@@ -205,6 +205,8 @@ pub trait OnlineLearner {
     /// Writes the agent, its replay buffer(s) and its random streams and rollout state
     /// (`learner.json`) into the checkpoint folder `dir`.
     fn save(&self, dir: &Path) -> Result<()>;
+    /// Writes the agent alone (the policy `subgoal eval` loads) into `dir`.
+    fn save_policy(&self, dir: &Path) -> Result<()>;
     /// The replay files [`OnlineLearner::save`] writes beside the agent.
     fn replay_files(&self) -> &'static [&'static str];
     /// Refills the replay buffer(s) from checkpoint `dir` (this learner holds the agent
@@ -402,6 +404,10 @@ impl OnlineLearner for Td3Learner {
         )
     }
 
+    fn save_policy(&self, dir: &Path) -> Result<()> {
+        self.agent.save(dir)
+    }
+
     fn replay_files(&self) -> &'static [&'static str] {
         &[TD3_REPLAY]
     }
@@ -541,6 +547,10 @@ impl OnlineLearner for HiroLearner {
             rollout: self.rollout.clone(),
         };
         write_json(&dir.join(LEARNER_FILE), &in_flight)
+    }
+
+    fn save_policy(&self, dir: &Path) -> Result<()> {
+        self.agent.save(dir)
     }
 
     fn replay_files(&self) -> &'static [&'static str] {
@@ -1184,6 +1194,7 @@ pub fn train_online(
     } else {
         let _ = std::fs::remove_file(&metrics_path);
     }
+    let kept = super::checkpoint::prior_best(&run, resume.is_some())?;
     let log = std::cell::RefCell::new(MetricsLog::open(&metrics_path)?);
     let bar = if opts.quiet {
         indicatif::ProgressBar::hidden()
@@ -1204,9 +1215,7 @@ pub fn train_online(
     // Returns of the episodes so far, for the progress bar's running mean.
     let finished = std::cell::RefCell::new(Vec::<f64>::new());
     let mut timing = OnlineTiming::default();
-    let mut best: Option<(f64, u64)> = resume
-        .as_ref()
-        .and_then(|(_, s)| s.best_score.zip(s.best_step));
+    let mut best = super::checkpoint::better_best(resume.as_ref().map(|(_, s)| s), kept);
     let mut last_eval: Option<EvalReport> = None;
     let mut last_ckpt: Option<PathBuf> = None;
     let every = |x: u64| x.max(1);
@@ -1308,6 +1317,10 @@ pub fn train_online(
                 let h = headline(&r);
                 if best.is_none_or(|(b, _)| h > b) {
                     best = Some((h, step));
+                    if t.keep_best {
+                        let state = super::checkpoint::BestState { step, score: h };
+                        super::checkpoint::save_best(&run, |dir| learner.save_policy(dir), &state)?;
+                    }
                 }
                 reached = online
                     .stop_at_return
@@ -1406,26 +1419,20 @@ pub fn train_online(
     })
 }
 
-/// `subgoal eval` for an online run: loads `RUN/checkpoint` (TD3 or HIRO) and evaluates.
+/// `subgoal eval` for an online run: loads the agent (TD3 or HIRO) saved in `dir` (the run's
+/// checkpoint or best agent) and evaluates it.
 pub fn eval_online_run(
-    run: &Path,
+    dir: &Path,
     cfg: &ExperimentConfig,
     episodes: usize,
     device: &Device,
 ) -> Result<EvalReport> {
-    let dir = super::checkpoint::checkpoint_dir(run).ok_or_else(|| {
-        run_err(
-            run,
-            "no checkpoint in this run folder",
-            "train it first (subgoal train --out RUN)",
-        )
-    })?;
     let online = cfg.online.as_ref().expect("dispatched on [online]");
     let seed = super::runner::eval_seed(cfg.train.seed);
     let t = &cfg.train;
     match online.algorithm {
         OnlineAlgorithm::Td3 => {
-            let agent = Td3::from_checkpoint(&dir, device)?;
+            let agent = Td3::from_checkpoint(dir, device)?;
             evaluate_policy(
                 &mut AgentPolicy(&agent),
                 &cfg.env.name,
@@ -1435,7 +1442,7 @@ pub fn eval_online_run(
             )
         }
         OnlineAlgorithm::Hiro => {
-            let agent = Hiro::from_checkpoint(&dir, device)?;
+            let agent = Hiro::from_checkpoint(dir, device)?;
             let mut policy = HiroPolicy {
                 rollout: agent.rollout(episodes),
                 agent: &agent,

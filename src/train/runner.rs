@@ -698,11 +698,13 @@ impl RunLog {
         } else {
             let _ = std::fs::remove_file(&path);
         }
+        let kept = checkpoint::prior_best(run, state.is_some())?;
+        let best = checkpoint::better_best(state, kept);
         Ok(Self {
             run: run.to_path_buf(),
             log: MetricsLog::open(&path)?,
-            best: state.and_then(|s| s.best_score),
-            best_step: state.and_then(|s| s.best_step),
+            best: best.map(|b| b.0),
+            best_step: best.map(|b| b.1),
             last_ckpt: checkpoint,
             last_eval: None,
             window: (std::time::Instant::now(), start),
@@ -762,6 +764,10 @@ impl RunLog {
         if self.best.is_none_or(|b| h > b) {
             self.best = Some(h);
             self.best_step = Some(step);
+            if t.keep_best {
+                let best = checkpoint::BestState { step, score: h };
+                checkpoint::save_best(&self.run, |dir| agent.save(dir), &best)?;
+            }
         }
         self.last_eval = Some(r);
         Ok(())
@@ -927,6 +933,7 @@ pub fn member_runs(run: &Path) -> Vec<(u64, PathBuf)> {
 /// [`eval_run`] evaluates it alone), with the mean ± std over seeds.
 pub fn eval_seeds(
     run: &Path,
+    saved: checkpoint::Saved,
     episodes: Option<usize>,
     device: Option<DeviceChoice>,
 ) -> Result<crate::eval::SeedsReport> {
@@ -940,7 +947,7 @@ pub fn eval_seeds(
     }
     let reports = members
         .into_iter()
-        .map(|(seed, dir)| Ok((seed, eval_run(&dir, episodes, device)?)))
+        .map(|(seed, dir)| Ok((seed, eval_saved(&dir, saved, episodes, device)?)))
         .collect::<Result<Vec<_>>>()?;
     Ok(crate::eval::SeedsReport::new(reports))
 }
@@ -952,9 +959,27 @@ pub fn eval_run(
     episodes: Option<usize>,
     device: Option<DeviceChoice>,
 ) -> Result<EvalReport> {
-    let dir = checkpoint::checkpoint_dir(run).ok_or_else(|| {
+    eval_saved(run, checkpoint::Saved::Last, episodes, device)
+}
+
+/// [`eval_run`] of the run's `saved` agent: its last checkpoint, or its best (`--best`).
+pub fn eval_saved(
+    run: &Path,
+    saved: checkpoint::Saved,
+    episodes: Option<usize>,
+    device: Option<DeviceChoice>,
+) -> Result<EvalReport> {
+    let dir = saved.dir(run).ok_or_else(|| {
         let members = member_runs(run);
         match members.first() {
+            _ if saved == checkpoint::Saved::Best && checkpoint::checkpoint_dir(run).is_some() => {
+                run_err(
+                    run,
+                    "no best/ agent in this run folder (it trained with `keep_best = false`, \
+                     or before best agents were kept, or has not evaluated yet)",
+                    "evaluate its last checkpoint: subgoal eval --run RUN without --best",
+                )
+            }
             Some((_, first)) => run_err(
                 run,
                 format!("this is a --seeds run with {} member runs", members.len()),
@@ -982,7 +1007,7 @@ pub fn eval_run(
         ));
     }
     if cfg.online.is_some() {
-        return super::online::eval_online_run(run, &cfg, n, &chosen.device);
+        return super::online::eval_online_run(&dir, &cfg, n, &chosen.device);
     }
     let agent = registry::load_checkpoint(&dir, &chosen.device)?;
     evaluate(
