@@ -30,7 +30,6 @@
 //! for the CPU; `SUBGOAL_UNTUNED_MALLOC=1` measures without it. Run with
 //! `cargo bench --bench agents_update` (it shares the release build's artifacts).
 
-#[allow(dead_code)] // not every bench uses every helper
 mod common;
 
 use burn::tensor::{Device, Distribution, Tensor};

@@ -21,7 +21,6 @@
 //! `SUBGOAL_BENCH_MEMBERS=8` the member counts (default 1,8,32); run with
 //! `cargo bench --bench batched_update`.
 
-#[allow(dead_code)] // not every bench uses every helper
 mod common;
 
 use rand::SeedableRng;

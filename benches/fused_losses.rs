@@ -9,7 +9,6 @@
 //! sides are burn ops (the fused form records one autodiff node with a closed-form gradient).
 //! lavapipe timings say nothing about a GPU. Run with `cargo bench --bench fused_losses`.
 
-#[allow(dead_code)] // not every bench uses every helper
 mod common;
 
 use burn::tensor::{Device, Tensor, TensorData};

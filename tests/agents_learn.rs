@@ -202,7 +202,6 @@ fn bc_clones_noisy_expert_actions() {
             // A faster rate than CORL's 3e-4 for the test's 1000 steps.
             lr: 1e-3,
             seed: 1,
-            ..BcConfig::default()
         };
         let mut agent = Bc::new(c, dims(Task::State), normalizer(&data), &Device::flex()).unwrap();
         train(&mut agent, &data, 1000, 2);

@@ -90,7 +90,7 @@ fn maze2d_collection_reaches_targets_and_relabels_rewards() {
         assert_eq!(ds.rewards()[t], if near { 1.0 } else { 0.0 }, "row {t}");
     }
     assert!(
-        ds.rewards().iter().any(|&r| r == 1.0),
+        ds.rewards().contains(&1.0),
         "the trajectory visits the eval target"
     );
     // Deterministic under a seed.

@@ -197,14 +197,14 @@ impl CqlConfig {
                 return bad(key, v.to_string(), "must be finite");
             }
         }
-        if let (Some(lo), Some(hi)) = (self.clip_diff_min, self.clip_diff_max) {
-            if lo > hi {
-                return bad(
-                    "clip_diff_min",
-                    lo.to_string(),
-                    "must not exceed clip_diff_max",
-                );
-            }
+        if let (Some(lo), Some(hi)) = (self.clip_diff_min, self.clip_diff_max)
+            && lo > hi
+        {
+            return bad(
+                "clip_diff_min",
+                lo.to_string(),
+                "must not exceed clip_diff_max",
+            );
         }
         if self.max_target_backup && self.backup_entropy {
             return bad(

@@ -777,7 +777,10 @@ impl Hiro {
             .sample_into(batch_size, &mut batch, &mut next_goals)?;
         let low = self.low.update_with_next_goals(&batch, &next_goals)?;
         self.low_updates += 1;
-        let high = if self.low_updates % self.config.high_update_every == 0 {
+        let high = if self
+            .low_updates
+            .is_multiple_of(self.config.high_update_every)
+        {
             let slots = self
                 .high_buf
                 .sample_into(batch_size, &mut batch, &mut next_goals)?;

@@ -169,7 +169,7 @@ pub(crate) fn upload_act_inputs(
             what,
         })
     };
-    if obs.is_empty() || obs.len() % dims.obs_dim != 0 {
+    if obs.is_empty() || !obs.len().is_multiple_of(dims.obs_dim) {
         return bad(
             "obs",
             dims.obs_dim,

@@ -335,7 +335,7 @@ pub(in crate::agents) fn td3_family_step(
         .collect();
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), inner);
     let next_goals = next_goals.or_else(|| b.goals.clone());
-    let actor_turn = (steps + 1) % h.policy_freq == 0;
+    let actor_turn = (steps + 1).is_multiple_of(h.policy_freq);
     let Td3Nets {
         actor,
         critic,

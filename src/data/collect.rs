@@ -10,6 +10,7 @@
 //! - PD control a = clip(10·(waypoint − pos) − 1·vel, −1, 1), optional N(0, σ²) action noise
 //!   then clip (D4RL's noisy variant uses σ = 0.5);
 //! - reward[t] = 1 if ||obs[t][:2] − eval target|| <= 0.5 (D4RL's relabeling, current obs).
+//!
 //! One deliberate difference: D4RL's script keeps the stale observation in the row after a
 //! target switch (it skips `s = ns`); here every row holds the true state, so the data replays
 //! in the env exactly (`infos/qpos`, `infos/qvel` match `observations`).

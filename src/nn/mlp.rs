@@ -275,7 +275,7 @@ impl Mlp {
                 self.ensemble
             ),
             Members::FirstOf(k) => assert!(
-                k > 0 && self.ensemble % k == 0,
+                k > 0 && self.ensemble.is_multiple_of(k),
                 "Mlp: groups of {k} in an ensemble of {}",
                 self.ensemble
             ),

@@ -34,7 +34,7 @@ impl Normalizer {
         if dim == 0 {
             return Ok(Self::identity(0));
         }
-        if rows.is_empty() || rows.len() % dim != 0 {
+        if rows.is_empty() || !rows.len().is_multiple_of(dim) {
             return Err(Error::Normalizer {
                 message: format!(
                     "{} values cannot be split into rows of {dim} features",

@@ -220,10 +220,10 @@ impl RowReturns {
         if !self.wanted {
             return Ok(());
         }
-        let stale = self
-            .current
-            .as_ref()
-            .is_none_or(|r| r.refresh_every.is_some_and(|every| (step - 1) % every == 0));
+        let stale = self.current.as_ref().is_none_or(|r| {
+            r.refresh_every
+                .is_some_and(|every| (step - 1).is_multiple_of(every))
+        });
         if stale {
             self.current = compute().transpose()?;
             self.wanted = self.current.is_some();
