@@ -313,13 +313,8 @@ fn a_reached_subgoal_triggers_the_next_plan_and_the_final_approach_stops_plannin
     assert_eq!(run(&approach).plans.len(), 0);
 }
 
-#[test]
-fn a_tiny_higoc_run_trains_plans_and_reports() {
-    let dir = Scratch::new("higoc", "pipeline");
-    let config = dir.join("higoc.toml");
-    std::fs::write(
-        &config,
-        r#"[env]
+/// A CI-sized HiGOC experiment: maze2d-umaze, goal-conditioned IQL, a small CVAE.
+const TINY_HIGOC: &str = r#"[env]
 name = "maze2d-umaze"
 [dataset]
 collect = { steps = 6000, seed = 1 }
@@ -351,9 +346,13 @@ checkpoint_every = 40
 episodes = 2
 patience = 25
 cem = { samples = 32, horizon = 3, iterations = 2 }
-"#,
-    )
-    .unwrap();
+"#;
+
+#[test]
+fn a_tiny_higoc_run_trains_plans_and_reports() {
+    let dir = Scratch::new("higoc", "pipeline");
+    let config = dir.join("higoc.toml");
+    std::fs::write(&config, TINY_HIGOC).unwrap();
     let run = dir.join("run");
     train(&TrainOptions {
         config: Some(config.clone()),
@@ -580,4 +579,86 @@ fn episodes_run_side_by_side_match_episodes_run_alone() {
     assert!(planned > 0, "the planned methods planned");
     // A planned method without a planner model is an error.
     assert!(run_episodes_lockstep("maze2d-umaze", &agent, None, &mut backend, &jobs).is_err());
+}
+
+#[test]
+fn a_higoc_experiments_seeds_train_as_one_batched_model_and_follow_separate_runs() {
+    // `train --seeds 11,12` on a [cvae] config: every member trains its own CVAE (the one its
+    // run alone trains: same losses), its low level follows that run's within float
+    // tolerance, and its folder is a complete HiGOC run that `plan` reads (the collected
+    // dataset linked in).
+    use std::os::unix::fs::MetadataExt;
+    use subgoal::train::members::{member_dir, train_seeds};
+    let dir = Scratch::new("higoc", "seeds");
+    let text = TINY_HIGOC.replace("steps = 40\n", "steps = 20\n");
+    let config = dir.join("higoc.toml");
+    std::fs::write(&config, &text).unwrap();
+    let out = dir.join("seeds");
+    let opts = |config: &std::path::Path, out: &std::path::Path| TrainOptions {
+        config: Some(config.to_path_buf()),
+        out: out.to_path_buf(),
+        quiet: true,
+        ..TrainOptions::default()
+    };
+    train_seeds(&opts(&config, &out), &[11, 12]).unwrap();
+    let read = |p: std::path::PathBuf| std::fs::read_to_string(p).unwrap();
+    let lines = |run: &std::path::Path| -> Vec<serde_json::Value> {
+        read(run.join("metrics.jsonl"))
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    for seed in [11u64, 12] {
+        let member = member_dir(&out, seed);
+        let alone_cfg = dir.join(format!("alone-{seed}.toml"));
+        std::fs::write(
+            &alone_cfg,
+            text.replace("seed = 11\n", &format!("seed = {seed}\n")),
+        )
+        .unwrap();
+        let alone = dir.join(format!("alone-{seed}"));
+        train(&opts(&alone_cfg, &alone)).unwrap();
+        assert_eq!(
+            read(member.join("cvae_train.json")),
+            read(alone.join("cvae_train.json")),
+            "seed {seed}: the CVAE its run alone trains"
+        );
+        let (a, b) = (lines(&alone), lines(&member));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            for (k, v) in x.as_object().unwrap() {
+                if k == "steps_per_s" || !v.is_f64() {
+                    continue;
+                }
+                let (v, w) = (v.as_f64().unwrap(), y[k].as_f64().unwrap());
+                assert!(
+                    (v - w).abs() <= 1e-3 * (1.0 + v.abs()),
+                    "seed {seed} step {} {k}: alone {v}, batched {w}",
+                    x["step"]
+                );
+            }
+        }
+        assert_eq!(
+            std::fs::metadata(member.join("dataset.hdf5"))
+                .unwrap()
+                .ino(),
+            std::fs::metadata(out.join("dataset.hdf5")).unwrap().ino(),
+            "the collected dataset, linked"
+        );
+    }
+    assert_ne!(
+        read(member_dir(&out, 11).join("cvae_train.json")),
+        read(member_dir(&out, 12).join("cvae_train.json")),
+        "each member has its own CVAE"
+    );
+    let report = plan_run(&PlanOptions {
+        run: member_dir(&out, 12),
+        episodes: Some(1),
+        methods: Some(vec![Method::Higoc]),
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap();
+    assert_eq!(report.rows.len(), 1);
+    assert_eq!(report.seed, 12, "the member's own seed");
 }

@@ -9,12 +9,19 @@
 //! evaluations (each member on its own seed's episodes) and checkpoints are per member.
 //!
 //! All members train on one dataset: a collected one (`[dataset.collect]`) is collected once
-//! into `OUT/dataset.hdf5` with `collect.seed` (default: the first seed), and every member's
-//! `config.toml` records that seed, so a member rerun alone collects the same data.
+//! into `OUT/dataset.hdf5` with `collect.seed` (default: the first seed) and linked into every
+//! member's folder (a hard link, a copy where links fail), and every member's `config.toml`
+//! records that seed, so a member rerun alone, or planned with (`subgoal plan`), has the same
+//! data.
+//!
+//! A HiGOC experiment (`[cvae]`) first trains every member's subgoal CVAE into its folder
+//! (`seed-<s>/cvae`, seeded by s, as its run alone would), and each member's noisy goals come
+//! from its own CVAE; the low levels then train as one batched model. Each member folder is a
+//! complete HiGOC run: `subgoal plan --run OUT/seed-<s>` plans with it.
 //!
 //! `--resume` continues every member from its checkpoint (they are written together, so they
 //! are at the same step). Offline experiments only: no `[online]` (TD3/HIRO collect their own
-//! data) and no `[cvae]` (HiGOC's CVAE is per run).
+//! data).
 
 use super::checkpoint;
 use super::config::ExperimentConfig;
@@ -141,10 +148,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     if let Some(d) = opts.device {
         base.train.device = d;
     }
-    if base.online.is_some() || base.cvae.is_some() {
+    if base.online.is_some() {
         return Err(run_err(
             &root,
-            "--seeds trains offline experiments without [online] or [cvae] as one batched model",
+            "--seeds trains offline experiments (no [online]) as one batched model",
             "train this experiment's seeds as separate runs (a sweep over train.seed)",
         ));
     }
@@ -218,6 +225,26 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     let env = crate::env::make(&base.env.name)?;
     ds.check_env(env.spec())?;
     let space = goal_space(&base)?;
+    // Every member's own subgoal CVAE (HiGOC), trained or loaded as its run alone would.
+    let codecs = match (&base.cvae, &space) {
+        (Some(c), Some(s)) => runs
+            .iter()
+            .zip(&configs)
+            .map(|(run, cfg)| {
+                let cvae = crate::higoc::train_or_load_cvae(
+                    run,
+                    &ds,
+                    s,
+                    c,
+                    cfg.train.seed,
+                    &device,
+                    opts.quiet,
+                )?;
+                Ok(Some(cvae.export()?))
+            })
+            .collect::<Result<Vec<_>>>()?,
+        _ => vec![None; seeds.len()],
+    };
     let dims = AgentDims {
         obs_dim: ds.obs_dim(),
         act_dim: ds.act_dim(),
@@ -256,6 +283,11 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     }
     for (run, cfg) in runs.iter().zip(&configs) {
         crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
+        // A collected dataset is the member's too (what `plan` and a rerun alone read).
+        let collected = root.join("dataset.hdf5");
+        if base.dataset.path.is_none() && collected.exists() {
+            crate::report::publish(&collected, &run.join("dataset.hdf5"))?;
+        }
     }
     let cpu = chosen.backend == "cpu";
     let mut logs = runs
@@ -275,10 +307,14 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         .collect::<Result<Vec<_>>>()?;
 
     let t = base.train.clone();
-    let mut sampling = Sampling::new(&ds, space.as_ref(), &base, None);
+    // Each member's sampler: its noisy goals come from its own CVAE.
+    let mut samplings: Vec<Sampling> = codecs
+        .into_iter()
+        .map(|codec| Sampling::new(&ds, space.as_ref(), &base, codec))
+        .collect();
     let mut batches = vec![empty_batch(t.batch_size, dims); seeds.len()];
     // Each member's own returns (bootstrap-AWR's follow that member's V).
-    let mut returns: Vec<RowReturns> = seeds.iter().map(|_| RowReturns::new(&sampling)).collect();
+    let mut returns: Vec<RowReturns> = samplings.iter().map(RowReturns::new).collect();
     let bar = progress_bar(
         opts.quiet,
         t.steps,
@@ -296,8 +332,8 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         step += 1;
         for (e, (batch, &seed)) in batches.iter_mut().zip(seeds).enumerate() {
             returns[e].refresh(step, || agent.member_returns(e, &ds))?;
-            sampling.draw(seed, step, batch)?;
-            returns[e].attach(&sampling, batch);
+            samplings[e].draw(seed, step, batch)?;
+            returns[e].attach(&samplings[e], batch);
         }
         let metrics = agent.update(&batches)?;
         let last = step == t.steps || opts.stop_after == Some(step);

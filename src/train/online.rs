@@ -1053,21 +1053,6 @@ fn check_finite(values: &MetricValues, step: u64, ckpt: &Option<PathBuf>) -> Res
 /// A recording's file, in each checkpoint and (the last checkpoint's) in the run folder.
 const RECORDING: &str = "replay.hdf5";
 
-/// Makes `to` the file `from` is: a hard link (no second copy on disk), or a copy on a
-/// filesystem without links; atomically either way.
-fn publish(from: &Path, to: &Path) -> Result<()> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| Error::Io { path, source }
-    };
-    let tmp = to.with_extension("hdf5.tmp");
-    let _ = std::fs::remove_file(&tmp);
-    if std::fs::hard_link(from, &tmp).is_err() {
-        std::fs::copy(from, &tmp).map_err(io(&tmp))?;
-    }
-    std::fs::rename(&tmp, to).map_err(io(to))
-}
-
 /// Saves `learner` as `RUN/checkpoint/` with `train_state.json`, atomically, with the env
 /// copies and episodes in flight (`rollout`) and the recording so far (`recorded`: the
 /// dataset and its origin) inside it, then publishes that recording as `RUN/replay.hdf5`.
@@ -1103,7 +1088,7 @@ fn save_checkpoint(
         state,
     )?;
     if recorded.is_some() {
-        publish(&dir.join(RECORDING), &run.join(RECORDING))?;
+        crate::report::publish(&dir.join(RECORDING), &run.join(RECORDING))?;
     }
     Ok(dir)
 }
