@@ -10,9 +10,29 @@ use rand::{RngCore, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, try_from = "SavedState")]
 pub struct StreamRng {
     s: [u64; 4],
+}
+
+/// [`StreamRng`] as read from a file, checked before use.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SavedState {
+    s: [u64; 4],
+}
+
+impl TryFrom<SavedState> for StreamRng {
+    type Error = &'static str;
+
+    /// The all-zero state is a fixed point (every draw 0): no generator reaches it, so a
+    /// file that holds it is damaged.
+    fn try_from(saved: SavedState) -> Result<Self, Self::Error> {
+        if saved.s == [0; 4] {
+            return Err("a random stream state of all zeros (the file is damaged)");
+        }
+        Ok(Self { s: saved.s })
+    }
 }
 
 impl SeedableRng for StreamRng {
@@ -126,5 +146,7 @@ mod tests {
         let again: Vec<u64> = (0..50).map(|_| back.next_u64()).collect();
         assert_eq!(ahead, again);
         assert!(serde_json::from_str::<StreamRng>(r#"{"s":[1,2,3]}"#).is_err());
+        let zero = serde_json::from_str::<StreamRng>(r#"{"s":[0,0,0,0]}"#).unwrap_err();
+        assert!(zero.to_string().contains("all zeros"), "{zero}");
     }
 }

@@ -588,6 +588,32 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
         e.contains("high_segments.bin") && e.contains("lengths"),
         "{e}"
     );
+    // A damaged rollout in flight (a segment position past c, an open segment of the wrong
+    // length) is an error naming learner.json, not a panic or a write past a segment.
+    for (name, damage) in [("position", "t"), ("open-segment", "open")] {
+        let case = dir.join(name);
+        copy_dir(&run, &case);
+        let file = case.join("checkpoint/learner.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        match damage {
+            "t" => v["rollout"]["t"][0] = 99.into(),
+            _ => {
+                let t = v["rollout"]["t"].as_array().unwrap();
+                let i = t
+                    .iter()
+                    .position(|t| t.as_u64() > Some(0))
+                    .expect("a segment in flight");
+                v["agent"]["open"][i]["obs"].as_array_mut().unwrap().pop();
+            }
+        }
+        std::fs::write(&file, v.to_string()).unwrap();
+        let e = try_resume(&case, Some(1200)).unwrap_err().to_string();
+        assert!(
+            e.contains("learner.json") && e.contains("segment"),
+            "{name}: {e}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -831,13 +857,24 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
         "the stopped run's rows, from its checkpoint"
     );
 
-    // A checkpoint without the episodes in flight and the learner's streams (written by an
-    // earlier version), or a resume with another number of env copies, still continues:
-    // fresh episodes from reseeded streams, the experience and recording kept.
+    // A checkpoint without the episodes in flight and the learner's and agent's streams (as
+    // an earlier version wrote them), or a resume with another number of env copies, still
+    // continues: fresh episodes, the experience and recording kept.
     let older = |r: &Path| {
         for f in ["rollout.json", "learner.json"] {
             std::fs::remove_file(r.join("checkpoint").join(f)).unwrap();
         }
+        let meta = r.join("checkpoint/agent.json");
+        let mut agent: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+        assert!(
+            agent
+                .as_object_mut()
+                .unwrap()
+                .remove("act_stream")
+                .is_some()
+        );
+        std::fs::write(&meta, agent.to_string()).unwrap();
     };
     let two_copies = |r: &Path| edit_config(r, "envs = 1", "envs = 2");
     let cases: [(&str, &dyn Fn(&Path)); 2] = [("older", &older), ("two-copies", &two_copies)];
@@ -854,8 +891,15 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
             *first.observations().as_slice(),
             "{name}: the stopped run's rows"
         );
-        assert!(
-            lines(&case) != lines(&run),
+        let episodes = |r: &Path| -> Vec<serde_json::Value> {
+            lines(r)
+                .into_iter()
+                .filter(|v| v["kind"] == "episode")
+                .collect()
+        };
+        assert_ne!(
+            episodes(&case),
+            episodes(&run),
             "{name}: fresh episodes, not the exact continuation"
         );
     }

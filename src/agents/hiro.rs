@@ -998,14 +998,70 @@ impl Hiro {
     }
 
     /// Takes back what [`Hiro::in_flight`] saved, after [`Hiro::restore_replay`]. The open
-    /// segments only where the env copies continue their episodes (`episodes`; else they
-    /// start fresh ones and the segments stay closed), for the same number of copies.
-    pub fn resume_in_flight(&mut self, saved: HiroInFlight, episodes: bool) {
+    /// segments only where the env copies continue their episodes with `rollout` (else they
+    /// start fresh ones and the segments stay closed). Errors (the message) where the
+    /// segments and the rollout do not fit this agent and each other, as a damaged file
+    /// would have them: `observe` would panic on them, or write past a stored segment.
+    pub fn resume_in_flight(
+        &mut self,
+        saved: HiroInFlight,
+        rollout: Option<&HiroRollout>,
+    ) -> std::result::Result<(), String> {
+        if let Some(r) = rollout {
+            self.check_in_flight(&saved.open, r)?;
+        }
         self.rng = saved.rng;
         self.stats = saved.stats;
-        if episodes {
+        if rollout.is_some() {
             self.open = saved.open;
         }
+        Ok(())
+    }
+
+    fn check_in_flight(
+        &self,
+        open: &[OpenSegment],
+        r: &HiroRollout,
+    ) -> std::result::Result<(), String> {
+        let (n, g, c) = (r.n, r.goal_dim, self.config.c);
+        if g != self.goal_idx.len() {
+            return Err(format!(
+                "rollout goals of {g} dims, the agent's have {}",
+                self.goal_idx.len()
+            ));
+        }
+        if r.goals.len() != n * g || r.segment_goal.len() != n * g || r.t.len() != n {
+            return Err(format!(
+                "a rollout of {n} copies with {} goal values, {} segment goals and {} \
+                 segment positions",
+                r.goals.len(),
+                r.segment_goal.len(),
+                r.t.len()
+            ));
+        }
+        if let Some(t) = r.t.iter().find(|&&t| t >= c) {
+            return Err(format!(
+                "a segment position of {t} (they run from 0 to c − 1)"
+            ));
+        }
+        let started = r.t.iter().any(|&t| t > 0);
+        if open.len() != n && (started || !open.is_empty()) {
+            return Err(format!("{} open segments for {n} copies", open.len()));
+        }
+        for (i, (seg, &t)) in open.iter().zip(&r.t).enumerate() {
+            if t > 0 && (seg.obs.len() != t * self.obs_dim || seg.actions.len() != t * self.act_dim)
+            {
+                return Err(format!(
+                    "copy {i}'s open segment holds {} observation and {} action values at \
+                     segment position {t} (expected {} and {})",
+                    seg.obs.len(),
+                    seg.actions.len(),
+                    t * self.obs_dim,
+                    t * self.act_dim
+                ));
+            }
+        }
+        Ok(())
     }
 
     pub fn param_norms(&self) -> Vec<(&'static str, f32)> {

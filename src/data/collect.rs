@@ -553,7 +553,7 @@ impl TrajectoryRecorder {
     /// the copies start fresh episodes, so the closed ones stay closed.
     pub fn resume(recorded: Dataset, copies: usize, open: Option<&[usize]>) -> Result<Self> {
         let (o, a) = (recorded.obs_dim(), recorded.act_dim());
-        let source = recorded.source().unwrap_or("the recording").to_string();
+        let source = recorded.origin().display().to_string();
         let parts = recorded.into_parts();
         let next_obs = parts.next_observations.ok_or_else(|| Error::DataConfig {
             key: "next_observations".into(),

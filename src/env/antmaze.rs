@@ -167,6 +167,16 @@ impl Env for AntMaze {
         Some(&self.goal_f32)
     }
 
+    fn goal_state(&self) -> Option<[f64; 2]> {
+        Some(self.goal)
+    }
+
+    fn set_goal_state(&mut self, goal: [f64; 2]) -> Result<()> {
+        self.goal = goal;
+        self.goal_f32 = [goal[0] as f32, goal[1] as f32];
+        Ok(())
+    }
+
     fn set_desired_goal(&mut self, goal: &[f32]) -> Result<()> {
         set_goal_checked(self.spec.name, goal, &mut self.goal, &mut self.goal_f32)
     }

@@ -156,6 +156,16 @@ impl Env for PointMaze {
         Some(&self.target_f32)
     }
 
+    fn goal_state(&self) -> Option<[f64; 2]> {
+        Some(self.target)
+    }
+
+    fn set_goal_state(&mut self, goal: [f64; 2]) -> Result<()> {
+        self.target = goal;
+        self.target_f32 = [goal[0] as f32, goal[1] as f32];
+        Ok(())
+    }
+
     fn set_desired_goal(&mut self, goal: &[f32]) -> Result<()> {
         set_goal_checked(self.spec.name, goal, &mut self.target, &mut self.target_f32)
     }

@@ -35,19 +35,16 @@ macro_rules! sim_state_methods {
             $crate::env::EnvState {
                 physics: self.sim.physics_state(),
                 elapsed: self.elapsed,
-                goal: self.desired_goal().map(<[f32]>::to_vec),
+                goal: self.goal_state(),
             }
         }
 
         fn restore_state(&mut self, state: &$crate::env::EnvState) -> $crate::error::Result<()> {
             self.sim.set_physics_state(&state.physics)?;
             self.elapsed = state.elapsed;
-            // Only a goal that differs is set: hiro-antmaze's is fixed and refuses a set.
-            match &state.goal {
-                Some(goal) if self.desired_goal() != Some(goal.as_slice()) => {
-                    self.set_desired_goal(goal)
-                }
-                _ => Ok(()),
+            match state.goal {
+                Some(goal) => self.set_goal_state(goal),
+                None => Ok(()),
             }
         }
     };
@@ -67,14 +64,15 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 /// Where an env stands mid-episode, for a checkpoint: its physics
-/// ([`sim::Sim::physics_state`]), its step counter and its goal. Restored into an env of the
-/// same kind, its next step is the one it would have taken.
+/// ([`sim::Sim::physics_state`]), its step counter and its goal ([`Env::goal_state`], at the
+/// f64 precision success is judged at). Restored into an env of the same kind, its next step
+/// is the one it would have taken.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvState {
     pub physics: Vec<f64>,
     pub elapsed: usize,
-    pub goal: Option<Vec<f32>>,
+    pub goal: Option<[f64; 2]>,
 }
 
 /// Static facts about an environment.
@@ -220,6 +218,19 @@ pub trait Env: Send {
     }
 
     fn set_desired_goal(&mut self, _goal: &[f32]) -> Result<()> {
+        Err(Error::NotGoalConditioned {
+            env: self.spec().name,
+        })
+    }
+
+    /// The goal the env rewards as it judges success (f64; [`Env::desired_goal`] is its f32
+    /// copy), for [`Env::save_state`]: the mazes' drawn goal, else `None` (none, or fixed).
+    fn goal_state(&self) -> Option<[f64; 2]> {
+        None
+    }
+
+    /// Sets what [`Env::goal_state`] returned.
+    fn set_goal_state(&mut self, _goal: [f64; 2]) -> Result<()> {
         Err(Error::NotGoalConditioned {
             env: self.spec().name,
         })

@@ -145,11 +145,16 @@ pub fn load_best(dir: &Path) -> Result<BestState> {
 
 /// The best agent a run starts with: on a resume (`resuming`), the one in `RUN/best/` (it
 /// may be from after the checkpoint resumed from, a crash having lost the steps between: it
-/// stays until something beats it); on a fresh run none, and an earlier run's `best/` in the
-/// folder is removed.
+/// stays until something beats it; a damaged `best.json` is said on stderr and counts as
+/// none); on a fresh run none, and an earlier run's `best/` in the folder is removed.
 pub fn prior_best(run: &Path, resuming: bool) -> Result<Option<BestState>> {
     if resuming {
-        return best_dir(run).map(|dir| load_best(&dir)).transpose();
+        // A damaged best.json does not stop the run: the next best evaluation replaces it.
+        return Ok(best_dir(run).and_then(|dir| {
+            load_best(&dir)
+                .inspect_err(|e| eprintln!("[train] {e}: the next best evaluation replaces it"))
+                .ok()
+        }));
     }
     for name in ["best", ".best.old", ".best.new"] {
         let path = run.join(name);

@@ -45,7 +45,11 @@
 //! (`learner.json`, the buffers' headers, `agent.json`'s acting stream; HIRO's open segments
 //! and goals). A checkpoint written before those were kept, or a resume with another number
 //! of env copies (`envs`), continues reproducibly but not exactly: the copies start fresh
-//! episodes from reseeded streams.
+//! episodes (their resets reseeded by the step), and the streams the checkpoint did not keep
+//! are reseeded from the run seed and the step; the ones it kept go on. One more limit: the
+//! metrics of updates since the last `train` line are not kept, so after a resume from a
+//! scheduled checkpoint between two log steps, a part updated more rarely than every step
+//! (HIRO's high level) can be missing from the first line.
 
 use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
 use super::config::ExperimentConfig;
@@ -560,11 +564,17 @@ impl OnlineLearner for HiroLearner {
     fn restore(&mut self, dir: &Path, seed: u64, episodes: bool) -> Result<()> {
         self.rollout = None;
         self.agent.restore_replay(dir, seed)?;
-        if let Some(saved) = read_json_if_present::<HiroLearnerInFlight>(&dir.join(LEARNER_FILE))? {
-            self.agent.resume_in_flight(saved.agent, episodes);
-            if episodes {
-                self.rollout = saved.rollout;
-            }
+        let path = dir.join(LEARNER_FILE);
+        if let Some(saved) = read_json_if_present::<HiroLearnerInFlight>(&path)? {
+            let rollout = saved.rollout.filter(|_| episodes);
+            self.agent
+                .resume_in_flight(saved.agent, rollout.as_ref())
+                .map_err(|message| Error::Checkpoint {
+                    path,
+                    key: "rollout".into(),
+                    message,
+                })?;
+            self.rollout = rollout;
         }
         Ok(())
     }
