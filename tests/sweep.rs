@@ -712,6 +712,67 @@ fn every_sweep_spec_in_configs_parses_and_train_specs_expand() {
     assert!(n >= 2, "configs/sweeps holds the example specs");
 }
 
+/// `BASE` as a tiny HiGOC experiment: goal sampling, a small CVAE, a quick planner.
+fn higoc_base() -> String {
+    format!(
+        "{BASE}[sampler]\nkind = \"goal\"\n[sampler.goal]\nreward = {{ kind = \"sparse\", epsilon = 0.5 }}\n\
+         [cvae]\nhidden = [8]\nepochs = 2\nspacing = 20\nmax_steps_per_epoch = 3\nbatch_size = 128\n\
+         [planner]\nepisodes = 2\npatience = 30\ncem = {{ samples = 16, horizon = 2, iterations = 2 }}\n"
+    )
+    .replace("steps = 1500", "steps = 4000")
+}
+
+#[test]
+fn a_higoc_train_sweep_batches_its_seeds_and_plans_with_each_member() {
+    let _hdf5 = children::writing_hdf5();
+    // `batch_seeds` on a HiGOC ([cvae]) train spec: one batched run for the setting's two
+    // seeds, and each trial's result is the planner comparison on its own member run, what
+    // `subgoal plan` on that run measures.
+    let dir = Scratch::new("sweep", "higoc-batch");
+    let base = write(&dir, "higoc.toml", &higoc_base());
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &format!(
+            "base = {:?}\nmetric = \"higoc.success_rate\"\nseeds = [0, 1]\nbatch_seeds = true\n\
+             [axes]\n\"agent.config.expectile\" = [0.7]\n",
+            base.display().to_string()
+        ),
+    );
+    let sweep = Sweep::create(&spec, &dir.join("sweep")).unwrap();
+    let p = sweep.run_local(1, true).unwrap();
+    assert_eq!((p.done, p.failed), (2, 0));
+    let names = sweep.spec.metric_names(&sweep.trials).unwrap();
+    for (t, names) in sweep.trials.iter().zip(&names) {
+        let TrialState::Done(result) = sweep.state(t) else {
+            panic!("trial {} not done", t.id)
+        };
+        assert_eq!(result.batched_seeds, [0, 1], "trial {}", t.label());
+        assert_eq!(
+            result.metrics.keys().collect::<Vec<_>>(),
+            names.iter().collect::<Vec<_>>()
+        );
+        let run = sweep.trial_dir(t).join("run");
+        assert!(run.join("cvae").exists() && run.join("dataset.hdf5").exists());
+        let alone = subgoal::higoc::plan_run(&subgoal::higoc::PlanOptions {
+            run,
+            out: Some(dir.join(format!("plan-{}", t.seed))),
+            quiet: true,
+            ..Default::default()
+        })
+        .unwrap();
+        for row in &alone.rows {
+            let key = format!("{}.success_rate", row.method);
+            assert_eq!(
+                result.metrics[&key],
+                row.success_rate,
+                "trial {}: {key}",
+                t.label()
+            );
+        }
+    }
+}
+
 #[test]
 fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
     let _hdf5 = children::writing_hdf5();
@@ -719,16 +780,7 @@ fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
     // trials' episodes side by side, and every trial measures what `subgoal plan` with
     // the same settings and seed measures alone.
     let dir = Scratch::new("sweep", "plan");
-    let config = write(
-        &dir,
-        "higoc.toml",
-        &format!(
-            "{BASE}[sampler]\nkind = \"goal\"\n[sampler.goal]\nreward = {{ kind = \"sparse\", epsilon = 0.5 }}\n\
-             [cvae]\nhidden = [8]\nepochs = 2\nspacing = 20\nmax_steps_per_epoch = 3\nbatch_size = 128\n\
-             [planner]\nepisodes = 2\npatience = 30\ncem = {{ samples = 16, horizon = 2, iterations = 2 }}\n"
-        )
-        .replace("steps = 1500", "steps = 4000"),
-    );
+    let config = write(&dir, "higoc.toml", &higoc_base());
     let run = dir.join("run");
     subgoal::train::train(&subgoal::train::TrainOptions {
         config: Some(config),

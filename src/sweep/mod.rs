@@ -392,16 +392,14 @@ impl Sweep {
 }
 
 /// Whether a train trial's config can join a batched seed group: an offline experiment
-/// (no `[online]`, no `[cvae]`) whose agent has a batched form.
+/// (no `[online]`; HiGOC's `[cvae]` included) whose agent has a batched form.
 fn batchable(config: &toml::Table) -> bool {
     let kind = config
         .get("agent")
         .and_then(|a| a.get("kind"))
         .and_then(|k| k.as_str())
         .unwrap_or_default();
-    crate::agents::batched::KINDS.contains(&kind)
-        && !config.contains_key("online")
-        && !config.contains_key("cvae")
+    crate::agents::batched::KINDS.contains(&kind) && !config.contains_key("online")
 }
 
 /// The plain evaluation's metrics of a finished training run.
@@ -493,7 +491,7 @@ impl Sweep {
                         }
                         std::fs::rename(&summary.run, &run).map_err(io(&summary.run))
                     })();
-                    let outcome = moved.map(|()| eval_metrics(summary));
+                    let outcome = moved.and_then(|()| trial_metrics(&run, &s.config_text, summary));
                     if let Err(e) = self.finish_trial(s, outcome, wall_s, &seeds) {
                         errors.push((index, e));
                     }
@@ -553,16 +551,27 @@ fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64
         quiet: true,
         ..Default::default()
     })?)?;
+    trial_metrics(&run, config_text, &summary)
+}
+
+/// What a trained train trial records: the planner comparison on its run for a HiGOC config
+/// (`[cvae]`), the run's last evaluation otherwise.
+fn trial_metrics(
+    run: &Path,
+    config_text: &str,
+    summary: &crate::train::TrainSummary,
+) -> Result<BTreeMap<String, f64>> {
+    let cfg = ExperimentConfig::parse(config_text, &run.join("config.toml"))?;
     if cfg.cvae.is_some() {
         let report = crate::higoc::plan_run(&crate::higoc::PlanOptions {
-            run,
+            run: run.to_path_buf(),
             quiet: true,
             plots: 0,
             ..Default::default()
         })?;
         Ok(report_metrics(&report))
     } else {
-        Ok(eval_metrics(&summary))
+        Ok(eval_metrics(summary))
     }
 }
 

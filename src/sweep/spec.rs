@@ -136,7 +136,8 @@ pub struct SweepSpec {
     #[serde(default = "default_retries")]
     pub max_attempts: usize,
     /// Train each setting's seeds at once as one batched model (`subgoal train --seeds`),
-    /// for offline experiments whose agent has a batched form; other trials run alone.
+    /// for offline experiments (HiGOC ones included) whose agent has a batched form; other
+    /// trials run alone.
     /// Faster on a GPU; on a CPU about the speed of separate runs. Results match the
     /// separate runs up to float summation order (members share one collected dataset).
     #[serde(default)]
