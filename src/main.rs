@@ -43,9 +43,9 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
-    /// Evaluate a trained HiGOC run (low level + CVAE): flat vs HiGOC vs distance-HiGOC.
+    /// Evaluate a trained HiGOC run (low level + CVAE): flat vs HiGOC vs distance-HiGOC (a --seeds run: every member and the mean ± std over seeds).
     Plan {
-        /// Run folder of a `subgoal train` run whose config has a [cvae] section.
+        /// Run folder of a `subgoal train` run whose config has a [cvae] section (or of `subgoal train --seeds` on one).
         #[arg(long)]
         run: PathBuf,
         /// Report folder (default: the run folder; RUN/plan-<env> with another --env).
@@ -336,7 +336,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let methods = methods
                 .map(|m| m.iter().map(|s| s.parse()).collect::<Result<Vec<_>, _>>())
                 .transpose()?;
-            let report = subgoal::higoc::plan_run(&subgoal::higoc::PlanOptions {
+            let opts = subgoal::higoc::PlanOptions {
                 out: out.clone(),
                 env,
                 episodes,
@@ -347,9 +347,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 plots,
                 quiet: false,
                 run: run.clone(),
-            })?;
-            print!("{}", report.table().render());
-            println!("{}", serde_json::to_string(&report)?);
+            };
+            // A `--seeds` folder: every member, and the mean ± std over seeds.
+            let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
+                && !subgoal::train::runner::member_runs(&run).is_empty();
+            if seeds_run {
+                let report = subgoal::higoc::plan_seeds(&opts)?;
+                print!("{}", report.table().render());
+                println!("{}", serde_json::to_string(&report.over_seeds)?);
+            } else {
+                let report = subgoal::higoc::plan_run(&opts)?;
+                print!("{}", report.table().render());
+                println!("{}", serde_json::to_string(&report)?);
+            }
             println!("report: {}", out.unwrap_or(run).join("report.md").display());
         }
         Command::Sweep { command } => sweep(command)?,

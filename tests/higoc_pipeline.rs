@@ -661,4 +661,47 @@ fn a_higoc_experiments_seeds_train_as_one_batched_model_and_follow_separate_runs
     .unwrap();
     assert_eq!(report.rows.len(), 1);
     assert_eq!(report.seed, 12, "the member's own seed");
+    // `plan` on the --seeds folder: every member as planned alone, and per method the mean
+    // and std over seeds by hand.
+    let seeds = subgoal::higoc::plan_seeds(&PlanOptions {
+        run: out.clone(),
+        episodes: Some(2),
+        methods: Some(vec![Method::Flat, Method::Higoc]),
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap();
+    assert_eq!(
+        seeds.members.iter().map(|(s, _)| *s).collect::<Vec<_>>(),
+        [11, 12]
+    );
+    for (seed, member) in &seeds.members {
+        assert_eq!(member.seed, *seed);
+        let alone = plan_run(&PlanOptions {
+            run: member_dir(&out, *seed),
+            out: Some(dir.join(format!("alone-plan-{seed}"))),
+            episodes: Some(2),
+            methods: Some(vec![Method::Flat, Method::Higoc]),
+            quiet: true,
+            ..PlanOptions::default()
+        })
+        .unwrap();
+        for (a, b) in alone.rows.iter().zip(&member.rows) {
+            assert_eq!((a.method, a.success_rate), (b.method, b.success_rate));
+        }
+    }
+    for (i, m) in seeds.over_seeds.iter().enumerate() {
+        let xs: Vec<f64> = seeds
+            .members
+            .iter()
+            .map(|(_, r)| r.rows[i].success_rate)
+            .collect();
+        let mean = (xs[0] + xs[1]) / 2.0;
+        let std = (((xs[0] - mean).powi(2) + (xs[1] - mean).powi(2)) / 2.0).sqrt();
+        assert_eq!(m.seeds, 2);
+        assert!((m.success_rate.0 - mean).abs() < 1e-12 && (m.success_rate.1 - std).abs() < 1e-12);
+    }
+    assert!(out.join("report.md").exists() && member_dir(&out, 11).join("report.json").exists());
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("2 seeds") && md.contains("higoc"), "{md}");
 }

@@ -306,6 +306,34 @@ impl HigocRun {
     }
 }
 
+/// `subgoal plan` on a `--seeds` folder (`opts.run`): [`plan_run`] on every member (its
+/// report in its own folder, or in `OUT/seed-<s>` with `--out`), then the mean ± std over
+/// seeds per method, written to `report.json` / `report.md` beside the members.
+pub fn plan_seeds(opts: &PlanOptions) -> Result<report::PlanSeedsReport> {
+    let members = crate::train::runner::member_runs(&opts.run);
+    if members.is_empty() {
+        return Err(run_err(
+            &opts.run,
+            "no seed-<s>/ member runs with a checkpoint here",
+            "pass the --out folder of `subgoal train --seeds` on a HiGOC config, or plan one run",
+        ));
+    }
+    let reports = members
+        .into_iter()
+        .map(|(seed, run)| {
+            let member = PlanOptions {
+                out: opts.out.as_ref().map(|o| o.join(format!("seed-{seed}"))),
+                run,
+                ..opts.clone()
+            };
+            Ok((seed, plan_run(&member)?))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let over_seeds = report::PlanSeedsReport::new(reports);
+    over_seeds.write(opts.out.as_ref().unwrap_or(&opts.run))?;
+    Ok(over_seeds)
+}
+
 /// Loads the run's low level and CVAE, compares the methods, writes the report.
 pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
     let run = HigocRun::open(

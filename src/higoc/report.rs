@@ -185,3 +185,116 @@ pub fn path_plot(layout: MazeLayout, frame: MazeFrame, trace: &EpisodeTrace) -> 
     }
     canvas
 }
+
+/// `subgoal plan` on a `--seeds` folder: every member's comparison (each on its own seed's
+/// episodes, as `plan` on that member gives it) and, per method, the mean ± std over seeds of
+/// the members' success rates and normalised scores.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanSeedsReport {
+    /// (seed, its report), by seed.
+    pub members: Vec<(u64, PlanReport)>,
+    pub over_seeds: Vec<MethodOverSeeds>,
+}
+
+/// One method over a `--seeds` run's members.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodOverSeeds {
+    pub method: &'static str,
+    pub seeds: usize,
+    /// (mean, std) over seeds of each seed's success rate.
+    pub success_rate: (f64, f64),
+    pub normalized_score: Option<(f64, f64)>,
+    pub plans_per_episode: f64,
+}
+
+impl PlanSeedsReport {
+    pub fn new(members: Vec<(u64, PlanReport)>) -> Self {
+        let methods: Vec<&'static str> = members
+            .first()
+            .map(|(_, r)| r.rows.iter().map(|row| row.method).collect())
+            .unwrap_or_default();
+        let over_seeds = methods
+            .into_iter()
+            .map(|method| {
+                let rows: Vec<&ReportRow> = members
+                    .iter()
+                    .filter_map(|(_, r)| r.rows.iter().find(|row| row.method == method))
+                    .collect();
+                let over = |f: &dyn Fn(&ReportRow) -> Option<f64>| {
+                    let xs: Option<Vec<f64>> = rows.iter().map(|r| f(r)).collect();
+                    xs.filter(|x| !x.is_empty())
+                        .map(|x| crate::eval::mean_std(&x))
+                };
+                MethodOverSeeds {
+                    method,
+                    seeds: rows.len(),
+                    success_rate: over(&|r| Some(r.success_rate)).unwrap_or((f64::NAN, f64::NAN)),
+                    normalized_score: over(&|r| r.normalized_score),
+                    plans_per_episode: over(&|r| Some(r.plans_per_episode))
+                        .map_or(f64::NAN, |m| m.0),
+                }
+            })
+            .collect();
+        Self {
+            members,
+            over_seeds,
+        }
+    }
+
+    /// Per method: one row per seed, then the row over seeds.
+    pub fn table(&self) -> Table {
+        let mut t = Table::new([
+            "method",
+            "seed",
+            "success",
+            "normalized score",
+            "plans/episode",
+        ]);
+        let pm = |(m, s): (f64, f64)| format!("{m:.1} ± {s:.1}");
+        for m in &self.over_seeds {
+            for (seed, r) in &self.members {
+                if let Some(row) = r.rows.iter().find(|row| row.method == m.method) {
+                    t.row([
+                        m.method.to_string(),
+                        seed.to_string(),
+                        format!("{:.0}%", 100.0 * row.success_rate),
+                        row.normalized_score
+                            .map_or("-".into(), |x| format!("{x:.1}")),
+                        format!("{:.1}", row.plans_per_episode),
+                    ]);
+                }
+            }
+            let (sm, ss) = m.success_rate;
+            t.row([
+                m.method.to_string(),
+                format!("{} seeds", m.seeds),
+                format!("{:.0}% ± {:.0}%", 100.0 * sm, 100.0 * ss),
+                m.normalized_score.map_or("-".into(), pm),
+                format!("{:.1}", m.plans_per_episode),
+            ]);
+        }
+        t
+    }
+
+    /// Writes `report.json` and `report.md` into `out` (the members' own reports are in
+    /// their folders).
+    pub fn write(&self, out: &Path) -> Result<Vec<PathBuf>> {
+        std::fs::create_dir_all(out).map_err(|e| crate::Error::Io {
+            path: out.to_path_buf(),
+            source: e,
+        })?;
+        let json = out.join("report.json");
+        let text = serde_json::to_string_pretty(self).expect("plain data");
+        write_atomic(&json, text.as_bytes())?;
+        let md = out.join("report.md");
+        let env = self.members.first().map_or("", |(_, r)| r.env.as_str());
+        let doc = format!(
+            "# HiGOC on {env} over {} seeds\n\nMean ± std over seeds of each seed's result; \
+             every member's own report is in its `seed-<s>/` folder.\n\n{}\n",
+            self.members.len(),
+            self.table().render()
+        );
+        write_atomic(&md, doc.as_bytes())?;
+        Ok(vec![json, md])
+    }
+}
