@@ -771,6 +771,67 @@ fn a_higoc_train_sweep_batches_its_seeds_and_plans_with_each_member() {
             );
         }
     }
+    // Stopped while planning with a member that the group had trained and moved into its
+    // trial (its result not yet written): the rerun plans with that run again, without
+    // training the group again.
+    let t = &sweep.trials[1];
+    let TrialState::Done(before) = sweep.state(t) else {
+        panic!("done")
+    };
+    std::fs::remove_file(sweep.trial_dir(t).join("result.json")).unwrap();
+    let history = std::fs::read(sweep.trial_dir(t).join("run/metrics.jsonl")).unwrap();
+    let again = Sweep::create(&spec, &dir.join("sweep")).unwrap();
+    let p = again.run_local(1, true).unwrap();
+    assert_eq!((p.done, p.failed), (2, 0));
+    let TrialState::Done(after) = again.state(t) else {
+        panic!("done again")
+    };
+    // (Wall times aside: they are measured again.)
+    let planned = |m: &std::collections::BTreeMap<String, f64>| -> Vec<(String, f64)> {
+        m.iter()
+            .filter(|(k, _)| !k.ends_with("wall_s"))
+            .map(|(k, v)| (k.clone(), *v))
+            .collect()
+    };
+    assert_eq!(planned(&after.metrics), planned(&before.metrics));
+    assert_eq!(after.batched_seeds, [0, 1]);
+    assert_eq!(
+        std::fs::read(again.trial_dir(t).join("run/metrics.jsonl")).unwrap(),
+        history,
+        "not trained again"
+    );
+    // Both stopped so (a stop's attempt is not counted): the rerun's seed group finds both
+    // runs trained and trains nothing.
+    let histories: Vec<Vec<u8>> = again
+        .trials
+        .iter()
+        .map(|t| {
+            let dir = again.trial_dir(t);
+            std::fs::remove_file(dir.join("result.json")).unwrap();
+            let file = dir.join("attempts.json");
+            let mut a: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+            a["attempts"] = 0.into();
+            std::fs::write(&file, a.to_string()).unwrap();
+            std::fs::read(dir.join("run/metrics.jsonl")).unwrap()
+        })
+        .collect();
+    let third = Sweep::create(&spec, &dir.join("sweep")).unwrap();
+    let p = third.run_local(1, true).unwrap();
+    let states: Vec<_> = third.trials.iter().map(|t| third.state(t)).collect();
+    assert_eq!(p.done, 2, "{states:?}");
+    for (t, history) in third.trials.iter().zip(histories) {
+        let TrialState::Done(r) = third.state(t) else {
+            panic!("done")
+        };
+        assert_eq!(r.batched_seeds, [0, 1]);
+        assert_eq!(
+            std::fs::read(third.trial_dir(t).join("run/metrics.jsonl")).unwrap(),
+            history,
+            "trial {} not trained again",
+            t.label()
+        );
+    }
 }
 
 #[test]

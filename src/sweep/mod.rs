@@ -68,6 +68,10 @@ pub struct TrialResult {
 pub struct Attempts {
     pub attempts: usize,
     pub last_error: Option<String>,
+    /// `batch_seeds`: the seeds of the batched model that trained this trial's `run/`, once
+    /// it is in the trial's folder (for its result, should the attempt stop before it).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub batched_seeds: Vec<u64>,
 }
 
 /// Where one trial stands.
@@ -308,6 +312,13 @@ impl Sweep {
             return Ok(());
         };
         let start = Instant::now();
+        // A run a seed group trained (an earlier attempt stopped before its result) is kept:
+        // the result records that group's seeds.
+        let seeds = if trained_to_end(&started) {
+            started.attempts.batched_seeds.clone()
+        } else {
+            Vec::new()
+        };
         let outcome = match self.spec.spec.kind {
             SweepKind::Train => run_train_trial(&started.dir, &started.config_text),
             SweepKind::Plan => match plan_run {
@@ -317,7 +328,7 @@ impl Sweep {
                 None => Err(missing_run(&started.dir)),
             },
         };
-        self.finish_trial(started, outcome, start.elapsed().as_secs_f64(), &[])
+        self.finish_trial(started, outcome, start.elapsed().as_secs_f64(), &seeds)
     }
 
     /// Runs plan trials `indexes` together on `run`: every trial's episodes side by side,
@@ -447,6 +458,19 @@ impl Sweep {
                 Err(e) => errors.push((i, e)),
             }
         }
+        // A trial whose member run an earlier attempt trained to the end and moved into its
+        // folder (a stop while it was being evaluated or planned with) only needs its
+        // result: it gets it as a single trial does, and the group trains the others.
+        let (finished, started): (Vec<Started>, Vec<Started>) =
+            started.into_iter().partition(trained_to_end);
+        for s in finished {
+            let (index, start) = (s.index, Instant::now());
+            let outcome = run_train_trial(&s.dir, &s.config_text);
+            let seeds = s.attempts.batched_seeds.clone();
+            if let Err(e) = self.finish_trial(s, outcome, start.elapsed().as_secs_f64(), &seeds) {
+                errors.push((index, e));
+            }
+        }
         if started.is_empty() {
             return errors;
         }
@@ -482,14 +506,16 @@ impl Sweep {
         let wall_s = start.elapsed().as_secs_f64() / started.len() as f64;
         match outcome {
             Ok(summaries) => {
-                for (s, summary) in started.into_iter().zip(&summaries) {
+                for (mut s, summary) in started.into_iter().zip(&summaries) {
                     let index = s.index;
                     let run = s.dir.join("run");
+                    s.attempts.batched_seeds = seeds.clone();
                     let moved = (|| {
                         if run.exists() {
                             std::fs::remove_dir_all(&run).map_err(io(&run))?;
                         }
-                        std::fs::rename(&summary.run, &run).map_err(io(&summary.run))
+                        std::fs::rename(&summary.run, &run).map_err(io(&summary.run))?;
+                        self.write_attempts(&self.trials[index], &s.attempts)
                     })();
                     let outcome = moved.and_then(|()| trial_metrics(&run, &s.config_text, summary));
                     if let Err(e) = self.finish_trial(s, outcome, wall_s, &seeds) {
@@ -573,6 +599,17 @@ fn trial_metrics(
     } else {
         Ok(eval_metrics(summary))
     }
+}
+
+/// Whether a started batched trial's `run/` was trained to the end by an earlier attempt's
+/// group (and moved into its folder), with the trial's config unchanged.
+fn trained_to_end(s: &Started) -> bool {
+    let run = s.dir.join("run");
+    !s.attempts.batched_seeds.is_empty()
+        && ExperimentConfig::parse(&s.config_text, &s.dir.join("config.toml"))
+            .ok()
+            .and_then(|cfg| Some((exact_resume(&run, &cfg)?, cfg.train.steps)))
+            .is_some_and(|(step, steps)| step >= steps)
 }
 
 /// Whether the partial `run` of a stopped attempt resumes to exactly what an unstopped run
