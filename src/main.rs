@@ -117,7 +117,7 @@ enum Command {
         #[arg(long)]
         resume: bool,
         /// Train these seeds at once as one batched model (`0..8`, `0..=7` or `0,3,7`), one
-        /// run folder per seed: OUT/seed-<s>/ (every offline agent: BC, IQL, TD3+BC, CQL, BCQ, AWR; offline experiments).
+        /// run folder per seed: OUT/seed-<s>/ (every offline agent: BC, IQL, TD3+BC, CQL, BCQ, AWR; offline experiments, HiGOC ones included).
         #[arg(long)]
         seeds: Option<String>,
     },
