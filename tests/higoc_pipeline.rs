@@ -2,6 +2,8 @@
 //! IQL low level; `plan_run` compares flat / HiGOC / distance-HiGOC and writes the report;
 //! the replanning rule and the exported value network are checked on their own.
 
+#[path = "common/follow.rs"]
+mod follow;
 #[path = "common/scratch.rs"]
 mod scratch;
 #[path = "common/wgpu.rs"]
@@ -623,21 +625,7 @@ fn a_higoc_experiments_seeds_train_as_one_batched_model_and_follow_separate_runs
             read(alone.join("cvae_train.json")),
             "seed {seed}: the CVAE its run alone trains"
         );
-        let (a, b) = (lines(&alone), lines(&member));
-        assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
-            for (k, v) in x.as_object().unwrap() {
-                if k == "steps_per_s" || !v.is_f64() {
-                    continue;
-                }
-                let (v, w) = (v.as_f64().unwrap(), y[k].as_f64().unwrap());
-                assert!(
-                    (v - w).abs() <= 1e-3 * (1.0 + v.abs()),
-                    "seed {seed} step {} {k}: alone {v}, batched {w}",
-                    x["step"]
-                );
-            }
-        }
+        follow::assert_follows(&lines(&alone), &lines(&member), &format!("seed {seed}"));
         assert_eq!(
             std::fs::metadata(member.join("dataset.hdf5"))
                 .unwrap()

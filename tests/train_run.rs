@@ -8,6 +8,8 @@ use subgoal::train::{TrainOptions, train};
 /// A scratch folder, removed when the test passes (kept for inspection when it fails).
 #[path = "common/children.rs"]
 mod children;
+#[path = "common/follow.rs"]
+mod follow;
 #[path = "common/scratch.rs"]
 mod scratch;
 
@@ -830,23 +832,8 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
             .unwrap();
             let alone = dir.join(format!("alone-{kind}-{seed}"));
             train(&opts(&alone_cfg, &alone)).unwrap();
-            let (a, b) = (lines(&alone), lines(&run));
-            assert_eq!(a.len(), b.len());
-            for (x, y) in a.iter().zip(&b) {
-                assert_eq!((&x["kind"], &x["step"]), (&y["kind"], &y["step"]));
-                // Train metrics and evaluations (the member's own seed's episodes) alike.
-                for (k, v) in x.as_object().unwrap() {
-                    if k == "steps_per_s" || !v.is_f64() {
-                        continue;
-                    }
-                    let (v, w) = (v.as_f64().unwrap(), y[k].as_f64().unwrap());
-                    assert!(
-                        (v - w).abs() <= 1e-3 * (1.0 + v.abs()),
-                        "{kind} seed {seed} step {} {k}: alone {v}, batched {w}",
-                        x["step"]
-                    );
-                }
-            }
+            // Train metrics and evaluations (the member's own seed's episodes) alike.
+            follow::assert_follows(&lines(&alone), &lines(&run), &format!("{kind} seed {seed}"));
         }
     }
     let cfg = experiment(&dir, "iql", COLLECT, "", 20);
