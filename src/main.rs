@@ -351,16 +351,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             // A `--seeds` folder: every member, and the mean ± std over seeds.
             let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
                 && !subgoal::train::runner::member_runs(&run).is_empty();
-            if seeds_run {
+            let folder = if seeds_run {
                 let report = subgoal::higoc::plan_seeds(&opts)?;
                 print!("{}", report.table().render());
                 println!("{}", serde_json::to_string(&report.over_seeds)?);
+                report.folder
             } else {
                 let report = subgoal::higoc::plan_run(&opts)?;
                 print!("{}", report.table().render());
                 println!("{}", serde_json::to_string(&report)?);
-            }
-            println!("report: {}", out.unwrap_or(run).join("report.md").display());
+                report.folder
+            };
+            println!("report: {}", folder.join("report.md").display());
         }
         Command::Sweep { command } => sweep(command)?,
         Command::Tour { out, steps, seed } => {

@@ -329,9 +329,29 @@ pub fn plan_seeds(opts: &PlanOptions) -> Result<report::PlanSeedsReport> {
             Ok((seed, plan_run(&member)?))
         })
         .collect::<Result<Vec<_>>>()?;
-    let over_seeds = report::PlanSeedsReport::new(reports);
-    over_seeds.write(opts.out.as_ref().unwrap_or(&opts.run))?;
+    let mut over_seeds = report::PlanSeedsReport::new(reports);
+    // Beside the members' reports: the folder, or its plan-<env> for another env.
+    over_seeds.folder = match &opts.out {
+        Some(out) => out.clone(),
+        None => {
+            let member = &over_seeds.members[0].1.folder;
+            let sub = member
+                .strip_prefix(member_dir_of(member))
+                .unwrap_or(Path::new(""));
+            opts.run.join(sub)
+        }
+    };
+    over_seeds.write(&over_seeds.folder)?;
     Ok(over_seeds)
+}
+
+/// The member run folder a member's report folder is in (itself, or its parent for a
+/// `plan-<env>` folder).
+fn member_dir_of(report: &Path) -> &Path {
+    match report.file_name().and_then(|f| f.to_str()) {
+        Some(name) if name.starts_with("plan-") => report.parent().unwrap_or(report),
+        _ => report,
+    }
 }
 
 /// Loads the run's low level and CVAE, compares the methods, writes the report.
@@ -369,5 +389,7 @@ pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
         (None, _) => opts.run.clone(),
     };
     report.write(&out, opts.plots)?;
+    let mut report = report;
+    report.folder = out;
     Ok(report)
 }

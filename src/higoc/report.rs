@@ -50,6 +50,9 @@ pub struct PlanReport {
     pub rows: Vec<ReportRow>,
     #[serde(skip)]
     pub results: Vec<MethodResult>,
+    /// Where `plan` wrote it (empty until written).
+    #[serde(skip)]
+    pub folder: PathBuf,
 }
 
 impl PlanReport {
@@ -67,6 +70,7 @@ impl PlanReport {
             planner_backend: planner_backend.to_string(),
             rows: results.iter().map(ReportRow::from).collect(),
             results,
+            folder: PathBuf::new(),
         }
     }
 
@@ -194,6 +198,9 @@ pub struct PlanSeedsReport {
     /// (seed, its report), by seed.
     pub members: Vec<(u64, PlanReport)>,
     pub over_seeds: Vec<MethodOverSeeds>,
+    /// Where `plan` wrote it (empty until written).
+    #[serde(skip)]
+    pub folder: PathBuf,
 }
 
 /// One method over a `--seeds` run's members.
@@ -238,6 +245,7 @@ impl PlanSeedsReport {
         Self {
             members,
             over_seeds,
+            folder: PathBuf::new(),
         }
     }
 
