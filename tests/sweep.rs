@@ -729,7 +729,12 @@ fn a_higoc_train_sweep_batches_its_seeds_and_plans_with_each_member() {
     // seeds, and each trial's result is the planner comparison on its own member run, what
     // `subgoal plan` on that run measures.
     let dir = Scratch::new("sweep", "higoc-batch");
-    let base = write(&dir, "higoc.toml", &higoc_base());
+    // (No collect seed: the members share the first seed's, which the rerun must see.)
+    let base = write(
+        &dir,
+        "higoc.toml",
+        &higoc_base().replace("steps = 4000, seed = 1", "steps = 4000"),
+    );
     let spec = write(
         &dir,
         "spec.toml",
@@ -1066,8 +1071,14 @@ checkpoint_every = 100000
 "#
         .into();
     }
+    // No collect seed: a seed group's members share the first seed's (what their configs
+    // record), which the resume must see as the trials' own.
     BASE.replace("steps = 10\n", "steps = 3000\n")
         .replace("checkpoint_every = 10\n", "checkpoint_every = 100000\n")
+        .replace(
+            "collect = { steps = 1500, seed = 1 }",
+            "collect = { steps = 1500 }",
+        )
 }
 
 /// Ctrl-C while the second setting of a four-trial sweep of `base` (`extra` in its spec)
@@ -1089,7 +1100,8 @@ fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
     }
     let spec = write(&dir, "spec.toml", &spec);
     let out = dir.join("sweep");
-    // The first setting is done and a run of the second has logged a step.
+    // The first setting is done and a run of the second has logged a training step (an
+    // online run logs episodes from its warm-up on, before it trains).
     let second_trains = || {
         let Ok(s) = Sweep::open(&out) else {
             return false;
@@ -1103,7 +1115,12 @@ fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
         done.len() == per_setting
             && metrics_files(&out).iter().any(|m| {
                 !done.iter().any(|d| m.starts_with(d))
-                    && std::fs::read_to_string(m).is_ok_and(|m| m.lines().count() >= 2)
+                    && std::fs::read_to_string(m).is_ok_and(|m| {
+                        m.lines()
+                            .filter(|l| l.contains(r#""kind":"train""#))
+                            .count()
+                            >= 2
+                    })
             })
     };
     let (status, stderr) = {

@@ -42,9 +42,10 @@ macro_rules! sim_state_methods {
         fn restore_state(&mut self, state: &$crate::env::EnvState) -> $crate::error::Result<()> {
             self.sim.set_physics_state(&state.physics)?;
             self.elapsed = state.elapsed;
+            // An env whose goal is fixed (hiro-antmaze) keeps it.
             match state.goal {
-                Some(goal) => self.set_goal_state(goal),
-                None => Ok(()),
+                Some(goal) if self.goal_state().is_some() => self.set_goal_state(goal),
+                _ => Ok(()),
             }
         }
     };

@@ -191,7 +191,8 @@ pub fn path_plot(layout: MazeLayout, frame: MazeFrame, trace: &EpisodeTrace) -> 
 }
 
 /// `subgoal plan` on a `--seeds` folder: every member's comparison (each on its own seed's
-/// episodes, as `plan` on that member gives it) and, per method, the mean ± std over seeds of
+/// episodes unless `--seed` fixes them for all, as `plan` on that member gives it) and, per
+/// method, the mean ± std over seeds of
 /// the members' success rates and normalised scores.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanSeedsReport {
@@ -298,7 +299,8 @@ impl PlanSeedsReport {
         let env = self.members.first().map_or("", |(_, r)| r.env.as_str());
         let doc = format!(
             "# HiGOC on {env} over {} seeds\n\nMean ± std over seeds of each seed's result; \
-             every member's own report is in its `seed-<s>/` folder.\n\n{}\n",
+             every member's own report is in its member folder (`seed-<s>/`, \
+             `seed-<s>/plan-<env>/` for another env).\n\n{}\n",
             self.members.len(),
             self.table().render()
         );

@@ -308,19 +308,24 @@ impl Sweep {
     /// Runs one trial attempt (counting it first) and records its result or error.
     /// `plan_run` is the loaded HiGOC run for plan sweeps (loaded by the caller, once).
     pub fn run_trial(&self, index: usize, plan_run: Option<&HigocRun>) -> Result<()> {
-        let Some(started) = self.begin_trial(index)? else {
+        let Some(mut started) = self.begin_trial(index)? else {
             return Ok(());
         };
         let start = Instant::now();
         // A run a seed group trained (an earlier attempt stopped before its result) is kept:
-        // the result records that group's seeds.
+        // the result records that group's seeds. Any other run trains alone, and the seeds
+        // of a group that once trained it no longer apply.
         let seeds = if trained_to_end(&started) {
             started.attempts.batched_seeds.clone()
         } else {
+            if !started.attempts.batched_seeds.is_empty() {
+                started.attempts.batched_seeds.clear();
+                self.write_attempts(&self.trials[index], &started.attempts)?;
+            }
             Vec::new()
         };
         let outcome = match self.spec.spec.kind {
-            SweepKind::Train => run_train_trial(&started.dir, &started.config_text),
+            SweepKind::Train => run_train_trial(&started.dir, &started.config_text, &seeds),
             SweepKind::Plan => match plan_run {
                 Some(run) => plan_setting(&started, self.trials[index].seed)
                     .and_then(|setting| run.evaluate_many(std::slice::from_ref(&setting)))
@@ -433,12 +438,12 @@ impl Sweep {
     /// member run resumes exactly (as [`exact_resume`] judges a trial's run), all from one
     /// step.
     fn exact_group_resume(&self, group: &Path, started: &[Started]) -> bool {
+        let seeds: Vec<u64> = started.iter().map(|s| self.trials[s.index].seed).collect();
         let steps: Option<Vec<u64>> = started
             .iter()
             .map(|s| {
                 let run = crate::train::members::member_dir(group, self.trials[s.index].seed);
-                let cfg = ExperimentConfig::parse(&s.config_text, &s.dir.join("config.toml"));
-                exact_resume(&run, &cfg.ok()?)
+                exact_resume(&run, &member_config(s, &seeds)?)
             })
             .collect();
         steps.is_some_and(|s| s.windows(2).all(|w| w[0] == w[1]))
@@ -465,7 +470,7 @@ impl Sweep {
             started.into_iter().partition(trained_to_end);
         for s in finished {
             let (index, start) = (s.index, Instant::now());
-            let outcome = run_train_trial(&s.dir, &s.config_text);
+            let outcome = run_train_trial(&s.dir, &s.config_text, &s.attempts.batched_seeds);
             let seeds = s.attempts.batched_seeds.clone();
             if let Err(e) = self.finish_trial(s, outcome, start.elapsed().as_secs_f64(), &seeds) {
                 errors.push((index, e));
@@ -560,11 +565,22 @@ impl Sweep {
 
 /// Trains the trial's config into `dir/run` and evaluates it: the planner comparison for a
 /// HiGOC config (`[cvae]`), the plain evaluation otherwise.
-fn run_train_trial(dir: &Path, config_text: &str) -> Result<BTreeMap<String, f64>> {
+/// `group_seeds`: the seeds of the seed group that trained the trial's `run/` (empty: it runs
+/// alone), whose shared collect seed its config then records.
+fn run_train_trial(
+    dir: &Path,
+    config_text: &str,
+    group_seeds: &[u64],
+) -> Result<BTreeMap<String, f64>> {
     let run = dir.join("run");
     let cfg_path = dir.join("config.toml");
     let cfg = ExperimentConfig::parse(config_text, &cfg_path)?;
-    let resume = run.exists() && exact_resume(&run, &cfg).is_some();
+    let judged = if group_seeds.is_empty() {
+        cfg.clone()
+    } else {
+        crate::train::members::member_config(&cfg, group_seeds, cfg.train.seed)
+    };
+    let resume = run.exists() && exact_resume(&run, &judged).is_some();
     if run.exists() && !resume {
         // A stopped attempt's partial run that cannot continue exactly: start over, so the
         // result is the fresh run's.
@@ -601,13 +617,20 @@ fn trial_metrics(
     }
 }
 
+/// A started trial's config as a member of a seed group of `seeds` gives it (the shared
+/// collect seed filled in: `train::members::member_config`).
+fn member_config(s: &Started, seeds: &[u64]) -> Option<ExperimentConfig> {
+    let cfg = ExperimentConfig::parse(&s.config_text, &s.dir.join("config.toml")).ok()?;
+    let seed = cfg.train.seed;
+    Some(crate::train::members::member_config(&cfg, seeds, seed))
+}
+
 /// Whether a started batched trial's `run/` was trained to the end by an earlier attempt's
 /// group (and moved into its folder), with the trial's config unchanged.
 fn trained_to_end(s: &Started) -> bool {
     let run = s.dir.join("run");
     !s.attempts.batched_seeds.is_empty()
-        && ExperimentConfig::parse(&s.config_text, &s.dir.join("config.toml"))
-            .ok()
+        && member_config(s, &s.attempts.batched_seeds)
             .and_then(|cfg| Some((exact_resume(&run, &cfg)?, cfg.train.steps)))
             .is_some_and(|(step, steps)| step >= steps)
 }

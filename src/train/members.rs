@@ -96,6 +96,18 @@ pub fn parse_seeds(text: &str) -> std::result::Result<Vec<u64>, String> {
     Ok(seeds)
 }
 
+/// Member `seed`'s config in a `--seeds` run of `seeds` on `base`: its own `train.seed`, and
+/// the collected dataset's `collect.seed` (unset: the first seed) that all members share.
+/// What its `config.toml` records.
+pub fn member_config(base: &ExperimentConfig, seeds: &[u64], seed: u64) -> ExperimentConfig {
+    let mut c = base.clone();
+    if let (Some(collect), Some(&first)) = (&mut c.dataset.collect, seeds.first()) {
+        collect.seed.get_or_insert(first);
+    }
+    c.train.seed = seed;
+    c
+}
+
 /// The run folder of `seed` under `out`.
 pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
     out.join(format!("seed-{seed}"))
@@ -166,16 +178,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             "train this agent's seeds as separate runs (a sweep over train.seed)",
         ));
     }
-    if let Some(c) = &mut base.dataset.collect {
-        c.seed.get_or_insert(seeds[0]);
-    }
+    base = member_config(&base, seeds, seeds[0]);
     let configs: Vec<ExperimentConfig> = seeds
         .iter()
-        .map(|&s| {
-            let mut c = base.clone();
-            c.train.seed = s;
-            c
-        })
+        .map(|&s| member_config(&base, seeds, s))
         .collect();
     let states = if opts.resume {
         let states = ckpts
@@ -231,6 +237,13 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             .iter()
             .zip(&configs)
             .map(|(run, cfg)| {
+                if states.is_some() && !opts.quiet && !run.join(crate::higoc::CVAE_DIR).exists() {
+                    eprintln!(
+                        "[train] {} has no cvae/: training it again (seeded by the member's \
+                         seed) before resuming",
+                        run.display()
+                    );
+                }
                 let cvae = crate::higoc::train_or_load_cvae(
                     run,
                     &ds,
