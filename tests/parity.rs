@@ -85,9 +85,63 @@ fn every_environment_has_a_fixture() {
     }
 }
 
+/// The goal logic of every maze is exercised: each `maze2d-*` / `antmaze-*` env has a replayed
+/// fixture (`<name>.json` or `<name>-*.json`) whose sparse reward is 0 on some steps and
+/// nonzero on others, and for antmaze (which terminates on success) that rollout ends with a
+/// terminated step. (`hiro-antmaze` is left out: its reward, −distance, is dense and
+/// nonzero on every step of its fixture, so any rollout checks it.)
+#[test]
+fn every_maze_has_a_goal_reaching_fixture() {
+    let mut files: Vec<String> = std::fs::read_dir(fixture_dir())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|f| f.ends_with(".json"))
+        .collect();
+    files.sort();
+    let mazes: Vec<&str> = ENV_NAMES
+        .iter()
+        .copied()
+        .filter(|n| n.starts_with("maze2d") || n.starts_with("antmaze"))
+        .collect();
+    assert!(mazes.len() >= 6, "{mazes:?}");
+    for name in mazes {
+        let mine: Vec<&String> = files
+            .iter()
+            .filter(|f| *f == &format!("{name}.json") || f.starts_with(&format!("{name}-")))
+            .collect();
+        let reaching: Vec<&String> = mine
+            .iter()
+            .copied()
+            .filter(|f| {
+                let text = std::fs::read_to_string(fixture_dir().join(f)).unwrap();
+                let fx: Fixture = serde_json::from_str(&text).unwrap();
+                let hit = fx.rewards.iter().any(|&r| r != 0.0);
+                let miss = fx.rewards.iter().any(|&r| r == 0.0);
+                let ends = !name.starts_with("antmaze") || fx.terminated.last() == Some(&true);
+                hit && miss && ends
+            })
+            .collect();
+        assert!(
+            !reaching.is_empty(),
+            "{name}: none of its fixtures {mine:?} reaches the goal (a step with reward 0 and \
+             one with a nonzero reward{}); add a `{name}-goal` rollout to \
+             tools/record_fixtures.py",
+            if name.starts_with("antmaze") { ", ending terminated" } else { "" }
+        );
+        for f in &reaching {
+            assert!(
+                PARITY_FILES.contains(&f.as_str()),
+                "{f} reaches the goal but is not in the parity! list"
+            );
+        }
+    }
+}
+
 macro_rules! parity {
     ($($test:ident => $file:literal),* $(,)?) => {
         $(#[test] fn $test() { check($file); })*
+        /// Every fixture file replayed above.
+        const PARITY_FILES: &[&str] = &[$($file),*];
     };
 }
 
@@ -107,5 +161,9 @@ parity! {
     maze2d_umaze_wall => "maze2d-umaze-wall.json",
     antmaze_umaze_wall => "antmaze-umaze-wall.json",
     antmaze_umaze_goal => "antmaze-umaze-goal.json",
+    maze2d_medium_goal => "maze2d-medium-goal.json",
+    maze2d_large_goal => "maze2d-large-goal.json",
+    antmaze_medium_goal => "antmaze-medium-goal.json",
+    antmaze_large_goal => "antmaze-large-goal.json",
     hiro_antmaze => "hiro-antmaze.json",
 }

@@ -3,7 +3,8 @@
 
 Usage:  python3 tools/record_fixtures.py
 
-Writes tests/fixtures/env/<name>.json (one rollout per environment) plus
+Writes tests/fixtures/env/<name>.json (one rollout per environment, plus extra
+`<name>-wall` / `<name>-goal` rollouts that hit a wall / reach the goal) plus
 tests/fixtures/env/<maze>.xml (the exact MJCF the reference code generates for
 each maze), so the Rust environments can be checked step by step against the
 reference implementations:
@@ -389,6 +390,20 @@ MAZE2D = [
     ("maze2d-large", "LARGE_MAZE", (1, 1), (0.3, 0.3)),
 ]
 
+MAZE2D_GOAL = {
+    # name: (start cell, action drift) of the `<name>-goal` fixture, for the mazes whose base
+    # rollout above never gets near D4RL's target (the goal is that target, unchanged). Same
+    # state noise and action rule as the base fixture, only the start cell and the drift
+    # differ, so that both reward values occur many times:
+    # medium: from (4, 6) down the col-6 corridor into the target cell (6, 6) (reward 0 for
+    # 56 steps, with the qvel clip hit on the way, then 1 for the last 44), held there by
+    # the wall (7, 6).
+    "maze2d-medium": ((4, 6), (0.5, 0.1)),
+    # large: from (7, 10) along row 7 through the target (7, 9) and on into (7, 8): reward
+    # 0 for 50 steps, 1 for 24, 0 for the last 26 (qvel clip hit on the way).
+    "maze2d-large": ((7, 10), (0.0, -0.4)),
+}
+
 
 def maze2d_fixture(name, spec_name, model, xml_name, qpos0, qvel0, actions, target, rule):
     fx = {
@@ -408,6 +423,40 @@ def maze2d_fixture(name, spec_name, model, xml_name, qpos0, qvel0, actions, targ
     return fx
 
 
+def maze2d_noisy_rollout_inputs(model, start, drift):
+    """(qpos0, qvel0, actions, rule text) of a maze2d rollout from `start` with `drift`."""
+    rng = np.random.default_rng(0)
+    # like D4RL's reset_model: cell + U(-0.1, 0.1) position noise, N(0, 0.1) velocity
+    qpos0 = np.array(start, dtype=np.float64) + rng.uniform(-0.1, 0.1, size=model.nq)
+    qvel0 = rng.standard_normal(model.nv) * 0.1
+    actions = f32_exact(np.array(drift) + np.random.default_rng(1).uniform(-1.5, 1.5, size=(T, model.nu)))
+    rule = f"{list(drift)} + default_rng(1).uniform(-1.5, 1.5, ({T}, 2)); state: " \
+           f"cell {start} + default_rng(0).uniform(-0.1, 0.1, 2), then .standard_normal(2) * 0.1"
+    return qpos0, qvel0, actions, rule
+
+
+# A goal fixture's distances to the goal stay this far from the success radius 0.5, so its
+# rewards cannot flip under last-bit differences (the Rust env gets the goal as f32 and
+# computes the norm its own way; numpy's norm goes through a CPU-dependent BLAS kernel).
+GOAL_MARGIN = 1e-3
+
+
+def check_goal_margin(fx, goal):
+    goal32 = np.asarray(goal, dtype=np.float64).astype(np.float32).astype(np.float64)
+    for g in (np.asarray(goal, dtype=np.float64), goal32):
+        d = np.sqrt(((np.array(fx["qpos"])[:, :2] - g) ** 2).sum(axis=1))
+        assert np.abs(d - 0.5).min() > GOAL_MARGIN, (fx["env"], np.abs(d - 0.5).min())
+
+
+def check_maze2d_goal(fx, target):
+    """Sanity: the rollout is many steps inside and many steps outside the target radius."""
+    r = fx["rewards"]
+    assert any(r), f"{fx['env']}: the target radius is never reached"
+    assert min(r.count(0.0), r.count(1.0)) >= 20, (fx["env"], r.count(0.0), r.count(1.0))
+    assert r[0] == 0.0 and (0.0, 1.0) in zip(r, r[1:]), f"{fx['env']}: reward should go 0 -> 1"
+    check_goal_margin(fx, target)
+
+
 def record_maze2d():
     fixtures = {}
     for name, spec_name, start, drift in MAZE2D:
@@ -416,15 +465,17 @@ def record_maze2d():
         write_xml(name, xml)
         model = mujoco.MjModel.from_xml_string(xml)
         target = maze2d_goal(spec)
-        rng = np.random.default_rng(0)
-        # like D4RL's reset_model: cell + U(-0.1, 0.1) position noise, N(0, 0.1) velocity
-        qpos0 = np.array(start, dtype=np.float64) + rng.uniform(-0.1, 0.1, size=model.nq)
-        qvel0 = rng.standard_normal(model.nv) * 0.1
-        actions = f32_exact(np.array(drift) + np.random.default_rng(1).uniform(-1.5, 1.5, size=(T, model.nu)))
-        rule = f"{list(drift)} + default_rng(1).uniform(-1.5, 1.5, ({T}, 2)); state: " \
-               f"cell {start} + default_rng(0).uniform(-0.1, 0.1, 2), then .standard_normal(2) * 0.1"
+        qpos0, qvel0, actions, rule = maze2d_noisy_rollout_inputs(model, start, drift)
         fixtures[name] = maze2d_fixture(name, spec_name, model, name, qpos0, qvel0, actions,
                                         target, rule)
+        if name in MAZE2D_GOAL:
+            # Goal fixture: same target, start cell and drift chosen to cross the radius.
+            start_g, drift_g = MAZE2D_GOAL[name]
+            qpos_g, qvel_g, actions_g, rule_g = maze2d_noisy_rollout_inputs(model, start_g, drift_g)
+            fg = maze2d_fixture(name + "-goal", spec_name, model, name, qpos_g, qvel_g,
+                                actions_g, target, rule_g)
+            check_maze2d_goal(fg, target)
+            fixtures[name + "-goal"] = fg
         if name == "maze2d-umaze":
             r = fixtures[name]["rewards"]
             assert r[0] == 0.0 and (1.0, 0.0) in zip(r, r[1:]), "umaze reward should go 0 -> 1 -> 0"
@@ -527,6 +578,20 @@ def antmaze_fixture(name, map_name, model, qpos0, qvel0, actions, goal, rule):
     return fx, data
 
 
+# antmaze-umaze-goal's goal (0.3, 0.9) relative to its start: the offset from the ant's
+# start position to the goal of the medium/large goal fixtures.
+ANT_GOAL_OFFSET = np.array([0.3, 0.9])
+
+
+def check_antmaze_goal(fx, goal):
+    """Sanity: reward 0 until the terminating step, which has reward 1, well before T."""
+    r = fx["rewards"]
+    assert any(r), f"{fx['env']}: the goal is never reached"
+    assert fx["terminated"][-1] and r[-1] == 1.0 and 20 < len(r) < T, (fx["env"], len(r))
+    assert sum(r) == 1.0 and not any(fx["terminated"][:-1])
+    check_goal_margin(fx, goal)
+
+
 def record_antmaze():
     fixtures = {}
     for name, map_name, goal in ANTMAZE:
@@ -560,6 +625,22 @@ def record_antmaze():
                                     near_goal, rule)
             assert fg["terminated"][-1] and fg["rewards"][-1] == 1.0 and 1 < len(fg["obs"]) < T
             assert sum(fg["rewards"]) == 1.0  # reward 1 only on the terminating step
+            fixtures[name + "-goal"] = fg
+        else:
+            # Goal fixture: the base fixture's goal, start state and actions, but the start
+            # state is moved (qpos[:2] only) into the goal cell, to goal - ANT_GOAL_OFFSET:
+            # where antmaze-umaze-goal's ant starts relative to its goal. It touches no wall,
+            # so it repeats that fixture's motion relative to the goal (up to rounding, ~1e-13)
+            # and terminates on the eval goal at step 60, with the goal and the whole state
+            # at this maze's coordinates (x, y ~ 20-32).
+            qpos_g = qpos0.copy()
+            qpos_g[:2] += goal - ANT_GOAL_OFFSET
+            fg, _ = antmaze_fixture(name + "-goal", map_name, model, qpos_g, qvel0, actions,
+                                    goal, rule + f"; then qpos0[:2] += goal - {ANT_GOAL_OFFSET.tolist()}")
+            # (cell (row, col) is centred at (4 (col - 1), 4 (row - 1)), 4 m wide)
+            start_cell = tuple(int(v) + 1 for v in np.round(qpos_g[[1, 0]] / 4.0))
+            assert start_cell == cell, (name, start_cell, cell)
+            check_antmaze_goal(fg, goal)
             fixtures[name + "-goal"] = fg
 
         if name == "antmaze-umaze":
