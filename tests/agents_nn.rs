@@ -500,6 +500,69 @@ fn fused_host_adam_matches_burns_adam() {
     assert_eq!(grads(&a, 1.0).len(), 4);
 }
 
+/// The tensor-op Adam (what wgpu runs) does the fused host loop's arithmetic op for op: on
+/// flex the two give the same bits, write the same moments file, and each continues from the
+/// other's file exactly, so a checkpoint moves between devices with its optimizer state.
+#[test]
+fn tensor_op_adam_matches_the_fused_loop_bit_for_bit_and_shares_its_moments_file() {
+    let d = cpu().autodiff();
+    let make = || {
+        QEnsemble::twin(
+            3,
+            0,
+            2,
+            &MlpConfig::new(&[8]),
+            &d,
+            &mut SmallRng::seed_from_u64(2),
+        )
+    };
+    let obs = t2(&[0.1, 0.2, 0.3, -0.1, 0.0, 0.4], 2, &d);
+    let act = t2(&[0.2, -0.3, 0.9, 0.1], 2, &d);
+    let grads = |m: &QEnsemble, scale: f32| {
+        let loss = m
+            .forward(obs.clone(), None, act.clone())
+            .mul_scalar(scale)
+            .square()
+            .mean();
+        let mut g = loss.backward();
+        GradientsParams::from_module(&mut g, m)
+    };
+    let bits = |m: &QEnsemble| flat(m).iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let (mut fused, mut tensors) = (Adam::new(&d), Adam::on_device(&d));
+    assert!(fused.is_fused() && !tensors.is_fused() && tensors.saves_moments());
+    let (mut a, mut b) = (make(), make());
+    let start = flat(&a);
+    let scales = [1.0f32, -0.5, 2.0, 0.1, 0.7, -1.3];
+    for (step, &scale) in scales[..3].iter().enumerate() {
+        let (ga, gb) = (grads(&a, scale), grads(&b, scale));
+        a = fused.step(1e-2, a, ga);
+        b = tensors.step(1e-2, b, gb);
+        assert_eq!(bits(&a), bits(&b), "step {step}");
+    }
+    assert_ne!(flat(&a), start, "the parameters moved");
+    let dir = std::env::temp_dir().join(format!("subgoal-adam-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (fa, fb) = (dir.join("fused.adam"), dir.join("tensors.adam"));
+    assert!(fused.save_moments(&a, &fa).unwrap());
+    assert!(tensors.save_moments(&b, &fb).unwrap());
+    assert_eq!(std::fs::read(&fa).unwrap(), std::fs::read(&fb).unwrap());
+    // Swapped: the fused loop continues from the tensor path's file and vice versa.
+    let (mut fused, mut tensors) = (Adam::new(&d), Adam::on_device(&d));
+    assert!(fused.load_moments(&a, &fb).unwrap());
+    assert!(tensors.load_moments(&b, &fa).unwrap());
+    let (mut fresh, mut c) = (Adam::new(&d), a.clone());
+    for (step, &scale) in scales[3..].iter().enumerate() {
+        let (ga, gb, gc) = (grads(&a, scale), grads(&b, scale), grads(&c, scale));
+        a = fused.step(1e-2, a, ga);
+        b = tensors.step(1e-2, b, gb);
+        c = fresh.step(1e-2, c, gc);
+        assert_eq!(bits(&a), bits(&b), "step {} after the swap", step + 3);
+    }
+    // Control: the moments mattered (an optimizer restarted from zero ends elsewhere).
+    assert_ne!(bits(&a), bits(&c));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn host_adam_paths_are_bit_identical_to_the_portable_loop() {
     use rand::Rng;

@@ -1,7 +1,8 @@
 //! The agents on a wgpu device (a real GPU, or lavapipe where there is none): a checkpoint
-//! trained on the CPU acts the same on wgpu, and updates there (burn's tensor-op Adam, the
-//! non-flex path) stay finite and track the CPU's fused Adam, for single agents and for the
-//! batched E-member model. Kept tiny. On lavapipe, with the minimal autotuning the crate picks
+//! trained on the CPU acts the same on wgpu and continues there with its Adam moments, updates
+//! there (the tensor-op Adam, the non-flex path) stay finite and track the CPU's fused Adam,
+//! and a checkpoint written on wgpu carries its moments back to the CPU, for single agents and
+//! for the batched E-member model. Kept tiny. On lavapipe, with the minimal autotuning the crate picks
 //! for software adapters, both tests take about 80 s on two cores (over 7 min with cubecl's
 //! default tuning). Machines with no wgpu adapter at all skip, saying so.
 
@@ -37,6 +38,81 @@ fn batch(rng: &mut SmallRng, b: usize) -> Batch {
         act_dim: 2,
         goal_dim: 2,
         returns: None,
+    }
+}
+
+/// Two Adam moments files (`nn::adam`'s format: magic, parameter count, then per parameter a
+/// flag and, when set, step count, length, m and v) hold the same steps and lengths, and m
+/// and v within float tolerance (relative, with a floor at a ten-thousandth of each vector's
+/// largest magnitude, so elements near zero do not demand digits the devices cannot share).
+fn assert_same_moments(a: &std::path::Path, b: &std::path::Path) {
+    struct Moments {
+        t: i32,
+        m: Vec<f32>,
+        v: Vec<f32>,
+    }
+    fn parse(path: &std::path::Path) -> Vec<Option<Moments>> {
+        let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let mut at = 16;
+        let mut take = |n: usize| {
+            at += n;
+            &bytes[at - n..at]
+        };
+        let floats = |b: &[u8]| -> Vec<f32> {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        };
+        let count = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
+        (0..count)
+            .map(|_| {
+                (take(1)[0] == 1).then(|| {
+                    let t = i32::from_le_bytes(take(4).try_into().unwrap());
+                    let len = u64::from_le_bytes(take(8).try_into().unwrap()) as usize;
+                    let m = floats(take(4 * len));
+                    let v = floats(take(4 * len));
+                    Moments { t, m, v }
+                })
+            })
+            .collect()
+    }
+    let (x, y) = (parse(a), parse(b));
+    assert_eq!(x.len(), y.len(), "{}: parameter count", b.display());
+    let close = |p: &[f32], q: &[f32], what: &str| {
+        assert_eq!(p.len(), q.len(), "{}: {what} length", b.display());
+        let floor = 1e-4 * p.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+        for (i, (u, w)) in p.iter().zip(q).enumerate() {
+            assert!(
+                (u - w).abs() <= 1e-3 * (u.abs() + w.abs()) + floor,
+                "{}: {what}[{i}] = {w}, the CPU's {u}",
+                b.display()
+            );
+        }
+    };
+    for (i, (p, q)) in x.iter().zip(&y).enumerate() {
+        let (p, q) = match (p, q) {
+            (Some(p), Some(q)) => (p, q),
+            (None, None) => continue, // no gradient reaches it (on either device)
+            _ => panic!("{}: parameter {i} stepped on one device only", b.display()),
+        };
+        assert_eq!(p.t, q.t, "{}: parameter {i}'s step count", b.display());
+        close(&p.m, &q.m, "m");
+        close(&p.v, &q.v, "v");
+    }
+}
+
+/// Every `*.adam` file of the CPU checkpoint `cpu` is in the wgpu checkpoint `wgpu` too, with
+/// the same moments ([`assert_same_moments`]); there is at least one.
+fn assert_same_moments_files(cpu: &std::path::Path, wgpu: &std::path::Path) {
+    let mut files: Vec<_> = std::fs::read_dir(cpu)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "adam"))
+        .collect();
+    files.sort();
+    assert!(!files.is_empty(), "{}: no moments saved", cpu.display());
+    for file in files {
+        assert_same_moments(&file, &wgpu.join(file.file_name().unwrap()));
     }
 }
 
@@ -77,7 +153,8 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
         "cpu {a:?} vs wgpu {b:?}"
     );
 
-    // Both resume with fresh Adam state, so the next two updates agree too.
+    // Both continue from the checkpoint's Adam moments (step 1's), so the next two updates
+    // agree too.
     cpu.load(&dir).unwrap();
     for batch in &data[1..] {
         let (mc, mg) = (
@@ -101,7 +178,16 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
         a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3),
         "after training: cpu {a:?} vs wgpu {b:?}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
+    // A wgpu checkpoint holds its moments (the same file as the CPU's), and they are the
+    // CPU's within float tolerance; the CPU loads it.
+    let (here, back) = (dir.with_extension("cpu"), dir.with_extension("wgpu"));
+    cpu.save(&here).unwrap();
+    gpu.save(&back).unwrap();
+    assert_same_moments_files(&here, &back);
+    Iql::from_checkpoint(&back, &Device::flex()).unwrap();
+    for d in [&dir, &here, &back] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
 
     // TD3+BC's two-pass update (frozen Q1) also runs there.
     let c = subgoal::agents::td3_bc::Td3BcConfig {
@@ -117,7 +203,8 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
 }
 
 /// The batched E-member model (`agents::batched`) of every offline agent runs on wgpu and
-/// follows the CPU's: two members built from the same seeds, updated on the same batches.
+/// follows the CPU's: two members built from the same seeds, updated on the same batches, act
+/// alike and carry the same Adam moments out of the batched model.
 #[test]
 fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
     use subgoal::agents::batched;
@@ -181,6 +268,14 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
                 a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3),
                 "{kind} member {e}: cpu {a:?} vs wgpu {b:?}"
             );
+            // The member's own optimizer moments, split off the batched model's on wgpu.
+            let dir = std::env::temp_dir()
+                .join(format!("subgoal-wgpu-{kind}-{e}-{}", std::process::id()));
+            let (here, there) = (dir.join("cpu"), dir.join("wgpu"));
+            cpu.member(e).unwrap().save(&here).unwrap();
+            gpu.member(e).unwrap().save(&there).unwrap();
+            assert_same_moments_files(&here, &there);
+            std::fs::remove_dir_all(&dir).unwrap();
         }
     }
 }

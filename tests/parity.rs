@@ -126,7 +126,11 @@ fn every_maze_has_a_goal_reaching_fixture() {
             "{name}: none of its fixtures {mine:?} reaches the goal (a step with reward 0 and \
              one with a nonzero reward{}); add a `{name}-goal` rollout to \
              tools/record_fixtures.py",
-            if name.starts_with("antmaze") { ", ending terminated" } else { "" }
+            if name.starts_with("antmaze") {
+                ", ending terminated"
+            } else {
+                ""
+            }
         );
         for f in &reaching {
             assert!(

@@ -16,11 +16,10 @@
 //! Checkpoints are folders: `agent.json` (agent name, format, dims, step count, seed, config,
 //! normalisers) and one burnpack file per network (`*.bpk`, including target networks).
 //! Saving writes a sibling temp folder and renames it over the old one, so a crash leaves
-//! either the old checkpoint or the new one, never a mix. On the CPU (the fused host Adam)
-//! the optimizer moments are saved too (`*.adam`, see `nn::adam::Adam::save_moments`), so a
-//! loaded agent continues bit-identically; burn's tensor-op Adam (wgpu) does not export its
-//! state (burn 0.22 loads optimizer records onto `Device::default()`), so there a loaded
-//! agent resumes with fresh moments.
+//! either the old checkpoint or the new one, never a mix. The optimizer moments are saved too
+//! (`*.adam`, see `nn::adam::Adam::save_moments`; the same file from the CPU's fused Adam and
+//! wgpu's tensor-op one), so a loaded agent continues with them on either device: on the CPU
+//! bit-identically, on a GPU up to its float reductions.
 
 pub mod awr;
 pub mod batched;
@@ -620,8 +619,8 @@ pub(crate) fn load_module<M: Module>(module: M, dir: &Path, file: &str) -> Resul
     })
 }
 
-/// Saves a trained network as `{name}.bpk` and, on the CPU, its Adam moments as
-/// `{name}.adam`, so a loaded agent takes exactly the steps the saved one would have.
+/// Saves a trained network as `{name}.bpk` and its Adam moments as `{name}.adam`, so a
+/// loaded agent takes the steps the saved one would have.
 pub(crate) fn save_trained<M: Module>(
     module: &M,
     optim: &Adam,
@@ -634,8 +633,8 @@ pub(crate) fn save_trained<M: Module>(
 }
 
 /// Loads what [`save_trained`] wrote into `module`'s shapes, with a fresh optimizer for
-/// `device` holding the saved moments (fresh moments where none were saved: non-CPU
-/// devices, or a checkpoint from before moments were saved).
+/// `device` holding the saved moments (fresh moments where none were saved: a checkpoint
+/// written on a GPU, or anywhere before moments were saved).
 pub(crate) fn load_trained<M: Module>(
     module: M,
     device: &Device,

@@ -4,15 +4,23 @@
 //! m ← β₁m + (1 − β₁)g,  v ← β₂v + (1 − β₂)g²,
 //! θ ← θ − lr · (m / (1 − β₁ᵗ)) / (√v / √(1 − β₂ᵗ) + ε).
 //!
-//! On burn flex (the CPU backend) the update runs as one fused pass over host memory: a
-//! uniquely owned flex tensor converts to and from `TensorData` without copying, so each
-//! parameter is read and written once, where burn's tensor-op Adam makes about a dozen
-//! elementwise passes and several allocations per parameter (at CORL shapes that was a large
-//! share of an update). On every other device it is burn's own Adam, same formula.
+//! Two implementations of that formula, with the same element arithmetic and the same saved
+//! moments (`*.adam`), so a checkpoint continues on either device:
+//! - On burn flex (the CPU backend) the update runs as one fused pass over host memory: a
+//!   uniquely owned flex tensor converts to and from `TensorData` without copying, so each
+//!   parameter is read and written once, where tensor ops make about a dozen elementwise
+//!   passes and several allocations per parameter (at CORL shapes that was a large share of
+//!   an update).
+//! - On every other device (wgpu) it is tensor ops on the parameter's device, where the
+//!   fusion backend turns them into a few kernels; the moments stay there between steps and
+//!   are read back only when a checkpoint saves them. burn's own Adam would do the same
+//!   arithmetic, but burn 0.22 loads optimizer records onto `Device::default()`, so its state
+//!   cannot be restored onto a chosen GPU: a resumed run would restart its moments.
 
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -24,24 +32,46 @@ pub const EPSILON: f32 = 1e-8;
 pub enum Adam {
     /// Fused host loop (flex).
     Host(HashMap<ParamId, Moments>),
-    /// burn's tensor-op Adam (any other device).
+    /// Tensor ops on `device` (any other device), moments kept there.
+    Tensors {
+        device: Device,
+        state: HashMap<ParamId, DeviceMoments>,
+    },
+    /// burn's tensor-op Adam (the reference for tests; its state is not saved).
     Burn(Box<ModuleOptimizer>),
 }
 
 /// First and second moments of one parameter, and its step count.
+#[derive(Clone)]
 pub struct Moments {
     m: Vec<f32>,
     v: Vec<f32>,
     t: i32,
 }
 
+/// [`Moments`] on a device, flattened.
+pub struct DeviceMoments {
+    m: Tensor<1>,
+    v: Tensor<1>,
+    t: i32,
+}
+
 impl Adam {
-    /// The fused host path when `device` is flex, else burn's Adam.
+    /// The fused host path when `device` is flex, else tensor ops on `device`.
     pub fn new(device: &Device) -> Self {
         if device.clone().without_autodiff() == Device::flex() {
             Self::Host(HashMap::new())
         } else {
-            Self::burn()
+            Self::on_device(device)
+        }
+    }
+
+    /// The tensor-op path on `device`, whatever it is (on flex: what tests compare the fused
+    /// loop with).
+    pub fn on_device(device: &Device) -> Self {
+        Self::Tensors {
+            device: device.clone().without_autodiff(),
+            state: HashMap::new(),
         }
     }
 
@@ -60,6 +90,11 @@ impl Adam {
         matches!(self, Self::Host(_))
     }
 
+    /// Whether [`Adam::save_moments`] writes this optimizer's state (all but burn's Adam).
+    pub fn saves_moments(&self) -> bool {
+        !matches!(self, Self::Burn(_))
+    }
+
     /// One step on every parameter of `module` that has a gradient in `grads`.
     pub fn step<M: Module>(&mut self, lr: f64, module: M, mut grads: GradientsParams) -> M {
         match self {
@@ -69,8 +104,87 @@ impl Adam {
                 state,
                 lr: lr as f32,
             }),
+            Self::Tensors { state, .. } => module.map(&mut DeviceStep {
+                grads: &mut grads,
+                state,
+                lr: lr as f32,
+            }),
         }
     }
+
+    /// Every parameter's moments in host memory (read back from the device for
+    /// [`Adam::Tensors`]); `None` for burn's Adam, which keeps them to itself.
+    fn host_moments(&self) -> crate::Result<Option<Cow<'_, HashMap<ParamId, Moments>>>> {
+        let state = match self {
+            Self::Host(state) => return Ok(Some(Cow::Borrowed(state))),
+            Self::Burn(_) => return Ok(None),
+            Self::Tensors { state, .. } => state,
+        };
+        let host = |t: &Tensor<1>| {
+            t.clone()
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| crate::Error::Readback {
+                    what: "Adam moments",
+                    message: format!("{e:?}"),
+                })
+        };
+        let mut out = HashMap::with_capacity(state.len());
+        for (id, s) in state {
+            let (m, v) = (host(&s.m)?, host(&s.v)?);
+            out.insert(*id, Moments { m, v, t: s.t });
+        }
+        Ok(Some(Cow::Owned(out)))
+    }
+
+    /// Replaces every parameter's moments (uploaded for [`Adam::Tensors`]); `false` for
+    /// burn's Adam, which cannot take them.
+    fn set_host_moments(&mut self, moments: HashMap<ParamId, Moments>) -> bool {
+        match self {
+            Self::Host(state) => *state = moments,
+            Self::Tensors { device, state } => {
+                *state = moments
+                    .into_iter()
+                    .map(|(id, s)| {
+                        let n = s.m.len();
+                        let upload =
+                            |x: Vec<f32>| Tensor::from_data(TensorData::new(x, [n]), &*device);
+                        let moments = DeviceMoments {
+                            m: upload(s.m),
+                            v: upload(s.v),
+                            t: s.t,
+                        };
+                        (id, moments)
+                    })
+                    .collect()
+            }
+            Self::Burn(_) => return false,
+        }
+        true
+    }
+}
+
+/// Adam's bias corrections at step `t` folded into (lr / (1 − β₁ᵗ), 1 / √(1 − β₂ᵗ)).
+fn bias_corrections(lr: f32, t: i32) -> (f32, f32) {
+    (
+        lr / (1.0 - BETA_1.powi(t)),
+        1.0 / (1.0 - BETA_2.powi(t)).sqrt(),
+    )
+}
+
+/// An updated parameter value back as a parameter: autodiff and trainable as it was.
+fn updated_param<const D: usize>(
+    id: ParamId,
+    value: Tensor<D>,
+    like: (bool, bool),
+    mapper: burn::module::ParamMapper<Tensor<D>>,
+) -> Param<Tensor<D>> {
+    let (autodiff, require_grad) = like;
+    let mut value = if autodiff { value.autodiff() } else { value };
+    if require_grad {
+        value = value.require_grad();
+    }
+    Param::from_mapped_value(id, value, mapper)
 }
 
 struct HostStep<'a> {
@@ -100,20 +214,55 @@ impl ModuleMapper for HostStep<'_> {
             t: 0,
         });
         s.t += 1;
-        let step_size = self.lr / (1.0 - BETA_1.powi(s.t));
-        let inv_bc2_sqrt = 1.0 / (1.0 - BETA_2.powi(s.t)).sqrt();
+        let (step_size, inv_bc2_sqrt) = bias_corrections(self.lr, s.t);
         adam_update(p, g, &mut s.m, &mut s.v, step_size, inv_bc2_sqrt);
-
         let updated = Tensor::<D>::from_data(data, &device);
-        let mut updated = if autodiff {
-            updated.autodiff()
-        } else {
-            updated
+        updated_param(id, updated, (autodiff, require_grad), mapper)
+    }
+}
+
+struct DeviceStep<'a> {
+    grads: &'a mut GradientsParams,
+    state: &'a mut HashMap<ParamId, DeviceMoments>,
+    lr: f32,
+}
+
+impl ModuleMapper for DeviceStep<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let Some(grad) = self.grads.remove::<D>(param.id) else {
+            return param;
         };
-        if require_grad {
-            updated = updated.require_grad();
-        }
-        Param::from_mapped_value(id, updated, mapper)
+        let (id, tensor, mapper) = param.consume();
+        let like = (tensor.is_autodiff(), tensor.is_require_grad());
+        let p = tensor.without_autodiff();
+        let shape = p.shape();
+        let n = shape.num_elements();
+        let (p, g) = (p.reshape([n]), grad.without_autodiff().reshape([n]));
+        // Taken out of the map so that each moment tensor is uniquely owned and its update
+        // can run in place.
+        let mut s = self.state.remove(&id).unwrap_or_else(|| DeviceMoments {
+            m: Tensor::zeros([n], &p.device()),
+            v: Tensor::zeros([n], &p.device()),
+            t: 0,
+        });
+        s.t += 1;
+        let (step_size, inv_bc2_sqrt) = bias_corrections(self.lr, s.t);
+        // The host loop's arithmetic, op for op (so flex gives the same bits): m·β₁ +
+        // g·(1 − β₁); v·β₂ + (g·(1 − β₂))·g; p − (m·step) / (√v·c₂ + ε).
+        s.m =
+            s.m.mul_scalar(BETA_1)
+                .add(g.clone().mul_scalar(1.0 - BETA_1));
+        s.v =
+            s.v.mul_scalar(BETA_2)
+                .add(g.clone().mul_scalar(1.0 - BETA_2).mul(g));
+        let denom =
+            s.v.clone()
+                .sqrt()
+                .mul_scalar(inv_bc2_sqrt)
+                .add_scalar(EPSILON);
+        let p = p.sub(s.m.clone().mul_scalar(step_size).div(denom));
+        self.state.insert(id, s);
+        updated_param(id, p.reshape(shape), like, mapper)
     }
 }
 
@@ -212,15 +361,15 @@ impl burn::module::ModuleVisitor for ParamOrder {
 const MOMENTS_MAGIC: &[u8; 8] = b"SGADAM1\0";
 
 impl Adam {
-    /// Writes the fused path's moments for `module`'s parameters (in traversal order) to
-    /// `path`. Burn's Adam (non-flex devices) has no exported state: nothing is written and
-    /// `false` is returned, so a resumed run restarts its moments there.
+    /// Writes the moments of `module`'s parameters (in traversal order) to `path`, the same
+    /// file from either path. burn's Adam (tests only) has no exported state: nothing is
+    /// written and `false` is returned.
     pub fn save_moments<M: Module>(
         &self,
         module: &M,
         path: &std::path::Path,
     ) -> crate::Result<bool> {
-        let Self::Host(state) = self else {
+        let Some(state) = self.host_moments()? else {
             return Ok(false);
         };
         let order = param_order(module);
@@ -253,10 +402,7 @@ impl Adam {
         module: &M,
         path: &std::path::Path,
     ) -> crate::Result<bool> {
-        let Self::Host(state) = self else {
-            return Ok(false);
-        };
-        if !path.exists() {
+        if !self.saves_moments() || !path.exists() {
             return Ok(false);
         }
         let bytes = std::fs::read(path).map_err(|source| crate::Error::Io {
@@ -303,8 +449,7 @@ impl Adam {
             let v = floats(take(len * 4)?);
             restored.insert(id, Moments { m, v, t });
         }
-        *state = restored;
-        Ok(true)
+        Ok(self.set_host_moments(restored))
     }
 }
 
@@ -317,21 +462,27 @@ fn param_order<M: Module>(module: &M) -> Vec<ParamId> {
 impl Adam {
     /// The optimizer of a stacked module (`nn::members::stack`): each parameter's moments are
     /// the members' moments concatenated, so member e continues exactly as its own optimizer
-    /// would have. Burn's Adam (non-flex devices) keeps no exported state: a fresh one.
-    pub fn stack<M: Module>(parts: &[(&Adam, &M)], stacked: &M, device: &Device) -> Adam {
+    /// would have. burn's Adam (tests only) keeps no exported state: a fresh one.
+    pub fn stack<M: Module>(
+        parts: &[(&Adam, &M)],
+        stacked: &M,
+        device: &Device,
+    ) -> crate::Result<Adam> {
         let mut out = Adam::new(device);
-        let Self::Host(state) = &mut out else {
-            return out;
+        let hosts = parts
+            .iter()
+            .map(|(adam, _)| adam.host_moments())
+            .collect::<crate::Result<Vec<_>>>()?;
+        let Some(hosts) = hosts.into_iter().collect::<Option<Vec<_>>>() else {
+            return Ok(out);
         };
         let orders: Vec<Vec<ParamId>> = parts.iter().map(|(_, m)| param_order(*m)).collect();
+        let mut state = HashMap::new();
         for (i, id) in param_order(stacked).into_iter().enumerate() {
-            let moments: Vec<Option<&Moments>> = parts
+            let moments: Vec<Option<&Moments>> = hosts
                 .iter()
                 .zip(&orders)
-                .map(|((adam, _), order)| match adam {
-                    Self::Host(s) => s.get(&order[i]),
-                    Self::Burn(_) => None,
-                })
+                .map(|(host, order)| host.get(&order[i]))
                 .collect();
             // A parameter that no member has stepped yet stays fresh; members that stepped a
             // different number of times cannot share one step count.
@@ -350,7 +501,8 @@ impl Adam {
             }
             state.insert(id, Moments { m, v, t });
         }
-        out
+        out.set_host_moments(state);
+        Ok(out)
     }
 
     /// Member `index` of `count`'s share of a stacked module's moments, keyed by `member`'s
@@ -362,25 +514,25 @@ impl Adam {
         index: usize,
         count: usize,
         device: &Device,
-    ) -> Adam {
+    ) -> crate::Result<Adam> {
         let mut out = Adam::new(device);
-        let (Self::Host(from), Self::Host(to)) = (self, &mut out) else {
-            return out;
+        let Some(from) = self.host_moments()? else {
+            return Ok(out);
         };
+        let mut state = HashMap::new();
         for (sid, mid) in param_order(stacked).into_iter().zip(param_order(member)) {
             if let Some(s) = from.get(&sid) {
                 let n = s.m.len() / count;
                 let range = index * n..(index + 1) * n;
-                to.insert(
-                    mid,
-                    Moments {
-                        m: s.m[range.clone()].to_vec(),
-                        v: s.v[range].to_vec(),
-                        t: s.t,
-                    },
-                );
+                let moments = Moments {
+                    m: s.m[range.clone()].to_vec(),
+                    v: s.v[range].to_vec(),
+                    t: s.t,
+                };
+                state.insert(mid, moments);
             }
         }
-        out
+        out.set_host_moments(state);
+        Ok(out)
     }
 }

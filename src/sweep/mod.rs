@@ -12,10 +12,10 @@
 //!   trial killed mid-run has none and counts as missing;
 //! - `trials/<id>/run/` — train trials: the run folder. The next attempt of a trial that was
 //!   stopped (Ctrl-C / SIGTERM, which checkpoint the step they stop at, or a kill after a
-//!   scheduled checkpoint) resumes it from its checkpoint when that resume is exact (an
-//!   offline run whose checkpoint holds the Adam moments, as CPU runs' do: the result is the
-//!   one an unstopped run gives); otherwise the partial folder is removed and the trial starts
-//!   over. A seed group trained as one batched model (`groups/<setting>/`) resumes the same
+//!   scheduled checkpoint) resumes it from its checkpoint when that checkpoint holds the Adam
+//!   moments (and for an online run its env copies mid-episode): on the CPU the result is
+//!   the one an unstopped run gives. Otherwise the partial folder is removed and the trial
+//!   starts over. A seed group trained as one batched model (`groups/<setting>/`) resumes the same
 //!   way when every member can, from one common step.
 //!
 //! Local backend: `jobs` worker threads take pending trials in order. Plan trials share their

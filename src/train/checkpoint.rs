@@ -32,7 +32,8 @@ pub struct TrainState {
     /// Best evaluation score so far (normalised score, or return where the env has none).
     pub best_score: Option<f64>,
     pub best_step: Option<u64>,
-    /// Whether Adam's moments were saved with the agent (false: a resumed run restarts them).
+    /// Whether Adam's moments were saved with the agent (every checkpoint now; false in one
+    /// written on a GPU before they were saved there: a resumed run restarts them).
     pub optimizer_state: bool,
     /// An online run that ended because an evaluation reached `stop_at_return`: that
     /// evaluation's mean return (a resume then has nothing to train).
@@ -218,7 +219,7 @@ pub fn load_state(dir: &Path) -> Result<TrainState> {
     Ok(state)
 }
 
-/// On a resume that will use the saved Adam moments (`optimizer_state`, on the CPU): errors
+/// On a resume that will use the saved Adam moments (`optimizer_state`): errors
 /// unless every trained network's moments file is there. Agents save `X.adam` beside every
 /// trained network `X.bpk` (target networks, `target_*.bpk`, have no optimizer); a missing
 /// one would otherwise restart that optimizer silently and break the exact resume.

@@ -267,7 +267,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         Some(states) => {
             let dirs: Vec<PathBuf> = ckpts.iter().flatten().cloned().collect();
             for ((dir, state), run) in dirs.iter().zip(states).zip(&runs) {
-                if state.optimizer_state && chosen.backend == "cpu" {
+                if state.optimizer_state {
                     checkpoint::check_moments(dir, run)?;
                 }
             }
@@ -302,20 +302,13 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             crate::report::publish(&collected, &run.join("dataset.hdf5"))?;
         }
     }
-    let cpu = chosen.backend == "cpu";
     let mut logs = runs
         .iter()
         .zip(&ckpts)
         .enumerate()
         .map(|(e, (run, ckpt))| {
             let state = states.as_ref().map(|s| &s[e]);
-            RunLog::open(
-                run,
-                start,
-                state,
-                ckpt.clone().filter(|_| state.is_some()),
-                cpu,
-            )
+            RunLog::open(run, start, state, ckpt.clone().filter(|_| state.is_some()))
         })
         .collect::<Result<Vec<_>>>()?;
 

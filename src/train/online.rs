@@ -744,7 +744,7 @@ fn resume_learner(
             },
         });
     }
-    if state.optimizer_state && chosen.backend == "cpu" {
+    if state.optimizer_state {
         for agent_dir in &agent_dirs {
             super::checkpoint::check_moments(agent_dir, run)?;
         }
@@ -1333,7 +1333,7 @@ pub fn train_online(
                     seed: t.seed,
                     best_score: best.map(|b| b.0),
                     best_step: best.map(|b| b.1),
-                    optimizer_state: chosen.backend == "cpu",
+                    optimizer_state: true,
                     reached_return: last_eval
                         .as_ref()
                         .map(|r| r.return_mean)

@@ -562,7 +562,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     let mut agent: Box<dyn Agent> = match (&ckpt, &state) {
         (Some(dir), Some(s)) => {
-            if s.optimizer_state && chosen.backend == "cpu" {
+            if s.optimizer_state {
                 checkpoint::check_moments(dir, &run)?;
             }
             registry::load_checkpoint(dir, &device)?
@@ -587,13 +587,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     }
     crate::report::write_atomic(&resolved_path, cfg.resolved_toml()?.as_bytes())?;
 
-    let mut log = RunLog::open(
-        &run,
-        start,
-        state.as_ref(),
-        ckpt.filter(|_| opts.resume),
-        chosen.backend == "cpu",
-    )?;
+    let mut log = RunLog::open(&run, start, state.as_ref(), ckpt.filter(|_| opts.resume))?;
     let t = cfg.train.clone();
     let mut sampling = Sampling::new(&ds, space.as_ref(), &cfg, codec.clone());
     let mut batch = empty_batch(t.batch_size, dims);
@@ -678,8 +672,6 @@ pub(super) struct RunLog {
     last_eval: Option<EvalReport>,
     /// Start of the current throughput window: (time, step).
     window: (std::time::Instant, u64),
-    /// Whether checkpoints carry the optimizer moments (the CPU's fused Adam).
-    optimizer_state: bool,
 }
 
 impl RunLog {
@@ -690,7 +682,6 @@ impl RunLog {
         start: u64,
         state: Option<&TrainState>,
         checkpoint: Option<PathBuf>,
-        optimizer_state: bool,
     ) -> Result<Self> {
         let path = run.join("metrics.jsonl");
         if state.is_some() {
@@ -708,7 +699,6 @@ impl RunLog {
             last_ckpt: checkpoint,
             last_eval: None,
             window: (std::time::Instant::now(), start),
-            optimizer_state,
         })
     }
 
@@ -793,7 +783,7 @@ impl RunLog {
             seed,
             best_score: self.best,
             best_step: self.best_step,
-            optimizer_state: self.optimizer_state,
+            optimizer_state: true,
             reached_return: None,
         };
         self.last_ckpt = Some(checkpoint::save(&self.run, agent, &state)?);

@@ -60,10 +60,10 @@ impl<C> StepInputs<'_, C> {
 /// [`member_nets!`], which knows the fields.
 pub(in crate::agents) trait MemberNets: Sized + Send {
     /// Single-member `members` as one set in the shapes of `template` (built for E members).
-    fn stack(template: Self, members: &[&Self], train: &Device) -> Self;
+    fn stack(template: Self, members: &[&Self], train: &Device) -> Result<Self>;
     /// Member `e` of `count` (with its optimizer moments) into `single`, whose current
     /// networks give the shapes.
-    fn member_into(&self, e: usize, count: usize, single: &mut Self, train: &Device);
+    fn member_into(&self, e: usize, count: usize, single: &mut Self, train: &Device) -> Result<()>;
     /// Every network into the checkpoint folder `dir` (trained ones with their moments), one
     /// file per field name.
     fn save(&self, dir: &Path) -> Result<()>;
@@ -94,7 +94,11 @@ macro_rules! member_nets {
         }
 
         impl $crate::agents::batched::member_agent::MemberNets for $name {
-            fn stack(template: Self, members: &[&Self], train: &burn::tensor::Device) -> Self {
+            fn stack(
+                template: Self,
+                members: &[&Self],
+                train: &burn::tensor::Device,
+            ) -> $crate::error::Result<Self> {
                 use $crate::nn::members::stack;
                 $(
                     let $net = stack(
@@ -105,7 +109,7 @@ macro_rules! member_nets {
                         &members.iter().map(|m| (&m.$optim, &*m.$net)).collect::<Vec<_>>(),
                         &$net,
                         train,
-                    );
+                    )?;
                 )+
                 $($(
                     let $target = stack(
@@ -113,10 +117,10 @@ macro_rules! member_nets {
                         &members.iter().map(|m| &*m.$target).collect::<Vec<_>>(),
                     );
                 )+)?
-                Self {
+                Ok(Self {
                     $($net: $crate::agents::Slot::new($net), $optim,)+
                     $($($target: $crate::agents::Slot::new($target),)+)?
-                }
+                })
             }
 
             fn member_into(
@@ -125,11 +129,11 @@ macro_rules! member_nets {
                 count: usize,
                 single: &mut Self,
                 train: &burn::tensor::Device,
-            ) {
+            ) -> $crate::error::Result<()> {
                 use $crate::nn::members::member;
                 $(
                     let net = member(&*self.$net, (*single.$net).clone(), e, count);
-                    single.$optim = self.$optim.member(&*self.$net, &net, e, count, train);
+                    single.$optim = self.$optim.member(&*self.$net, &net, e, count, train)?;
                     single.$net = $crate::agents::Slot::new(net);
                 )+
                 $($(
@@ -140,6 +144,7 @@ macro_rules! member_nets {
                         count,
                     ));
                 )+)?
+                Ok(())
             }
 
             fn save(&self, dir: &std::path::Path) -> $crate::error::Result<()> {
@@ -530,7 +535,7 @@ impl<A: MemberAgent> Batched<A> {
             &mut SmallRng::seed_from_u64(0),
         );
         let parts: Vec<&A::Nets> = members.iter().map(|m| &m.state().nets).collect();
-        let nets = A::Nets::stack(template, &parts, &core.train);
+        let nets = A::Nets::stack(template, &parts, &core.train)?;
         Ok(Self { core, nets })
     }
 }
@@ -564,7 +569,7 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
         let mut agent = A::build(c.member_config(e), c.dims, c.norm.clone(), &c.inner)?;
         let state = agent.state_mut();
         self.nets
-            .member_into(e, c.members(), &mut state.nets, &c.train);
+            .member_into(e, c.members(), &mut state.nets, &c.train)?;
         // The acting stream stays the fresh one of the member's seed: the batched model never
         // acts, so the separate agent it stands for has not drawn from its stream either.
         state.steps = c.steps;
