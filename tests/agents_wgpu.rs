@@ -185,6 +185,22 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
     gpu.save(&back).unwrap();
     assert_same_moments_files(&here, &back);
     Iql::from_checkpoint(&back, &Device::flex()).unwrap();
+    // On wgpu itself a loaded agent continues exactly: two more updates (the second's
+    // metrics see the first's step, which reads the moments) and the actions match the
+    // agent that never stopped, bit for bit.
+    let mut resumed = Iql::from_checkpoint(&back, &wgpu.device).unwrap();
+    for _ in 0..2 {
+        let next = batch(&mut rng, 8);
+        let (x, y) = (
+            gpu.update(&next).unwrap().read().unwrap(),
+            resumed.update(&next).unwrap().read().unwrap(),
+        );
+        assert_eq!(format!("{x:?}"), format!("{y:?}"), "resumed on wgpu");
+    }
+    assert_eq!(
+        gpu.act(&obs, Some(&goals), true).unwrap(),
+        resumed.act(&obs, Some(&goals), true).unwrap()
+    );
     for d in [&dir, &here, &back] {
         std::fs::remove_dir_all(d).unwrap();
     }
