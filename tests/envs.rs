@@ -361,6 +361,24 @@ fn missing_model_files_say_how_to_get_them() {
     assert!(err.contains("tools/setup"), "{err}");
 }
 
+#[test]
+fn mujoco_warnings_go_to_stderr_once_and_write_no_log_file() {
+    // halfcheetah's Gymnasium XML uses a deprecated attribute, so loading it warns; MuJoCo's
+    // default handler would append that to MUJOCO_LOG.TXT in the working folder.
+    let dir = std::env::temp_dir().join(format!("subgoal-mjlog-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .arg("envs")
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.matches("MuJoCo warning").count() <= 1, "{err}");
+    assert!(!dir.join("MUJOCO_LOG.TXT").exists(), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Steps `env` with `actions`, returning every observation's bits, reward and ending.
 fn trace(env: &mut dyn Env, actions: &[Vec<f32>]) -> Vec<(Vec<u32>, u32, bool, bool)> {
     actions

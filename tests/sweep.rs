@@ -1012,6 +1012,11 @@ fn sweep_tables_pivot_two_axes_across_sweeps() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("`return`"), "{e}");
+    // The fix lists the metrics the trials do record, and calls the folder a sweep.
+    assert!(
+        e.contains("one of: score") && e.starts_with("sweep: "),
+        "{e}"
+    );
     // Another axis varying puts two settings in one cell.
     let clash = vec![(
         "x".into(),

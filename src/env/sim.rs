@@ -8,6 +8,37 @@ use crate::error::{Error, Result};
 use mujoco_rs::prelude::*;
 use std::sync::Arc;
 
+/// Routes MuJoCo's warnings to stderr, each distinct message once per process, instead of
+/// its default handler, which prints every occurrence and appends it to `MUJOCO_LOG.TXT` in
+/// whatever folder the command runs in (Gymnasium's half_cheetah.xml alone warns about a
+/// deprecated attribute on every load: once per env copy and evaluation).
+fn install_warning_handler() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // SAFETY: MuJoCo reads this pointer when it warns; it is written once, before any
+        // model of this process is loaded, and `warn_once` is safe to call from any thread.
+        unsafe {
+            mujoco_rs::mujoco_c::mju_user_warning = Some(warn_once);
+        }
+    });
+}
+
+unsafe extern "C" fn warn_once(message: *const std::os::raw::c_char) {
+    static SEEN: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    if message.is_null() {
+        return;
+    }
+    // SAFETY: MuJoCo passes a NUL-terminated string that lives for the call.
+    let text = unsafe { std::ffi::CStr::from_ptr(message) }
+        .to_string_lossy()
+        .into_owned();
+    let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
+    if !seen.contains(&text) {
+        eprintln!("MuJoCo warning: {text} (shown once)");
+        seen.push(text);
+    }
+}
+
 pub struct Sim {
     env: &'static str,
     model: Arc<MjModel>,
@@ -22,6 +53,7 @@ impl Sim {
         xml: &str,
         frame_skip: usize,
     ) -> Result<Self> {
+        install_warning_handler();
         let model = MjModel::from_xml_string(xml).map_err(|e| Error::ModelLoad {
             env,
             source_desc: source_desc.to_string(),

@@ -97,14 +97,7 @@ pub fn select(choice: DeviceChoice) -> Result<Selection> {
                     reason: "no adapter on Vulkan, Metal, DX12 or GL".to_string(),
                 })?;
             let ctx = open(pick)?;
-            let reason = if ctx.software {
-                format!(
-                    "wgpu: no GPU adapter, using the software adapter {} (correctness only, slow)",
-                    ctx.adapter
-                )
-            } else {
-                format!("wgpu: GPU adapter {}", ctx.adapter)
-            };
+            let reason = crate::nn::device::wgpu_reason(&ctx.adapter, ctx.software);
             Ok(Selection {
                 context: Some(ctx),
                 reason,

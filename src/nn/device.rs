@@ -136,8 +136,23 @@ pub fn classify_adapter(name: &str, driver: &str, device_type: wgpu::DeviceType)
     }
 }
 
-/// Every adapter on the native graphics APIs, Vulkan first (burn's `Auto` order). Cheap: no
-/// device is opened.
+/// Why an explicit `wgpu` got `adapter`: a software one is a warning, since it runs far
+/// slower than the CPU path (shared with the planner's device selection, `gpu::select`).
+pub fn wgpu_reason(adapter: &str, software: bool) -> String {
+    if software {
+        format!(
+            "wgpu: WARNING: no GPU adapter, using the software adapter {adapter}: for checking \
+             correctness only, it trains and plans far slower than the CPU (--device cpu)"
+        )
+    } else {
+        format!("wgpu: GPU adapter {adapter}")
+    }
+}
+
+/// Every adapter on the native graphics APIs, Vulkan first (burn's `Auto` order); GL only
+/// where none of the others has one, since probing GL on a machine without a display makes
+/// Mesa's EGL print "XDG_RUNTIME_DIR is invalid" lines for nothing. Cheap: no device is
+/// opened.
 pub fn probe_adapters() -> Vec<AdapterReport> {
     let mut out = Vec::new();
     for api in [
@@ -146,6 +161,9 @@ pub fn probe_adapters() -> Vec<AdapterReport> {
         wgpu::Backend::Dx12,
         wgpu::Backend::Gl,
     ] {
+        if api == wgpu::Backend::Gl && !out.is_empty() {
+            break;
+        }
         let backends = wgpu::Backends::from(api);
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
             backends,
@@ -294,14 +312,7 @@ fn resolve_untuned(choice: DeviceChoice) -> Result<ChosenDevice> {
                 backend: "wgpu",
                 adapter: Some(pick.describe()),
                 software,
-                reason: if software {
-                    format!(
-                        "wgpu: no GPU adapter, using the software adapter {} (correctness only, slow)",
-                        pick.describe()
-                    )
-                } else {
-                    format!("wgpu: GPU adapter {}", pick.describe())
-                },
+                reason: wgpu_reason(&pick.describe(), software),
             })
         }
     }

@@ -68,9 +68,8 @@ pub fn value_label(v: &serde_json::Value) -> String {
 }
 
 fn table_err(dir: &Path, message: String, fix: &str) -> Error {
-    Error::Run {
-        path: dir.to_path_buf(),
-        message,
+    Error::Sweep {
+        message: format!("{}: {message}", dir.display()),
         fix: fix.into(),
     }
 }
@@ -105,10 +104,21 @@ pub fn pivot(
         }
     }
     if !all.iter().any(|(_, r)| r.metrics.contains_key(metric)) {
+        let mut metrics: Vec<&str> = all
+            .iter()
+            .flat_map(|(_, r)| r.metrics.keys().map(String::as_str))
+            .collect();
+        metrics.sort_unstable();
+        metrics.dedup();
+        let fix = if metrics.is_empty() {
+            "no trial has finished yet: run the sweep first (`subgoal sweep run`)".to_string()
+        } else {
+            format!("pass --metric one of: {}", metrics.join(", "))
+        };
         return Err(table_err(
             &first_dir,
             format!("no finished trial has the metric `{metric}`"),
-            "pass --metric with a metric the trials report (see `subgoal sweep report`)",
+            &fix,
         ));
     }
     let mut rows: Vec<String> = Vec::new();

@@ -35,7 +35,8 @@ fn run_cmd(cmd: &mut Command) -> Result<String> {
                 out.status,
                 String::from_utf8_lossy(&out.stderr).trim()
             ),
-            "check that slurmctld is reachable (`sinfo`) and the spec's [slurm] resources exist",
+            "check that slurmctld is reachable (`sinfo`) and the spec's [slurm] resources exist \
+             (on one machine, `tools/slurm-local start` runs a local cluster), or use --backend local",
         ));
     }
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
