@@ -1262,3 +1262,40 @@ fn ctrl_c_stops_a_batched_seed_group_and_the_rerun_resumes_it() {
 fn ctrl_c_stops_an_online_sweep_and_the_rerun_resumes_the_stopped_trial() {
     ctrl_c_sweep("ctrl-c-online", &long_base(true), "", 1);
 }
+
+/// A sweep folder whose finished trials ran with another base config refuses a spec with a
+/// different base (same axis settings, so the same ids: the old results would be reused as
+/// the new spec's), naming the key that differs; `--force` (`create_with(.., true)`) reuses
+/// them; before any trial finished, the base may change freely.
+#[test]
+fn a_changed_base_config_does_not_reuse_finished_results() {
+    let dir = Scratch::new("sweep", "base-change");
+    let axes = "[axes]\n\"agent.config.expectile\" = [0.7, 0.9]\n";
+    let base = write(&dir, "base.toml", BASE);
+    let spec = write(&dir, "spec.toml", &spec_text(&base, axes));
+    let out = dir.join("out");
+    let sweep = Sweep::create(&spec, &out).unwrap();
+    write(&dir, "base.toml", &BASE.replace("steps = 10", "steps = 20"));
+    // Nothing finished yet: the new base is taken.
+    Sweep::create(&spec, &out).unwrap();
+    let trial = sweep.trial_dir(&sweep.trials[0]);
+    std::fs::create_dir_all(&trial).unwrap();
+    std::fs::write(trial.join("result.json"), "{}").unwrap();
+    write(&dir, "base.toml", &BASE.replace("steps = 10", "steps = 30"));
+    let err = Sweep::create(&spec, &out)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        err.contains("`train.steps`") && err.contains("--force") && err.contains("new --out"),
+        "{err}"
+    );
+    let kept = std::fs::read_to_string(out.join("base.toml")).unwrap();
+    assert!(
+        kept.contains("steps = 20"),
+        "the folder's base stays: {kept}"
+    );
+    Sweep::create_with(&spec, &out, true).unwrap();
+    let kept = std::fs::read_to_string(out.join("base.toml")).unwrap();
+    assert!(kept.contains("steps = 30"), "{kept}");
+}

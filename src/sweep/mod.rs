@@ -102,6 +102,14 @@ impl Sweep {
     /// Expands `spec_path` into `dir` (writing `spec.toml` and `base.toml` there), checking
     /// every trial's config and the spec's `metric` first.
     pub fn create(spec_path: &Path, dir: &Path) -> Result<Self> {
+        Self::create_with(spec_path, dir, false)
+    }
+
+    /// [`Sweep::create`]; `other_base` lets a spec whose base config differs from the one
+    /// the folder's finished trials ran with reuse their results (otherwise an error: the
+    /// ids hash the axis settings only, so those results would stand for trials they are
+    /// not).
+    pub fn create_with(spec_path: &Path, dir: &Path, other_base: bool) -> Result<Self> {
         let spec = LoadedSpec::load(spec_path)?;
         let trials = spec.trials()?;
         let unranked = spec.check_metric(&trials)?;
@@ -144,9 +152,31 @@ impl Sweep {
                 existing.display()
             );
         }
-        write_atomic(&existing, spec_text.as_bytes())?;
         let base_text = toml::to_string(&spec.base).expect("a table serialises");
-        write_atomic(&dir.join("base.toml"), base_text.as_bytes())?;
+        let base_path = dir.join("base.toml");
+        if !other_base
+            && let Some(key) = std::fs::read_to_string(&base_path)
+                .ok()
+                .and_then(|old| old.parse::<toml::Table>().ok())
+                .and_then(|old| first_difference(&old, &spec.base, ""))
+            && any_finished(dir)
+        {
+            return Err(Error::Config {
+                path: spec_path.to_path_buf(),
+                line: None,
+                message: format!(
+                    "{} holds finished trials of another base config (`{key}` differs from \
+                     this spec's), and a trial's id covers only its axis settings, so their \
+                     results would be taken as this spec's",
+                    dir.display()
+                ),
+                fix: "run this spec into a new --out folder, or pass --force to keep this \
+                      folder's results for it anyway"
+                    .into(),
+            });
+        }
+        write_atomic(&existing, spec_text.as_bytes())?;
+        write_atomic(&base_path, base_text.as_bytes())?;
         Ok(Self {
             dir: dir.to_path_buf(),
             spec,
@@ -881,4 +911,31 @@ impl Sweep {
         }
         Ok(self.progress())
     }
+}
+
+/// The first dotted key whose value differs between two config tables (`None`: equal).
+fn first_difference(a: &toml::Table, b: &toml::Table, prefix: &str) -> Option<String> {
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    keys.into_iter().find_map(|k| {
+        let key = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match (a.get(k), b.get(k)) {
+            (Some(toml::Value::Table(x)), Some(toml::Value::Table(y))) => {
+                first_difference(x, y, &key)
+            }
+            (x, y) => (x != y).then_some(key),
+        }
+    })
+}
+
+/// Whether any trial of the sweep folder `dir` has finished (has its `result.json`).
+fn any_finished(dir: &Path) -> bool {
+    std::fs::read_dir(dir.join("trials")).is_ok_and(|entries| {
+        entries
+            .flatten()
+            .any(|e| e.path().join("result.json").is_file())
+    })
 }
