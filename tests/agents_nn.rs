@@ -14,9 +14,12 @@ use subgoal::agents::{cosine_lr, ensemble_mse, mse};
 use subgoal::nn::adam::Adam;
 use subgoal::nn::critic::QEnsemble;
 use subgoal::nn::device::{AdapterClass, DeviceChoice, probe_adapters, resolve_device};
+use subgoal::nn::init::{LayerInit, MlpInit, orthogonal};
+use subgoal::nn::members;
 use subgoal::nn::mlp::{Members, Mlp, MlpConfig, Params};
 use subgoal::nn::policy::{
-    GaussianConfig, GaussianPolicy, Squash, gaussian_log_prob, tanh_gaussian_log_prob, tanh_log_det,
+    GaussianConfig, GaussianPolicy, LogStdAffineConfig, Squash, gaussian_log_prob,
+    tanh_gaussian_log_prob, tanh_log_det,
 };
 use subgoal::nn::polyak::{polyak_update, target_copy};
 
@@ -179,6 +182,7 @@ fn gaussian_policy_log_prob_of_its_own_samples_matches_sample_log_prob() {
                 net: MlpConfig::new(&[16]),
                 squash,
                 state_independent_std,
+                ..GaussianConfig::default()
             };
             let p = GaussianPolicy::new(3, 0, 2, &cfg, &d, &mut rng);
             let obs = t2(&[0.1, -0.2, 0.3, 0.5, 0.5, -0.5], 2, &d);
@@ -195,6 +199,175 @@ fn gaussian_policy_log_prob_of_its_own_samples_matches_sample_log_prob() {
             );
         }
     }
+}
+
+/// The Gram matrix of the smaller side of a row-major `[rows, cols]` matrix: W·Wᵀ when
+/// rows ≤ cols, else Wᵀ·W.
+fn small_gram(w: &[f32], rows: usize, cols: usize) -> (usize, Vec<f64>) {
+    let at = |r: usize, c: usize| w[r * cols + c] as f64;
+    let n = rows.min(cols);
+    let mut g = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            g[i * n + j] = if rows <= cols {
+                (0..cols).map(|k| at(i, k) * at(j, k)).sum()
+            } else {
+                (0..rows).map(|k| at(k, i) * at(k, j)).sum()
+            };
+        }
+    }
+    (n, g)
+}
+
+fn assert_orthogonal(w: &[f32], rows: usize, cols: usize, gain: f64, what: &str) {
+    let (n, g) = small_gram(w, rows, cols);
+    for i in 0..n {
+        for j in 0..n {
+            let want = if i == j { gain * gain } else { 0.0 };
+            let got = g[i * n + j];
+            assert!(
+                (got - want).abs() < 1e-5,
+                "{what} [{i}, {j}]: {got} vs {want}"
+            );
+        }
+    }
+}
+
+/// CORL's inits (`nn::init`): orthogonal weights whose smaller side is orthonormal × gain
+/// (PyTorch's `orthogonal_`), a Xavier-uniform last layer within its bound, zero biases there,
+/// every member drawn on its own; PyTorch's default hidden layers are `Mlp::new`'s draws.
+#[test]
+fn orthogonal_and_xavier_inits_follow_pytorch() {
+    let d = cpu();
+    let (d_in, d_out, members) = (5, 2, 3);
+    let cfg = MlpConfig::new(&[16, 8]);
+    let widths = [5, 16, 8, 2];
+    let net = Mlp::with_init(
+        d_in,
+        d_out,
+        &cfg,
+        members,
+        MlpInit::corl(true),
+        &d,
+        &mut SmallRng::seed_from_u64(4),
+    );
+    for (l, layer) in net.layers.iter().enumerate() {
+        let (rows, cols) = (widths[l], widths[l + 1]);
+        let gain = if l + 1 == net.layers.len() {
+            1e-2
+        } else {
+            2f64.sqrt()
+        };
+        let w = vec_of(layer.weight.val());
+        assert!(vec_of(layer.bias.val()).iter().all(|&b| b == 0.0));
+        let per = rows * cols;
+        for e in 0..members {
+            let we = &w[e * per..(e + 1) * per];
+            assert_orthogonal(we, rows, cols, gain, &format!("layer {l} member {e}"));
+        }
+        assert!(
+            max_diff(&w[..per], &w[per..2 * per]) > 1e-3,
+            "members differ"
+        );
+    }
+    // Square: both sides orthonormal.
+    let w = orthogonal(8, 8, 3.0, &mut SmallRng::seed_from_u64(1));
+    assert_orthogonal(&w, 8, 8, 3.0, "square");
+    let t: Vec<f32> = (0..64).map(|i| w[(i % 8) * 8 + i / 8]).collect();
+    assert_orthogonal(&t, 8, 8, 3.0, "square, transposed");
+
+    // Without orthogonal init: the hidden layers are PyTorch's default (the very draws of
+    // `Mlp::new`), the last is Xavier-uniform with gain 1e-2 and zero bias.
+    let rng = || SmallRng::seed_from_u64(4);
+    let xavier = Mlp::with_init(
+        d_in,
+        d_out,
+        &cfg,
+        members,
+        MlpInit::corl(false),
+        &d,
+        &mut rng(),
+    );
+    let plain = Mlp::new(d_in, d_out, &cfg, members, &d, &mut rng());
+    for l in 0..2 {
+        assert_eq!(
+            vec_of(xavier.layers[l].weight.val()),
+            vec_of(plain.layers[l].weight.val())
+        );
+        assert_eq!(
+            vec_of(xavier.layers[l].bias.val()),
+            vec_of(plain.layers[l].bias.val())
+        );
+    }
+    let last = &xavier.layers[2];
+    let bound = 1e-2 * (6.0f32 / (8.0 + 2.0)).sqrt();
+    let w = vec_of(last.weight.val());
+    assert!(w.iter().all(|x| x.abs() <= bound) && w.iter().any(|x| x.abs() > bound / 4.0));
+    assert!(vec_of(last.bias.val()).iter().all(|&b| b == 0.0));
+    assert_eq!(MlpInit::default().last, LayerInit::Default);
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// The learnable log-std affine (CORL's CQL actor): log σ = clamp(m·head + o), one (m, o) per
+/// member, which stack and split with the members like every other parameter.
+#[test]
+fn the_log_std_affine_maps_each_members_head_and_stacks_with_the_members() {
+    let d = cpu();
+    let mut rng = SmallRng::seed_from_u64(5);
+    let cfg = |multiplier, offset| GaussianConfig {
+        net: MlpConfig::new(&[8]),
+        log_std_affine: Some(LogStdAffineConfig { multiplier, offset }),
+        ..GaussianConfig::default()
+    };
+    let a = GaussianPolicy::new(3, 0, 2, &cfg(1.0, -1.0), &d, &mut rng);
+    let b = GaussianPolicy::new(3, 0, 2, &cfg(0.5, 0.3), &d, &mut rng);
+    let head_of = |p: &GaussianPolicy| GaussianPolicy {
+        log_std_affine: None,
+        ..p.clone()
+    };
+    let obs = [0.1, -0.2, 0.3, 0.5, 0.5, -0.5];
+    for (p, (m, o)) in [(&a, (1.0, -1.0)), (&b, (0.5, 0.3))] {
+        let (got, head) = (
+            p.params(t2(&obs, 2, &d), None),
+            head_of(p).params(t2(&obs, 2, &d), None),
+        );
+        assert_eq!(vec_of(got.mean), vec_of(head.mean));
+        let (got, head) = (vec_of(got.log_std), vec_of(head.log_std));
+        for (g, h) in got.iter().zip(&head) {
+            assert!((g - (m * h + o)).abs() < 1e-6, "{g} vs {m}·{h} + {o}");
+        }
+    }
+
+    let mut template = |n| GaussianPolicy::with_members(n, 3, 0, 2, &cfg(1.0, -1.0), &d, &mut rng);
+    let stacked = members::stack(template(2), &[&a, &b]);
+    let affine = stacked.log_std_affine.as_ref().unwrap();
+    assert_eq!(vec_of(affine.multiplier()), [1.0, 0.5]);
+    assert_eq!(vec_of(affine.offset()), [-1.0, 0.3]);
+    // Each member's rows go through its own affine.
+    let noise = [0.3, -0.1, 0.2, 0.4];
+    let rows3 = |v: &[f32], w: usize| {
+        let both: Vec<f32> = v.iter().chain(v).copied().collect();
+        Tensor::<3>::from_data(TensorData::new(both, [2, 2, w]), &d)
+    };
+    let (acts, logp) = stacked.sample_members(rows3(&obs, 3), None, rows3(&noise, 2));
+    let (acts, logp) = (vec_of(acts), vec_of(logp));
+    for (e, p) in [&a, &b].into_iter().enumerate() {
+        let (want_a, want_lp) = p.sample(t2(&obs, 2, &d), None, t2(&noise, 2, &d));
+        assert!(max_diff(&acts[4 * e..4 * (e + 1)], &vec_of(want_a)) < 1e-6);
+        assert!(max_diff(&logp[2 * e..2 * (e + 1)], &vec_of(want_lp)) < 1e-5);
+    }
+    let back = members::member(&stacked, template(1), 1, 2);
+    let affine = back.log_std_affine.as_ref().unwrap();
+    assert_eq!(
+        (vec_of(affine.multiplier()), vec_of(affine.offset())),
+        (vec![0.5], vec![0.3])
+    );
 }
 
 #[test]

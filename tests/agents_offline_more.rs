@@ -286,6 +286,209 @@ fn awr_value_loss_falls_and_refreshed_returns_follow_the_current_value() {
     );
 }
 
+// ---------------------------------------------------------------- CQL's CORL networks
+
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
+}
+
+/// Max |G − gain²·I| over the Gram matrix of the smaller side of a row-major `[rows, cols]`.
+fn orthogonality_error(w: &[f32], rows: usize, cols: usize, gain: f64) -> f64 {
+    let at = |r: usize, c: usize| w[r * cols + c] as f64;
+    let n = rows.min(cols);
+    let mut worst: f64 = 0.0;
+    for i in 0..n {
+        for j in 0..n {
+            let g: f64 = if rows <= cols {
+                (0..cols).map(|k| at(i, k) * at(j, k)).sum()
+            } else {
+                (0..rows).map(|k| at(k, i) * at(k, j)).sum()
+            };
+            let want = if i == j { gain * gain } else { 0.0 };
+            worst = worst.max((g - want).abs());
+        }
+    }
+    worst
+}
+
+/// (m, o) of a CQL actor's log-std affine.
+fn affine(agent: &Cql) -> (f32, f32) {
+    let a = agent.actor().log_std_affine.as_ref().expect("an affine");
+    (host(a.multiplier())[0], host(a.offset())[0])
+}
+
+/// A fresh CQL agent starts where CORL's does: an actor with μ ≈ 0 and log σ ≈ −1 (its last
+/// layer is Xavier-uniform with gain 1e-2, the affine starts at m = 1, o = −1) and critics
+/// with orthogonal weights (gain √2, the last layer 1e-2) and zero biases.
+#[test]
+fn a_fresh_cql_agent_starts_from_corls_networks() {
+    let c: CqlConfig = toml::from_str("").unwrap();
+    assert!(c.orthogonal_init && c.log_std_affine);
+    assert_eq!((c.log_std_multiplier, c.log_std_offset), (1.0, -1.0));
+    let f = Device::flex();
+    let mut rng = SmallRng::seed_from_u64(12);
+    let agent = Cql::new(cql_config(12), PLAIN, InputNormalizer::identity(5, 0), &f).unwrap();
+    assert_eq!(affine(&agent), (1.0, -1.0));
+    let rows = 64;
+    let obs = Tensor::<2>::from_data(
+        TensorData::new(uniform(&mut rng, rows * 5, -2.0, 3.0), [rows, 5]),
+        &f,
+    );
+    let p = burn::module::Module::valid(agent.actor()).params(obs, None);
+    let (mean, log_std) = (host(p.mean), host(p.log_std));
+    assert!(mean.iter().all(|m| m.abs() < 0.05), "{mean:?}");
+    assert!(
+        log_std.iter().all(|l| (l + 1.0).abs() < 0.05),
+        "{log_std:?}"
+    );
+    // The actor's last layer: Xavier-uniform, gain 1e-2, zero bias; its hidden layers keep
+    // PyTorch's default (nonzero biases).
+    let layers = &agent.actor().net.layers;
+    let last = layers.last().unwrap();
+    let bound = 1e-2 * (6.0f32 / (32.0 + 6.0)).sqrt();
+    assert!(host(last.weight.val()).iter().all(|w| w.abs() <= bound));
+    assert!(host(last.bias.val()).iter().all(|&b| b == 0.0));
+    assert!(host(layers[0].bias.val()).iter().any(|&b| b != 0.0));
+
+    // Critics: two heads; [in, out] per layer, in = obs + act.
+    let widths = [8, 32, 32, 1];
+    for (l, layer) in agent.critic().net.layers.iter().enumerate() {
+        let gain = if l == 2 { 1e-2 } else { 2f64.sqrt() };
+        let (rows, cols) = (widths[l], widths[l + 1]);
+        let w = host(layer.weight.val());
+        for head in 0..2 {
+            let wh = &w[head * rows * cols..(head + 1) * rows * cols];
+            let err = orthogonality_error(wh, rows, cols, gain);
+            assert!(err < 1e-5, "critic layer {l} head {head}: {err}");
+        }
+        assert!(host(layer.bias.val()).iter().all(|&b| b == 0.0));
+    }
+    // Without orthogonal init: CORL's other branch (default hidden layers, Xavier last layer).
+    let c = CqlConfig {
+        orthogonal_init: false,
+        ..cql_config(12)
+    };
+    let agent = Cql::new(c, PLAIN, InputNormalizer::identity(5, 0), &f).unwrap();
+    let layers = &agent.critic().net.layers;
+    assert!(host(layers[0].bias.val()).iter().any(|&b| b != 0.0));
+    let bound = 1e-2 * (6.0f32 / 33.0).sqrt();
+    assert!(
+        host(layers[2].weight.val())
+            .iter()
+            .all(|w| w.abs() <= bound)
+    );
+    assert!(host(layers[2].bias.val()).iter().all(|&b| b == 0.0));
+}
+
+/// The affine's m and o train with the actor (its optimizer, its moments) and come back from a
+/// checkpoint; a non-finite start is a config error.
+#[test]
+fn cql_log_std_affine_trains_and_round_trips_through_checkpoints() {
+    let f = Device::flex();
+    let mut rng = SmallRng::seed_from_u64(13);
+    let norm = normalizer(&mut rng, PLAIN);
+    let c = CqlConfig {
+        actor_lr: 1e-3,
+        ..cql_config(13)
+    };
+    let mut agent = Cql::new(c, PLAIN, norm.clone(), &f).unwrap();
+    for _ in 0..5 {
+        agent.update(&random_batch(&mut rng, PLAIN, BATCH)).unwrap();
+    }
+    let (m, o) = affine(&agent);
+    assert!(
+        (m - 1.0).abs() > 1e-4 && (o + 1.0).abs() > 1e-4,
+        "m {m}, o {o}"
+    );
+    let dir = scratch("cql-affine");
+    agent.save(&dir).unwrap();
+    let mut back = Cql::from_checkpoint(&dir, &f).unwrap();
+    assert_eq!(affine(&back), (m, o));
+    // The moments came back too: the next step is the same.
+    let batch = random_batch(&mut rng, PLAIN, BATCH);
+    agent.update(&batch).unwrap();
+    back.update(&batch).unwrap();
+    assert_eq!(affine(&back), affine(&agent));
+    let (obs, _) = obs_and_goals(&mut rng, PLAIN, 4);
+    assert_eq!(
+        agent.act(&obs, None, false).unwrap(),
+        back.act(&obs, None, false).unwrap()
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    for key in ["log_std_multiplier", "log_std_offset"] {
+        let mut c = cql_config(0);
+        match key {
+            "log_std_multiplier" => c.log_std_multiplier = f64::INFINITY,
+            _ => c.log_std_offset = f64::NAN,
+        }
+        let e = Cql::new(c, PLAIN, norm.clone(), &f)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains(key), "{e}");
+    }
+}
+
+/// A checkpoint written before the log-std affine and the CORL init existed (its agent.json
+/// lacks the keys, its actor.bpk has no m, o) loads with the affine off and acts and trains
+/// on exactly as the agent that wrote it; an agent with the affine refuses it by name.
+#[test]
+fn a_cql_checkpoint_from_before_the_log_std_affine_loads_as_it_was() {
+    let f = Device::flex();
+    let mut rng = SmallRng::seed_from_u64(14);
+    let norm = normalizer(&mut rng, PLAIN);
+    let old = CqlConfig {
+        log_std_affine: false,
+        ..cql_config(14)
+    };
+    let mut agent = Cql::new(old, PLAIN, norm.clone(), &f).unwrap();
+    assert!(agent.actor().log_std_affine.is_none());
+    for _ in 0..3 {
+        agent.update(&random_batch(&mut rng, PLAIN, BATCH)).unwrap();
+    }
+    let dir = scratch("cql-legacy");
+    agent.save(&dir).unwrap();
+    let meta = dir.join("agent.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+    let config = json["config"].as_object_mut().unwrap();
+    for key in [
+        "orthogonal_init",
+        "log_std_affine",
+        "log_std_multiplier",
+        "log_std_offset",
+    ] {
+        assert!(config.remove(key).is_some(), "{key}");
+    }
+    std::fs::write(&meta, serde_json::to_string_pretty(&json).unwrap()).unwrap();
+
+    let mut back = Cql::from_checkpoint(&dir, &f).unwrap();
+    assert!(!back.config().log_std_affine);
+    assert!(back.actor().log_std_affine.is_none());
+    let (obs, _) = obs_and_goals(&mut rng, PLAIN, 4);
+    for deterministic in [true, false] {
+        assert_eq!(
+            agent.act(&obs, None, deterministic).unwrap(),
+            back.act(&obs, None, deterministic).unwrap()
+        );
+    }
+    let batch = random_batch(&mut rng, PLAIN, BATCH);
+    agent.update(&batch).unwrap();
+    back.update(&batch).unwrap();
+    assert_eq!(
+        agent.act(&obs, None, true).unwrap(),
+        back.act(&obs, None, true).unwrap()
+    );
+    let any = subgoal::agents::registry::load_checkpoint(&dir, &f).unwrap();
+    assert_eq!(any.name(), "cql");
+
+    let mut fresh = Cql::new(cql_config(14), PLAIN, norm, &f).unwrap();
+    let e = fresh.load(&dir).unwrap_err().to_string();
+    assert!(e.contains("log_std_affine"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 // ---------------------------------------------------------------- loss functions
 
 fn t2(v: &[f32], r: usize, c: usize) -> Tensor<2> {

@@ -141,6 +141,7 @@ impl AwrConfig {
             net: self.actor.clone(),
             squash: Squash::TanhMean,
             state_independent_std: true,
+            ..GaussianConfig::default()
         }
     }
 }

@@ -170,6 +170,7 @@ fn bc_policy(
                 net: config.actor.clone(),
                 squash: Squash::TanhSample,
                 state_independent_std: false,
+                ..GaussianConfig::default()
             };
             BcPolicy::Gaussian(GaussianPolicy::with_members(
                 members, obs_dim, goal_dim, act_dim, &g, device, rng,

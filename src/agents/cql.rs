@@ -36,8 +36,19 @@
 //!   E = 1 case and `agents::batched` trains E seeds as one model with it.
 //! - `act(.., deterministic = true)` returns tanh(μ(s)), otherwise a sample.
 //! - As in CORL: 3×256 actor and critics; log α learns at the policy's rate (3e-5) and log α'
-//!   at the critic's (3e-4), starting at 0 and 1. Unlike CORL, the actor's log-std is the
-//!   crate's Gaussian head (no −1 offset on it) and initialisation is burn's, not orthogonal.
+//!   at the critic's (3e-4), starting at 0 and 1.
+//! - Actor as CORL's `TanhGaussianPolicy`: log σ = clamp(m·h(s) + o, −20, 2) with h the
+//!   network's log-std head and m, o two learnable scalars (`log_std_affine`) starting at
+//!   `log_std_multiplier` = 1 and `log_std_offset` = −1, trained by the actor's optimizer.
+//!   Its hidden layers keep PyTorch's default init and its last layer is Xavier-uniform with
+//!   gain 1e-2 and zero bias (CORL's `init_module_weights` without orthogonal init, whatever
+//!   `orthogonal_init` says), so at the start μ ≈ 0 and log σ ≈ −1.
+//! - Critics as CORL's `FullyConnectedQFunction` with `orthogonal_init` (the default): hidden
+//!   weights orthogonal with gain √2, the last layer's with gain 1e-2, zero biases; without
+//!   it, PyTorch's default hidden layers and a Xavier-uniform (gain 1e-2) last layer.
+//!   All draws come from the seeded host RNG (`nn::init`).
+//! - Checkpoints written before `log_std_affine` existed load with it off (their actor has no
+//!   m, o); a fresh config lacking the key gets CORL's affine.
 //! - [`CqlConfig::antmaze`] gives CORL's antmaze settings as this module reads them (reward
 //!   10·r − 5, max backup, cql_alpha 5, 5×256 critics, actor lr 1e-4): check against the
 //!   CORL yaml of the run you reproduce.
@@ -49,9 +60,10 @@ use super::{AgentDims, Batch, Slot, ensemble_mse_groups, normal_noise, param_nor
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
+use crate::nn::init::MlpInit;
 use crate::nn::mlp::{MlpConfig, Params};
 use crate::nn::normalizer::InputNormalizer;
-use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
+use crate::nn::policy::{GaussianConfig, GaussianPolicy, LogStdAffineConfig, Squash};
 use crate::nn::polyak::{polyak_update, target_copy};
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
@@ -105,6 +117,15 @@ pub struct CqlConfig {
     pub reward_bias: f64,
     pub actor: MlpConfig,
     pub critic: MlpConfig,
+    /// CORL's orthogonal init of the critics (see the module docs; the actor's init is
+    /// CORL's either way).
+    pub orthogonal_init: bool,
+    /// Learn log σ = m·head + o, m and o one scalar each (CORL's actor); false: log σ = head.
+    pub log_std_affine: bool,
+    /// m at the start (CORL's `policy_log_std_multiplier`).
+    pub log_std_multiplier: f64,
+    /// o at the start (CORL's `log_std_offset`).
+    pub log_std_offset: f64,
     /// Seeds initialisation and all noise.
     pub seed: u64,
 }
@@ -135,6 +156,10 @@ impl Default for CqlConfig {
             reward_bias: 0.0,
             actor: MlpConfig::new(&[256, 256, 256]),
             critic: MlpConfig::new(&[256, 256, 256]),
+            orthogonal_init: true,
+            log_std_affine: true,
+            log_std_multiplier: 1.0,
+            log_std_offset: -1.0,
             seed: 0,
         }
     }
@@ -192,6 +217,8 @@ impl CqlConfig {
             ("target_action_gap", self.target_action_gap),
             ("reward_scale", self.reward_scale),
             ("reward_bias", self.reward_bias),
+            ("log_std_multiplier", self.log_std_multiplier),
+            ("log_std_offset", self.log_std_offset),
         ] {
             if !v.is_finite() {
                 return bad(key, v.to_string(), "must be finite");
@@ -232,6 +259,12 @@ impl CqlConfig {
             net: self.actor.clone(),
             squash: Squash::TanhSample,
             state_independent_std: false,
+            // CORL calls `init_module_weights` on the actor without its `orthogonal_init`.
+            init: MlpInit::corl(false),
+            log_std_affine: self.log_std_affine.then_some(LogStdAffineConfig {
+                multiplier: self.log_std_multiplier as f32,
+                offset: self.log_std_offset as f32,
+            }),
         }
     }
 }
@@ -592,12 +625,13 @@ fn cql_networks(
         device,
         rng,
     );
-    let critic = QEnsemble::new(
+    let critic = QEnsemble::with_init(
         2 * members,
         obs_dim,
         goal_dim,
         act_dim,
         &config.critic,
+        MlpInit::corl(config.orthogonal_init),
         device,
         rng,
     );
@@ -636,6 +670,10 @@ impl Cql {
         &self.state.config
     }
 
+    pub fn actor(&self) -> &GaussianPolicy {
+        &self.state.nets.actor
+    }
+
     pub fn critic(&self) -> &QEnsemble {
         &self.state.nets.critic
     }
@@ -643,7 +681,9 @@ impl Cql {
 
 impl_member_agent! {
     Cql, NAME, CqlConfig, CqlNets, cql_networks, cql_step,
-    same_arch(actor, critic),
+    same_arch(actor, critic, log_std_affine),
+    // Checkpoints from before the log-std affine have none.
+    legacy_config("log_std_affine" = "false"),
     impl Agent {
         fn export_value(&self) -> Result<crate::planner::ValueModel> {
             super::export_policy_value(

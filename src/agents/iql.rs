@@ -164,6 +164,7 @@ impl IqlConfig {
             net: self.actor.clone(),
             squash: Squash::TanhMean,
             state_independent_std: true,
+            ..GaussianConfig::default()
         }
     }
 }

@@ -676,11 +676,16 @@ pub(crate) fn write_meta<C: Serialize>(dir: &Path, meta: &CheckpointMeta<C>) -> 
     std::fs::write(&path, text).map_err(io_err(&path))
 }
 
-/// Reads `agent.json` and checks that it is `agent`'s, in a known format, for `dims`.
+/// Reads `agent.json` and checks that it is `agent`'s, in a known format, for `dims`. The
+/// config may predate some of its keys: each `(key, value)` of `legacy` (the value as JSON)
+/// fills a key the saved config lacks with the value that reproduces what checkpoints written
+/// before the key existed hold (a fresh config lacking the key takes its default instead,
+/// which may differ).
 pub(crate) fn read_meta<C: DeserializeOwned>(
     dir: &Path,
     agent: &str,
     dims: Option<AgentDims>,
+    legacy: &[(&str, &str)],
 ) -> Result<CheckpointMeta<C>> {
     let path = dir.join(META_FILE);
     let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
@@ -691,7 +696,7 @@ pub(crate) fn read_meta<C: DeserializeOwned>(
     };
     // Check the name first, so loading another agent's checkpoint says so rather than
     // complaining about its config keys.
-    let head: serde_json::Value =
+    let mut head: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| err("agent.json", e.to_string()))?;
     let found = head.get("agent").and_then(|v| v.as_str()).unwrap_or("");
     if found != agent {
@@ -699,6 +704,19 @@ pub(crate) fn read_meta<C: DeserializeOwned>(
             "agent",
             format!("this is a `{found}` checkpoint, not `{agent}`"),
         ));
+    }
+    if let Some(config) = head.get_mut("config").and_then(|c| c.as_object_mut()) {
+        for &(key, value) in legacy {
+            if !config.contains_key(key) {
+                let value = serde_json::from_str(value).map_err(|e| {
+                    err(
+                        &format!("config.{key}"),
+                        format!("bad legacy value {value:?} ({e}); report this as a bug"),
+                    )
+                })?;
+                config.insert(key.to_string(), value);
+            }
+        }
     }
     let meta: CheckpointMeta<C> =
         serde_json::from_value(head).map_err(|e| err("agent.json", e.to_string()))?;

@@ -4,6 +4,7 @@
 //! The ensemble is one [`Mlp`] with an ensemble axis, so both twin heads are evaluated by one
 //! batched matrix product per layer rather than two networks (see `mlp.rs`).
 
+use super::init::MlpInit;
 use super::mlp::{Members, Mlp, MlpConfig, Params};
 use super::net_input;
 use burn::module::Module;
@@ -29,14 +30,26 @@ impl QEnsemble {
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
-        let net = Mlp::new(
-            obs_dim + goal_dim + act_dim,
-            1,
-            config,
-            members,
-            device,
-            rng,
-        );
+        let init = MlpInit::default();
+        Self::with_init(
+            members, obs_dim, goal_dim, act_dim, config, init, device, rng,
+        )
+    }
+
+    /// [`QEnsemble::new`] with the layers drawn by `init` (CQL: CORL's orthogonal init).
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_init(
+        members: usize,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        config: &MlpConfig,
+        init: MlpInit,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
+        let d_in = obs_dim + goal_dim + act_dim;
+        let net = Mlp::with_init(d_in, 1, config, members, init, device, rng);
         Self {
             net,
             obs_dim,

@@ -10,7 +10,10 @@
 //! Initialisation follows PyTorch's `nn.Linear` default (what CORL's reference agents use):
 //! weight and bias ~ U(−1/√in, 1/√in), drawn from a host RNG so a seed gives the same network
 //! on every backend and regardless of what other threads do with burn's global RNG.
+//! [`Mlp::with_init`] draws the hidden and output layers by other schemes ([`MlpInit`], e.g.
+//! CORL's orthogonal init of CQL's critics).
 
+use super::init::{LayerInit, MlpInit};
 use burn::module::{Module, Param};
 use burn::tensor::activation;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -133,19 +136,18 @@ impl Dense {
         ensemble: usize,
         d_in: usize,
         d_out: usize,
+        init: LayerInit,
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
-        let bound = 1.0 / (d_in as f32).sqrt();
-        let mut draw =
-            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         // Draw member by member (weight then bias) so member e of an ensemble is the network a
         // single-member MLP with the same RNG state would be.
         let mut w = Vec::with_capacity(ensemble * d_in * d_out);
         let mut b = Vec::with_capacity(ensemble * d_out);
         for _ in 0..ensemble {
-            w.extend(draw(d_in * d_out));
-            b.extend(draw(d_out));
+            let (we, be) = init.draw(d_in, d_out, rng);
+            w.extend(we);
+            b.extend(be);
         }
         Self {
             weight: Param::from_data(TensorData::new(w, [ensemble, d_in, d_out]), device),
@@ -221,12 +223,35 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    /// `ensemble` members mapping `d_in` features to `d_out`.
+    /// `ensemble` members mapping `d_in` features to `d_out`, initialised as PyTorch's
+    /// `nn.Linear` ([`MlpInit::default`]).
     pub fn new(
         d_in: usize,
         d_out: usize,
         config: &MlpConfig,
         ensemble: usize,
+        device: &Device,
+        rng: &mut impl Rng,
+    ) -> Self {
+        Self::with_init(
+            d_in,
+            d_out,
+            config,
+            ensemble,
+            MlpInit::default(),
+            device,
+            rng,
+        )
+    }
+
+    /// [`Mlp::new`] with each layer drawn by `init` (hidden layers, then the output layer;
+    /// see `init.rs`).
+    pub fn with_init(
+        d_in: usize,
+        d_out: usize,
+        config: &MlpConfig,
+        ensemble: usize,
+        init: MlpInit,
         device: &Device,
         rng: &mut impl Rng,
     ) -> Self {
@@ -237,9 +262,14 @@ impl Mlp {
         let mut widths = vec![d_in];
         widths.extend(&config.hidden);
         widths.push(d_out);
+        let last = widths.len() - 2;
         let layers = widths
             .windows(2)
-            .map(|w| Dense::new(ensemble, w[0], w[1], device, rng))
+            .enumerate()
+            .map(|(i, w)| {
+                let layer = if i == last { init.last } else { init.hidden };
+                Dense::new(ensemble, w[0], w[1], layer, device, rng)
+            })
             .collect();
         let norms = if config.layer_norm {
             config

@@ -1,6 +1,7 @@
 //! The learning core: burn modules shared by every agent.
 //!
 //! - [`mlp`]: MLPs with an ensemble axis (a twin critic is one batched product per layer).
+//! - [`init`]: layer initialisation (PyTorch's default; CORL's orthogonal and Xavier schemes).
 //! - [`policy`]: deterministic tanh policy; Gaussian policy (tanh-Gaussian with the
 //!   log-det correction, or CORL IQL's tanh-mean form with an optional free log-std).
 //! - [`critic`]: Q ensembles (twin Q) and V.
@@ -17,6 +18,7 @@ pub mod adam;
 pub mod critic;
 pub mod device;
 pub mod fused;
+pub mod init;
 pub mod members;
 pub mod mlp;
 pub mod normalizer;

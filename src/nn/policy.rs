@@ -14,8 +14,12 @@
 //!
 //! The log-std is either a second head of the network (state-dependent) or a free parameter
 //! vector initialised to 0 (state-independent, IQL); both are clamped to [−20, 2] (CORL's
-//! LOG_STD_MIN/MAX).
+//! LOG_STD_MIN/MAX). Optionally ([`GaussianConfig::log_std_affine`], CORL's CQL actor) a
+//! learnable affine m·x + o with one scalar pair per member maps it before the clamp
+//! ([`LogStdAffine`]). The network's layers are drawn by [`GaussianConfig::init`] (PyTorch's
+//! `nn.Linear` default unless set).
 
+use super::init::MlpInit;
 use super::mlp::{Mlp, MlpConfig};
 use super::net_input;
 use burn::module::{Module, Param};
@@ -121,6 +125,11 @@ pub struct GaussianConfig {
     pub squash: Squash,
     /// A free log-std vector (IQL) instead of a second network head.
     pub state_independent_std: bool,
+    /// How the network's layers are drawn.
+    pub init: MlpInit,
+    /// A learnable affine on the log-std before the clamp, starting at these values (`None`:
+    /// the log-std as the network or the free vector gives it).
+    pub log_std_affine: Option<LogStdAffineConfig>,
 }
 
 impl Default for GaussianConfig {
@@ -129,7 +138,59 @@ impl Default for GaussianConfig {
             net: MlpConfig::default(),
             squash: Squash::TanhSample,
             state_independent_std: false,
+            init: MlpInit::default(),
+            log_std_affine: None,
         }
+    }
+}
+
+/// The starting values of a [`LogStdAffine`] (CORL's CQL actor: 1 and −1).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogStdAffineConfig {
+    pub multiplier: f32,
+    pub offset: f32,
+}
+
+/// log σ = multiplier·x + offset, two learnable scalars per member (CORL's
+/// `TanhGaussianPolicy.log_std_multiplier` and `.log_std_offset`), held as one `[members, 2]`
+/// parameter: row e is member e's (multiplier, offset), so stacking members concatenates
+/// their rows and member e is row e.
+#[derive(Module, Debug)]
+pub struct LogStdAffine {
+    pub value: Param<Tensor<2>>,
+}
+
+impl LogStdAffine {
+    pub fn new(members: usize, init: LogStdAffineConfig, device: &Device) -> Self {
+        let rows = [init.multiplier, init.offset].repeat(members);
+        Self {
+            value: Param::from_data(TensorData::new(rows, [members, 2]), device),
+        }
+    }
+
+    /// The members' multipliers: `[members]`.
+    pub fn multiplier(&self) -> Tensor<1> {
+        self.column(0)
+    }
+
+    /// The members' offsets: `[members]`.
+    pub fn offset(&self) -> Tensor<1> {
+        self.column(1)
+    }
+
+    fn column(&self, c: usize) -> Tensor<1> {
+        let [e, _] = self.value.dims();
+        self.value.val().narrow(1, c, 1).reshape([e])
+    }
+
+    /// Member e's affine on `x[e]` of per-member `x` `[E, ·, ·]`.
+    fn apply(&self, x: Tensor<3>) -> Tensor<3> {
+        let [e, _, _] = x.dims();
+        let v = self.value.val();
+        let m = v.clone().narrow(1, 0, 1).reshape([e, 1, 1]);
+        let o = v.narrow(1, 1, 1).reshape([e, 1, 1]);
+        x * m + o
     }
 }
 
@@ -140,6 +201,8 @@ pub struct GaussianPolicy {
     pub net: Mlp,
     /// `[act]`, present when the log-std is state-independent.
     pub log_std: Option<Param<Tensor<1>>>,
+    /// Present with [`GaussianConfig::log_std_affine`].
+    pub log_std_affine: Option<LogStdAffine>,
     #[module(skip)]
     pub squash: Squash,
     pub obs_dim: usize,
@@ -180,14 +243,19 @@ impl GaussianPolicy {
         } else {
             2 * act_dim
         };
-        let net = Mlp::new(obs_dim + goal_dim, heads, &config.net, members, device, rng);
+        let d_in = obs_dim + goal_dim;
+        let net = Mlp::with_init(d_in, heads, &config.net, members, config.init, device, rng);
         let n = members * act_dim;
         let log_std = config
             .state_independent_std
             .then(|| Param::from_data(TensorData::new(vec![0.0f32; n], [n]), device));
+        let log_std_affine = config
+            .log_std_affine
+            .map(|init| LogStdAffine::new(members, init, device));
         Self {
             net,
             log_std,
+            log_std_affine,
             squash: config.squash,
             obs_dim,
             goal_dim,
@@ -207,6 +275,10 @@ impl GaussianPolicy {
             Squash::TanhSample => raw_mean,
             Squash::TanhMean => activation::tanh(raw_mean),
         };
+        let log_std = match &self.log_std_affine {
+            Some(affine) => affine.apply(log_std.unsqueeze::<3>()).reshape([b, a]),
+            None => log_std,
+        };
         GaussianParams {
             mean,
             log_std: log_std.clamp(LOG_STD_MIN, LOG_STD_MAX),
@@ -222,6 +294,10 @@ impl GaussianPolicy {
         let (raw_mean, log_std) = match &self.log_std {
             Some(p) => (out, p.val().reshape([e, 1, a]).expand([e, b, a])),
             None => (out.clone().narrow(2, 0, a), out.narrow(2, a, a)),
+        };
+        let log_std = match &self.log_std_affine {
+            Some(affine) => affine.apply(log_std),
+            None => log_std,
         };
         let flat = |t: Tensor<3>| t.reshape([e * b, a]);
         let mean = match self.squash {

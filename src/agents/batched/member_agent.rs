@@ -327,6 +327,11 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
     const NAME: &'static str;
     type Config: Seeded + serde::Serialize + serde::de::DeserializeOwned + Send;
     type Nets: MemberNets;
+    /// Config keys added after checkpoints of this agent were first written, each with the
+    /// value (as JSON) that reproduces what those checkpoints hold: a checkpoint whose
+    /// `agent.json` lacks one loads with it, while a fresh config lacking it takes the key's
+    /// default (`agents::read_meta`).
+    const LEGACY_CONFIG: &'static [(&'static str, &'static str)] = &[];
 
     fn build(
         config: Self::Config,
@@ -358,17 +363,23 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
 /// functions `$networks` and `$step` (the trait's signatures), and `impl Agent` with what every
 /// member agent does the same way (name, dims, steps, update, save, load) around the agent's
 /// own methods (`act`, `param_norms`, …). `same_arch(fields)` names the config fields a
-/// checkpoint must match to load (the network shapes).
+/// checkpoint must match to load (the network shapes); the optional
+/// `legacy_config("key" = "json", …)` is [`MemberAgent::LEGACY_CONFIG`].
 macro_rules! impl_member_agent {
     (
         $agent:ty, $name:expr, $config:ty, $nets:ty, $networks:path, $step:path,
         same_arch($($arch:ident),+ $(,)?),
+        $(legacy_config($($key:literal = $value:literal),+ $(,)?),)?
         impl Agent { $($methods:tt)* }
     ) => {
         impl $crate::agents::batched::member_agent::MemberAgent for $agent {
             const NAME: &'static str = $name;
             type Config = $config;
             type Nets = $nets;
+            $(
+                const LEGACY_CONFIG: &'static [(&'static str, &'static str)] =
+                    &[$(($key, $value)),+];
+            )?
 
             fn build(
                 config: $config,
@@ -493,7 +504,7 @@ pub(in crate::agents) fn load_member<A: MemberAgent>(
     same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
 ) -> Result<()> {
     let s = agent.state_mut();
-    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims))?;
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims), A::LEGACY_CONFIG)?;
     same_arch(dir, &s.config, &meta.config)?;
     s.nets = s.nets.load(dir, &s.train)?;
     s.norm = meta.normalizer;
@@ -510,7 +521,7 @@ pub(in crate::agents) fn member_from_checkpoint<A: MemberAgent>(
     dir: &Path,
     device: &Device,
 ) -> Result<A> {
-    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, None)?;
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, None, A::LEGACY_CONFIG)?;
     let mut agent = A::build(meta.config, meta.dims, meta.normalizer, device)?;
     agent.load(dir)?;
     Ok(agent)
