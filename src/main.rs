@@ -30,17 +30,17 @@ enum Command {
         /// Every stage shrunk: about a minute; shows the pipeline, not HiGOC's numbers.
         #[arg(long)]
         quick: bool,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<u64>)]
         seed: u64,
     },
     /// Random rollouts in every environment, with maze pictures (a quick install check).
     Tour {
         #[arg(long, default_value = "runs/tour")]
         out: PathBuf,
-        /// Env steps per environment.
-        #[arg(long, default_value_t = 400)]
+        /// Env steps per environment (at least 1).
+        #[arg(long, default_value_t = 400, allow_negative_numbers = true, value_parser = at_least_one)]
         steps: usize,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<u64>)]
         seed: u64,
     },
     /// Evaluate a trained HiGOC run (low level + CVAE): flat vs HiGOC vs distance-HiGOC (a --seeds run: every member and the mean ± std over seeds).
@@ -55,7 +55,7 @@ enum Command {
         #[arg(long)]
         env: Option<String>,
         /// Episodes per method (default: the run's planner.episodes).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true, value_parser = whole::<usize>)]
         episodes: Option<usize>,
         /// Comma-separated: flat,higoc,distance-higoc (default: the run's planner.methods).
         #[arg(long, value_delimiter = ',')]
@@ -67,28 +67,28 @@ enum Command {
         #[arg(long, default_value = "cpu")]
         planner_device: String,
         /// Seed of the episodes and plans (default: the run's train.seed).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true, value_parser = whole::<u64>)]
         seed: Option<u64>,
         /// Path plots per method (maze envs).
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = 3, allow_negative_numbers = true, value_parser = whole::<usize>)]
         plots: usize,
     },
     /// Make a dataset by D4RL's procedure (maze2d) or by policy rollouts, as D4RL HDF5.
     Collect {
         #[arg(long)]
         env: String,
-        /// Number of rows (D4RL used 1M / 2M / 4M for maze2d umaze / medium / large).
-        #[arg(long)]
+        /// Number of rows, at least 1 (D4RL used 1M / 2M / 4M for maze2d umaze / medium / large).
+        #[arg(long, allow_negative_numbers = true, value_parser = at_least_one)]
         steps: usize,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<u64>)]
         seed: u64,
         #[arg(long)]
         out: PathBuf,
         /// `random`, or a `subgoal train` run folder whose checkpoint acts.
         #[arg(long, default_value = "random")]
         policy: String,
-        /// Gaussian action noise σ (D4RL's noisy maze2d used 0.5).
-        #[arg(long)]
+        /// Gaussian action noise σ, finite and ≥ 0 (D4RL's noisy maze2d used 0.5).
+        #[arg(long, allow_negative_numbers = true, value_parser = noise_sigma)]
         noise: Option<f64>,
         /// Replace `--out` if it exists (otherwise an existing file is an error).
         #[arg(long)]
@@ -111,7 +111,7 @@ enum Command {
         #[arg(long)]
         device: Option<String>,
         /// Overrides train.steps.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true, value_parser = whole::<u64>)]
         steps: Option<u64>,
         /// Continue the run in --out from its checkpoint (Ctrl-C or SIGTERM stops a run with a checkpoint of the step it is on).
         #[arg(long)]
@@ -146,7 +146,7 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
         /// Episodes (default: the run's train.eval_episodes).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true, value_parser = whole::<usize>)]
         episodes: Option<usize>,
         /// cpu | wgpu | auto (default: the run's train.device).
         #[arg(long)]
@@ -171,8 +171,12 @@ enum SweepCommand {
         #[arg(long, default_value = "local")]
         backend: String,
         /// Local worker threads (0: one per core).
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<usize>)]
         jobs: usize,
+        /// Run into a folder whose finished trials used another base config, keeping their
+        /// results for the same settings (otherwise that is an error).
+        #[arg(long)]
+        force: bool,
     },
     /// Aggregate a sweep folder: a table per setting (mean ± std over seeds), CSV, JSON, plots.
     Report { dir: PathBuf },
@@ -191,7 +195,7 @@ enum SweepCommand {
         /// The metric (default: the first sweep's ranking metric).
         #[arg(long)]
         metric: Option<String>,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = whole::<usize>)]
         decimals: usize,
         /// Also write the Markdown table here.
         #[arg(long)]
@@ -203,7 +207,7 @@ enum SweepCommand {
         out: PathBuf,
         #[arg(long)]
         list: PathBuf,
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true, value_parser = whole::<usize>)]
         task: usize,
     },
 }
@@ -214,7 +218,8 @@ enum DatasetCommand {
     Info { file: PathBuf },
     /// Keep the episodes whose return is at least the given quantile ("refined dataset").
     Filter {
-        #[arg(long, default_value_t = 0.5)]
+        /// Between 0 (keep every episode) and 1 (keep only the best).
+        #[arg(long, default_value_t = 0.5, allow_negative_numbers = true, value_parser = quantile_arg)]
         quantile: f64,
         input: PathBuf,
         output: PathBuf,
@@ -222,6 +227,42 @@ enum DatasetCommand {
         #[arg(long)]
         force: bool,
     },
+}
+
+/// A whole number ≥ 0 (seeds, counts): a negative one is named as such rather than left to
+/// clap's "invalid digit".
+fn whole<T: std::str::FromStr>(text: &str) -> Result<T, String> {
+    if text.trim_start().starts_with('-') {
+        return Err("negative; expected a whole number ≥ 0".into());
+    }
+    text.parse()
+        .map_err(|_| "expected a whole number ≥ 0".to_string())
+}
+
+/// A count that must be at least 1 (`collect --steps`, `tour --steps`).
+fn at_least_one(text: &str) -> Result<usize, String> {
+    match whole::<usize>(text) {
+        Ok(0) | Err(_) => Err("expected a whole number ≥ 1".into()),
+        Ok(n) => Ok(n),
+    }
+}
+
+/// `collect --noise`: a Gaussian σ, finite and ≥ 0.
+fn noise_sigma(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(x) if x.is_finite() && x >= 0.0 => Ok(x),
+        _ => Err("expected a finite σ ≥ 0 (0: no noise; D4RL's noisy maze2d used 0.5)".into()),
+    }
+}
+
+/// `dataset filter --quantile`: in [0, 1].
+fn quantile_arg(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(q) if (0.0..=1.0).contains(&q) => Ok(q),
+        _ => Err(
+            "expected a quantile between 0 (keep every episode) and 1 (keep only the best)".into(),
+        ),
+    }
 }
 
 /// The error and its causes, each cause once: a crate error names its cause in its own
@@ -241,6 +282,16 @@ fn error_chain(e: &anyhow::Error) -> String {
 }
 
 fn main() -> ExitCode {
+    // With no Wayland session (neither variable set: a headless server, CI), Mesa's Vulkan
+    // drivers still try the default Wayland socket while wgpu enumerates adapters and print
+    // "error: XDG_RUNTIME_DIR is invalid or not set" for each try; an empty WAYLAND_DISPLAY
+    // says there is no display to try. Only our process and its children see it.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none()
+        && std::env::var_os("WAYLAND_DISPLAY").is_none()
+    {
+        // SAFETY: first thing in main, before any thread exists to read the environment.
+        unsafe { std::env::set_var("WAYLAND_DISPLAY", "") };
+    }
     let cli = Cli::parse();
     // The commands that train stop cleanly on Ctrl-C / SIGTERM, with a checkpoint of the
     // step they were on (train::interrupt; sweeps install it where they train in this
@@ -307,6 +358,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 if quick { " (--quick)" } else { "" },
                 out.display()
             );
+            if subgoal::train::checkpoint::checkpoint_dir(&out.join("run")).is_some() {
+                eprintln!(
+                    "note: {} holds an earlier demo: its run is continued (only re-evaluated when it has trained all its steps, whatever [train] says about --steps below; `demo` has no --steps); for a fresh demo pass another --out",
+                    out.display()
+                );
+            }
             let start = std::time::Instant::now();
             let report = subgoal::higoc::demo::run(&subgoal::higoc::demo::DemoOptions {
                 out: out.clone(),
@@ -348,6 +405,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 quiet: false,
                 run: run.clone(),
             };
+            check_run_folder(&run)?;
             // A `--seeds` folder: every member, and the mean ± std over seeds.
             let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
                 && !subgoal::train::runner::member_runs(&run).is_empty();
@@ -389,15 +447,39 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             collect(&env, steps, seed, &out, &policy, noise)?
         }
         Command::Dataset { command } => match command {
-            DatasetCommand::Info { file } => print!("{}", subgoal::data::info_report(&file)?),
+            DatasetCommand::Info { file } => {
+                check_dataset_input(&file)?;
+                print!("{}", subgoal::data::info_report(&file)?)
+            }
             DatasetCommand::Filter {
                 quantile,
                 input,
                 output,
                 force,
             } => {
+                check_dataset_input(&input)?;
+                if same_file(&input, &output) {
+                    anyhow::bail!(
+                        "OUTPUT {} is the input file; fix: write the refined dataset to a new file (the input is never replaced)",
+                        output.display()
+                    );
+                }
                 subgoal::data::d4rl::check_output(&output, force)?;
-                print!("{}", subgoal::data::filter_file(&input, &output, quantile)?);
+                let summary = subgoal::data::filter_file(&input, &output, quantile)?;
+                println!("{summary}");
+                if summary.episodes_after == summary.episodes_before && quantile > 0.0 {
+                    let ties = summary.at_threshold;
+                    eprintln!(
+                        "warning: the filter kept all {} episodes: the quantile-{quantile} threshold is {:.2} and {ties} {} return exactly that (ties at the threshold are kept), so OUTPUT is a copy of the input; fix: pass a higher --quantile, or filter a dataset whose returns differ",
+                        summary.episodes_before,
+                        summary.threshold,
+                        if ties == 1 {
+                            "episode has"
+                        } else {
+                            "episodes have"
+                        },
+                    );
+                }
             }
         },
         Command::Train {
@@ -408,6 +490,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             resume,
             seeds,
         } => {
+            if resume {
+                check_resume(&out, seeds.is_some())?;
+            }
             if resume && config.is_some() {
                 eprintln!(
                     "note: --resume continues with the run's own config.toml; --config is not read"
@@ -468,9 +553,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 subgoal::train::checkpoint::Saved::Last
             };
+            check_run_folder(&run)?;
             // A `--seeds` run folder: every member, and the mean ± std over seeds.
             let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
                 && !subgoal::train::runner::member_runs(&run).is_empty();
+            if best {
+                let members = if seeds_run {
+                    subgoal::train::runner::member_runs(&run)
+                        .into_iter()
+                        .map(|(_, m)| m)
+                        .collect()
+                } else {
+                    vec![run.clone()]
+                };
+                for m in members {
+                    if let Some(dir) = subgoal::train::checkpoint::best_dir(&m) {
+                        let b = subgoal::train::checkpoint::load_best(&dir)?;
+                        println!(
+                            "{}: best agent from step {} (score {:.3})",
+                            m.display(),
+                            b.step,
+                            b.score
+                        );
+                    }
+                }
+            }
             if seeds_run {
                 let r = subgoal::train::runner::eval_seeds(&run, saved, episodes, device)?;
                 print!("{}", r.table().render());
@@ -493,8 +600,9 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             out,
             backend,
             jobs,
+            force,
         } => {
-            let sweep = Sweep::create(&spec, &out)?;
+            let sweep = Sweep::create_with(&spec, &out, force)?;
             let before = sweep.progress();
             println!(
                 "sweep {}: {} trials ({} done, {} failed for good, {} to run) on {backend}",
@@ -546,6 +654,9 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             let table = subgoal::sweep::pivot::pivot(&reports, &rows, &cols, &metric)?;
             let md = table.markdown(decimals);
             print!("{md}");
+            if !md.ends_with('\n') {
+                println!();
+            }
             if let Some(out) = out {
                 subgoal::report::write_atomic(&out, md.as_bytes())?;
             }
@@ -591,6 +702,11 @@ fn collect(
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
     }
+    if name.starts_with("antmaze-") {
+        anyhow::bail!(
+            "--env {env}: `subgoal collect` cannot make antmaze data: D4RL collected it with a goal-reaching ant policy that is not public, and collect rolls out only goal-free policies (`random` and --policy RUN of a goal-free agent); fix: download D4RL's {env} dataset file and point your config's `[dataset] path` at it"
+        );
+    }
     // A saved policy: the checkpoint of a `subgoal train` run, acting deterministically.
     let agent = if policy == "random" {
         None
@@ -603,19 +719,9 @@ fn collect(
             subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
         Some(subgoal::agents::registry::load_checkpoint(&dir, &device)?)
     };
-    let bar = indicatif::ProgressBar::new(steps as u64).with_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg} [{bar:40}] {pos}/{len} rows {per_sec} eta {eta}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
-    bar.set_message(format!("collect {name}"));
-    let ds = if name.starts_with("antmaze-") {
-        anyhow::bail!(
-            "{name}: antmaze data needs a goal-reaching ant policy (D4RL's is not public); `collect::collect_antmaze` drives one once trained"
-        );
-    } else if let Some(agent) = agent {
+    // The collectors label and style the bar themselves (`collect::progress_style`).
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    let ds = if let Some(agent) = agent {
         if agent.dims().goal_dim != 0 {
             anyhow::bail!(
                 "--policy {policy}: a goal-conditioned agent needs a goal; collect rolls out goal-free policies"
@@ -651,4 +757,143 @@ fn collect(
         ds.episodes().len()
     );
     Ok(())
+}
+
+/// The same file under two spellings (`./a.hdf5`, an absolute path, a link).
+fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
+}
+
+/// A dataset argument (`dataset info FILE`, `dataset filter INPUT`) that is missing, or a
+/// folder that is not a Minari dataset, said plainly before any HDF5 reading.
+fn check_dataset_input(path: &std::path::Path) -> anyhow::Result<()> {
+    if !path.exists() {
+        anyhow::bail!(
+            "{} does not exist; fix: check the path (relative paths start at the current folder)",
+            path.display()
+        );
+    }
+    if path.is_dir() && !subgoal::data::minari::is_minari(path) {
+        let files: Vec<String> = std::fs::read_dir(path)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".hdf5") || n.ends_with(".h5"))
+            .take(5)
+            .collect();
+        let holds = if files.is_empty() {
+            String::new()
+        } else {
+            format!(" (it holds {})", files.join(", "))
+        };
+        anyhow::bail!(
+            "{} is a folder but not a Minari dataset folder: one holds data/metadata.json and data/main_data.hdf5 (or is that data/ folder itself){holds}; fix: pass a D4RL .hdf5 file or a Minari dataset folder",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// `eval --run` / `plan --run` on a folder that does not exist, or on a sweep folder.
+fn check_run_folder(run: &std::path::Path) -> anyhow::Result<()> {
+    let err = |message: String, fix: String| subgoal::Error::Run {
+        path: run.to_path_buf(),
+        message,
+        fix,
+    };
+    if !run.exists() {
+        return Err(err(
+            "does not exist".into(),
+            "check the path: pass the --out folder of a `subgoal train` run".into(),
+        )
+        .into());
+    }
+    if run.join("spec.toml").is_file() && run.join("trials").is_dir() {
+        let mut ids: Vec<String> = std::fs::read_dir(run.join("trials"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.path().join("run").is_dir())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        ids.sort();
+        let example = ids
+            .first()
+            .map(|id| {
+                format!(
+                    " (e.g. --run {})",
+                    run.join("trials").join(id).join("run").display()
+                )
+            })
+            .unwrap_or_default();
+        return Err(err(
+            "this is a sweep folder (spec.toml, trials/), not a run".into(),
+            format!(
+                "pass one trial's run: --run {}{example}; `subgoal sweep report {}` summarises them all",
+                run.join("trials").join("<id>").join("run").display(),
+                run.display()
+            ),
+        )
+        .into());
+    }
+    if subgoal::train::checkpoint::checkpoint_dir(run).is_none()
+        && subgoal::train::checkpoint::checkpoint_dir(&run.join("run")).is_some()
+    {
+        return Err(err(
+            "no checkpoint here, but its run/ folder has one (a sweep trial or a demo folder)"
+                .into(),
+            format!("pass --run {}", run.join("run").display()),
+        )
+        .into());
+    }
+    Ok(())
+}
+
+/// `train --resume` on a folder that does not exist, or on a `--seeds` folder without
+/// `--seeds` (its members are `seed-<s>/`), said before training looks for a checkpoint.
+fn check_resume(out: &std::path::Path, seeds_given: bool) -> anyhow::Result<()> {
+    if !out.exists() {
+        return Err(subgoal::Error::Run {
+            path: out.to_path_buf(),
+            message: "--resume: the folder does not exist".into(),
+            fix: "check the path, or train without --resume to start a new run there".into(),
+        }
+        .into());
+    }
+    if seeds_given || subgoal::train::checkpoint::checkpoint_dir(out).is_some() {
+        return Ok(());
+    }
+    let seeds: Vec<u64> = subgoal::train::runner::member_runs(out)
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
+    if seeds.is_empty() {
+        return Ok(());
+    }
+    let contiguous = seeds.windows(2).all(|w| w[1] == w[0] + 1);
+    let text = if contiguous && seeds.len() > 1 {
+        format!("{}..{}", seeds[0], seeds[seeds.len() - 1] + 1)
+    } else {
+        seeds
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(",")
+    };
+    Err(subgoal::Error::Run {
+        path: out.to_path_buf(),
+        message: format!(
+            "--resume: this is a --seeds folder with {} member runs (seed-<s>/), not one run",
+            seeds.len()
+        ),
+        fix: format!(
+            "resume them together: subgoal train --out {} --seeds {text} --resume",
+            out.display()
+        ),
+    }
+    .into())
 }

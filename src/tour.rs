@@ -65,8 +65,13 @@ impl TourReport {
     }
 }
 
-/// Runs the tour: `steps` env steps per environment, pictures under `out`.
+/// Runs the tour: `steps` env steps per environment (at least 1), pictures under `out`.
 pub fn run(out: &Path, steps: usize, seed: u64) -> Result<TourReport> {
+    if steps == 0 {
+        return Err(crate::error::Error::VecEnv(
+            "tour --steps 0 takes no step; fix: pass --steps 1 or more".into(),
+        ));
+    }
     let mut rows = Vec::new();
     let mut pictures = Vec::new();
     for &name in ENV_NAMES {
@@ -95,15 +100,17 @@ fn random_rollout(name: &'static str, steps: usize, seed: u64) -> Result<(TourRo
     let mut actions = vec![0.0f32; COPIES * spec.act_dim];
     let (mut ended, mut reward, mut success) = (0, 0.0, false);
     let mut trail = vec![[venv.obs[0] as f64, venv.obs[1] as f64]];
+    // The copies step together; the last round counts only the copies that make `steps`.
     let rounds = steps.div_ceil(COPIES);
     let start = Instant::now();
-    for _ in 0..rounds {
+    for round in 0..rounds {
+        let counted = (steps - round * COPIES).min(COPIES);
         for (i, a) in actions.iter_mut().enumerate() {
             let d = i % spec.act_dim;
             *a = rng.random_range(spec.action_low[d]..=spec.action_high[d]);
         }
         venv.step(&actions)?;
-        for i in 0..COPIES {
+        for i in 0..counted {
             let o = venv.outcomes[i];
             reward += o.reward as f64;
             ended += venv.done(i) as usize;
@@ -112,7 +119,7 @@ fn random_rollout(name: &'static str, steps: usize, seed: u64) -> Result<(TourRo
         trail.push([venv.obs[0] as f64, venv.obs[1] as f64]);
     }
     let elapsed = start.elapsed().as_secs_f64();
-    let total = rounds * COPIES;
+    let total = steps;
     let picture = if name.starts_with("antmaze") {
         let layout = crate::env::maze::MazeLayout::from_name(name.trim_start_matches("antmaze-"))
             .expect("antmaze layout");

@@ -216,3 +216,16 @@ fn antmaze_writer_drives_any_policy_through_bfs_waypoints() {
         }
     }
 }
+
+#[test]
+fn collect_progress_rates_are_rounded() {
+    use subgoal::data::collect::format_rate;
+    assert_eq!(format_rate(9465.9693), "9466/s");
+    assert_eq!(format_rate(89.2477), "89.2/s");
+    assert_eq!(format_rate(0.534), "0.53/s");
+    assert_eq!(format_rate(f64::NAN), "-/s");
+    // The collectors label the bar with the env they collect.
+    let bar = ProgressBar::hidden();
+    collect_rollouts("hopper", 3, 0, None, None, &bar).unwrap();
+    assert_eq!(bar.message(), "collect hopper");
+}

@@ -171,6 +171,16 @@ pub fn temp_path(path: &Path) -> PathBuf {
 /// Refuses a dataset path that already holds a file unless `replace` (the CLI's `--force`):
 /// a collection or a filter run must not silently replace data the user has.
 pub fn check_output(path: &Path, replace: bool) -> Result<()> {
+    // A folder is never replaced, --force or not: say so before asking for --force.
+    if path.is_dir() {
+        return Err(Error::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::IsADirectory,
+                "is a folder; a dataset is written as one .hdf5 file",
+            ),
+        });
+    }
     if path.exists() && !replace {
         return Err(Error::OutputExists {
             path: path.to_path_buf(),

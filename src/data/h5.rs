@@ -27,12 +27,25 @@ const SIGNATURE: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
 /// real end) each get an error that says which.
 pub(crate) fn open(path: &Path) -> Result<hdf5::File> {
     let io_err = |e: std::io::Error| {
+        let (what, fix) = match e.kind() {
+            std::io::ErrorKind::NotFound => (
+                "it does not exist".to_string(),
+                "check the path (relative paths start at the current folder)",
+            ),
+            std::io::ErrorKind::IsADirectory => (
+                "it is a folder, and not a Minari dataset folder (one holds \
+                 data/metadata.json and data/main_data.hdf5)"
+                    .to_string(),
+                "pass a D4RL .hdf5 file or a Minari dataset folder",
+            ),
+            _ => (e.to_string(), "check the path and its permissions"),
+        };
         dataset_err(
             path,
             "/",
             None,
-            format!("cannot read the file: {e}"),
-            "check the path and its permissions",
+            format!("cannot read the file: {what}"),
+            fix,
         )
     };
     let mut file = std::fs::File::open(path).map_err(io_err)?;

@@ -234,6 +234,9 @@ pub struct FilterSummary {
     pub threshold: f64,
     pub episodes_before: usize,
     pub episodes_after: usize,
+    /// Episodes whose return equals the threshold exactly (all kept: many ties there make a
+    /// filter keep more than the quantile suggests).
+    pub at_threshold: usize,
     pub rows_before: usize,
     pub rows_after: usize,
     pub returns_before: ReturnStats,
@@ -289,6 +292,8 @@ pub fn filter_file(input: &Path, output: &Path, quantile: f64) -> Result<FilterS
     }
     let ds = load_any(input)?;
     let (kept, threshold) = filter_with_threshold(&ds, quantile)?;
+    let returns_before = episode_returns(&ds);
+    let at_threshold = returns_before.iter().filter(|&&r| r == threshold).count();
     let mut source = format!(
         "subgoal dataset filter --quantile {quantile} {}",
         input.display()
@@ -304,9 +309,10 @@ pub fn filter_file(input: &Path, output: &Path, quantile: f64) -> Result<FilterS
         threshold,
         episodes_before: ds.episodes().len(),
         episodes_after: kept.episodes().len(),
+        at_threshold,
         rows_before: ds.len(),
         rows_after: kept.len(),
-        returns_before: return_stats(&episode_returns(&ds)),
+        returns_before: return_stats(&returns_before),
         returns_after: return_stats(&episode_returns(&kept)),
     })
 }

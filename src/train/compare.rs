@@ -22,7 +22,8 @@ pub struct Compared {
     pub points: usize,
     /// The last point (x, value).
     pub last: (f64, f64),
-    /// The largest value and the x where it was first reached.
+    /// The best value and the x where it was first reached: the largest, or for a series
+    /// where lower is better ([`lower_is_better`]: losses, errors, distances) the smallest.
     pub best: (f64, f64),
     /// Members averaged (1 for a single run).
     pub seeds: usize,
@@ -35,11 +36,24 @@ pub struct Comparison {
     pub runs: Vec<Compared>,
 }
 
+/// Series where lower is better, whose best value is their minimum.
+pub fn lower_is_better(series: &str) -> bool {
+    let s = series.to_ascii_lowercase();
+    ["loss", "mse", "error", "kl", "distance", "steps_to_goal"]
+        .iter()
+        .any(|w| s.contains(w))
+}
+
 impl Comparison {
+    /// Each run's last value and its best, in columns named for what "best" is here (the
+    /// maximum, or the minimum of a lower-is-better series).
     pub fn table(&self) -> Table {
-        let mut t = Table::new([
-            "run", "seeds", "points", "last at", "last", "best at", "best",
-        ]);
+        let (at, best) = if lower_is_better(&self.series) {
+            ("min at", "min")
+        } else {
+            ("best at", "best")
+        };
+        let mut t = Table::new(["run", "seeds", "points", "last at", "last", at, best]);
         for r in &self.runs {
             t.row([
                 r.name.clone(),
@@ -183,11 +197,12 @@ pub fn compare(runs: &[(String, PathBuf)], series: &str, out: &Path) -> Result<C
         .zip(&lines)
         .map(|((name, run), (points, _, seeds))| {
             let last = *points.last().expect("non-empty");
-            // The first point that reaches the largest value.
-            let best = points
-                .iter()
-                .copied()
-                .fold(points[0], |b, p| if p.1 > b.1 { p } else { b });
+            // The first point that reaches the best value.
+            let lower = lower_is_better(series);
+            let best = points.iter().copied().fold(points[0], |b, p| {
+                let better = if lower { p.1 < b.1 } else { p.1 > b.1 };
+                if better { p } else { b }
+            });
             Compared {
                 name: name.clone(),
                 run: run.clone(),

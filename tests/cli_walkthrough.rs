@@ -1,0 +1,361 @@
+//! The command line as a user meets it: argument checks, error wording and small output
+//! details found by a walkthrough (negative numbers, wrong folders, flags named as flags).
+
+#[allow(dead_code)] // only `spawning` is used here
+#[path = "common/children.rs"]
+mod children;
+#[path = "common/scratch.rs"]
+mod scratch;
+
+use scratch::Scratch;
+use std::path::Path;
+use std::process::Output;
+
+/// `subgoal ARGS`: (success, stdout, stderr).
+fn subgoal(args: &[&str]) -> (bool, String, String) {
+    let _children = children::spawning();
+    let out: Output = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The stderr of a `subgoal ARGS` that must fail.
+fn fails(args: &[&str]) -> String {
+    let (ok, stdout, stderr) = subgoal(args);
+    assert!(!ok, "{args:?} succeeded:\n{stdout}\n{stderr}");
+    stderr
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn negative_numbers_reach_a_range_check_that_names_the_flag() {
+    let dir = Scratch::new("cli", "negative");
+    let out = dir.join("x.hdf5");
+    for (args, flag) in [
+        (
+            vec!["collect", "--env", "maze2d-umaze", "--steps", "-5"],
+            "--steps",
+        ),
+        (
+            vec!["collect", "--env", "maze2d-umaze", "--steps", "0"],
+            "--steps",
+        ),
+        (
+            vec![
+                "collect",
+                "--env",
+                "maze2d-umaze",
+                "--steps",
+                "5",
+                "--seed",
+                "-1",
+            ],
+            "--seed",
+        ),
+        (
+            vec![
+                "collect",
+                "--env",
+                "maze2d-umaze",
+                "--steps",
+                "5",
+                "--noise",
+                "-1",
+            ],
+            "--noise",
+        ),
+        (
+            vec![
+                "collect",
+                "--env",
+                "maze2d-umaze",
+                "--steps",
+                "5",
+                "--noise=-1",
+            ],
+            "--noise",
+        ),
+        (
+            vec![
+                "collect",
+                "--env",
+                "maze2d-umaze",
+                "--steps",
+                "5",
+                "--noise",
+                "nan",
+            ],
+            "--noise",
+        ),
+        (vec!["demo", "--seed", "-1"], "--seed"),
+        (vec!["tour", "--steps", "0"], "--steps"),
+        (
+            vec!["sweep", "run", "--spec", "x", "--out", "y", "--jobs", "-1"],
+            "--jobs",
+        ),
+    ] {
+        let mut args = args.clone();
+        if args[0] == "collect" {
+            args.extend(["--out", s(&out)]);
+        }
+        let err = fails(&args);
+        assert!(
+            !err.contains("unexpected argument") && err.contains(flag) && err.contains("expected"),
+            "{args:?}: {err}"
+        );
+    }
+    assert!(!out.exists());
+    let err = fails(&["dataset", "filter", "--quantile", "1.5", "a.hdf5", "b.hdf5"]);
+    assert!(
+        err.contains("--quantile") && !err.contains("data config"),
+        "{err}"
+    );
+}
+
+#[test]
+fn dataset_paths_that_are_missing_folders_or_the_input_are_said_plainly() {
+    let dir = Scratch::new("cli", "dataset-paths");
+    let missing = dir.join("nope.hdf5");
+    let err = fails(&["dataset", "info", s(&missing)]);
+    assert!(
+        err.contains("does not exist") && !err.contains("`/`"),
+        "{err}"
+    );
+    let err = fails(&["dataset", "info", s(&dir)]);
+    assert!(
+        err.contains("not a Minari dataset folder")
+            && err.contains("data/metadata.json")
+            && !err.contains("`/`"),
+        "{err}"
+    );
+
+    // collect --out FOLDER: the folder is named first, --force or not.
+    let folder = dir.join("data");
+    std::fs::create_dir_all(&folder).unwrap();
+    for force in [false, true] {
+        let mut args = vec![
+            "collect",
+            "--env",
+            "maze2d-umaze",
+            "--steps",
+            "5",
+            "--out",
+            s(&folder),
+        ];
+        if force {
+            args.push("--force");
+        }
+        let err = fails(&args);
+        assert!(
+            err.contains("is a folder") && !err.contains("already exists"),
+            "{err}"
+        );
+    }
+
+    let err = fails(&[
+        "collect",
+        "--env",
+        "antmaze-medium-diverse-v2",
+        "--steps",
+        "5",
+        "--out",
+        s(&dir.join("a.hdf5")),
+    ]);
+    assert!(
+        err.contains("[dataset] path") && !err.contains("collect_antmaze"),
+        "{err}"
+    );
+}
+
+#[test]
+fn dataset_filter_names_output_ends_its_lines_and_warns_when_it_keeps_everything() {
+    let dir = Scratch::new("cli", "filter");
+    let input = dir.join("m.hdf5");
+    let (ok, _, err) = subgoal(&[
+        "collect",
+        "--env",
+        "maze2d-umaze",
+        "--steps",
+        "600",
+        "--out",
+        s(&input),
+    ]);
+    assert!(ok, "{err}");
+    // Into itself, under another spelling, with or without --force.
+    let respelled = dir.join(".").join("m.hdf5");
+    for extra in [None, Some("--force")] {
+        let mut args = vec!["dataset", "filter", s(&input), s(&respelled)];
+        args.extend(extra);
+        let err = fails(&args);
+        assert!(
+            err.contains("OUTPUT")
+                && err.contains("is the input file")
+                && !err.contains("data config"),
+            "{err}"
+        );
+    }
+    // Quantile 0 keeps everything by definition: no warning.
+    let output = dir.join("all.hdf5");
+    let (ok, stdout, stderr) = subgoal(&[
+        "dataset",
+        "filter",
+        "--quantile",
+        "0",
+        s(&input),
+        s(&output),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.ends_with(&format!("wrote {}\n", output.display())),
+        "{stdout:?}"
+    );
+    assert!(!stderr.contains("warning"), "{stderr}");
+    // A maze2d dataset's returns mostly tie at 0: quantile 0.1 keeps every episode.
+    let output = dir.join("tenth.hdf5");
+    let (ok, stdout, stderr) = subgoal(&[
+        "dataset",
+        "filter",
+        "--quantile",
+        "0.1",
+        s(&input),
+        s(&output),
+    ]);
+    assert!(ok, "{stderr}");
+    // (seed 0: 13 episodes, most with return 0.)
+    assert!(stdout.starts_with("kept 13 of 13 episodes"), "{stdout}");
+    assert!(
+        stderr.contains("warning: the filter kept all 13 episodes") && stderr.contains("ties"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn tour_runs_the_steps_asked_for() {
+    let dir = Scratch::new("cli", "tour");
+    let (ok, stdout, stderr) = subgoal(&["tour", "--steps", "7", "--out", s(&dir)]);
+    assert!(ok, "{stderr}");
+    let hopper = stdout
+        .lines()
+        .find(|l| l.starts_with("hopper"))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    assert_eq!(hopper.split_whitespace().nth(4), Some("7"), "{hopper}");
+}
+
+/// A fake `--seeds` member `seed-<s>/` with a checkpoint marker.
+fn fake_member(dir: &Path, seed: u64) {
+    let ck = dir.join(format!("seed-{seed}")).join("checkpoint");
+    std::fs::create_dir_all(&ck).unwrap();
+    std::fs::write(ck.join("train_state.json"), "{}").unwrap();
+}
+
+#[test]
+fn run_folders_that_are_missing_seeds_or_sweeps_are_named() {
+    let dir = Scratch::new("cli", "run-folders");
+    let missing = dir.join("nope");
+    let err = fails(&["train", "--resume", "--out", s(&missing)]);
+    assert!(
+        err.contains("does not exist") && !err.contains("train it first"),
+        "{err}"
+    );
+    let err = fails(&["eval", "--run", s(&missing)]);
+    assert!(
+        err.contains("does not exist") && !err.contains("train it first"),
+        "{err}"
+    );
+
+    let seeds = dir.join("iql-seeds");
+    for seed in [0, 1, 2] {
+        fake_member(&seeds, seed);
+    }
+    let err = fails(&["train", "--resume", "--out", s(&seeds)]);
+    assert!(
+        err.contains("--seeds 0..3 --resume") && !err.contains("without --resume"),
+        "{err}"
+    );
+
+    let sweep = dir.join("sweep");
+    std::fs::create_dir_all(sweep.join("trials").join("t000").join("run")).unwrap();
+    std::fs::write(sweep.join("spec.toml"), "").unwrap();
+    let err = fails(&["eval", "--run", s(&sweep)]);
+    assert!(
+        err.contains("sweep folder") && err.contains("trials/t000/run"),
+        "{err}"
+    );
+}
+
+#[test]
+fn compare_reports_the_minimum_of_a_loss() {
+    let dir = Scratch::new("cli", "compare");
+    let run = dir.join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    let lines: Vec<String> = [(1, 5.0), (2, 1.5), (3, 2.5)]
+        .iter()
+        .map(|(step, loss)| format!(r#"{{"step":{step},"kind":"train","critic_loss":{loss}}}"#))
+        .collect();
+    std::fs::write(run.join("metrics.jsonl"), lines.join("\n") + "\n").unwrap();
+    let (ok, stdout, stderr) = subgoal(&[
+        "compare",
+        "--run",
+        &format!("a={}", run.display()),
+        "--series",
+        "train_critic_loss",
+        "--out",
+        s(&dir.join("c.png")),
+    ]);
+    assert!(ok, "{stderr}");
+    let header = stdout.lines().next().unwrap();
+    assert!(
+        header.contains("min") && !header.contains("best"),
+        "{stdout}"
+    );
+    let row = stdout.lines().find(|l| l.starts_with("a ")).unwrap();
+    let cells: Vec<&str> = row.split_whitespace().collect();
+    assert_eq!(&cells[cells.len() - 2..], ["2", "1.500"], "{stdout}");
+}
+
+#[test]
+fn eval_best_says_which_agent_it_loaded() {
+    let dir = Scratch::new("cli", "eval-best");
+    let data = dir.join("u.hdf5");
+    let (ok, _, err) = subgoal(&[
+        "collect",
+        "--env",
+        "maze2d-umaze",
+        "--steps",
+        "300",
+        "--out",
+        s(&data),
+    ]);
+    assert!(ok, "{err}");
+    let cfg = dir.join("bc.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[env]\nname = \"maze2d-umaze\"\n[dataset]\npath = {:?}\n[agent]\nkind = \"bc\"\n\
+             [train]\nsteps = 20\neval_every = 10\neval_episodes = 1\n",
+            data.display().to_string()
+        ),
+    )
+    .unwrap();
+    let run = dir.join("run");
+    let (ok, _, err) = subgoal(&["train", "--config", s(&cfg), "--out", s(&run)]);
+    assert!(ok, "{err}");
+    let best: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("best/best.json")).unwrap())
+            .unwrap();
+    let (ok, stdout, err) = subgoal(&["eval", "--run", s(&run), "--best", "--episodes", "1"]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains(&format!("best agent from step {}", best["step"])),
+        "{stdout}"
+    );
+}
