@@ -296,14 +296,16 @@ fn main() -> ExitCode {
     // The commands that train stop cleanly on Ctrl-C / SIGTERM, with a checkpoint of the
     // step they were on (train::interrupt; sweeps install it where they train in this
     // process); the others keep the default action.
-    if matches!(
-        cli.command,
-        Command::Train { .. }
-            | Command::Demo { .. }
-            | Command::Collect { .. }
-            | Command::Plan { .. }
-    ) {
-        subgoal::train::interrupt::install();
+    use subgoal::train::interrupt::{install, install_with};
+    match cli.command {
+        Command::Train { .. } | Command::Demo { .. } => install(),
+        Command::Collect { .. } => install_with(
+            b"\n[subgoal] stopping: the collection writes nothing (again: quit at once)\n",
+        ),
+        Command::Plan { .. } => install_with(
+            b"\n[subgoal] stopping after the episode in progress; no report is written (again: quit at once)\n",
+        ),
+        _ => {}
     }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
