@@ -68,7 +68,7 @@ pub enum Error {
 
     /// A dataset file (D4RL or Minari HDF5, or Minari's metadata.json) that cannot be used:
     /// names the file, the HDF5 key (or JSON key), the row where one is at fault, and the fix.
-    #[error("{}: `{key}`{}: {message}; fix: {fix}", path.display(), at_row(row))]
+    #[error("{}{}{}: {message}; fix: {fix}", path.display(), at_key(key), at_row(row))]
     Dataset {
         path: PathBuf,
         key: String,
@@ -188,6 +188,16 @@ pub enum Error {
 }
 
 /// " row N" for errors that point at a row, "" otherwise.
+/// `: \`key\`` for a dataset error at a key; nothing for one about the whole file (key `/`,
+/// the HDF5 root group), which would only read as noise.
+fn at_key(key: &str) -> String {
+    if key == "/" {
+        String::new()
+    } else {
+        format!(": `{key}`")
+    }
+}
+
 fn at_row(row: &Option<usize>) -> String {
     row.map(|r| format!(" row {r}")).unwrap_or_default()
 }
