@@ -177,3 +177,173 @@ fn every_config_file_parses() {
     }
     assert!(checked >= 14, "checked {checked} files");
 }
+
+/// A TD3 config on inverted-pendulum with `online` in its [online] section and `train` in
+/// its [train] one.
+fn online_config(algorithm: &str, online: &str, train: &str) -> String {
+    let hiro = if algorithm == "hiro" {
+        "[online.hiro]\ngoal_dims = [0, 1]\ngoal_bounds = [1.0, 0.2]\n"
+    } else {
+        ""
+    };
+    format!(
+        "[env]\nname = \"inverted-pendulum\"\n\n[online]\nalgorithm = \"{algorithm}\"\n{online}\n{hiro}\n[train]\n{train}\n"
+    )
+}
+
+#[test]
+fn online_steps_not_above_the_warmup_are_an_error() {
+    // configs/td3/walker2d.toml at steps = 3000: the default warm-up (10000) takes it all.
+    let text = online_config("td3", "", "steps = 3000");
+    let line = text.lines().position(|l| l == "steps = 3000").unwrap() + 1;
+    let (got, msg) = parse_err(&text);
+    assert_eq!(got, Some(line), "{msg}");
+    for want in [
+        "exp.toml:",
+        "`train.steps` = 3000",
+        "`online.warmup` = 10000 (its default)",
+        "train nothing",
+        "fix: raise `train.steps` above 10000, or lower `warmup`",
+    ] {
+        assert!(msg.contains(want), "{want}: {msg}");
+    }
+    // Equal is no better (at most one update); HIRO shares the key.
+    let (_, msg) = parse_err(&online_config("hiro", "warmup = 500", "steps = 500"));
+    assert!(
+        msg.contains("`online.warmup` = 500:") && msg.contains("`train.steps` = 500"),
+        "{msg}"
+    );
+    for ok in [
+        online_config("td3", "warmup = 500", "steps = 501"),
+        online_config("hiro", "warmup = 500", "steps = 501"),
+        // Starting from another run's agent, the warm-up is that agent acting.
+        online_config("td3", "warmup = 500\ninit_from = \"runs/a\"", "steps = 100"),
+    ] {
+        ExperimentConfig::parse(&ok, Path::new("exp.toml")).unwrap_or_else(|e| panic!("{e}"));
+    }
+}
+
+#[test]
+fn steps_flag_goes_through_the_warmup_check() {
+    let dir = std::env::temp_dir().join(format!("subgoal-train-config-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("td3.toml");
+    let text = online_config("td3", "warmup = 500", "steps = 1000");
+    std::fs::write(&file, &text).unwrap();
+    let mut cfg = ExperimentConfig::load(&file).unwrap();
+    cfg.train.steps = 400;
+    let e = cfg.check_steps_flag(&file).unwrap_err();
+    let line = text.lines().position(|l| l == "warmup = 500").unwrap() + 1;
+    assert!(
+        matches!(e, Error::Config { line: Some(l), .. } if l == line),
+        "{e}"
+    );
+    let msg = e.to_string();
+    assert!(
+        msg.contains("--steps 400") && msg.contains("`online.warmup` = 500"),
+        "{msg}"
+    );
+    assert!(msg.contains("fix: pass --steps above 500"), "{msg}");
+    cfg.train.steps = 501;
+    cfg.check_steps_flag(&file).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_sections_hint_lists_what_the_parser_accepts() {
+    let sections = subgoal::train::config::SECTIONS;
+    // serde's own list (from the struct's fields) for a misspelt section ...
+    let e = toml::from_str::<ExperimentConfig>("[trian]\n").unwrap_err();
+    let listed: Vec<&str> = e
+        .message()
+        .split_once("expected one of ")
+        .unwrap_or_else(|| panic!("{}", e.message()))
+        .1
+        .split(", ")
+        .map(|s| s.trim().trim_matches('`'))
+        .collect();
+    let mut a = listed.clone();
+    let mut b = sections.to_vec();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b, "SECTIONS and ExperimentConfig's fields");
+    // ... and the hint of the config error.
+    let (_, msg) = parse_err(&format!("{BASE}\n[trian]\nsteps = 5\n"));
+    let hint = msg
+        .split("sections: ")
+        .nth(1)
+        .unwrap_or_else(|| panic!("{msg}"));
+    assert_eq!(hint, sections.join(", "), "{msg}");
+    for s in ["cvae", "planner", "online"] {
+        assert!(hint.contains(s), "{msg}");
+    }
+    // A key inside a section gets no list of sections.
+    let (_, msg) = parse_err(&format!("{BASE}\n[train]\nstepz = 5\n"));
+    assert!(
+        msg.contains("unknown field `stepz`") && !msg.contains("sections:"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn value_type_errors_name_the_dotted_key_and_what_is_expected() {
+    let line =
+        |text: &str, start: &str| text.lines().position(|l| l.starts_with(start)).unwrap() + 1;
+    let text = format!("{BASE}\n[train]\nsteps = -5\n");
+    let (got, msg) = parse_err(&text);
+    assert_eq!(got, Some(line(&text, "steps")), "{msg}");
+    assert!(
+        msg.contains("`train.steps`: expected a positive integer, got integer `-5`"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("fix: set `steps` in [train] to a positive integer"),
+        "{msg}"
+    );
+    let (_, msg) = parse_err(&format!("{BASE}\n[train]\nsteps = \"400\"\n"));
+    assert!(
+        msg.contains("`train.steps`: expected a positive integer, got string \"400\"")
+            && msg.contains("without quotes (`steps = 400`)"),
+        "{msg}"
+    );
+    // Zero is fine here, so not "positive"; other types in words.
+    let (_, msg) = parse_err(&format!("{BASE}\n[train]\neval_every = -1\n"));
+    assert!(
+        msg.contains("`train.eval_every`: expected a non-negative integer"),
+        "{msg}"
+    );
+    let (_, msg) = parse_err(&format!("{BASE}\n[train]\nnormalize_obs = 1\n"));
+    assert!(
+        msg.contains("`train.normalize_obs`: expected `true` or `false`"),
+        "{msg}"
+    );
+    // Inline tables, agent configs and array elements.
+    let (_, msg) = parse_err(&BASE.replace("steps = 1000", "steps = 1.5"));
+    assert!(msg.contains("`dataset.collect.steps`"), "{msg}");
+    let text = format!("{BASE}\n[agent.config]\nactor = {{ hidden = [16, \"a\"] }}\n");
+    let (got, msg) = parse_err(&text);
+    assert_eq!(got, Some(line(&text, "actor")), "{msg}");
+    assert!(
+        msg.contains("`agent.config.actor.hidden` (an element): expected a non-negative integer"),
+        "{msg}"
+    );
+    let (_, msg) = parse_err(&online_config(
+        "td3",
+        "[online.td3]\nactor_lr = \"x\"",
+        "steps = 10",
+    ));
+    assert!(
+        msg.contains("`online.td3.actor_lr`: expected a number"),
+        "{msg}"
+    );
+    // An unknown value of an enum.
+    let (_, msg) = parse_err(&format!("{BASE}\n[train]\ndevice = \"gpu\"\n"));
+    assert!(
+        msg.contains("`train.device`: unknown variant `gpu`")
+            && msg.contains("fix: set `train.device` to one of the values listed"),
+        "{msg}"
+    );
+    // A syntax error is not a key's.
+    let (_, msg) = parse_err(&format!("{BASE}\n[train]\nsteps = \n"));
+    assert!(msg.contains("fix: correct the TOML syntax"), "{msg}");
+}

@@ -1038,3 +1038,130 @@ fn the_best_evaluations_agent_is_kept_and_evaluates_to_its_score() {
     let (ok, _, stderr) = eval_with(&run_off, &["--best"]);
     assert!(!ok && stderr.contains("keep_best"), "{stderr}");
 }
+
+/// `subgoal train ARGS` run in `cwd`: (success, stdout, stderr).
+fn train_cli(cwd: &Path, args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .arg("train")
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn a_missing_dataset_is_refused_before_the_device_line_and_the_run_folder() {
+    let dir = scratch("no-dataset");
+    let cfg = experiment(&dir, "bc", "path = \"data/hopper-medium-v2.hdf5\"", "", 20);
+    let line = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .lines()
+        .position(|l| l.starts_with("path ="))
+        .unwrap()
+        + 1;
+    for extra in [&[][..], &["--seeds", "0,1"][..]] {
+        let mut args = vec!["--config", "bc.toml", "--out", "runs/x"];
+        args.extend_from_slice(extra);
+        let (ok, _, stderr) = train_cli(&dir, &args);
+        assert!(!ok, "{stderr}");
+        for want in [
+            format!("bc.toml:{line}: `dataset.path` = data/hopper-medium-v2.hdf5"),
+            "relative path is taken from the current folder".into(),
+            "fix: make it with `subgoal collect --env maze2d-umaze".into(),
+            "D4RL".into(),
+        ] {
+            assert!(stderr.contains(&want), "{want}: {stderr}");
+        }
+        assert!(!stderr.contains("[train] device"), "{stderr}");
+        assert!(!dir.join("runs").exists(), "no --out folder made");
+    }
+}
+
+#[test]
+fn an_early_error_leaves_no_empty_run_folder() {
+    // The dataset exists but does not load: the error comes after the folder was made, and
+    // the folder goes again (its parents too).
+    let dir = scratch("early-error");
+    std::fs::write(dir.join("bad.hdf5"), b"not an hdf5 file").unwrap();
+    let bad = format!("path = {:?}", dir.join("bad.hdf5").display().to_string());
+    let cfg = experiment(&dir, "bc", &bad, "", 20);
+    let run = dir.join("runs").join("x");
+    assert!(train(&opts(&cfg, &run)).is_err());
+    assert!(!dir.join("runs").exists(), "an empty folder was left");
+    // A folder that was there before stays.
+    std::fs::create_dir_all(&run).unwrap();
+    assert!(train(&opts(&cfg, &run)).is_err());
+    assert!(run.exists());
+}
+
+/// An online TD3 config on inverted-pendulum with tiny nets; `online` goes into [online].
+fn online_experiment(dir: &Path, online: &str, steps: u64) -> PathBuf {
+    let text = format!(
+        "[env]\nname = \"inverted-pendulum\"\n\n[online]\nalgorithm = \"td3\"\n{online}\n\n\
+         [online.td3]\nactor = {{ hidden = [8] }}\ncritic = {{ hidden = [8] }}\n\n\
+         [train]\nsteps = {steps}\nbatch_size = 16\neval_every = 0\neval_episodes = 1\n"
+    );
+    let path = dir.join("td3.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_missing_init_from_run_names_the_key_and_line() {
+    let dir = scratch("init-from");
+    let cfg = online_experiment(&dir, "warmup = 100\ninit_from = \"runs/hopper/nope\"", 500);
+    let run = dir.join("run");
+    let e = train(&opts(&cfg, &run)).unwrap_err();
+    assert!(matches!(e, Error::Config { line: Some(7), .. }), "{e}");
+    let msg = e.to_string();
+    for want in [
+        "td3.toml:7",
+        "`online.init_from` = runs/hopper/nope: no such folder",
+        "current folder",
+        "fix: give the run folder (`--out`) of a finished `subgoal train` TD3 run",
+    ] {
+        assert!(msg.contains(want), "{want}: {msg}");
+    }
+    // A folder that is not a run.
+    std::fs::create_dir_all(dir.join("empty")).unwrap();
+    let from = format!("init_from = {:?}", dir.join("empty").display().to_string());
+    let cfg = online_experiment(&dir, &format!("warmup = 100\n{from}"), 500);
+    let msg = train(&opts(&cfg, &run)).unwrap_err().to_string();
+    assert!(msg.contains("not a run folder"), "{msg}");
+    assert!(!run.exists());
+}
+
+#[test]
+fn steps_flag_not_above_the_warmup_is_refused() {
+    let dir = scratch("steps-warmup");
+    let cfg = online_experiment(&dir, "warmup = 100", 500);
+    let run = dir.join("run");
+    let e = train(&TrainOptions {
+        steps: Some(100),
+        ..opts(&cfg, &run)
+    })
+    .unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains(
+            "td3.toml:6: --steps 100 (for `train.steps`) is not above `online.warmup` = 100"
+        ),
+        "{msg}"
+    );
+    assert!(!run.exists());
+    // The same file with more steps than its warm-up trains, and updates.
+    let s = train(&TrainOptions {
+        steps: Some(150),
+        ..opts(&cfg, &run)
+    })
+    .unwrap();
+    assert_eq!(s.step, 150);
+    let timing: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("timing.json")).unwrap()).unwrap();
+    assert!(timing["updates"].as_u64().unwrap() > 0, "{timing}");
+}

@@ -190,6 +190,26 @@ impl Default for TrainSection {
     }
 }
 
+/// The top-level sections an experiment file may have: every field of [`ExperimentConfig`]
+/// (`tests/train_config.rs` checks that serde accepts exactly these). The hint of a misspelt
+/// section is made from this list.
+pub const SECTIONS: &[&str] = &[
+    "env", "dataset", "agent", "online", "sampler", "train", "cvae", "planner",
+];
+
+/// Keys whose integers must be at least 1 (checked below); a value of the wrong type there
+/// asks for "a positive integer" rather than "a non-negative integer".
+const POSITIVE_KEYS: &[&str] = &[
+    "train.steps",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.batch_size",
+    "train.eval_episodes",
+    "online.envs",
+    "online.updates_per_step",
+    "online.buffer_size",
+];
+
 /// 1-based line of byte `offset` in `text`.
 pub fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())]
@@ -199,12 +219,184 @@ pub fn line_of(text: &str, offset: usize) -> usize {
         + 1
 }
 
+/// A serde error of `text` as a config error: the line from its span, the dotted key at that
+/// span (`train.steps`), and for a value of the wrong type what is expected in words.
+/// `fix` is the fix of any other error (an unknown key); `""`: [`unknown_key_fix`] at the top
+/// level, "remove or correct the key" inside a section.
 fn toml_err(path: &Path, text: &str, e: &toml::de::Error, fix: &str) -> Error {
-    Error::Config {
+    let at = e.span().map(|s| s.start);
+    let line = at.map(|at| line_of(text, at));
+    let raw = e.message().trim();
+    let err = |message: String, fix: String| Error::Config {
         path: path.to_path_buf(),
-        line: e.span().map(|s| line_of(text, s.start)),
-        message: e.message().trim().to_string(),
-        fix: fix.to_string(),
+        line,
+        message,
+        fix,
+    };
+    let Some(found) = key_path_at(text, at.unwrap_or(usize::MAX)) else {
+        return err(
+            raw.to_string(),
+            "correct the TOML syntax on that line (https://toml.io)".into(),
+        );
+    };
+    let key = &found.path;
+    let dotted = key.join(".");
+    let section = |key: &[String]| key[..key.len().saturating_sub(1)].join(".");
+    if let (Some((got, expected)), Some(last)) = (type_mismatch(raw), key.last()) {
+        let words = expected_in_words(expected, &dotted);
+        let place = match section(key) {
+            s if s.is_empty() => String::new(),
+            s => format!(" in [{s}]"),
+        };
+        let numeric = words.contains("integer") || words.contains("number");
+        let unquoted = got
+            .strip_prefix("string \"")
+            .and_then(|g| g.strip_suffix('"'))
+            .filter(|g| numeric && g.trim().parse::<f64>().is_ok());
+        let what = if found.in_array {
+            format!("every element of `{last}`")
+        } else {
+            format!("`{last}`")
+        };
+        let fix = match unquoted {
+            Some(inner) if !found.in_array => format!(
+                "write the number without quotes (`{last} = {}`){place}, or remove the key for its default",
+                inner.trim()
+            ),
+            _ => format!("set {what}{place} to {words}, or remove the key for its default"),
+        };
+        let element = if found.in_array { " (an element)" } else { "" };
+        return err(
+            format!("`{dotted}`{element}: expected {words}, got {got}"),
+            fix,
+        );
+    }
+    if let Some(field) = raw
+        .strip_prefix("missing field `")
+        .and_then(|f| f.strip_suffix('`'))
+    {
+        // The span is the table's header: name the section from that line.
+        let table = match dotted.as_str() {
+            "" => line
+                .and_then(|l| text.lines().nth(l - 1))
+                .map(|h| {
+                    h.trim()
+                        .trim_matches(|c| c == '[' || c == ']')
+                        .trim()
+                        .to_string()
+                })
+                .unwrap_or_default(),
+            d => d.to_string(),
+        };
+        return err(
+            format!("[{table}]: missing key `{field}`"),
+            format!("add `{field} = …` to [{table}]"),
+        );
+    }
+    match (key.len() > 1, fix.is_empty()) {
+        (true, empty) => err(
+            // serde names an unknown key and the keys it may be; any other error is the
+            // value's.
+            if raw.starts_with("unknown field") {
+                raw.to_string()
+            } else {
+                format!("`{dotted}`: {raw}")
+            },
+            if raw.starts_with("unknown variant") {
+                format!("set `{dotted}` to one of the values listed")
+            } else if empty {
+                "remove or correct the key".into()
+            } else {
+                fix.into()
+            },
+        ),
+        (false, true) => err(raw.to_string(), unknown_key_fix()),
+        (false, false) => err(raw.to_string(), fix.into()),
+    }
+}
+
+/// The fix of an unknown key in an experiment file, with the sections it may have.
+fn unknown_key_fix() -> String {
+    format!(
+        "remove or correct the key; sections: {}",
+        SECTIONS.join(", ")
+    )
+}
+
+/// `(got, expected)` of serde's "invalid type: X, expected Y" / "invalid value: X, expected
+/// Y", `None` for any other message.
+fn type_mismatch(message: &str) -> Option<(&str, &str)> {
+    let rest = message
+        .strip_prefix("invalid type: ")
+        .or_else(|| message.strip_prefix("invalid value: "))?;
+    let (got, expected) = rest.rsplit_once(", expected ")?;
+    Some((got, expected))
+}
+
+/// serde's name of an expected type (`u64`, `a boolean`) in words, for the key `dotted`.
+fn expected_in_words(expected: &str, dotted: &str) -> String {
+    match expected {
+        "u8" | "u16" | "u32" | "u64" | "u128" | "usize" => {
+            if POSITIVE_KEYS.contains(&dotted) {
+                "a positive integer".into()
+            } else {
+                "a non-negative integer".into()
+            }
+        }
+        "i8" | "i16" | "i32" | "i64" | "i128" | "isize" => "an integer".into(),
+        "f32" | "f64" => "a number".into(),
+        "a boolean" => "`true` or `false`".into(),
+        "a string" => "a quoted string".into(),
+        "a sequence" => "an array (`[…]`)".into(),
+        other => other.into(),
+    }
+}
+
+/// Where in an experiment file a byte is: the dotted key path (`["train", "steps"]`) whose
+/// key or value holds it, and whether it is inside an array of that key's.
+struct KeyAt {
+    path: Vec<String>,
+    in_array: bool,
+}
+
+/// [`KeyAt`] byte `at` of `text` (an empty path where no key holds it); `None` when `text`
+/// is not valid TOML.
+fn key_path_at(text: &str, at: usize) -> Option<KeyAt> {
+    let root = toml::de::DeTable::parse(text).ok()?;
+    let mut found = KeyAt {
+        path: Vec::new(),
+        in_array: false,
+    };
+    find_in_table(root.get_ref(), at, &mut found);
+    found.path.reverse();
+    Some(found)
+}
+
+/// Pushes (innermost first) the keys of `table` down to the one at byte `at`.
+fn find_in_table(table: &toml::de::DeTable<'_>, at: usize, found: &mut KeyAt) -> bool {
+    for (k, v) in table.iter() {
+        let here = k.span().contains(&at) || v.span().contains(&at);
+        // A `[section]` table's span need not cover its keys: look inside it anyway.
+        if find_in_value(v.get_ref(), at, found) || here {
+            found.path.push(k.get_ref().to_string());
+            return true;
+        }
+    }
+    false
+}
+
+fn find_in_value(value: &toml::de::DeValue<'_>, at: usize, found: &mut KeyAt) -> bool {
+    match value {
+        toml::de::DeValue::Table(t) => find_in_table(t, at, found),
+        toml::de::DeValue::Array(a) => a.iter().any(|v| {
+            let hit = find_in_value(v.get_ref(), at, found);
+            if !hit && v.span().contains(&at) && !found.in_array {
+                found.in_array = true;
+                return true;
+            }
+            hit
+        }),
+        _ => false,
     }
 }
 
@@ -256,14 +448,7 @@ impl ExperimentConfig {
 
     /// Parses `text` (read from `path`, used in messages) and checks every section.
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| {
-            toml_err(
-                path,
-                text,
-                &e,
-                "remove or correct the key; sections: env, dataset, agent, sampler, train, online",
-            )
-        })?;
+        let cfg: Self = toml::from_str(text).map_err(|e| toml_err(path, text, &e, ""))?;
         if cfg.online.is_some() {
             cfg.check_online(text, path)?;
             return Ok(cfg);
@@ -515,6 +700,7 @@ impl ExperimentConfig {
                 "use a seed below 2^63",
             ));
         }
+        self.check_warmup(text, path, None)?;
         for (section, seed) in [
             ("online.td3", online.td3.seed),
             ("online.hiro", online.hiro.seed),
@@ -553,6 +739,120 @@ impl ExperimentConfig {
                 fix,
             }
         })
+    }
+
+    /// An online run makes no gradient update before its `online.warmup` env steps are done,
+    /// so one of at most that many steps would train nothing: an error, naming `train.steps`
+    /// (or `--steps N`, `flag`) and `online.warmup`. A run that starts from another's agent
+    /// (`init_from`) is exempt: its warm-up is that agent acting, and its checkpoint that
+    /// agent, which is a run of its own (collecting or evaluating it).
+    fn check_warmup(&self, text: &str, path: &Path, flag: Option<u64>) -> Result<()> {
+        let Some(online) = &self.online else {
+            return Ok(());
+        };
+        let (steps, warmup) = (self.train.steps, online.warmup);
+        if online.init_from.is_some() || steps > warmup {
+            return Ok(());
+        }
+        let written = key_line(text, "online", "warmup");
+        let warmup_is = if written.is_some() {
+            format!("`online.warmup` = {warmup}")
+        } else {
+            format!("`online.warmup` = {warmup} (its default)")
+        };
+        let why = "an online run makes no gradient update until its warm-up env steps are done, so this one would train nothing";
+        let (message, line, fix) = match flag {
+            None => (
+                format!("`train.steps` = {steps} is not above {warmup_is}: {why}"),
+                key_line(text, "train", "steps")
+                    .or(written)
+                    .or_else(|| section_line(text, "online")),
+                format!(
+                    "raise `train.steps` above {warmup}, or lower `warmup` in [online] below {steps}"
+                ),
+            ),
+            Some(n) => (
+                format!("--steps {n} (for `train.steps`) is not above {warmup_is}: {why}"),
+                written.or_else(|| section_line(text, "online")),
+                format!(
+                    "pass --steps above {warmup}, or lower `warmup` in [online] of this file below {n}"
+                ),
+            ),
+        };
+        Err(Error::Config {
+            path: path.to_path_buf(),
+            line,
+            message,
+            fix,
+        })
+    }
+
+    /// The checks that depend on `train.steps`, again after `--steps N` replaced it (`path`:
+    /// the file the config was read from, reread for line numbers).
+    pub fn check_steps_flag(&self, path: &Path) -> Result<()> {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        self.check_warmup(&text, path, Some(self.train.steps))
+    }
+
+    /// The files a run reads, checked before anything else happens (before the device is
+    /// chosen or the run folder made): `dataset.path` exists, and (for a fresh run, `resume`
+    /// false) `online.init_from` is a run folder with a checkpoint. Errors name `path` (the
+    /// config the run was read from, reread for line numbers), the key and its line.
+    pub fn check_inputs(&self, path: &Path, resume: bool) -> Result<()> {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let here = std::env::current_dir()
+            .map(|d| format!(", {}", d.display()))
+            .unwrap_or_default();
+        if let Some(data) = &self.dataset.path
+            && !data.exists()
+        {
+            let env = crate::env::canonical_name(&self.env.name).unwrap_or(&self.env.name);
+            let collect = if env.starts_with("maze2d-") {
+                ", or replace `path` with `collect = { steps = N }` to collect one into the run"
+            } else {
+                ""
+            };
+            return Err(Error::Config {
+                path: path.to_path_buf(),
+                line: key_line(&text, "dataset", "path").or_else(|| section_line(&text, "dataset")),
+                message: format!(
+                    "`dataset.path` = {}: no such file or folder (a relative path is taken from the current folder{here}, not from the config file's)",
+                    data.display()
+                ),
+                fix: format!(
+                    "make it with `subgoal collect --env {env} --steps N --out {}` (random or `--policy RUN` rollouts), or put D4RL's HDF5 file (or a Minari dataset folder) there{collect}",
+                    data.display()
+                ),
+            });
+        }
+        if let Some(from) = self.online.as_ref().and_then(|o| o.init_from.as_ref())
+            && !resume
+        {
+            let problem = if !from.exists() {
+                Some("no such folder")
+            } else if super::checkpoint::checkpoint_dir(from).is_none()
+                && !from.join("agent.json").exists()
+            {
+                Some(
+                    "not a run folder: it has no checkpoint/ with a train_state.json, nor an agent.json",
+                )
+            } else {
+                None
+            };
+            if let Some(problem) = problem {
+                return Err(Error::Config {
+                    path: path.to_path_buf(),
+                    line: key_line(&text, "online", "init_from")
+                        .or_else(|| section_line(&text, "online")),
+                    message: format!(
+                        "`online.init_from` = {}: {problem} (a relative path is taken from the current folder{here})",
+                        from.display()
+                    ),
+                    fix: "give the run folder (`--out`) of a finished `subgoal train` TD3 run on this env, or its checkpoint/ folder; or remove `init_from` to start from fresh networks".into(),
+                });
+            }
+        }
+        Ok(())
     }
 
     /// The agent config with the run's seed and length filled in (unless the file sets them):

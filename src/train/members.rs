@@ -27,7 +27,7 @@ use super::checkpoint;
 use super::config::ExperimentConfig;
 use super::runner::{
     RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, already_done, empty_batch,
-    goal_space, io, load_dataset, normalizer, progress_bar, resume_is_done, run_err,
+    goal_space, load_dataset, normalizer, progress_bar, resume_is_done, run_err,
 };
 use crate::agents::AgentDims;
 use crate::agents::batched;
@@ -128,7 +128,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     }
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&root, s)).collect();
     let ckpts: Vec<Option<PathBuf>> = runs.iter().map(|r| checkpoint::checkpoint_dir(r)).collect();
-    let mut base = if opts.resume {
+    let (mut base, source) = if opts.resume {
         if let Some((run, _)) = runs.iter().zip(&ckpts).find(|(_, c)| c.is_none()) {
             return Err(run_err(
                 run,
@@ -136,7 +136,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
                 "resume with the seeds the run was started with, or train without --resume",
             ));
         }
-        ExperimentConfig::load(&runs[0].join("config.toml"))?
+        (
+            ExperimentConfig::load(&runs[0].join("config.toml"))?,
+            runs[0].join("config.toml"),
+        )
     } else {
         if let Some((run, _)) = runs.iter().zip(&ckpts).find(|(_, c)| c.is_some()) {
             return Err(run_err(
@@ -149,13 +152,14 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             .config
             .as_ref()
             .ok_or_else(|| run_err(&root, "no experiment config given", "pass --config FILE"))?;
-        ExperimentConfig::load(file)?
+        (ExperimentConfig::load(file)?, file.clone())
     };
     if let Some(s) = opts.steps {
         if s == 0 {
             return Err(run_err(&root, "--steps 0", "train for at least one step"));
         }
         base.train.steps = s;
+        base.check_steps_flag(&source)?;
     }
     if let Some(d) = opts.device {
         base.train.device = d;
@@ -178,6 +182,8 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             "train this agent's seeds as separate runs (a sweep over train.seed)",
         ));
     }
+    // Before the device line and the member folders: the files the run reads.
+    base.check_inputs(&source, opts.resume)?;
     base = member_config(&base, seeds, seeds[0]);
     let configs: Vec<ExperimentConfig> = seeds
         .iter()
@@ -220,9 +226,8 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     }
     // Nothing in the member folders is rewritten until everything a resume needs (device,
     // dataset, checkpoints, optimizer moments) has loaded and checked out.
-    for run in &runs {
-        std::fs::create_dir_all(run).map_err(io(run))?;
-    }
+    // A fresh folder that an early error leaves empty is removed again.
+    let _folders = super::runner::NewFolders::create(&runs)?;
 
     let chosen = resolve_device(base.train.device)?;
     super::runner::say_device(&chosen, opts.quiet);

@@ -84,6 +84,39 @@ pub(super) fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
     }
 }
 
+/// Run folders a call creates (`create_dir_all`), with the parents it had to make: those
+/// still empty when this is dropped are removed again, so that an error before anything was
+/// written into them (no device, a dataset that does not load) leaves no empty `--out`
+/// behind. Folders that existed before are never touched; only empty ones are removed.
+pub(super) struct NewFolders(Vec<PathBuf>);
+
+impl NewFolders {
+    pub(super) fn create(dirs: &[PathBuf]) -> Result<Self> {
+        let mut made = Self(Vec::new());
+        for dir in dirs {
+            let mut missing = Vec::new();
+            let mut d = Some(dir.as_path());
+            while let Some(p) = d.filter(|p| !p.as_os_str().is_empty() && !p.exists()) {
+                missing.push(p.to_path_buf());
+                d = p.parent();
+            }
+            std::fs::create_dir_all(dir).map_err(io(dir))?;
+            // Outermost first: the order they were created in.
+            made.0.extend(missing.into_iter().rev());
+        }
+        Ok(made)
+    }
+}
+
+impl Drop for NewFolders {
+    fn drop(&mut self) {
+        // Innermost first; `remove_dir` leaves a folder with anything in it alone.
+        for dir in self.0.iter().rev() {
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+}
+
 /// Loads the run's dataset: the configured file, or `RUN/dataset.hdf5` (collected once).
 pub fn load_dataset(cfg: &ExperimentConfig, run: &Path, quiet: bool) -> Result<Dataset> {
     if let Some(path) = &cfg.dataset.path {
@@ -466,7 +499,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let run = opts.out.clone();
     let resolved_path = run.join("config.toml");
     let ckpt = checkpoint::checkpoint_dir(&run);
-    let (mut cfg, state) = if opts.resume {
+    let (mut cfg, state, source) = if opts.resume {
         let dir = ckpt.clone().ok_or_else(|| {
             run_err(
                 &run,
@@ -484,6 +517,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         (
             ExperimentConfig::load(&source)?,
             Some(checkpoint::load_state(&dir)?),
+            source,
         )
     } else {
         let file = opts
@@ -497,14 +531,17 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                 "pass --resume to continue it, or choose another --out",
             ));
         }
-        (ExperimentConfig::load(file)?, None)
+        (ExperimentConfig::load(file)?, None, file.clone())
     };
     if let Some(s) = opts.steps {
         if s == 0 {
             return Err(run_err(&run, "--steps 0", "train for at least one step"));
         }
         cfg.train.steps = s;
+        cfg.check_steps_flag(&source)?;
     }
+    // Before the device line and the run folder: the files the run reads.
+    cfg.check_inputs(&source, opts.resume)?;
     if let Some(d) = opts.device {
         cfg.train.device = d;
     }
@@ -532,8 +569,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         return super::online::train_online(opts, cfg, resume);
     }
     // Nothing in the run is rewritten until everything a resume needs (device, dataset,
-    // checkpoint, optimizer moments) has loaded and checked out.
-    std::fs::create_dir_all(&run).map_err(io(&run))?;
+    // checkpoint, optimizer moments) has loaded and checked out; a fresh folder that an
+    // early error leaves empty is removed again.
+    let _folder = NewFolders::create(std::slice::from_ref(&run))?;
 
     let chosen = resolve_device(cfg.train.device)?;
     say_device(&chosen, opts.quiet);
