@@ -693,3 +693,19 @@ fn a_higoc_experiments_seeds_train_as_one_batched_model_and_follow_separate_runs
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("2 seeds") && md.contains("higoc"), "{md}");
 }
+
+/// `planner.methods` is written as the command line spells it (`distance-higoc`), and the
+/// snake-case form older runs wrote still reads.
+#[test]
+fn planner_methods_read_both_spellings_and_write_the_documented_one() {
+    for spelling in ["distance-higoc", "distance_higoc"] {
+        let c: ControlConfig =
+            toml::from_str(&format!("methods = [\"flat\", \"{spelling}\"]")).unwrap();
+        assert_eq!(c.methods, [Method::Flat, Method::DistanceHigoc]);
+        let written = toml::to_string(&c).unwrap();
+        assert!(
+            written.contains("\"distance-higoc\"") && !written.contains("distance_higoc"),
+            "{written}"
+        );
+    }
+}

@@ -38,7 +38,9 @@ pub enum Method {
     Flat,
     /// Subgoals from the HiGOC objective (eq. 4).
     Higoc,
-    /// Subgoals from the distance-HiGOC objective (eq. 5–6).
+    /// Subgoals from the distance-HiGOC objective (eq. 5–6). Written `distance-higoc`, as
+    /// on the command line and in tables; `distance_higoc` (what older runs wrote) is read too.
+    #[serde(rename = "distance-higoc", alias = "distance_higoc")]
     DistanceHigoc,
 }
 
@@ -124,7 +126,7 @@ impl ControlConfig {
             );
         }
         if self.methods.is_empty() {
-            return bad("methods is empty (use flat, higoc, distance_higoc)".into());
+            return bad("methods is empty (use flat, higoc, distance-higoc)".into());
         }
         for (key, v) in [
             ("replan_radius", self.replan_radius),
