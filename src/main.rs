@@ -721,7 +721,7 @@ fn collect(
             subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
         Some(subgoal::agents::registry::load_checkpoint(&dir, &device)?)
     };
-    // The collectors label and style the bar themselves (`collect::progress_style`).
+    // The collectors label and style the bar themselves (`report::progress::bar_style`).
     let bar = indicatif::ProgressBar::new(steps as u64);
     let ds = if let Some(agent) = agent {
         if agent.dims().goal_dim != 0 {

@@ -140,36 +140,9 @@ impl Columns {
     }
 }
 
-/// The look of a collection's progress bar: `collect <env> [====>  ] rows/total rows
-/// 9466 rows/s eta 3s` (the rate rounded to what a reader can use).
-pub fn progress_style() -> indicatif::ProgressStyle {
-    indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} rows {rate} eta {eta}")
-        .expect("static template")
-        .with_key(
-            "rate",
-            |state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
-                let _ = w.write_str(&format_rate(state.per_sec()));
-            },
-        )
-        .progress_chars("=> ")
-}
-
-/// A rows-per-second rate with as many digits as are useful: `9466/s`, `89.2/s`, `0.53/s`.
-pub fn format_rate(per_sec: f64) -> String {
-    if !per_sec.is_finite() {
-        "-/s".into()
-    } else if per_sec >= 100.0 {
-        format!("{per_sec:.0}/s")
-    } else if per_sec >= 1.0 {
-        format!("{per_sec:.1}/s")
-    } else {
-        format!("{per_sec:.2}/s")
-    }
-}
-
 /// Labels and styles a collector's progress bar (a hidden bar stays hidden).
 fn label_bar(progress: &ProgressBar, name: &str) {
-    progress.set_style(progress_style());
+    progress.set_style(crate::report::progress::bar_style("rows"));
     progress.set_message(format!("collect {name}"));
 }
 

@@ -630,11 +630,7 @@ pub fn evaluate_methods(
     } else {
         indicatif::ProgressBar::new(total)
     };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes eta {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
+    bar.set_style(crate::report::progress::bar_style("episodes"));
     let mut results = Vec::new();
     for &method in &control.methods {
         bar.set_message(format!("evaluate {}", method.name()));

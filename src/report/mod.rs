@@ -3,6 +3,7 @@
 pub mod canvas;
 pub mod font;
 pub mod plot;
+pub mod progress;
 pub mod table;
 
 use crate::error::{Error, Result};

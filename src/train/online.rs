@@ -1198,13 +1198,7 @@ pub fn train_online(
         bar.set_position(start);
         bar
     };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} env steps {per_sec} eta {eta}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
+    bar.set_style(crate::report::progress::bar_style("env steps"));
     let name = online.algorithm.name();
     bar.set_message(format!("{name} online on {}", chosen.backend));
     // Returns of the episodes so far, for the progress bar's running mean.

@@ -203,13 +203,7 @@ pub(crate) fn progress_bar(
     } else {
         indicatif::ProgressBar::new(total)
     };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
+    bar.set_style(crate::report::progress::bar_style("steps"));
     bar.set_message(message);
     bar.set_position(start);
     bar.reset_eta();
