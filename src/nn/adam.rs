@@ -516,11 +516,30 @@ impl Adam {
         device: &Device,
     ) -> crate::Result<Adam> {
         let mut out = Adam::new(device);
+        let pairs = param_order(stacked).into_iter().zip(param_order(member));
+        // On a device the member's share is a slice there: reading every member's moments
+        // back to split off one would move E times the model per member saved.
+        if let (Self::Tensors { state: from, .. }, Self::Tensors { state: to, .. }) =
+            (self, &mut out)
+        {
+            for (sid, mid) in pairs {
+                if let Some(s) = from.get(&sid) {
+                    let n = s.m.dims()[0] / count;
+                    let moments = DeviceMoments {
+                        m: s.m.clone().narrow(0, index * n, n),
+                        v: s.v.clone().narrow(0, index * n, n),
+                        t: s.t,
+                    };
+                    to.insert(mid, moments);
+                }
+            }
+            return Ok(out);
+        }
         let Some(from) = self.host_moments()? else {
             return Ok(out);
         };
         let mut state = HashMap::new();
-        for (sid, mid) in param_order(stacked).into_iter().zip(param_order(member)) {
+        for (sid, mid) in pairs {
             if let Some(s) = from.get(&sid) {
                 let n = s.m.len() / count;
                 let range = index * n..(index + 1) * n;
