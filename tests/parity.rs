@@ -116,7 +116,7 @@ fn every_maze_has_a_goal_reaching_fixture() {
                 let text = std::fs::read_to_string(fixture_dir().join(f)).unwrap();
                 let fx: Fixture = serde_json::from_str(&text).unwrap();
                 let hit = fx.rewards.iter().any(|&r| r != 0.0);
-                let miss = fx.rewards.iter().any(|&r| r == 0.0);
+                let miss = fx.rewards.contains(&0.0);
                 let ends = !name.starts_with("antmaze") || fx.terminated.last() == Some(&true);
                 hit && miss && ends
             })
