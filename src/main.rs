@@ -355,6 +355,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", t.render());
         }
         Command::Demo { out, quick, seed } => {
+            let _lock = subgoal::train::lock::lock_folder(&out, "demo")?;
             println!(
                 "subgoal demo: HiGOC on maze2d-medium{} (seed {seed}) → {}",
                 if quick { " (--quick)" } else { "" },
@@ -492,6 +493,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             resume,
             seeds,
         } => {
+            let _lock = subgoal::train::lock::lock_folder(&out, "train")?;
             if resume {
                 check_resume(&out, seeds.is_some())?;
             }
@@ -604,6 +606,7 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             jobs,
             force,
         } => {
+            let _lock = subgoal::train::lock::lock_folder(&out, "sweep run")?;
             let sweep = Sweep::create_with(&spec, &out, force)?;
             let before = sweep.progress();
             println!(
@@ -633,11 +636,8 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                 p.pending,
                 out.join("report.md").display()
             );
-            if p.done < p.total {
-                anyhow::bail!(
-                    "{} trials missing (see report.md); rerun the same command to retry them",
-                    p.total - p.done
-                );
+            if let Some(hint) = sweep.missing_hint(&p) {
+                anyhow::bail!("{hint}");
             }
         }
         SweepCommand::Table {

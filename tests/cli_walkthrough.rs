@@ -359,3 +359,31 @@ fn eval_best_says_which_agent_it_loaded() {
         "{stdout}"
     );
 }
+
+/// While one command holds a run folder (here this test, through the same lock), a second
+/// `train --resume` or `sweep run` into it is refused before it writes anything; once the
+/// holder lets go the folder is free again. A folder that does not exist yet has no lock.
+#[test]
+fn a_folder_in_use_by_another_command_is_refused() {
+    use subgoal::train::lock::lock_folder;
+    let dir = Scratch::new("cli", "lock");
+    let run = dir.join("run");
+    assert!(lock_folder(&run, "train").unwrap().is_none());
+    std::fs::create_dir_all(&run).unwrap();
+    let held = lock_folder(&run, "train").unwrap().expect("locked");
+    let err = fails(&["train", "--out", s(&run), "--resume"]);
+    assert!(
+        err.contains("another subgoal command is using this folder"),
+        "{err}"
+    );
+    let err = lock_folder(&run, "sweep run").unwrap_err().to_string();
+    assert!(err.contains("sweep run: another"), "{err}");
+    drop(held);
+    let err = fails(&["train", "--out", s(&run), "--resume"]);
+    assert!(!err.contains("another subgoal command"), "{err}");
+    assert_eq!(
+        std::fs::read_dir(&run).unwrap().count(),
+        0,
+        "nothing written"
+    );
+}

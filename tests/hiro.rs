@@ -864,6 +864,15 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
         for f in ["rollout.json", "learner.json"] {
             std::fs::remove_file(r.join("checkpoint").join(f)).unwrap();
         }
+        // An earlier version's train_state.json does not record `online_files` either.
+        let state = r.join("checkpoint/train_state.json");
+        let mut s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+        assert_eq!(
+            s.as_object_mut().unwrap().remove("online_files"),
+            Some(serde_json::Value::Bool(true))
+        );
+        std::fs::write(&state, s.to_string()).unwrap();
         let meta = r.join("checkpoint/agent.json");
         let mut agent: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
@@ -1270,4 +1279,70 @@ fn online_td3_continues_from_an_earlier_runs_agent() {
     })
     .unwrap_err();
     assert!(e.to_string().contains("init_from"), "{e}");
+}
+
+#[test]
+fn an_online_checkpoint_missing_its_recorded_in_flight_files_is_refused() {
+    let _hdf5 = children::writing_hdf5();
+    // A checkpoint records that it wrote learner.json and rollout.json (`online_files`): a
+    // resume without one would depart from the unstopped run silently, so it is refused,
+    // naming the file, and the run is left as it was.
+    let config = tiny_td3(
+        "inverted-pendulum",
+        "warmup = 50",
+        "steps = 200\nlog_every = 50\neval_every = 0\ncheckpoint_every = 100",
+    );
+    let dir = tmp("td3-online-files");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("config.toml"), &config).unwrap();
+    let run = dir.join("run");
+    let stopped = subgoal::train::train(&TrainOptions {
+        config: Some(dir.join("config.toml")),
+        out: run.clone(),
+        stop_after: Some(100),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    assert_eq!(stopped.step, 100);
+    let ckpt = run.join("checkpoint");
+    assert!(
+        subgoal::train::checkpoint::load_state(&ckpt)
+            .unwrap()
+            .online_files
+    );
+    assert!(subgoal::train::online::resumes_exactly(&ckpt));
+    let snapshot = |r: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut files: Vec<(PathBuf, Vec<u8>)> = ["config.toml", "metrics.jsonl"]
+            .iter()
+            .map(|f| r.join(f))
+            .chain(
+                std::fs::read_dir(r.join("checkpoint"))
+                    .unwrap()
+                    .map(|e| e.unwrap().path()),
+            )
+            .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+            .collect();
+        files.sort();
+        files
+    };
+    for file in ["rollout.json", "learner.json"] {
+        let path = ckpt.join(file);
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert!(!subgoal::train::online::resumes_exactly(&ckpt), "{file}");
+        let before = snapshot(&run);
+        let e = try_resume(&run, None).unwrap_err().to_string();
+        assert!(
+            e.contains(&path.display().to_string())
+                && e.contains("online_files")
+                && e.contains(&format!("{file} is missing"))
+                && e.contains("restore"),
+            "{file}: {e}"
+        );
+        assert_eq!(snapshot(&run), before, "{file}: run changed");
+        std::fs::write(&path, &bytes).unwrap();
+    }
+    assert_eq!(resume(&run, None).step, 200, "restored: resumes");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -619,25 +619,39 @@ fn a_trial_killed_mid_run_is_rerun_alone() {
     child.wait().unwrap();
     let p = sweep.progress();
     assert!(p.done <= 2 && p.pending >= 1, "{p:?}");
-    // (trial, attempts before the rerun): the killed one has 1, the unstarted ones 0.
+    // (trial, attempts before the rerun): the killed one has 1 recorded, the unstarted ones
+    // none; the kill is judged: not counted if its checkpoint advanced, counted otherwise.
     let killed: Vec<_> = sweep
         .trials
         .iter()
         .filter_map(|t| match sweep.state(t) {
-            TrialState::Pending(a) => Some((t, a.attempts)),
+            TrialState::Pending(a) => Some((t, a)),
             _ => None,
         })
         .collect();
+    let recorded: Vec<_> = killed
+        .iter()
+        .filter_map(|(t, _)| std::fs::read_to_string(sweep.trial_dir(t).join("attempts.json")).ok())
+        .map(|s| serde_json::from_str::<subgoal::sweep::Attempts>(&s).unwrap())
+        .collect();
+    assert_eq!(recorded.len(), 1, "one trial was killed");
+    assert_eq!((recorded[0].attempts, &recorded[0].last_error), (1, &None));
+    let judged = &killed
+        .iter()
+        .find(|(_, a)| a.last_error.is_some())
+        .unwrap()
+        .1;
+    let reason = judged.last_error.as_deref().unwrap();
+    assert!(reason.starts_with(subgoal::sweep::KILLED), "{reason}");
     assert_eq!(
-        killed.iter().filter(|(_, a)| *a == 1).count(),
-        1,
-        "one trial was killed"
+        judged.attempts,
+        usize::from(!reason.ends_with("not counted"))
     );
     let r = report::build(&sweep);
     assert!(
         r.missing
             .iter()
-            .all(|m| m.reason.contains("interrupted") || m.reason == "not run"),
+            .all(|m| m.reason.contains("killed (no error recorded)") || m.reason == "not run"),
         "{:?}",
         r.missing
     );
@@ -664,7 +678,7 @@ fn a_trial_killed_mid_run_is_rerun_alone() {
             bytes
         );
     }
-    for (t, before) in killed {
+    for (t, before) in killed.iter().map(|(t, a)| (t, a.attempts)) {
         let TrialState::Done(_) = again.state(t) else {
             panic!("trial {} was not completed", t.id)
         };
@@ -672,8 +686,132 @@ fn a_trial_killed_mid_run_is_rerun_alone() {
             &std::fs::read_to_string(again.trial_dir(t).join("attempts.json")).unwrap(),
         )
         .unwrap();
-        assert_eq!(a.attempts, before + 1, "a killed attempt counts");
+        assert_eq!(
+            a.attempts,
+            before + 1,
+            "a killed attempt counts unless its checkpoint advanced"
+        );
     }
+}
+
+/// Writes trial `t`'s attempts.json as a killed attempt leaves it (`last_error` null).
+fn killed_attempt(s: &Sweep, t: &subgoal::sweep::spec::Trial, json: &str) {
+    std::fs::write(s.trial_dir(t).join("attempts.json"), json).unwrap();
+    let _ = std::fs::remove_file(s.trial_dir(t).join("result.json"));
+}
+
+#[test]
+fn killed_attempts_count_only_when_their_checkpoint_did_not_advance() {
+    let _children = children::spawning();
+    let dir = Scratch::new("sweep", "killed");
+    let base = write(&dir, "base.toml", BASE);
+    let spec = write(
+        &dir,
+        "spec.toml",
+        &format!(
+            "base = {:?}\nmetric = \"score\"\nseeds = [0]\nmax_attempts = 2\n",
+            base.display().to_string()
+        ),
+    );
+    let out = dir.join("sweep");
+    let sweep = Sweep::create(&spec, &out).unwrap();
+    // A finished trial has its run's checkpoint at step 10 (`checkpoint_every = 10`).
+    assert_eq!(sweep.run_local(1, true).unwrap().done, 1);
+    let t = &sweep.trials[0];
+    let attempts = |s: &Sweep| match s.state(t) {
+        TrialState::Pending(a) => (false, a),
+        TrialState::Failed(a) => (true, a),
+        TrialState::Done(_) => panic!("the trial is done"),
+    };
+
+    // Two SIGKILLs, the last while its checkpoint advanced 5 -> 10: that one is not counted.
+    killed_attempt(
+        &sweep,
+        t,
+        r#"{"attempts":2,"last_error":null,"start_step":5}"#,
+    );
+    let (failed, a) = attempts(&sweep);
+    assert!(!failed, "{a:?}");
+    assert_eq!(a.attempts, 1);
+    assert!(a.last_error.unwrap().ends_with("not counted"));
+    assert!(sweep.pending() == [0]);
+    // An attempt file from before start steps were recorded: it started with no checkpoint.
+    killed_attempt(&sweep, t, r#"{"attempts":2,"last_error":null}"#);
+    assert_eq!(attempts(&sweep).1.attempts, 1);
+
+    // Killed with no progress (its checkpoint was at 10 when it started): it counts, with a
+    // reason, and the hint says how to retry a trial failed for good.
+    killed_attempt(
+        &sweep,
+        t,
+        r#"{"attempts":2,"last_error":null,"start_step":10}"#,
+    );
+    let (failed, a) = attempts(&sweep);
+    assert!(failed, "{a:?}");
+    assert_eq!(
+        (a.attempts, a.last_error.as_deref()),
+        (2, Some(subgoal::sweep::KILLED))
+    );
+    let r = report::build(&sweep);
+    assert_eq!(
+        r.missing[0].reason,
+        "failed after 2 attempts: killed (no error recorded)"
+    );
+    let p = sweep.progress();
+    let hint = sweep.missing_hint(&p).unwrap();
+    assert!(
+        hint.contains("max_attempts") && hint.contains("attempts.json"),
+        "{hint}"
+    );
+    assert!(!hint.contains("to run them"), "{hint}");
+
+    // An attempt whose process still runs (another live pid) is not judged killed.
+    let mut sleep = std::process::Command::new("sleep")
+        .arg("600")
+        .spawn()
+        .unwrap();
+    killed_attempt(
+        &sweep,
+        t,
+        &format!(
+            r#"{{"attempts":1,"last_error":null,"start_step":5,"pid":{}}}"#,
+            sleep.id()
+        ),
+    );
+    let (failed, a) = attempts(&sweep);
+    let _ = sleep.kill();
+    let _ = sleep.wait();
+    assert!(!failed);
+    assert_eq!((a.attempts, a.last_error), (1, None));
+
+    // Raising max_attempts retries a trial failed for good; the attempt is counted and the
+    // rerun records its start step and clears the old reason.
+    killed_attempt(
+        &sweep,
+        t,
+        r#"{"attempts":2,"last_error":null,"start_step":10}"#,
+    );
+    assert!(sweep.pending().is_empty());
+    let raised = write(
+        &dir,
+        "spec.toml",
+        &std::fs::read_to_string(&spec)
+            .unwrap()
+            .replace("max_attempts = 2", "max_attempts = 3"),
+    );
+    let again = Sweep::create(&raised, &out).unwrap();
+    assert_eq!(again.pending(), [0]);
+    let p = again.run_local(1, true).unwrap();
+    assert_eq!((p.done, p.failed), (1, 0));
+    assert_eq!(again.missing_hint(&p), None);
+    let a: subgoal::sweep::Attempts = serde_json::from_str(
+        &std::fs::read_to_string(again.trial_dir(t).join("attempts.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        (a.attempts, a.start_step, a.last_error),
+        (3, Some(10), None)
+    );
 }
 
 #[test]

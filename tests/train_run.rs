@@ -1165,3 +1165,162 @@ fn steps_flag_not_above_the_warmup_is_refused() {
         serde_json::from_str(&std::fs::read_to_string(run.join("timing.json")).unwrap()).unwrap();
     assert!(timing["updates"].as_u64().unwrap() > 0, "{timing}");
 }
+
+/// A stop between the members' checkpoint commits of a `--seeds` run (member 3 at the new
+/// step, member 4 with it only staged) resumes from the new step: the staged checkpoint is
+/// committed first. Without the staged one, the members' steps differ and the resume says so.
+#[test]
+fn a_seeds_resume_finishes_the_member_commits_a_crash_cut_off() {
+    use subgoal::train::members::{member_dir, train_seeds};
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("seeds-commit");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let out = dir.join("seeds");
+    let seeds_opts = |steps: u64, resume: bool| TrainOptions {
+        config: if resume { None } else { Some(cfg.clone()) },
+        resume,
+        steps: Some(steps),
+        ..opts(&cfg, &out)
+    };
+    train_seeds(&seeds_opts(10, false), &[3, 4]).unwrap();
+    let at_10 = dir.join("member-4-at-10");
+    copy_dir(&member_dir(&out, 4).join("checkpoint"), &at_10);
+    train_seeds(&seeds_opts(20, true), &[3, 4]).unwrap();
+    // Member 4's commit of step 20 never happened: its step-20 checkpoint is only staged.
+    let m4 = member_dir(&out, 4);
+    std::fs::rename(m4.join("checkpoint"), m4.join(".checkpoint.new")).unwrap();
+    copy_dir(&at_10, &m4.join("checkpoint"));
+    let resumed = train_seeds(&seeds_opts(30, true), &[3, 4]).unwrap();
+    for s in &resumed {
+        assert_eq!((s.start_step, s.step), (20, 30));
+    }
+    // Control: member 4 at step 10 with nothing staged cannot resume with member 3.
+    std::fs::remove_dir_all(m4.join("checkpoint")).unwrap();
+    copy_dir(&at_10, &m4.join("checkpoint"));
+    let e = train_seeds(&seeds_opts(40, true), &[3, 4]).unwrap_err();
+    assert!(e.to_string().contains("step 10"), "{e}");
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, to.join(path.file_name().unwrap())).unwrap();
+    }
+}
+
+/// Every file under `dir` with its bytes (a damaged checkpoint's refusal changes none).
+fn all_files(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    let mut files = std::collections::BTreeMap::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            files.extend(all_files(&path));
+        } else {
+            files.insert(path.clone(), std::fs::read(&path).unwrap());
+        }
+    }
+    files
+}
+
+#[test]
+fn a_checkpoint_file_of_binary_garbage_or_deleted_is_a_damaged_checkpoint() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("damaged-json");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let run = dir.join("run");
+    train(&opts(&cfg, &run)).unwrap();
+    let resume = TrainOptions {
+        config: None,
+        resume: true,
+        steps: Some(20),
+        ..opts(&cfg, &run)
+    };
+    for file in ["agent.json", "train_state.json"] {
+        let path = run.join("checkpoint").join(file);
+        let bytes = std::fs::read(&path).unwrap();
+        let damages: [(&str, Option<&[u8]>); 2] = [
+            ("not text", Some(&[0xff, 0xfe, 0x00, 0x81, 0xc3, 0x28])),
+            ("missing", None),
+        ];
+        for (what, damage) in damages {
+            match damage {
+                Some(garbage) => std::fs::write(&path, garbage).unwrap(),
+                None => std::fs::remove_file(&path).unwrap(),
+            }
+            let before = all_files(&run);
+            let resumed = train(&resume).unwrap_err();
+            let evaluated = subgoal::train::runner::eval_run(&run, Some(1), None).unwrap_err();
+            for e in [resumed.to_string(), evaluated.to_string()] {
+                assert!(
+                    e.contains(&path.display().to_string())
+                        && e.contains(what)
+                        && e.contains("restore it from a copy"),
+                    "{file} {what}: {e}"
+                );
+                assert!(
+                    !e.contains("I/O error") && !e.contains("check the path"),
+                    "{file} {what}: {e}"
+                );
+            }
+            assert!(
+                matches!(resumed, Error::Checkpoint { .. }),
+                "{file} {what}: {resumed:?}"
+            );
+            assert_eq!(all_files(&run), before, "{file} {what}: run changed");
+            std::fs::write(&path, &bytes).unwrap();
+        }
+    }
+    assert_eq!(train(&resume).unwrap().step, 20, "restored: resumes");
+}
+
+#[test]
+fn a_checkpoint_folder_without_train_state_is_refused_not_retrained() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("no-train-state");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 10);
+    let run = dir.join("run");
+    train(&opts(&cfg, &run)).unwrap();
+    // `checkpoint/`, and the moved-aside `.checkpoint.old/` a crash between the renames
+    // leaves, which the layout falls back to.
+    for folder in ["checkpoint", ".checkpoint.old"] {
+        if folder != "checkpoint" {
+            std::fs::rename(run.join("checkpoint"), run.join(folder)).unwrap();
+        }
+        let ckpt = run.join(folder);
+        let state = ckpt.join("train_state.json");
+        let _ = std::fs::remove_file(&state);
+        let before = all_files(&run);
+        let resumed = train(&TrainOptions {
+            config: None,
+            resume: true,
+            steps: Some(20),
+            ..opts(&cfg, &run)
+        })
+        .unwrap_err()
+        .to_string();
+        let evaluated = subgoal::train::runner::eval_run(&run, Some(1), None)
+            .unwrap_err()
+            .to_string();
+        for e in [&resumed, &evaluated] {
+            assert!(
+                e.contains(&state.display().to_string())
+                    && e.contains("missing")
+                    && e.contains("restore it from a copy")
+                    && e.contains(&format!("remove {}", ckpt.display()))
+                    && e.contains("new --out"),
+                "{folder}: {e}"
+            );
+            assert!(!e.contains("no checkpoint"), "{folder}: {e}");
+        }
+        // Following the old advice (train without --resume) must not discard the checkpoint.
+        let fresh = train(&opts(&cfg, &run)).unwrap_err().to_string();
+        assert!(
+            fresh.contains("damaged checkpoint")
+                && fresh.contains(&state.display().to_string())
+                && fresh.contains(&format!("remove {}", ckpt.display())),
+            "{folder}: {fresh}"
+        );
+        assert_eq!(all_files(&run), before, "{folder}: run changed");
+    }
+}

@@ -881,10 +881,7 @@ impl Hiro {
     /// Loads a checkpoint written by [`Hiro::save`].
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
         let path = dir.join(META_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let text = crate::train::checkpoint::read_text(&path, META_FILE)?;
         let meta: HiroMeta = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
             path: path.clone(),
             key: META_FILE.into(),

@@ -565,6 +565,14 @@ pub(crate) fn write_checkpoint(dir: &Path, write: impl FnOnce(&Path) -> Result<(
         std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     }
     let tmp = sibling("tmp");
+    // A killed writer's siblings (`.{name}.tmp-<pid>-<n>`, a replay buffer's worth, and
+    // `.{name}.old-<pid>-<n>`) would stay forever: remove those of dead processes.
+    for tag in ["tmp", "old"] {
+        crate::report::remove_stale_temps(
+            dir.parent().unwrap_or(Path::new("")),
+            &format!(".{name}.{tag}-"),
+        );
+    }
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
     let result = write(&tmp).and_then(|()| {
@@ -688,7 +696,7 @@ pub(crate) fn read_meta<C: DeserializeOwned>(
     legacy: &[(&str, &str)],
 ) -> Result<CheckpointMeta<C>> {
     let path = dir.join(META_FILE);
-    let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+    let text = crate::train::checkpoint::read_text(&path, "agent.json")?;
     let err = |key: &str, message: String| Error::Checkpoint {
         path: path.clone(),
         key: key.to_string(),

@@ -199,6 +199,14 @@ pub fn save(path: &Path, ds: &Dataset, source: &str) -> Result<()> {
         })?;
     }
     let tmp = temp_path(path);
+    // A killed writer's (e.g. `collect`'s) full-size temporary file would stay forever:
+    // remove those of dead processes first.
+    if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
+        crate::report::remove_stale_temps(
+            path.parent().unwrap_or(Path::new("")),
+            &format!("{name}.tmp"),
+        );
+    }
     let result = write_file(&tmp, ds, source)
         .map_err(|e| {
             dataset_err(

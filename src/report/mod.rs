@@ -27,6 +27,71 @@ pub fn publish(from: &Path, to: &Path) -> Result<()> {
     std::fs::rename(&tmp, to).map_err(io(to))
 }
 
+/// Whether process `pid` is alive. Only a definite "no such process" (`kill(pid, 0)` failing
+/// with `ESRCH`) counts as dead, so a live process's files are never taken for stale ones.
+pub fn pid_alive(pid: u32) -> bool {
+    #[cfg(unix)]
+    {
+        match libc::pid_t::try_from(pid) {
+            Ok(p) if p > 0 => {
+                // SAFETY: signal 0 sends nothing; it only checks that `p` exists.
+                let r = unsafe { libc::kill(p, 0) };
+                r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+            }
+            // Not a single process's id (0 and negative ones name groups).
+            _ => true,
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = pid;
+        true
+    }
+}
+
+/// Removes what killed processes left of their writes in `folder`: the entries named
+/// `{prefix}{pid}` or `{prefix}{pid}-{n}` (a temporary file or folder of a write that never
+/// got to its rename) whose process is dead. Our own pid's and live processes' entries are
+/// writes in flight and stay. Best effort: an entry that cannot be removed stays.
+pub fn remove_stale_temps(folder: &Path, prefix: &str) {
+    let folder = if folder.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        folder
+    };
+    let Ok(entries) = std::fs::read_dir(folder) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix(prefix))
+            .and_then(temp_pid)
+        else {
+            continue;
+        };
+        if pid == std::process::id() || pid_alive(pid) {
+            continue;
+        }
+        let path = entry.path();
+        let _ = match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.is_dir() => std::fs::remove_dir_all(&path),
+            Ok(_) => std::fs::remove_file(&path),
+            Err(e) => Err(e),
+        };
+    }
+}
+
+/// The pid of a temporary name's tail `{pid}` or `{pid}-{n}`.
+fn temp_pid(tail: &str) -> Option<u32> {
+    let (pid, n) = tail.split_once('-').unwrap_or((tail, "0"));
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    (digits(pid) && digits(n))
+        .then(|| pid.parse().ok())
+        .flatten()
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so a
 /// crash never leaves a half-written file under the final name.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -42,6 +107,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         path.extension().and_then(|e| e.to_str()).unwrap_or(""),
         std::process::id()
     ));
+    // A killed writer's temporary file would stay forever: remove those of dead processes.
+    if let Some(prefix) = tmp
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.strip_suffix(&std::process::id().to_string()))
+    {
+        remove_stale_temps(tmp.parent().unwrap_or(Path::new("")), prefix);
+    }
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

@@ -7,7 +7,9 @@
 //!   reports read the sweep from `DIR` alone;
 //! - `trials/<id>/config.toml` — the trial's full experiment config;
 //! - `trials/<id>/attempts.json` — attempts so far and the last error (written atomically
-//!   when an attempt starts and when it fails);
+//!   when an attempt starts and when it fails). An attempt that ended with no error recorded
+//!   was killed (SIGKILL: the OOM killer, a preemption): it is not counted when the trial's
+//!   run checkpoint advanced during it, and counts as "killed (no error recorded)" otherwise;
 //! - `trials/<id>/result.json` — written atomically, last, only when the trial finished: a
 //!   trial killed mid-run has none and counts as missing;
 //! - `trials/<id>/run/` — train trials: the run folder. The next attempt of a trial that was
@@ -72,7 +74,19 @@ pub struct Attempts {
     /// it is in the trial's folder (for its result, should the attempt stop before it).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub batched_seeds: Vec<u64>,
+    /// The step of the trial's run checkpoint when the latest attempt started (`None`: it had
+    /// none, or the file predates this field). A killed attempt whose checkpoint advanced
+    /// past it made progress and is not counted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_step: Option<u64>,
+    /// The process running the latest attempt: while it is alive, an attempt with no error
+    /// recorded is still running, not killed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pid: Option<u32>,
 }
+
+/// The reason recorded for an attempt whose process died before it could record one.
+pub const KILLED: &str = "killed (no error recorded)";
 
 /// Where one trial stands.
 #[derive(Debug, Clone, PartialEq)]
@@ -221,11 +235,51 @@ impl Sweep {
             .ok()
             .and_then(|s| serde_json::from_str(&s).ok())
             .unwrap_or_default();
+        let a = self.judge_killed(t, a);
         if a.attempts >= self.spec.spec.max_attempts {
             TrialState::Failed(a)
         } else {
             TrialState::Pending(a)
         }
+    }
+
+    /// `a` with its latest attempt judged when that attempt ended with no error recorded
+    /// (its process died: SIGKILL, the OOM killer, a preemption; Ctrl-C and failures record
+    /// theirs): not counted when the trial's run checkpoint advanced since it started, so a
+    /// trial that keeps progressing is not given up; counted as [`KILLED`] otherwise.
+    fn judge_killed(&self, t: &Trial, mut a: Attempts) -> Attempts {
+        let running = a
+            .pid
+            .is_some_and(|p| p != std::process::id() && crate::report::pid_alive(p));
+        if a.attempts == 0 || a.last_error.is_some() || running {
+            return a;
+        }
+        match self.checkpoint_step(t) {
+            Some(step) if a.start_step.is_none_or(|s| step > s) => {
+                a.attempts -= 1;
+                a.last_error = Some(format!(
+                    "{KILLED}, after its checkpoint advanced to step {step}; not counted"
+                ));
+            }
+            _ => a.last_error = Some(KILLED.into()),
+        }
+        a
+    }
+
+    /// The step of trial `t`'s run checkpoint: its `run/`, or its member run in the seed
+    /// group training it (`groups/<setting>/`); the further one where both have one.
+    fn checkpoint_step(&self, t: &Trial) -> Option<u64> {
+        let group = self.dir.join("groups").join(t.setting_id());
+        [
+            self.trial_dir(t).join("run"),
+            crate::train::members::member_dir(&group, t.seed),
+        ]
+        .iter()
+        .filter_map(|run| {
+            let dir = crate::train::checkpoint::checkpoint_dir(run)?;
+            Some(crate::train::checkpoint::load_state(&dir).ok()?.step)
+        })
+        .max()
     }
 
     /// Indexes of the trials still to run.
@@ -253,6 +307,10 @@ impl Sweep {
             TrialState::Failed(a) | TrialState::Pending(a) => a,
         };
         attempts.attempts += 1;
+        // No error recorded until this attempt ends: one that stays `None` was killed.
+        attempts.last_error = None;
+        attempts.start_step = self.checkpoint_step(t);
+        attempts.pid = Some(std::process::id());
         self.write_attempts(t, &attempts)?;
         let dir = self.trial_dir(t);
         let config_text = toml::to_string(&t.config).expect("a table serialises");
@@ -321,6 +379,7 @@ impl Sweep {
             attempts.attempts = attempts.attempts.saturating_sub(1);
         }
         attempts.last_error = Some(e.to_string());
+        attempts.pid = None;
         self.write_attempts(&self.trials[index], attempts)
     }
 
@@ -752,6 +811,33 @@ impl Sweep {
             }
         }
         p
+    }
+
+    /// What to do about the trials `p` counts as not done, for the end of `sweep run`: a
+    /// rerun runs the pending ones, but retries a trial failed for good only once its
+    /// attempts are below `max_attempts` again. `None` when every trial is done.
+    pub fn missing_hint(&self, p: &Progress) -> Option<String> {
+        let rerun = format!(
+            "rerun the same `subgoal sweep run` command (--out {})",
+            self.dir.display()
+        );
+        let retry = format!(
+            "{} failed for good after `max_attempts` = {} attempts (see report.md for why): fix \
+             the cause, then raise `max_attempts` in {} or delete \
+             {}/trials/<id>/attempts.json of the trials to retry, and {rerun}",
+            p.failed,
+            self.spec.spec.max_attempts,
+            self.spec.path.display(),
+            self.dir.display()
+        );
+        match (p.pending, p.failed) {
+            (0, 0) => None,
+            (n, 0) => Some(format!(
+                "{n} trials not done (see report.md); {rerun} to run them"
+            )),
+            (0, _) => Some(retry),
+            (n, _) => Some(format!("{n} trials not done: {rerun} to run them; {retry}")),
+        }
     }
 
     /// How `pending` trials are handed to `jobs` workers: train trials one by one; plan

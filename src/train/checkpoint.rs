@@ -39,6 +39,12 @@ pub struct TrainState {
     /// evaluation's mean return (a resume then has nothing to train).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reached_return: Option<f64>,
+    /// Whether the checkpoint holds an online run's in-flight files (`learner.json`,
+    /// `rollout.json`): true in every online checkpoint now, false (absent) in an offline one
+    /// and in an online one written before it was recorded, where a missing file still
+    /// means "from before these files existed".
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub online_files: bool,
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
@@ -48,14 +54,82 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
     }
 }
 
-/// The checkpoint folder of a run, falling back to the moved-aside one after a crash.
+/// Reads a checkpoint's JSON file as text. A missing file, or one that is not text (binary
+/// garbage), is a damaged checkpoint (`Error::Checkpoint` naming the file and `key`), not a
+/// disk problem; other I/O errors (permissions) stay `Error::Io`.
+pub(crate) fn read_text(path: &Path, key: &str) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|source| {
+        let message = match source.kind() {
+            std::io::ErrorKind::NotFound => "the file is missing".to_string(),
+            std::io::ErrorKind::InvalidData => {
+                format!("the file is not text ({source}): it is damaged")
+            }
+            _ => {
+                return Error::Io {
+                    path: path.to_path_buf(),
+                    source,
+                };
+            }
+        };
+        Error::Checkpoint {
+            path: path.to_path_buf(),
+            key: key.into(),
+            message,
+        }
+    })
+}
+
+/// The checkpoint folder of a run, falling back to the moved-aside one after a crash. A
+/// folder without `train_state.json` (where neither has one) is returned too: it is a
+/// damaged checkpoint, which [`load_state`] reports and a fresh run must not replace.
 pub fn checkpoint_dir(run: &Path) -> Option<PathBuf> {
-    let main = run.join("checkpoint");
-    if main.join(TRAIN_STATE_FILE).exists() {
-        return Some(main);
+    let folders = [run.join("checkpoint"), run.join(".checkpoint.old")];
+    let intact = folders
+        .iter()
+        .find(|dir| dir.join(TRAIN_STATE_FILE).exists());
+    intact
+        .or_else(|| folders.iter().find(|dir| dir.is_dir()))
+        .cloned()
+}
+
+/// [`checkpoint_dir`] for a resume or an evaluation: `None` where the run has no checkpoint,
+/// an error naming the file where it is damaged (`train_state.json` or the agent's
+/// `agent.json` missing or not readable).
+pub fn usable_dir(run: &Path) -> Result<Option<PathBuf>> {
+    let Some(dir) = checkpoint_dir(run) else {
+        return Ok(None);
+    };
+    load_state(&dir)?;
+    // A HIRO checkpoint's `hiro.json` names its levels' folders, each with its agent.json.
+    if !dir.join("hiro.json").exists() {
+        read_text(&dir.join(crate::agents::META_FILE), "agent.json")?;
     }
-    let old = run.join(".checkpoint.old");
-    old.join(TRAIN_STATE_FILE).exists().then_some(old)
+    Ok(Some(dir))
+}
+
+/// The refusal of a fresh run into `run`, whose checkpoint is `dir` (intact or damaged).
+pub fn refuse_existing(run: &Path, dir: &Path) -> Error {
+    let state = dir.join(TRAIN_STATE_FILE);
+    if state.exists() {
+        return Error::Run {
+            path: run.to_path_buf(),
+            message: "this run folder already has a checkpoint".into(),
+            fix: "pass --resume to continue it, or choose another --out".into(),
+        };
+    }
+    Error::Run {
+        path: run.to_path_buf(),
+        message: format!(
+            "this run folder has a damaged checkpoint: {} is missing",
+            state.display()
+        ),
+        fix: format!(
+            "restore {} from a copy of the run and pass --resume; to discard the run, \
+             remove {} or choose another --out",
+            state.display(),
+            dir.display()
+        ),
+    }
 }
 
 /// Saves the agent and the train state as `run/checkpoint/`.
@@ -83,9 +157,48 @@ fn replace_folder(
     file: &str,
     value: &impl Serialize,
 ) -> Result<PathBuf> {
+    stage_folder(run, name, save_into, file, value)?;
+    commit_folder(run, name)
+}
+
+/// Writes the next checkpoint of `run` into its staging folder `.checkpoint.new` without
+/// making it the checkpoint yet ([`commit`] does). A `--seeds` run stages every member before
+/// it commits any, so a crash leaves every member either at the old step or with the new one
+/// staged complete ([`commit_staged_at`] finishes the job on resume).
+pub fn stage(run: &Path, agent: &dyn Agent, state: &TrainState) -> Result<PathBuf> {
+    stage_folder(
+        run,
+        "checkpoint",
+        |dir| agent.save(dir),
+        TRAIN_STATE_FILE,
+        state,
+    )
+}
+
+/// Makes the staged checkpoint of `run` ([`stage`]) its checkpoint.
+pub fn commit(run: &Path) -> Result<PathBuf> {
+    commit_folder(run, "checkpoint")
+}
+
+/// Commits `run`'s staged checkpoint when it is complete and at `step` (a `--seeds` member
+/// whose commit a crash cut off while the others went through); whether it did.
+pub fn commit_staged_at(run: &Path, step: u64) -> Result<bool> {
+    let staged = run.join(".checkpoint.new");
+    match load_state(&staged) {
+        Ok(state) if state.step == step => commit(run).map(|_| true),
+        _ => Ok(false),
+    }
+}
+
+/// The staging half of [`replace_folder`]: `RUN/.<name>.new` complete, `file` written last.
+fn stage_folder(
+    run: &Path,
+    name: &str,
+    save_into: impl FnOnce(&Path) -> Result<()>,
+    file: &str,
+    value: &impl Serialize,
+) -> Result<PathBuf> {
     let staging = run.join(format!(".{name}.new"));
-    let old = run.join(format!(".{name}.old"));
-    let dir = run.join(name);
     let _ = std::fs::remove_dir_all(&staging);
     save_into(&staging)?;
     let text = serde_json::to_string_pretty(value).map_err(|e| Error::Checkpoint {
@@ -94,6 +207,14 @@ fn replace_folder(
         message: e.to_string(),
     })?;
     crate::report::write_atomic(&staging.join(file), text.as_bytes())?;
+    Ok(staging)
+}
+
+/// The commit half of [`replace_folder`]: the staged folder renamed over `RUN/<name>`.
+fn commit_folder(run: &Path, name: &str) -> Result<PathBuf> {
+    let staging = run.join(format!(".{name}.new"));
+    let old = run.join(format!(".{name}.old"));
+    let dir = run.join(name);
     if dir.exists() {
         let _ = std::fs::remove_dir_all(&old);
         std::fs::rename(&dir, &old).map_err(io(&dir))?;
@@ -136,7 +257,7 @@ pub fn best_dir(run: &Path) -> Option<PathBuf> {
 /// Reads `best.json` from a best-agent folder.
 pub fn load_best(dir: &Path) -> Result<BestState> {
     let path = dir.join(BEST_FILE);
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let text = read_text(&path, "best")?;
     serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
         path: path.clone(),
         key: "best".into(),
@@ -200,7 +321,18 @@ impl Saved {
 /// Reads `train_state.json` from a checkpoint folder.
 pub fn load_state(dir: &Path) -> Result<TrainState> {
     let path = dir.join(TRAIN_STATE_FILE);
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let text = read_text(&path, "train_state").map_err(|e| match e {
+        Error::Checkpoint { path, key, message } if !path.exists() => Error::Checkpoint {
+            message: format!(
+                "{message}, so the checkpoint's step and seed are lost (to discard the run \
+                 instead: remove {} or train into a new --out)",
+                dir.display()
+            ),
+            path,
+            key,
+        },
+        e => e,
+    })?;
     let state: TrainState = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
         path: path.clone(),
         key: "train_state".into(),
@@ -235,6 +367,43 @@ pub fn check_moments(dir: &Path, run: &Path) -> Result<()> {
         })
         .collect();
     missing.sort();
+    missing_files(
+        dir,
+        run,
+        "optimizer_state",
+        "the Adam moments were saved",
+        &missing,
+    )
+}
+
+/// On a resume from an online checkpoint that recorded its in-flight files
+/// (`online_files`): errors unless each of `files` is in `dir` (a missing one would
+/// otherwise be taken for a checkpoint from before it was kept, and the resumed run would
+/// depart from the unstopped one).
+pub fn check_online_files(dir: &Path, run: &Path, files: &[&str]) -> Result<()> {
+    let missing: Vec<PathBuf> = files
+        .iter()
+        .map(|f| dir.join(f))
+        .filter(|p| !p.exists())
+        .collect();
+    missing_files(
+        dir,
+        run,
+        "online_files",
+        &format!("the checkpoint saved {}", files.join(" and ")),
+        &missing,
+    )
+}
+
+/// The error of a resume whose `train_state.json` says (`key`) that `saved`, where the
+/// files `missing` (if any) are not in `dir`.
+fn missing_files(
+    dir: &Path,
+    run: &Path,
+    key: &str,
+    saved: &str,
+    missing: &[PathBuf],
+) -> Result<()> {
     let Some(first) = missing.first() else {
         return Ok(());
     };
@@ -249,10 +418,10 @@ pub fn check_moments(dir: &Path, run: &Path) -> Result<()> {
         .collect();
     Err(Error::Resume {
         path: first.clone(),
-        key: "optimizer_state".into(),
+        key: key.into(),
         message: format!(
-            "{} says the Adam moments were saved, but {} {} missing, so the resumed run \
-             would not continue exactly",
+            "{} says {saved}, but {} {} missing, so the resumed run would not continue \
+             exactly",
             dir.join(TRAIN_STATE_FILE).display(),
             names.join(", "),
             if names.len() == 1 { "is" } else { "are" }

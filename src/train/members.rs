@@ -127,6 +127,9 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         ));
     }
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&root, s)).collect();
+    if opts.resume {
+        finish_member_commits(&runs)?;
+    }
     let ckpts: Vec<Option<PathBuf>> = runs.iter().map(|r| checkpoint::checkpoint_dir(r)).collect();
     let (mut base, source) = if opts.resume {
         if let Some((run, _)) = runs.iter().zip(&ckpts).find(|(_, c)| c.is_none()) {
@@ -370,8 +373,16 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
                     log.evaluate(member.as_ref(), cfg, step)?;
                 }
                 if ckpt_now {
-                    log.checkpoint(member.as_ref(), step, cfg.train.seed)
+                    log.stage_checkpoint(member.as_ref(), step, cfg.train.seed)
                         .inspect_err(|_| bar.abandon())?;
+                }
+            }
+            // Only once every member's checkpoint is staged complete does any become the
+            // checkpoint: a crash before leaves all at the old step, one during the commits
+            // leaves the rest staged (`checkpoint::commit_staged_at` on resume).
+            if ckpt_now {
+                for log in logs.iter_mut() {
+                    log.commit_checkpoint().inspect_err(|_| bar.abandon())?;
                 }
             }
         }
@@ -391,4 +402,31 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         return Err(super::runner::stopped_at(&opts.out, step, t.steps, &extra));
     }
     Ok(summaries)
+}
+
+/// A crash between the members' checkpoint commits leaves some members at the new step and
+/// the rest with it staged (`.checkpoint.new`): commits those, so the members resume from one
+/// step. Anything else (no checkpoint, a staged folder at another step) is left for the
+/// resume's own checks.
+fn finish_member_commits(runs: &[PathBuf]) -> Result<()> {
+    let steps: Vec<Option<u64>> = runs
+        .iter()
+        .map(|r| {
+            checkpoint::checkpoint_dir(r)
+                .and_then(|d| checkpoint::load_state(&d).ok())
+                .map(|s| s.step)
+        })
+        .collect();
+    let Some(newest) = steps.iter().flatten().max().copied() else {
+        return Ok(());
+    };
+    for (run, step) in runs.iter().zip(&steps) {
+        if *step != Some(newest) && checkpoint::commit_staged_at(run, newest)? {
+            eprintln!(
+                "[train] {}: finished the checkpoint commit a stop cut off (step {newest})",
+                run.display()
+            );
+        }
+    }
+    Ok(())
 }

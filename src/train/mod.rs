@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod compare;
 pub mod config;
 pub mod interrupt;
+pub mod lock;
 pub mod members;
 pub mod online;
 pub mod runner;

@@ -251,6 +251,8 @@ const TD3_REPLAY: &str = "replay.bin";
 const LEARNER_FILE: &str = "learner.json";
 /// The env copies and their episodes in flight, in a checkpoint folder.
 const ROLLOUT_FILE: &str = "rollout.json";
+/// The in-flight files every online checkpoint writes (`TrainState::online_files`).
+const ONLINE_FILES: [&str; 2] = [LEARNER_FILE, ROLLOUT_FILE];
 
 /// Writes `value` as JSON into a checkpoint's staging folder (atomic with the checkpoint).
 fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
@@ -267,14 +269,15 @@ fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> Result<O
     if !path.exists() {
         return Ok(None);
     }
+    let key = path
+        .file_name()
+        .map_or_else(String::new, |f| f.to_string_lossy().into_owned());
     let bad = |message: String| Error::Checkpoint {
         path: path.to_path_buf(),
-        key: path
-            .file_name()
-            .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
+        key: key.clone(),
         message,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let text = super::checkpoint::read_text(path, &key)?;
     serde_json::from_str(&text)
         .map(Some)
         .map_err(|e| bad(e.to_string()))
@@ -772,9 +775,10 @@ fn edited_section(run: &Path, dir: &Path, section: &str, file: &str) -> Error {
 }
 
 /// Whether a resume from checkpoint `dir` (with its run's config unchanged) continues the
-/// run exactly: the checkpoint holds the env copies mid-episode.
+/// run exactly: the checkpoint holds the env copies mid-episode and the learner's state in
+/// flight.
 pub fn resumes_exactly(dir: &Path) -> bool {
-    dir.join(ROLLOUT_FILE).exists()
+    ONLINE_FILES.iter().all(|f| dir.join(f).exists())
 }
 
 /// The env copies and episodes in flight that a resume from checkpoint `dir` continues:
@@ -902,14 +906,6 @@ pub struct OnlineTiming {
     pub eval: Duration,
     pub env_steps: u64,
     pub updates: u64,
-}
-
-fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
-    Error::Run {
-        path: run.to_path_buf(),
-        message: message.into(),
-        fix: fix.into(),
-    }
 }
 
 /// The latest update metrics of each part (prefix), kept until read.
@@ -1112,12 +1108,10 @@ pub fn train_online(
 ) -> Result<TrainSummary> {
     let run = opts.out.clone();
     let online = cfg.online.clone().expect("dispatched on [online]");
-    if resume.is_none() && super::checkpoint::checkpoint_dir(&run).is_some() {
-        return Err(run_err(
-            &run,
-            "this run folder already has a checkpoint",
-            "pass --resume to continue it, or choose another --out",
-        ));
+    if resume.is_none()
+        && let Some(dir) = super::checkpoint::checkpoint_dir(&run)
+    {
+        return Err(super::checkpoint::refuse_existing(&run, &dir));
     }
     let t = cfg.train.clone();
     let start = resume.as_ref().map_or(0, |(_, s)| s.step);
@@ -1136,6 +1130,13 @@ pub fn train_online(
             );
         }
         return Ok(super::runner::already_done(&run, dir, state, true));
+    }
+    // A checkpoint that recorded its in-flight files must have them: without one the resume
+    // would depart from the unstopped run silently.
+    if let Some((dir, state)) = &resume
+        && state.online_files
+    {
+        super::checkpoint::check_online_files(dir, &run, &ONLINE_FILES)?;
     }
     // The device first: a run that cannot start leaves no folder behind. Nothing in the run
     // is (re)written until the env copies, the learner and a resume's recording are in hand.
@@ -1328,6 +1329,7 @@ pub fn train_online(
                     best_score: best.map(|b| b.0),
                     best_step: best.map(|b| b.1),
                     optimizer_state: true,
+                    online_files: true,
                     reached_return: last_eval
                         .as_ref()
                         .map(|r| r.return_mean)

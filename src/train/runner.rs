@@ -494,7 +494,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let resolved_path = run.join("config.toml");
     let ckpt = checkpoint::checkpoint_dir(&run);
     let (mut cfg, state, source) = if opts.resume {
-        let dir = ckpt.clone().ok_or_else(|| {
+        // A damaged checkpoint (train_state.json or agent.json missing or not text) is said
+        // here, naming the file, rather than taken for none.
+        let dir = checkpoint::usable_dir(&run)?.ok_or_else(|| {
             run_err(
                 &run,
                 "--resume: no checkpoint in this run folder",
@@ -518,12 +520,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             .config
             .as_ref()
             .ok_or_else(|| run_err(&run, "no experiment config given", "pass --config FILE"))?;
-        if ckpt.is_some() {
-            return Err(run_err(
-                &run,
-                "this run folder already has a checkpoint",
-                "pass --resume to continue it, or choose another --out",
-            ));
+        if let Some(dir) = &ckpt {
+            return Err(checkpoint::refuse_existing(&run, dir));
         }
         (ExperimentConfig::load(file)?, None, file.clone())
     };
@@ -797,6 +795,25 @@ impl RunLog {
 
     /// Checks the parameter norms and writes the run's checkpoint.
     pub(super) fn checkpoint(&mut self, agent: &dyn Agent, step: u64, seed: u64) -> Result<()> {
+        let state = self.checkpoint_state(agent, step, seed)?;
+        self.last_ckpt = Some(checkpoint::save(&self.run, agent, &state)?);
+        Ok(())
+    }
+
+    /// [`RunLog::checkpoint`] in two halves, for the members of a `--seeds` run: every
+    /// member stages its checkpoint, then every member commits it ([`checkpoint::stage`]).
+    pub(super) fn stage_checkpoint(&self, agent: &dyn Agent, step: u64, seed: u64) -> Result<()> {
+        let state = self.checkpoint_state(agent, step, seed)?;
+        checkpoint::stage(&self.run, agent, &state).map(drop)
+    }
+
+    pub(super) fn commit_checkpoint(&mut self) -> Result<()> {
+        self.last_ckpt = Some(checkpoint::commit(&self.run)?);
+        Ok(())
+    }
+
+    /// The train state of a checkpoint at `step`; an error for a non-finite parameter.
+    fn checkpoint_state(&self, agent: &dyn Agent, step: u64, seed: u64) -> Result<TrainState> {
         if let Some((name, v)) = agent
             .param_norms()
             .into_iter()
@@ -816,10 +833,10 @@ impl RunLog {
             best_score: self.best,
             best_step: self.best_step,
             optimizer_state: true,
+            online_files: false,
             reached_return: None,
         };
-        self.last_ckpt = Some(checkpoint::save(&self.run, agent, &state)?);
-        Ok(())
+        Ok(state)
     }
 
     /// Closes the log, draws the plots and sums the run up.
@@ -991,7 +1008,12 @@ pub fn eval_saved(
     episodes: Option<usize>,
     device: Option<DeviceChoice>,
 ) -> Result<EvalReport> {
-    let dir = saved.dir(run).ok_or_else(|| {
+    let found = match saved {
+        // A damaged checkpoint is said, naming the file, rather than taken for none.
+        checkpoint::Saved::Last => checkpoint::usable_dir(run)?,
+        checkpoint::Saved::Best => saved.dir(run),
+    };
+    let dir = found.ok_or_else(|| {
         let members = member_runs(run);
         match members.first() {
             _ if saved == checkpoint::Saved::Best && checkpoint::checkpoint_dir(run).is_some() => {
