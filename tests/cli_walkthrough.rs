@@ -4,25 +4,18 @@
 #[allow(dead_code)] // only `spawning` is used here
 #[path = "common/children.rs"]
 mod children;
+#[path = "common/cli.rs"]
+mod cli;
 #[path = "common/scratch.rs"]
 mod scratch;
 
 use scratch::Scratch;
 use std::path::Path;
-use std::process::Output;
 
 /// `subgoal ARGS`: (success, stdout, stderr).
 fn subgoal(args: &[&str]) -> (bool, String, String) {
     let _children = children::spawning();
-    let out: Output = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    cli::subgoal_in(None, args)
 }
 
 /// The stderr of a `subgoal ARGS` that must fail.

@@ -8,6 +8,8 @@ use subgoal::train::{TrainOptions, train};
 /// A scratch folder, removed when the test passes (kept for inspection when it fails).
 #[path = "common/children.rs"]
 mod children;
+#[path = "common/cli.rs"]
+mod cli;
 #[path = "common/follow.rs"]
 mod follow;
 #[path = "common/scratch.rs"]
@@ -900,18 +902,13 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
 
 /// `subgoal eval ARGS…` on `run`: its exit status, stdout and stderr.
 fn eval_with(run: &Path, args: &[&str]) -> (bool, String, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
-        .arg("eval")
-        .args(args)
-        .arg("--run")
-        .arg(run)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let run = run.to_str().unwrap();
+    let all: Vec<&str> = ["eval"]
+        .into_iter()
+        .chain(args.iter().copied())
+        .chain(["--run", run])
+        .collect();
+    cli::subgoal_in(None, &all)
 }
 
 #[test]
@@ -1041,17 +1038,8 @@ fn the_best_evaluations_agent_is_kept_and_evaluates_to_its_score() {
 
 /// `subgoal train ARGS` run in `cwd`: (success, stdout, stderr).
 fn train_cli(cwd: &Path, args: &[&str]) -> (bool, String, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
-        .arg("train")
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let all: Vec<&str> = ["train"].into_iter().chain(args.iter().copied()).collect();
+    cli::subgoal_in(Some(cwd), &all)
 }
 
 #[test]
