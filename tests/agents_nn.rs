@@ -622,37 +622,51 @@ fn device_choice_resolves_consistently_with_the_adapters_found() {
     }
 }
 
+/// The Adam tests' network and loss: a small twin critic from seed 2, and the gradients of
+/// its scaled squared outputs on two fixed rows.
+struct AdamFixture {
+    obs: Tensor<2>,
+    act: Tensor<2>,
+}
+
+impl AdamFixture {
+    fn new(d: &Device) -> Self {
+        Self {
+            obs: t2(&[0.1, 0.2, 0.3, -0.1, 0.0, 0.4], 2, d),
+            act: t2(&[0.2, -0.3, 0.9, 0.1], 2, d),
+        }
+    }
+
+    /// Identical, independent networks on every call.
+    fn net(d: &Device) -> QEnsemble {
+        let mut rng = SmallRng::seed_from_u64(2);
+        QEnsemble::twin(3, 0, 2, &MlpConfig::new(&[8]), d, &mut rng)
+    }
+
+    fn grads(&self, m: &QEnsemble, scale: f32) -> GradientsParams {
+        let loss = m
+            .forward(self.obs.clone(), None, self.act.clone())
+            .mul_scalar(scale)
+            .square()
+            .mean();
+        let mut g = loss.backward();
+        GradientsParams::from_module(&mut g, m)
+    }
+}
+
 #[test]
 fn fused_host_adam_matches_burns_adam() {
     let d = cpu().autodiff();
     // Two identical, independent networks from the same seed.
-    let make = || {
-        QEnsemble::twin(
-            3,
-            0,
-            2,
-            &MlpConfig::new(&[8]),
-            &d,
-            &mut SmallRng::seed_from_u64(2),
-        )
-    };
+    let make = || AdamFixture::net(&d);
     let net = make();
     let mut fused = Adam::new(&d);
     let mut reference = Adam::burn();
     assert!(fused.is_fused() && !reference.is_fused());
     let (mut a, mut b) = (make(), make());
     assert_eq!(flat(&a), flat(&b));
-    let obs = t2(&[0.1, 0.2, 0.3, -0.1, 0.0, 0.4], 2, &d);
-    let act = t2(&[0.2, -0.3, 0.9, 0.1], 2, &d);
-    let grads = |m: &QEnsemble, scale: f32| {
-        let loss = m
-            .forward(obs.clone(), None, act.clone())
-            .mul_scalar(scale)
-            .square()
-            .mean();
-        let mut g = loss.backward();
-        GradientsParams::from_module(&mut g, m)
-    };
+    let fixture = AdamFixture::new(&d);
+    let grads = |m: &QEnsemble, scale: f32| fixture.grads(m, scale);
     for (step, scale) in [1.0f32, -0.5, 2.0, 0.1].into_iter().enumerate() {
         let (ga, gb) = (grads(&a, scale), grads(&b, scale));
         a = fused.step(1e-2, a, ga);
@@ -679,27 +693,9 @@ fn fused_host_adam_matches_burns_adam() {
 #[test]
 fn tensor_op_adam_matches_the_fused_loop_bit_for_bit_and_shares_its_moments_file() {
     let d = cpu().autodiff();
-    let make = || {
-        QEnsemble::twin(
-            3,
-            0,
-            2,
-            &MlpConfig::new(&[8]),
-            &d,
-            &mut SmallRng::seed_from_u64(2),
-        )
-    };
-    let obs = t2(&[0.1, 0.2, 0.3, -0.1, 0.0, 0.4], 2, &d);
-    let act = t2(&[0.2, -0.3, 0.9, 0.1], 2, &d);
-    let grads = |m: &QEnsemble, scale: f32| {
-        let loss = m
-            .forward(obs.clone(), None, act.clone())
-            .mul_scalar(scale)
-            .square()
-            .mean();
-        let mut g = loss.backward();
-        GradientsParams::from_module(&mut g, m)
-    };
+    let make = || AdamFixture::net(&d);
+    let fixture = AdamFixture::new(&d);
+    let grads = |m: &QEnsemble, scale: f32| fixture.grads(m, scale);
     let bits = |m: &QEnsemble| flat(m).iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     let (mut fused, mut tensors) = (Adam::new(&d), Adam::on_device(&d));
     assert!(fused.is_fused() && !tensors.is_fused() && tensors.saves_moments());
