@@ -219,8 +219,9 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
 }
 
 /// The batched E-member model (`agents::batched`) of every offline agent runs on wgpu and
-/// follows the CPU's: two members built from the same seeds, updated on the same batches, act
-/// alike and carry the same Adam moments out of the batched model.
+/// follows the CPU's: two members (of two settings where the kind allows) built from the same
+/// seeds, updated on the same batches, act alike and carry the same Adam moments out of the
+/// batched model.
 #[test]
 fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
     use subgoal::agents::batched;
@@ -246,8 +247,31 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
             }
             toml::Value::Table(t)
         };
+        // Member 1 of another setting: every key the kind lets members differ in is set to
+        // a value unlike its default, so wgpu's per-member columns, Adam rates and Polyak
+        // rates are exercised.
+        let other_setting = || {
+            let mut t = table(4);
+            let keys = batched::per_member_keys(kind).expect("a batched kind");
+            for key in keys {
+                let value = match *key {
+                    "discount" => toml::Value::Float(0.95),
+                    "tau" => toml::Value::Float(0.02),
+                    "expectile" => toml::Value::Float(0.85),
+                    "beta" => toml::Value::Float(2.0),
+                    "alpha" => toml::Value::Float(1.0),
+                    "policy_noise" => toml::Value::Float(0.1),
+                    "noise_clip" => toml::Value::Float(0.3),
+                    "actor_lr_cosine_steps" => toml::Value::Integer(10),
+                    lr if lr == "lr" || lr.ends_with("_lr") => toml::Value::Float(1e-3),
+                    other => panic!("{kind}: a per-member key this test does not set: {other}"),
+                };
+                t.as_table_mut().unwrap().insert((*key).into(), value);
+            }
+            t
+        };
         let stack = |device: &Device| {
-            let tables = [table(3), table(4)];
+            let tables = [table(3), other_setting()];
             batched::build(kind, &tables, DIMS, InputNormalizer::identity(4, 2), device).unwrap()
         };
         let (mut cpu, mut gpu) = (stack(&Device::flex()), stack(&wgpu.device));

@@ -1,7 +1,8 @@
 //! Batched multi-member training (`agents::batched`): E agents stacked into one model follow
 //! E separate agents with the same seeds on the same batches (IQL with both actors, TD3+BC,
-//! BC with both losses, AWR with per-row returns and with one-step targets; plain and
-//! goal-conditioned); members come back out exactly (weights, optimizer moments,
+//! BC with both losses, AWR with per-row returns and with one-step targets, CQL, BCQ; plain
+//! and goal-conditioned; also members of different settings, each with its own per-member
+//! hyperparameters); members come back out exactly (weights, optimizer moments,
 //! acting noise), also through checkpoints; bad input is an error.
 
 use burn::tensor::Device;
@@ -125,7 +126,69 @@ fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
             })
             .unwrap()
         }),
+        // Members of different settings (a sweep's): every per-member key varies with the
+        // seed, so each member must follow the separate agent of its own setting.
+        ("iql", |s| {
+            let k = setting(s);
+            toml::Value::try_from(IqlConfig {
+                discount: 0.9 + 0.01 * k,
+                tau: 0.005 * k,
+                expectile: 0.5 + 0.06 * k,
+                beta: 0.5 * k,
+                actor_lr: 1e-4 * k,
+                critic_lr: 2e-4 * k,
+                value_lr: 1.5e-4 * k,
+                actor_lr_cosine_steps: Some(4 + s),
+                ..iql_config(s, false)
+            })
+            .unwrap()
+        }),
+        ("td3_bc", |s| {
+            let k = setting(s);
+            toml::Value::try_from(Td3BcConfig {
+                actor: tiny(),
+                critic: tiny(),
+                discount: 0.9 + 0.01 * k,
+                tau: 0.005 * k,
+                alpha: 0.5 * k,
+                policy_noise: 0.05 * k,
+                noise_clip: 0.1 * k,
+                actor_lr: 1e-4 * k,
+                critic_lr: 2e-4 * k,
+                seed: s,
+                ..Td3BcConfig::default()
+            })
+            .unwrap()
+        }),
+        ("bc", |s| {
+            toml::Value::try_from(BcConfig {
+                lr: 1e-4 * setting(s),
+                actor: tiny(),
+                seed: s,
+                ..BcConfig::default()
+            })
+            .unwrap()
+        }),
+        (ONE_STEP_AWR, |s| {
+            let k = setting(s);
+            toml::Value::try_from(AwrConfig {
+                actor: tiny(),
+                value: tiny(),
+                discount: 0.9 + 0.01 * k,
+                beta: 0.5 * k,
+                actor_lr: 1e-4 * k,
+                value_lr: 2e-4 * k,
+                seed: s,
+                ..AwrConfig::default()
+            })
+            .unwrap()
+        }),
     ]
+}
+
+/// A setting index 1..=7 derived from the seed: the varied cases' hyperparameters scale with it.
+fn setting(seed: u64) -> f64 {
+    (1 + seed % 7) as f64
 }
 
 /// AWR on batches without returns (an alias the helpers map to `awr`).
@@ -318,17 +381,38 @@ fn bad_members_and_batches_are_errors() {
     let norm = normalizer(&mut SmallRng::seed_from_u64(3), d);
     let build =
         |tables: &[toml::Value]| batched::build("iql", tables, d, norm.clone(), &Device::flex());
-    // Configs that differ in more than the seed.
-    let mixed = [
-        toml::Value::try_from(iql_config(0, false)).unwrap(),
-        toml::Value::try_from(IqlConfig {
-            expectile: 0.9,
-            ..iql_config(1, false)
-        })
-        .unwrap(),
-    ];
-    let err = build(&mixed).err().expect("mixed configs");
-    assert!(err.to_string().contains("except `seed`"), "{err}");
+    // Configs that differ in a key that shapes the networks or the schedule: the error
+    // names it and the keys that may differ.
+    for (different, key) in [
+        (iql_config(1, true), "deterministic_actor"),
+        (
+            IqlConfig {
+                exp_adv_max: 50.0,
+                ..iql_config(1, false)
+            },
+            "exp_adv_max",
+        ),
+        (
+            IqlConfig {
+                critic: subgoal::nn::mlp::MlpConfig {
+                    hidden: vec![8],
+                    ..tiny()
+                },
+                ..iql_config(1, false)
+            },
+            "critic",
+        ),
+    ] {
+        let mixed = [
+            toml::Value::try_from(iql_config(0, false)).unwrap(),
+            toml::Value::try_from(different).unwrap(),
+        ];
+        let err = build(&mixed).err().expect("mixed configs").to_string();
+        assert!(
+            err.contains(&format!("differ in `{key}`")) && err.contains("`expectile`"),
+            "{key}: {err}"
+        );
+    }
     assert!(build(&[]).is_err());
 
     // A batch count that is not the member count, for every kind.

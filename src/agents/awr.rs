@@ -47,6 +47,7 @@ use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::ValueNet;
+use crate::nn::members::PerMember;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
@@ -219,8 +220,12 @@ pub fn bootstrapped_returns(
 
 /// w_t = min(exp(A_t / β), w_max), A a constant, elementwise (`[B]`, or `[E, B]` for
 /// batched members).
-pub fn awr_weights<const D: usize>(advantage: Tensor<D>, beta: f64, clip: f64) -> Tensor<D> {
-    advantage.detach().div_scalar(beta).exp().clamp_max(clip)
+pub fn awr_weights<const D: usize>(
+    advantage: Tensor<D>,
+    beta: impl Into<PerMember>,
+    clip: f64,
+) -> Tensor<D> {
+    beta.into().div(advantage.detach()).exp().clamp_max(clip)
 }
 
 /// −mean(w · log π(a|s)): `[B]`, `[B]` → `[1]` (one member's [`awr_actor_losses`]).
@@ -296,7 +301,7 @@ pub(in crate::agents) fn awr_step(
                 .value
                 .valid()
                 .forward_members(b.next_obs.clone(), b.goals.clone());
-            b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount)
+            b.rewards.clone() + b.masks.clone() * inputs.each(|c| c.discount).mul(next_v)
         }
     };
     let v = t.value.forward_members(b.obs.clone(), b.goals.clone());
@@ -305,7 +310,7 @@ pub(in crate::agents) fn awr_step(
         .mean_dim(1)
         .reshape([e]);
     let advantage = returns.clone() - v.clone().detach();
-    let weights = awr_weights(advantage.clone(), c.beta, c.weight_clip);
+    let weights = awr_weights(advantage.clone(), inputs.each(|c| c.beta), c.weight_clip);
     let log_probs = t.actor.log_prob_members(b.obs, b.goals, b.actions);
     let actor_loss = awr_actor_losses(weights.clone(), log_probs);
 
@@ -313,7 +318,7 @@ pub(in crate::agents) fn awr_step(
     let value_grads = GradientsParams::from_module(&mut grads, &*t.value);
     let actor_grads = GradientsParams::from_module(&mut grads, &*t.actor);
     drop(grads);
-    let (value_lr, actor_lr) = (c.value_lr, c.actor_lr);
+    let (value_lr, actor_lr) = (inputs.each(|c| c.value_lr), inputs.each(|c| c.actor_lr));
     t.value
         .replace_with(|m| t.value_optim.step(value_lr, m, value_grads));
     t.actor

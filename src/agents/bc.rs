@@ -117,14 +117,14 @@ pub(in crate::agents) fn bc_step(
     inputs: &StepInputs<'_, BcConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let config = inputs.config;
+    let lr = inputs.each(|c| c.lr);
     let BcNets { policy, optim } = nets;
     let b = inputs.upload(NAME, batches)?;
     let losses = policy.losses_members(b.obs, b.goals, b.actions);
     let mut grads = losses.clone().sum().backward();
     let g = GradientsParams::from_module(&mut grads, &**policy);
     drop(grads);
-    policy.replace_with(|m| optim.step(config.lr, m, g));
+    policy.replace_with(|m| optim.step(lr, m, g));
     Ok(vec![("bc_loss", losses)])
 }
 

@@ -39,6 +39,7 @@ use super::{AgentDims, Batch, Slot, branches, cosine_lr, ensemble_mse_groups, pa
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::{QEnsemble, ValueNet};
+use crate::nn::members::PerMember;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{DeterministicPolicy, GaussianConfig, GaussianPolicy, Squash};
@@ -179,14 +180,15 @@ pub fn expectile_loss(diff: Tensor<1>, expectile: f64) -> Tensor<1> {
 /// (one WGSL kernel forward and one backward on wgpu).
 pub use crate::nn::fused::expectile_losses;
 
-/// min(exp(β·A), clip) · ℓ per element, with the advantage A treated as a constant.
+/// min(exp(β·A), clip) · ℓ per element, with the advantage A treated as a constant (β per
+/// member: index e of the first axis).
 fn awr_terms<const D: usize>(
     advantage: Tensor<D>,
     bc_losses: Tensor<D>,
-    beta: f64,
+    beta: PerMember,
     clip: f64,
 ) -> Tensor<D> {
-    let weights = advantage.detach().mul_scalar(beta).exp().clamp_max(clip);
+    let weights = beta.mul(advantage.detach()).exp().clamp_max(clip);
     weights * bc_losses
 }
 
@@ -197,18 +199,18 @@ pub fn awr_actor_loss(
     beta: f64,
     clip: f64,
 ) -> Tensor<1> {
-    awr_terms(advantage, bc_losses, beta, clip).mean()
+    awr_terms(advantage, bc_losses, PerMember::All(beta), clip).mean()
 }
 
-/// [`awr_actor_loss`] of each member's rows: `[E, B]` → `[E]`.
+/// [`awr_actor_loss`] of each member's rows: `[E, B]` → `[E]` (β: one, or one per member).
 pub fn awr_actor_losses(
     advantage: Tensor<2>,
     bc_losses: Tensor<2>,
-    beta: f64,
+    beta: impl Into<PerMember>,
     clip: f64,
 ) -> Tensor<1> {
     let [e, _] = advantage.dims();
-    awr_terms(advantage, bc_losses, beta, clip)
+    awr_terms(advantage, bc_losses, beta.into(), clip)
         .mean_dim(1)
         .reshape([e])
 }
@@ -303,8 +305,16 @@ pub(in crate::agents) fn iql_step(
                 .forward_members(b.next_obs.clone(), b.goals.clone())
         },
     );
-    let q_target = b.rewards.clone() + b.masks.clone() * next_v.mul_scalar(c.discount);
-    let actor_lr = c.actor_lr_at(steps);
+    // Member e's hyperparameters on member e's rows (one scalar when the members agree).
+    let discount = inputs.each(|c| c.discount);
+    let (critic_lr, value_lr, tau) = (
+        inputs.each(|c| c.critic_lr),
+        inputs.each(|c| c.value_lr),
+        inputs.each(|c| c.tau),
+    );
+    let (expectile, beta) = (inputs.each(|c| c.expectile), inputs.each(|c| c.beta));
+    let actor_lr = inputs.each(|c| c.actor_lr_at(steps));
+    let q_target = b.rewards.clone() + b.masks.clone() * discount.mul(next_v);
 
     // As in `Iql::update`: the critic branch and the value-then-actor branch share no
     // graph, so they run on two threads with their own backward passes.
@@ -318,21 +328,21 @@ pub(in crate::agents) fn iql_step(
             let mut grads = per_member.clone().sum().backward();
             let g = GradientsParams::from_module(&mut grads, &**critic);
             drop(grads);
-            critic.replace_with(|m| critic_optim.step(c.critic_lr, m, g));
-            target_critic.replace_with(|t| polyak_update(t, &**critic, c.tau));
+            critic.replace_with(|m| critic_optim.step(critic_lr, m, g));
+            target_critic.replace_with(|t| polyak_update(t, &**critic, tau));
             (per_member, qs.mean_dim(2).mean_dim(1).reshape([e]))
         },
         || {
             let v = value.forward_members(b.obs.clone(), b.goals.clone());
             let advantage = target_q.clone() - v.clone().detach();
-            let value_loss = expectile_losses(target_q - v.clone(), c.expectile);
+            let value_loss = expectile_losses(target_q - v.clone(), expectile);
             let mut grads = value_loss.clone().sum().backward();
             let g = GradientsParams::from_module(&mut grads, &**value);
             drop(grads);
-            value.replace_with(|m| value_optim.step(c.value_lr, m, g));
+            value.replace_with(|m| value_optim.step(value_lr, m, g));
 
             let bc = actor.bc_losses_members(b.obs.clone(), b.goals.clone(), b.actions.clone());
-            let actor_loss = awr_actor_losses(advantage.clone(), bc, c.beta, c.exp_adv_max);
+            let actor_loss = awr_actor_losses(advantage.clone(), bc, beta, c.exp_adv_max);
             let mut grads = actor_loss.clone().sum().backward();
             let g = GradientsParams::from_module(&mut grads, &**actor);
             drop(grads);

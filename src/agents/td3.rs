@@ -44,6 +44,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
+use crate::nn::members::PerMember;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::mse_members;
 use crate::nn::normalizer::InputNormalizer;
@@ -196,7 +197,7 @@ pub fn td3_targets(
     rewards: Tensor<2>,
     masks: Tensor<2>,
     noise: Tensor<3>,
-    discount: f64,
+    discount: impl Into<PerMember>,
 ) -> Tensor<2> {
     let [e, rows, _] = next_obs.dims();
     let next_action = (target_actor.forward_members(next_obs.clone(), next_goals.clone()) + noise)
@@ -205,7 +206,7 @@ pub fn td3_targets(
         .forward_groups(next_obs, next_goals, next_action)
         .min_dim(1)
         .reshape([e, rows]);
-    rewards + masks * target_q.mul_scalar(discount)
+    rewards + masks * discount.into().mul(target_q)
 }
 
 /// TD3's actor loss −mean_B Q_1(s, π(s)) per member: `q1` `[E, B]` → `[E]`.
@@ -288,13 +289,13 @@ impl<C: Seeded> MemberState<C, Td3Nets> {
 }
 
 /// How a TD3-family step trains its actor through Q_1 of the critic it has just updated.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub(in crate::agents) enum ActorLoss {
     /// TD3: [`td3_actor_losses`].
     Td3,
-    /// TD3+BC with this α: `td3_bc::td3_bc_actor_losses`, with the behaviour-cloning term
-    /// reported as `bc_mse`.
-    Td3Bc { alpha: f64 },
+    /// TD3+BC with this α (one per member): `td3_bc::td3_bc_actor_losses`, with the
+    /// behaviour-cloning term reported as `bc_mse`.
+    Td3Bc { alpha: PerMember },
 }
 
 /// One step of TD3 or TD3+BC (their module docs' losses) for the E members of `b`: the
@@ -312,7 +313,7 @@ pub(in crate::agents) enum ActorLoss {
 #[allow(clippy::too_many_arguments)]
 pub(in crate::agents) fn td3_family_step(
     nets: &mut Td3Nets,
-    h: &Td3Hyper,
+    hypers: &[Td3Hyper],
     actor_loss: ActorLoss,
     seeds: &[u64],
     steps: u64,
@@ -321,9 +322,16 @@ pub(in crate::agents) fn td3_family_step(
     inner: &Device,
 ) -> Vec<(&'static str, Tensor<1>)> {
     let [e, rows, act_dim] = b.actions.dims();
+    assert_eq!(hypers.len(), e, "td3_family_step: one Td3Hyper per member");
+    // Member e's own noise scale and clip, learning rates, γ and τ (one scalar when the
+    // members agree); the actor's schedule is shared.
+    let each = |value: fn(&Td3Hyper) -> f64| PerMember::of(hypers, value);
+    let (discount, tau) = (each(|h| h.discount), each(|h| h.tau));
+    let (actor_lr, critic_lr) = (each(|h| h.actor_lr), each(|h| h.critic_lr));
     let noise: Vec<f32> = seeds
         .iter()
-        .flat_map(|&seed| {
+        .zip(hypers)
+        .flat_map(|(&seed, h)| {
             normal_noise(
                 &mut update_rng(seed, steps),
                 rows,
@@ -335,7 +343,7 @@ pub(in crate::agents) fn td3_family_step(
         .collect();
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), inner);
     let next_goals = next_goals.or_else(|| b.goals.clone());
-    let actor_turn = (steps + 1).is_multiple_of(h.policy_freq);
+    let actor_turn = (steps + 1).is_multiple_of(hypers[0].policy_freq);
     let Td3Nets {
         actor,
         critic,
@@ -358,7 +366,7 @@ pub(in crate::agents) fn td3_family_step(
                         b.rewards.clone(),
                         b.masks.clone(),
                         noise,
-                        h.discount,
+                        discount,
                     )
                 },
                 || critic.forward_groups(b.obs.clone(), b.goals.clone(), b.actions.clone()),
@@ -368,7 +376,7 @@ pub(in crate::agents) fn td3_family_step(
             let mut grads = per_member.clone().sum().backward();
             let g = GradientsParams::from_module(&mut grads, &**critic);
             drop(grads);
-            critic.replace_with(|m| critic_optim.step(h.critic_lr, m, g));
+            critic.replace_with(|m| critic_optim.step(critic_lr, m, g));
             (per_member, qs.mean_dim(2).mean_dim(1).reshape([e]))
         },
         || actor_turn.then(|| actor.forward_members(b.obs.clone(), b.goals.clone())),
@@ -380,7 +388,7 @@ pub(in crate::agents) fn td3_family_step(
     let critic = &**critic;
     let ((), (loss, bc_mse, pi_q_mean)) = branches(
         inner,
-        || target_critic.replace_with(|t| polyak_update(t, critic, h.tau)),
+        || target_critic.replace_with(|t| polyak_update(t, critic, tau.clone())),
         || {
             // Q_{e,1}(s, π_e(s)) through frozen weights: the first head of each twin only
             // (the second would be computed and thrown away).
@@ -395,8 +403,8 @@ pub(in crate::agents) fn td3_family_step(
             let mut grads = loss.clone().sum().backward();
             let g = GradientsParams::from_module(&mut grads, &**actor);
             drop(grads);
-            actor.replace_with(|m| actor_optim.step(h.actor_lr, m, g));
-            target_actor.replace_with(|t| polyak_update(t, &**actor, h.tau));
+            actor.replace_with(|m| actor_optim.step(actor_lr, m, g));
+            target_actor.replace_with(|t| polyak_update(t, &**actor, tau.clone()));
             (loss, bc_mse, q1.mean_dim(1).reshape([e]))
         },
     );
@@ -426,7 +434,7 @@ fn td3_step(
     let b = inputs.upload(NAME, batches)?;
     Ok(td3_family_step(
         nets,
-        &inputs.config.hyper(),
+        &[inputs.config.hyper()],
         ActorLoss::Td3,
         inputs.seeds,
         inputs.steps,
@@ -495,7 +503,7 @@ impl Td3 {
         );
         let values = td3_family_step(
             &mut s.nets,
-            &s.config.hyper(),
+            &[s.config.hyper()],
             ActorLoss::Td3,
             s.config.seeds(),
             s.steps,

@@ -45,6 +45,7 @@ use super::td3::{ActorLoss, Td3Hyper, Td3Nets, td3_family_step, td3_networks};
 use super::{AgentDims, Batch, mse};
 use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
+use crate::nn::members::PerMember;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use burn::module::Module;
@@ -132,15 +133,11 @@ impl Td3BcConfig {
 /// TD3+BC's actor loss per member, mean_B (π − a)² − λ·mean_B Q_1 with
 /// λ = α / mean_B |Q_1| taken as a constant: `q1` `[E, B]` and the behaviour-cloning terms
 /// `bc` (mean_B (π − a)²) `[E]` → `[E]`.
-pub fn td3_bc_actor_losses(q1: Tensor<2>, bc: Tensor<1>, alpha: f64) -> Tensor<1> {
+pub fn td3_bc_actor_losses(q1: Tensor<2>, bc: Tensor<1>, alpha: impl Into<PerMember>) -> Tensor<1> {
     let [e, _] = q1.dims();
-    let lambda = q1
-        .clone()
-        .abs()
-        .mean_dim(1)
-        .detach()
-        .recip()
-        .mul_scalar(alpha)
+    let lambda = alpha
+        .into()
+        .mul(q1.clone().abs().mean_dim(1).detach().recip())
         .reshape([e]);
     bc - q1.mean_dim(1).reshape([e]) * lambda
 }
@@ -158,10 +155,11 @@ pub(in crate::agents) fn td3_bc_step(
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
     let b = inputs.upload(NAME, batches)?;
-    let alpha = inputs.config.alpha;
+    let alpha = inputs.each(|c| c.alpha);
+    let hypers: Vec<Td3Hyper> = inputs.configs.iter().map(Td3BcConfig::hyper).collect();
     Ok(td3_family_step(
         nets,
-        &inputs.config.hyper(),
+        &hypers,
         ActorLoss::Td3Bc { alpha },
         inputs.seeds,
         inputs.steps,

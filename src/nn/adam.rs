@@ -17,6 +17,7 @@
 //!   arithmetic, but burn 0.22 loads optimizer records onto `Device::default()`, so its state
 //!   cannot be restored onto a chosen GPU: a resumed run would restart its moments.
 
+use super::members::PerMember;
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -95,19 +96,37 @@ impl Adam {
         !matches!(self, Self::Burn(_))
     }
 
-    /// One step on every parameter of `module` that has a gradient in `grads`.
-    pub fn step<M: Module>(&mut self, lr: f64, module: M, mut grads: GradientsParams) -> M {
+    /// One step on every parameter of `module` that has a gradient in `grads`, at learning
+    /// rate `lr`: one for all, or one per member of a batched module (chunk e of every
+    /// flattened parameter is member e's, `nn::members`), which then steps exactly as each
+    /// member would alone.
+    pub fn step<M: Module>(
+        &mut self,
+        lr: impl Into<PerMember>,
+        module: M,
+        mut grads: GradientsParams,
+    ) -> M {
+        let lr: Vec<f32> = match lr.into() {
+            PerMember::All(lr) => vec![lr as f32],
+            PerMember::Each(lrs) => lrs.iter().map(|&lr| lr as f32).collect(),
+        };
         match self {
-            Self::Burn(optim) => optim.step(lr, module, grads),
+            Self::Burn(optim) => {
+                assert!(
+                    lr.len() == 1,
+                    "burn's Adam (the tests' reference) takes one learning rate for all members"
+                );
+                optim.step(f64::from(lr[0]), module, grads)
+            }
             Self::Host(state) => module.map(&mut HostStep {
                 grads: &mut grads,
                 state,
-                lr: lr as f32,
+                lr: &lr,
             }),
             Self::Tensors { state, .. } => module.map(&mut DeviceStep {
                 grads: &mut grads,
                 state,
-                lr: lr as f32,
+                lr: &lr,
             }),
         }
     }
@@ -172,6 +191,15 @@ fn bias_corrections(lr: f32, t: i32) -> (f32, f32) {
     )
 }
 
+/// The length of each of `members` equal chunks of a parameter of `n` elements.
+fn member_chunk(n: usize, members: usize) -> usize {
+    assert!(
+        n % members == 0,
+        "Adam: a parameter of {n} elements does not split into {members} members"
+    );
+    n / members
+}
+
 /// An updated parameter value back as a parameter: autodiff and trainable as it was.
 fn updated_param<const D: usize>(
     id: ParamId,
@@ -190,7 +218,8 @@ fn updated_param<const D: usize>(
 struct HostStep<'a> {
     grads: &'a mut GradientsParams,
     state: &'a mut HashMap<ParamId, Moments>,
-    lr: f32,
+    /// One rate, or one per member chunk.
+    lr: &'a [f32],
 }
 
 impl ModuleMapper for HostStep<'_> {
@@ -214,8 +243,19 @@ impl ModuleMapper for HostStep<'_> {
             t: 0,
         });
         s.t += 1;
-        let (step_size, inv_bc2_sqrt) = bias_corrections(self.lr, s.t);
-        adam_update(p, g, &mut s.m, &mut s.v, step_size, inv_bc2_sqrt);
+        let chunk = member_chunk(p.len(), self.lr.len());
+        for (e, &lr) in self.lr.iter().enumerate() {
+            let (step_size, inv_bc2_sqrt) = bias_corrections(lr, s.t);
+            let r = e * chunk..(e + 1) * chunk;
+            adam_update(
+                &mut p[r.clone()],
+                &g[r.clone()],
+                &mut s.m[r.clone()],
+                &mut s.v[r],
+                step_size,
+                inv_bc2_sqrt,
+            );
+        }
         let updated = Tensor::<D>::from_data(data, &device);
         updated_param(id, updated, (autodiff, require_grad), mapper)
     }
@@ -224,7 +264,8 @@ impl ModuleMapper for HostStep<'_> {
 struct DeviceStep<'a> {
     grads: &'a mut GradientsParams,
     state: &'a mut HashMap<ParamId, DeviceMoments>,
-    lr: f32,
+    /// One rate, or one per member chunk.
+    lr: &'a [f32],
 }
 
 impl ModuleMapper for DeviceStep<'_> {
@@ -246,7 +287,17 @@ impl ModuleMapper for DeviceStep<'_> {
             t: 0,
         });
         s.t += 1;
-        let (step_size, inv_bc2_sqrt) = bias_corrections(self.lr, s.t);
+        member_chunk(n, self.lr.len());
+        let corrections: Vec<(f32, f32)> = self
+            .lr
+            .iter()
+            .map(|&lr| bias_corrections(lr, s.t))
+            .collect();
+        let inv_bc2_sqrt = corrections[0].1;
+        let step_size = match corrections.as_slice() {
+            [(step, _)] => PerMember::All(f64::from(*step)),
+            each => PerMember::Each(each.iter().map(|(step, _)| f64::from(*step)).collect()),
+        };
         // The host loop's arithmetic, op for op (so flex gives the same bits): m·β₁ +
         // g·(1 − β₁); v·β₂ + (g·(1 − β₂))·g; p − (m·step) / (√v·c₂ + ε).
         s.m =
@@ -260,7 +311,7 @@ impl ModuleMapper for DeviceStep<'_> {
                 .sqrt()
                 .mul_scalar(inv_bc2_sqrt)
                 .add_scalar(EPSILON);
-        let p = p.sub(s.m.clone().mul_scalar(step_size).div(denom));
+        let p = p.sub(step_size.mul_chunks(s.m.clone()).div(denom));
         self.state.insert(id, s);
         updated_param(id, p.reshape(shape), like, mapper)
     }

@@ -20,6 +20,7 @@
 //! `tests/fused_losses.rs` checks values and gradients against the plain burn composition on the
 //! CPU, and the WGSL kernels against the CPU on lavapipe.
 
+use super::members::PerMember;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
@@ -53,12 +54,25 @@ pub fn ensemble_mse_groups(qs: Tensor<3>, targets: Tensor<2>) -> Tensor<1> {
     ))
 }
 
-/// mean_b |τ − 1(u < 0)| · u² per member: diff `[E, B]` → `[E]`.
-pub fn expectile_losses(diff: Tensor<2>, expectile: f64) -> Tensor<1> {
-    Tensor::from_dispatch(<Dispatch as FusedLosses>::expectile_losses(
-        diff.into_dispatch(),
-        expectile as f32,
-    ))
+/// mean_b |τ − 1(u < 0)| · u² per member: diff `[E, B]` → `[E]`. One τ for all members is
+/// the fused kernel; one τ per member (batched members of different settings) is the composed
+/// form with the τ column, the same f32 arithmetic as the fused op on the CPU.
+pub fn expectile_losses(diff: Tensor<2>, expectile: impl Into<PerMember>) -> Tensor<1> {
+    match expectile.into() {
+        PerMember::All(expectile) => Tensor::from_dispatch(
+            <Dispatch as FusedLosses>::expectile_losses(diff.into_dispatch(), expectile as f32),
+        ),
+        PerMember::Each(taus) => {
+            let [e, _] = diff.dims();
+            // τ and 1 − 2τ rounded as the fused op rounds them (in f32).
+            let tau: Vec<f32> = taus.iter().map(|&t| t as f32).collect();
+            let slope = PerMember::Each(tau.iter().map(|&t| f64::from(1.0 - 2.0 * t)).collect());
+            let tau = PerMember::Each(tau.iter().map(|&t| f64::from(t)).collect());
+            let below = diff.clone().lower_elem(0.0).float();
+            let weight = tau.add(slope.mul(below));
+            (weight * (diff.clone() * diff)).mean_dim(1).reshape([e])
+        }
+    }
 }
 
 /// The same losses as plain burn tensor ops (what the fused kernels replace): the reference

@@ -100,3 +100,109 @@ pub fn member<M: Module>(stacked: &M, template: M, index: usize, count: usize) -
         .collect();
     assign(template, values, "member")
 }
+
+/// A hyperparameter of E batched members: one value for all of them (a plain scalar op, so
+/// a batch of identical members computes exactly what one member does) or one per member
+/// (member e's value applied to its chunk of the member axis).
+#[derive(Clone, Debug, PartialEq)]
+pub enum PerMember {
+    All(f64),
+    Each(Vec<f64>),
+}
+
+impl From<f64> for PerMember {
+    fn from(value: f64) -> Self {
+        Self::All(value)
+    }
+}
+
+impl PerMember {
+    /// `value` of every member's config: [`PerMember::All`] when they agree.
+    pub fn of<C>(configs: &[C], value: impl Fn(&C) -> f64) -> Self {
+        let values: Vec<f64> = configs.iter().map(value).collect();
+        match values.first() {
+            Some(&first) if values.iter().all(|v| v.to_bits() == first.to_bits()) => {
+                Self::All(first)
+            }
+            _ => Self::Each(values),
+        }
+    }
+
+    /// Member `e`'s value.
+    pub fn get(&self, e: usize) -> f64 {
+        match self {
+            Self::All(v) => *v,
+            Self::Each(values) => values[e],
+        }
+    }
+
+    /// `f` of every member's value.
+    pub fn map(&self, f: impl Fn(f64) -> f64) -> Self {
+        match self {
+            Self::All(v) => Self::All(f(*v)),
+            Self::Each(values) => Self::Each(values.iter().map(|&v| f(v)).collect()),
+        }
+    }
+
+    /// The values as an `[E, 1, …, 1]` column that broadcasts along `like`'s member axis
+    /// (its first): each value rounded to f32 as a scalar op rounds it.
+    fn column<const D: usize>(values: &[f64], like: &Tensor<D>) -> Tensor<D> {
+        let e = like.dims()[0];
+        assert_eq!(
+            values.len(),
+            e,
+            "PerMember: {} values for a member axis of {e}",
+            values.len()
+        );
+        let mut shape = [1; D];
+        shape[0] = e;
+        let values: Vec<f32> = values.iter().map(|&v| v as f32).collect();
+        Tensor::from_data(burn::tensor::TensorData::new(values, shape), &like.device())
+    }
+
+    /// `t · value`, member e's rows (index e of the first axis) by member e's value.
+    pub fn mul<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::All(v) => t.mul_scalar(*v),
+            Self::Each(values) => {
+                let column = Self::column(values, &t);
+                t.mul(column)
+            }
+        }
+    }
+
+    /// `t / value`, member e's rows by member e's value.
+    pub fn div<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::All(v) => t.div_scalar(*v),
+            Self::Each(values) => {
+                let column = Self::column(values, &t);
+                t.div(column)
+            }
+        }
+    }
+
+    /// `t + value`, member e's rows by member e's value.
+    pub fn add<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::All(v) => t.add_scalar(*v),
+            Self::Each(values) => {
+                let column = Self::column(values, &t);
+                t.add(column)
+            }
+        }
+    }
+
+    /// [`PerMember::mul`] on a flattened parameter whose chunk e (of E equal chunks) is member
+    /// e's, as every ensemble parameter is laid out (module docs).
+    pub fn mul_chunks(&self, flat: Tensor<1>) -> Tensor<1> {
+        match self {
+            Self::All(v) => flat.mul_scalar(*v),
+            Self::Each(values) => {
+                let (e, n) = (values.len(), flat.dims()[0]);
+                assert_eq!(n % e, 0, "PerMember: {n} elements in {e} members");
+                self.mul(flat.reshape([e, n / e])).reshape([n])
+            }
+        }
+    }
+}

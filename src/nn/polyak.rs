@@ -11,6 +11,7 @@
 //! the same for two modules of the same type and shape, and asserts that each pair has the
 //! same number of elements.
 
+use super::members::PerMember;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
 
@@ -52,7 +53,8 @@ impl ModuleVisitor for Flatten {
 
 struct Blend {
     online: std::vec::IntoIter<Tensor<1>>,
-    tau: f64,
+    tau: PerMember,
+    keep: PerMember,
 }
 
 impl ModuleMapper for Blend {
@@ -68,19 +70,23 @@ impl ModuleMapper for Blend {
             shape.num_elements(),
             "polyak_update: parameter shapes differ"
         );
-        let online: Tensor<D> = online.reshape(shape);
-        let blended = target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau);
-        Param::from_mapped_value(id, blended, mapper)
+        let n = shape.num_elements();
+        let target = target.reshape([n]);
+        let blended = self.keep.mul_chunks(target) + self.tau.mul_chunks(online);
+        Param::from_mapped_value(id, blended.reshape(shape), mapper)
     }
 }
 
 /// θ' ← (1 − τ)θ' + τθ for every parameter; the target keeps its ids and stays gradient-free,
-/// the online module is only read.
-pub fn polyak_update<M: Module>(target: M, online: &M, tau: f64) -> M {
+/// the online module is only read. `tau`: one rate, or one per member of a batched module
+/// (chunk e of every flattened parameter is member e's, `nn::members`).
+pub fn polyak_update<M: Module>(target: M, online: &M, tau: impl Into<PerMember>) -> M {
     let flat = flat_params(online);
     let count = flat.len();
+    let tau = tau.into();
     let mut blend = Blend {
         online: flat.into_iter(),
+        keep: tau.map(|tau| 1.0 - tau),
         tau,
     };
     let target = target.map(&mut blend);

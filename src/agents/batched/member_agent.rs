@@ -14,6 +14,7 @@ use crate::agents::{
     read_actions, read_meta, upload_act_inputs, write_checkpoint, write_meta,
 };
 use crate::error::Result;
+use crate::nn::members::PerMember;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{DeterministicPolicy, GaussianPolicy};
 use crate::nn::tensor2;
@@ -23,12 +24,14 @@ use rand::rngs::SmallRng;
 use std::path::Path;
 use std::sync::Mutex;
 
-/// What a member step reads besides the nets: member 0's config (the members differ only in
-/// `seed`), the members' seeds (E = `seeds.len()`; member e draws its noise from the
-/// (`seeds[e]`, `steps`) stream), the steps taken so far, the dims, the normaliser and the
-/// plain device that batches and targets live on.
+/// What a member step reads besides the nets: member 0's config (for the keys members share),
+/// every member's config (for the [`Seeded::PER_MEMBER`] keys, read through
+/// [`StepInputs::each`]), the members' seeds (E = `seeds.len()`; member e draws its noise
+/// from the (`seeds[e]`, `steps`) stream), the steps taken so far, the dims, the normaliser
+/// and the plain device that batches and targets live on.
 pub(in crate::agents) struct StepInputs<'a, C> {
     pub config: &'a C,
+    pub configs: &'a [C],
     pub seeds: &'a [u64],
     pub steps: u64,
     pub dims: AgentDims,
@@ -40,6 +43,11 @@ impl<C> StepInputs<'_, C> {
     /// E.
     pub fn members(&self) -> usize {
         self.seeds.len()
+    }
+
+    /// A per-member hyperparameter: `value` of each member's config.
+    pub fn each(&self, value: impl Fn(&C) -> f64) -> PerMember {
+        PerMember::of(self.configs, value)
     }
 
     /// The members' batches, one per member, checked against the dims, normalised and
@@ -251,6 +259,7 @@ impl<C: Seeded, N> MemberState<C, N> {
             &mut self.nets,
             StepInputs {
                 config: &self.config,
+                configs: std::slice::from_ref(&self.config),
                 seeds: self.config.seeds(),
                 steps: self.steps,
                 dims: self.dims,
@@ -535,7 +544,8 @@ pub(in crate::agents) struct Batched<A: MemberAgent> {
 }
 
 impl<A: MemberAgent> Batched<A> {
-    /// Errors unless the members differ only in their seed ([`Core::new`]).
+    /// Errors unless the members differ only in their seed and per-member keys
+    /// ([`Core::new`]).
     pub(in crate::agents) fn stack(members: Vec<A>) -> Result<Self> {
         let core = Core::new(A::NAME, &members, |m| m.state().view())?;
         let template = A::networks(

@@ -18,8 +18,13 @@
 //! Every offline agent with a batched form (IQL, TD3+BC, BC, AWR, CQL, BCQ) writes its update
 //! once, for E members, and they share one batched form ([`member_agent::Batched`]).
 //!
-//! Members must differ only in their seed (per-member learning rates would need per-member
-//! optimizer settings); [`build`] says so otherwise.
+//! Members may differ in their seed and in the scalar hyperparameters an agent lists in
+//! [`Seeded::PER_MEMBER`] (IQL: discount, Polyak rate, expectile, β, learning rates), so one
+//! batched model can train a sweep's settings side by side: each such value is applied to its
+//! member's rows as a `[E, 1, …]` column ([`crate::nn::members::PerMember`]), Adam and the
+//! Polyak update take one rate per member chunk, and members that agree keep the plain scalar
+//! op, so a batch of seeds computes what it did before. Keys that shape the networks or the
+//! schedule must match; [`build`] names the first that does not.
 
 pub mod member_agent;
 
@@ -80,17 +85,37 @@ fn unsupported(kind: &str) -> Error {
     }
 }
 
-/// A config with a `seed`: what batched members may differ in.
-pub trait Seeded: Clone + PartialEq {
+/// A config with a `seed` and the hyperparameters batched members may differ in.
+pub trait Seeded: Clone + PartialEq + serde::Serialize {
+    /// The config keys besides `seed` that may differ between batched members: scalars that
+    /// each member's step applies to its own rows ([`crate::nn::members::PerMember`]). Every
+    /// other key shapes the networks or the schedule and must be the same.
+    const PER_MEMBER: &'static [&'static str];
     fn seed(&self) -> u64;
     /// The seed as the one-member seed list of a step.
     fn seeds(&self) -> &[u64];
     fn with_seed(&self, seed: u64) -> Self;
 }
 
+/// The first key (in `a`'s order) that differs between two member configs and may not:
+/// neither `seed` nor one of `C::PER_MEMBER`.
+pub fn shared_key_difference<C: Seeded>(a: &C, b: &C) -> Option<String> {
+    let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
+        (serde_json::to_value(a), serde_json::to_value(b))
+    else {
+        return (a != b).then(|| "the config".to_string());
+    };
+    a.iter()
+        .filter(|(key, _)| key.as_str() != "seed" && !C::PER_MEMBER.contains(&key.as_str()))
+        .find(|(key, value)| b.get(key.as_str()) != Some(value))
+        .map(|(key, _)| key.clone())
+}
+
 macro_rules! seeded {
-    ($($config:ty),*) => {
+    ($($config:ty: [$($key:literal),* $(,)?]),* $(,)?) => {
         $(impl Seeded for $config {
+            const PER_MEMBER: &'static [&'static str] = &[$($key),*];
+
             fn seed(&self) -> u64 {
                 self.seed
             }
@@ -106,19 +131,39 @@ macro_rules! seeded {
     };
 }
 seeded!(
-    crate::agents::bc::BcConfig,
-    crate::agents::iql::IqlConfig,
-    crate::agents::td3_bc::Td3BcConfig,
-    crate::agents::td3::Td3Config,
-    crate::agents::cql::CqlConfig,
-    crate::agents::bcq::BcqConfig,
-    crate::agents::awr::AwrConfig
+    crate::agents::bc::BcConfig: ["lr"],
+    crate::agents::iql::IqlConfig: [
+        "discount",
+        "tau",
+        "expectile",
+        "beta",
+        "actor_lr",
+        "critic_lr",
+        "value_lr",
+        "actor_lr_cosine_steps",
+    ],
+    crate::agents::td3_bc::Td3BcConfig: [
+        "discount",
+        "tau",
+        "alpha",
+        "policy_noise",
+        "noise_clip",
+        "actor_lr",
+        "critic_lr",
+    ],
+    crate::agents::td3::Td3Config: [],
+    crate::agents::cql::CqlConfig: [],
+    crate::agents::bcq::BcqConfig: [],
+    crate::agents::awr::AwrConfig: ["discount", "beta", "actor_lr", "value_lr"],
 );
 
 /// What every batched agent keeps besides its networks and optimizers.
 pub struct Core<C> {
-    /// Member 0's config; the members differ only in `seed`.
+    /// Member 0's config: what the members share (they differ only in `seed` and the keys of
+    /// [`Seeded::PER_MEMBER`]).
     pub config: C,
+    /// Every member's own config.
+    pub configs: Vec<C>,
     pub seeds: Vec<u64>,
     pub dims: AgentDims,
     pub norm: InputNormalizer,
@@ -142,7 +187,8 @@ pub(crate) struct MemberView<'a, C> {
 
 impl<C: Seeded> Core<C> {
     /// The shared state of `members`; errors unless there is at least one and all differ
-    /// only in their seed (same config otherwise, dims, normaliser and step count).
+    /// only in their seed and per-member keys (same config otherwise, dims, normaliser and
+    /// step count).
     pub(crate) fn new<S>(
         agent: &'static str,
         members: &[S],
@@ -161,12 +207,21 @@ impl<C: Seeded> Core<C> {
                 "a batched agent needs at least one member".into(),
             )
         })?;
-        let unseeded = first.config.with_seed(0);
-        if let Some(m) = views.iter().find(|m| m.config.with_seed(0) != unseeded) {
-            return Err(bad(
-                format!("seed {}", m.config.seed()),
-                "batched members must have the same config except `seed`".into(),
-            ));
+        for m in &views {
+            if let Some(key) = shared_key_difference(first.config, m.config) {
+                let may_differ = std::iter::once("seed")
+                    .chain(C::PER_MEMBER.iter().copied())
+                    .map(|k| format!("`{k}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                return Err(bad(
+                    format!("seed {}", m.config.seed()),
+                    format!(
+                        "batched members differ in `{key}`; {agent} members may differ only in \
+                         {may_differ}"
+                    ),
+                ));
+            }
         }
         if let Some(m) = views
             .iter()
@@ -182,6 +237,7 @@ impl<C: Seeded> Core<C> {
         }
         Ok(Self {
             config: first.config.clone(),
+            configs: views.iter().map(|m| m.config.clone()).collect(),
             seeds: views.iter().map(|m| m.config.seed()).collect(),
             dims: first.dims,
             norm: first.norm.clone(),
@@ -199,6 +255,7 @@ impl<C: Seeded> Core<C> {
     pub(in crate::agents) fn inputs(&self) -> member_agent::StepInputs<'_, C> {
         member_agent::StepInputs {
             config: &self.config,
+            configs: &self.configs,
             seeds: &self.seeds,
             steps: self.steps,
             dims: self.dims,
@@ -207,9 +264,9 @@ impl<C: Seeded> Core<C> {
         }
     }
 
-    /// Member `e`'s config: member 0's with seed `seeds[e]`.
+    /// Member `e`'s own config.
     pub fn member_config(&self, e: usize) -> C {
-        self.config.with_seed(self.seeds[e])
+        self.configs[e].clone()
     }
 }
 
@@ -252,6 +309,20 @@ pub fn build(
         bcq::NAME => build_as::<bcq::Bcq>(configs, dims, norm, device),
         _ => Err(unsupported(kind)),
     }
+}
+
+/// The config keys besides `seed` in which batched members of `kind` may differ
+/// ([`Seeded::PER_MEMBER`]); `None` for a kind without a batched form.
+pub fn per_member_keys(kind: &str) -> Option<&'static [&'static str]> {
+    Some(match kind {
+        iql::NAME => <iql::IqlConfig as Seeded>::PER_MEMBER,
+        td3_bc::NAME => <td3_bc::Td3BcConfig as Seeded>::PER_MEMBER,
+        bc::NAME => <bc::BcConfig as Seeded>::PER_MEMBER,
+        awr::NAME => <awr::AwrConfig as Seeded>::PER_MEMBER,
+        cql::NAME => <cql::CqlConfig as Seeded>::PER_MEMBER,
+        bcq::NAME => <bcq::BcqConfig as Seeded>::PER_MEMBER,
+        _ => return None,
+    })
 }
 
 /// E members loaded from their checkpoint folders (a resumed batched run).
