@@ -485,7 +485,8 @@ fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
 }
 
 /// `batch_seeds = true`: each setting's seeds train as one batched model and every trial
-/// gets the result (and the run folder) its separate run gives.
+/// gets the result (and the run folder) its separate run gives. `batch_settings = true`:
+/// the two expectile settings' six trials train as one model, with the same results.
 #[test]
 fn batched_seed_groups_give_the_results_of_separate_trials() {
     let _hdf5 = children::writing_hdf5();
@@ -515,17 +516,59 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
         &dir.join("grouped"),
     )
     .unwrap();
+    let settings = Sweep::create(
+        &spec("settings.toml", "batch_settings = true\n"),
+        &dir.join("settings"),
+    )
+    .unwrap();
     assert_eq!(alone.run_local(2, true).unwrap().done, 6);
     assert_eq!(grouped.run_local(2, true).unwrap().done, 6);
+    assert_eq!(settings.run_local(2, true).unwrap().done, 6);
+    let all_seeds: Vec<u64> = settings.trials.iter().map(|t| t.seed).collect();
+    assert_eq!(all_seeds, [0, 1, 2, 0, 1, 2]);
+    for (a, g) in alone.trials.iter().zip(&settings.trials) {
+        let (ra, rg) = (result_of(&alone, a), result_of(&settings, g));
+        let (x, y) = (ra.metrics["return"], rg.metrics["return"]);
+        assert!(
+            (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
+            "trial {} ({}, seed {}): alone {x}, batched with both settings {y}",
+            a.id,
+            a.label(),
+            a.seed
+        );
+        // One batched model for all six (the expectile is a per-member key of IQL).
+        assert_eq!(rg.batched_seeds, all_seeds, "trial {}", g.label());
+        let run = settings.trial_dir(g).join("run");
+        let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        let expectile = &g.settings["agent.config.expectile"];
+        assert!(
+            text.contains(&format!("expectile = {expectile}"))
+                && text.contains(&format!("seed = {}", g.seed)),
+            "{text}"
+        );
+    }
+    // Each member trained with its own expectile: its last value loss is its separate
+    // run's, and differs from that of the same seed under the other setting.
+    let value_losses = |s: &Sweep| -> Vec<f64> {
+        s.trials
+            .iter()
+            .map(|t| last_train_metric(&s.trial_dir(t).join("run"), "value_loss"))
+            .collect()
+    };
+    let (want, got) = (value_losses(&alone), value_losses(&settings));
+    for (w, g) in want.iter().zip(&got) {
+        assert!(
+            (w - g).abs() <= 1e-3 * (1.0 + w.abs()),
+            "value losses: alone {want:?}, batched with both settings {got:?}"
+        );
+    }
+    assert!(
+        (0..3).all(|k| (got[k] - got[k + 3]).abs() > 1e-6),
+        "the two expectiles gave the same value losses {got:?}"
+    );
     for (a, g) in alone.trials.iter().zip(&grouped.trials) {
         assert_eq!(a.id, g.id, "the execution option does not change trial ids");
-        let result = |s: &Sweep, t| {
-            let TrialState::Done(r) = s.state(t) else {
-                panic!("trial {} not done", t.id)
-            };
-            r
-        };
-        let (ra, rg) = (result(&alone, a), result(&grouped, g));
+        let (ra, rg) = (result_of(&alone, a), result_of(&grouped, g));
         let (x, y) = (ra.metrics["return"], rg.metrics["return"]);
         assert!(
             (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
@@ -558,6 +601,28 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
             .read_dir()
             .is_ok_and(|mut d| d.next().is_some())
     );
+}
+
+/// `name` in the last train line of `run`'s metrics.jsonl.
+fn last_train_metric(run: &Path, name: &str) -> f64 {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let line = text
+        .lines()
+        .rev()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|v| v["kind"] == "train")
+        .unwrap_or_else(|| panic!("{}: no train line", run.display()));
+    line[name]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{}: no {name} in {line}", run.display()))
+}
+
+/// A done trial's result; panics naming the trial otherwise.
+fn result_of(s: &Sweep, t: &subgoal::sweep::spec::Trial) -> subgoal::sweep::TrialResult {
+    let TrialState::Done(r) = s.state(t) else {
+        panic!("trial {} not done", t.id)
+    };
+    r
 }
 
 #[test]
@@ -1229,13 +1294,13 @@ checkpoint_every = 100000
 /// on (none was scheduled) and no attempt is counted, no later trial starts; the rerun
 /// resumes them from that step and their results and agents are those of a sweep never
 /// stopped.
-fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
+fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, axes: &str, per_setting: usize) {
     let dir = Scratch::new("sweep", tag);
     let online = base.contains("[online]");
     let base = write(&dir, "base.toml", base);
     let mut spec = spec_text(
         &base,
-        &format!("{extra}[axes]\n\"train.batch_size\" = [8, 16]\n"),
+        &format!("{extra}[axes]\n\"train.batch_size\" = [8, 16]\n{axes}"),
     );
     if online {
         // (Inverted pendulum has no normalised score.)
@@ -1291,7 +1356,7 @@ fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
     let p = sweep.progress();
     assert_eq!(
         (p.done, p.failed, p.pending),
-        (per_setting, 0, 4 - per_setting),
+        (per_setting, 0, sweep.trials.len() - per_setting),
         "{p:?}"
     );
     let stopped: Vec<_> = sweep
@@ -1303,14 +1368,22 @@ fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
         })
         .collect();
     assert_eq!(stopped.len(), per_setting, "no trial started after Ctrl-C");
-    // Where each stopped trial's checkpoint is: its own run, or its seed group's member.
+    // Where each stopped trial's checkpoint is: its own run, or its member run in its
+    // seed group or (`batch_settings`) its settings group.
     let checkpoint = |t: &subgoal::sweep::spec::Trial| {
-        let own = sweep.trial_dir(t).join("run/checkpoint");
-        let member = out
-            .join("groups")
-            .join(t.setting_id())
-            .join(format!("seed-{}/checkpoint", t.seed));
-        if own.exists() { own } else { member }
+        let groups = out.join("groups");
+        [
+            sweep.trial_dir(t).join("run/checkpoint"),
+            groups
+                .join(t.setting_id())
+                .join(format!("seed-{}/checkpoint", t.seed)),
+            groups
+                .join(t.shared_settings_id())
+                .join(format!("trial-{}/checkpoint", t.id)),
+        ]
+        .into_iter()
+        .find(|c| c.exists())
+        .unwrap_or_else(|| panic!("trial {}: no checkpoint", t.id))
     };
     let mut steps = Vec::new();
     let mut histories = Vec::new();
@@ -1383,7 +1456,7 @@ fn ctrl_c_sweep(tag: &str, base: &str, extra: &str, per_setting: usize) {
 
 #[test]
 fn ctrl_c_stops_a_sweep_and_the_rerun_resumes_the_stopped_trial() {
-    ctrl_c_sweep("ctrl-c", &long_base(false), "", 1);
+    ctrl_c_sweep("ctrl-c", &long_base(false), "", "", 1);
 }
 
 #[test]
@@ -1392,13 +1465,26 @@ fn ctrl_c_stops_a_batched_seed_group_and_the_rerun_resumes_it() {
         "ctrl-c-grouped",
         &long_base(false),
         "batch_seeds = true\n",
+        "",
         2,
+    );
+}
+
+/// The same for a group of settings (two expectiles × two seeds per batch size).
+#[test]
+fn ctrl_c_stops_a_batched_settings_group_and_the_rerun_resumes_it() {
+    ctrl_c_sweep(
+        "ctrl-c-settings",
+        &long_base(false),
+        "batch_settings = true\n",
+        "\"agent.config.expectile\" = [0.7, 0.9]\n",
+        4,
     );
 }
 
 #[test]
 fn ctrl_c_stops_an_online_sweep_and_the_rerun_resumes_the_stopped_trial() {
-    ctrl_c_sweep("ctrl-c-online", &long_base(true), "", 1);
+    ctrl_c_sweep("ctrl-c-online", &long_base(true), "", "", 1);
 }
 
 /// A sweep folder whose finished trials ran with another base config refuses a spec with a

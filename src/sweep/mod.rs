@@ -266,20 +266,16 @@ impl Sweep {
         a
     }
 
-    /// The step of trial `t`'s run checkpoint: its `run/`, or its member run in the seed
-    /// group training it (`groups/<setting>/`); the further one where both have one.
+    /// The step of trial `t`'s run checkpoint: its `run/`, or its member run in the batched
+    /// group training it ([`Sweep::group_run`]); the further one where both have one.
     fn checkpoint_step(&self, t: &Trial) -> Option<u64> {
-        let group = self.dir.join("groups").join(t.setting_id());
-        [
-            self.trial_dir(t).join("run"),
-            crate::train::members::member_dir(&group, t.seed),
-        ]
-        .iter()
-        .filter_map(|run| {
-            let dir = crate::train::checkpoint::checkpoint_dir(run)?;
-            Some(crate::train::checkpoint::load_state(&dir).ok()?.step)
-        })
-        .max()
+        [self.trial_dir(t).join("run"), self.group_run(t)]
+            .iter()
+            .filter_map(|run| {
+                let dir = crate::train::checkpoint::checkpoint_dir(run)?;
+                Some(crate::train::checkpoint::load_state(&dir).ok()?.step)
+            })
+            .max()
     }
 
     /// Indexes of the trials still to run.
@@ -526,22 +522,45 @@ impl Sweep {
     /// Whether a stopped attempt's partial seed group resumes exactly: every started seed's
     /// member run resumes exactly (as [`exact_resume`] judges a trial's run), all from one
     /// step.
-    fn exact_group_resume(&self, group: &Path, started: &[Started]) -> bool {
+    fn exact_group_resume(&self, started: &[Started]) -> bool {
         let seeds: Vec<u64> = started.iter().map(|s| self.trials[s.index].seed).collect();
         let steps: Option<Vec<u64>> = started
             .iter()
             .map(|s| {
-                let run = crate::train::members::member_dir(group, self.trials[s.index].seed);
+                let run = self.group_run(&self.trials[s.index]);
                 exact_resume(&run, &member_config(s, &seeds)?)
             })
             .collect();
         steps.is_some_and(|s| s.windows(2).all(|w| w[0] == w[1]))
     }
 
-    /// Trains the pending seeds of one setting as one batched model
-    /// ([`crate::train::members::train_seeds`]) in `groups/<setting>/`, then moves each
-    /// member's run folder into its trial's `run/` and records its result. A failed group
-    /// fails each of its trials (a rerun trains the group again). Returns the failures.
+    /// The folder of the batched group that trains trial `t` with the others of its
+    /// setting (`groups/<setting>/`) or, with `batch_settings`, of its shared settings.
+    fn group_dir(&self, t: &Trial) -> PathBuf {
+        let id = if self.spec.spec.batch_settings {
+            t.shared_settings_id()
+        } else {
+            t.setting_id()
+        };
+        self.dir.join("groups").join(id)
+    }
+
+    /// Trial `t`'s member run in its group's folder: `seed-<s>/` in a seed group (as
+    /// `train --seeds` names it), `trial-<id>/` where settings share a group (seeds repeat).
+    fn group_run(&self, t: &Trial) -> PathBuf {
+        let group = self.group_dir(t);
+        if self.spec.spec.batch_settings {
+            group.join(format!("trial-{}", t.id))
+        } else {
+            crate::train::members::member_dir(&group, t.seed)
+        }
+    }
+
+    /// Trains the pending trials of one group (a setting's seeds; with `batch_settings`,
+    /// every seed of settings that differ only in per-member agent keys) as one batched
+    /// model ([`crate::train::members::train_members`]) in [`Sweep::group_dir`], then moves
+    /// each member's run folder into its trial's `run/` and records its result. A failed
+    /// group fails each of its trials (a rerun trains the group again). Returns the failures.
     fn run_seed_group(&self, indexes: &[usize]) -> Vec<(usize, Error)> {
         let mut started = Vec::new();
         let mut errors = Vec::new();
@@ -569,13 +588,22 @@ impl Sweep {
             return errors;
         }
         let start = Instant::now();
-        let group = self
-            .dir
-            .join("groups")
-            .join(self.trials[started[0].index].setting_id());
+        let group = self.group_dir(&self.trials[started[0].index]);
         let seeds: Vec<u64> = started.iter().map(|s| self.trials[s.index].seed).collect();
+        let runs: Vec<PathBuf> = started
+            .iter()
+            .map(|s| self.group_run(&self.trials[s.index]))
+            .collect();
         let outcome = (|| {
-            let resume = group.exists() && self.exact_group_resume(&group, &started);
+            // Each member's own agent table: its setting's per-member keys.
+            let agents = started
+                .iter()
+                .map(|s| {
+                    let path = s.dir.join("config.toml");
+                    Ok(ExperimentConfig::parse(&s.config_text, &path)?.agent.config)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let resume = group.exists() && self.exact_group_resume(&started);
             if group.exists() && !resume {
                 // A stopped attempt's partial group that cannot continue exactly: start over.
                 std::fs::remove_dir_all(&group).map_err(io(&group))?;
@@ -583,7 +611,7 @@ impl Sweep {
             std::fs::create_dir_all(&group).map_err(io(&group))?;
             let cfg_path = group.join("config.toml");
             write_atomic(&cfg_path, started[0].config_text.as_bytes())?;
-            crate::train::members::train_seeds(
+            crate::train::members::train_members(
                 &crate::train::TrainOptions {
                     config: (!resume).then_some(cfg_path),
                     out: group.clone(),
@@ -592,6 +620,8 @@ impl Sweep {
                     ..Default::default()
                 },
                 &seeds,
+                &runs,
+                Some(&agents),
             )?
             .into_iter()
             .map(with_last_eval)
@@ -638,8 +668,9 @@ impl Sweep {
                     let index = s.index;
                     let e = Error::Run {
                         path: group.clone(),
-                        message: format!("batched seed group: {message}"),
-                        fix: "fix the config, or set batch_seeds = false to run the seeds alone"
+                        message: format!("batched group: {message}"),
+                        fix: "fix the config, or set batch_seeds = false (and batch_settings = \
+                              false) to run the trials alone"
                             .into(),
                     };
                     if let Err(e) = self.finish_trial(s, Err(e), wall_s, &seeds) {
@@ -845,22 +876,24 @@ impl Sweep {
     /// small enough that every worker gets a group.
     fn work_units(&self, pending: &[usize], jobs: usize) -> Vec<Vec<usize>> {
         if self.spec.spec.kind != SweepKind::Plan {
-            if !self.spec.spec.batch_seeds {
+            if !self.spec.spec.batch_seeds && !self.spec.spec.batch_settings {
                 return pending.iter().map(|&i| vec![i]).collect();
             }
-            // One unit per setting: its pending seeds, trained together when they can be.
+            // One unit per group (a setting, or settings that differ only in per-member
+            // agent keys): its pending trials, trained together when they can be.
             let mut units: Vec<Vec<usize>> = Vec::new();
-            let mut by_setting: BTreeMap<String, usize> = BTreeMap::new();
+            let mut by_group: BTreeMap<PathBuf, usize> = BTreeMap::new();
             for &i in pending {
                 let t = &self.trials[i];
                 if !batchable(&t.config) {
                     units.push(vec![i]);
                     continue;
                 }
-                match by_setting.get(&t.setting_id()) {
+                let group = self.group_dir(t);
+                match by_group.get(&group) {
                     Some(&u) => units[u].push(i),
                     None => {
-                        by_setting.insert(t.setting_id(), units.len());
+                        by_group.insert(group, units.len());
                         units.push(vec![i]);
                     }
                 }

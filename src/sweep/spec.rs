@@ -8,6 +8,7 @@
 //! metric = "higoc.success_rate"            # what `report` ranks settings by (higher wins)
 //! seeds = [0, 1, 2]                        # the seed axis (train.seed, or the plan seed)
 //! # batch_seeds = true                     # (train) each setting's seeds as one batched model
+//! # batch_settings = true                  # (train) …and settings differing only in per-member agent keys
 //!
 //! [axes]                                   # grid axes: every combination
 //! "planner.cem.samples" = [256, 512]
@@ -142,6 +143,12 @@ pub struct SweepSpec {
     /// separate runs up to float summation order (members share one collected dataset).
     #[serde(default)]
     pub batch_seeds: bool,
+    /// `batch_seeds`, and settings that differ only in their agent's per-member keys
+    /// (`agents::batched::per_member_keys`: IQL's `expectile`, `beta`, learning rates, …)
+    /// train together too: one batched model per group of such settings, its members every
+    /// seed of every setting in the group.
+    #[serde(default)]
+    pub batch_settings: bool,
     #[serde(default)]
     pub slurm: SlurmSection,
 }
@@ -182,6 +189,28 @@ impl Trial {
     /// The id of the setting this trial is one seed of.
     pub fn setting_id(&self) -> String {
         stable_id(&self.settings, None)
+    }
+
+    /// The id of the settings this trial's batched group shares (`batch_settings`): its
+    /// settings without the agent keys batched members may differ in.
+    pub fn shared_settings_id(&self) -> String {
+        let kind = self
+            .config
+            .get("agent")
+            .and_then(|a| a.get("kind"))
+            .and_then(|k| k.as_str())
+            .unwrap_or_default();
+        let per_member = crate::agents::batched::per_member_keys(kind).unwrap_or_default();
+        let shared: BTreeMap<String, toml::Value> = self
+            .settings
+            .iter()
+            .filter(|(key, _)| {
+                !key.strip_prefix("agent.config.")
+                    .is_some_and(|k| per_member.contains(&k))
+            })
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        stable_id(&shared, None)
     }
 }
 
@@ -398,6 +427,19 @@ impl LoadedSpec {
                         path,
                         "a plan sweep needs `run`, the trained HiGOC run".into(),
                         "set run = \"runs/…\"",
+                    ));
+                }
+                if let Some(key) = [
+                    ("batch_seeds", spec.batch_seeds),
+                    ("batch_settings", spec.batch_settings),
+                ]
+                .into_iter()
+                .find_map(|(key, on)| on.then_some(key))
+                {
+                    return Err(err(
+                        key,
+                        format!("`{key}` batches training; a plan sweep trains nothing"),
+                        "remove it (plan sweeps already run their trials' episodes side by side)",
                     ));
                 }
                 let keys = spec

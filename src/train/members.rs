@@ -19,6 +19,9 @@
 //! from its own CVAE; the low levels then train as one batched model. Each member folder is a
 //! complete HiGOC run: `subgoal plan --run OUT/seed-<s>` plans with it.
 //!
+//! A sweep with `batch_settings` trains its groups through [`train_members`]: members that
+//! may also differ in their agents' per-member hyperparameters, in run folders it names.
+//!
 //! `--resume` continues every member from its checkpoint (they are written together, so they
 //! are at the same step). Offline experiments only: no `[online]` (TD3/HIRO collect their own
 //! data).
@@ -115,7 +118,25 @@ pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
 
 /// Trains (or resumes) every seed's run; see the module docs. One summary per seed.
 pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
+    let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&opts.out, s)).collect();
+    train_members(opts, seeds, &runs, None)
+}
+
+/// [`train_seeds`] for members that may also differ in their agents' per-member
+/// hyperparameters (`agents::batched::per_member_keys`; a sweep's settings): member e trains
+/// with seed `seeds[e]` into `runs[e]`, and with `agents[e]` as its `[agent.config]` where
+/// given (fresh and resumed runs alike), the config's own otherwise. Seeds may repeat.
+pub fn train_members(
+    opts: &TrainOptions,
+    seeds: &[u64],
+    runs: &[PathBuf],
+    agents: Option<&[toml::Table]>,
+) -> Result<Vec<TrainSummary>> {
     let root = opts.out.clone();
+    assert!(
+        runs.len() == seeds.len() && agents.is_none_or(|a| a.len() == seeds.len()),
+        "train_members: one run folder (and agent table) per member"
+    );
     if seeds.len() > MAX_MEMBERS {
         return Err(run_err(
             &root,
@@ -126,9 +147,8 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
             "split the seeds into several runs, each with its own --out",
         ));
     }
-    let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&root, s)).collect();
     if opts.resume {
-        finish_member_commits(&runs)?;
+        finish_member_commits(runs)?;
     }
     let ckpts: Vec<Option<PathBuf>> = runs.iter().map(|r| checkpoint::checkpoint_dir(r)).collect();
     let (mut base, source) = if opts.resume {
@@ -190,14 +210,21 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     base = member_config(&base, seeds, seeds[0]);
     let configs: Vec<ExperimentConfig> = seeds
         .iter()
-        .map(|&s| member_config(&base, seeds, s))
+        .enumerate()
+        .map(|(e, &s)| {
+            let mut c = member_config(&base, seeds, s);
+            if let Some(agents) = agents {
+                c.agent.config = agents[e].clone();
+            }
+            c
+        })
         .collect();
     let states = if opts.resume {
         let states = ckpts
             .iter()
             .map(|c| checkpoint::load_state(c.as_ref().expect("checked above")))
             .collect::<Result<Vec<_>>>()?;
-        for ((state, run), &seed) in states.iter().zip(&runs).zip(seeds) {
+        for ((state, run), &seed) in states.iter().zip(runs).zip(seeds) {
             if state.step != states[0].step || state.seed != seed {
                 return Err(run_err(
                     run,
@@ -230,7 +257,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     // Nothing in the member folders is rewritten until everything a resume needs (device,
     // dataset, checkpoints, optimizer moments) has loaded and checked out.
     // A fresh folder that an early error leaves empty is removed again.
-    let _folders = super::runner::NewFolders::create(&runs)?;
+    let _folders = super::runner::NewFolders::create(runs)?;
 
     let chosen = resolve_device(base.train.device)?;
     super::runner::say_device(&chosen, opts.quiet);
@@ -274,7 +301,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     let mut agent = match &states {
         Some(states) => {
             let dirs: Vec<PathBuf> = ckpts.iter().flatten().cloned().collect();
-            for ((dir, state), run) in dirs.iter().zip(states).zip(&runs) {
+            for ((dir, state), run) in dirs.iter().zip(states).zip(runs) {
                 if state.optimizer_state {
                     checkpoint::check_moments(dir, run)?;
                 }
@@ -334,9 +361,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
         t.steps,
         start,
         format!(
-            "train {} × {} seeds (batched) on {}",
+            "train {} × {} {} (batched) on {}",
             base.agent.kind,
             seeds.len(),
+            if agents.is_some() { "members" } else { "seeds" },
             chosen.backend
         ),
     );
