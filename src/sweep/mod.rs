@@ -17,8 +17,10 @@
 //!   scheduled checkpoint) resumes it from its checkpoint when that checkpoint holds the Adam
 //!   moments (and for an online run its env copies mid-episode): on the CPU the result is
 //!   the one an unstopped run gives. Otherwise the partial folder is removed and the trial
-//!   starts over. A seed group trained as one batched model (`groups/<setting>/`) resumes the same
-//!   way when every member can, from one common step.
+//!   starts over. A group trained as one batched model resumes the same way when every member
+//!   can, from one common step: a setting's seeds (`batch_seeds`, `groups/<setting>/seed-<s>/`)
+//!   or every seed of settings that differ only in per-member agent keys (`batch_settings`,
+//!   `groups/<shared settings>/trial-<id>/`).
 //!
 //! Local backend: `jobs` worker threads take pending trials in order. Plan trials share their
 //! trained run: each worker loads the checkpoint, CVAE and dataset once, and takes the
