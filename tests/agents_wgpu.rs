@@ -263,6 +263,18 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
                     "policy_noise" => toml::Value::Float(0.1),
                     "noise_clip" => toml::Value::Float(0.3),
                     "actor_lr_cosine_steps" => toml::Value::Integer(10),
+                    "alpha_multiplier" => toml::Value::Float(0.5),
+                    "temperature" => toml::Value::Float(2.0),
+                    "cql_alpha" => toml::Value::Float(5.0),
+                    "target_action_gap" => toml::Value::Float(0.5),
+                    // Member 0 leaves both unbounded: an infinite bound beside a finite one.
+                    "clip_diff_min" => toml::Value::Float(-0.5),
+                    "clip_diff_max" => toml::Value::Float(1.0),
+                    "reward_scale" => toml::Value::Float(2.0),
+                    "reward_bias" => toml::Value::Float(-0.5),
+                    "lambda" => toml::Value::Float(0.5),
+                    "phi" => toml::Value::Float(0.2),
+                    "kl_weight" => toml::Value::Float(1.0),
                     lr if lr == "lr" || lr.ends_with("_lr") => toml::Value::Float(1e-3),
                     other => panic!("{kind}: a per-member key this test does not set: {other}"),
                 };

@@ -183,7 +183,78 @@ fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
             })
             .unwrap()
         }),
+        // CQL twice, so every per-member key is read on each branch it enters: α' by dual
+        // descent with learnt α, then fixed α with the entropy backup. The clip bounds are
+        // left out for some members (an unbounded side among bounded ones).
+        ("cql", |s| {
+            let k = setting(s);
+            toml::Value::try_from(CqlConfig {
+                n_actions: 2,
+                lagrange: true,
+                target_action_gap: -1.0 + 0.3 * k,
+                clip_diff_min: (k != 6.0).then_some(0.2 * k - 1.0),
+                clip_diff_max: (k % 2.0 == 1.0).then_some(0.5 + 0.25 * k),
+                ..cql_varied(s)
+            })
+            .unwrap()
+        }),
+        ("cql", |s| {
+            let k = setting(s);
+            toml::Value::try_from(CqlConfig {
+                n_actions: 2,
+                automatic_entropy_tuning: false,
+                backup_entropy: true,
+                importance_sample: false,
+                clip_diff_min: (k % 2.0 == 0.0).then_some(0.5 + 0.75 * k),
+                clip_diff_max: (k != 5.0).then_some(1.0 + 0.75 * k),
+                ..cql_varied(s)
+            })
+            .unwrap()
+        }),
+        ("bcq", |s| {
+            let k = setting(s);
+            toml::Value::try_from(BcqConfig {
+                actor: tiny(),
+                critic: tiny(),
+                vae: tiny(),
+                n_actions: 3,
+                discount: 0.9 + 0.01 * k,
+                tau: 0.005 * k,
+                lambda: 0.1 * k,
+                phi: 0.05 * k,
+                kl_weight: 0.2 * k,
+                actor_lr: 1e-4 * k,
+                critic_lr: 2e-4 * k,
+                vae_lr: 1.5e-4 * k,
+                seed: s,
+                ..BcqConfig::default()
+            })
+            .unwrap()
+        }),
     ]
+}
+
+/// Tiny CQL networks with the per-member scalars every branch reads scaled by the seed's
+/// setting (the varied cases add the branch's own).
+fn cql_varied(seed: u64) -> CqlConfig {
+    let k = setting(seed);
+    CqlConfig {
+        actor: tiny(),
+        critic: tiny(),
+        discount: 0.9 + 0.01 * k,
+        tau: 0.005 * k,
+        actor_lr: 1e-4 * k,
+        critic_lr: 2e-4 * k,
+        alpha_lr: 1.5e-4 * k,
+        alpha_prime_lr: 2.5e-4 * k,
+        alpha_multiplier: 0.1 * k,
+        temperature: 0.5 + 0.25 * k,
+        cql_alpha: 1.0 + 0.5 * k,
+        reward_scale: 0.5 + 0.25 * k,
+        reward_bias: 0.2 * k - 0.5,
+        seed,
+        ..CqlConfig::default()
+    }
 }
 
 /// A setting index 1..=7 derived from the seed: the varied cases' hyperparameters scale with it.

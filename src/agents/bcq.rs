@@ -29,7 +29,10 @@
 //!   when acting; `act_samples` defaults to the paper's n = 10.
 //! - Network widths as the authors' code: VAE 750×750, perturbation and critics 400×300.
 //! - The step is written once, for E members at a time ([`bcq_step`]): the agent is its
-//!   E = 1 case and `agents::batched` trains E seeds as one model with it.
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it. Batched members
+//!   may also differ in γ, τ, λ, Φ, kl_weight and the three learning rates (each applied to
+//!   the member's own rows), so one model can train a sweep's settings; n and the widths
+//!   stay shared.
 
 use super::batched::member_agent::{
     MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
@@ -40,6 +43,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
+use crate::nn::members::PerMember;
 use crate::nn::mlp::{Mlp, MlpConfig};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::polyak::{polyak_update, target_copy};
@@ -217,17 +221,18 @@ impl Perturbation {
         }
     }
 
-    /// Per member: inputs `[E, B, ·]` → perturbed actions `[E, B, act]` in [-1, 1].
+    /// Per member: inputs `[E, B, ·]` → perturbed actions `[E, B, act]` in [-1, 1] (Φ: one,
+    /// or one per member).
     pub fn forward_members(
         &self,
         obs: Tensor<3>,
         goal: Option<Tensor<3>>,
         act: Tensor<3>,
-        phi: f64,
+        phi: impl Into<PerMember>,
     ) -> Tensor<3> {
         let x = net_input(obs, goal, Some(act.clone()), self.goal_dim);
         let xi = activation::tanh(self.net.forward(x));
-        (act + xi.mul_scalar(phi)).clamp(-1.0, 1.0)
+        (act + phi.into().mul(xi)).clamp(-1.0, 1.0)
     }
 
     /// `[B, obs]`, `[B, goal]`, `[B, act]` → perturbed actions `[B, act]` in [-1, 1].
@@ -250,12 +255,14 @@ pub fn soft_clipped_q(qs: Tensor<2>, lambda: f64) -> Tensor<1> {
     soft_clipped_q_groups(qs.unsqueeze::<3>(), lambda).reshape([b])
 }
 
-/// [`soft_clipped_q`] per group of heads (each batched member's twin): `[G, H, B]` → `[G, B]`.
-pub fn soft_clipped_q_groups(qs: Tensor<3>, lambda: f64) -> Tensor<2> {
+/// [`soft_clipped_q`] per group of heads (each batched member's twin): `[G, H, B]` → `[G, B]`
+/// (λ: one, or one per group).
+pub fn soft_clipped_q_groups(qs: Tensor<3>, lambda: impl Into<PerMember>) -> Tensor<2> {
     let [g, _, b] = qs.dims();
+    let lambda = lambda.into();
     let lo = qs.clone().min_dim(1).reshape([g, b]);
     let hi = qs.max_dim(1).reshape([g, b]);
-    lo.mul_scalar(lambda) + hi.mul_scalar(1.0 - lambda)
+    lambda.mul(lo) + lambda.map(|l| 1.0 - l).mul(hi)
 }
 
 /// Each row repeated n times in place: `[B, D]` → `[B·n, D]`, rows i·n .. i·n + n being row i.
@@ -372,7 +379,9 @@ member_nets! {
 
 /// One BCQ step (the module docs' losses) for every member: member e on `batches[e]` with
 /// the latents of its (`seeds[e]`, `steps`) stream; every loss a per-member mean, each
-/// network minimising the sum over members. Each metric holds one value per member.
+/// network minimising the sum over members. Each metric holds one value per member. The
+/// `Seeded::PER_MEMBER` keys are read from each member's own config, so that members of
+/// different settings train as their separate agents would.
 pub(in crate::agents) fn bcq_step(
     t: &mut BcqNets,
     inputs: &StepInputs<'_, BcqConfig>,
@@ -391,6 +400,14 @@ pub(in crate::agents) fn bcq_step(
     let (rows, n) = (batches[0].batch_size, c.n_actions);
     let z = MemberLatents::draw(seeds, steps, rows, n, latent_dim(c, dims), inner);
     let goals = || b.goals.clone();
+    // Member e's own scalars on its rows (one scalar op when the members agree).
+    let (discount, tau) = (inputs.each(|c| c.discount), inputs.each(|c| c.tau));
+    let (phi, lambda) = (inputs.each(|c| c.phi), inputs.each(|c| c.lambda));
+    let (vae_lr, critic_lr, actor_lr) = (
+        inputs.each(|c| c.vae_lr),
+        inputs.each(|c| c.critic_lr),
+        inputs.each(|c| c.actor_lr),
+    );
 
     // VAE.
     let out = t
@@ -403,7 +420,7 @@ pub(in crate::agents) fn bcq_step(
         b.actions.clone(),
         out.mean,
         out.log_std,
-        c.kl_weight,
+        inputs.each(|c| c.kl_weight),
     );
 
     // Critic: n perturbed VAE samples per next state.
@@ -413,15 +430,15 @@ pub(in crate::agents) fn bcq_step(
         .vae
         .valid()
         .decode_members(next_n.clone(), goals_n.clone(), z.target);
-    let next_a = t
-        .target_actor
-        .forward_members(next_n.clone(), goals_n.clone(), sampled, c.phi);
+    let next_a =
+        t.target_actor
+            .forward_members(next_n.clone(), goals_n.clone(), sampled, phi.clone());
     let tq = soft_clipped_q_groups(
         t.target_critic.forward_groups(next_n, goals_n, next_a),
-        c.lambda,
+        lambda,
     );
     let tq = tq.reshape([e, rows, n]).max_dim(2).reshape([e, rows]);
-    let y = b.rewards.clone() + b.masks.clone() * tq.mul_scalar(c.discount);
+    let y = b.rewards.clone() + b.masks.clone() * discount.mul(tq);
     let qs = t
         .critic
         .forward_groups(b.obs.clone(), goals(), b.actions.clone());
@@ -432,9 +449,9 @@ pub(in crate::agents) fn bcq_step(
     let critic_grads = GradientsParams::from_module(&mut grads, &*t.critic);
     drop(grads);
     t.vae
-        .replace_with(|m| t.vae_optim.step(c.vae_lr, m, vae_grads));
+        .replace_with(|m| t.vae_optim.step(vae_lr, m, vae_grads));
     t.critic
-        .replace_with(|m| t.critic_optim.step(c.critic_lr, m, critic_grads));
+        .replace_with(|m| t.critic_optim.step(critic_lr, m, critic_grads));
 
     // Perturbation networks against the updated critics and VAEs: each member's Q_1 through
     // frozen weights (the second head of each twin is not run).
@@ -444,7 +461,7 @@ pub(in crate::agents) fn bcq_step(
         .decode_members(b.obs.clone(), goals(), z.actor);
     let perturbed = t
         .actor
-        .forward_members(b.obs.clone(), goals(), sampled, c.phi);
+        .forward_members(b.obs.clone(), goals(), sampled, phi);
     let q1 = t
         .critic
         .first_heads_frozen(b.obs.clone(), goals(), perturbed);
@@ -453,11 +470,11 @@ pub(in crate::agents) fn bcq_step(
     let actor_grads = GradientsParams::from_module(&mut grads, &*t.actor);
     drop(grads);
     t.actor
-        .replace_with(|m| t.actor_optim.step(c.actor_lr, m, actor_grads));
+        .replace_with(|m| t.actor_optim.step(actor_lr, m, actor_grads));
     t.target_critic
-        .replace_with(|target| polyak_update(target, &*t.critic, c.tau));
+        .replace_with(|target| polyak_update(target, &*t.critic, tau.clone()));
     t.target_actor
-        .replace_with(|target| polyak_update(target, &*t.actor, c.tau));
+        .replace_with(|target| polyak_update(target, &*t.actor, tau));
 
     Ok(vec![
         ("vae_loss", vae_l),

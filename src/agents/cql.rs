@@ -33,7 +33,11 @@
 //!   on its own gradients; every loss uses the parameters from before the step, as in CORL.
 //! - Target networks live off autodiff; all noise comes from the agent's seeded host RNG.
 //! - The step is written once, for E members at a time ([`cql_step`]): the agent is its
-//!   E = 1 case and `agents::batched` trains E seeds as one model with it.
+//!   E = 1 case and `agents::batched` trains E seeds as one model with it. Batched members
+//!   may also differ in every scalar the losses apply to their own rows (γ, τ, the four
+//!   learning rates, alpha_multiplier, T, cql_alpha, target_action_gap, the clip bounds,
+//!   reward_scale and reward_bias), so one model can train a sweep's settings; sample
+//!   counts, `bc_steps` and the switches that change the graph stay shared.
 //! - `act(.., deterministic = true)` returns tanh(μ(s)), otherwise a sample.
 //! - As in CORL: 3×256 actor and critics; log α learns at the policy's rate (3e-5) and log α'
 //!   at the critic's (3e-4), starting at 0 and 1.
@@ -61,6 +65,7 @@ use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
 use crate::nn::critic::QEnsemble;
 use crate::nn::init::MlpInit;
+use crate::nn::members::PerMember;
 use crate::nn::mlp::{MlpConfig, Params};
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{GaussianConfig, GaussianPolicy, LogStdAffineConfig, Squash};
@@ -292,20 +297,22 @@ impl LogScalar {
     }
 }
 
-/// T·logsumexp(x / T) over axis 1 of `[E, K, B]` → `[E, B]` (max-shifted, stable).
-pub fn logsumexp_dim1(x: Tensor<3>, temperature: f64) -> Tensor<2> {
+/// T·logsumexp(x / T) over axis 1 of `[E, K, B]` → `[E, B]` (max-shifted, stable); T: one,
+/// or one per index of the first axis.
+pub fn logsumexp_dim1(x: Tensor<3>, temperature: impl Into<PerMember>) -> Tensor<2> {
     let [e, _, b] = x.dims();
-    let x = x.div_scalar(temperature);
+    let temperature = temperature.into();
+    let x = temperature.div(x);
     let m = x.clone().max_dim(1).detach();
     let lse = (x - m.clone()).exp().sum_dim(1).log() + m;
-    lse.mul_scalar(temperature).reshape([e, b])
+    temperature.mul(lse).reshape([e, b])
 }
 
 /// The CQL(H) "ood" term per head and row, `[E, B]`, from Q values `[E, n, B]` of the random,
 /// current-policy and next-policy actions (all at s), the dataset Q `[E, B]`, and the policy
 /// log-densities `[G, n, B]` of the current and next actions, for G groups of E / G
 /// consecutive heads (G = 1: one policy for every head; batched agents: one per member's
-/// twin). See the module docs for both forms.
+/// twin). T: one, or one per head. See the module docs for both forms.
 #[allow(clippy::too_many_arguments)]
 pub fn cql_ood(
     q_data: Tensor<2>,
@@ -315,7 +322,7 @@ pub fn cql_ood(
     q_next: Tensor<3>,
     logp_next: Tensor<3>,
     act_dim: usize,
-    temperature: f64,
+    temperature: impl Into<PerMember>,
     importance_sample: bool,
 ) -> Tensor<2> {
     let [e, b] = q_data.dims();
@@ -347,14 +354,22 @@ pub fn cql_gap(
     clip_min: Option<f64>,
     clip_max: Option<f64>,
 ) -> Tensor<1> {
+    // No bound is the infinite one, which clips nothing.
+    let lo = PerMember::All(clip_min.unwrap_or(f64::NEG_INFINITY));
+    let hi = PerMember::All(clip_max.unwrap_or(f64::INFINITY));
+    cql_gap_heads(ood, q_data, &lo, &hi)
+}
+
+/// [`cql_gap`] with clip bounds for each head (index of the first axis), ±∞ for none: batched
+/// members of different settings clip their own heads' rows.
+pub fn cql_gap_heads(
+    ood: Tensor<2>,
+    q_data: Tensor<2>,
+    clip_min: &PerMember,
+    clip_max: &PerMember,
+) -> Tensor<1> {
     let [e, _] = ood.dims();
-    let mut d = ood - q_data;
-    if let Some(lo) = clip_min {
-        d = d.clamp_min(lo);
-    }
-    if let Some(hi) = clip_max {
-        d = d.clamp_max(hi);
-    }
+    let d = clip_max.clamp_max(clip_min.clamp_min(ood - q_data));
     d.mean_dim(1).reshape([e])
 }
 
@@ -415,7 +430,9 @@ member_nets! {
 /// One CQL step (the module docs' losses) for every member: member e on `batches[e]` with the
 /// noise of its (`seeds[e]`, `steps`) stream. Every loss is a per-member mean (per-head gaps
 /// summed over the member's two heads) and all networks minimise the sum over members in one
-/// backward pass. Each metric holds one value per member.
+/// backward pass. Each metric holds one value per member. The `Seeded::PER_MEMBER` keys are
+/// read from each member's own config, those of the regulariser once per head, so that
+/// members of different settings train as their separate agents would.
 pub(in crate::agents) fn cql_step(
     t: &mut CqlNets,
     inputs: &StepInputs<'_, CqlConfig>,
@@ -440,6 +457,25 @@ pub(in crate::agents) fn cql_step(
     let (obs_n, next_n) = (tile(b.obs.clone()), tile(b.next_obs.clone()));
     let snapshot = t.actor.valid();
     let per_row = |t: Tensor<1>| t.reshape([e, 1]);
+    // Member e's own scalars on its rows (one scalar op when the members agree), the ones of
+    // the regulariser on its two heads.
+    let (discount, tau) = (inputs.each(|c| c.discount), inputs.each(|c| c.tau));
+    let (reward_scale, reward_bias) = (
+        inputs.each(|c| c.reward_scale),
+        inputs.each(|c| c.reward_bias),
+    );
+    let alpha_multiplier = inputs.each(|c| c.alpha_multiplier);
+    let (cql_alpha, target_action_gap) = (
+        inputs.each(|c| c.cql_alpha),
+        inputs.each(|c| c.target_action_gap),
+    );
+    let temperature = inputs.each(|c| c.temperature).repeat_each(2);
+    let clip_min = inputs
+        .each(|c| c.clip_diff_min.unwrap_or(f64::NEG_INFINITY))
+        .repeat_each(2);
+    let clip_max = inputs
+        .each(|c| c.clip_diff_max.unwrap_or(f64::INFINITY))
+        .repeat_each(2);
 
     // Entropy temperature, one per member.
     let (pi_actions, pi_logp) = t.actor.sample_members(b.obs.clone(), goals(), noise.pi);
@@ -447,12 +483,9 @@ pub(in crate::agents) fn cql_step(
         let log_alpha = t.log_alpha.val();
         let target = pi_logp.clone().detach().add_scalar(-(act_dim as f64));
         let loss = (log_alpha.clone() * target.mean_dim(1).reshape([e])).neg();
-        (
-            log_alpha.detach().exp().mul_scalar(c.alpha_multiplier),
-            Some(loss),
-        )
+        (alpha_multiplier.mul(log_alpha.detach().exp()), Some(loss))
     } else {
-        let alpha = vec![c.alpha_multiplier as f32; e];
+        let alpha: Vec<f32> = (0..e).map(|m| alpha_multiplier.get(m) as f32).collect();
         (Tensor::from_data(TensorData::new(alpha, [e]), inner), None)
     };
 
@@ -492,12 +525,8 @@ pub(in crate::agents) fn cql_step(
             q
         }
     };
-    let rewards = b
-        .rewards
-        .clone()
-        .mul_scalar(c.reward_scale)
-        .add_scalar(c.reward_bias);
-    let y = rewards + b.masks.clone() * target_q.mul_scalar(c.discount);
+    let rewards = reward_bias.add(reward_scale.mul(b.rewards.clone()));
+    let y = rewards + b.masks.clone() * discount.mul(target_q);
     let qs = t
         .critic
         .forward_groups(b.obs.clone(), goals(), b.actions.clone());
@@ -522,25 +551,27 @@ pub(in crate::agents) fn cql_step(
         q_at(next),
         logp_next.reshape([e, n, rows]),
         act_dim,
-        c.temperature,
+        temperature,
         c.importance_sample,
     );
     // Per head, then summed over each member's two heads.
-    let gap = cql_gap(ood, q_data, c.clip_diff_min, c.clip_diff_max).reshape([e, 2]);
+    let gap = cql_gap_heads(ood, q_data, &clip_min, &clip_max).reshape([e, 2]);
     let (cql_loss, alpha_prime_loss, alpha_prime) = if c.lagrange {
         let ap = t.log_alpha_prime.val().exp().clamp(0.0, 1e6);
-        let shifted = gap.clone().sub_scalar(c.target_action_gap);
-        let loss = (shifted.clone() * per_row(ap.clone().detach()))
-            .sum_dim(1)
-            .reshape([e])
-            .mul_scalar(c.cql_alpha);
-        let ap_loss = (shifted.detach() * per_row(ap.clone()))
-            .sum_dim(1)
-            .reshape([e])
-            .mul_scalar(-0.5 * c.cql_alpha);
+        let shifted = target_action_gap.sub(gap.clone());
+        let loss = cql_alpha.mul(
+            (shifted.clone() * per_row(ap.clone().detach()))
+                .sum_dim(1)
+                .reshape([e]),
+        );
+        let ap_loss = cql_alpha.map(|a| -0.5 * a).mul(
+            (shifted.detach() * per_row(ap.clone()))
+                .sum_dim(1)
+                .reshape([e]),
+        );
         (loss, Some(ap_loss), Some(ap))
     } else {
-        let loss = gap.clone().sum_dim(1).reshape([e]).mul_scalar(c.cql_alpha);
+        let loss = cql_alpha.mul(gap.clone().sum_dim(1).reshape([e]));
         (loss, None, None)
     };
     let critic_loss = td_loss.clone() + cql_loss;
@@ -562,20 +593,22 @@ pub(in crate::agents) fn cql_step(
         .is_some()
         .then(|| GradientsParams::from_module(&mut grads, &*t.log_alpha_prime));
     drop(grads);
+    let (critic_lr, actor_lr) = (inputs.each(|c| c.critic_lr), inputs.each(|c| c.actor_lr));
     t.critic
-        .replace_with(|m| t.critic_optim.step(c.critic_lr, m, critic_grads));
+        .replace_with(|m| t.critic_optim.step(critic_lr, m, critic_grads));
     t.actor
-        .replace_with(|m| t.actor_optim.step(c.actor_lr, m, actor_grads));
+        .replace_with(|m| t.actor_optim.step(actor_lr, m, actor_grads));
     if let Some(g) = alpha_grads {
-        t.log_alpha
-            .replace_with(|m| t.alpha_optim.step(c.alpha_lr, m, g));
+        let lr = inputs.each(|c| c.alpha_lr);
+        t.log_alpha.replace_with(|m| t.alpha_optim.step(lr, m, g));
     }
     if let Some(g) = alpha_prime_grads {
+        let lr = inputs.each(|c| c.alpha_prime_lr);
         t.log_alpha_prime
-            .replace_with(|m| t.alpha_prime_optim.step(c.alpha_prime_lr, m, g));
+            .replace_with(|m| t.alpha_prime_optim.step(lr, m, g));
     }
     t.target_critic
-        .replace_with(|target| polyak_update(target, &*t.critic, c.tau));
+        .replace_with(|target| polyak_update(target, &*t.critic, tau));
 
     let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
     let mut metrics = vec![

@@ -193,6 +193,60 @@ impl PerMember {
         }
     }
 
+    /// `t − value`, member e's rows by member e's value.
+    pub fn sub<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::All(v) => t.sub_scalar(*v),
+            Self::Each(values) => {
+                let column = Self::column(values, &t);
+                t.sub(column)
+            }
+        }
+    }
+
+    /// `t.clamp_min(value)`, member e's rows by member e's value; −∞ bounds nothing (one −∞
+    /// for all leaves `t` as it is). Per member it is burn's own `clamp_min` with a tensor
+    /// bound (the bound where `t` lies below it, `t` elsewhere, gradient included).
+    pub fn clamp_min<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::All(v) if *v == f64::NEG_INFINITY => t,
+            Self::All(v) => t.clamp_min(*v),
+            Self::Each(values) => {
+                let bound = Self::column(values, &t).expand(t.shape());
+                let below = t.clone().lower(bound.clone());
+                t.mask_where(below, bound)
+            }
+        }
+    }
+
+    /// `t.clamp_max(value)`, member e's rows by member e's value; +∞ bounds nothing (see
+    /// [`PerMember::clamp_min`]).
+    pub fn clamp_max<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::All(v) if *v == f64::INFINITY => t,
+            Self::All(v) => t.clamp_max(*v),
+            Self::Each(values) => {
+                let bound = Self::column(values, &t).expand(t.shape());
+                let above = t.clone().greater(bound.clone());
+                t.mask_where(above, bound)
+            }
+        }
+    }
+
+    /// Each member's value `k` times in a row: the values for a tensor whose first axis
+    /// holds `k` consecutive entries per member (a batched twin critic's 2E heads).
+    pub fn repeat_each(&self, k: usize) -> Self {
+        match self {
+            Self::All(v) => Self::All(*v),
+            Self::Each(values) => Self::Each(
+                values
+                    .iter()
+                    .flat_map(|&v| std::iter::repeat_n(v, k))
+                    .collect(),
+            ),
+        }
+    }
+
     /// [`PerMember::mul`] on a flattened parameter whose chunk e (of E equal chunks) is member
     /// e's, as every ensemble parameter is laid out (module docs).
     pub fn mul_chunks(&self, flat: Tensor<1>) -> Tensor<1> {

@@ -7,6 +7,7 @@
 //! Loss (BCQ): L = E[(D(s, z) − a)²] + kl_weight·KL, KL = −½·E[1 + log σ² − μ² − σ²]
 //! (means over rows and dimensions; kl_weight 0.5 in BCQ).
 
+use super::members::PerMember;
 use super::mlp::{Mlp, MlpConfig};
 use super::{mse_members, net_input};
 use burn::module::Module;
@@ -206,13 +207,14 @@ pub fn vae_loss(
     vae_loss_members(one(recon), one(actions), one(mean), one(log_std), kl_weight)
 }
 
-/// [`vae_loss`] of each member's rows: `[E, B, ·]` → `[E]`.
+/// [`vae_loss`] of each member's rows: `[E, B, ·]` → `[E]` (kl_weight: one, or one per
+/// member).
 pub fn vae_loss_members(
     recon: Tensor<3>,
     actions: Tensor<3>,
     mean: Tensor<3>,
     log_std: Tensor<3>,
-    kl_weight: f64,
+    kl_weight: impl Into<PerMember>,
 ) -> Tensor<1> {
-    mse_members(recon, actions) + vae_kl_members(mean, log_std).mul_scalar(kl_weight)
+    mse_members(recon, actions) + kl_weight.into().mul(vae_kl_members(mean, log_std))
 }
