@@ -15,6 +15,9 @@
 //! batched product against E separate ones): the gain batching can give the GEMM share of an
 //! update, which bounds the whole update's gain where the rest of it scales with the data.
 //!
+//! At E = 8 also: members of 8 settings (the per-member hyperparameters a `batch_settings`
+//! sweep batches) against the 8 seeds of one setting, both batched.
+//!
 //! Bars: E = 8 gives ≥ 1.3× the separate runs' member-updates/s on the CPU and ≥ 4× on a GPU.
 //! `SUBGOAL_BENCH_DEVICE=cpu|wgpu|auto` picks the device (default cpu) and
 //! `SUBGOAL_BENCH_KINDS=iql,cql` the agents (default: every batched one) and
@@ -70,6 +73,53 @@ fn layer_products(device: &burn::tensor::Device, members: &[usize]) {
             gflop / separate_s,
         );
     }
+}
+
+/// E members of E settings (every float per-member key of member e scaled by 1 − 0.01·e)
+/// against the E seeds of one setting, both batched: what the per-member columns cost.
+fn settings_cost(
+    kind: &str,
+    seeds: &[toml::Value],
+    dims: AgentDims,
+    norm: &InputNormalizer,
+    device: &burn::tensor::Device,
+    batches: &[Batch],
+    same_setting: &mut dyn FnMut(),
+) {
+    let keys = batched::per_member_keys(kind).unwrap_or_default();
+    if keys.is_empty() {
+        return;
+    }
+    let tables: Vec<toml::Value> = seeds
+        .iter()
+        .enumerate()
+        .map(|(e, t)| {
+            let mut t = registry::resolve_config(kind, t.clone()).expect("config");
+            let table = t.as_table_mut().expect("a table");
+            for key in keys {
+                if let Some(toml::Value::Float(v)) = table.get_mut(*key) {
+                    *v *= 1.0 - 0.01 * e as f64;
+                }
+            }
+            t
+        })
+        .collect();
+    let mut stacked = batched::build(kind, &tables, dims, norm.clone(), device).expect("stack");
+    let mut settings = || {
+        for m in stacked.update(batches).expect("update") {
+            m.read().expect("read");
+        }
+    };
+    let (seeds_s, settings_s, ratio) = common::paired(BUDGET_S, same_setting, &mut settings);
+    println!(
+        "[ratio] {GROUP}: {kind}: E = {}: members of {} settings {:.2} ms per batched update, \
+         of one setting {:.2} ms; {ratio:.2}× the one setting's speed (median over alternating \
+         rounds)",
+        seeds.len(),
+        seeds.len(),
+        settings_s * 1e3,
+        seeds_s * 1e3,
+    );
 }
 
 fn main() {
@@ -147,6 +197,17 @@ fn main() {
                 single_s * 1e3,
                 1.0 / single_s,
             );
+            if e == 8 {
+                settings_cost(
+                    kind,
+                    &tables,
+                    dims,
+                    &norm,
+                    &device,
+                    &batches[..e],
+                    &mut batched,
+                );
+            }
         }
     }
 }
