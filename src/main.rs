@@ -361,12 +361,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 if quick { " (--quick)" } else { "" },
                 out.display()
             );
-            if subgoal::train::checkpoint::checkpoint_dir(&out.join("run")).is_some() {
-                eprintln!(
-                    "note: {} holds an earlier demo: its run is continued (only re-evaluated when it has trained all its steps, whatever [train] says about --steps below; `demo` has no --steps); for a fresh demo pass another --out",
-                    out.display()
-                );
-            }
             let start = std::time::Instant::now();
             let report = subgoal::higoc::demo::run(&subgoal::higoc::demo::DemoOptions {
                 out: out.clone(),

@@ -63,13 +63,48 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
     let config = out.join("experiment.toml");
     crate::report::write_atomic(&config, demo_config(opts.quick, opts.seed)?.as_bytes())?;
     let run = out.join("run");
-    let resume = checkpoint::checkpoint_dir(&run).is_some();
-    if resume {
+    let earlier = checkpoint::checkpoint_dir(&run);
+    let resume = earlier.is_some();
+    let mut trained = false;
+    if let Some(dir) = &earlier {
         check_same_config(&run, &config)?;
+        let (step, steps) = (
+            checkpoint::load_state(dir)?.step,
+            crate::train::config::ExperimentConfig::load(&config)?
+                .train
+                .steps,
+        );
+        trained = step >= steps;
+        if !opts.quiet {
+            eprintln!(
+                "note: {} holds an earlier demo at step {step} of {steps}: {}; for a fresh demo \
+                 pass another --out",
+                out.display(),
+                if trained {
+                    "its trained run is planned with again"
+                } else {
+                    "its run is continued"
+                }
+            );
+        }
     }
+    if !trained {
+        train_demo(opts, config, &run, resume)?;
+    }
+    plan_run(&PlanOptions {
+        run,
+        out: Some(out.clone()),
+        plots: 3,
+        quiet: opts.quiet,
+        ..PlanOptions::default()
+    })
+}
+
+/// Trains (or continues) the demo's run; a Ctrl-C says how to continue the demo.
+fn train_demo(opts: &DemoOptions, config: PathBuf, run: &Path, resume: bool) -> Result<()> {
     train(&TrainOptions {
         config: Some(config),
-        out: run.clone(),
+        out: run.to_path_buf(),
         device: None,
         steps: None,
         resume,
@@ -82,7 +117,7 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
             what,
             resume: format!(
                 "subgoal demo --out {}{}{} (the same flags) continues it",
-                out.display(),
+                opts.out.display(),
                 if opts.quick { " --quick" } else { "" },
                 if opts.seed != 0 {
                     format!(" --seed {}", opts.seed)
@@ -93,13 +128,7 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
         },
         e => e,
     })?;
-    plan_run(&PlanOptions {
-        run,
-        out: Some(out.clone()),
-        plots: 3,
-        quiet: opts.quiet,
-        ..PlanOptions::default()
-    })
+    Ok(())
 }
 
 /// A folder holding a demo run made with other settings (e.g. `--quick` then a full demo)
