@@ -526,16 +526,25 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
     assert_eq!(settings.run_local(2, true).unwrap().done, 6);
     let all_seeds: Vec<u64> = settings.trials.iter().map(|t| t.seed).collect();
     assert_eq!(all_seeds, [0, 1, 2, 0, 1, 2]);
-    for (a, g) in alone.trials.iter().zip(&settings.trials) {
-        let (ra, rg) = (result_of(&alone, a), result_of(&settings, g));
-        let (x, y) = (ra.metrics["return"], rg.metrics["return"]);
-        assert!(
-            (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
-            "trial {} ({}, seed {}): alone {x}, batched with both settings {y}",
-            a.id,
-            a.label(),
-            a.seed
-        );
+    for (batched, how) in [
+        (&grouped, "batched"),
+        (&settings, "batched with both settings"),
+    ] {
+        for (a, g) in alone.trials.iter().zip(&batched.trials) {
+            assert_eq!(a.id, g.id, "the execution option does not change trial ids");
+            let x = result_of(&alone, a).metrics["return"];
+            let y = result_of(batched, g).metrics["return"];
+            assert!(
+                close(x, y),
+                "trial {} ({}, seed {}): alone {x}, {how} {y}",
+                a.id,
+                a.label(),
+                a.seed
+            );
+        }
+    }
+    for g in &settings.trials {
+        let rg = result_of(&settings, g);
         // One batched model for all six (the expectile is a per-member key of IQL).
         assert_eq!(rg.batched_seeds, all_seeds, "trial {}", g.label());
         let run = settings.trial_dir(g).join("run");
@@ -556,27 +565,15 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
             .collect()
     };
     let (want, got) = (value_losses(&alone), value_losses(&settings));
-    for (w, g) in want.iter().zip(&got) {
-        assert!(
-            (w - g).abs() <= 1e-3 * (1.0 + w.abs()),
-            "value losses: alone {want:?}, batched with both settings {got:?}"
-        );
-    }
+    assert!(
+        want.iter().zip(&got).all(|(&w, &g)| close(w, g)),
+        "value losses: alone {want:?}, batched with both settings {got:?}"
+    );
     assert!(
         (0..3).all(|k| (got[k] - got[k + 3]).abs() > 1e-6),
         "the two expectiles gave the same value losses {got:?}"
     );
-    for (a, g) in alone.trials.iter().zip(&grouped.trials) {
-        assert_eq!(a.id, g.id, "the execution option does not change trial ids");
-        let (ra, rg) = (result_of(&alone, a), result_of(&grouped, g));
-        let (x, y) = (ra.metrics["return"], rg.metrics["return"]);
-        assert!(
-            (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
-            "trial {} ({}, seed {}): alone {x}, batched {y}",
-            a.id,
-            a.label(),
-            a.seed
-        );
+    for g in &grouped.trials {
         let run = grouped.trial_dir(g).join("run");
         assert!(
             run.join("checkpoint/agent.json").exists(),
@@ -601,6 +598,11 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
             .read_dir()
             .is_ok_and(|mut d| d.next().is_some())
     );
+}
+
+/// A batched trial's figure against its separate run's: equal up to float summation order.
+fn close(alone: f64, batched: f64) -> bool {
+    (alone - batched).abs() <= 1e-3 * (1.0 + alone.abs())
 }
 
 /// `name` in the last train line of `run`'s metrics.jsonl.

@@ -160,77 +160,75 @@ impl PerMember {
         Tensor::from_data(burn::tensor::TensorData::new(values, shape), &like.device())
     }
 
-    /// `t · value`, member e's rows (index e of the first axis) by member e's value.
-    pub fn mul<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+    /// `scalar(t, value)` for one value, else `column(t, the values' column)`.
+    fn elementwise<const D: usize>(
+        &self,
+        t: Tensor<D>,
+        scalar: impl FnOnce(Tensor<D>, f64) -> Tensor<D>,
+        column: impl FnOnce(Tensor<D>, Tensor<D>) -> Tensor<D>,
+    ) -> Tensor<D> {
         match self {
-            Self::All(v) => t.mul_scalar(*v),
+            Self::All(v) => scalar(t, *v),
             Self::Each(values) => {
-                let column = Self::column(values, &t);
-                t.mul(column)
+                let values = Self::column(values, &t);
+                column(t, values)
             }
         }
+    }
+
+    /// `t · value`, member e's rows (index e of the first axis) by member e's value.
+    pub fn mul<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
+        self.elementwise(t, |t, v| t.mul_scalar(v), Tensor::mul)
     }
 
     /// `t / value`, member e's rows by member e's value.
     pub fn div<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
-        match self {
-            Self::All(v) => t.div_scalar(*v),
-            Self::Each(values) => {
-                let column = Self::column(values, &t);
-                t.div(column)
-            }
-        }
+        self.elementwise(t, |t, v| t.div_scalar(v), Tensor::div)
     }
 
     /// `t + value`, member e's rows by member e's value.
     pub fn add<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
-        match self {
-            Self::All(v) => t.add_scalar(*v),
-            Self::Each(values) => {
-                let column = Self::column(values, &t);
-                t.add(column)
-            }
-        }
+        self.elementwise(t, |t, v| t.add_scalar(v), Tensor::add)
     }
 
     /// `t − value`, member e's rows by member e's value.
     pub fn sub<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
-        match self {
-            Self::All(v) => t.sub_scalar(*v),
-            Self::Each(values) => {
-                let column = Self::column(values, &t);
-                t.sub(column)
-            }
-        }
+        self.elementwise(t, |t, v| t.sub_scalar(v), Tensor::sub)
     }
 
     /// `t.clamp_min(value)`, member e's rows by member e's value; −∞ bounds nothing (one −∞
     /// for all leaves `t` as it is). Per member it is burn's own `clamp_min` with a tensor
     /// bound (the bound where `t` lies below it, `t` elsewhere, gradient included).
     pub fn clamp_min<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
-        match self {
-            Self::All(v) if *v == f64::NEG_INFINITY => t,
-            Self::All(v) => t.clamp_min(*v),
-            Self::Each(values) => {
-                let bound = Self::column(values, &t).expand(t.shape());
+        if *self == Self::All(f64::NEG_INFINITY) {
+            return t;
+        }
+        self.elementwise(
+            t,
+            |t, v| t.clamp_min(v),
+            |t, bound| {
+                let bound = bound.expand(t.shape());
                 let below = t.clone().lower(bound.clone());
                 t.mask_where(below, bound)
-            }
-        }
+            },
+        )
     }
 
     /// `t.clamp_max(value)`, member e's rows by member e's value; +∞ bounds nothing (see
     /// [`PerMember::clamp_min`]).
     pub fn clamp_max<const D: usize>(&self, t: Tensor<D>) -> Tensor<D> {
-        match self {
-            Self::All(v) if *v == f64::INFINITY => t,
-            Self::All(v) => t.clamp_max(*v),
-            Self::Each(values) => {
-                let bound = Self::column(values, &t).expand(t.shape());
+        if *self == Self::All(f64::INFINITY) {
+            return t;
+        }
+        self.elementwise(
+            t,
+            |t, v| t.clamp_max(v),
+            |t, bound| {
+                let bound = bound.expand(t.shape());
                 let above = t.clone().greater(bound.clone());
                 t.mask_where(above, bound)
-            }
-        }
+            },
+        )
     }
 
     /// Each member's value `k` times in a row: the values for a tensor whose first axis

@@ -62,8 +62,10 @@ pub struct TrialResult {
     /// e.g. `higoc.success_rate`, `flat.normalized_score`, `score`.
     pub metrics: BTreeMap<String, f64>,
     pub wall_s: f64,
-    /// `batch_seeds`: the seeds this trial was trained with as one batched model, its own
-    /// among them; empty for a trial that ran alone.
+    /// `batch_seeds` / `batch_settings`: the seeds of the members of the batched model this
+    /// trial was trained in, its own among them (a seed once per member: with
+    /// `batch_settings` it repeats for each setting of the group); empty for a trial that
+    /// ran alone.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub batched_seeds: Vec<u64>,
 }
