@@ -616,7 +616,17 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                     subgoal::train::interrupt::install();
                     sweep.run_local(jobs, false)?
                 }
-                "slurm" => slurm::run_slurm(&sweep, false)?,
+                "slurm" => {
+                    let spec = &sweep.spec.spec;
+                    if spec.batch_seeds || spec.batch_settings {
+                        // Each array task runs one trial: there is no group to batch.
+                        eprintln!(
+                            "warning: batch_seeds / batch_settings batch the local backend's \
+                             trials; each Slurm array task trains its trial alone"
+                        );
+                    }
+                    slurm::run_slurm(&sweep, false)?
+                }
                 other => anyhow::bail!("unknown backend `{other}`: use local or slurm"),
             };
             let r = report::build(&sweep);
