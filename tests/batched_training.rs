@@ -33,8 +33,11 @@ fn iql_config(seed: u64, deterministic_actor: bool) -> IqlConfig {
     }
 }
 
-/// The agent config table of each case: (kind, table for a seed).
-fn cases() -> Vec<(&'static str, fn(u64) -> toml::Value)> {
+/// A case: (kind, its agent config table for a seed).
+type Case = (&'static str, fn(u64) -> toml::Value);
+
+/// The agent config table of each case.
+fn cases() -> Vec<Case> {
     vec![
         ("iql", |s| {
             toml::Value::try_from(iql_config(s, false)).unwrap()

@@ -194,7 +194,7 @@ fn bias_corrections(lr: f32, t: i32) -> (f32, f32) {
 /// The length of each of `members` equal chunks of a parameter of `n` elements.
 fn member_chunk(n: usize, members: usize) -> usize {
     assert!(
-        n % members == 0,
+        n.is_multiple_of(members),
         "Adam: a parameter of {n} elements does not split into {members} members"
     );
     n / members
