@@ -110,7 +110,8 @@ fn settings_cost(
             m.read().expect("read");
         }
     };
-    let (seeds_s, settings_s, ratio) = common::paired(BUDGET_S, same_setting, &mut settings);
+    // Half the budget: a ratio near 1 needs fewer rounds, and a GPU check has little time.
+    let (seeds_s, settings_s, ratio) = common::paired(BUDGET_S / 2.0, same_setting, &mut settings);
     println!(
         "[ratio] {GROUP}: {kind}: E = {}: members of {} settings {:.2} ms per batched update, \
          of one setting {:.2} ms; {ratio:.2}× the one setting's speed (median over alternating \

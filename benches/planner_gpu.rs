@@ -8,7 +8,7 @@
 //! GPU figures are meaningless (it runs the kernels on the CPU) and are labelled so; with no
 //! adapter at all the CPU runs alone. Each bench is 10 plans (criterion's flat sampling),
 //! because one plan at K = 16384 takes seconds on two CPU cores. On a software adapter a
-//! K = 512 plan takes about 6 s, so there the wgpu backend is timed by one plan at K = 512
+//! K = 512 plan takes about 15 s, so there the wgpu backend is timed by one plan at K = 512
 //! and 4096 (outside criterion, the clock still stopped after the readback) and skips 16384.
 
 mod common;
