@@ -613,6 +613,19 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             );
             let p = match backend.as_str() {
                 "local" => {
+                    let groups = sweep.batched_groups();
+                    if !groups.is_empty() {
+                        let list: Vec<String> = groups.iter().map(usize::to_string).collect();
+                        println!(
+                            "  batched: {} of the {} trials to run train as {} batched model{} \
+                             ({} members)",
+                            groups.iter().sum::<usize>(),
+                            before.pending,
+                            groups.len(),
+                            if groups.len() == 1 { "" } else { "s" },
+                            list.join(", ")
+                        );
+                    }
                     subgoal::train::interrupt::install();
                     sweep.run_local(jobs, false)?
                 }

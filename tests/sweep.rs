@@ -521,9 +521,18 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
         &dir.join("settings"),
     )
     .unwrap();
+    // What `sweep run` announces: the batched models it will train.
+    assert!(alone.batched_groups().is_empty());
+    assert_eq!(grouped.batched_groups(), [3, 3], "one model per setting");
+    assert_eq!(
+        settings.batched_groups(),
+        [6],
+        "one model for both settings"
+    );
     assert_eq!(alone.run_local(2, true).unwrap().done, 6);
     assert_eq!(grouped.run_local(2, true).unwrap().done, 6);
     assert_eq!(settings.run_local(2, true).unwrap().done, 6);
+    assert!(settings.batched_groups().is_empty(), "nothing left to run");
     let all_seeds: Vec<u64> = settings.trials.iter().map(|t| t.seed).collect();
     assert_eq!(all_seeds, [0, 1, 2, 0, 1, 2]);
     for (batched, how) in [

@@ -875,8 +875,25 @@ impl Sweep {
         }
     }
 
-    /// How `pending` trials are handed to `jobs` workers: train trials one by one; plan
-    /// trials in groups evaluated together, each at most [`LOCKSTEP_EPISODES`] episodes and
+    /// The sizes of the batched groups the pending train trials form (`batch_seeds` /
+    /// `batch_settings`: each trains as one model; trials outside them run alone), largest
+    /// first. Empty for a plan sweep or one without those options.
+    pub fn batched_groups(&self) -> Vec<usize> {
+        if self.spec.spec.kind == SweepKind::Plan {
+            return Vec::new();
+        }
+        let mut sizes: Vec<usize> = self
+            .work_units(&self.pending(), 1)
+            .iter()
+            .map(Vec::len)
+            .filter(|&n| n > 1)
+            .collect();
+        sizes.sort_unstable_by(|a, b| b.cmp(a));
+        sizes
+    }
+
+    /// How `pending` trials are handed to `jobs` workers: train trials one by one, or in
+    /// their batched groups ([`Sweep::group_dir`]); plan trials in groups evaluated together, each at most [`LOCKSTEP_EPISODES`] episodes and
     /// small enough that every worker gets a group.
     fn work_units(&self, pending: &[usize], jobs: usize) -> Vec<Vec<usize>> {
         if self.spec.spec.kind != SweepKind::Plan {
