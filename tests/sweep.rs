@@ -154,6 +154,21 @@ fn expansion_is_deterministic_and_ids_depend_only_on_settings() {
     );
     let err = LoadedSpec::load(&plan).unwrap_err().to_string();
     assert!(err.contains("planner"), "{err}");
+    // …and trains nothing to batch.
+    for key in ["batch_seeds", "batch_settings"] {
+        let plan = write(
+            &dir,
+            "plan.toml",
+            &format!(
+                "kind = \"plan\"\nrun = \"runs/x\"\nmetric = \"higoc.success_rate\"\n{key} = true\n"
+            ),
+        );
+        let err = LoadedSpec::load(&plan).unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("plan.toml:4: `{key}` batches training")),
+            "{err}"
+        );
+    }
 }
 
 /// The error of `Sweep::create` for a spec with `extra` (after `base`, `seeds`) and the
