@@ -516,10 +516,10 @@ impl Td3 {
     }
 }
 
-impl_member_agent! {
-    Td3, NAME, Td3Config, Td3Nets, td3_config_networks, td3_step,
-    same_arch(actor, critic),
-    impl Agent {
+/// The `Agent` methods TD3 and TD3+BC share (their nets are the same [`Td3Nets`]; each
+/// acts with its own config's exploration noise), for their `impl_member_agent!` bodies.
+macro_rules! td3_agent_methods {
+    () => {
         fn export_value(&self) -> Result<crate::planner::ValueModel> {
             self.state.td3_value()
         }
@@ -533,5 +533,14 @@ impl_member_agent! {
         fn param_norms(&self) -> Vec<(&'static str, f32)> {
             self.state.td3_param_norms()
         }
+    };
+}
+pub(in crate::agents) use td3_agent_methods;
+
+impl_member_agent! {
+    Td3, NAME, Td3Config, Td3Nets, td3_config_networks, td3_step,
+    same_arch(actor, critic),
+    impl Agent {
+        td3_agent_methods!();
     }
 }

@@ -41,7 +41,7 @@
 use super::batched::member_agent::{
     ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
 };
-use super::td3::{ActorLoss, Td3Hyper, Td3Nets, td3_family_step, td3_networks};
+use super::td3::{ActorLoss, Td3Hyper, Td3Nets, td3_agent_methods, td3_family_step, td3_networks};
 use super::{AgentDims, Batch, mse};
 use crate::error::{Error, Result};
 use crate::nn::critic::QEnsemble;
@@ -215,18 +215,6 @@ impl_member_agent! {
     Td3Bc, NAME, Td3BcConfig, Td3Nets, td3_bc_networks, td3_bc_step,
     same_arch(actor, critic),
     impl Agent {
-        fn export_value(&self) -> Result<crate::planner::ValueModel> {
-            self.state.td3_value()
-        }
-
-        fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-            let actor = self.state.nets.actor.valid();
-            let policy = ActingPolicy::Exploring(&actor, self.state.config.expl_noise);
-            self.state.act_with(NAME, policy, obs, goals, deterministic)
-        }
-
-        fn param_norms(&self) -> Vec<(&'static str, f32)> {
-            self.state.td3_param_norms()
-        }
+        td3_agent_methods!();
     }
 }
