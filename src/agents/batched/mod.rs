@@ -1,5 +1,5 @@
-//! Batched multi-member training: E independent agents (seeds) trained at once as one model
-//! with an ensemble axis.
+//! Batched multi-member training: E independent agents (seeds, or hyperparameter settings)
+//! trained at once as one model with an ensemble axis.
 //!
 //! Member e's networks are chunk e of every parameter (`nn::members`): each layer is one
 //! batched matrix product over the E members (`[E, B, in] × [E, in, out]`), the losses are
