@@ -370,6 +370,56 @@ fn the_log_std_affine_maps_each_members_head_and_stacks_with_the_members() {
     );
 }
 
+/// `PerMember` (batched members of different settings): one shared value is the plain scalar
+/// op; one value per member scales, shifts or clamps only that member's rows (the first
+/// axis, whatever the rank) or its chunk of a flattened parameter.
+#[test]
+fn per_member_values_apply_to_their_own_rows_and_a_shared_value_is_the_scalar_op() {
+    use subgoal::nn::members::PerMember;
+    let d = cpu();
+    assert_eq!(PerMember::of(&[0.7, 0.7], |&v| v), PerMember::All(0.7));
+    let each = PerMember::of(&[2.0, 3.0], |&v| v);
+    assert_eq!(each, PerMember::Each(vec![2.0, 3.0]));
+    assert_eq!(
+        each.repeat_each(2),
+        PerMember::Each(vec![2.0, 2.0, 3.0, 3.0])
+    );
+    assert_eq!(each.map(|v| 1.0 - v), PerMember::Each(vec![-1.0, -2.0]));
+
+    let rows = [1.0, -2.0, 4.0, 0.5, 3.0, -6.0];
+    let x = || t2(&rows, 2, &d);
+    assert_eq!(vec_of(each.mul(x())), [2.0, -4.0, 8.0, 1.5, 9.0, -18.0]);
+    assert_eq!(vec_of(each.add(x())), [3.0, 0.0, 6.0, 3.5, 6.0, -3.0]);
+    assert_eq!(vec_of(each.sub(x())), [-1.0, -4.0, 2.0, -2.5, 0.0, -9.0]);
+    assert_eq!(
+        vec_of(each.div(x())),
+        [0.5, -1.0, 2.0, 0.5 / 3.0, 1.0, -2.0]
+    );
+    // Rank 3: member e is index e of the first axis.
+    let x3 = Tensor::<3>::from_data(TensorData::new(rows.to_vec(), [2, 3, 1]), &d);
+    assert_eq!(vec_of(each.mul(x3)), [2.0, -4.0, 8.0, 1.5, 9.0, -18.0]);
+    // A flattened parameter: chunk e of E equal chunks.
+    assert_eq!(
+        vec_of(each.mul_chunks(t1(&rows, &d))),
+        [2.0, -4.0, 8.0, 1.5, 9.0, -18.0]
+    );
+    // A shared value is exactly the scalar op, bit for bit.
+    let shared = PerMember::All(0.3);
+    assert_eq!(vec_of(shared.mul(x())), vec_of(x().mul_scalar(0.3)));
+    assert_eq!(vec_of(shared.div(x())), vec_of(x().div_scalar(0.3)));
+
+    // Clamps: ±∞ bounds nothing, for one member or all.
+    let lo = PerMember::Each(vec![0.0, f64::NEG_INFINITY]);
+    assert_eq!(vec_of(lo.clamp_min(x())), [1.0, 0.0, 4.0, 0.5, 3.0, -6.0]);
+    let hi = PerMember::Each(vec![f64::INFINITY, 1.0]);
+    assert_eq!(vec_of(hi.clamp_max(x())), [1.0, -2.0, 4.0, 0.5, 1.0, -6.0]);
+    assert_eq!(vec_of(PerMember::All(f64::INFINITY).clamp_max(x())), rows);
+    assert_eq!(
+        vec_of(PerMember::All(0.0).clamp_min(x())),
+        [1.0, 0.0, 4.0, 0.5, 3.0, 0.0]
+    );
+}
+
 #[test]
 fn ensemble_members_are_independent_networks_and_frozen_params_get_no_gradient() {
     let d = cpu().autodiff();
