@@ -1,13 +1,11 @@
 // Shared by every loss kernel: src/nn/fused.rs puts this in front of each (WGSL has no
 // includes), and tests/gpu_planner.rs validates each kernel with it.
 
-// groups (members) × heads × batch, and the loss's scalar parameter (the expectile τ; unused
-// by the TD loss). A loss without heads has heads = 1.
+// groups (members) × heads × batch. A loss without heads has heads = 1.
 struct Dims {
     groups: u32,
     heads: u32,
     batch: u32,
-    param: f32,
 }
 
 const WORKGROUP: u32 = 256u;

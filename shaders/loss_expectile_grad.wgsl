@@ -1,10 +1,11 @@
-// Backward of loss_expectile.wgsl: ∂loss[e]/∂u[e, b] = 2 |τ − 1(u < 0)| · u / B, scaled by the
-// upstream gradient grad[e]. One invocation per element.
+// Backward of loss_expectile.wgsl: ∂loss[e]/∂u[e, b] = 2 |τ_e − 1(u < 0)| · u / B, scaled by
+// the upstream gradient grad[e]. One invocation per element.
 
 @group(0) @binding(0) var<storage, read_write> diff: array<f32>;
-@group(0) @binding(1) var<storage, read_write> dims: Dims;
-@group(0) @binding(2) var<storage, read_write> grad: array<f32>;
-@group(0) @binding(3) var<storage, read_write> grad_diff: array<f32>;
+@group(0) @binding(1) var<storage, read_write> tau: array<f32>;
+@group(0) @binding(2) var<storage, read_write> dims: Dims;
+@group(0) @binding(3) var<storage, read_write> grad: array<f32>;
+@group(0) @binding(4) var<storage, read_write> grad_diff: array<f32>;
 
 @compute @workgroup_size(256)
 fn main(
@@ -17,6 +18,7 @@ fn main(
         return;
     }
     let u = diff[i];
-    let w = select(dims.param, 1.0 - dims.param, u < 0.0);
-    grad_diff[i] = 2.0 * w * u * grad[i / dims.batch] / f32(dims.batch);
+    let e = i / dims.batch;
+    let w = select(tau[e], 1.0 - tau[e], u < 0.0);
+    grad_diff[i] = 2.0 * w * u * grad[e] / f32(dims.batch);
 }

@@ -12,6 +12,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use subgoal::nn::fused::{ensemble_mse_groups, expectile_losses, reference};
+use subgoal::nn::members::PerMember;
 use wgpu_device::wgpu_or_skip;
 
 fn uniform(rng: &mut SmallRng, n: usize, scale: f32) -> Vec<f32> {
@@ -77,6 +78,35 @@ fn expectile_run(
     let out = loss(diff.clone());
     let grads = (out.clone() * w).sum().backward();
     (values(out), values(diff.grad(&grads).unwrap()))
+}
+
+/// [`expectile_run`] of the composed loss with member e's own τ: row e of the run at τ_e, for
+/// the loss and its gradient (member e's loss depends on its rows alone).
+fn per_member_reference(
+    device: &Device,
+    shape: [usize; 2],
+    diff: &[f32],
+    weights: &[f32],
+    taus: &[f64],
+) -> (Vec<f32>, Vec<f32>) {
+    let [e, b] = shape;
+    let (mut loss, mut grad) = (Vec::new(), Vec::new());
+    for (m, &tau) in taus.iter().enumerate() {
+        let (l, g) = expectile_run(device, shape, diff, weights, |d| {
+            reference::expectile_losses(d, tau)
+        });
+        loss.push(l[m]);
+        grad.extend_from_slice(&g[m * b..(m + 1) * b]);
+    }
+    assert_eq!(loss.len(), e);
+    (loss, grad)
+}
+
+/// One τ per member of `shape`, all different (0.5 to 0.95).
+fn member_taus(shape: [usize; 2]) -> Vec<f64> {
+    (0..shape[0])
+        .map(|m| 0.5 + 0.45 * m as f64 / shape[0].max(2) as f64)
+        .collect()
 }
 
 struct Case {
@@ -170,6 +200,26 @@ fn fused_losses_match_the_burn_composition_on_the_cpu() {
             assert_close(&format!("expectile loss {at}"), &fused.0, &composed.0, 1e-5);
             assert_close(&format!("expectile ∂u {at}"), &fused.1, &composed.1, 1e-5);
         }
+        // Batched members of different expectiles: member e's loss and gradient are those of
+        // its own τ.
+        let taus = member_taus(case.expectile_shape);
+        let fused = expectile_run(
+            &device,
+            case.expectile_shape,
+            &case.diff,
+            &case.expectile_weights,
+            |d| expectile_losses(d, PerMember::Each(taus.clone())),
+        );
+        let composed = per_member_reference(
+            &device,
+            case.expectile_shape,
+            &case.diff,
+            &case.expectile_weights,
+            &taus,
+        );
+        let at = format!("{:?} τ {taus:?}", case.expectile_shape);
+        assert_close(&format!("expectile loss {at}"), &fused.0, &composed.0, 1e-5);
+        assert_close(&format!("expectile ∂u {at}"), &fused.1, &composed.1, 1e-5);
     }
     // Hand numbers: q = [[1, 3], [2, 2]] (two heads, batch 2) against y = [1, 0]:
     // (0 + 9)/2 + (1 + 4)/2 = 7; u = [−2, 1] at τ 0.7: (0.3·4 + 0.7·1)/2 = 0.95.
@@ -190,6 +240,17 @@ fn fused_losses_match_the_burn_composition_on_the_cpu() {
         "expectile by hand",
         &values(expectile_losses(u, 0.7)),
         &[0.95],
+        1e-6,
+    );
+    // Two members, u = [[−2, 1], [−2, 1]] at τ 0.7 and 0.9: 0.95 and (0.1·4 + 0.9·1)/2 = 0.65.
+    let u = Tensor::<2>::from_data(
+        TensorData::new(vec![-2.0f32, 1.0, -2.0, 1.0], [2, 2]),
+        &plain,
+    );
+    assert_close(
+        "per-member expectile by hand",
+        &values(expectile_losses(u, PerMember::Each(vec![0.7, 0.9]))),
+        &[0.95, 0.65],
         1e-6,
     );
 }
@@ -259,12 +320,27 @@ fn wgsl_loss_kernels_agree_with_the_cpu() {
         let at = format!("{:?}", case.expectile_shape);
         assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
         assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
+
+        let taus = member_taus(case.expectile_shape);
+        let on = |device: &Device| {
+            expectile_run(
+                device,
+                case.expectile_shape,
+                &case.diff,
+                &case.expectile_weights,
+                |d| expectile_losses(d, PerMember::Each(taus.clone())),
+            )
+        };
+        let (want, got) = (on(&cpu), on(&gpu));
+        let at = format!("{:?} τ {taus:?}", case.expectile_shape);
+        assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
+        assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
     }
     // Per case: the MSE forward and gradient, the MSE inference forward, the expectile
-    // forward and gradient.
+    // forward and gradient at one τ and at one τ per member.
     let ran = subgoal::nn::fused::wgsl_launches() - launches;
     assert!(
-        ran >= 5 * cases().len() as u64,
+        ran >= 7 * cases().len() as u64,
         "only {ran} WGSL loss kernels ran for {} cases",
         cases().len()
     );

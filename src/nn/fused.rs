@@ -4,8 +4,9 @@
 //!
 //! - [`ensemble_mse_groups`]: Σ_k mean_b (q[g, k, b] − y[g, b])² per group g, the TD loss of
 //!   every critic-based agent (CQL, BCQ, IQL, TD3+BC; a group is one member's heads).
-//! - [`expectile_losses`]: mean_b |τ − 1(u < 0)| · u² per member, IQL's value loss
-//!   (Kostrikov et al. 2021, eq. 5).
+//! - [`expectile_losses`]: mean_b |τ_e − 1(u < 0)| · u² per member e, IQL's value loss
+//!   (Kostrikov et al. 2021, eq. 5), τ one value per member (batched members of different
+//!   expectiles run the same kernel).
 //!
 //! They are a burn backend extension ([`FusedLosses`]): on a wgpu device the forward and the
 //! backward are the hand-written WGSL kernels in `shaders/loss_*.wgsl`, launched on burn's
@@ -15,7 +16,7 @@
 //! closed-form gradient below, so the backward is one kernel on wgpu as well:
 //!
 //! - ∂/∂q[g, k, b] = 2 (q − y) / B · ḡ[g],   ∂/∂y[g, b] = −Σ_k 2 (q − y) / B · ḡ[g]
-//! - ∂/∂u[e, b] = 2 |τ − 1(u < 0)| · u / B · ḡ[e]
+//! - ∂/∂u[e, b] = 2 |τ_e − 1(u < 0)| · u / B · ḡ[e]
 //!
 //! `tests/fused_losses.rs` checks values and gradients against the plain burn composition on the
 //! CPU, and the WGSL kernels against the CPU on lavapipe.
@@ -31,7 +32,7 @@ use burn::backend::{
     Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension,
     get_or_init_device_settings,
 };
-use burn::tensor::{DType, Shape, Tensor};
+use burn::tensor::{DType, Shape, Tensor, TensorData};
 use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl::ir::UIntKind;
 use burn_cubecl::cubecl::ir::metadata::Info;
@@ -54,25 +55,26 @@ pub fn ensemble_mse_groups(qs: Tensor<3>, targets: Tensor<2>) -> Tensor<1> {
     ))
 }
 
-/// mean_b |τ − 1(u < 0)| · u² per member: diff `[E, B]` → `[E]`. One τ for all members is
-/// the fused kernel; one τ per member (batched members of different settings) is the composed
-/// form with the τ column, the same f32 arithmetic as the fused op on the CPU.
+/// mean_b |τ_e − 1(u < 0)| · u² per member e: diff `[E, B]` → `[E]`, τ one value for all
+/// members or one each (batched members of different settings); either way one fused op, τ
+/// going in as an `[E]` tensor rounded to f32.
 pub fn expectile_losses(diff: Tensor<2>, expectile: impl Into<PerMember>) -> Tensor<1> {
-    match expectile.into() {
-        PerMember::All(expectile) => Tensor::from_dispatch(
-            <Dispatch as FusedLosses>::expectile_losses(diff.into_dispatch(), expectile as f32),
-        ),
-        PerMember::Each(taus) => {
-            let [e, _] = diff.dims();
-            // τ and 1 − 2τ rounded as the fused op rounds them (in f32).
-            let tau: Vec<f32> = taus.iter().map(|&t| t as f32).collect();
-            let slope = PerMember::Each(tau.iter().map(|&t| f64::from(1.0 - 2.0 * t)).collect());
-            let tau = PerMember::Each(tau.iter().map(|&t| f64::from(t)).collect());
-            let below = diff.clone().lower_elem(0.0).float();
-            let weight = tau.add(slope.mul(below));
-            (weight * (diff.clone() * diff)).mean_dim(1).reshape([e])
-        }
+    let expectile = expectile.into();
+    let [e, _] = diff.dims();
+    if let PerMember::Each(taus) = &expectile {
+        assert_eq!(
+            taus.len(),
+            e,
+            "expectile_losses: {} τ for {e} members",
+            taus.len()
+        );
     }
+    let taus: Vec<f32> = (0..e).map(|m| expectile.get(m) as f32).collect();
+    let taus = Tensor::<1>::from_data(TensorData::new(taus, [e]), &diff.device());
+    Tensor::from_dispatch(<Dispatch as FusedLosses>::expectile_losses(
+        diff.into_dispatch(),
+        taus.into_dispatch(),
+    ))
 }
 
 /// The same losses as plain burn tensor ops (what the fused kernels replace): the reference
@@ -124,9 +126,12 @@ pub trait FusedLosses: Backend {
         composed::ensemble_mse_groups_grad::<Self>(qs, targets, grad)
     }
 
-    /// diff `[E, B]` → `[E]`.
+    /// diff `[E, B]`, τ `[E]` → `[E]`.
     #[fusion(meta = |diff, _expectile| per_row(diff))]
-    fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
+    fn expectile_losses(
+        diff: FloatTensor<Self>,
+        expectile: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
         composed::expectile_losses::<Self>(diff, expectile)
     }
 
@@ -135,7 +140,7 @@ pub trait FusedLosses: Backend {
     fn expectile_losses_grad(
         diff: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        expectile: f32,
+        expectile: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
         composed::expectile_losses_grad::<Self>(diff, grad, expectile)
     }
@@ -192,21 +197,31 @@ mod composed {
         (grad_qs, grad_targets)
     }
 
-    /// |τ − 1(u < 0)| = τ + (1 − 2τ)·1(u < 0).
-    fn expectile_weight<B: Backend>(diff: FloatTensor<B>, expectile: f32) -> FloatTensor<B> {
+    /// |τ_e − 1(u < 0)| = τ_e + (1 − 2τ_e)·1(u < 0), τ `[E]` as a column against diff `[E, B]`.
+    fn expectile_weight<B: Backend>(
+        diff: FloatTensor<B>,
+        expectile: FloatTensor<B>,
+    ) -> FloatTensor<B> {
+        let [e, _] = dims2(&diff);
         let dtype = diff.dtype();
         let bool_dtype = get_or_init_device_settings::<B>(&diff.device()).bool_dtype;
+        let tau = B::float_reshape(expectile, Shape::new([e, 1]));
+        // 2τ is exact, so 1 − 2τ is rounded once, as a scalar 1 − 2τ in f32 would be.
+        let slope = B::float_add_scalar(
+            B::float_mul_scalar(tau.clone(), (-2.0f32).into()),
+            1.0f32.into(),
+        );
         let below = B::float_lower_elem(diff, 0.0f32.into(), bool_dtype);
-        B::float_add_scalar(
-            B::float_mul_scalar(
-                B::bool_into_float(below, dtype.into()),
-                (1.0 - 2.0 * expectile).into(),
-            ),
-            expectile.into(),
+        B::float_add(
+            B::float_mul(B::bool_into_float(below, dtype.into()), slope),
+            tau,
         )
     }
 
-    pub fn expectile_losses<B: Backend>(diff: FloatTensor<B>, expectile: f32) -> FloatTensor<B> {
+    pub fn expectile_losses<B: Backend>(
+        diff: FloatTensor<B>,
+        expectile: FloatTensor<B>,
+    ) -> FloatTensor<B> {
         let [e, _] = dims2(&diff);
         let weight = expectile_weight::<B>(diff.clone(), expectile);
         let terms = B::float_mul(weight, B::float_mul(diff.clone(), diff));
@@ -216,7 +231,7 @@ mod composed {
     pub fn expectile_losses_grad<B: Backend>(
         diff: FloatTensor<B>,
         grad: FloatTensor<B>,
-        expectile: f32,
+        expectile: FloatTensor<B>,
     ) -> FloatTensor<B> {
         let [e, b] = dims2(&diff);
         let weight = expectile_weight::<B>(diff.clone(), expectile);
@@ -265,7 +280,7 @@ impl<B: FusedLosses> Backward<B, 2> for EnsembleMseBackward {
 struct ExpectileBackward;
 
 impl<B: FusedLosses> Backward<B, 1> for ExpectileBackward {
-    type State = (FloatTensor<B>, f32);
+    type State = (FloatTensor<B>, FloatTensor<B>);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let (diff, expectile) = ops.state;
@@ -295,15 +310,20 @@ impl<B: FusedLosses, C: CheckpointStrategy> FusedLosses for Autodiff<B, C> {
         }
     }
 
-    fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
+    fn expectile_losses(
+        diff: FloatTensor<Self>,
+        expectile: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
         let (diff, diff_node) = diff.into_parts();
+        // τ is a hyperparameter: no gradient flows to it.
+        let (expectile, _) = expectile.into_parts();
         match ExpectileBackward
             .prepare::<C>([diff_node])
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(prep) => {
-                let out = B::expectile_losses(diff.clone(), expectile);
+                let out = B::expectile_losses(diff.clone(), expectile.clone());
                 prep.finish((diff, expectile), out)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::expectile_losses(diff, expectile)),
@@ -425,14 +445,12 @@ fn empty_like(like: &CubeTensor, shape: Shape) -> CubeTensor {
     )
 }
 
-/// The `Dims` of `shaders/loss_common.wgsl` (groups, heads, batch and the f32 parameter) as a
-/// small storage buffer.
-fn dims(like: &CubeTensor, [groups, heads, batch]: [usize; 3], param: f32) -> BufferBindingOf {
+/// The `Dims` of `shaders/loss_common.wgsl` (groups, heads, batch) as a small storage buffer.
+fn dims(like: &CubeTensor, [groups, heads, batch]: [usize; 3]) -> BufferBindingOf {
     let words = [
         u32_dim(groups, "groups"),
         u32_dim(heads, "heads"),
         u32_dim(batch, "batch"),
-        param.to_bits(),
     ];
     like.client
         .create_from_slice(bytemuck::cast_slice(&words))
@@ -466,7 +484,7 @@ impl FusedLosses for CubeBackend {
             vec![
                 binding(&qs),
                 binding(&targets),
-                dims(&qs, [g, k, b], 0.0),
+                dims(&qs, [g, k, b]),
                 binding(&loss),
             ],
         );
@@ -491,7 +509,7 @@ impl FusedLosses for CubeBackend {
             vec![
                 binding(&qs),
                 binding(&targets),
-                dims(&qs, [g, k, b], 0.0),
+                dims(&qs, [g, k, b]),
                 binding(&grad),
                 binding(&grad_qs),
                 binding(&grad_targets),
@@ -500,19 +518,23 @@ impl FusedLosses for CubeBackend {
         (grad_qs, grad_targets)
     }
 
-    fn expectile_losses(diff: FloatTensor<Self>, expectile: f32) -> FloatTensor<Self> {
-        if !wgsl_runs(&[&diff]) {
+    fn expectile_losses(
+        diff: FloatTensor<Self>,
+        expectile: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        if !wgsl_runs(&[&diff, &expectile]) {
             return composed::expectile_losses::<Self>(diff, expectile);
         }
         let [e, b] = dims2(&diff);
-        let diff = contiguous(diff);
+        let (diff, expectile) = (contiguous(diff), contiguous(expectile));
         let loss = empty_like(&diff, Shape::new([e]));
         EXPECTILE.launch(
             &diff,
             e,
             vec![
                 binding(&diff),
-                dims(&diff, [e, 1, b], expectile),
+                binding(&expectile),
+                dims(&diff, [e, 1, b]),
                 binding(&loss),
             ],
         );
@@ -522,20 +544,21 @@ impl FusedLosses for CubeBackend {
     fn expectile_losses_grad(
         diff: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        expectile: f32,
+        expectile: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
-        if !wgsl_runs(&[&diff, &grad]) {
+        if !wgsl_runs(&[&diff, &grad, &expectile]) {
             return composed::expectile_losses_grad::<Self>(diff, grad, expectile);
         }
         let [e, b] = dims2(&diff);
-        let (diff, grad) = (contiguous(diff), contiguous(grad));
+        let (diff, grad, expectile) = (contiguous(diff), contiguous(grad), contiguous(expectile));
         let grad_diff = empty_like(&diff, Shape::new([e, b]));
         EXPECTILE_GRAD.launch(
             &diff,
             (e * b).div_ceil(WORKGROUP),
             vec![
                 binding(&diff),
-                dims(&diff, [e, 1, b], expectile),
+                binding(&expectile),
+                dims(&diff, [e, 1, b]),
                 binding(&grad),
                 binding(&grad_diff),
             ],
