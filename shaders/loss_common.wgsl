@@ -1,11 +1,14 @@
 // Shared by every loss kernel: src/nn/fused.rs puts this in front of each (WGSL has no
 // includes), and tests/gpu_planner.rs validates each kernel with it.
 
-// groups (members) × heads × batch. A loss without heads has heads = 1.
+// groups (members) × heads × batch (a loss without heads has heads = 1), then the loss's
+// parameter per group: the expectile τ of each member (the TD loss has none and gets one
+// unused zero, since a runtime-sized array binds at least one element).
 struct Dims {
     groups: u32,
     heads: u32,
     batch: u32,
+    param: array<f32>,
 }
 
 const WORKGROUP: u32 = 256u;

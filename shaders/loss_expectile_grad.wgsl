@@ -2,10 +2,9 @@
 // the upstream gradient grad[e]. One invocation per element.
 
 @group(0) @binding(0) var<storage, read_write> diff: array<f32>;
-@group(0) @binding(1) var<storage, read_write> tau: array<f32>;
-@group(0) @binding(2) var<storage, read_write> dims: Dims;
-@group(0) @binding(3) var<storage, read_write> grad: array<f32>;
-@group(0) @binding(4) var<storage, read_write> grad_diff: array<f32>;
+@group(0) @binding(1) var<storage, read_write> dims: Dims;
+@group(0) @binding(2) var<storage, read_write> grad: array<f32>;
+@group(0) @binding(3) var<storage, read_write> grad_diff: array<f32>;
 
 @compute @workgroup_size(256)
 fn main(
@@ -19,6 +18,6 @@ fn main(
     }
     let u = diff[i];
     let e = i / dims.batch;
-    let w = select(tau[e], 1.0 - tau[e], u < 0.0);
+    let w = select(dims.param[e], 1.0 - dims.param[e], u < 0.0);
     grad_diff[i] = 2.0 * w * u * grad[e] / f32(dims.batch);
 }

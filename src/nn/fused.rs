@@ -57,7 +57,7 @@ pub fn ensemble_mse_groups(qs: Tensor<3>, targets: Tensor<2>) -> Tensor<1> {
 
 /// mean_b |τ_e − 1(u < 0)| · u² per member e: diff `[E, B]` → `[E]`, τ one value for all
 /// members or one each (batched members of different settings); either way one fused op, τ
-/// going in as an `[E]` tensor rounded to f32.
+/// rounded to f32 (on wgpu the values travel in the kernel's small `Dims` buffer).
 pub fn expectile_losses(diff: Tensor<2>, expectile: impl Into<PerMember>) -> Tensor<1> {
     let expectile = expectile.into();
     let [e, _] = diff.dims();
@@ -69,11 +69,10 @@ pub fn expectile_losses(diff: Tensor<2>, expectile: impl Into<PerMember>) -> Ten
             taus.len()
         );
     }
-    let taus: Vec<f32> = (0..e).map(|m| expectile.get(m) as f32).collect();
-    let taus = Tensor::<1>::from_data(TensorData::new(taus, [e]), &diff.device());
+    let taus = (0..e).map(|m| expectile.get(m) as f32).collect();
     Tensor::from_dispatch(<Dispatch as FusedLosses>::expectile_losses(
         diff.into_dispatch(),
-        taus.into_dispatch(),
+        taus,
     ))
 }
 
@@ -126,12 +125,9 @@ pub trait FusedLosses: Backend {
         composed::ensemble_mse_groups_grad::<Self>(qs, targets, grad)
     }
 
-    /// diff `[E, B]`, τ `[E]` → `[E]`.
+    /// diff `[E, B]`, one τ per member → `[E]`.
     #[fusion(meta = |diff, _expectile| per_row(diff))]
-    fn expectile_losses(
-        diff: FloatTensor<Self>,
-        expectile: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
+    fn expectile_losses(diff: FloatTensor<Self>, expectile: Vec<f32>) -> FloatTensor<Self> {
         composed::expectile_losses::<Self>(diff, expectile)
     }
 
@@ -140,7 +136,7 @@ pub trait FusedLosses: Backend {
     fn expectile_losses_grad(
         diff: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        expectile: FloatTensor<Self>,
+        expectile: Vec<f32>,
     ) -> FloatTensor<Self> {
         composed::expectile_losses_grad::<Self>(diff, grad, expectile)
     }
@@ -197,33 +193,47 @@ mod composed {
         (grad_qs, grad_targets)
     }
 
-    /// |τ_e − 1(u < 0)| = τ_e + (1 − 2τ_e)·1(u < 0), τ `[E]` as a column against diff `[E, B]`.
-    fn expectile_weight<B: Backend>(
-        diff: FloatTensor<B>,
-        expectile: FloatTensor<B>,
-    ) -> FloatTensor<B> {
+    /// |τ_e − 1(u < 0)| = τ_e + (1 − 2τ_e)·1(u < 0) against diff `[E, B]`: scalar ops when the
+    /// members share τ (most runs: no column to build), else τ as an `[E, 1]` column.
+    fn expectile_weight<B: Backend>(diff: FloatTensor<B>, expectile: &[f32]) -> FloatTensor<B> {
         let [e, _] = dims2(&diff);
-        let dtype = diff.dtype();
-        let bool_dtype = get_or_init_device_settings::<B>(&diff.device()).bool_dtype;
-        let tau = B::float_reshape(expectile, Shape::new([e, 1]));
-        // 2τ is exact, so 1 − 2τ is rounded once, as a scalar 1 − 2τ in f32 would be.
-        let slope = B::float_add_scalar(
-            B::float_mul_scalar(tau.clone(), (-2.0f32).into()),
-            1.0f32.into(),
+        assert_eq!(
+            expectile.len(),
+            e,
+            "expectile loss: {} τ for {e} members",
+            expectile.len()
         );
-        let below = B::float_lower_elem(diff, 0.0f32.into(), bool_dtype);
-        B::float_add(
-            B::float_mul(B::bool_into_float(below, dtype.into()), slope),
-            tau,
-        )
+        let dtype = diff.dtype();
+        let device = diff.device();
+        let bool_dtype = get_or_init_device_settings::<B>(&device).bool_dtype;
+        let below = B::bool_into_float(
+            B::float_lower_elem(diff, 0.0f32.into(), bool_dtype),
+            dtype.into(),
+        );
+        match expectile {
+            [first, rest @ ..] if rest.iter().all(|t| t == first) => B::float_add_scalar(
+                B::float_mul_scalar(below, (1.0 - 2.0 * first).into()),
+                (*first).into(),
+            ),
+            _ => {
+                let column = |values: Vec<f32>| {
+                    B::float_from_data(
+                        TensorData::new(values, [e, 1]).convert_dtype(dtype),
+                        &device,
+                    )
+                };
+                let slope = column(expectile.iter().map(|t| 1.0 - 2.0 * t).collect());
+                B::float_add(B::float_mul(below, slope), column(expectile.to_vec()))
+            }
+        }
     }
 
     pub fn expectile_losses<B: Backend>(
         diff: FloatTensor<B>,
-        expectile: FloatTensor<B>,
+        expectile: Vec<f32>,
     ) -> FloatTensor<B> {
         let [e, _] = dims2(&diff);
-        let weight = expectile_weight::<B>(diff.clone(), expectile);
+        let weight = expectile_weight::<B>(diff.clone(), &expectile);
         let terms = B::float_mul(weight, B::float_mul(diff.clone(), diff));
         B::float_reshape(B::float_mean_dim(terms, 1), Shape::new([e]))
     }
@@ -231,10 +241,10 @@ mod composed {
     pub fn expectile_losses_grad<B: Backend>(
         diff: FloatTensor<B>,
         grad: FloatTensor<B>,
-        expectile: FloatTensor<B>,
+        expectile: Vec<f32>,
     ) -> FloatTensor<B> {
         let [e, b] = dims2(&diff);
-        let weight = expectile_weight::<B>(diff.clone(), expectile);
+        let weight = expectile_weight::<B>(diff.clone(), &expectile);
         let scale = B::float_mul_scalar(
             B::float_reshape(grad, Shape::new([e, 1])),
             (2.0 / b as f64).into(),
@@ -280,7 +290,7 @@ impl<B: FusedLosses> Backward<B, 2> for EnsembleMseBackward {
 struct ExpectileBackward;
 
 impl<B: FusedLosses> Backward<B, 1> for ExpectileBackward {
-    type State = (FloatTensor<B>, FloatTensor<B>);
+    type State = (FloatTensor<B>, Vec<f32>);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let (diff, expectile) = ops.state;
@@ -310,13 +320,8 @@ impl<B: FusedLosses, C: CheckpointStrategy> FusedLosses for Autodiff<B, C> {
         }
     }
 
-    fn expectile_losses(
-        diff: FloatTensor<Self>,
-        expectile: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
+    fn expectile_losses(diff: FloatTensor<Self>, expectile: Vec<f32>) -> FloatTensor<Self> {
         let (diff, diff_node) = diff.into_parts();
-        // τ is a hyperparameter: no gradient flows to it.
-        let (expectile, _) = expectile.into_parts();
         match ExpectileBackward
             .prepare::<C>([diff_node])
             .compute_bound()
@@ -445,13 +450,19 @@ fn empty_like(like: &CubeTensor, shape: Shape) -> CubeTensor {
     )
 }
 
-/// The `Dims` of `shaders/loss_common.wgsl` (groups, heads, batch) as a small storage buffer.
-fn dims(like: &CubeTensor, [groups, heads, batch]: [usize; 3]) -> BufferBindingOf {
-    let words = [
+/// The `Dims` of `shaders/loss_common.wgsl` (groups, heads, batch, then the per-group
+/// parameters: one τ per member, or none) as one small storage buffer.
+fn dims(like: &CubeTensor, [groups, heads, batch]: [usize; 3], params: &[f32]) -> BufferBindingOf {
+    let mut words = vec![
         u32_dim(groups, "groups"),
         u32_dim(heads, "heads"),
         u32_dim(batch, "batch"),
     ];
+    words.extend(params.iter().map(|p| p.to_bits()));
+    if params.is_empty() {
+        // A runtime-sized array binds at least one element.
+        words.push(0);
+    }
     like.client
         .create_from_slice(bytemuck::cast_slice(&words))
         .binding()
@@ -484,7 +495,7 @@ impl FusedLosses for CubeBackend {
             vec![
                 binding(&qs),
                 binding(&targets),
-                dims(&qs, [g, k, b]),
+                dims(&qs, [g, k, b], &[]),
                 binding(&loss),
             ],
         );
@@ -509,7 +520,7 @@ impl FusedLosses for CubeBackend {
             vec![
                 binding(&qs),
                 binding(&targets),
-                dims(&qs, [g, k, b]),
+                dims(&qs, [g, k, b], &[]),
                 binding(&grad),
                 binding(&grad_qs),
                 binding(&grad_targets),
@@ -518,23 +529,19 @@ impl FusedLosses for CubeBackend {
         (grad_qs, grad_targets)
     }
 
-    fn expectile_losses(
-        diff: FloatTensor<Self>,
-        expectile: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
-        if !wgsl_runs(&[&diff, &expectile]) {
+    fn expectile_losses(diff: FloatTensor<Self>, expectile: Vec<f32>) -> FloatTensor<Self> {
+        if !wgsl_runs(&[&diff]) {
             return composed::expectile_losses::<Self>(diff, expectile);
         }
         let [e, b] = dims2(&diff);
-        let (diff, expectile) = (contiguous(diff), contiguous(expectile));
+        let diff = contiguous(diff);
         let loss = empty_like(&diff, Shape::new([e]));
         EXPECTILE.launch(
             &diff,
             e,
             vec![
                 binding(&diff),
-                binding(&expectile),
-                dims(&diff, [e, 1, b]),
+                dims(&diff, [e, 1, b], &expectile),
                 binding(&loss),
             ],
         );
@@ -544,21 +551,20 @@ impl FusedLosses for CubeBackend {
     fn expectile_losses_grad(
         diff: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        expectile: FloatTensor<Self>,
+        expectile: Vec<f32>,
     ) -> FloatTensor<Self> {
-        if !wgsl_runs(&[&diff, &grad, &expectile]) {
+        if !wgsl_runs(&[&diff, &grad]) {
             return composed::expectile_losses_grad::<Self>(diff, grad, expectile);
         }
         let [e, b] = dims2(&diff);
-        let (diff, grad, expectile) = (contiguous(diff), contiguous(grad), contiguous(expectile));
+        let (diff, grad) = (contiguous(diff), contiguous(grad));
         let grad_diff = empty_like(&diff, Shape::new([e, b]));
         EXPECTILE_GRAD.launch(
             &diff,
             (e * b).div_ceil(WORKGROUP),
             vec![
                 binding(&diff),
-                binding(&expectile),
-                dims(&diff, [e, 1, b]),
+                dims(&diff, [e, 1, b], &expectile),
                 binding(&grad),
                 binding(&grad_diff),
             ],
