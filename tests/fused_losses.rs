@@ -306,35 +306,25 @@ fn wgsl_loss_kernels_agree_with_the_cpu() {
             1e-4,
         );
 
-        let tau = 0.7;
-        let on = |device: &Device| {
-            expectile_run(
-                device,
-                case.expectile_shape,
-                &case.diff,
-                &case.expectile_weights,
-                |d| expectile_losses(d, tau),
-            )
-        };
-        let (want, got) = (on(&cpu), on(&gpu));
-        let at = format!("{:?}", case.expectile_shape);
-        assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
-        assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
-
-        let taus = member_taus(case.expectile_shape);
-        let on = |device: &Device| {
-            expectile_run(
-                device,
-                case.expectile_shape,
-                &case.diff,
-                &case.expectile_weights,
-                |d| expectile_losses(d, PerMember::Each(taus.clone())),
-            )
-        };
-        let (want, got) = (on(&cpu), on(&gpu));
-        let at = format!("{:?} τ {taus:?}", case.expectile_shape);
-        assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
-        assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
+        // One τ for all members, then one τ per member.
+        for tau in [
+            PerMember::All(0.7),
+            PerMember::Each(member_taus(case.expectile_shape)),
+        ] {
+            let on = |device: &Device| {
+                expectile_run(
+                    device,
+                    case.expectile_shape,
+                    &case.diff,
+                    &case.expectile_weights,
+                    |d| expectile_losses(d, tau.clone()),
+                )
+            };
+            let (want, got) = (on(&cpu), on(&gpu));
+            let at = format!("{:?} τ {tau:?}", case.expectile_shape);
+            assert_close(&format!("wgsl expectile loss {at}"), &got.0, &want.0, 1e-4);
+            assert_close(&format!("wgsl expectile ∂u {at}"), &got.1, &want.1, 1e-4);
+        }
     }
     // Per case: the MSE forward and gradient, the MSE inference forward, the expectile
     // forward and gradient at one τ and at one τ per member.
