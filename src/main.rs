@@ -282,15 +282,18 @@ fn error_chain(e: &anyhow::Error) -> String {
 }
 
 fn main() -> ExitCode {
-    // With no Wayland session (neither variable set: a headless server, CI), Mesa's Vulkan
-    // drivers still try the default Wayland socket while wgpu enumerates adapters and print
-    // "error: XDG_RUNTIME_DIR is invalid or not set" for each try; an empty WAYLAND_DISPLAY
-    // says there is no display to try. Only our process and its children see it.
+    // With no Wayland session (neither variable set: a headless server, CI), Mesa's
+    // device-select Vulkan layer still connects to the default Wayland socket while wgpu
+    // enumerates adapters, and libwayland prints "error: XDG_RUNTIME_DIR is invalid or not set"
+    // for each try. The layer only orders the adapters by the display's GPU, which a headless
+    // run has none of (we pick the adapter ourselves), so it is switched off by its own
+    // variable. Only our process and its children see it.
     if std::env::var_os("XDG_RUNTIME_DIR").is_none()
         && std::env::var_os("WAYLAND_DISPLAY").is_none()
+        && std::env::var_os("NODEVICE_SELECT").is_none()
     {
         // SAFETY: first thing in main, before any thread exists to read the environment.
-        unsafe { std::env::set_var("WAYLAND_DISPLAY", "") };
+        unsafe { std::env::set_var("NODEVICE_SELECT", "1") };
     }
     let cli = Cli::parse();
     // The commands that train stop cleanly on Ctrl-C / SIGTERM, with a checkpoint of the
