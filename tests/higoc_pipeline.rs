@@ -709,3 +709,178 @@ fn planner_methods_read_both_spellings_and_write_the_documented_one() {
         );
     }
 }
+
+/// `configs/antmaze/`, seed 000's antmaze runs: the resolved settings are the report's tables
+/// (IQL Table 2, TD3+BC Table 3, the CVAE of §3.3, the planners of Table 4), and each file,
+/// scaled down only in its budgets and widths, trains and plans on antmaze-umaze data (made here
+/// by the antmaze collector with a motionless stand-in policy; D4RL's own file is what the
+/// configs name).
+#[test]
+fn the_antmaze_higoc_configs_follow_seed_000_and_run_end_to_end() {
+    use subgoal::data::collect::{AntmazeVariant, collect_antmaze};
+    use subgoal::env::maze::MazeLayout;
+    use subgoal::train::config::ExperimentConfig;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/antmaze");
+    let dir = Scratch::new("higoc", "antmaze");
+    let data = dir.join("antmaze-umaze.hdf5");
+    let mut still = |_: &[f32], _: [f64; 2]| vec![0.0f32; 8];
+    let ds = collect_antmaze(
+        MazeLayout::UMaze,
+        AntmazeVariant::FixedGoal,
+        2500,
+        0,
+        &mut still,
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap();
+    subgoal::data::d4rl::save(&data, &ds, "test").unwrap();
+
+    for (file, kind, batch) in [
+        ("higoc_iql.toml", "iql", 2048),
+        ("higoc_td3_bc.toml", "td3_bc", 256),
+    ] {
+        let path = root.join(file);
+        let resolved: toml::Table = ExperimentConfig::load(&path)
+            .unwrap()
+            .resolved_toml()
+            .unwrap()
+            .parse()
+            .unwrap();
+        let at = |keys: &str| {
+            keys.split('.')
+                .fold(toml::Value::Table(resolved.clone()), |v, k| {
+                    v.get(k)
+                        .unwrap_or_else(|| panic!("{file}: no `{keys}`"))
+                        .clone()
+                })
+        };
+        let float = |keys: &str| at(keys).as_float().unwrap();
+        let int = |keys: &str| at(keys).as_integer().unwrap();
+        assert_eq!(at("env.name").as_str(), Some("antmaze-umaze"), "{file}");
+        assert_eq!(at("agent.kind").as_str(), Some(kind), "{file}");
+        assert_eq!(
+            (int("train.batch_size"), int("train.steps")),
+            (batch, 40_000),
+            "{file}"
+        );
+        // §3.3 and Table 4.
+        assert_eq!(at("cvae.hidden"), toml::Value::from(vec![64]), "{file}");
+        assert_eq!(
+            (
+                int("cvae.latent_dim"),
+                int("cvae.epochs"),
+                int("cvae.batch_size")
+            ),
+            (8, 30, 2048)
+        );
+        assert_eq!(float("cvae.lr"), 0.01);
+        assert_eq!(
+            (
+                int("planner.cem.samples"),
+                int("planner.cem.horizon"),
+                int("planner.cem.iterations")
+            ),
+            (500, 10, 10),
+            "{file}"
+        );
+        assert_eq!(float("planner.cem.elite_fraction"), 0.25);
+        assert_eq!(float("planner.cem.prior_weight"), 0.1);
+        assert!((float("planner.distance_alpha") - 0.1).abs() < 1e-7);
+        for lr in ["agent.config.actor_lr", "agent.config.critic_lr"] {
+            assert_eq!(float(lr), 3e-4, "{file}: {lr}");
+        }
+        if kind == "iql" {
+            assert_eq!(
+                (float("agent.config.expectile"), float("agent.config.beta")),
+                (0.9, 3.0)
+            );
+            assert_eq!(float("agent.config.value_lr"), 3e-4);
+        } else {
+            assert_eq!(float("agent.config.alpha"), 2.5);
+            assert_eq!(
+                (
+                    float("agent.config.policy_noise"),
+                    float("agent.config.noise_clip")
+                ),
+                (0.2, 0.5)
+            );
+            assert_eq!(int("agent.config.policy_freq"), 2);
+        }
+
+        // The file itself with its dataset moved and its budgets and widths cut to test size.
+        let mut table: toml::Table = std::fs::read_to_string(&path).unwrap().parse().unwrap();
+        let set = |table: &mut toml::Table, section: &str, key: &str, value: toml::Value| {
+            table
+                .entry(section)
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .unwrap()
+                .insert(key.into(), value);
+        };
+        set(
+            &mut table,
+            "dataset",
+            "path",
+            data.display().to_string().into(),
+        );
+        for (key, value) in [("steps", 20), ("batch_size", 64), ("log_every", 20)] {
+            set(&mut table, "train", key, toml::Value::Integer(value));
+        }
+        let tiny: toml::Value = toml::from_str("hidden = [32, 32]").unwrap();
+        let nets: &[&str] = if kind == "iql" {
+            &["actor", "critic", "value"]
+        } else {
+            &["actor", "critic"]
+        };
+        let agent = table["agent"].as_table_mut().unwrap();
+        let config = agent
+            .entry("config")
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .unwrap();
+        for net in nets {
+            config.insert((*net).into(), tiny.clone());
+        }
+        for (key, value) in [
+            ("epochs", 2),
+            ("max_steps_per_epoch", 2),
+            ("batch_size", 256),
+        ] {
+            set(&mut table, "cvae", key, toml::Value::Integer(value));
+        }
+        set(&mut table, "planner", "episodes", toml::Value::Integer(1));
+        set(
+            &mut table,
+            "planner",
+            "cem",
+            toml::from_str::<toml::Value>("samples = 64\niterations = 2").unwrap(),
+        );
+        let config = dir.join(file);
+        std::fs::write(&config, toml::to_string(&table).unwrap()).unwrap();
+
+        let run = dir.join(kind);
+        train(&TrainOptions {
+            config: Some(config),
+            out: run.clone(),
+            quiet: true,
+            ..TrainOptions::default()
+        })
+        .unwrap();
+        let report = plan_run(&PlanOptions {
+            run: run.clone(),
+            plots: 0,
+            quiet: true,
+            ..PlanOptions::default()
+        })
+        .unwrap();
+        let methods: Vec<&str> = report.rows.iter().map(|r| r.method).collect();
+        assert_eq!(methods, ["flat", "higoc", "distance-higoc"], "{file}");
+        assert_eq!(report.rows[0].plans_per_episode, 0.0, "{file}");
+        // Subgoals in antmaze's xy goal space, a plan at least every 50 steps of the 700.
+        assert!(
+            report.rows[1].plans_per_episode >= 14.0,
+            "{file}: {:?}",
+            report.rows[1]
+        );
+    }
+}
