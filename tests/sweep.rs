@@ -399,6 +399,31 @@ fn axis_errors_name_the_spec_file_the_key_the_forms_and_one_fix() {
             && err.contains("choice"),
         "{err}"
     );
+    // `max_members`: only where trials batch, and within what one model trains.
+    for (name, extra, want) in [
+        (
+            "cap-alone.toml",
+            "max_members = 4\n",
+            "this spec batches nothing",
+        ),
+        (
+            "cap-zero.toml",
+            "batch_seeds = true\nmax_members = 0\n",
+            "1 to 1024 members",
+        ),
+        (
+            "cap-big.toml",
+            "batch_settings = true\nmax_members = 5000\n",
+            "`max_members` = 5000",
+        ),
+    ] {
+        let (_, err) = create_error(&dir, name, &format!("metric = \"score\"\n{extra}"));
+        let line = 3 + extra.lines().count();
+        assert!(
+            err.contains(&format!(".toml:{line}: ")) && err.contains(want),
+            "{name}: {err}"
+        );
+    }
 }
 
 #[test]
@@ -536,6 +561,13 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
         &dir.join("settings"),
     )
     .unwrap();
+    // At most 2 members per model: the six trials of the one group in three parts, the
+    // middle one across both settings.
+    let capped = Sweep::create(
+        &spec("capped.toml", "batch_settings = true\nmax_members = 2\n"),
+        &dir.join("capped"),
+    )
+    .unwrap();
     // What `sweep run` announces: the batched models it will train.
     assert!(alone.batched_groups().is_empty());
     assert_eq!(grouped.batched_groups(), [3, 3], "one model per setting");
@@ -544,15 +576,18 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
         [6],
         "one model for both settings"
     );
+    assert_eq!(capped.batched_groups(), [2, 2, 2], "three parts of two");
     assert_eq!(alone.run_local(2, true).unwrap().done, 6);
     assert_eq!(grouped.run_local(2, true).unwrap().done, 6);
     assert_eq!(settings.run_local(2, true).unwrap().done, 6);
+    assert_eq!(capped.run_local(2, true).unwrap().done, 6);
     assert!(settings.batched_groups().is_empty(), "nothing left to run");
     let all_seeds: Vec<u64> = settings.trials.iter().map(|t| t.seed).collect();
     assert_eq!(all_seeds, [0, 1, 2, 0, 1, 2]);
     for (batched, how) in [
         (&grouped, "batched"),
         (&settings, "batched with both settings"),
+        (&capped, "batched two at a time"),
     ] {
         for (a, g) in alone.trials.iter().zip(&batched.trials) {
             assert_eq!(a.id, g.id, "the execution option does not change trial ids");
@@ -567,6 +602,16 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
             );
         }
     }
+    let parts: Vec<Vec<u64>> = capped
+        .trials
+        .iter()
+        .map(|t| result_of(&capped, t).batched_seeds)
+        .collect();
+    assert_eq!(
+        parts,
+        [[0, 1], [0, 1], [2, 0], [2, 0], [1, 2], [1, 2]],
+        "each trial records the seeds of its part"
+    );
     for g in &settings.trials {
         let rg = result_of(&settings, g);
         // One batched model for all six (the expectile is a per-member key of IQL).

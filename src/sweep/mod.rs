@@ -41,7 +41,7 @@ use crate::report::write_atomic;
 use crate::train::config::ExperimentConfig;
 use serde::{Deserialize, Serialize};
 use spec::{LoadedSpec, SweepKind, Trial};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -114,6 +114,9 @@ pub struct Sweep {
     pub dir: PathBuf,
     pub spec: LoadedSpec,
     pub trials: Vec<Trial>,
+    /// Trial id → (its part, the parts) for the trials of batched groups larger than the
+    /// spec's `max_members` ([`Sweep::group_dir`]), worked out once.
+    group_parts: std::sync::OnceLock<HashMap<String, (usize, usize)>>,
 }
 
 impl Sweep {
@@ -195,11 +198,21 @@ impl Sweep {
         }
         write_atomic(&existing, spec_text.as_bytes())?;
         write_atomic(&base_path, base_text.as_bytes())?;
-        Ok(Self {
+        Ok(Self::new(dir, spec, trials))
+    }
+
+    fn new(dir: &Path, spec: LoadedSpec, trials: Vec<Trial>) -> Self {
+        Self {
             dir: dir.to_path_buf(),
             spec,
             trials,
-        })
+            group_parts: Default::default(),
+        }
+    }
+
+    /// The same sweep in another folder (the Slurm backend's absolute one).
+    pub fn moved_to(&self, dir: &Path) -> Self {
+        Self::new(dir, self.spec.clone(), self.trials.clone())
     }
 
     /// Reopens a sweep folder made by [`Sweep::create`].
@@ -216,11 +229,7 @@ impl Sweep {
         let mut spec = LoadedSpec::load_with_base(&spec_path, &dir.join("base.toml"))?;
         spec.path = spec_path;
         let trials = spec.trials()?;
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            spec,
-            trials,
-        })
+        Ok(Self::new(dir, spec, trials))
     }
 
     pub fn trial_dir(&self, t: &Trial) -> PathBuf {
@@ -538,15 +547,50 @@ impl Sweep {
         steps.is_some_and(|s| s.windows(2).all(|w| w[0] == w[1]))
     }
 
-    /// The folder of the batched group that trains trial `t` with the others of its
-    /// setting (`groups/<setting>/`) or, with `batch_settings`, of its shared settings.
-    fn group_dir(&self, t: &Trial) -> PathBuf {
-        let id = if self.spec.spec.batch_settings {
+    /// What trial `t`'s batched group shares: its setting, or with `batch_settings` the
+    /// settings other than per-member agent keys.
+    fn group_key(&self, t: &Trial) -> String {
+        if self.spec.spec.batch_settings {
             t.shared_settings_id()
         } else {
             t.setting_id()
+        }
+    }
+
+    /// The folder of the batched group that trains trial `t` with the others of its
+    /// setting (`groups/<setting>/`) or, with `batch_settings`, of its shared settings. A
+    /// group of more than `max_members` trials trains in parts of about equal size,
+    /// `groups/<id>-part<k>of<n>/`, each trial's part fixed by its place among all the
+    /// group's trials (finished ones included), so that a rerun finds its part's folder.
+    fn group_dir(&self, t: &Trial) -> PathBuf {
+        let id = self.group_key(t);
+        let name = match self.group_parts().get(&t.id) {
+            Some((k, n)) => format!("{id}-part{}of{n}", k + 1),
+            None => id,
         };
-        self.dir.join("groups").join(id)
+        self.dir.join("groups").join(name)
+    }
+
+    fn group_parts(&self) -> &HashMap<String, (usize, usize)> {
+        self.group_parts.get_or_init(|| {
+            let spec = &self.spec.spec;
+            let mut groups: BTreeMap<String, Vec<&Trial>> = BTreeMap::new();
+            if spec.kind == SweepKind::Train && (spec.batch_seeds || spec.batch_settings) {
+                for t in self.trials.iter().filter(|t| batchable(&t.config)) {
+                    groups.entry(self.group_key(t)).or_default().push(t);
+                }
+            }
+            let cap = spec.member_cap();
+            let mut parts = HashMap::new();
+            for members in groups.values().filter(|m| m.len() > cap) {
+                // n parts of ⌊len/n⌋ or ⌈len/n⌉ ≤ cap members each.
+                let n = members.len().div_ceil(cap);
+                for (place, t) in members.iter().enumerate() {
+                    parts.insert(t.id.clone(), (place * n / members.len(), n));
+                }
+            }
+            parts
+        })
     }
 
     /// Trial `t`'s member run in its group's folder: `seed-<s>/` in a seed group (as

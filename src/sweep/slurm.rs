@@ -113,11 +113,7 @@ pub fn run_slurm(sweep: &Sweep, quiet: bool) -> Result<Progress> {
             "run subgoal from its installed path",
         )
     })?;
-    let abs = Sweep {
-        dir: dir.clone(),
-        spec: sweep.spec.clone(),
-        trials: sweep.trials.clone(),
-    };
+    let abs = sweep.moved_to(&dir);
     let script = slurm_dir.join(format!("job-{n}.sbatch"));
     crate::report::write_atomic(&script, job_script(&abs, &bin, &list, tasks).as_bytes())?;
     let out = run_cmd(Command::new("sbatch").arg("--parsable").arg(&script))?;

@@ -9,6 +9,7 @@
 //! seeds = [0, 1, 2]                        # the seed axis (train.seed, or the plan seed)
 //! # batch_seeds = true                     # (train) each setting's seeds as one batched model
 //! # batch_settings = true                  # (train) …and settings differing only in per-member agent keys
+//! # max_members = 256                      # (batched) the largest model a group trains; bigger ones split
 //!
 //! [axes]                                   # grid axes: every combination
 //! "planner.cem.samples" = [256, 512]
@@ -149,8 +150,22 @@ pub struct SweepSpec {
     /// seed of every setting in the group.
     #[serde(default)]
     pub batch_settings: bool,
+    /// The most members one batched model trains (`batch_seeds` / `batch_settings`; default
+    /// and ceiling [`crate::train::members::MAX_MEMBERS`]): a larger group splits into parts of
+    /// about equal size, each its own model (`groups/<id>-part<k>of<n>/`). Lower it where a
+    /// GPU's memory holds fewer members.
+    #[serde(default)]
+    pub max_members: Option<usize>,
     #[serde(default)]
     pub slurm: SlurmSection,
+}
+
+impl SweepSpec {
+    /// The most members one batched group trains ([`SweepSpec::max_members`]).
+    pub fn member_cap(&self) -> usize {
+        self.max_members
+            .unwrap_or(crate::train::members::MAX_MEMBERS)
+    }
 }
 
 fn default_seeds() -> Vec<u64> {
@@ -412,6 +427,23 @@ impl LoadedSpec {
                 format!("`seeds`: {s} does not fit TOML's integers"),
                 "use seeds below 2^63",
             ));
+        }
+        if let Some(cap) = spec.max_members {
+            let most = crate::train::members::MAX_MEMBERS;
+            if !(spec.batch_seeds || spec.batch_settings) {
+                return Err(err(
+                    "max_members",
+                    "`max_members` caps batched groups, and this spec batches nothing".into(),
+                    "set batch_seeds = true or batch_settings = true, or remove it",
+                ));
+            }
+            if cap == 0 || cap > most {
+                return Err(err(
+                    "max_members",
+                    format!("`max_members` = {cap}: a batched model trains 1 to {most} members"),
+                    &format!("use a value from 1 to {most}"),
+                ));
+            }
         }
         if spec.max_attempts == 0 {
             return Err(err(
