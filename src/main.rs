@@ -116,8 +116,9 @@ enum Command {
         /// Continue the run in --out from its checkpoint (Ctrl-C or SIGTERM stops a run with a checkpoint of the step it is on).
         #[arg(long)]
         resume: bool,
-        /// Train these seeds at once as one batched model (`0..8`, `0..=7` or `0,3,7`), one
-        /// run folder per seed: OUT/seed-<s>/ (every offline agent: BC, IQL, TD3+BC, CQL, BCQ, AWR; offline experiments, HiGOC ones included).
+        /// Train these seeds (`0..8`, `0..=7` or `0,3,7`), one run folder per seed: OUT/seed-<s>/.
+        /// Offline experiments (BC, IQL, TD3+BC, CQL, BCQ, AWR; HiGOC ones included) train them at once as one batched model;
+        /// online ones (TD3, HIRO) one after another.
         #[arg(long)]
         seeds: Option<String>,
     },

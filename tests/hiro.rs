@@ -1346,3 +1346,162 @@ fn an_online_checkpoint_missing_its_recorded_in_flight_files_is_refused() {
     assert_eq!(resume(&run, None).step, 200, "restored: resumes");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `subgoal train --seeds` on an online experiment: one run per seed in `seed-<s>/`, each the
+/// run that seed trains alone (history and checkpoint files, byte for byte on the CPU), and
+/// `--resume` goes on with each member where it is: a stopped one from its checkpoint, a
+/// finished one not at all, one that had not started from the beginning.
+#[test]
+fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = tmp("online-seeds");
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = |seed: u64| {
+        tiny_td3(
+            "inverted-pendulum",
+            "warmup = 100\nenvs = 2",
+            &format!(
+                "steps = 400\nseed = {seed}\nlog_every = 100\neval_every = 200\ncheckpoint_every = 200"
+            ),
+        )
+    };
+    let file = dir.join("config.toml");
+    std::fs::write(&file, config(0)).unwrap();
+    let seeds = [3, 5];
+    let alone: Vec<PathBuf> = seeds
+        .iter()
+        .map(|&s| train_config(&dir.join(format!("alone-{s}")), &config(s)).0)
+        .collect();
+    let out = dir.join("seeds");
+    let train_seeds = |resume: bool, stop_after: Option<u64>| {
+        subgoal::train::members::train_seeds(
+            &TrainOptions {
+                config: (!resume).then(|| file.clone()),
+                out: out.clone(),
+                resume,
+                stop_after,
+                quiet: true,
+                ..TrainOptions::default()
+            },
+            &seeds,
+        )
+    };
+    // Every member stops at step 200 (as if its time ran out there), then all resume.
+    let stopped = train_seeds(false, Some(200)).unwrap();
+    assert_eq!(
+        stopped.iter().map(|s| s.step).collect::<Vec<_>>(),
+        [200, 200]
+    );
+    let err = train_seeds(false, None).unwrap_err().to_string();
+    assert!(
+        err.contains("already has a checkpoint") && err.contains("--resume"),
+        "{err}"
+    );
+    let resumed = train_seeds(true, None).unwrap();
+    for (summary, (&seed, whole)) in resumed.iter().zip(seeds.iter().zip(&alone)) {
+        assert_eq!((summary.start_step, summary.step), (200, 400));
+        let run = out.join(format!("seed-{seed}"));
+        assert_eq!(summary.run, run);
+        let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(text.contains(&format!("seed = {seed}")), "{text}");
+        assert_same_run(&run, whole, None);
+    }
+    // A member that had not started (its folder gone) trains from the start; the finished
+    // one is done.
+    std::fs::remove_dir_all(out.join("seed-5")).unwrap();
+    let again = train_seeds(true, None).unwrap();
+    assert_eq!(
+        (again[0].start_step, again[0].step),
+        (400, 400),
+        "seed 3 is done"
+    );
+    assert_eq!(
+        (again[1].start_step, again[1].step),
+        (0, 400),
+        "seed 5 starts"
+    );
+    assert_same_run(&out.join("seed-5"), &alone[1], None);
+    // The folder reads as a --seeds run: every member evaluated, mean ± std over seeds.
+    let report = subgoal::train::runner::eval_seeds(
+        &out,
+        subgoal::train::checkpoint::Saved::Last,
+        Some(1),
+        None,
+    )
+    .unwrap();
+    let evaluated: Vec<u64> = report.members.iter().map(|(s, _)| *s).collect();
+    assert_eq!(evaluated, seeds);
+    let returns: Vec<f64> = report.members.iter().map(|(_, r)| r.return_mean).collect();
+    let mean = returns.iter().sum::<f64>() / 2.0;
+    assert!(
+        (report.return_over_seeds.0 - mean).abs() < 1e-9,
+        "{returns:?}"
+    );
+}
+
+/// Ctrl-C during an online `--seeds` run stops the member training (exit 130, a checkpoint of
+/// its step), starts no other, and names the command that goes on, which resumes that member
+/// and starts the next.
+#[test]
+fn ctrl_c_stops_online_seeds_at_the_member_training_and_the_resume_goes_on() {
+    let dir = tmp("ctrl-c-seeds");
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("config.toml");
+    let config = tiny_td3(
+        "inverted-pendulum",
+        "warmup = 100",
+        "steps = 10000000\nlog_every = 50\neval_every = 0\ncheckpoint_every = 10000000",
+    );
+    std::fs::write(&cfg, config).unwrap();
+    let out = dir.join("seeds");
+    let first = out.join("seed-0");
+    let args = [
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--seeds",
+        "0,1",
+    ];
+    let (status, stderr) = {
+        let _children = children::spawning();
+        children::interrupt_when(
+            &args,
+            &dir.join("stderr.txt"),
+            || children::trained_to(&first, 300),
+            std::time::Duration::from_secs(300),
+        )
+    };
+    let _hdf5 = children::writing_hdf5();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "subgoal train --out {} --seeds 0,1 --resume",
+            out.display()
+        )) && stderr.contains("member 1 of 2; the seeds after it have not started"),
+        "{stderr}"
+    );
+    let stopped = subgoal::train::checkpoint::load_state(&first.join("checkpoint"))
+        .unwrap()
+        .step;
+    assert!(stopped >= 300, "{stopped}");
+    assert!(
+        !out.join("seed-1").exists(),
+        "the second seed did not start"
+    );
+    let resumed = subgoal::train::members::train_seeds(
+        &TrainOptions {
+            out: out.clone(),
+            resume: true,
+            steps: Some(stopped + 50),
+            quiet: true,
+            ..TrainOptions::default()
+        },
+        &[0, 1],
+    )
+    .unwrap();
+    let steps: Vec<(u64, u64)> = resumed.iter().map(|s| (s.start_step, s.step)).collect();
+    assert_eq!(steps, [(stopped, stopped + 50), (0, stopped + 50)]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -23,8 +23,12 @@
 //! may also differ in their agents' per-member hyperparameters, in run folders it names.
 //!
 //! `--resume` continues every member from its checkpoint (they are written together, so they
-//! are at the same step). Offline experiments only: no `[online]` (TD3/HIRO collect their own
-//! data).
+//! are at the same step).
+//!
+//! An online experiment (`[online]`: TD3, HIRO) gets the same layout, but its seeds train one
+//! after another, each as `subgoal train` trains it alone ([`train_online_seeds`]): online
+//! agents have no batched form (each member steps its own env copies and fills its own
+//! buffer), and one run's env copies already keep the cores busy.
 
 use super::checkpoint;
 use super::config::ExperimentConfig;
@@ -119,7 +123,107 @@ pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
 /// Trains (or resumes) every seed's run; see the module docs. One summary per seed.
 pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&opts.out, s)).collect();
+    if let Some(base) = online_base(opts, &runs)? {
+        return train_online_seeds(opts, seeds, &runs, base);
+    }
     train_members(opts, seeds, &runs, None)
+}
+
+/// The experiment of a `--seeds` run and the file it came from, where it is online: the
+/// given config, or on `--resume` the first member's `config.toml` there is (members differ
+/// only in their seed). `None` for an offline one, and where no config is found
+/// ([`train_members`] says what is missing).
+fn online_base(
+    opts: &TrainOptions,
+    runs: &[PathBuf],
+) -> Result<Option<(ExperimentConfig, PathBuf)>> {
+    let source = if opts.resume {
+        runs.iter()
+            .map(|r| r.join("config.toml"))
+            .find(|p| p.exists())
+    } else {
+        opts.config.clone()
+    };
+    let Some(source) = source else {
+        return Ok(None);
+    };
+    let cfg = ExperimentConfig::load(&source)?;
+    Ok(cfg.online.is_some().then_some((cfg, source)))
+}
+
+/// `--seeds` on an online experiment: member e trains alone into `runs[e]` with
+/// `train.seed = seeds[e]`, one after another. On `--resume` each member goes on as
+/// `subgoal train --resume` would take it (a finished one is done, the one a Ctrl-C stopped
+/// continues from its checkpoint, exactly on the CPU), and one with no checkpoint yet (not
+/// reached before the stop) starts. A Ctrl-C stops the member training and the rest do not
+/// start; the error names the command that goes on.
+pub fn train_online_seeds(
+    opts: &TrainOptions,
+    seeds: &[u64],
+    runs: &[PathBuf],
+    (base, source): (ExperimentConfig, PathBuf),
+) -> Result<Vec<TrainSummary>> {
+    if !opts.resume
+        && let Some(run) = runs
+            .iter()
+            .find(|r| checkpoint::checkpoint_dir(r).is_some())
+    {
+        return Err(run_err(
+            run,
+            "this member's run folder already has a checkpoint",
+            "pass --resume to continue the seeds, or choose another --out",
+        ));
+    }
+    let mut summaries = Vec::with_capacity(seeds.len());
+    for (e, (&seed, run)) in seeds.iter().zip(runs).enumerate() {
+        if !opts.quiet {
+            eprintln!(
+                "[train] seed {seed} ({} of {}): {}",
+                e + 1,
+                seeds.len(),
+                run.display()
+            );
+        }
+        let member = TrainOptions {
+            config: None,
+            out: run.clone(),
+            resume: false,
+            ..opts.clone()
+        };
+        let trained = if opts.resume && checkpoint::checkpoint_dir(run).is_some() {
+            super::runner::train(&TrainOptions {
+                resume: true,
+                ..member
+            })
+        } else {
+            super::runner::train_loaded(&member, member_config(&base, seeds, seed), None, &source)
+        };
+        match trained {
+            Ok(summary) => summaries.push(summary),
+            Err(crate::Error::Interrupted { what, .. }) => {
+                let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+                return Err(super::interrupt::stopped(
+                    format!(
+                        "{what} (member {} of {}{})",
+                        e + 1,
+                        seeds.len(),
+                        if e + 1 < seeds.len() {
+                            "; the seeds after it have not started"
+                        } else {
+                            ""
+                        }
+                    ),
+                    format!(
+                        "subgoal train --out {} --seeds {} --resume",
+                        opts.out.display(),
+                        list.join(",")
+                    ),
+                ));
+            }
+            Err(other) => return Err(other),
+        }
+    }
+    Ok(summaries)
 }
 
 /// [`train_seeds`] for members that may also differ in their agents' per-member
@@ -190,8 +294,9 @@ pub fn train_members(
     if base.online.is_some() {
         return Err(run_err(
             &root,
-            "--seeds trains offline experiments (no [online]) as one batched model",
-            "train this experiment's seeds as separate runs (a sweep over train.seed)",
+            "batched members train offline experiments (no [online]); online seeds train one \
+             after another",
+            "train the seeds with `subgoal train --seeds` (train_seeds), or each as its own run",
         ));
     }
     if !batched::KINDS.contains(&base.agent.kind.as_str()) {

@@ -493,7 +493,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let run = opts.out.clone();
     let resolved_path = run.join("config.toml");
     let ckpt = checkpoint::checkpoint_dir(&run);
-    let (mut cfg, state, source) = if opts.resume {
+    let (cfg, state, source) = if opts.resume {
         // A damaged checkpoint (train_state.json or agent.json missing or not text) is said
         // here, naming the file, rather than taken for none.
         let dir = checkpoint::usable_dir(&run)?.ok_or_else(|| {
@@ -525,15 +525,28 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         }
         (ExperimentConfig::load(file)?, None, file.clone())
     };
+    train_loaded(opts, cfg, state, &source)
+}
+
+/// [`train`] of a config in hand: `state` the run's checkpoint state on `--resume`, `source`
+/// the file the config came from (what errors about its keys name).
+pub(super) fn train_loaded(
+    opts: &TrainOptions,
+    mut cfg: ExperimentConfig,
+    state: Option<TrainState>,
+    source: &Path,
+) -> Result<TrainSummary> {
+    let run = opts.out.clone();
+    let ckpt = checkpoint::checkpoint_dir(&run);
     if let Some(s) = opts.steps {
         if s == 0 {
             return Err(run_err(&run, "--steps 0", "train for at least one step"));
         }
         cfg.train.steps = s;
-        cfg.check_steps_flag(&source)?;
+        cfg.check_steps_flag(source)?;
     }
     // Before the device line and the run folder: the files the run reads.
-    cfg.check_inputs(&source, opts.resume)?;
+    cfg.check_inputs(source, opts.resume)?;
     if let Some(d) = opts.device {
         cfg.train.device = d;
     }
@@ -615,7 +628,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             "resume with the run's own dataset",
         ));
     }
-    crate::report::write_atomic(&resolved_path, cfg.resolved_toml()?.as_bytes())?;
+    crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
 
     let mut log = RunLog::open(&run, start, state.as_ref(), ckpt.filter(|_| opts.resume))?;
     let t = cfg.train.clone();
