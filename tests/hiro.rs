@@ -987,37 +987,51 @@ fn a_finished_run_of_several_env_copies_resumes_as_done() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `subgoal train` of a long tiny TD3 run (`online`: its [online] lines) into `out` with
+/// `extra` arguments, Ctrl-C'd once `watch` has trained past 300 env steps: the config file,
+/// the exit status and stderr.
+fn interrupted_train(
+    dir: &Path,
+    online: &str,
+    out: &Path,
+    extra: &[&str],
+    watch: &Path,
+) -> (PathBuf, std::process::ExitStatus, String) {
+    std::fs::create_dir_all(dir).unwrap();
+    let cfg = dir.join("config.toml");
+    let config = tiny_td3(
+        "inverted-pendulum",
+        online,
+        "steps = 10000000\nlog_every = 50\neval_every = 0\ncheckpoint_every = 10000000",
+    );
+    std::fs::write(&cfg, config).unwrap();
+    let mut args = vec![
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let _children = children::spawning();
+    let (status, stderr) = children::interrupt_when(
+        &args,
+        &dir.join("stderr.txt"),
+        || children::trained_to(watch, 300),
+        std::time::Duration::from_secs(300),
+    );
+    (cfg, status, stderr)
+}
+
 #[test]
 fn ctrl_c_keeps_an_online_runs_step_buffer_and_recording() {
     // A long TD3 run under the CLI, Ctrl-C'd past 300 env steps: exit 130, a checkpoint of
     // the step it stopped at with the buffer, and a recording of exactly that many steps;
     // the resume goes on from there with all of it, exactly.
     let dir = tmp("ctrl-c");
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("config.toml");
-    let config = tiny_td3(
-        "inverted-pendulum",
-        "warmup = 100\nrecord_dataset = true",
-        "steps = 10000000\nlog_every = 50\neval_every = 0\ncheckpoint_every = 10000000",
-    );
-    std::fs::write(&cfg, config).unwrap();
     let run = dir.join("run");
-    let args = [
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        run.to_str().unwrap(),
-    ];
-    let (status, stderr) = {
-        let _children = children::spawning();
-        children::interrupt_when(
-            &args,
-            &dir.join("stderr.txt"),
-            || children::trained_to(&run, 300),
-            std::time::Duration::from_secs(300),
-        )
-    };
+    let (cfg, status, stderr) =
+        interrupted_train(&dir, "warmup = 100\nrecord_dataset = true", &run, &[], &run);
     let _hdf5 = children::writing_hdf5();
     assert_eq!(status.code(), Some(130), "{stderr}");
     assert!(stderr.contains("--resume"), "{stderr}");
@@ -1445,34 +1459,10 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
 #[test]
 fn ctrl_c_stops_online_seeds_at_the_member_training_and_the_resume_goes_on() {
     let dir = tmp("ctrl-c-seeds");
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("config.toml");
-    let config = tiny_td3(
-        "inverted-pendulum",
-        "warmup = 100",
-        "steps = 10000000\nlog_every = 50\neval_every = 0\ncheckpoint_every = 10000000",
-    );
-    std::fs::write(&cfg, config).unwrap();
     let out = dir.join("seeds");
     let first = out.join("seed-0");
-    let args = [
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--seeds",
-        "0,1",
-    ];
-    let (status, stderr) = {
-        let _children = children::spawning();
-        children::interrupt_when(
-            &args,
-            &dir.join("stderr.txt"),
-            || children::trained_to(&first, 300),
-            std::time::Duration::from_secs(300),
-        )
-    };
+    let (_, status, stderr) =
+        interrupted_train(&dir, "warmup = 100", &out, &["--seeds", "0,1"], &first);
     let _hdf5 = children::writing_hdf5();
     assert_eq!(status.code(), Some(130), "{stderr}");
     assert!(
