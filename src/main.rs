@@ -121,6 +121,10 @@ enum Command {
         /// online ones (TD3, HIRO) one after another.
         #[arg(long)]
         seeds: Option<String>,
+        /// With --seeds on an online experiment: train this many seeds side by side (each on
+        /// its config's env threads; default 1, one after another).
+        #[arg(long, value_parser = whole::<usize>)]
+        jobs: Option<usize>,
     },
     /// Sweeps over config keys and seeds, locally or as a Slurm job array.
     Sweep {
@@ -490,7 +494,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             steps,
             resume,
             seeds,
+            jobs,
         } => {
+            if jobs == Some(0) {
+                anyhow::bail!("--jobs 0: no member would train; fix: pass --jobs 1 or more");
+            }
+            if jobs.is_some() && seeds.is_none() {
+                anyhow::bail!(
+                    "--jobs trains the members of a --seeds run side by side; fix: add \
+                     --seeds (e.g. --seeds 0..4), or drop --jobs"
+                );
+            }
             let _lock = subgoal::train::lock::lock_folder(&out, "train")?;
             if resume {
                 check_resume(&out, seeds.is_some())?;
@@ -508,6 +522,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 resume,
                 stop_after: None,
                 quiet: false,
+                jobs: jobs.unwrap_or(1),
+                progress: None,
             };
             let summaries = match seeds {
                 Some(text) => {

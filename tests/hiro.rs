@@ -1451,6 +1451,23 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
         (report.return_over_seeds.0 - mean).abs() < 1e-9,
         "{returns:?}"
     );
+    // Side by side (`--jobs 2`): the same two runs.
+    let side = dir.join("side");
+    let both = subgoal::train::members::train_seeds(
+        &TrainOptions {
+            config: Some(file.clone()),
+            out: side.clone(),
+            jobs: 2,
+            quiet: true,
+            ..TrainOptions::default()
+        },
+        &seeds,
+    )
+    .unwrap();
+    assert_eq!(both.len(), 2);
+    for (&seed, whole) in seeds.iter().zip(&alone) {
+        assert_same_run(&side.join(format!("seed-{seed}")), whole, None);
+    }
 }
 
 /// Ctrl-C during an online `--seeds` run stops the member training (exit 130, a checkpoint of
@@ -1469,7 +1486,7 @@ fn ctrl_c_stops_online_seeds_at_the_member_training_and_the_resume_goes_on() {
         stderr.contains(&format!(
             "subgoal train --out {} --seeds 0,1 --resume",
             out.display()
-        )) && stderr.contains("member 1 of 2; the seeds after it have not started"),
+        )) && stderr.contains("seed-1 not started (0 of 2 members done)"),
         "{stderr}"
     );
     let stopped = subgoal::train::checkpoint::load_state(&first.join("checkpoint"))

@@ -110,6 +110,7 @@ fn train_demo(opts: &DemoOptions, config: PathBuf, run: &Path, resume: bool) -> 
         resume,
         stop_after: None,
         quiet: opts.quiet,
+        ..TrainOptions::default()
     })
     .map_err(|e| match e {
         // The demo continues its own run when it is run again.

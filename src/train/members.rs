@@ -126,6 +126,12 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     if let Some(base) = online_base(opts, &runs)? {
         return train_online_seeds(opts, seeds, &runs, base);
     }
+    if opts.jobs > 1 && !opts.quiet {
+        eprintln!(
+            "note: --jobs trains online members side by side; these offline seeds train as one \
+             batched model"
+        );
+    }
     train_members(opts, seeds, &runs, None)
 }
 
@@ -152,11 +158,13 @@ fn online_base(
 }
 
 /// `--seeds` on an online experiment: member e trains alone into `runs[e]` with
-/// `train.seed = seeds[e]`, one after another. On `--resume` each member goes on as
-/// `subgoal train --resume` would take it (a finished one is done, the one a Ctrl-C stopped
+/// `train.seed = seeds[e]`, `opts.jobs` of them side by side (one after another by default;
+/// each steps its own env copies on its config's threads). On `--resume` each member goes on
+/// as `subgoal train --resume` would take it (a finished one is done, one a Ctrl-C stopped
 /// continues from its checkpoint, exactly on the CPU), and one with no checkpoint yet (not
-/// reached before the stop) starts. A Ctrl-C stops the member training and the rest do not
-/// start; the error names the command that goes on.
+/// reached before the stop) starts. A Ctrl-C stops the members training, and no other
+/// starts; the error names the command that goes on. A member that fails does not stop the
+/// others; its error is returned once they are done.
 pub fn train_online_seeds(
     opts: &TrainOptions,
     seeds: &[u64],
@@ -174,56 +182,88 @@ pub fn train_online_seeds(
             "pass --resume to continue the seeds, or choose another --out",
         ));
     }
-    let mut summaries = Vec::with_capacity(seeds.len());
-    for (e, (&seed, run)) in seeds.iter().zip(runs).enumerate() {
+    let jobs = opts.jobs.clamp(1, seeds.len().max(1));
+    let bars = (jobs > 1 && !opts.quiet).then(indicatif::MultiProgress::new);
+    let say = |line: String| match &bars {
+        Some(group) => {
+            let _ = group.println(line);
+        }
+        None => eprintln!("{line}"),
+    };
+    let train_member = |e: usize| {
+        let (seed, run) = (seeds[e], &runs[e]);
         if !opts.quiet {
-            eprintln!(
+            say(format!(
                 "[train] seed {seed} ({} of {}): {}",
                 e + 1,
                 seeds.len(),
                 run.display()
-            );
+            ));
         }
         let member = TrainOptions {
             config: None,
             out: run.clone(),
             resume: false,
+            progress: bars.clone(),
             ..opts.clone()
         };
-        let trained = if opts.resume && checkpoint::checkpoint_dir(run).is_some() {
+        if opts.resume && checkpoint::checkpoint_dir(run).is_some() {
             super::runner::train(&TrainOptions {
                 resume: true,
                 ..member
             })
         } else {
             super::runner::train_loaded(&member, member_config(&base, seeds, seed), None, &source)
-        };
-        match trained {
-            Ok(summary) => summaries.push(summary),
-            Err(crate::Error::Interrupted { what, .. }) => {
-                let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
-                return Err(super::interrupt::stopped(
-                    format!(
-                        "{what} (member {} of {}{})",
-                        e + 1,
-                        seeds.len(),
-                        if e + 1 < seeds.len() {
-                            "; the seeds after it have not started"
-                        } else {
-                            ""
-                        }
-                    ),
-                    format!(
-                        "subgoal train --out {} --seeds {} --resume",
-                        opts.out.display(),
-                        list.join(",")
-                    ),
-                ));
+        }
+    };
+    // Members in order, each taken by the next free worker; none starts after a Ctrl-C.
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let outcomes: Vec<std::sync::Mutex<Option<Result<TrainSummary>>>> =
+        seeds.iter().map(|_| Default::default()).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| {
+                while !super::interrupt::requested() {
+                    let e = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    let Some(slot) = outcomes.get(e) else { break };
+                    let outcome = train_member(e);
+                    *slot.lock().unwrap_or_else(|p| p.into_inner()) = Some(outcome);
+                }
+            });
+        }
+    });
+    let mut summaries = Vec::with_capacity(seeds.len());
+    let (mut stopped, mut failed) = (Vec::new(), None);
+    for (e, slot) in outcomes.into_iter().enumerate() {
+        match slot.into_inner().unwrap_or_else(|p| p.into_inner()) {
+            Some(Ok(summary)) => summaries.push(summary),
+            Some(Err(crate::Error::Interrupted { what, .. })) => stopped.push(what),
+            Some(Err(other)) => {
+                failed.get_or_insert(other);
             }
-            Err(other) => return Err(other),
+            None => stopped.push(format!("{} not started", runs[e].display())),
         }
     }
-    Ok(summaries)
+    if !stopped.is_empty() {
+        let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+        return Err(super::interrupt::stopped(
+            format!(
+                "{} ({} of {} members done)",
+                stopped.join("; "),
+                summaries.len(),
+                seeds.len()
+            ),
+            format!(
+                "subgoal train --out {} --seeds {} --resume",
+                opts.out.display(),
+                list.join(",")
+            ),
+        ));
+    }
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(summaries),
+    }
 }
 
 /// [`train_seeds`] for members that may also differ in their agents' per-member

@@ -1141,7 +1141,8 @@ pub fn train_online(
     // The device first: a run that cannot start leaves no folder behind. Nothing in the run
     // is (re)written until the env copies, the learner and a resume's recording are in hand.
     let chosen = resolve_device(t.device)?;
-    super::runner::say_device(&chosen, opts.quiet);
+    // Beside other members' bars the line would cut into them; each bar names the backend.
+    super::runner::say_device(&chosen, opts.quiet || opts.progress.is_some());
     // A resume continues the copies' episodes where the checkpoint saved them; one that
     // cannot (an older checkpoint, another number of copies) starts fresh episodes, reseeded
     // by the step so that they are not the first ones again.
@@ -1197,11 +1198,19 @@ pub fn train_online(
     } else {
         let bar = indicatif::ProgressBar::new(t.steps);
         bar.set_position(start);
-        bar
+        match &opts.progress {
+            Some(group) => group.add(bar),
+            None => bar,
+        }
     };
     bar.set_style(crate::report::progress::bar_style("env steps"));
     let name = online.algorithm.name();
-    bar.set_message(format!("{name} online on {}", chosen.backend));
+    // Side by side with other members' bars, each says whose it is.
+    let whose = match (&opts.progress, run.file_name()) {
+        (Some(_), Some(folder)) => format!("{}: ", folder.to_string_lossy()),
+        _ => String::new(),
+    };
+    bar.set_message(format!("{whose}{name} online on {}", chosen.backend));
     // Returns of the episodes so far, for the progress bar's running mean.
     let finished = std::cell::RefCell::new(Vec::<f64>::new());
     let mut timing = OnlineTiming::default();
@@ -1283,7 +1292,7 @@ pub fn train_online(
                 let recent = &eps[eps.len().saturating_sub(10)..];
                 if !recent.is_empty() {
                     bar.set_message(format!(
-                        "{name} return(last {}) {:.1}",
+                        "{whose}{name} return(last {}) {:.1}",
                         recent.len(),
                         recent.iter().sum::<f64>() / recent.len() as f64
                     ));

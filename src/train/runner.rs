@@ -55,6 +55,11 @@ pub struct TrainOptions {
     pub stop_after: Option<u64>,
     /// No progress bar.
     pub quiet: bool,
+    /// `--seeds` on an online experiment: how many members train side by side (0 or 1: one
+    /// after another). Offline members always train as one batched model.
+    pub jobs: usize,
+    /// Draw the progress bar in this group of bars (members trained side by side).
+    pub progress: Option<indicatif::MultiProgress>,
 }
 
 #[derive(Clone, Debug)]
