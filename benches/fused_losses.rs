@@ -15,6 +15,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use subgoal::nn::fused::{ensemble_mse_groups, expectile_losses, reference};
+use subgoal::nn::members::PerMember;
 
 const B: usize = 256;
 const HEADS: usize = 2;
@@ -71,5 +72,21 @@ fn main() {
             fused_s * 1e3,
             composed_s * 1e3
         );
+        if e > 1 {
+            // Members of different expectiles (a `batch_settings` sweep) run the same kernels,
+            // their τ in the kernels' small parameter buffer: about the speed of one τ.
+            let taus = PerMember::Each((0..e).map(|m| 0.6 + 0.3 * m as f64 / e as f64).collect());
+            let (one_s, each_s, ratio) = common::paired(
+                BUDGET_S / 2.0,
+                &mut || step(&diff, &|d| expectile_losses(d, 0.7)),
+                &mut || step(&diff, &|d| expectile_losses(d, taus.clone())),
+            );
+            println!(
+                "[ratio] {GROUP}: expectile_losses [{e}, {B}] one τ per member vs one τ for all \
+                 (both fused): {:.3} vs {:.3} ms: {ratio:.2}× (median over alternating rounds)",
+                each_s * 1e3,
+                one_s * 1e3
+            );
+        }
     }
 }
