@@ -13,7 +13,10 @@
 //! (random actions, no learner) runs first in the same process, so the ratio of each loop to
 //! it is the slow-down learning costs. HIRO runs a second time with `nn::adam`'s portable
 //! one-thread loop (`use_portable_adam`), for the speed-up of the vectorised, chunked host
-//! Adam on the update time. Run with `cargo bench --bench online_train`.
+//! Adam on the update time. Last, `subgoal train --seeds 0,1` of the TD3 setup (each member
+//! `WARM` + `STEPS` env steps) one member after another and then with `--jobs 2`, side by side:
+//! the ratio is the wall time saved (on two cores each member's updates already use both, so
+//! little; it grows with the cores). Run with `cargo bench --bench online_train`.
 
 use burn::tensor::Device;
 use std::time::Instant;
@@ -130,4 +133,42 @@ fn main() {
         hiro_rate / env_rate
     );
     println!("[ratio] hiro loop vs td3 loop: {:.3}", hiro_rate / td3_rate);
+    seeds_side_by_side();
+}
+
+/// Wall time of a two-seed online `--seeds` run, members one after another against `--jobs 2`.
+fn seeds_side_by_side() {
+    let dir =
+        std::env::temp_dir().join(format!("subgoal-bench-online-seeds-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("td3.toml");
+    let text = format!(
+        "[env]\nname = \"{ENV}\"\n[online]\nalgorithm = \"td3\"\nwarmup = {WARM}\n[train]\n\
+         steps = {}\nbatch_size = 256\neval_every = 0\neval_episodes = 1\nlog_every = 1000\n",
+        WARM + STEPS
+    );
+    std::fs::write(&config, text).unwrap();
+    let wall = |jobs: usize| {
+        let t0 = Instant::now();
+        subgoal::train::members::train_seeds(
+            &subgoal::train::TrainOptions {
+                config: Some(config.clone()),
+                out: dir.join(format!("jobs-{jobs}")),
+                jobs,
+                quiet: true,
+                ..Default::default()
+            },
+            &[0, 1],
+        )
+        .unwrap();
+        t0.elapsed().as_secs_f64()
+    };
+    let (one, two) = (wall(1), wall(2));
+    println!(
+        "[ratio] td3 --seeds 0,1 one after another / side by side (--jobs 2): {one:.1} s / {two:.1} s = {:.2}× ({} cores)",
+        one / two,
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
