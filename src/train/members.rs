@@ -245,6 +245,10 @@ pub fn train_online_seeds(
         }
     }
     if !stopped.is_empty() {
+        // The stop is what the command reports; a member that failed meanwhile is said too.
+        if let Some(e) = &failed {
+            eprintln!("error: {e}");
+        }
         let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
         return Err(super::interrupt::stopped(
             format!(
