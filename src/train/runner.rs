@@ -659,8 +659,8 @@ pub(super) fn train_loaded(
         let last = step == t.steps || opts.stop_after == Some(step);
         // Ctrl-C / SIGTERM: log and checkpoint this step, skip the evaluation, stop.
         interrupted = super::interrupt::requested();
-        let log_now = step % t.log_every == 0 || last || interrupted;
-        let ckpt_now = step % t.checkpoint_every == 0 || last || interrupted;
+        let log_now = step.is_multiple_of(t.log_every) || last || interrupted;
+        let ckpt_now = step.is_multiple_of(t.checkpoint_every) || last || interrupted;
         if log_now || ckpt_now {
             let values = metrics.read()?;
             log.check_finite(&values, step)
@@ -676,7 +676,7 @@ pub(super) fn train_loaded(
                 bar.set_message(format!("{} {}", cfg.agent.kind, shown.join(" ")));
             }
         }
-        if (t.eval_every > 0 && step % t.eval_every == 0) || last {
+        if (t.eval_every > 0 && step.is_multiple_of(t.eval_every)) || last {
             log.evaluate(agent.as_ref(), &cfg, step)?;
         }
         if ckpt_now {
