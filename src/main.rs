@@ -505,7 +505,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                      --seeds (e.g. --seeds 0..4), or drop --jobs"
                 );
             }
-            let _lock = subgoal::train::lock::lock_folder(&out, "train")?;
+            // `train` and `train_seeds` hold the folder's lock while they train.
             if resume {
                 check_resume(&out, seeds.is_some())?;
             }

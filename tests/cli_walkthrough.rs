@@ -371,6 +371,24 @@ fn a_folder_in_use_by_another_command_is_refused() {
     );
     let err = lock_folder(&run, "sweep run").unwrap_err().to_string();
     assert!(err.contains("sweep run: another"), "{err}");
+    // Library callers are refused the same way: `train` and `train_seeds` take the lock.
+    let opts = subgoal::train::TrainOptions {
+        out: run.clone(),
+        resume: true,
+        quiet: true,
+        ..Default::default()
+    };
+    for err in [
+        subgoal::train::train(&opts).unwrap_err().to_string(),
+        subgoal::train::members::train_seeds(&opts, &[0, 1])
+            .unwrap_err()
+            .to_string(),
+    ] {
+        assert!(
+            err.contains("train: another subgoal command is using this folder"),
+            "{err}"
+        );
+    }
     drop(held);
     let err = fails(&["train", "--out", s(&run), "--resume"]);
     assert!(!err.contains("another subgoal command"), "{err}");

@@ -5,8 +5,9 @@
 //!
 //! The lock is `flock(2)` on the folder itself: held for as long as the command runs,
 //! released by the kernel when the process ends in any way (a SIGKILL leaves no stale lock,
-//! and nothing is written into the folder). The CLI takes it; a library user who runs two
-//! trainings into one folder takes it the same way.
+//! and nothing is written into the folder). `train::train` and `train::members::train_seeds`
+//! take it for their `out` folder (so library callers are covered too); `demo` and `sweep run`
+//! take it for theirs in the CLI.
 
 use crate::error::{Error, Result};
 use std::path::Path;

@@ -120,8 +120,10 @@ pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
     out.join(format!("seed-{seed}"))
 }
 
-/// Trains (or resumes) every seed's run; see the module docs. One summary per seed.
+/// Trains (or resumes) every seed's run; see the module docs. One summary per seed. Holds
+/// `opts.out`'s lock ([`super::lock`]) while it trains.
 pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
+    let _lock = super::lock::lock_folder(&opts.out, "train")?;
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&opts.out, s)).collect();
     if let Some(base) = online_base(opts, &runs)? {
         return train_online_seeds(opts, seeds, &runs, base);

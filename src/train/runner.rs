@@ -493,8 +493,10 @@ pub(super) fn say_device(chosen: &crate::nn::device::ChosenDevice, quiet: bool) 
     }
 }
 
-/// Trains (or resumes) a run; see the module docs.
+/// Trains (or resumes) a run; see the module docs. Holds the run folder's lock
+/// ([`super::lock`]) while it trains: another process training into it is refused.
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let _lock = super::lock::lock_folder(&opts.out, "train")?;
     let run = opts.out.clone();
     let resolved_path = run.join("config.toml");
     let ckpt = checkpoint::checkpoint_dir(&run);
