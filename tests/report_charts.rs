@@ -174,6 +174,20 @@ fn seeds_runs_compare_as_their_mean_over_a_std_band() {
     let (mean, band) = mean_over_seeds(&[a.clone(), b.clone()]);
     assert_eq!(mean, [(1.0, 2.0), (2.0, 4.0)]);
     assert_eq!(band, [(1.0, 1.0, 3.0), (2.0, 3.0, 5.0)]);
+    // Members whose points fall at different x (episodes end at different env steps): over
+    // the range both cover, at every x either has, the other read off its line. b at 3 is
+    // 4 + (8 − 4)/2 = 6; a at 2 is 1 + (5 − 1)/2 = 3; a ends at 3, so 4 is out.
+    let a2 = vec![(1.0, 1.0), (3.0, 5.0)];
+    let b2 = vec![(2.0, 4.0), (4.0, 8.0)];
+    let (shifted, shifted_band) = mean_over_seeds(&[a2, b2]);
+    assert_eq!(shifted, [(2.0, 3.5), (3.0, 5.5)]);
+    assert_eq!(shifted_band, [(2.0, 3.0, 4.0), (3.0, 5.0, 6.0)]);
+    // A repeated x (two episodes ending at one step) counts at its first point.
+    let (repeated, _) = mean_over_seeds(&[
+        vec![(1.0, 2.0), (1.0, 9.0), (2.0, 2.0)],
+        vec![(1.0, 4.0), (2.0, 4.0)],
+    ]);
+    assert_eq!(repeated, [(1.0, 3.0), (2.0, 3.0)]);
 
     // The band is drawn in a light shade of the line's colour, inside the chart's range.
     let shade = PALETTE[0].map(|c| ((c as u16 + 3 * 255) / 4) as u8);

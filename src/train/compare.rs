@@ -4,8 +4,9 @@
 //! Series are those of [`run_series`] — the names of the PNGs in `RUN/plots/`:
 //! `eval_return_mean`, `reward_per_episode`, `episode_return`, `train_<metric>`, …
 //!
-//! A `--seeds` run folder (`seed-<s>/` members) is one line: the mean over its members at
-//! the x values they all have, over a band of ± one standard deviation across them.
+//! A `--seeds` run folder (`seed-<s>/` members) is one line: the mean over its members across
+//! the x range they all cover, over a band of ± one standard deviation across them
+//! ([`mean_over_seeds`]).
 
 use super::runner::{io, member_runs, run_err, run_series, x_axis};
 use crate::error::{Error, Result};
@@ -85,20 +86,37 @@ pub fn parse_run(arg: &str) -> (String, PathBuf) {
     }
 }
 
-/// The mean of `curves` at the x values every one of them has (in the first's order, a
-/// repeated x taken at its first point), and the band of ± one population standard
-/// deviation around it: a `--seeds` run's line.
+/// The mean of `curves` over the x range they all cover, at every x any of them has there,
+/// and the band of ± one population standard deviation around it: a `--seeds` run's line. A
+/// member without a point at some x is read off the straight line between its neighbours:
+/// evaluations and train lines share their steps across seeds and are exact, but episodes end
+/// at different env steps in each member (`episode_return`), which would otherwise share
+/// almost no x. A repeated x within a curve counts at its first point.
 pub fn mean_over_seeds(curves: &[Vec<(f64, f64)>]) -> (Vec<(f64, f64)>, Vec<(f64, f64, f64)>) {
-    let at = |curve: &[(f64, f64)], x: f64| curve.iter().find(|p| p.0 == x).map(|p| p.1);
-    let Some(first) = curves.first() else {
+    let ends = |c: &[(f64, f64)]| Some((c.first()?.0, c.last()?.0));
+    let Some(ranges) = curves.iter().map(|c| ends(c)).collect::<Option<Vec<_>>>() else {
         return (Vec::new(), Vec::new());
     };
-    let mut xs: Vec<f64> = Vec::new();
-    for &(x, _) in first {
-        if !xs.contains(&x) {
-            xs.push(x);
+    let lo = ranges.iter().map(|r| r.0).fold(f64::NEG_INFINITY, f64::max);
+    let hi = ranges.iter().map(|r| r.1).fold(f64::INFINITY, f64::min);
+    let mut xs: Vec<f64> = curves
+        .iter()
+        .flatten()
+        .map(|p| p.0)
+        .filter(|&x| lo <= x && x <= hi)
+        .collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    // `curve`'s value at x in its range: its first point at x, else on the segment around x.
+    let at = |curve: &[(f64, f64)], x: f64| {
+        let i = curve.iter().position(|p| p.0 >= x)?;
+        let (x1, y1) = curve[i];
+        if x1 == x {
+            return Some(y1);
         }
-    }
+        let (x0, y0) = curve[i.checked_sub(1)?];
+        Some(y0 + (y1 - y0) * (x - x0) / (x1 - x0))
+    };
     let (mut mean, mut band) = (Vec::new(), Vec::new());
     for x in xs {
         let ys: Option<Vec<f64>> = curves.iter().map(|c| at(c, x)).collect();
