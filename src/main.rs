@@ -525,6 +525,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 jobs: jobs.unwrap_or(1),
                 progress: None,
             };
+            let seeds_run = seeds.is_some();
             let summaries = match seeds {
                 Some(text) => {
                     let seeds = subgoal::train::members::parse_seeds(&text)
@@ -550,6 +551,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 for p in &s.plots {
                     println!("plot: {}", p.display());
                 }
+            }
+            if seeds_run {
+                println!(
+                    "plots over the seeds (mean ± std): {}",
+                    opts.out.join("plots").display()
+                );
             }
         }
         Command::Compare { runs, series, out } => {

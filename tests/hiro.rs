@@ -25,6 +25,9 @@ use subgoal::train::{ExperimentConfig, TrainOptions};
 
 #[path = "common/children.rs"]
 mod children;
+#[path = "common/plots.rs"]
+mod plots;
+use plots::pngs;
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("subgoal-hiro-{name}-{}", std::process::id()));
@@ -1420,6 +1423,11 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
         assert!(text.contains(&format!("seed = {seed}")), "{text}");
         assert_same_run(&run, whole, None);
     }
+    // The folder's own plots: the mean over the members of every series they draw.
+    let root = pngs(&out.join("plots"));
+    assert!(!root.is_empty(), "no plots over the seeds");
+    assert_eq!(root, pngs(&out.join("seed-3/plots")));
+    assert!(out.join("plots/eval_return_mean.png").exists());
     // A member that had not started (its folder gone) trains from the start; the finished
     // one is done.
     std::fs::remove_dir_all(out.join("seed-5")).unwrap();

@@ -12,6 +12,8 @@ mod children;
 mod cli;
 #[path = "common/follow.rs"]
 mod follow;
+#[path = "common/plots.rs"]
+mod plots;
 #[path = "common/scratch.rs"]
 mod scratch;
 
@@ -815,6 +817,14 @@ fn seeds_train_as_one_batched_model_and_follow_separate_runs() {
         let batched = dir.join(format!("batched-{kind}"));
         let summaries = train_seeds(&opts(&cfg, &batched), &seeds).unwrap();
         assert_eq!(summaries.len(), 2);
+        // The folder's own plots: the mean over the members of every series they draw.
+        let root = plots::pngs(&batched.join("plots"));
+        assert!(!root.is_empty(), "{kind}: no plots over the seeds");
+        assert_eq!(
+            root,
+            plots::pngs(&member_dir(&batched, seeds[0]).join("plots")),
+            "{kind}"
+        );
         for (s, &seed) in summaries.iter().zip(&seeds) {
             let run = member_dir(&batched, seed);
             assert_eq!(s.run, run);

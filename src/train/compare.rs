@@ -129,6 +129,45 @@ pub fn mean_over_seeds(curves: &[Vec<(f64, f64)>]) -> (Vec<(f64, f64)>, Vec<(f64
     (mean, band)
 }
 
+/// `OUT/plots/<series>.png` of a `--seeds` folder: every series all its members record, as
+/// the mean over them over a ± std band ([`mean_over_seeds`]). `train --seeds` draws them
+/// once its members are done (each member's own plots are in its folder).
+pub fn write_seeds_plots(out: &Path) -> Result<Vec<PathBuf>> {
+    let members = member_runs(out);
+    let all = members
+        .iter()
+        .map(|(_, m)| run_series(m))
+        .collect::<Result<Vec<_>>>()?;
+    let Some(first) = all.first() else {
+        return Ok(Vec::new());
+    };
+    let dir = out.join("plots");
+    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+    let label = format!("mean of {} seeds", members.len());
+    let mut files = Vec::new();
+    for name in first.keys() {
+        let Some(curves) = all
+            .iter()
+            .map(|s| s.get(name).cloned())
+            .collect::<Option<Vec<_>>>()
+        else {
+            continue;
+        };
+        let (mean, band) = mean_over_seeds(&curves);
+        let file = dir.join(format!("{name}.png"));
+        let title = format!("{name} vs {}", x_axis(name));
+        let line = [Series {
+            name: &label,
+            points: &mean,
+            band: &band,
+        }];
+        if !mean.is_empty() && save_chart(&title, &line, &file)?.is_some() {
+            files.push(file);
+        }
+    }
+    Ok(files)
+}
+
 /// `series` of one run folder.
 fn series_of(name: &str, dir: &Path, series: &str) -> Result<Vec<(f64, f64)>> {
     let mut all = run_series(dir)?;

@@ -125,16 +125,20 @@ pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
 pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
     let _lock = super::lock::lock_folder(&opts.out, "train")?;
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&opts.out, s)).collect();
-    if let Some(base) = online_base(opts, &runs)? {
-        return train_online_seeds(opts, seeds, &runs, base);
-    }
-    if opts.jobs > 1 && !opts.quiet {
-        eprintln!(
-            "note: --jobs trains online members side by side; these offline seeds train as one \
-             batched model"
-        );
-    }
-    train_members(opts, seeds, &runs, None)
+    let summaries = if let Some(base) = online_base(opts, &runs)? {
+        train_online_seeds(opts, seeds, &runs, base)?
+    } else {
+        if opts.jobs > 1 && !opts.quiet {
+            eprintln!(
+                "note: --jobs trains online members side by side; these offline seeds train as \
+                 one batched model"
+            );
+        }
+        train_members(opts, seeds, &runs, None)?
+    };
+    // The mean over the seeds, beside the members' own plots.
+    super::compare::write_seeds_plots(&opts.out)?;
+    Ok(summaries)
 }
 
 /// The experiment of a `--seeds` run and the file it came from, where it is online: the
