@@ -263,6 +263,23 @@ fn missing_datasets_are_an_error_before_any_trial_runs() {
     );
     assert!(err.contains("subgoal collect"), "{err}");
     assert!(!out.exists(), "nothing was made");
+    // antmaze data cannot be collected: the fix says where D4RL's file goes instead.
+    let spec = write(
+        &dir,
+        "antmaze.toml",
+        &format!(
+            "base = {:?}\nseeds = [0]\nmetric = \"score\"\n[axes]\n\"env.name\" = [\"antmaze-umaze\"]\n",
+            base.display().to_string()
+        ),
+    );
+    let err = Sweep::create(&spec, &out)
+        .map(drop)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("copy D4RL's antmaze files there") && !err.contains("subgoal collect"),
+        "{err}"
+    );
 }
 
 #[test]

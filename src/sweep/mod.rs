@@ -141,6 +141,21 @@ impl Sweep {
             .filter(|p| !Path::new(p).exists())
             .collect();
         if let Some(first) = missing.first() {
+            // antmaze data cannot be collected here (D4RL's goal-reaching ant is not public).
+            let antmaze = trials.iter().any(|t| {
+                t.config
+                    .get("env")
+                    .and_then(|e| e.get("name"))
+                    .and_then(|n| n.as_str())
+                    .is_some_and(|n| n.starts_with("antmaze"))
+            });
+            let make = if antmaze {
+                format!("copy D4RL's antmaze files there (e.g. {first}; see the spec's comments)")
+            } else {
+                format!(
+                    "make them first (`subgoal collect ... --out {first}`, see the spec's comments)"
+                )
+            };
             return Err(Error::Config {
                 path: spec_path.to_path_buf(),
                 line: None,
@@ -148,9 +163,7 @@ impl Sweep {
                     "the trials read datasets that do not exist: {}",
                     missing.iter().copied().collect::<Vec<_>>().join(", ")
                 ),
-                fix: format!(
-                    "make them first (`subgoal collect ... --out {first}`, see the spec's comments), or fix `dataset.path`"
-                ),
+                fix: format!("{make}, or fix `dataset.path`"),
             });
         }
         if unranked > 0 {
