@@ -118,11 +118,12 @@ enum Command {
         resume: bool,
         /// Train these seeds (`0..8`, `0..=7` or `0,3,7`), one run folder per seed: OUT/seed-<s>/.
         /// Offline experiments (BC, IQL, TD3+BC, CQL, BCQ, AWR; HiGOC ones included) train them at once as one batched model;
-        /// online ones (TD3, HIRO) one after another.
+        /// online TD3 ones too, the members' runs in lockstep; online HIRO ones one after another.
         #[arg(long)]
         seeds: Option<String>,
-        /// With --seeds on an online experiment: train this many seeds side by side (each on
-        /// its config's env threads; default 1, one after another).
+        /// With --seeds on an online experiment: train the seeds as separate runs, this many
+        /// side by side (each on its config's env threads; HIRO's default: 1, one after
+        /// another; TD3's default: one batched model in lockstep).
         #[arg(long, value_parser = whole::<usize>)]
         jobs: Option<usize>,
     },
@@ -522,8 +523,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 resume,
                 stop_after: None,
                 quiet: false,
-                jobs: jobs.unwrap_or(1),
+                jobs: jobs.unwrap_or(0),
                 progress: None,
+                lockstep: None,
             };
             let seeds_run = seeds.is_some();
             let summaries = match seeds {

@@ -449,6 +449,69 @@ fn members_round_trip_through_checkpoints_and_continue_exactly() {
     }
 }
 
+/// TD3 members acting as one model (online members in lockstep): each member's rows are its
+/// separate agent's actions, deterministic and exploring, the exploring noise drawn from the
+/// member's own stream, which the member takes out with it; the other agent kinds say they do
+/// not act batched.
+#[test]
+fn td3_members_act_as_one_model_each_with_its_own_exploration_stream() {
+    use subgoal::agents::td3::{Td3, Td3Config};
+    let d = PLAIN;
+    let norm = normalizer(&mut SmallRng::seed_from_u64(4), d);
+    let config = |seed| Td3Config {
+        actor: tiny(),
+        critic: tiny(),
+        seed,
+        ..Td3Config::default()
+    };
+    let seeds = [3u64, 5, 11];
+    let agent = |s| Td3::new(config(s), d, norm.clone(), &Device::flex()).unwrap();
+    let alone: Vec<Td3> = seeds.iter().map(|&s| agent(s)).collect();
+    let mut together = Td3::stack(seeds.iter().map(|&s| agent(s)).collect()).unwrap();
+    let mut alone: Vec<Box<dyn Agent>> = alone.into_iter().map(|a| Box::new(a) as _).collect();
+    for step in 1..=3 {
+        let bs = batches("td3", step, seeds.len(), d);
+        together.update(&bs).unwrap();
+        for (a, b) in alone.iter_mut().zip(&bs) {
+            a.update(b).unwrap();
+        }
+    }
+    let rows = 4;
+    let obs_of = |e: usize| obs_and_goals(&mut SmallRng::seed_from_u64(50 + e as u64), d, rows).0;
+    let obs: Vec<f32> = (0..seeds.len()).flat_map(obs_of).collect();
+    let per = rows * d.act_dim;
+    for deterministic in [true, false, false] {
+        let got = together.act(&obs, None, deterministic).unwrap();
+        assert_eq!(got.len(), seeds.len() * per);
+        for (e, a) in alone.iter().enumerate() {
+            let want = a.act(&obs_of(e), None, deterministic).unwrap();
+            let diff = max_abs_diff(&want, &got[e * per..(e + 1) * per]);
+            assert!(
+                diff < 1e-5,
+                "member {e} deterministic {deterministic}: actions differ by {diff}"
+            );
+        }
+    }
+    // Exploration moved each member's stream on: a member taken out now goes on drawing where
+    // its separate agent does.
+    for (e, a) in alone.iter().enumerate() {
+        let member = together.member(e).unwrap();
+        let (want, got) = (
+            a.act(&obs_of(e), None, false).unwrap(),
+            member.act(&obs_of(e), None, false).unwrap(),
+        );
+        assert!(max_abs_diff(&want, &got) < 1e-5, "member {e}: the stream");
+    }
+    // A number of rows that does not split over the members, and a kind that does not act.
+    let err = together
+        .act(&obs[..d.obs_dim * 2], None, false)
+        .unwrap_err();
+    assert!(err.to_string().contains("multiple of members"), "{err}");
+    let bc = stacked("bc", |s| bc_table(s, BcLoss::Mse), &seeds, d, &norm);
+    let err = bc.act(&obs, None, true).unwrap_err().to_string();
+    assert!(err.contains("TD3 family"), "{err}");
+}
+
 #[test]
 fn bad_members_and_batches_are_errors() {
     let d = PLAIN;

@@ -1478,16 +1478,21 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
     }
 }
 
-/// Ctrl-C during an online `--seeds` run stops the member training (exit 130, a checkpoint of
-/// its step), starts no other, and names the command that goes on, which resumes that member
-/// and starts the next.
+/// Ctrl-C during an online `--seeds --jobs 1` run (separate runs, one after another) stops
+/// the member training (exit 130, a checkpoint of its step), starts no other, and names the
+/// command that goes on, which resumes that member and starts the next.
 #[test]
 fn ctrl_c_stops_online_seeds_at_the_member_training_and_the_resume_goes_on() {
     let dir = tmp("ctrl-c-seeds");
     let out = dir.join("seeds");
     let first = out.join("seed-0");
-    let (_, status, stderr) =
-        interrupted_train(&dir, "warmup = 100", &out, &["--seeds", "0,1"], &first);
+    let (_, status, stderr) = interrupted_train(
+        &dir,
+        "warmup = 100",
+        &out,
+        &["--seeds", "0,1", "--jobs", "1"],
+        &first,
+    );
     let _hdf5 = children::writing_hdf5();
     assert_eq!(status.code(), Some(130), "{stderr}");
     assert!(
@@ -1518,5 +1523,138 @@ fn ctrl_c_stops_online_seeds_at_the_member_training_and_the_resume_goes_on() {
     .unwrap();
     let steps: Vec<(u64, u64)> = resumed.iter().map(|s| (s.start_step, s.step)).collect();
     assert_eq!(steps, [(stopped, stopped + 50), (0, stopped + 50)]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Ctrl-C during a lockstep `--seeds` run (TD3's default: the members' agents one batched
+/// model) stops every member with a checkpoint of its step, and the resume takes each on.
+#[test]
+fn ctrl_c_stops_every_lockstep_member_and_the_resume_goes_on() {
+    let dir = tmp("ctrl-c-lockstep");
+    let out = dir.join("seeds");
+    let (_, status, stderr) = interrupted_train(
+        &dir,
+        "warmup = 100",
+        &out,
+        &["--seeds", "0,1"],
+        &out.join("seed-0"),
+    );
+    let _hdf5 = children::writing_hdf5();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(
+        stderr.contains("2 TD3 members train side by side as one batched model")
+            && stderr.contains(&format!(
+                "subgoal train --out {} --seeds 0,1 --resume",
+                out.display()
+            ))
+            && stderr.contains("(0 of 2 members done)"),
+        "{stderr}"
+    );
+    let stopped: Vec<u64> = [0, 1]
+        .iter()
+        .map(|s| {
+            let ckpt = out.join(format!("seed-{s}/checkpoint"));
+            subgoal::train::checkpoint::load_state(&ckpt).unwrap().step
+        })
+        .collect();
+    // Both stop at the tick after the signal: the same iteration, or the next one for the
+    // member that had already passed its tick (2 env copies per iteration here: 1).
+    assert!(
+        stopped[0] >= 300 && stopped[0].abs_diff(stopped[1]) <= 1,
+        "{stopped:?}"
+    );
+    let to = stopped[0].max(stopped[1]) + 50;
+    let resumed = subgoal::train::members::train_seeds(
+        &TrainOptions {
+            out: out.clone(),
+            resume: true,
+            steps: Some(to),
+            quiet: true,
+            ..TrainOptions::default()
+        },
+        &[0, 1],
+    )
+    .unwrap();
+    let steps: Vec<(u64, u64)> = resumed.iter().map(|s| (s.start_step, s.step)).collect();
+    assert_eq!(steps, [(stopped[0], to), (stopped[1], to)]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Lockstep members that stop at different steps, or resume from different ones, still
+/// train exactly the runs their seeds train alone: one member done early leaves the model
+/// and the other goes on in it; members at different steps train as separate runs.
+#[test]
+fn lockstep_members_stopping_early_or_resuming_apart_train_their_own_runs() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = tmp("lockstep-apart");
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = |seed: u64| {
+        tiny_td3(
+            "inverted-pendulum",
+            "warmup = 100\nenvs = 2",
+            &format!(
+                "steps = 400\nseed = {seed}\nlog_every = 100\neval_every = 200\ncheckpoint_every = 200"
+            ),
+        )
+    };
+    let file = dir.join("config.toml");
+    std::fs::write(&file, config(0)).unwrap();
+    let seeds = [3, 5];
+    let alone: Vec<PathBuf> = seeds
+        .iter()
+        .map(|&s| train_config(&dir.join(format!("alone-{s}")), &config(s)).0)
+        .collect();
+    let out = dir.join("seeds");
+    let train_seeds = |resume: bool, stop_after: Option<u64>| {
+        subgoal::train::members::train_seeds(
+            &TrainOptions {
+                config: (!resume).then(|| file.clone()),
+                out: out.clone(),
+                resume,
+                stop_after,
+                quiet: true,
+                ..TrainOptions::default()
+            },
+            &seeds,
+        )
+        .unwrap()
+    };
+    let set_steps = |seed: u64, steps: u64| {
+        let path = out.join(format!("seed-{seed}/config.toml"));
+        let text = std::fs::read_to_string(&path).unwrap();
+        let edited: Vec<String> = text
+            .lines()
+            .map(|l| match l.starts_with("steps = ") {
+                true => format!("steps = {steps}"),
+                false => l.to_string(),
+            })
+            .collect();
+        std::fs::write(&path, edited.join("\n")).unwrap();
+    };
+    let spans = |summaries: &[subgoal::train::TrainSummary]| -> Vec<(u64, u64)> {
+        summaries.iter().map(|s| (s.start_step, s.step)).collect()
+    };
+    train_seeds(false, Some(200));
+    // Seed 5 now ends at 300: it leaves the model there, seed 3 goes on in it to 400.
+    set_steps(5, 300);
+    assert_eq!(spans(&train_seeds(true, None)), [(200, 400), (200, 300)]);
+    assert_same_run(&out.join("seed-3"), &alone[0], None);
+    let upto = |run: &Path, last: u64| -> Vec<serde_json::Value> {
+        lines(run)
+            .into_iter()
+            .filter(|v| v["kind"] != "eval" && v["step"].as_u64().unwrap() <= last)
+            .map(|mut v| {
+                v.as_object_mut().unwrap().remove("env_steps_per_s");
+                v
+            })
+            .collect()
+    };
+    assert_eq!(upto(&out.join("seed-5"), 300), upto(&alone[1], 300));
+    // Now seed 3 at 400 and seed 5 at 300 both go on, to 500 and 400: at different steps,
+    // they train as separate runs, and seed 5's is still the one it trains alone.
+    set_steps(3, 500);
+    set_steps(5, 400);
+    assert_eq!(spans(&train_seeds(true, None)), [(400, 500), (300, 400)]);
+    assert_same_run(&out.join("seed-5"), &alone[1], None);
     let _ = std::fs::remove_dir_all(&dir);
 }

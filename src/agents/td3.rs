@@ -32,10 +32,11 @@
 //! See `td3_bc.rs` for the notes on threading, frozen-critic actor gradients and seeding.
 
 use super::batched::MemberBatch;
-use super::batched::Seeded;
 use super::batched::member_agent::{
-    ActingPolicy, MemberState, StepInputs, impl_member_agent, member_from_checkpoint, member_nets,
+    ActingPolicy, Batched, MemberState, StepInputs, impl_member_agent, member_from_checkpoint,
+    member_nets,
 };
+use super::batched::{BatchedAgent, Seeded};
 use super::td3_bc::td3_bc_actor_losses;
 use super::{
     AgentDims, Batch, Metrics, Slot, branches, ensemble_mse_groups, normal_noise, param_norm,
@@ -432,9 +433,10 @@ fn td3_step(
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
     let b = inputs.upload(NAME, batches)?;
+    let hypers: Vec<Td3Hyper> = inputs.configs.iter().map(Td3Config::hyper).collect();
     Ok(td3_family_step(
         nets,
-        &[inputs.config.hyper()],
+        &hypers,
         ActorLoss::Td3,
         inputs.seeds,
         inputs.steps,
@@ -472,6 +474,14 @@ impl Td3 {
 
     pub fn critic(&self) -> &QEnsemble {
         &self.state.nets.critic
+    }
+
+    /// `members` (differing only in their seed, at the same step) as one batched model that
+    /// trains and acts for all of them at once: online `--seeds` members in lockstep
+    /// (`train::lockstep`). Member e comes back out, acting stream included, as
+    /// [`BatchedAgent::member`]`(e)`.
+    pub fn stack(members: Vec<Td3>) -> Result<Box<dyn BatchedAgent>> {
+        Ok(Box::new(Batched::stack(members)?))
     }
 
     /// One TD3 step where s' is conditioned on `next_goals` (`[B, goal_dim]`, raw) rather than
@@ -540,6 +550,7 @@ pub(in crate::agents) use td3_agent_methods;
 impl_member_agent! {
     Td3, NAME, Td3Config, Td3Nets, td3_config_networks, td3_step,
     same_arch(actor, critic),
+    exploring(actor, expl_noise),
     impl Agent {
         td3_agent_methods!();
     }

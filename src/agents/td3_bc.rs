@@ -214,6 +214,7 @@ impl Td3Bc {
 impl_member_agent! {
     Td3Bc, NAME, Td3BcConfig, Td3Nets, td3_bc_networks, td3_bc_step,
     same_arch(actor, critic),
+    exploring(actor, expl_noise),
     impl Agent {
         td3_agent_methods!();
     }

@@ -163,9 +163,12 @@ fn online_base(
     Ok(cfg.online.is_some().then_some((cfg, source)))
 }
 
-/// `--seeds` on an online experiment: member e trains alone into `runs[e]` with
-/// `train.seed = seeds[e]`, `opts.jobs` of them side by side (one after another by default;
-/// each steps its own env copies on its config's threads). On `--resume` each member goes on
+/// `--seeds` on an online experiment: member e trains into `runs[e]` with
+/// `train.seed = seeds[e]`, the run it would train alone. TD3 members (with `opts.jobs` 0,
+/// the default) train side by side in lockstep, their agents one batched model
+/// ([`super::lockstep`]); otherwise as separate runs, `opts.jobs` of them side by side (one
+/// after another by default; each steps its own env copies on its config's threads). On
+/// `--resume` each member goes on
 /// as `subgoal train --resume` would take it (a finished one is done, one a Ctrl-C stopped
 /// continues from its checkpoint, exactly on the CPU), and one with no checkpoint yet (not
 /// reached before the stop) starts. A Ctrl-C stops the members training, and no other
@@ -188,7 +191,21 @@ pub fn train_online_seeds(
             "pass --resume to continue the seeds, or choose another --out",
         ));
     }
-    let jobs = opts.jobs.clamp(1, seeds.len().max(1));
+    let online = base.online.as_ref().expect("an online experiment");
+    let lockstep = (opts.jobs == 0
+        && online.algorithm == super::online::OnlineAlgorithm::Td3
+        && seeds.len() > 1)
+        .then(|| super::lockstep::Lockstep::new(runs.to_vec()));
+    let jobs = match lockstep {
+        Some(_) => seeds.len(),
+        None => opts.jobs.clamp(1, seeds.len().max(1)),
+    };
+    if lockstep.is_some() && !opts.quiet {
+        eprintln!(
+            "[train] {} TD3 members train side by side as one batched model, in lockstep              (--jobs N trains them as separate runs)",
+            seeds.len()
+        );
+    }
     let bars = (jobs > 1 && !opts.quiet).then(indicatif::MultiProgress::new);
     let say = |line: String| match &bars {
         Some(group) => {
@@ -211,16 +228,25 @@ pub fn train_online_seeds(
             out: run.clone(),
             resume: false,
             progress: bars.clone(),
+            lockstep: lockstep.as_ref().map(|l| super::lockstep::LockstepSeat {
+                lockstep: std::sync::Arc::clone(l),
+                member: e,
+            }),
             ..opts.clone()
         };
-        if opts.resume && checkpoint::checkpoint_dir(run).is_some() {
+        let outcome = if opts.resume && checkpoint::checkpoint_dir(run).is_some() {
             super::runner::train(&TrainOptions {
                 resume: true,
                 ..member
             })
         } else {
             super::runner::train_loaded(&member, member_config(&base, seeds, seed), None, &source)
+        };
+        // Done, stopped or failed (before joining too): the other members stop waiting for it.
+        if let Some(l) = &lockstep {
+            l.leave(e);
         }
+        outcome
     };
     // Members in order, each taken by the next free worker; none starts after a Ctrl-C.
     let next = std::sync::atomic::AtomicUsize::new(0);
@@ -229,9 +255,16 @@ pub fn train_online_seeds(
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
-                while !super::interrupt::requested() {
+                loop {
                     let e = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                     let Some(slot) = outcomes.get(e) else { break };
+                    if super::interrupt::requested() {
+                        // Not started; lockstep members stop waiting for it.
+                        if let Some(l) = &lockstep {
+                            l.leave(e);
+                        }
+                        continue;
+                    }
                     let outcome = train_member(e);
                     *slot.lock().unwrap_or_else(|p| p.into_inner()) = Some(outcome);
                 }

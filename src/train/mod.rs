@@ -9,6 +9,7 @@ pub mod compare;
 pub mod config;
 pub mod interrupt;
 pub mod lock;
+pub mod lockstep;
 pub mod members;
 pub mod online;
 pub mod runner;

@@ -53,6 +53,7 @@
 
 use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
 use super::config::ExperimentConfig;
+use super::lockstep::LockstepSeat;
 use super::runner::{MetricsLog, TrainOptions, TrainSummary, eval_line, headline, write_plots};
 use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout};
 use crate::agents::td3::{Td3, Td3Config};
@@ -285,7 +286,9 @@ fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> Result<O
 
 /// Flat TD3 with its replay buffer.
 pub struct Td3Learner {
-    pub agent: Td3,
+    /// The TD3 agent, or its place in a batched model of lockstep members
+    /// ([`super::lockstep`]).
+    pub agent: Box<dyn Agent>,
     buffer: ReplayBuffer,
     /// The warm-up's random actions.
     rng: StreamRng,
@@ -308,11 +311,11 @@ impl Td3Learner {
             goal_dim: 0,
         };
         let agent = Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?;
-        Self::with_agent(agent, buffer_size, seed)
+        Self::with_agent(Box::new(agent), buffer_size, seed)
     }
 
     /// `agent` (fresh, or loaded from a checkpoint) with an empty buffer of `buffer_size`.
-    pub fn with_agent(agent: Td3, buffer_size: usize, seed: u64) -> Result<Self> {
+    pub fn with_agent(agent: Box<dyn Agent>, buffer_size: usize, seed: u64) -> Result<Self> {
         Ok(Self {
             buffer: ReplayBuffer::new(buffer_size, agent.dims(), episode_seed(seed, 11, 0))?,
             rng: StreamRng::seed_from_u64(episode_seed(seed, 12, 0)),
@@ -397,7 +400,7 @@ impl OnlineLearner for Td3Learner {
     }
 
     fn policy(&self, _n: usize) -> Box<dyn RolloutPolicy + '_> {
-        Box::new(AgentPolicy(&self.agent))
+        Box::new(AgentPolicy(&*self.agent))
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
@@ -622,29 +625,44 @@ fn initial_td3(from: &Path, obs_dim: usize, act_dim: usize, device: &Device) -> 
     Ok(agent)
 }
 
-/// Builds the learner an `[online]` section names for `env` (obs / act dims).
+/// The TD3 agent of a member in lockstep ([`super::lockstep`]): its place in the members'
+/// batched model (or the agent itself, where they train as separate runs); without a seat,
+/// the agent.
+fn seated(agent: Td3, seat: Option<&LockstepSeat>) -> Result<Box<dyn Agent>> {
+    match seat {
+        Some(seat) => seat.seat(agent),
+        None => Ok(Box::new(agent)),
+    }
+}
+
+/// Builds the learner an `[online]` section names for `env` (obs / act dims); a TD3 agent
+/// takes its `seat` among lockstep members when given.
 pub fn build_learner(
     online: &OnlineSection,
     obs_dim: usize,
     act_dim: usize,
     seed: u64,
     device: &Device,
+    seat: Option<&LockstepSeat>,
 ) -> Result<Box<dyn OnlineLearner>> {
     Ok(match online.algorithm {
         OnlineAlgorithm::Td3 => {
-            let mut learner = Td3Learner::new(
-                Td3Config {
-                    seed,
-                    ..online.td3.clone()
-                },
+            let dims = AgentDims {
                 obs_dim,
                 act_dim,
-                online.buffer_size,
+                goal_dim: 0,
+            };
+            let config = Td3Config {
                 seed,
-                device,
-            )?;
+                ..online.td3.clone()
+            };
+            let agent = match &online.init_from {
+                Some(from) => initial_td3(from, obs_dim, act_dim, device)?,
+                None => Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?,
+            };
+            let mut learner =
+                Td3Learner::with_agent(seated(agent, seat)?, online.buffer_size, seed)?;
             if let Some(from) = &online.init_from {
-                learner.agent = initial_td3(from, obs_dim, act_dim, device)?;
                 // The earlier run's recorded experience, when it kept it: a continuation
                 // that trains on it rather than on a fresh buffer of its own first steps
                 // (that alone dragged the medium policy from ~1000 to ~250 within 5k steps).
@@ -655,15 +673,21 @@ pub fn build_learner(
             }
             Box::new(learner)
         }
-        OnlineAlgorithm::Hiro => Box::new(HiroLearner::new(Hiro::new(
-            HiroConfig {
-                seed,
-                ..online.hiro.clone()
-            },
-            obs_dim,
-            act_dim,
-            device,
-        )?)),
+        OnlineAlgorithm::Hiro => {
+            // HIRO has no batched form: it trains alone.
+            if let Some(seat) = seat {
+                seat.leave();
+            }
+            Box::new(HiroLearner::new(Hiro::new(
+                HiroConfig {
+                    seed,
+                    ..online.hiro.clone()
+                },
+                obs_dim,
+                act_dim,
+                device,
+            )?))
+        }
     })
 }
 
@@ -678,6 +702,7 @@ fn resume_learner(
     (obs_dim, act_dim): (usize, usize),
     chosen: &crate::nn::device::ChosenDevice,
     episodes: bool,
+    seat: Option<&LockstepSeat>,
 ) -> Result<Box<dyn OnlineLearner>> {
     let device = &chosen.device;
     let (mut learner, saved, agent_dirs): (Box<dyn OnlineLearner>, (usize, usize), Vec<PathBuf>) =
@@ -694,10 +719,14 @@ fn resume_learner(
                     return Err(edited_section(run, dir, "td3", "agent.json"));
                 }
                 let saved = (agent.dims().obs_dim, agent.dims().act_dim);
-                let learner = Td3Learner::with_agent(agent, online.buffer_size, state.seed)?;
+                let learner =
+                    Td3Learner::with_agent(seated(agent, seat)?, online.buffer_size, state.seed)?;
                 (Box::new(learner), saved, vec![dir.to_path_buf()])
             }
             OnlineAlgorithm::Hiro => {
+                if let Some(seat) = seat {
+                    seat.leave();
+                }
                 let agent = Hiro::from_checkpoint(dir, device)?;
                 let want = HiroConfig {
                     seed: state.seed,
@@ -1171,8 +1200,24 @@ pub fn train_online(
     let dims = (venv.obs_dim(), venv.act_dim());
     let continues = rollout.is_some();
     let mut learner = match &resume {
-        None => build_learner(&online, dims.0, dims.1, t.seed, &chosen.device)?,
-        Some((dir, state)) => resume_learner(&run, &online, dir, state, dims, &chosen, continues)?,
+        None => build_learner(
+            &online,
+            dims.0,
+            dims.1,
+            t.seed,
+            &chosen.device,
+            opts.lockstep.as_ref(),
+        )?,
+        Some((dir, state)) => resume_learner(
+            &run,
+            &online,
+            dir,
+            state,
+            dims,
+            &chosen,
+            continues,
+            opts.lockstep.as_ref(),
+        )?,
     };
     let open = continues.then_some(episodes.lengths.as_slice());
     let mut recorder = match (online.record_dataset, &resume) {

@@ -18,6 +18,7 @@ use crate::nn::members::PerMember;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{DeterministicPolicy, GaussianPolicy};
 use crate::nn::tensor2;
+use burn::tensor::TensorData;
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
@@ -246,6 +247,11 @@ impl<C: Seeded, N> MemberState<C, N> {
         MemberView {
             config: &self.config,
             steps: self.steps,
+            act_stream: self
+                .act_rng
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clone(),
             dims: self.dims,
             norm: &self.norm,
             inner: &self.inner,
@@ -365,6 +371,15 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
     ) -> Result<Vec<(&'static str, Tensor<1>)>>;
     fn state(&self) -> &MemberState<Self::Config, Self::Nets>;
     fn state_mut(&mut self) -> &mut MemberState<Self::Config, Self::Nets>;
+    /// The actor E members of this kind act with as one model, on the plain device, and the
+    /// σ of the exploration noise `config` adds to its action ([`ActingPolicy::Exploring`]):
+    /// what [`BatchedAgent::act`] runs. `None` (the default): the kind does not act batched.
+    fn exploring_actor(
+        _nets: &Self::Nets,
+        _config: &Self::Config,
+    ) -> Option<(DeterministicPolicy, f64)> {
+        None
+    }
 }
 
 /// `impl MemberAgent for $agent` (whose `state` field is its [`MemberState`] and whose
@@ -373,12 +388,15 @@ pub(in crate::agents) trait MemberAgent: Agent + Sized + 'static {
 /// member agent does the same way (name, dims, steps, update, save, load) around the agent's
 /// own methods (`act`, `param_norms`, …). `same_arch(fields)` names the config fields a
 /// checkpoint must match to load (the network shapes); the optional
-/// `legacy_config("key" = "json", …)` is [`MemberAgent::LEGACY_CONFIG`].
+/// `legacy_config("key" = "json", …)` is [`MemberAgent::LEGACY_CONFIG`], and the optional
+/// `exploring(actor_field, sigma_key)` gives [`MemberAgent::exploring_actor`] (the nets'
+/// actor, the config's noise σ).
 macro_rules! impl_member_agent {
     (
         $agent:ty, $name:expr, $config:ty, $nets:ty, $networks:path, $step:path,
         same_arch($($arch:ident),+ $(,)?),
         $(legacy_config($($key:literal = $value:literal),+ $(,)?),)?
+        $(exploring($actor:ident, $sigma:ident),)?
         impl Agent { $($methods:tt)* }
     ) => {
         impl $crate::agents::batched::member_agent::MemberAgent for $agent {
@@ -426,6 +444,15 @@ macro_rules! impl_member_agent {
             ) -> &mut $crate::agents::batched::member_agent::MemberState<$config, $nets> {
                 &mut self.state
             }
+
+            $(
+                fn exploring_actor(
+                    nets: &$nets,
+                    config: &$config,
+                ) -> Option<($crate::nn::policy::DeterministicPolicy, f64)> {
+                    Some((nets.$actor.valid(), config.$sigma))
+                }
+            )?
         }
 
         impl $crate::agents::Agent for $agent {
@@ -544,6 +571,28 @@ pub(in crate::agents) struct Batched<A: MemberAgent> {
 }
 
 impl<A: MemberAgent> Batched<A> {
+    /// Acting inputs of all members checked (a whole number of rows per member), normalised
+    /// and uploaded: (rows, obs, goals) as [`upload_act_inputs`] gives them.
+    fn act_inputs(
+        &self,
+        obs: &[f32],
+        goals: Option<&[f32]>,
+    ) -> Result<(usize, Tensor<2>, Option<Tensor<2>>)> {
+        let c = &self.core;
+        let (e, d) = (c.members(), c.dims.obs_dim);
+        if d == 0 || obs.len() % (e * d) != 0 {
+            return Err(crate::error::Error::AgentInput {
+                agent: A::NAME,
+                field: "obs",
+                expected: e * d,
+                got: obs.len(),
+                what: "a multiple of members × obs_dim values (the same rows for every member)"
+                    .into(),
+            });
+        }
+        upload_act_inputs(A::NAME, c.dims, &c.norm, obs, goals, &c.inner)
+    }
+
     /// Errors unless the members differ only in their seed and per-member keys
     /// ([`Core::new`]).
     pub(in crate::agents) fn stack(members: Vec<A>) -> Result<Self> {
@@ -584,6 +633,43 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
         Ok(split_metrics(self.core.members(), values))
     }
 
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let c = &self.core;
+        let Some((actor, sigma)) = A::exploring_actor(&self.nets, &c.config) else {
+            return Err(crate::error::Error::AgentConfig {
+                agent: A::NAME,
+                key: "members",
+                value: c.members().to_string(),
+                message: "batched acting is implemented for the TD3 family (td3, td3_bc) only; \
+                          act with each member's own agent (`member(e)`)"
+                    .into(),
+            });
+        };
+        let (rows, obs, goals) = self.act_inputs(obs, goals)?;
+        let (e, act_dim) = (c.members(), c.dims.act_dim);
+        let n = rows / e;
+        let per_member = |t: Tensor<2>| {
+            let [_, width] = t.dims();
+            t.reshape([e, n, width])
+        };
+        let mut actions = actor.forward_members(per_member(obs), goals.map(per_member));
+        // As `act_with` does alone: no draw when deterministic or σ is 0, else N(0, σ²) from
+        // member e's own stream on its rows, then the clip to the action bounds.
+        if !deterministic && sigma > 0.0 {
+            let noise: Vec<f32> = c
+                .act_streams
+                .iter()
+                .flat_map(|stream| {
+                    let mut rng = stream.lock().unwrap_or_else(|p| p.into_inner());
+                    normal_noise(&mut *rng, n, act_dim, sigma as f32, None)
+                })
+                .collect();
+            let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, n, act_dim]), &c.inner);
+            actions = (actions + noise).clamp(-1.0, 1.0);
+        }
+        read_actions(actions.reshape([rows, act_dim]))
+    }
+
     fn member(&self, e: usize) -> Result<Box<dyn Agent>> {
         let c = &self.core;
         member_index(A::NAME, e, c.members())?;
@@ -591,9 +677,11 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
         let state = agent.state_mut();
         self.nets
             .member_into(e, c.members(), &mut state.nets, &c.train)?;
-        // The acting stream stays the fresh one of the member's seed: the batched model never
-        // acts, so the separate agent it stands for has not drawn from its stream either.
         state.steps = c.steps;
+        // Where the member's acting stream stands: its stacked agent's, plus what batched
+        // acting drew from it (nothing, for a model that only trains).
+        let stream = c.act_streams[e].lock().unwrap_or_else(|p| p.into_inner());
+        state.act_rng = Mutex::new(stream.clone());
         Ok(Box::new(agent))
     }
 }

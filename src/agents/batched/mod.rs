@@ -59,8 +59,15 @@ pub trait BatchedAgent: Send {
     /// One gradient step for every member, member e on `batches[e]`; member e's metrics at
     /// index e (the single agent's metric names).
     fn update(&mut self, batches: &[Batch]) -> Result<Vec<Metrics>>;
-    /// Member `e` as a standalone agent: its weights, optimizer moments, step count and
-    /// seed. This is what gets evaluated and checkpointed.
+    /// Actions of every member in one batched forward: `obs` (and `goals`) hold member e's
+    /// `n` rows at rows `e·n ..`, and so does the result `[E·n, act_dim]`. Member e acts as
+    /// [`Agent::act`] of its standalone agent: with `deterministic = false` its exploration
+    /// noise comes from its own acting stream, which [`BatchedAgent::member`] hands on.
+    /// Errors for an agent kind that does not act batched (only the TD3 family explores with
+    /// a deterministic actor, which is what online members need).
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>>;
+    /// Member `e` as a standalone agent: its weights, optimizer moments, step count, seed
+    /// and acting stream. This is what gets evaluated and checkpointed.
     fn member(&self, e: usize) -> Result<Box<dyn Agent>>;
     /// Member `e`'s per-row regression targets over `ds` ([`Agent::dataset_returns`]).
     fn member_returns(&self, e: usize, ds: &Dataset) -> Option<Result<DatasetReturns>> {
@@ -197,12 +204,15 @@ pub struct Core<C> {
     pub train: Device,
     /// Gradient steps so far (the same for every member).
     pub steps: u64,
+    /// Each member's acting stream, where its standalone agent's stood when stacked.
+    pub act_streams: Vec<std::sync::Mutex<crate::rng::StreamRng>>,
 }
 
 /// What [`Core::new`] reads of each single agent.
 pub(crate) struct MemberView<'a, C> {
     pub config: &'a C,
     pub steps: u64,
+    pub act_stream: crate::rng::StreamRng,
     pub dims: AgentDims,
     pub norm: &'a InputNormalizer,
     pub inner: &'a Device,
@@ -268,6 +278,10 @@ impl<C: Seeded> Core<C> {
             inner: first.inner.clone(),
             train: first.train.clone(),
             steps: first.steps,
+            act_streams: views
+                .iter()
+                .map(|m| std::sync::Mutex::new(m.act_stream.clone()))
+                .collect(),
         })
     }
 

@@ -1,0 +1,456 @@
+//! Online `--seeds` members in lockstep: E TD3 runs, each on its own thread with its own env
+//! copies, replay buffer, log and checkpoints (the loop of `train::online`, unchanged), whose
+//! agents are one batched model (`Td3::stack`), so that every exploring act and every update
+//! of the E runs is one call for all of them.
+//!
+//! Why: an online run makes one small actor forward and `updates_per_step` small updates per
+//! env step. On a GPU each costs its kernel launches and readbacks whatever E, so E runs side
+//! by side pay E times the launches for the same arithmetic; in lockstep the members pay them
+//! once. On the CPU the members' env copies still step on their own threads.
+//!
+//! How: each member builds its agent as it would alone (fresh from its seed, or loaded from
+//! its checkpoint) and [`Lockstep::join`]s. Once every member has joined or left, the agents
+//! are stacked, and each member gets a [`LockstepMember`] that stands in for its agent. An
+//! exploring act or an update deposits the member's request and waits; the last of the
+//! members still training to deposit runs the one batched call and hands each its part.
+//! Deterministic acting (evaluation), checkpoints and parameter norms use the member's
+//! standalone agent ([`BatchedAgent::member`]), which carries its weights, optimizer moments
+//! and acting stream, so a checkpoint is the one the member would write alone and a resume
+//! continues exactly.
+//!
+//! A member that stops (its steps done, `stop_at_return`, Ctrl-C, an error) leaves, and the
+//! others go on: the model runs another member's request in its place and drops the result
+//! (member rows never mix, so nothing the others compute depends on it). The members' calls
+//! come in the same order (the same config but the seed, from the same step), so requests of
+//! different kinds at one turn are a bug, reported to every member. Members that cannot be
+//! stacked (at different steps on a resume) get their own agents back and train as separate
+//! runs side by side; so does a member left alone.
+
+use crate::agents::batched::BatchedAgent;
+use crate::agents::td3::Td3;
+use crate::agents::{Agent, AgentDims, Batch, Metrics};
+use crate::error::{Error, Result};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+
+/// What a member asks of the batched model at its turn.
+enum Request {
+    /// Exploring actions for the member's env copies (`[n, obs_dim]`).
+    Act(Vec<f32>),
+    /// One update on the member's batch.
+    Update(Batch),
+}
+
+impl Request {
+    fn kind(&self) -> &'static str {
+        match self {
+            Request::Act(_) => "act",
+            Request::Update(_) => "update",
+        }
+    }
+}
+
+enum Reply {
+    Act(Vec<f32>),
+    Update(Metrics),
+}
+
+enum Stage {
+    /// Waiting for every member to join or leave.
+    Joining,
+    /// The joined members as one model, member `slots[k]` at index k.
+    Batched {
+        model: Box<dyn BatchedAgent>,
+        slots: Vec<usize>,
+    },
+    /// The joined members train on their own agents (put back in `Table::joining`).
+    Separate,
+    /// Stacking failed (the message): the joined members' agents are gone with it.
+    Failed(String),
+}
+
+struct Table {
+    stage: Stage,
+    /// The agents of members that joined, until stacked (or handed back).
+    joining: Vec<Option<Td3>>,
+    left: Vec<bool>,
+    requests: Vec<Option<Request>>,
+    replies: Vec<Option<std::result::Result<Reply, String>>>,
+}
+
+/// The meeting point of E online members' agents.
+pub struct Lockstep {
+    /// Each member's run folder, for its errors.
+    runs: Vec<PathBuf>,
+    table: Mutex<Table>,
+    turn: Condvar,
+}
+
+impl std::fmt::Debug for Lockstep {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Lockstep")
+            .field("runs", &self.runs)
+            .finish()
+    }
+}
+
+/// What [`Lockstep::join`] gives a member.
+pub enum Joined {
+    /// Its place in the batched model.
+    Batched(LockstepMember),
+    /// Its own agent back: it trains as a separate run.
+    Alone(Td3),
+}
+
+impl Lockstep {
+    /// A meeting point for the members training into `runs` (member e into `runs[e]`).
+    pub fn new(runs: Vec<PathBuf>) -> Arc<Self> {
+        let n = runs.len();
+        Arc::new(Self {
+            runs,
+            table: Mutex::new(Table {
+                stage: Stage::Joining,
+                joining: (0..n).map(|_| None).collect(),
+                left: vec![false; n],
+                requests: (0..n).map(|_| None).collect(),
+                replies: (0..n).map(|_| None).collect(),
+            }),
+            turn: Condvar::new(),
+        })
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Table> {
+        self.table.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn wait<'a>(&self, table: MutexGuard<'a, Table>) -> MutexGuard<'a, Table> {
+        self.turn.wait(table).unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn failure(&self, e: usize, message: String) -> Error {
+        Error::Run {
+            path: self.runs[e].clone(),
+            message: format!("the members' batched model: {message}"),
+            fix: "train the seeds as separate runs (`subgoal train --seeds … --jobs N`)".into(),
+        }
+    }
+
+    /// Member `e` brings its `agent` and waits for the others to join or leave; then it
+    /// trains in the batched model, or alone where the agents cannot be stacked.
+    pub fn join(self: &Arc<Self>, e: usize, agent: Td3) -> Result<Joined> {
+        let dims = agent.dims();
+        let mut table = self.lock();
+        table.joining[e] = Some(agent);
+        self.settle(&mut table);
+        self.turn.notify_all();
+        while matches!(table.stage, Stage::Joining) {
+            table = self.wait(table);
+        }
+        match &table.stage {
+            Stage::Batched { .. } => Ok(Joined::Batched(LockstepMember {
+                lockstep: Arc::clone(self),
+                e,
+                dims,
+                snapshot: Mutex::new(None),
+            })),
+            Stage::Failed(message) => Err(self.failure(e, message.clone())),
+            _ => Ok(Joined::Alone(
+                table.joining[e].take().expect("handed back to its member"),
+            )),
+        }
+    }
+
+    /// Member `e` is done (or never joined): the others no longer wait for it. Idempotent.
+    pub fn leave(&self, e: usize) {
+        let mut table = self.lock();
+        if table.left[e] {
+            return;
+        }
+        table.left[e] = true;
+        match table.stage {
+            Stage::Joining => self.settle(&mut table),
+            Stage::Batched { .. } => self.run_turn(&mut table),
+            Stage::Separate | Stage::Failed(_) => {}
+        }
+        self.turn.notify_all();
+    }
+
+    /// Once every member has joined or left: the joined agents as one model (two or more at
+    /// one step), else each back to its member.
+    fn settle(&self, table: &mut Table) {
+        let n = self.runs.len();
+        if !matches!(table.stage, Stage::Joining)
+            || (0..n).any(|e| table.joining[e].is_none() && !table.left[e])
+        {
+            return;
+        }
+        let slots: Vec<usize> = (0..n).filter(|&e| table.joining[e].is_some()).collect();
+        let steps: Vec<u64> = slots
+            .iter()
+            .map(|&e| table.joining[e].as_ref().expect("joined").steps())
+            .collect();
+        if slots.len() < 2 || steps.iter().any(|&s| s != steps[0]) {
+            table.stage = Stage::Separate;
+            return;
+        }
+        let members: Vec<Td3> = slots
+            .iter()
+            .map(|&e| table.joining[e].take().expect("joined"))
+            .collect();
+        table.stage = match Td3::stack(members) {
+            Ok(model) => Stage::Batched { model, slots },
+            Err(err) => Stage::Failed(err.to_string()),
+        };
+    }
+
+    /// Runs the turn once every member still in the model has deposited its request.
+    fn run_turn(&self, table: &mut Table) {
+        let Table {
+            stage,
+            left,
+            requests,
+            replies,
+            ..
+        } = table;
+        let Stage::Batched { model, slots } = stage else {
+            return;
+        };
+        let active: Vec<usize> = slots.iter().copied().filter(|&e| !left[e]).collect();
+        if active.is_empty() || active.iter().any(|&e| requests[e].is_none()) {
+            return;
+        }
+        let taken: Vec<(usize, Request)> = active
+            .iter()
+            .map(|&e| (e, requests[e].take().expect("checked")))
+            .collect();
+        // A panic inside the model must not leave the other members waiting on replies that
+        // never come: it is every member's error.
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            turn(model.as_mut(), slots, &taken)
+        }))
+        .unwrap_or_else(|panic| {
+            let text = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_default();
+            Err(format!("the batched call panicked: {text}"))
+        });
+        match outcome {
+            Ok(parts) => {
+                for ((e, _), part) in taken.iter().zip(parts) {
+                    replies[*e] = Some(Ok(part));
+                }
+            }
+            Err(message) => {
+                for (e, _) in &taken {
+                    replies[*e] = Some(Err(message.clone()));
+                }
+            }
+        }
+    }
+
+    /// Member `e`'s request, answered once all members still training asked theirs.
+    fn call(&self, e: usize, request: Request) -> Result<Reply> {
+        let mut table = self.lock();
+        table.requests[e] = Some(request);
+        self.run_turn(&mut table);
+        self.turn.notify_all();
+        loop {
+            if let Some(reply) = table.replies[e].take() {
+                return reply.map_err(|m| self.failure(e, m));
+            }
+            table = self.wait(table);
+        }
+    }
+
+    /// Member `e`'s standalone agent as it stands now, and the model's step count.
+    fn member(&self, e: usize) -> Result<(u64, Box<dyn Agent>)> {
+        let table = self.lock();
+        match &table.stage {
+            Stage::Batched { model, slots } => {
+                let k = slots
+                    .iter()
+                    .position(|&s| s == e)
+                    .expect("a member of the model");
+                Ok((model.steps(), model.member(k)?))
+            }
+            _ => Err(self.failure(e, "the member is not in a batched model".into())),
+        }
+    }
+}
+
+/// One batched call over the model's members for the `taken` requests (member, request) of
+/// those still training; a member that left gets the first request in its place. The replies
+/// in `taken`'s order.
+fn turn(
+    model: &mut dyn BatchedAgent,
+    slots: &[usize],
+    taken: &[(usize, Request)],
+) -> std::result::Result<Vec<Reply>, String> {
+    let kind = taken[0].1.kind();
+    if let Some((e, r)) = taken.iter().find(|(_, r)| r.kind() != kind) {
+        return Err(format!(
+            "the members are out of step: member {} asked to {kind}, member {e} to {}",
+            taken[0].0,
+            r.kind()
+        ));
+    }
+    let request = |e: usize| {
+        taken
+            .iter()
+            .find(|(m, _)| *m == e)
+            .map_or(&taken[0].1, |(_, r)| r)
+    };
+    let text = |e: Error| e.to_string();
+    match &taken[0].1 {
+        Request::Act(first) => {
+            let rows = first.len();
+            let mut obs = Vec::with_capacity(rows * slots.len());
+            for &e in slots {
+                match request(e) {
+                    Request::Act(o) if o.len() == rows => obs.extend_from_slice(o),
+                    _ => return Err(format!("member {e} acts on another number of env copies")),
+                }
+            }
+            let actions = model.act(&obs, None, false).map_err(text)?;
+            let per = actions.len() / slots.len();
+            Ok(taken
+                .iter()
+                .map(|(e, _)| {
+                    let k = slots.iter().position(|s| s == e).expect("in the model");
+                    Reply::Act(actions[k * per..(k + 1) * per].to_vec())
+                })
+                .collect())
+        }
+        Request::Update(_) => {
+            let batches: Vec<Batch> = slots
+                .iter()
+                .map(|&e| match request(e) {
+                    Request::Update(b) => b.clone(),
+                    Request::Act(_) => unreachable!("one kind per turn (checked)"),
+                })
+                .collect();
+            let mut metrics = model.update(&batches).map_err(text)?;
+            Ok(taken
+                .iter()
+                .map(|(e, _)| {
+                    let k = slots.iter().position(|s| s == e).expect("in the model");
+                    Reply::Update(std::mem::take(&mut metrics[k]))
+                })
+                .collect())
+        }
+    }
+}
+
+/// Member `member`'s place among the lockstep members of `lockstep` (what `train::online`
+/// is handed through [`super::TrainOptions::lockstep`]).
+#[derive(Clone, Debug)]
+pub struct LockstepSeat {
+    pub lockstep: Arc<Lockstep>,
+    pub member: usize,
+}
+
+impl LockstepSeat {
+    /// The member's `agent` joins the others ([`Lockstep::join`]): its place in their
+    /// batched model, or the agent itself where they train as separate runs.
+    pub fn seat(&self, agent: Td3) -> Result<Box<dyn Agent>> {
+        Ok(match self.lockstep.join(self.member, agent)? {
+            Joined::Batched(member) => Box::new(member),
+            Joined::Alone(agent) => Box::new(agent),
+        })
+    }
+
+    /// The member trains without the others ([`Lockstep::leave`]).
+    pub fn leave(&self) {
+        self.lockstep.leave(self.member);
+    }
+}
+
+/// Member e's agent inside the batched model: exploring acts and updates go through the
+/// model in lockstep with the other members; the rest reads the member's standalone agent.
+pub struct LockstepMember {
+    lockstep: Arc<Lockstep>,
+    e: usize,
+    dims: AgentDims,
+    /// The standalone agent at the model step it was taken, for evaluation episodes.
+    snapshot: Mutex<Option<(u64, Box<dyn Agent>)>>,
+}
+
+impl LockstepMember {
+    fn standalone(&self) -> Result<Box<dyn Agent>> {
+        Ok(self.lockstep.member(self.e)?.1)
+    }
+}
+
+impl Drop for LockstepMember {
+    fn drop(&mut self) {
+        self.lockstep.leave(self.e);
+    }
+}
+
+impl Agent for LockstepMember {
+    fn name(&self) -> &'static str {
+        crate::agents::td3::NAME
+    }
+
+    fn dims(&self) -> AgentDims {
+        self.dims
+    }
+
+    fn steps(&self) -> u64 {
+        let table = self.lockstep.lock();
+        match &table.stage {
+            Stage::Batched { model, .. } => model.steps(),
+            _ => 0,
+        }
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        match self.lockstep.call(self.e, Request::Update(batch.clone()))? {
+            Reply::Update(m) => Ok(m),
+            Reply::Act(_) => unreachable!("an update's reply"),
+        }
+    }
+
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        if !deterministic && goals.is_none() {
+            return match self.lockstep.call(self.e, Request::Act(obs.to_vec()))? {
+                Reply::Act(a) => Ok(a),
+                Reply::Update(_) => unreachable!("an act's reply"),
+            };
+        }
+        // Evaluation: episodes of members end at different steps, so they act on their own
+        // copy of the policy, taken again once the model has updated.
+        let mut snapshot = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
+        let steps = self.steps();
+        if snapshot.as_ref().is_none_or(|(at, _)| *at != steps) {
+            *snapshot = Some(self.lockstep.member(self.e)?);
+        }
+        let (_, agent) = snapshot.as_ref().expect("just taken");
+        agent.act(obs, goals, deterministic)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.standalone()?.save(dir)
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        Err(self.lockstep.failure(
+            self.e,
+            format!(
+                "a member in lockstep cannot load {} (its agent is loaded before it joins)",
+                dir.display()
+            ),
+        ))
+    }
+
+    fn param_norms(&self) -> Vec<(&'static str, f32)> {
+        self.standalone()
+            .map_or_else(|_| vec![("agent", f32::NAN)], |agent| agent.param_norms())
+    }
+
+    fn export_value(&self) -> Result<crate::planner::ValueModel> {
+        self.standalone()?.export_value()
+    }
+}
