@@ -13,10 +13,14 @@
 //! (random actions, no learner) runs first in the same process, so the ratio of each loop to
 //! it is the slow-down learning costs. HIRO runs a second time with `nn::adam`'s portable
 //! one-thread loop (`use_portable_adam`), for the speed-up of the vectorised, chunked host
-//! Adam on the update time. Last, `subgoal train --seeds 0,1` of the TD3 setup (each member
-//! `WARM` + `STEPS` env steps) one member after another and then with `--jobs 2`, side by side:
-//! the ratio is the wall time saved (on two cores each member's updates already use both, so
-//! little; it grows with the cores). Run with `cargo bench --bench online_train`.
+//! Adam on the update time. Last, `subgoal train --seeds` of the TD3 setup over E members
+//! (`SUBGOAL_BENCH_MEMBERS`, default 2; each `WARM` + `STEPS` env steps) three ways: separate
+//! runs one after another (`--jobs 1`, the baseline), separate runs side by side (`--jobs E`),
+//! and the default, the members in lockstep as one batched model (`train::lockstep`): the
+//! ratios are the wall time saved. On the CPU each member's updates already use both cores,
+//! so little; on a GPU lockstep pays an update's launches once for all E members.
+//! `SUBGOAL_BENCH_DEVICE=wgpu` trains the seeds on the GPU, and `SUBGOAL_BENCH_ONLINE=seeds`
+//! runs only that part. Run with `cargo bench --bench online_train`.
 
 use burn::tensor::Device;
 use std::time::Instant;
@@ -93,6 +97,10 @@ fn measure(name: &str, learner: &mut dyn OnlineLearner, batch: usize) -> (f64, O
 
 fn main() {
     subgoal::nn::device::tune_host_allocator();
+    if std::env::var("SUBGOAL_BENCH_ONLINE").as_deref() == Ok("seeds") {
+        seeds_three_ways();
+        return;
+    }
     let device = Device::flex();
     // Baseline: the env alone under random actions, through the same loop with no updates.
     let mut venv = VecEnv::new(ENV, 1, 1, 0).unwrap();
@@ -133,19 +141,27 @@ fn main() {
         hiro_rate / env_rate
     );
     println!("[ratio] hiro loop vs td3 loop: {:.3}", hiro_rate / td3_rate);
-    seeds_side_by_side();
+    seeds_three_ways();
 }
 
-/// Wall time of a two-seed online `--seeds` run, members one after another against `--jobs 2`.
-fn seeds_side_by_side() {
+/// Wall time of an E-seed online `--seeds` run: separate runs one after another, side by side
+/// (`--jobs E`), and in lockstep as one batched model (the default).
+fn seeds_three_ways() {
     let dir =
         std::env::temp_dir().join(format!("subgoal-bench-online-seeds-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let config = dir.join("td3.toml");
+    let device = std::env::var("SUBGOAL_BENCH_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let members: u64 = std::env::var("SUBGOAL_BENCH_MEMBERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
+    let seeds: Vec<u64> = (0..members).collect();
     let text = format!(
         "[env]\nname = \"{ENV}\"\n[online]\nalgorithm = \"td3\"\nwarmup = {WARM}\n[train]\n\
-         steps = {}\nbatch_size = 256\neval_every = 0\neval_episodes = 1\nlog_every = 1000\n",
+         steps = {}\nbatch_size = 256\neval_every = 0\neval_episodes = 1\nlog_every = 1000\n\
+         device = \"{device}\"\n",
         WARM + STEPS
     );
     std::fs::write(&config, text).unwrap();
@@ -159,16 +175,25 @@ fn seeds_side_by_side() {
                 quiet: true,
                 ..Default::default()
             },
-            &[0, 1],
+            &seeds,
         )
         .unwrap();
         t0.elapsed().as_secs_f64()
     };
-    let (one, two) = (wall(1), wall(2));
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let e = members as usize;
+    let (one, side, lockstep) = (wall(1), wall(e), wall(0));
     println!(
-        "[ratio] td3 --seeds 0,1 one after another / side by side (--jobs 2): {one:.1} s / {two:.1} s = {:.2}× ({} cores)",
-        one / two,
-        std::thread::available_parallelism().map_or(1, |n| n.get())
+        "[ratio] td3 --seeds 0..{members} on {device}, one after another / side by side (--jobs {e}): {one:.1} s / {side:.1} s = {:.2}× ({cores} cores)",
+        one / side,
+    );
+    println!(
+        "[ratio] td3 --seeds 0..{members} on {device}, one after another / lockstep (one batched model): {one:.1} s / {lockstep:.1} s = {:.2}×",
+        one / lockstep,
+    );
+    println!(
+        "[ratio] td3 --seeds 0..{members} on {device}, side by side / lockstep: {side:.1} s / {lockstep:.1} s = {:.2}×",
+        side / lockstep,
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

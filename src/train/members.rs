@@ -202,7 +202,8 @@ pub fn train_online_seeds(
     };
     if lockstep.is_some() && !opts.quiet {
         eprintln!(
-            "[train] {} TD3 members train side by side as one batched model, in lockstep              (--jobs N trains them as separate runs)",
+            "[train] {} TD3 members train side by side as one batched model, in lockstep \
+             (--jobs N trains them as separate runs)",
             seeds.len()
         );
     }
