@@ -1527,7 +1527,7 @@ fn ctrl_c_stops_online_seeds_at_the_member_training_and_the_resume_goes_on() {
 }
 
 /// Ctrl-C during a lockstep `--seeds` run (TD3's default: the members' agents one batched
-/// model) stops every member with a checkpoint of its step, and the resume takes each on.
+/// model) stops every member at one step with its checkpoint, and the resume takes them on.
 #[test]
 fn ctrl_c_stops_every_lockstep_member_and_the_resume_goes_on() {
     let dir = tmp("ctrl-c-lockstep");
@@ -1557,13 +1557,10 @@ fn ctrl_c_stops_every_lockstep_member_and_the_resume_goes_on() {
             subgoal::train::checkpoint::load_state(&ckpt).unwrap().step
         })
         .collect();
-    // Both stop at the tick after the signal: the same iteration, or the next one for the
-    // member that had already passed its tick (2 env copies per iteration here: 1).
-    assert!(
-        stopped[0] >= 300 && stopped[0].abs_diff(stopped[1]) <= 1,
-        "{stopped:?}"
-    );
-    let to = stopped[0].max(stopped[1]) + 50;
+    // Both stop at one step (the members agree on the flag at each iteration's end), so the
+    // resume trains them as one model again.
+    assert!(stopped[0] >= 300 && stopped[0] == stopped[1], "{stopped:?}");
+    let to = stopped[0] + 50;
     let resumed = subgoal::train::members::train_seeds(
         &TrainOptions {
             out: out.clone(),

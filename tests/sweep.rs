@@ -1575,6 +1575,86 @@ fn ctrl_c_stops_an_online_sweep_and_the_rerun_resumes_the_stopped_trial() {
     ctrl_c_sweep("ctrl-c-online", &long_base(true), "", "", 1);
 }
 
+/// An online TD3 seed group (its members in lockstep, one batched model) stopped by Ctrl-C
+/// resumes as one: every member stopped at the same step.
+#[test]
+fn ctrl_c_stops_an_online_seed_group_and_the_rerun_resumes_it() {
+    ctrl_c_sweep(
+        "ctrl-c-online-grouped",
+        &long_base(true),
+        "batch_seeds = true\n",
+        "",
+        2,
+    );
+}
+
+/// `batch_seeds` on an online TD3 sweep trains each setting's seeds side by side in lockstep
+/// (`train::lockstep`), with the results of separate trials; HIRO trials, and online ones
+/// under `batch_settings`, run alone.
+#[test]
+fn online_td3_seed_groups_give_the_results_of_separate_trials() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = Scratch::new("sweep", "online-groups");
+    let base = write(
+        &dir,
+        "base.toml",
+        &long_base(true).replace("steps = 3000", "steps = 300"),
+    );
+    let spec = |name: &str, extra: &str| {
+        write(
+            &dir,
+            name,
+            &format!(
+                "base = {:?}\nmetric = \"return\"\nseeds = [0, 1]\n{extra}[axes]\n\"train.batch_size\" = [8, 16]\n",
+                base.display().to_string()
+            ),
+        )
+    };
+    let alone = Sweep::create(&spec("alone.toml", ""), &dir.join("alone")).unwrap();
+    let grouped = Sweep::create(
+        &spec("grouped.toml", "batch_seeds = true\n"),
+        &dir.join("grouped"),
+    )
+    .unwrap();
+    let settings = Sweep::create(
+        &spec("settings.toml", "batch_settings = true\n"),
+        &dir.join("settings"),
+    )
+    .unwrap();
+    assert_eq!(grouped.batched_groups(), [2, 2], "one model per setting");
+    assert!(
+        settings.batched_groups().is_empty(),
+        "online settings run alone"
+    );
+    assert_eq!(alone.run_local(1, true).unwrap().done, 4);
+    assert_eq!(grouped.run_local(1, true).unwrap().done, 4);
+    for t in &alone.trials {
+        let TrialState::Done(a) = alone.state(t) else {
+            panic!("trial {} not done", t.id)
+        };
+        let TrialState::Done(g) = grouped.state(t) else {
+            panic!("trial {} not done in the grouped sweep", t.id)
+        };
+        assert_eq!(a.metrics, g.metrics, "trial {}", t.id);
+        let history = |s: &Sweep| {
+            let text = std::fs::read_to_string(s.trial_dir(t).join("run/metrics.jsonl")).unwrap();
+            text.lines()
+                .map(|l| {
+                    let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                    v.as_object_mut().unwrap().remove("env_steps_per_s");
+                    v
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            history(&alone),
+            history(&grouped),
+            "trial {}'s history",
+            t.id
+        );
+    }
+}
+
 /// A sweep folder whose finished trials ran with another base config refuses a spec with a
 /// different base (same axis settings, so the same ids: the old results would be reused as
 /// the new spec's), naming the key that differs; `--force` (`create_with(.., true)`) reuses

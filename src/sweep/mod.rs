@@ -518,15 +518,21 @@ impl Sweep {
     }
 }
 
-/// Whether a train trial's config can join a batched seed group: an offline experiment
-/// (no `[online]`; HiGOC's `[cvae]` included) whose agent has a batched form.
-fn batchable(config: &toml::Table) -> bool {
+/// Whether a train trial's config can join a batched group: an offline experiment (HiGOC's
+/// `[cvae]` included) whose agent has a batched form, or with `batch_seeds` alone an online
+/// TD3 one (its seeds train in lockstep, `train::lockstep`; online settings are not
+/// per-member keys, and HIRO has no batched form).
+fn batchable(config: &toml::Table, batch_settings: bool) -> bool {
+    if let Some(online) = config.get("online") {
+        let algorithm = online.get("algorithm").and_then(|a| a.as_str());
+        return !batch_settings && algorithm.is_none_or(|a| a == "td3");
+    }
     let kind = config
         .get("agent")
         .and_then(|a| a.get("kind"))
         .and_then(|k| k.as_str())
         .unwrap_or_default();
-    crate::agents::batched::KINDS.contains(&kind) && !config.contains_key("online")
+    crate::agents::batched::KINDS.contains(&kind)
 }
 
 /// The plain evaluation's metrics of a finished training run.
@@ -589,7 +595,12 @@ impl Sweep {
             let spec = &self.spec.spec;
             let mut groups: BTreeMap<String, Vec<&Trial>> = BTreeMap::new();
             if spec.kind == SweepKind::Train && (spec.batch_seeds || spec.batch_settings) {
-                for t in self.trials.iter().filter(|t| batchable(&t.config)) {
+                let settings = spec.batch_settings;
+                for t in self
+                    .trials
+                    .iter()
+                    .filter(|t| batchable(&t.config, settings))
+                {
                     groups.entry(self.group_key(t)).or_default().push(t);
                 }
             }
@@ -672,18 +683,24 @@ impl Sweep {
             std::fs::create_dir_all(&group).map_err(io(&group))?;
             let cfg_path = group.join("config.toml");
             write_atomic(&cfg_path, started[0].config_text.as_bytes())?;
-            crate::train::members::train_members(
-                &crate::train::TrainOptions {
-                    config: (!resume).then_some(cfg_path),
-                    out: group.clone(),
-                    resume,
-                    quiet: true,
-                    ..Default::default()
-                },
-                &seeds,
-                &runs,
-                Some(&agents),
-            )?
+            let opts = crate::train::TrainOptions {
+                config: (!resume).then(|| cfg_path.clone()),
+                out: group.clone(),
+                resume,
+                quiet: true,
+                ..Default::default()
+            };
+            let base = ExperimentConfig::parse(&started[0].config_text, &cfg_path)?;
+            match base.online {
+                // Online TD3 seeds: side by side in lockstep, one batched model.
+                Some(_) => crate::train::members::train_online_seeds(
+                    &opts,
+                    &seeds,
+                    &runs,
+                    (base, cfg_path),
+                )?,
+                None => crate::train::members::train_members(&opts, &seeds, &runs, Some(&agents))?,
+            }
             .into_iter()
             .map(with_last_eval)
             .collect::<Result<Vec<_>>>()
@@ -963,7 +980,7 @@ impl Sweep {
             let mut by_group: BTreeMap<PathBuf, usize> = BTreeMap::new();
             for &i in pending {
                 let t = &self.trials[i];
-                if !batchable(&t.config) {
+                if !batchable(&t.config, self.spec.spec.batch_settings) {
                     units.push(vec![i]);
                     continue;
                 }

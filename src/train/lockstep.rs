@@ -18,6 +18,10 @@
 //! and acting stream, so a checkpoint is the one the member would write alone and a resume
 //! continues exactly.
 //!
+//! A Ctrl-C stops every member at the same iteration: the members read the interrupt flag
+//! at a turn of their own at the end of each iteration ([`Lockstep::interrupted`]), so they
+//! checkpoint one step and resume as one model again.
+//!
 //! A member that stops (its steps done, `stop_at_return`, Ctrl-C, an error) leaves, and the
 //! others go on: the model runs another member's request in its place and drops the result
 //! (member rows never mix, so nothing the others compute depends on it). The members' calls
@@ -39,6 +43,8 @@ enum Request {
     Act(Vec<f32>),
     /// One update on the member's batch.
     Update(Batch),
+    /// The end of an iteration: whether to stop for a Ctrl-C there.
+    Tick,
 }
 
 impl Request {
@@ -46,6 +52,7 @@ impl Request {
         match self {
             Request::Act(_) => "act",
             Request::Update(_) => "update",
+            Request::Tick => "tick",
         }
     }
 }
@@ -53,6 +60,7 @@ impl Request {
 enum Reply {
     Act(Vec<f32>),
     Update(Metrics),
+    Tick(bool),
 }
 
 enum Stage {
@@ -264,6 +272,24 @@ impl Lockstep {
         }
     }
 
+    /// Whether member `e` stops for a Ctrl-C at the end of this iteration. Members in the
+    /// model see the interrupt flag as it was when the last of them reached this point, so
+    /// all stop at the same step (and resume together, exactly); others read the flag.
+    pub fn interrupted(&self, e: usize) -> Result<bool> {
+        let in_model = {
+            let table = self.lock();
+            matches!(&table.stage, Stage::Batched { slots, .. } if slots.contains(&e))
+                && !table.left[e]
+        };
+        if !in_model {
+            return Ok(super::interrupt::requested());
+        }
+        match self.call(e, Request::Tick)? {
+            Reply::Tick(stop) => Ok(stop),
+            _ => unreachable!("a tick's reply"),
+        }
+    }
+
     /// Member `e`'s standalone agent as it stands now, and the model's step count.
     fn member(&self, e: usize) -> Result<(u64, Box<dyn Agent>)> {
         let table = self.lock();
@@ -304,6 +330,10 @@ fn turn(
     };
     let text = |e: Error| e.to_string();
     match &taken[0].1 {
+        Request::Tick => {
+            let stop = super::interrupt::requested();
+            Ok(taken.iter().map(|_| Reply::Tick(stop)).collect())
+        }
         Request::Act(first) => {
             let rows = first.len();
             let mut obs = Vec::with_capacity(rows * slots.len());
@@ -328,7 +358,7 @@ fn turn(
                 .iter()
                 .map(|&e| match request(e) {
                     Request::Update(b) => b.clone(),
-                    Request::Act(_) => unreachable!("one kind per turn (checked)"),
+                    _ => unreachable!("one kind per turn (checked)"),
                 })
                 .collect();
             let mut metrics = model.update(&batches).map_err(text)?;
@@ -364,6 +394,11 @@ impl LockstepSeat {
     /// The member trains without the others ([`Lockstep::leave`]).
     pub fn leave(&self) {
         self.lockstep.leave(self.member);
+    }
+
+    /// Whether to stop for a Ctrl-C at the end of this iteration ([`Lockstep::interrupted`]).
+    pub fn interrupted(&self) -> Result<bool> {
+        self.lockstep.interrupted(self.member)
     }
 }
 
@@ -409,7 +444,7 @@ impl Agent for LockstepMember {
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         match self.lockstep.call(self.e, Request::Update(batch.clone()))? {
             Reply::Update(m) => Ok(m),
-            Reply::Act(_) => unreachable!("an update's reply"),
+            _ => unreachable!("an update's reply"),
         }
     }
 
@@ -417,7 +452,7 @@ impl Agent for LockstepMember {
         if !deterministic && goals.is_none() {
             return match self.lockstep.call(self.e, Request::Act(obs.to_vec()))? {
                 Reply::Act(a) => Ok(a),
-                Reply::Update(_) => unreachable!("an act's reply"),
+                _ => unreachable!("an act's reply"),
             };
         }
         // Evaluation: episodes of members end at different steps, so they act on their own

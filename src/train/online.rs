@@ -1307,7 +1307,11 @@ pub fn train_online(
             let last = step >= stop;
             // Ctrl-C / SIGTERM: log and checkpoint this step (the recording too), skip the
             // evaluation, stop.
-            let interrupted = super::interrupt::requested();
+            let interrupted = match &opts.lockstep {
+                // Lockstep members agree on it, so that all stop at the same step.
+                Some(seat) => seat.interrupted()?,
+                None => super::interrupt::requested(),
+            };
             if step >= next_log || last || interrupted {
                 if !latest.is_empty() {
                     let (t0, s0) = window;
