@@ -19,8 +19,8 @@
 //! and the default, the members in lockstep as one batched model (`train::lockstep`): the
 //! ratios are the wall time saved. On the CPU each member's updates already use both cores,
 //! so little; on a GPU lockstep pays an update's launches once for all E members.
-//! `SUBGOAL_BENCH_DEVICE=wgpu` trains the seeds on the GPU, and `SUBGOAL_BENCH_ONLINE=seeds`
-//! runs only that part. Run with `cargo bench --bench online_train`.
+//! `SUBGOAL_BENCH_DEVICE=wgpu` trains the seeds on the GPU, `SUBGOAL_BENCH_STEPS` sets each
+//! member's env steps, and `SUBGOAL_BENCH_ONLINE=seeds` runs only that part. Run with `cargo bench --bench online_train`.
 
 use burn::tensor::Device;
 use std::time::Instant;
@@ -158,11 +158,17 @@ fn seeds_three_ways() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(2);
     let seeds: Vec<u64> = (0..members).collect();
+    // Env steps per member (`SUBGOAL_BENCH_STEPS`, for a short run on a slow adapter), the
+    // first `WARM` of them (at most half) random.
+    let steps: u64 = std::env::var("SUBGOAL_BENCH_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(WARM + STEPS);
+    let warmup = WARM.min(steps / 2);
     let text = format!(
-        "[env]\nname = \"{ENV}\"\n[online]\nalgorithm = \"td3\"\nwarmup = {WARM}\n[train]\n\
-         steps = {}\nbatch_size = 256\neval_every = 0\neval_episodes = 1\nlog_every = 1000\n\
-         device = \"{device}\"\n",
-        WARM + STEPS
+        "[env]\nname = \"{ENV}\"\n[online]\nalgorithm = \"td3\"\nwarmup = {warmup}\n[train]\n\
+         steps = {steps}\nbatch_size = 256\neval_every = 0\neval_episodes = 1\nlog_every = 1000\n\
+         device = \"{device}\"\n"
     );
     std::fs::write(&config, text).unwrap();
     let wall = |jobs: usize| {

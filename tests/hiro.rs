@@ -680,17 +680,19 @@ fn without_param_ids(mut bytes: Vec<u8>) -> Vec<u8> {
 /// (`train_state.json` aside: a stopped run also evaluates where it stopped, which can move
 /// its best score), and the same recording. `interrupted_at`: the step a Ctrl-C stopped
 /// `run` at, whose extra train line (logged off the cadence) is not compared.
+/// A run's metrics lines but its evaluations, without their wall-clock rates.
+fn history(run: &Path) -> Vec<serde_json::Value> {
+    lines(run)
+        .into_iter()
+        .filter(|v| v["kind"] != "eval")
+        .map(|mut v| {
+            v.as_object_mut().unwrap().remove("env_steps_per_s");
+            v
+        })
+        .collect()
+}
+
 fn assert_same_run(run: &Path, whole: &Path, interrupted_at: Option<u64>) {
-    let history = |run: &Path| -> Vec<serde_json::Value> {
-        lines(run)
-            .into_iter()
-            .filter(|v| v["kind"] != "eval")
-            .map(|mut v| {
-                v.as_object_mut().unwrap().remove("env_steps_per_s");
-                v
-            })
-            .collect()
-    };
     let (mut ours, theirs) = (history(run), history(whole));
     if let Some(step) = interrupted_at {
         let at = |v: &serde_json::Value| v["kind"] == "train" && v["step"] == step;
@@ -1364,14 +1366,11 @@ fn an_online_checkpoint_missing_its_recorded_in_flight_files_is_refused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `subgoal train --seeds` on an online experiment: one run per seed in `seed-<s>/`, each the
-/// run that seed trains alone (history and checkpoint files, byte for byte on the CPU), and
-/// `--resume` goes on with each member where it is: a stopped one from its checkpoint, a
-/// finished one not at all, one that had not started from the beginning.
-#[test]
-fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
-    let _hdf5 = children::writing_hdf5();
-    let dir = tmp("online-seeds");
+/// Two TD3 seeds (`TWO_SEEDS`) of a 400-step inverted-pendulum run (2 env copies, a
+/// checkpoint every 200 steps) in `dir`, each trained alone into `alone[e]`: (dir, the
+/// `--seeds` config file, alone, the `--seeds` folder to train them together).
+fn two_seeds(tag: &str) -> (PathBuf, PathBuf, Vec<PathBuf>, PathBuf) {
+    let dir = tmp(tag);
     std::fs::create_dir_all(&dir).unwrap();
     let config = |seed: u64| {
         tiny_td3(
@@ -1384,25 +1383,46 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
     };
     let file = dir.join("config.toml");
     std::fs::write(&file, config(0)).unwrap();
-    let seeds = [3, 5];
-    let alone: Vec<PathBuf> = seeds
+    let alone = TWO_SEEDS
         .iter()
         .map(|&s| train_config(&dir.join(format!("alone-{s}")), &config(s)).0)
         .collect();
     let out = dir.join("seeds");
-    let train_seeds = |resume: bool, stop_after: Option<u64>| {
-        subgoal::train::members::train_seeds(
-            &TrainOptions {
-                config: (!resume).then(|| file.clone()),
-                out: out.clone(),
-                resume,
-                stop_after,
-                quiet: true,
-                ..TrainOptions::default()
-            },
-            &seeds,
-        )
-    };
+    (dir, file, alone, out)
+}
+
+const TWO_SEEDS: [u64; 2] = [3, 5];
+
+/// `train --seeds` of [`two_seeds`]' config into `out` (`--resume`: from their config.toml).
+fn train_two_seeds(
+    file: &Path,
+    out: &Path,
+    resume: bool,
+    stop_after: Option<u64>,
+) -> subgoal::error::Result<Vec<subgoal::train::TrainSummary>> {
+    subgoal::train::members::train_seeds(
+        &TrainOptions {
+            config: (!resume).then(|| file.to_path_buf()),
+            out: out.to_path_buf(),
+            resume,
+            stop_after,
+            quiet: true,
+            ..TrainOptions::default()
+        },
+        &TWO_SEEDS,
+    )
+}
+
+/// `subgoal train --seeds` on an online experiment: one run per seed in `seed-<s>/`, each the
+/// run that seed trains alone (history and checkpoint files, byte for byte on the CPU), and
+/// `--resume` goes on with each member where it is: a stopped one from its checkpoint, a
+/// finished one not at all, one that had not started from the beginning.
+#[test]
+fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
+    let _hdf5 = children::writing_hdf5();
+    let (dir, file, alone, out) = two_seeds("online-seeds");
+    let seeds = TWO_SEEDS;
+    let train_seeds = |resume, stop_after| train_two_seeds(&file, &out, resume, stop_after);
     // Every member stops at step 200 (as if its time ran out there), then all resume.
     let stopped = train_seeds(false, Some(200)).unwrap();
     assert_eq!(
@@ -1583,39 +1603,9 @@ fn ctrl_c_stops_every_lockstep_member_and_the_resume_goes_on() {
 #[test]
 fn lockstep_members_stopping_early_or_resuming_apart_train_their_own_runs() {
     let _hdf5 = children::writing_hdf5();
-    let dir = tmp("lockstep-apart");
-    std::fs::create_dir_all(&dir).unwrap();
-    let config = |seed: u64| {
-        tiny_td3(
-            "inverted-pendulum",
-            "warmup = 100\nenvs = 2",
-            &format!(
-                "steps = 400\nseed = {seed}\nlog_every = 100\neval_every = 200\ncheckpoint_every = 200"
-            ),
-        )
-    };
-    let file = dir.join("config.toml");
-    std::fs::write(&file, config(0)).unwrap();
-    let seeds = [3, 5];
-    let alone: Vec<PathBuf> = seeds
-        .iter()
-        .map(|&s| train_config(&dir.join(format!("alone-{s}")), &config(s)).0)
-        .collect();
-    let out = dir.join("seeds");
-    let train_seeds = |resume: bool, stop_after: Option<u64>| {
-        subgoal::train::members::train_seeds(
-            &TrainOptions {
-                config: (!resume).then(|| file.clone()),
-                out: out.clone(),
-                resume,
-                stop_after,
-                quiet: true,
-                ..TrainOptions::default()
-            },
-            &seeds,
-        )
-        .unwrap()
-    };
+    let (dir, file, alone, out) = two_seeds("lockstep-apart");
+    let train_seeds =
+        |resume, stop_after| train_two_seeds(&file, &out, resume, stop_after).unwrap();
     let set_steps = |seed: u64, steps: u64| {
         let path = out.join(format!("seed-{seed}/config.toml"));
         let text = std::fs::read_to_string(&path).unwrap();
@@ -1637,14 +1627,9 @@ fn lockstep_members_stopping_early_or_resuming_apart_train_their_own_runs() {
     assert_eq!(spans(&train_seeds(true, None)), [(200, 400), (200, 300)]);
     assert_same_run(&out.join("seed-3"), &alone[0], None);
     let upto = |run: &Path, last: u64| -> Vec<serde_json::Value> {
-        lines(run)
-            .into_iter()
-            .filter(|v| v["kind"] != "eval" && v["step"].as_u64().unwrap() <= last)
-            .map(|mut v| {
-                v.as_object_mut().unwrap().remove("env_steps_per_s");
-                v
-            })
-            .collect()
+        let mut lines = history(run);
+        lines.retain(|v| v["step"].as_u64().unwrap() <= last);
+        lines
     };
     assert_eq!(upto(&out.join("seed-5"), 300), upto(&alone[1], 300));
     // Now seed 3 at 400 and seed 5 at 300 both go on, to 500 and 400: at different steps,

@@ -544,6 +544,26 @@ fn a_local_sweep_of_8_trials_runs_reports_and_reruns_nothing() {
 /// `batch_seeds = true`: each setting's seeds train as one batched model and every trial
 /// gets the result (and the run folder) its separate run gives. `batch_settings = true`:
 /// the two expectile settings' six trials train as one model, with the same results.
+/// Sweeps of `base` with the seeds and axes `grid` (spec lines; metric `return`), one per way
+/// of training their trials, in `dir/<way>/`: alone, `batch_seeds`, `batch_settings`, and
+/// with the spec lines `other`.
+fn sweeps_by_way(dir: &Path, base: &Path, grid: &str, other: &str) -> [Sweep; 4] {
+    let ways = [
+        ("alone", ""),
+        ("grouped", "batch_seeds = true\n"),
+        ("settings", "batch_settings = true\n"),
+        ("other", other),
+    ];
+    ways.map(|(way, lines)| {
+        let text = format!(
+            "base = {:?}\nmetric = \"return\"\n{lines}{grid}",
+            base.display().to_string()
+        );
+        let spec = write(dir, &format!("{way}.toml"), &text);
+        Sweep::create(&spec, &dir.join(way)).unwrap()
+    })
+}
+
 #[test]
 fn batched_seed_groups_give_the_results_of_separate_trials() {
     let _hdf5 = children::writing_hdf5();
@@ -556,35 +576,14 @@ fn batched_seed_groups_give_the_results_of_separate_trials() {
             "eval_every = 0\neval_episodes = 2",
         ),
     );
-    let axes = "[axes]\n\"agent.config.expectile\" = [0.7, 0.9]\n";
-    let spec = |name: &str, extra: &str| {
-        write(
-            &dir,
-            name,
-            &format!(
-                "base = {:?}\nmetric = \"return\"\nseeds = [0, 1, 2]\n{extra}{axes}",
-                base.display().to_string()
-            ),
-        )
-    };
-    let alone = Sweep::create(&spec("alone.toml", ""), &dir.join("alone")).unwrap();
-    let grouped = Sweep::create(
-        &spec("grouped.toml", "batch_seeds = true\n"),
-        &dir.join("grouped"),
-    )
-    .unwrap();
-    let settings = Sweep::create(
-        &spec("settings.toml", "batch_settings = true\n"),
-        &dir.join("settings"),
-    )
-    .unwrap();
-    // At most 2 members per model: the six trials of the one group in three parts, the
-    // middle one across both settings.
-    let capped = Sweep::create(
-        &spec("capped.toml", "batch_settings = true\nmax_members = 2\n"),
-        &dir.join("capped"),
-    )
-    .unwrap();
+    let [alone, grouped, settings, capped] = sweeps_by_way(
+        &dir,
+        &base,
+        "seeds = [0, 1, 2]\n[axes]\n\"agent.config.expectile\" = [0.7, 0.9]\n",
+        // At most 2 members per model: the six trials of the one group in three parts, the
+        // middle one across both settings.
+        "batch_settings = true\nmax_members = 2\n",
+    );
     // What `sweep run` announces: the batched models it will train.
     assert!(alone.batched_groups().is_empty());
     assert_eq!(grouped.batched_groups(), [3, 3], "one model per setting");
@@ -1600,27 +1599,12 @@ fn online_td3_seed_groups_give_the_results_of_separate_trials() {
         "base.toml",
         &long_base(true).replace("steps = 3000", "steps = 300"),
     );
-    let spec = |name: &str, extra: &str| {
-        write(
-            &dir,
-            name,
-            &format!(
-                "base = {:?}\nmetric = \"return\"\nseeds = [0, 1]\n{extra}[axes]\n\"train.batch_size\" = [8, 16]\n",
-                base.display().to_string()
-            ),
-        )
-    };
-    let alone = Sweep::create(&spec("alone.toml", ""), &dir.join("alone")).unwrap();
-    let grouped = Sweep::create(
-        &spec("grouped.toml", "batch_seeds = true\n"),
-        &dir.join("grouped"),
-    )
-    .unwrap();
-    let settings = Sweep::create(
-        &spec("settings.toml", "batch_settings = true\n"),
-        &dir.join("settings"),
-    )
-    .unwrap();
+    let [alone, grouped, settings, _] = sweeps_by_way(
+        &dir,
+        &base,
+        "seeds = [0, 1]\n[axes]\n\"train.batch_size\" = [8, 16]\n",
+        "",
+    );
     assert_eq!(grouped.batched_groups(), [2, 2], "one model per setting");
     assert!(
         settings.batched_groups().is_empty(),
