@@ -107,7 +107,7 @@ pub enum Joined {
     /// Its place in the batched model.
     Batched(LockstepMember),
     /// Its own agent back: it trains as a separate run.
-    Alone(Td3),
+    Alone(Box<Td3>),
 }
 
 impl Lockstep {
@@ -162,9 +162,9 @@ impl Lockstep {
                 snapshot: Mutex::new(None),
             })),
             Stage::Failed(message) => Err(self.failure(e, message.clone())),
-            _ => Ok(Joined::Alone(
+            _ => Ok(Joined::Alone(Box::new(
                 table.joining[e].take().expect("handed back to its member"),
-            )),
+            ))),
         }
     }
 
@@ -387,7 +387,7 @@ impl LockstepSeat {
     pub fn seat(&self, agent: Td3) -> Result<Box<dyn Agent>> {
         Ok(match self.lockstep.join(self.member, agent)? {
             Joined::Batched(member) => Box::new(member),
-            Joined::Alone(agent) => Box::new(agent),
+            Joined::Alone(agent) => agent,
         })
     }
 

@@ -694,6 +694,7 @@ pub fn build_learner(
 /// The learner of a resumed run: the agent of checkpoint `dir` with the replay buffer(s) it
 /// saved, checked against the env's dims, its optimizer moments, and the config's buffer
 /// sizes. Errors name the file at fault and what to do.
+#[allow(clippy::too_many_arguments)]
 fn resume_learner(
     run: &Path,
     online: &OnlineSection,

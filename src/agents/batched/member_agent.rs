@@ -580,7 +580,7 @@ impl<A: MemberAgent> Batched<A> {
     ) -> Result<(usize, Tensor<2>, Option<Tensor<2>>)> {
         let c = &self.core;
         let (e, d) = (c.members(), c.dims.obs_dim);
-        if d == 0 || obs.len() % (e * d) != 0 {
+        if d == 0 || !obs.len().is_multiple_of(e * d) {
             return Err(crate::error::Error::AgentInput {
                 agent: A::NAME,
                 field: "obs",
