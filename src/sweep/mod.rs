@@ -667,14 +667,12 @@ impl Sweep {
             .map(|s| self.group_run(&self.trials[s.index]))
             .collect();
         let outcome = (|| {
-            // Each member's own agent table: its setting's per-member keys.
-            let agents = started
+            let configs = started
                 .iter()
-                .map(|s| {
-                    let path = s.dir.join("config.toml");
-                    Ok(ExperimentConfig::parse(&s.config_text, &path)?.agent.config)
-                })
+                .map(|s| ExperimentConfig::parse(&s.config_text, &s.dir.join("config.toml")))
                 .collect::<Result<Vec<_>>>()?;
+            // Each member's own agent table: its setting's per-member keys.
+            let agents: Vec<toml::Table> = configs.iter().map(|c| c.agent.config.clone()).collect();
             let resume = group.exists() && self.exact_group_resume(&started);
             if group.exists() && !resume {
                 // A stopped attempt's partial group that cannot continue exactly: start over.
@@ -690,7 +688,7 @@ impl Sweep {
                 quiet: true,
                 ..Default::default()
             };
-            let base = ExperimentConfig::parse(&started[0].config_text, &cfg_path)?;
+            let base = configs.into_iter().next().expect("a started trial");
             match base.online {
                 // Online TD3 seeds: side by side in lockstep, one batched model.
                 Some(_) => crate::train::members::train_online_seeds(
