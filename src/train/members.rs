@@ -128,10 +128,10 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     let summaries = if let Some(base) = online_base(opts, &runs)? {
         train_online_seeds(opts, seeds, &runs, base)?
     } else {
-        if opts.jobs > 1 && !opts.quiet {
+        if opts.jobs > 0 && !opts.quiet {
             eprintln!(
-                "note: --jobs trains online members side by side; these offline seeds train as \
-                 one batched model"
+                "note: --jobs trains online members as separate runs; these offline seeds \
+                 train as one batched model"
             );
         }
         train_members(opts, seeds, &runs, None)?
