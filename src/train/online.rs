@@ -305,12 +305,7 @@ impl Td3Learner {
         seed: u64,
         device: &Device,
     ) -> Result<Self> {
-        let dims = AgentDims {
-            obs_dim,
-            act_dim,
-            goal_dim: 0,
-        };
-        let agent = Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?;
+        let agent = fresh_td3(config, obs_dim, act_dim, device)?;
         Self::with_agent(Box::new(agent), buffer_size, seed)
     }
 
@@ -625,6 +620,16 @@ fn initial_td3(from: &Path, obs_dim: usize, act_dim: usize, device: &Device) -> 
     Ok(agent)
 }
 
+/// A fresh online TD3 agent on raw observations (online runs take no input statistics).
+fn fresh_td3(config: Td3Config, obs_dim: usize, act_dim: usize, device: &Device) -> Result<Td3> {
+    let dims = AgentDims {
+        obs_dim,
+        act_dim,
+        goal_dim: 0,
+    };
+    Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)
+}
+
 /// The TD3 agent of a member in lockstep ([`super::lockstep`]): its place in the members'
 /// batched model (or the agent itself, where they train as separate runs); without a seat,
 /// the agent.
@@ -647,18 +652,13 @@ pub fn build_learner(
 ) -> Result<Box<dyn OnlineLearner>> {
     Ok(match online.algorithm {
         OnlineAlgorithm::Td3 => {
-            let dims = AgentDims {
-                obs_dim,
-                act_dim,
-                goal_dim: 0,
-            };
             let config = Td3Config {
                 seed,
                 ..online.td3.clone()
             };
             let agent = match &online.init_from {
                 Some(from) => initial_td3(from, obs_dim, act_dim, device)?,
-                None => Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)?,
+                None => fresh_td3(config, obs_dim, act_dim, device)?,
             };
             let mut learner =
                 Td3Learner::with_agent(seated(agent, seat)?, online.buffer_size, seed)?;
