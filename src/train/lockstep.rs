@@ -90,6 +90,8 @@ struct Table {
 pub struct Lockstep {
     /// Each member's run folder, for its errors.
     runs: Vec<PathBuf>,
+    /// No note on stderr when the members train as separate runs.
+    quiet: bool,
     table: Mutex<Table>,
     turn: Condvar,
 }
@@ -112,10 +114,11 @@ pub enum Joined {
 
 impl Lockstep {
     /// A meeting point for the members training into `runs` (member e into `runs[e]`).
-    pub fn new(runs: Vec<PathBuf>) -> Arc<Self> {
+    pub fn new(runs: Vec<PathBuf>, quiet: bool) -> Arc<Self> {
         let n = runs.len();
         Arc::new(Self {
             runs,
+            quiet,
             table: Mutex::new(Table {
                 stage: Stage::Joining,
                 joining: (0..n).map(|_| None).collect(),
@@ -198,6 +201,18 @@ impl Lockstep {
             .map(|&e| table.joining[e].as_ref().expect("joined").steps())
             .collect();
         if slots.len() < 2 || steps.iter().any(|&s| s != steps[0]) {
+            if slots.len() >= 2 && !self.quiet {
+                let at: Vec<String> = slots
+                    .iter()
+                    .zip(&steps)
+                    .map(|(&e, s)| format!("{} after {s} updates", self.runs[e].display()))
+                    .collect();
+                eprintln!(
+                    "[train] the members go on from different steps ({}): they train as \
+                     separate runs side by side",
+                    at.join(", ")
+                );
+            }
             table.stage = Stage::Separate;
             return;
         }

@@ -195,7 +195,7 @@ pub fn train_online_seeds(
     let lockstep = (opts.jobs == 0
         && online.algorithm == super::online::OnlineAlgorithm::Td3
         && seeds.len() > 1)
-        .then(|| super::lockstep::Lockstep::new(runs.to_vec()));
+        .then(|| super::lockstep::Lockstep::new(runs.to_vec(), opts.quiet));
     let jobs = match lockstep {
         Some(_) => seeds.len(),
         None => opts.jobs.clamp(1, seeds.len().max(1)),
