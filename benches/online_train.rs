@@ -13,10 +13,12 @@
 //! (random actions, no learner) runs first in the same process, so the ratio of each loop to
 //! it is the slow-down learning costs. HIRO runs a second time with `nn::adam`'s portable
 //! one-thread loop (`use_portable_adam`), for the speed-up of the vectorised, chunked host
-//! Adam on the update time. Last, `subgoal train --seeds` of the TD3 setup over E members
-//! (`SUBGOAL_BENCH_MEMBERS`, default 2; each `WARM` + `STEPS` env steps) three ways: separate
+//! Adam on the update time. Last, `subgoal train --seeds` of the TD3 and the HIRO setup
+//! (`SUBGOAL_BENCH_ALGOS`, default `td3,hiro`) over E members (`SUBGOAL_BENCH_MEMBERS`,
+//! default 2; each `WARM` + `STEPS` env steps) three ways: separate
 //! runs one after another (`--jobs 1`, the baseline), separate runs side by side (`--jobs E`),
-//! and the default, the members in lockstep as one batched model (`train::lockstep`): the
+//! and the default, the members in lockstep as one batched model (`train::lockstep`; HIRO:
+//! one per level): the
 //! ratios are the wall time saved. On the CPU each member's updates already use both cores,
 //! so little; on a GPU lockstep pays an update's launches once for all E members.
 //! `SUBGOAL_BENCH_DEVICE=wgpu` trains the seeds on the GPU, `SUBGOAL_BENCH_STEPS` sets each
@@ -117,11 +119,10 @@ fn main() {
 
     let mut td3 = Td3Learner::new(Td3Config::default(), 29, 8, 1_000_000, 0, &device).unwrap();
     let (td3_rate, _) = measure("td3", &mut td3, 256);
+    let (goal_dims, goal_bounds) = hiro_goal_space();
     let hiro_cfg = HiroConfig {
-        goal_dims: (0..15).collect(),
-        goal_bounds: vec![
-            10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3,
-        ],
+        goal_dims,
+        goal_bounds,
         ..HiroConfig::default()
     };
     let mut hiro = HiroLearner::new(Hiro::new(hiro_cfg.clone(), 29, 8, &device).unwrap());
@@ -144,14 +145,24 @@ fn main() {
     seeds_three_ways();
 }
 
-/// Wall time of an E-seed online `--seeds` run: separate runs one after another, side by side
-/// (`--jobs E`), and in lockstep as one batched model (the default).
+/// Wall time of an E-seed online `--seeds` run of TD3 and of HIRO (`SUBGOAL_BENCH_ALGOS`,
+/// default `td3,hiro`): separate runs one after another, side by side (`--jobs E`), and in
+/// lockstep as one batched model (the default; HIRO: one per level).
 fn seeds_three_ways() {
-    let dir =
-        std::env::temp_dir().join(format!("subgoal-bench-online-seeds-{}", std::process::id()));
+    let algos = std::env::var("SUBGOAL_BENCH_ALGOS").unwrap_or_else(|_| "td3,hiro".into());
+    for algo in algos.split(',').map(str::trim).filter(|a| !a.is_empty()) {
+        seeds_three_ways_of(algo);
+    }
+}
+
+fn seeds_three_ways_of(algo: &str) {
+    let dir = std::env::temp_dir().join(format!(
+        "subgoal-bench-online-seeds-{algo}-{}",
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let config = dir.join("td3.toml");
+    let config = dir.join(format!("{algo}.toml"));
     let device = std::env::var("SUBGOAL_BENCH_DEVICE").unwrap_or_else(|_| "cpu".into());
     let members: u64 = std::env::var("SUBGOAL_BENCH_MEMBERS")
         .ok()
@@ -165,10 +176,22 @@ fn seeds_three_ways() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(WARM + STEPS);
     let warmup = WARM.min(steps / 2);
+    // The shapes of `main`'s learners: TD3 batch 256; HIRO batch 100 over the 15 goal dims.
+    let (section, batch) = match algo {
+        "td3" => (String::new(), 256),
+        "hiro" => {
+            let (dims, bounds) = hiro_goal_space();
+            (
+                format!("[online.hiro]\ngoal_dims = {dims:?}\ngoal_bounds = {bounds:?}\n"),
+                100,
+            )
+        }
+        other => panic!("SUBGOAL_BENCH_ALGOS: `{other}` is not td3 or hiro"),
+    };
     let text = format!(
-        "[env]\nname = \"{ENV}\"\n[online]\nalgorithm = \"td3\"\nwarmup = {warmup}\n[train]\n\
-         steps = {steps}\nbatch_size = 256\neval_every = 0\neval_episodes = 1\nlog_every = 1000\n\
-         device = \"{device}\"\n"
+        "[env]\nname = \"{ENV}\"\n[online]\nalgorithm = \"{algo}\"\nwarmup = {warmup}\n{section}\
+         [train]\nsteps = {steps}\nbatch_size = {batch}\neval_every = 0\neval_episodes = 1\n\
+         log_every = 1000\ndevice = \"{device}\"\n"
     );
     std::fs::write(&config, text).unwrap();
     let wall = |jobs: usize| {
@@ -189,17 +212,29 @@ fn seeds_three_ways() {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let e = members as usize;
     let (one, side, lockstep) = (wall(1), wall(e), wall(0));
+    let run = format!("{algo} --seeds 0..{members} on {device}");
     println!(
-        "[ratio] td3 --seeds 0..{members} on {device}, one after another / side by side (--jobs {e}): {one:.1} s / {side:.1} s = {:.2}× ({cores} cores)",
+        "[ratio] {run}, one after another / side by side (--jobs {e}): {one:.1} s / {side:.1} s = {:.2}× ({cores} cores)",
         one / side,
     );
     println!(
-        "[ratio] td3 --seeds 0..{members} on {device}, one after another / lockstep (one batched model): {one:.1} s / {lockstep:.1} s = {:.2}×",
+        "[ratio] {run}, one after another / lockstep (one batched model): {one:.1} s / {lockstep:.1} s = {:.2}×",
         one / lockstep,
     );
     println!(
-        "[ratio] td3 --seeds 0..{members} on {device}, side by side / lockstep: {side:.1} s / {lockstep:.1} s = {:.2}×",
+        "[ratio] {run}, side by side / lockstep: {side:.1} s / {lockstep:.1} s = {:.2}×",
         side / lockstep,
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// HIRO's goal space on hiro-antmaze: the first 15 obs dims (position, orientation, joint
+/// angles) and their bounds, as the paper's.
+fn hiro_goal_space() -> (Vec<usize>, Vec<f32>) {
+    (
+        (0..15).collect(),
+        vec![
+            10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3,
+        ],
+    )
 }

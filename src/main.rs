@@ -118,12 +118,12 @@ enum Command {
         resume: bool,
         /// Train these seeds (`0..8`, `0..=7` or `0,3,7`), one run folder per seed: OUT/seed-<s>/.
         /// Offline experiments (BC, IQL, TD3+BC, CQL, BCQ, AWR; HiGOC ones included) train them at once as one batched model;
-        /// online TD3 ones too, the members' runs in lockstep; online HIRO ones one after another.
+        /// online TD3 and HIRO ones too, the members' runs in lockstep.
         #[arg(long)]
         seeds: Option<String>,
         /// With --seeds on an online experiment: train the seeds as separate runs, this many
-        /// side by side (each on its config's env threads; HIRO's default: 1, one after
-        /// another; TD3's default: one batched model in lockstep).
+        /// side by side (each on its config's env threads; the default: one batched model
+        /// in lockstep).
         #[arg(long, value_parser = whole::<usize>)]
         jobs: Option<usize>,
     },

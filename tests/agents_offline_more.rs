@@ -214,6 +214,7 @@ fn awr_value_loss_falls_and_refreshed_returns_follow_the_current_value() {
             .map(|&t| if t { 0.0 } else { 1.0 })
             .collect(),
         goals: None,
+        next_goals: None,
         batch_size: n,
         obs_dim: 5,
         act_dim: 3,

@@ -33,6 +33,7 @@ fn batch(rng: &mut SmallRng, b: usize) -> Batch {
         next_obs: u(b * 4),
         masks: vec![1.0; b],
         goals: Some(u(b * 2)),
+        next_goals: None,
         batch_size: b,
         obs_dim: 4,
         act_dim: 2,

@@ -512,6 +512,116 @@ fn td3_members_act_as_one_model_each_with_its_own_exploration_stream() {
     assert!(err.contains("TD3 family"), "{err}");
 }
 
+/// Goal-conditioned TD3 members (HIRO's low level) bootstrap from their batches' goals of s'
+/// as their separate agents do, and act on different numbers of rows each (HIRO's high
+/// level: only the copies due for a goal), none for one of them.
+#[test]
+fn td3_members_take_next_goals_and_act_on_rows_of_their_own() {
+    use subgoal::agents::td3::{Td3, Td3Config};
+    let d = GOAL;
+    let norm = normalizer(&mut SmallRng::seed_from_u64(6), d);
+    let config = |seed| Td3Config {
+        actor: tiny(),
+        critic: tiny(),
+        seed,
+        ..Td3Config::default()
+    };
+    let seeds = [2u64, 7, 9];
+    let agent = |s| Td3::new(config(s), d, norm.clone(), &Device::flex()).unwrap();
+    let with_next_goals = |step: u64| -> Vec<Batch> {
+        let mut bs = batches("td3", step, seeds.len(), d);
+        for (e, b) in bs.iter_mut().enumerate() {
+            let rng = &mut SmallRng::seed_from_u64(77 * step + e as u64);
+            b.next_goals = Some(
+                (0..BATCH * d.goal_dim)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect(),
+            );
+        }
+        bs
+    };
+    let mut together = Td3::stack(seeds.iter().map(|&s| agent(s)).collect()).unwrap();
+    let mut alone: Vec<Box<dyn Agent>> = seeds.iter().map(|&s| Box::new(agent(s)) as _).collect();
+    let mut ignoring: Vec<Box<dyn Agent>> =
+        seeds.iter().map(|&s| Box::new(agent(s)) as _).collect();
+    for step in 1..=4 {
+        let bs = with_next_goals(step);
+        together.update(&bs).unwrap();
+        for ((a, i), b) in alone.iter_mut().zip(&mut ignoring).zip(&bs) {
+            a.update(b).unwrap();
+            i.update(&Batch {
+                next_goals: None,
+                ..b.clone()
+            })
+            .unwrap();
+        }
+    }
+    let rows = [2usize, 0, 3];
+    let inputs = |e: usize| {
+        let (o, g) = obs_and_goals(
+            &mut SmallRng::seed_from_u64(60 + e as u64),
+            d,
+            rows[e].max(1),
+        );
+        let g = g.expect("goal-conditioned");
+        (
+            o[..rows[e] * d.obs_dim].to_vec(),
+            g[..rows[e] * d.goal_dim].to_vec(),
+        )
+    };
+    let (obs, goals): (Vec<f32>, Vec<f32>) =
+        (0..seeds.len())
+            .map(inputs)
+            .fold((Vec::new(), Vec::new()), |(mut o, mut g), (a, b)| {
+                o.extend(a);
+                g.extend(b);
+                (o, g)
+            });
+    let a = d.act_dim;
+    let start = |e: usize| rows[..e].iter().sum::<usize>() * a;
+    for deterministic in [true, false, false] {
+        let got = together
+            .act_rows(&rows, &obs, Some(&goals), deterministic)
+            .unwrap();
+        assert_eq!(got.len(), rows.iter().sum::<usize>() * a);
+        for (e, member) in alone.iter().enumerate() {
+            let (o, g) = inputs(e);
+            let want = member.act(&o, Some(&g), deterministic).unwrap();
+            let diff = max_abs_diff(&want, &got[start(e)..start(e) + rows[e] * a]);
+            assert!(
+                diff < 1e-5,
+                "member {e} deterministic {deterministic}: {diff}"
+            );
+        }
+    }
+    // The goals of s' made a difference: agents that ignored them act otherwise.
+    let (o, g) = inputs(0);
+    let diff = max_abs_diff(
+        &alone[0].act(&o, Some(&g), true).unwrap(),
+        &ignoring[0].act(&o, Some(&g), true).unwrap(),
+    );
+    assert!(diff > 1e-6, "next goals changed nothing ({diff})");
+    // Each member's stream went on by its own rows only (none for member 1).
+    for (e, member) in alone.iter().enumerate() {
+        let (o, g) = inputs(0);
+        let out = together.member(e).unwrap();
+        let diff = max_abs_diff(
+            &member.act(&o, Some(&g), false).unwrap(),
+            &out.act(&o, Some(&g), false).unwrap(),
+        );
+        assert!(diff < 1e-5, "member {e}: the stream ({diff})");
+    }
+    // Row counts that do not add up, and goals of s' for an agent that does not take them.
+    let err = together
+        .act_rows(&[1, 1, 1], &obs, Some(&goals), true)
+        .unwrap_err();
+    assert!(err.to_string().contains("rows of"), "{err}");
+    let table = |s| toml::Value::try_from(iql_config(s, false)).unwrap();
+    let mut iql = stacked("iql", table, &seeds, d, &norm);
+    let err = iql.update(&with_next_goals(1)).unwrap_err().to_string();
+    assert!(err.contains("next_goals") && err.contains("td3"), "{err}");
+}
+
 #[test]
 fn bad_members_and_batches_are_errors() {
     let d = PLAIN;

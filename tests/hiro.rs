@@ -244,8 +244,12 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
     assert_eq!(buf.obs(0), &[3.0, 3.0]);
     assert_eq!(buf.obs(1), &[4.0, 4.0]);
     assert_eq!(buf.reward(2), 2.0);
-    let (mut batch, mut next_goals) = (Batch::default(), Vec::new());
-    let slots = buf.sample_into(200, &mut batch, &mut next_goals).unwrap();
+    let mut batch = Batch::default();
+    let slots = buf.sample_into(200, &mut batch).unwrap();
+    let next_goals = batch
+        .next_goals
+        .clone()
+        .expect("a goal buffer's next goals");
     batch.check("test", dims).unwrap();
     let mut seen = [false; 5];
     for (row, &s) in slots.iter().enumerate() {
@@ -309,11 +313,11 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
     let mut back = ReplayBuffer::new(3, dims, 99).unwrap();
     back.restore(&file, 5).unwrap();
     assert_eq!((back.len(), back.pushed()), (3, 5));
-    let (mut b2, mut ng2) = (Batch::default(), Vec::new());
+    let mut b2 = Batch::default();
     let mut fresh = ReplayBuffer::new(3, dims, 99).unwrap();
     fresh.restore(&file, 5).unwrap();
     assert_eq!(
-        fresh.sample_into(50, &mut b2, &mut ng2).unwrap(),
+        fresh.sample_into(50, &mut b2).unwrap(),
         buf.sample_slots(50).unwrap(),
         "the saved stream drives sampling, not the seed given to restore"
     );
@@ -1441,6 +1445,12 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
         assert_eq!(summary.run, run);
         let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
         assert!(text.contains(&format!("seed = {seed}")), "{text}");
+        assert_eq!(
+            lockstep_members(&run),
+            Some(2),
+            "{} in lockstep",
+            run.display()
+        );
         assert_same_run(&run, whole, None);
     }
     // The folder's own plots: the mean over the members of every series they draw.
@@ -1494,7 +1504,9 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
     .unwrap();
     assert_eq!(both.len(), 2);
     for (&seed, whole) in seeds.iter().zip(&alone) {
-        assert_same_run(&side.join(format!("seed-{seed}")), whole, None);
+        let run = side.join(format!("seed-{seed}"));
+        assert_eq!(lockstep_members(&run), None, "{} alone", run.display());
+        assert_same_run(&run, whole, None);
     }
 }
 
@@ -1638,5 +1650,67 @@ fn lockstep_members_stopping_early_or_resuming_apart_train_their_own_runs() {
     set_steps(5, 400);
     assert_eq!(spans(&train_seeds(true, None)), [(400, 500), (300, 400)]);
     assert_same_run(&out.join("seed-5"), &alone[1], None);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `timing.json`'s count of the members in `run`'s lockstep model (None: it trained alone).
+fn lockstep_members(run: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(run.join("timing.json")).unwrap();
+    let timing: serde_json::Value = serde_json::from_str(&text).unwrap();
+    timing["lockstep_members"].as_u64()
+}
+
+/// HIRO `--seeds` members train in lockstep, each level one batched model (the high level
+/// acting for the copies each member has due for a goal, which differ once the pendulum of
+/// one member falls): every member's run is the one its seed trains alone, byte for byte on
+/// the CPU, through a stop at step 300 and the resume. A warmup within a copy's first c
+/// steps trains them as separate runs, the same runs again.
+#[test]
+fn hiro_seeds_train_in_lockstep_as_their_separate_runs() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = tmp("hiro-seeds");
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = |seed: u64, warmup: u64| {
+        TINY_HIRO
+            .replace("[train]\n", &format!("[train]\nseed = {seed}\n"))
+            .replace("warmup = 200", &format!("warmup = {warmup}"))
+    };
+    let alone: Vec<PathBuf> = TWO_SEEDS
+        .iter()
+        .map(|&s| train_config(&dir.join(format!("alone-{s}")), &config(s, 200)).0)
+        .collect();
+    let file = dir.join("config.toml");
+    std::fs::write(&file, config(0, 200)).unwrap();
+    let out = dir.join("seeds");
+    let spans = |summaries: &[subgoal::train::TrainSummary]| -> Vec<(u64, u64)> {
+        summaries.iter().map(|s| (s.start_step, s.step)).collect()
+    };
+    let stopped = train_two_seeds(&file, &out, false, Some(300)).unwrap();
+    assert_eq!(spans(&stopped), [(0, 300), (0, 300)]);
+    let resumed = train_two_seeds(&file, &out, true, None).unwrap();
+    assert_eq!(spans(&resumed), [(300, 600), (300, 600)]);
+    for (&seed, whole) in TWO_SEEDS.iter().zip(&alone) {
+        let run = out.join(format!("seed-{seed}"));
+        assert_eq!(
+            lockstep_members(&run),
+            Some(2),
+            "{} in lockstep",
+            run.display()
+        );
+        assert_same_run(&run, whole, None);
+    }
+    // Warmup 10 ≤ (c − 1) × 2 envs: separate runs.
+    let alone_short: Vec<PathBuf> = TWO_SEEDS
+        .iter()
+        .map(|&s| train_config(&dir.join(format!("short-{s}")), &config(s, 10)).0)
+        .collect();
+    std::fs::write(&file, config(0, 10)).unwrap();
+    let short = dir.join("short-seeds");
+    train_two_seeds(&file, &short, false, None).unwrap();
+    for (&seed, whole) in TWO_SEEDS.iter().zip(&alone_short) {
+        let run = short.join(format!("seed-{seed}"));
+        assert_eq!(lockstep_members(&run), None, "{} alone", run.display());
+        assert_same_run(&run, whole, None);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

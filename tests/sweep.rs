@@ -1587,55 +1587,73 @@ fn ctrl_c_stops_an_online_seed_group_and_the_rerun_resumes_it() {
     );
 }
 
-/// `batch_seeds` on an online TD3 sweep trains each setting's seeds side by side in lockstep
-/// (`train::lockstep`), with the results of separate trials; HIRO trials, and online ones
-/// under `batch_settings`, run alone.
+/// `batch_seeds` on an online TD3 or HIRO sweep trains each setting's seeds side by side in
+/// lockstep (`train::lockstep`), with the results of separate trials; online trials under
+/// `batch_settings` run alone.
 #[test]
-fn online_td3_seed_groups_give_the_results_of_separate_trials() {
+fn online_seed_groups_give_the_results_of_separate_trials() {
     let _hdf5 = children::writing_hdf5();
-    let dir = Scratch::new("sweep", "online-groups");
-    let base = write(
-        &dir,
-        "base.toml",
-        &long_base(true).replace("steps = 3000", "steps = 300"),
+    let td3 = long_base(true).replace("steps = 3000", "steps = 300");
+    let hiro = td3.replace(
+        "algorithm = \"td3\"\nwarmup = 100\n[online.td3]\nactor = { hidden = [8] }\ncritic = { hidden = [8] }\n",
+        "algorithm = \"hiro\"\nwarmup = 100\n[online.hiro]\ngoal_dims = [0, 1]\n\
+         goal_bounds = [1.0, 0.2]\nlow_buffer = 5000\nhigh_buffer = 1000\n\
+         low = { actor = { hidden = [8] }, critic = { hidden = [8] } }\n\
+         high = { actor = { hidden = [8] }, critic = { hidden = [8] } }\n",
     );
-    let [alone, grouped, settings, _] = sweeps_by_way(
-        &dir,
-        &base,
-        "seeds = [0, 1]\n[axes]\n\"train.batch_size\" = [8, 16]\n",
-        "",
-    );
-    assert_eq!(grouped.batched_groups(), [2, 2], "one model per setting");
-    assert!(
-        settings.batched_groups().is_empty(),
-        "online settings run alone"
-    );
-    assert_eq!(alone.run_local(1, true).unwrap().done, 4);
-    assert_eq!(grouped.run_local(1, true).unwrap().done, 4);
-    for t in &alone.trials {
-        let TrialState::Done(a) = alone.state(t) else {
-            panic!("trial {} not done", t.id)
-        };
-        let TrialState::Done(g) = grouped.state(t) else {
-            panic!("trial {} not done in the grouped sweep", t.id)
-        };
-        assert_eq!(a.metrics, g.metrics, "trial {}", t.id);
-        let history = |s: &Sweep| {
-            let text = std::fs::read_to_string(s.trial_dir(t).join("run/metrics.jsonl")).unwrap();
-            text.lines()
-                .map(|l| {
-                    let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-                    v.as_object_mut().unwrap().remove("env_steps_per_s");
-                    v
-                })
-                .collect::<Vec<_>>()
-        };
-        assert_eq!(
-            history(&alone),
-            history(&grouped),
-            "trial {}'s history",
-            t.id
+    assert!(hiro.contains("hiro"), "the HIRO base");
+    for (kind, base_text) in [("td3", td3), ("hiro", hiro)] {
+        let dir = Scratch::new("sweep", &format!("online-groups-{kind}"));
+        let base = write(&dir, "base.toml", &base_text);
+        let [alone, grouped, settings, _] = sweeps_by_way(
+            &dir,
+            &base,
+            "seeds = [0, 1]\n[axes]\n\"train.batch_size\" = [8, 16]\n",
+            "",
         );
+        assert_eq!(
+            grouped.batched_groups(),
+            [2, 2],
+            "{kind}: one model per setting"
+        );
+        assert!(
+            settings.batched_groups().is_empty(),
+            "{kind}: online settings run alone"
+        );
+        assert_eq!(alone.run_local(1, true).unwrap().done, 4);
+        assert_eq!(grouped.run_local(1, true).unwrap().done, 4);
+        for t in &alone.trials {
+            let TrialState::Done(a) = alone.state(t) else {
+                panic!("{kind}: trial {} not done", t.id)
+            };
+            let TrialState::Done(g) = grouped.state(t) else {
+                panic!("{kind}: trial {} not done in the grouped sweep", t.id)
+            };
+            assert_eq!(a.metrics, g.metrics, "{kind}: trial {}", t.id);
+            let run = |s: &Sweep| s.trial_dir(t).join("run");
+            let history = |s: &Sweep| {
+                let text = std::fs::read_to_string(run(s).join("metrics.jsonl")).unwrap();
+                text.lines()
+                    .map(|l| {
+                        let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                        v.as_object_mut().unwrap().remove("env_steps_per_s");
+                        v
+                    })
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(
+                history(&alone),
+                history(&grouped),
+                "{kind}: trial {}'s history",
+                t.id
+            );
+            let timing = std::fs::read_to_string(run(&grouped).join("timing.json")).unwrap();
+            assert!(
+                timing.contains("\"lockstep_members\": 2"),
+                "{kind}: trial {} in lockstep: {timing}",
+                t.id
+            );
+        }
     }
 }
 

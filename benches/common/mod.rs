@@ -75,6 +75,7 @@ pub fn uniform_batch(
         next_obs: u(b * obs),
         masks: vec![1.0; b],
         goals: None,
+        next_goals: None,
         batch_size: b,
         obs_dim: obs,
         act_dim: act,

@@ -490,8 +490,10 @@ pub struct Hiro {
     bounds: Vec<f32>,
     /// γ·r_worst / (1 − γ), what [`LowTermination::WorstCase`] adds at a termination.
     terminal_value: f32,
-    pub low: Td3,
-    pub high: Td3,
+    /// The levels' TD3 agents, or their places in lockstep members' batched models
+    /// ([`Hiro::new_seated`]).
+    pub low: Box<dyn Agent>,
+    pub high: Box<dyn Agent>,
     low_buf: ReplayBuffer,
     /// (s_t, g_t / b, Σ R, s_{t+k}, mask); the segments live in `seg_*` at the same slot.
     high_buf: ReplayBuffer,
@@ -502,7 +504,23 @@ pub struct Hiro {
     rng: StreamRng,
     low_updates: u64,
     stats: HiroStats,
-    scratch: (Batch, Vec<f32>),
+    scratch: Batch,
+}
+
+/// A level of the hierarchy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Level {
+    Low,
+    High,
+}
+
+/// What takes a level's TD3 agent and gives the agent that level trains with: the agent
+/// itself, or its place among online `--seeds` members in lockstep (`train::lockstep`).
+pub type SeatLevel<'a> = dyn FnMut(Level, Td3) -> Result<Box<dyn Agent>> + 'a;
+
+/// Each level trains with its own agent.
+fn alone(_: Level, agent: Td3) -> Result<Box<dyn Agent>> {
+    Ok(Box::new(agent))
 }
 
 fn level_seed(seed: u64, level: usize) -> u64 {
@@ -517,8 +535,43 @@ impl Hiro {
         act_dim: usize,
         device: &Device,
     ) -> Result<Self> {
-        let (goal_idx, bounds) = config.resolve(obs_dim)?;
+        Self::new_seated(config, obs_dim, act_dim, device, &mut alone)
+    }
+
+    /// [`Hiro::new`] with each level's agent handed to `seat` first (low, then high).
+    pub fn new_seated(
+        config: HiroConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        device: &Device,
+        seat: &mut SeatLevel<'_>,
+    ) -> Result<Self> {
+        let (low, high) = Self::levels(&config, obs_dim, act_dim, device)?;
+        Self::assemble(config, obs_dim, act_dim, low, high, seat)
+    }
+
+    /// Fresh TD3 agents of both levels: the low one on [s | g] with raw goals, the high one
+    /// on s with the goal / b as its action.
+    fn levels(
+        config: &HiroConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        device: &Device,
+    ) -> Result<(Td3, Td3)> {
+        let (goal_idx, _) = config.resolve(obs_dim)?;
         let g = goal_idx.len();
+        let level = |cfg: &Td3Config, level: usize, dims: AgentDims| {
+            let cfg = Td3Config {
+                seed: level_seed(config.seed, level),
+                ..cfg.clone()
+            };
+            Td3::new(
+                cfg,
+                dims,
+                InputNormalizer::identity(obs_dim, dims.goal_dim),
+                device,
+            )
+        };
         let low_dims = AgentDims {
             obs_dim,
             act_dim,
@@ -529,26 +582,23 @@ impl Hiro {
             act_dim: g,
             goal_dim: 0,
         };
-        let low_cfg = Td3Config {
-            seed: level_seed(config.seed, 1),
-            ..config.low.clone()
-        };
-        let high_cfg = Td3Config {
-            seed: level_seed(config.seed, 2),
-            ..config.high.clone()
-        };
-        let low = Td3::new(
-            low_cfg,
-            low_dims,
-            InputNormalizer::identity(obs_dim, g),
-            device,
-        )?;
-        let high = Td3::new(
-            high_cfg,
-            high_dims,
-            InputNormalizer::identity(obs_dim, 0),
-            device,
-        )?;
+        Ok((
+            level(&config.low, 1, low_dims)?,
+            level(&config.high, 2, high_dims)?,
+        ))
+    }
+
+    /// The agent around its levels (each handed to `seat`), with empty buffers.
+    fn assemble(
+        config: HiroConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        low: Td3,
+        high: Td3,
+        seat: &mut SeatLevel<'_>,
+    ) -> Result<Self> {
+        let (goal_idx, bounds) = config.resolve(obs_dim)?;
+        let (low_dims, high_dims) = (low.dims(), high.dims());
         let c = config.c;
         let worst =
             -config.intrinsic_scale * 2.0 * bounds.iter().map(|b| b * b).sum::<f32>().sqrt();
@@ -565,14 +615,14 @@ impl Hiro {
             rng: StreamRng::seed_from_u64(level_seed(config.seed, 5)),
             low_updates: 0,
             stats: HiroStats::default(),
-            scratch: (Batch::default(), Vec::new()),
+            scratch: Batch::default(),
+            low: seat(Level::Low, low)?,
+            high: seat(Level::High, high)?,
             config,
             obs_dim,
             act_dim,
             goal_idx,
             bounds,
-            low,
-            high,
         })
     }
 
@@ -645,25 +695,25 @@ impl Hiro {
             });
         }
         let due: Vec<usize> = (0..n).filter(|&i| r.t[i] == 0).collect();
-        if !due.is_empty() {
-            let high: Vec<f32> = match mode {
-                ActMode::Random => (0..due.len() * g)
-                    .map(|_| rng.random_range(-1.0..=1.0))
-                    .collect(),
-                _ => {
-                    let rows: Vec<f32> = due
-                        .iter()
-                        .flat_map(|&i| obs[i * o..(i + 1) * o].iter().copied())
-                        .collect();
-                    self.high.act(&rows, None, mode == ActMode::Deterministic)?
-                }
-            };
-            for (k, &i) in due.iter().enumerate() {
-                let h = &high[k * g..(k + 1) * g];
-                r.segment_goal[i * g..(i + 1) * g].copy_from_slice(h);
-                for j in 0..g {
-                    r.goals[i * g + j] = h[j] * self.bounds[j];
-                }
+        // The high level is asked every step, for no rows where no copy is due: levels in
+        // lockstep take every turn together.
+        let high: Vec<f32> = match mode {
+            ActMode::Random => (0..due.len() * g)
+                .map(|_| rng.random_range(-1.0..=1.0))
+                .collect(),
+            _ => {
+                let rows: Vec<f32> = due
+                    .iter()
+                    .flat_map(|&i| obs[i * o..(i + 1) * o].iter().copied())
+                    .collect();
+                self.high.act(&rows, None, mode == ActMode::Deterministic)?
+            }
+        };
+        for (k, &i) in due.iter().enumerate() {
+            let h = &high[k * g..(k + 1) * g];
+            r.segment_goal[i * g..(i + 1) * g].copy_from_slice(h);
+            for j in 0..g {
+                r.goals[i * g + j] = h[j] * self.bounds[j];
             }
         }
         match mode {
@@ -772,18 +822,16 @@ impl Hiro {
         if self.low_buf.is_empty() || self.high_buf.is_empty() {
             return Ok(None);
         }
-        let (mut batch, mut next_goals) = std::mem::take(&mut self.scratch);
-        self.low_buf
-            .sample_into(batch_size, &mut batch, &mut next_goals)?;
-        let low = self.low.update_with_next_goals(&batch, &next_goals)?;
+        let mut batch = std::mem::take(&mut self.scratch);
+        // The low level's rows carry g' = h(s, g, s'), which its target bootstraps from.
+        self.low_buf.sample_into(batch_size, &mut batch)?;
+        let low = self.low.update(&batch)?;
         self.low_updates += 1;
         let high = if self
             .low_updates
             .is_multiple_of(self.config.high_update_every)
         {
-            let slots = self
-                .high_buf
-                .sample_into(batch_size, &mut batch, &mut next_goals)?;
+            let slots = self.high_buf.sample_into(batch_size, &mut batch)?;
             if self.config.off_policy_correction {
                 self.correct(&slots, &mut batch)?;
             }
@@ -792,7 +840,7 @@ impl Hiro {
         } else {
             None
         };
-        self.scratch = (batch, next_goals);
+        self.scratch = batch;
         Ok(Some((low, high)))
     }
 
@@ -830,7 +878,7 @@ impl Hiro {
             })
             .collect();
         let (goals, chosen) = relabel_goals(
-            &self.low,
+            &*self.low,
             &self.goal_idx,
             &self.bounds,
             &segments,
@@ -880,6 +928,16 @@ impl Hiro {
 
     /// Loads a checkpoint written by [`Hiro::save`].
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
+        Self::from_checkpoint_seated(dir, device, &mut alone)
+    }
+
+    /// [`Hiro::from_checkpoint`] with each level's loaded agent handed to `seat` (low, then
+    /// high).
+    pub fn from_checkpoint_seated(
+        dir: &Path,
+        device: &Device,
+        seat: &mut SeatLevel<'_>,
+    ) -> Result<Self> {
         let path = dir.join(META_FILE);
         let text = crate::train::checkpoint::read_text(&path, META_FILE)?;
         let meta: HiroMeta = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
@@ -897,10 +955,10 @@ impl Hiro {
                 ),
             });
         }
-        let mut agent = Self::new(meta.config, meta.obs_dim, meta.act_dim, device)?;
-        agent.low.load(&dir.join("low"))?;
-        agent.high.load(&dir.join("high"))?;
-        Ok(agent)
+        let (mut low, mut high) = Self::levels(&meta.config, meta.obs_dim, meta.act_dim, device)?;
+        low.load(&dir.join("low"))?;
+        high.load(&dir.join("high"))?;
+        Self::assemble(meta.config, meta.obs_dim, meta.act_dim, low, high, seat)
     }
 
     /// Writes both levels' replay buffers and the high level's c-step segments (what its

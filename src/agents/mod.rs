@@ -66,7 +66,8 @@ pub struct AgentDims {
 /// One minibatch of transitions, host side, row-major.
 ///
 /// `masks` multiplies the bootstrap term: 1 − terminal (a time-limit truncation is not
-/// terminal). With goals, the same goal conditions (s, a) and s'.
+/// terminal). With goals, the same goal conditions (s, a) and s', unless `next_goals` says
+/// otherwise.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Batch {
     pub obs: Vec<f32>,
@@ -75,6 +76,10 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     pub masks: Vec<f32>,
     pub goals: Option<Vec<f32>>,
+    /// The goals that condition s' where they are not `goals` (raw, `[B, goal_dim]`): HIRO's
+    /// low level, whose goal moves with the state (g' = h(s, g, s')). Only the TD3 family
+    /// takes them; None: s' is conditioned on `goals`.
+    pub next_goals: Option<Vec<f32>>,
     /// Per-row regression targets from [`Agent::dataset_returns`] (AWR's returns), when the
     /// agent asked for them; None: the agent uses one-step targets.
     pub returns: Option<Vec<f32>>,
@@ -138,6 +143,20 @@ impl Batch {
             && r.len() != b
         {
             return bad("returns", b, r.len(), rows("returns", 1));
+        }
+        match (&self.next_goals, self.goal_dim) {
+            (Some(g), 0) => {
+                return bad(
+                    "next_goals",
+                    0,
+                    g.len(),
+                    "the agent has no goal input".into(),
+                );
+            }
+            (Some(g), d) if g.len() != b * d => {
+                return bad("next_goals", b * d, g.len(), rows("next_goals", d));
+            }
+            _ => {}
         }
         match (&self.goals, self.goal_dim) {
             (Some(g), d) if g.len() != b * d => bad("goals", b * d, g.len(), rows("goals", d)),

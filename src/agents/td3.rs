@@ -21,9 +21,8 @@
 //!
 //! The goal g is optional (goal_dim 0: plain TD3). When goal-conditioned, the goal that
 //! conditions s' may differ from the one that conditions s: HIRO's low level bootstraps from
-//! the transitioned goal g' = h(s, g, s'). [`Td3::update_with_next_goals`] takes g'
-//! explicitly; [`Agent::update`](super::Agent::update) uses g' = g (the convention of
-//! [`Batch`]).
+//! the transitioned goal g' = h(s, g, s'), which its batches carry as
+//! [`Batch::next_goals`]; without them g' = g.
 //!
 //! Implementation: TD3 and TD3+BC (`td3_bc.rs`) share one step, [`td3_family_step`], which
 //! differs between them only in the actor loss ([`ActorLoss`]), and one set of networks
@@ -39,8 +38,7 @@ use super::batched::member_agent::{
 use super::batched::{BatchedAgent, Seeded};
 use super::td3_bc::td3_bc_actor_losses;
 use super::{
-    AgentDims, Batch, Metrics, Slot, branches, ensemble_mse_groups, normal_noise, param_norm,
-    update_rng,
+    AgentDims, Batch, Slot, branches, ensemble_mse_groups, normal_noise, param_norm, update_rng,
 };
 use crate::error::{Error, Result};
 use crate::nn::adam::Adam;
@@ -302,8 +300,8 @@ pub(in crate::agents) enum ActorLoss {
 /// One step of TD3 or TD3+BC (their module docs' losses) for the E members of `b`: the
 /// critic on every call, the actor and both targets every `policy_freq`-th step (number
 /// `steps + 1`, as the reference code counts), member e drawing its target-policy noise from
-/// its (`seeds[e]`, `steps`) stream, the stream a resumed run restores. `next_goals`
-/// `[E, B, goal_dim]` (normalised) condition s' when given, else the batch's goals do. Every
+/// its (`seeds[e]`, `steps`) stream, the stream a resumed run restores. The batch's
+/// `next_goals` condition s' when it has them, else its goals do. Every
 /// loss is a per-member mean and each network minimises their sum; each metric holds one
 /// value per member.
 ///
@@ -319,7 +317,6 @@ pub(in crate::agents) fn td3_family_step(
     seeds: &[u64],
     steps: u64,
     b: &MemberBatch,
-    next_goals: Option<Tensor<3>>,
     inner: &Device,
 ) -> Vec<(&'static str, Tensor<1>)> {
     let [e, rows, act_dim] = b.actions.dims();
@@ -343,7 +340,7 @@ pub(in crate::agents) fn td3_family_step(
         })
         .collect();
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, rows, act_dim]), inner);
-    let next_goals = next_goals.or_else(|| b.goals.clone());
+    let next_goals = b.next_goals.clone().or_else(|| b.goals.clone());
     let actor_turn = (steps + 1).is_multiple_of(hypers[0].policy_freq);
     let Td3Nets {
         actor,
@@ -432,7 +429,7 @@ fn td3_step(
     inputs: &StepInputs<'_, Td3Config>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let b = inputs.upload(NAME, batches)?;
+    let b = inputs.upload_with_next_goals(NAME, batches)?;
     let hypers: Vec<Td3Hyper> = inputs.configs.iter().map(Td3Config::hyper).collect();
     Ok(td3_family_step(
         nets,
@@ -441,7 +438,6 @@ fn td3_step(
         inputs.seeds,
         inputs.steps,
         &b,
-        None,
         inputs.inner,
     ))
 }
@@ -482,47 +478,6 @@ impl Td3 {
     /// [`BatchedAgent::member`]`(e)`.
     pub fn stack(members: Vec<Td3>) -> Result<Box<dyn BatchedAgent>> {
         Ok(Box::new(Batched::stack(members)?))
-    }
-
-    /// One TD3 step where s' is conditioned on `next_goals` (`[B, goal_dim]`, raw) rather than
-    /// on the batch's goals: HIRO's low level, whose goal moves with the state.
-    pub fn update_with_next_goals(&mut self, batch: &Batch, next_goals: &[f32]) -> Result<Metrics> {
-        let s = &mut self.state;
-        // The batch first (its errors name what is wrong with it), then the goals of s'.
-        let b = MemberBatch::upload(
-            NAME,
-            std::slice::from_ref(batch),
-            s.dims,
-            1,
-            &s.norm,
-            &s.inner,
-        )?;
-        let (rows, goal_dim) = (batch.batch_size, s.dims.goal_dim);
-        if goal_dim == 0 || next_goals.len() != rows * goal_dim {
-            return Err(Error::AgentInput {
-                agent: NAME,
-                field: "next_goals",
-                expected: rows * goal_dim,
-                got: next_goals.len(),
-                what: format!("{rows} rows of {goal_dim} (the goals that condition s')"),
-            });
-        }
-        let next_goals = Tensor::<3>::from_data(
-            TensorData::new(s.norm.goal.normalized(next_goals), [1, rows, goal_dim]),
-            &s.inner,
-        );
-        let values = td3_family_step(
-            &mut s.nets,
-            &[s.config.hyper()],
-            ActorLoss::Td3,
-            s.config.seeds(),
-            s.steps,
-            &b,
-            Some(next_goals),
-            &s.inner,
-        );
-        s.steps += 1;
-        Ok(Metrics::of_member(values))
     }
 }
 

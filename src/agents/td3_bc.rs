@@ -154,7 +154,7 @@ pub(in crate::agents) fn td3_bc_step(
     inputs: &StepInputs<'_, Td3BcConfig>,
     batches: &[Batch],
 ) -> Result<Vec<(&'static str, Tensor<1>)>> {
-    let b = inputs.upload(NAME, batches)?;
+    let b = inputs.upload_with_next_goals(NAME, batches)?;
     let alpha = inputs.each(|c| c.alpha);
     let hypers: Vec<Td3Hyper> = inputs.configs.iter().map(Td3BcConfig::hyper).collect();
     Ok(td3_family_step(
@@ -164,7 +164,6 @@ pub(in crate::agents) fn td3_bc_step(
         inputs.seeds,
         inputs.steps,
         &b,
-        None,
         inputs.inner,
     ))
 }

@@ -165,9 +165,9 @@ impl ReplayBuffer {
         Ok((0..n).map(|_| self.rng.random_range(0..self.len)).collect())
     }
 
-    /// Copies the rows at `slots` into `batch` (its dims set to the buffer's) and, for a
-    /// goal buffer, their next goals into `next_goals`.
-    pub fn gather_into(&self, slots: &[usize], batch: &mut Batch, next_goals: &mut Vec<f32>) {
+    /// Copies the rows at `slots` into `batch` (its dims set to the buffer's), for a goal
+    /// buffer their goals and next goals too.
+    pub fn gather_into(&self, slots: &[usize], batch: &mut Batch) {
         let AgentDims {
             obs_dim: o,
             act_dim: a,
@@ -189,23 +189,21 @@ impl ReplayBuffer {
         gather(&self.next_obs, o, &mut batch.next_obs);
         gather(&self.masks, 1, &mut batch.masks);
         if g > 0 {
-            let goals = batch.goals.get_or_insert_with(Vec::new);
-            gather(&self.goals, g, goals);
+            gather(&self.goals, g, batch.goals.get_or_insert_with(Vec::new));
+            gather(
+                &self.next_goals,
+                g,
+                batch.next_goals.get_or_insert_with(Vec::new),
+            );
         } else {
-            batch.goals = None;
+            (batch.goals, batch.next_goals) = (None, None);
         }
-        gather(&self.next_goals, g, next_goals);
     }
 
-    /// Draws `n` rows into `batch` (and next goals); returns the slots drawn.
-    pub fn sample_into(
-        &mut self,
-        n: usize,
-        batch: &mut Batch,
-        next_goals: &mut Vec<f32>,
-    ) -> Result<Vec<usize>> {
+    /// Draws `n` rows into `batch`; returns the slots drawn.
+    pub fn sample_into(&mut self, n: usize, batch: &mut Batch) -> Result<Vec<usize>> {
         let slots = self.sample_slots(n)?;
-        self.gather_into(&slots, batch, next_goals);
+        self.gather_into(&slots, batch);
         Ok(slots)
     }
 

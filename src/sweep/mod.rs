@@ -520,12 +520,11 @@ impl Sweep {
 
 /// Whether a train trial's config can join a batched group: an offline experiment (HiGOC's
 /// `[cvae]` included) whose agent has a batched form, or with `batch_seeds` alone an online
-/// TD3 one (its seeds train in lockstep, `train::lockstep`; online settings are not
-/// per-member keys, and HIRO has no batched form).
+/// TD3 or HIRO one (its seeds train in lockstep, `train::lockstep`; online settings are not
+/// per-member keys).
 fn batchable(config: &toml::Table, batch_settings: bool) -> bool {
-    if let Some(online) = config.get("online") {
-        let algorithm = online.get("algorithm").and_then(|a| a.as_str());
-        return !batch_settings && algorithm.is_none_or(|a| a == "td3");
+    if config.contains_key("online") {
+        return !batch_settings;
     }
     let kind = config
         .get("agent")
@@ -690,7 +689,7 @@ impl Sweep {
             };
             let base = configs.into_iter().next().expect("a started trial");
             match base.online {
-                // Online TD3 seeds: side by side in lockstep, one batched model.
+                // Online seeds: side by side in lockstep, one batched model (per level).
                 Some(_) => crate::train::members::train_online_seeds(
                     &opts,
                     &seeds,

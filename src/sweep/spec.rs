@@ -8,7 +8,7 @@
 //! metric = "higoc.success_rate"            # what `report` ranks settings by (higher wins)
 //! seeds = [0, 1, 2]                        # the seed axis (train.seed, or the plan seed)
 //! # batch_seeds = true                     # (train) each setting's seeds as one batched model
-//!                                          # (online TD3: in lockstep, `train::lockstep`)
+//!                                          # (online TD3, HIRO: in lockstep, `train::lockstep`)
 //! # batch_settings = true                  # (train) …and settings differing only in per-member agent keys
 //! # max_members = 256                      # (batched) the largest model a group trains; bigger ones split
 //!

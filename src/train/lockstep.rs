@@ -1,7 +1,7 @@
-//! Online `--seeds` members in lockstep: E TD3 runs, each on its own thread with its own env
-//! copies, replay buffer, log and checkpoints (the loop of `train::online`, unchanged), whose
-//! agents are one batched model (`Td3::stack`), so that every exploring act and every update
-//! of the E runs is one call for all of them.
+//! Online `--seeds` members in lockstep: E TD3 (or HIRO) runs, each on its own thread with its
+//! own env copies, replay buffer, log and checkpoints (the loop of `train::online`,
+//! unchanged), whose TD3 agents are one batched model (`Td3::stack`; HIRO: one per level), so
+//! that every exploring act and every update of the E runs is one call for all of them.
 //!
 //! Why: an online run makes one small actor forward and `updates_per_step` small updates per
 //! env step. On a GPU each costs its kernel launches and readbacks whatever E, so E runs side
@@ -12,11 +12,20 @@
 //! its checkpoint) and [`Lockstep::join`]s. Once every member has joined or left, the agents
 //! are stacked, and each member gets a [`LockstepMember`] that stands in for its agent. An
 //! exploring act or an update deposits the member's request and waits; the last of the
-//! members still training to deposit runs the one batched call and hands each its part.
+//! members still training to deposit runs the one batched call and hands each its part
+//! (members may act on different numbers of rows: HIRO's high level sets goals only for the
+//! copies due for one).
 //! Deterministic acting (evaluation), checkpoints and parameter norms use the member's
 //! standalone agent ([`BatchedAgent::member`]), which carries its weights, optimizer moments
 //! and acting stream, so a checkpoint is the one the member would write alone and a resume
 //! continues exactly.
+//!
+//! HIRO members meet at two points, one per level (low, then high, when they join). Their
+//! calls stay in step because HIRO asks its high level for goals at every exploring step,
+//! for no rows where no copy of the member is due for one, and updates on a schedule that is
+//! the same for all (`train::members` trains them as separate runs where a member's
+//! high-level buffer could still be empty at its first update). The goal correction and
+//! evaluation act deterministically, on the member's standalone copy.
 //!
 //! A Ctrl-C stops every member at the same iteration: the members read the interrupt flag
 //! at a turn of their own at the end of each iteration ([`Lockstep::interrupted`]), so they
@@ -39,8 +48,11 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 /// What a member asks of the batched model at its turn.
 enum Request {
-    /// Exploring actions for the member's env copies (`[n, obs_dim]`).
-    Act(Vec<f32>),
+    /// Exploring actions for the member's rows (`[n, obs_dim]`, n maybe 0) and their goals.
+    Act {
+        obs: Vec<f32>,
+        goals: Option<Vec<f32>>,
+    },
     /// One update on the member's batch.
     Update(Batch),
     /// The end of an iteration: whether to stop for a Ctrl-C there.
@@ -50,7 +62,7 @@ enum Request {
 impl Request {
     fn kind(&self) -> &'static str {
         match self {
-            Request::Act(_) => "act",
+            Request::Act { .. } => "act",
             Request::Update(_) => "update",
             Request::Tick => "tick",
         }
@@ -86,12 +98,13 @@ struct Table {
     replies: Vec<Option<std::result::Result<Reply, String>>>,
 }
 
-/// The meeting point of E online members' agents.
+/// The meeting point of E online members' agents (of one HIRO level).
 pub struct Lockstep {
     /// Each member's run folder, for its errors.
     runs: Vec<PathBuf>,
-    /// No note on stderr when the members train as separate runs.
-    quiet: bool,
+    /// What the members are ("TD3") for the lines on stderr that say whether they train as
+    /// one model; None: no such lines.
+    say: Option<&'static str>,
     table: Mutex<Table>,
     turn: Condvar,
 }
@@ -113,12 +126,13 @@ pub enum Joined {
 }
 
 impl Lockstep {
-    /// A meeting point for the members training into `runs` (member e into `runs[e]`).
-    pub fn new(runs: Vec<PathBuf>, quiet: bool) -> Arc<Self> {
+    /// A meeting point for the members training into `runs` (member e into `runs[e]`); `say`
+    /// names them in the lines on stderr (None: quiet).
+    pub fn new(runs: Vec<PathBuf>, say: Option<&'static str>) -> Arc<Self> {
         let n = runs.len();
         Arc::new(Self {
             runs,
-            quiet,
+            say,
             table: Mutex::new(Table {
                 stage: Stage::Joining,
                 joining: (0..n).map(|_| None).collect(),
@@ -201,15 +215,17 @@ impl Lockstep {
             .map(|&e| table.joining[e].as_ref().expect("joined").steps())
             .collect();
         if slots.len() < 2 || steps.iter().any(|&s| s != steps[0]) {
-            if slots.len() >= 2 && !self.quiet {
+            if let Some(what) = self.say
+                && slots.len() >= 2
+            {
                 let at: Vec<String> = slots
                     .iter()
                     .zip(&steps)
                     .map(|(&e, s)| format!("{} after {s} updates", self.runs[e].display()))
                     .collect();
                 eprintln!(
-                    "[train] the members go on from different steps ({}): they train as \
-                     separate runs side by side",
+                    "[train] the {what} members go on from different steps ({}): they train \
+                     as separate runs side by side",
                     at.join(", ")
                 );
             }
@@ -221,7 +237,16 @@ impl Lockstep {
             .map(|&e| table.joining[e].take().expect("joined"))
             .collect();
         table.stage = match Td3::stack(members) {
-            Ok(model) => Stage::Batched { model, slots },
+            Ok(model) => {
+                if let Some(what) = self.say {
+                    eprintln!(
+                        "[train] {} {what} members train side by side as one batched model, in \
+                         lockstep (--jobs N trains them as separate runs)",
+                        slots.len()
+                    );
+                }
+                Stage::Batched { model, slots }
+            }
             Err(err) => Stage::Failed(err.to_string()),
         };
     }
@@ -349,22 +374,28 @@ fn turn(
             let stop = super::interrupt::requested();
             Ok(taken.iter().map(|_| Reply::Tick(stop)).collect())
         }
-        Request::Act(first) => {
-            let rows = first.len();
-            let mut obs = Vec::with_capacity(rows * slots.len());
+        Request::Act { .. } => {
+            let d = model.dims().obs_dim.max(1);
+            let (mut rows, mut obs, mut goals) = (Vec::new(), Vec::new(), Vec::new());
             for &e in slots {
-                match request(e) {
-                    Request::Act(o) if o.len() == rows => obs.extend_from_slice(o),
-                    _ => return Err(format!("member {e} acts on another number of env copies")),
-                }
+                let Request::Act { obs: o, goals: g } = request(e) else {
+                    unreachable!("one kind per turn (checked)")
+                };
+                rows.push(o.len() / d);
+                obs.extend_from_slice(o);
+                goals.extend_from_slice(g.as_deref().unwrap_or_default());
             }
-            let actions = model.act(&obs, None, false).map_err(text)?;
-            let per = actions.len() / slots.len();
+            let with_goals = model.dims().goal_dim > 0;
+            let actions = model
+                .act_rows(&rows, &obs, with_goals.then_some(&goals[..]), false)
+                .map_err(text)?;
+            let a = model.dims().act_dim;
+            let start = |k: usize| rows[..k].iter().sum::<usize>() * a;
             Ok(taken
                 .iter()
                 .map(|(e, _)| {
                     let k = slots.iter().position(|s| s == e).expect("in the model");
-                    Reply::Act(actions[k * per..(k + 1) * per].to_vec())
+                    Reply::Act(actions[start(k)..start(k) + rows[k] * a].to_vec())
                 })
                 .collect())
         }
@@ -388,32 +419,52 @@ fn turn(
     }
 }
 
-/// Member `member`'s place among the lockstep members of `lockstep` (what `train::online`
-/// is handed through [`super::TrainOptions::lockstep`]).
+/// Member `member`'s place among lockstep members (what `train::online` is handed through
+/// [`super::TrainOptions::lockstep`]): one meeting point per level of its agent (TD3: one;
+/// HIRO: low, high).
 #[derive(Clone, Debug)]
 pub struct LockstepSeat {
-    pub lockstep: Arc<Lockstep>,
+    pub levels: Vec<Arc<Lockstep>>,
     pub member: usize,
 }
 
 impl LockstepSeat {
-    /// The member's `agent` joins the others ([`Lockstep::join`]): its place in their
-    /// batched model, or the agent itself where they train as separate runs.
-    pub fn seat(&self, agent: Td3) -> Result<Box<dyn Agent>> {
-        Ok(match self.lockstep.join(self.member, agent)? {
+    /// The member's `agent` of `level` joins the others ([`Lockstep::join`]): its place in
+    /// their batched model, or the agent itself where they train as separate runs.
+    pub fn seat(&self, level: usize, agent: Td3) -> Result<Box<dyn Agent>> {
+        let Some(lockstep) = self.levels.get(level) else {
+            return Ok(Box::new(agent));
+        };
+        Ok(match lockstep.join(self.member, agent)? {
             Joined::Batched(member) => Box::new(member),
             Joined::Alone(agent) => agent,
         })
     }
 
-    /// The member trains without the others ([`Lockstep::leave`]).
+    /// The member trains without the others ([`Lockstep::leave`], every level).
     pub fn leave(&self) {
-        self.lockstep.leave(self.member);
+        for lockstep in &self.levels {
+            lockstep.leave(self.member);
+        }
     }
 
-    /// Whether to stop for a Ctrl-C at the end of this iteration ([`Lockstep::interrupted`]).
+    /// How many members the batched model of the first level holds, where this member
+    /// trains in it (None: it trains alone).
+    pub fn members_in_model(&self) -> Option<usize> {
+        let table = self.levels.first()?.lock();
+        match &table.stage {
+            Stage::Batched { slots, .. } if slots.contains(&self.member) => Some(slots.len()),
+            _ => None,
+        }
+    }
+
+    /// Whether to stop for a Ctrl-C at the end of this iteration ([`Lockstep::interrupted`]
+    /// of the first level: the members of one stop together).
     pub fn interrupted(&self) -> Result<bool> {
-        self.lockstep.interrupted(self.member)
+        match self.levels.first() {
+            Some(lockstep) => lockstep.interrupted(self.member),
+            None => Ok(super::interrupt::requested()),
+        }
     }
 }
 
@@ -464,14 +515,19 @@ impl Agent for LockstepMember {
     }
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
-        if !deterministic && goals.is_none() {
-            return match self.lockstep.call(self.e, Request::Act(obs.to_vec()))? {
+        if !deterministic {
+            let request = Request::Act {
+                obs: obs.to_vec(),
+                goals: goals.map(<[f32]>::to_vec),
+            };
+            return match self.lockstep.call(self.e, request)? {
                 Reply::Act(a) => Ok(a),
                 _ => unreachable!("an act's reply"),
             };
         }
-        // Evaluation: episodes of members end at different steps, so they act on their own
-        // copy of the policy, taken again once the model has updated.
+        // Evaluation (and HIRO's goal correction): episodes of members end at different
+        // steps, so they act on their own copy of the policy, taken again once the model has
+        // updated.
         let mut snapshot = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
         let steps = self.steps();
         if snapshot.as_ref().is_none_or(|(at, _)| *at != steps) {

@@ -25,13 +25,15 @@
 //! `--resume` continues every member from its checkpoint (they are written together, so they
 //! are at the same step).
 //!
-//! An online experiment (`[online]`: TD3, HIRO) gets the same layout, but its seeds train one
-//! after another, each as `subgoal train` trains it alone ([`train_online_seeds`]): online
-//! agents have no batched form (each member steps its own env copies and fills its own
-//! buffer), and one run's env copies already keep the cores busy.
+//! An online experiment (`[online]`: TD3, HIRO) gets the same layout, each member the run
+//! `subgoal train` trains alone ([`train_online_seeds`]): each steps its own env copies into
+//! its own buffer on its own thread, and their agents (HIRO: each level) are one batched
+//! model in lockstep (`train::lockstep`), or, with `--jobs N`, separate runs.
 
 use super::checkpoint;
 use super::config::ExperimentConfig;
+use super::lockstep::{Lockstep, LockstepSeat};
+use super::online::{OnlineAlgorithm, OnlineSection};
 use super::runner::{
     RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, already_done, empty_batch,
     goal_space, load_dataset, normalizer, progress_bar, resume_is_done, run_err,
@@ -42,6 +44,7 @@ use crate::data::GoalSpace;
 use crate::error::Result;
 use crate::nn::device::resolve_device;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The most seeds one `--seeds` run trains (one member folder and one slice of the batched
 /// model each).
@@ -163,11 +166,46 @@ fn online_base(
     Ok(cfg.online.is_some().then_some((cfg, source)))
 }
 
+/// The meeting points of lockstep members training into `runs` (one per level of their
+/// agent), or none where they train as separate runs: HIRO members whose updates start
+/// within a copy's first c steps (where one member's high-level buffer may still be empty
+/// and another's not, so their updates would not keep in step), which stderr says.
+fn lockstep_levels(online: &OnlineSection, runs: &[PathBuf], quiet: bool) -> Vec<Arc<Lockstep>> {
+    let what = match online.algorithm {
+        OnlineAlgorithm::Td3 => "TD3",
+        OnlineAlgorithm::Hiro => "HIRO",
+    };
+    let say = (!quiet).then_some(what);
+    match online.algorithm {
+        OnlineAlgorithm::Td3 => vec![Lockstep::new(runs.to_vec(), say)],
+        OnlineAlgorithm::Hiro => {
+            let (c, envs) = (online.hiro.c as u64, online.envs.max(1) as u64);
+            if online.warmup <= (c - 1) * envs {
+                if !quiet {
+                    eprintln!(
+                        "[train] the HIRO members train as separate runs, one after another: \
+                         their updates start within the first c = {c} steps of an env copy \
+                         (warmup {} ≤ (c − 1) × {envs} envs), before every member has a \
+                         high-level transition; a longer warmup trains them as one model",
+                        online.warmup
+                    );
+                }
+                return Vec::new();
+            }
+            // One note for both levels: the low one's.
+            vec![
+                Lockstep::new(runs.to_vec(), say),
+                Lockstep::new(runs.to_vec(), None),
+            ]
+        }
+    }
+}
+
 /// `--seeds` on an online experiment: member e trains into `runs[e]` with
-/// `train.seed = seeds[e]`, the run it would train alone. TD3 members (with `opts.jobs` 0,
-/// the default) train side by side in lockstep, their agents one batched model
-/// ([`super::lockstep`]); otherwise as separate runs, `opts.jobs` of them side by side (one
-/// after another by default; each steps its own env copies on its config's threads). On
+/// `train.seed = seeds[e]`, the run it would train alone. With `opts.jobs` 0 (the default)
+/// the members train side by side in lockstep, their agents one batched model (HIRO: one per
+/// level; [`super::lockstep`], [`lockstep_levels`]); otherwise as separate runs, `opts.jobs`
+/// of them side by side (each steps its own env copies on its config's threads). On
 /// `--resume` each member goes on
 /// as `subgoal train --resume` would take it (a finished one is done, one a Ctrl-C stopped
 /// continues from its checkpoint, exactly on the CPU), and one with no checkpoint yet (not
@@ -192,27 +230,25 @@ pub fn train_online_seeds(
         ));
     }
     let online = base.online.as_ref().expect("an online experiment");
-    let lockstep = (opts.jobs == 0
-        && online.algorithm == super::online::OnlineAlgorithm::Td3
-        && seeds.len() > 1)
-        .then(|| super::lockstep::Lockstep::new(runs.to_vec(), opts.quiet));
-    let jobs = match lockstep {
-        Some(_) => seeds.len(),
-        None => opts.jobs.clamp(1, seeds.len().max(1)),
+    let levels = (opts.jobs == 0 && seeds.len() > 1)
+        .then(|| lockstep_levels(online, runs, opts.quiet))
+        .unwrap_or_default();
+    let jobs = match levels.is_empty() {
+        false => seeds.len(),
+        true if opts.jobs == 0 && online.algorithm == OnlineAlgorithm::Hiro => 1,
+        true => opts.jobs.clamp(1, seeds.len().max(1)),
     };
-    if lockstep.is_some() && !opts.quiet {
-        eprintln!(
-            "[train] {} TD3 members train side by side as one batched model, in lockstep \
-             (--jobs N trains them as separate runs)",
-            seeds.len()
-        );
-    }
     let bars = (jobs > 1 && !opts.quiet).then(indicatif::MultiProgress::new);
     let say = |line: String| match &bars {
         Some(group) => {
             let _ = group.println(line);
         }
         None => eprintln!("{line}"),
+    };
+    let leave = |e: usize| {
+        for lockstep in &levels {
+            lockstep.leave(e);
+        }
     };
     let train_member = |e: usize| {
         let (seed, run) = (seeds[e], &runs[e]);
@@ -229,8 +265,8 @@ pub fn train_online_seeds(
             out: run.clone(),
             resume: false,
             progress: bars.clone(),
-            lockstep: lockstep.as_ref().map(|l| super::lockstep::LockstepSeat {
-                lockstep: std::sync::Arc::clone(l),
+            lockstep: (!levels.is_empty()).then(|| LockstepSeat {
+                levels: levels.clone(),
                 member: e,
             }),
             ..opts.clone()
@@ -244,9 +280,7 @@ pub fn train_online_seeds(
             super::runner::train_loaded(&member, member_config(&base, seeds, seed), None, &source)
         };
         // Done, stopped or failed (before joining too): the other members stop waiting for it.
-        if let Some(l) = &lockstep {
-            l.leave(e);
-        }
+        leave(e);
         outcome
     };
     // Members in order, each taken by the next free worker; none starts after a Ctrl-C.
@@ -261,9 +295,7 @@ pub fn train_online_seeds(
                     let Some(slot) = outcomes.get(e) else { break };
                     if super::interrupt::requested() {
                         // Not started; lockstep members stop waiting for it.
-                        if let Some(l) = &lockstep {
-                            l.leave(e);
-                        }
+                        leave(e);
                         continue;
                     }
                     let outcome = train_member(e);

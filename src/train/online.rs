@@ -55,7 +55,7 @@ use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
 use super::config::ExperimentConfig;
 use super::lockstep::LockstepSeat;
 use super::runner::{MetricsLog, TrainOptions, TrainSummary, eval_line, headline, write_plots};
-use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout};
+use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout, Level};
 use crate::agents::td3::{Td3, Td3Config};
 use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
 use crate::data::collect::TrajectoryRecorder;
@@ -293,7 +293,6 @@ pub struct Td3Learner {
     /// The warm-up's random actions.
     rng: StreamRng,
     batch: Batch,
-    next_goals: Vec<f32>,
 }
 
 impl Td3Learner {
@@ -316,7 +315,6 @@ impl Td3Learner {
             rng: StreamRng::seed_from_u64(episode_seed(seed, 12, 0)),
             agent,
             batch: Batch::default(),
-            next_goals: Vec::new(),
         })
     }
 }
@@ -389,8 +387,7 @@ impl OnlineLearner for Td3Learner {
         if self.buffer.is_empty() {
             return Ok(Vec::new());
         }
-        self.buffer
-            .sample_into(batch_size, &mut self.batch, &mut self.next_goals)?;
+        self.buffer.sample_into(batch_size, &mut self.batch)?;
         Ok(vec![("", self.agent.update(&self.batch)?)])
     }
 
@@ -630,13 +627,24 @@ fn fresh_td3(config: Td3Config, obs_dim: usize, act_dim: usize, device: &Device)
     Td3::new(config, dims, InputNormalizer::identity(obs_dim, 0), device)
 }
 
-/// The TD3 agent of a member in lockstep ([`super::lockstep`]): its place in the members'
-/// batched model (or the agent itself, where they train as separate runs); without a seat,
-/// the agent.
-fn seated(agent: Td3, seat: Option<&LockstepSeat>) -> Result<Box<dyn Agent>> {
+/// The TD3 agent (of `level`: HIRO's low 0, high 1) of a member in lockstep
+/// ([`super::lockstep`]): its place in the members' batched model (or the agent itself,
+/// where they train as separate runs); without a seat, the agent.
+fn seated(agent: Td3, seat: Option<&LockstepSeat>, level: usize) -> Result<Box<dyn Agent>> {
     match seat {
-        Some(seat) => seat.seat(agent),
+        Some(seat) => seat.seat(level, agent),
         None => Ok(Box::new(agent)),
+    }
+}
+
+/// HIRO's levels seated among lockstep members ([`seated`]).
+fn seat_levels(seat: Option<&LockstepSeat>) -> impl FnMut(Level, Td3) -> Result<Box<dyn Agent>> {
+    move |level, agent| {
+        let index = match level {
+            Level::Low => 0,
+            Level::High => 1,
+        };
+        seated(agent, seat, index)
     }
 }
 
@@ -661,7 +669,7 @@ pub fn build_learner(
                 None => fresh_td3(config, obs_dim, act_dim, device)?,
             };
             let mut learner =
-                Td3Learner::with_agent(seated(agent, seat)?, online.buffer_size, seed)?;
+                Td3Learner::with_agent(seated(agent, seat, 0)?, online.buffer_size, seed)?;
             if let Some(from) = &online.init_from {
                 // The earlier run's recorded experience, when it kept it: a continuation
                 // that trains on it rather than on a fresh buffer of its own first steps
@@ -673,21 +681,16 @@ pub fn build_learner(
             }
             Box::new(learner)
         }
-        OnlineAlgorithm::Hiro => {
-            // HIRO has no batched form: it trains alone.
-            if let Some(seat) = seat {
-                seat.leave();
-            }
-            Box::new(HiroLearner::new(Hiro::new(
-                HiroConfig {
-                    seed,
-                    ..online.hiro.clone()
-                },
-                obs_dim,
-                act_dim,
-                device,
-            )?))
-        }
+        OnlineAlgorithm::Hiro => Box::new(HiroLearner::new(Hiro::new_seated(
+            HiroConfig {
+                seed,
+                ..online.hiro.clone()
+            },
+            obs_dim,
+            act_dim,
+            device,
+            &mut seat_levels(seat),
+        )?)),
     })
 }
 
@@ -720,15 +723,15 @@ fn resume_learner(
                     return Err(edited_section(run, dir, "td3", "agent.json"));
                 }
                 let saved = (agent.dims().obs_dim, agent.dims().act_dim);
-                let learner =
-                    Td3Learner::with_agent(seated(agent, seat)?, online.buffer_size, state.seed)?;
+                let learner = Td3Learner::with_agent(
+                    seated(agent, seat, 0)?,
+                    online.buffer_size,
+                    state.seed,
+                )?;
                 (Box::new(learner), saved, vec![dir.to_path_buf()])
             }
             OnlineAlgorithm::Hiro => {
-                if let Some(seat) = seat {
-                    seat.leave();
-                }
-                let agent = Hiro::from_checkpoint(dir, device)?;
+                let agent = Hiro::from_checkpoint_seated(dir, device, &mut seat_levels(seat))?;
                 let want = HiroConfig {
                     seed: state.seed,
                     ..online.hiro.clone()
@@ -1440,7 +1443,7 @@ pub fn train_online(
     timing.eval = eval_time;
     bar.finish_and_clear();
     // Where the time went (rollout vs updates vs evaluation), beside the metrics.
-    let text = serde_json::to_string_pretty(&serde_json::json!({
+    let mut timing_json = serde_json::json!({
         // This invocation's: a resumed run's times cover its env steps since `start_step`.
         "start_step": start,
         "end_step": timing.env_steps,
@@ -1449,8 +1452,16 @@ pub fn train_online(
         "rollout_s": timing.rollout.as_secs_f64(),
         "update_s": timing.update.as_secs_f64(),
         "eval_s": timing.eval.as_secs_f64(),
-    }))
-    .expect("json");
+    });
+    // A member that trained in lockstep: how many members its agent's batched model held.
+    if let Some(members) = opts
+        .lockstep
+        .as_ref()
+        .and_then(LockstepSeat::members_in_model)
+    {
+        timing_json["lockstep_members"] = members.into();
+    }
+    let text = serde_json::to_string_pretty(&timing_json).expect("json");
     crate::report::write_atomic(&run.join("timing.json"), text.as_bytes())?;
     drop(log);
     let plots = write_plots(&run)?;

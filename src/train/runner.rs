@@ -55,15 +55,15 @@ pub struct TrainOptions {
     pub stop_after: Option<u64>,
     /// No progress bar.
     pub quiet: bool,
-    /// `--seeds` on an online experiment: 0 (the default) trains TD3 members as one batched
-    /// model in lockstep (`train::lockstep`) and HIRO members one after another; N ≥ 1
-    /// trains them as separate runs, N side by side. Offline members always train as one
-    /// batched model.
+    /// `--seeds` on an online experiment: 0 (the default) trains the members as one batched
+    /// model in lockstep (`train::lockstep`; HIRO whose warmup is within a copy's first c
+    /// steps: one after another); N ≥ 1 trains them as separate runs, N side by side.
+    /// Offline members always train as one batched model.
     pub jobs: usize,
     /// Draw the progress bar in this group of bars (members trained side by side).
     pub progress: Option<indicatif::MultiProgress>,
-    /// An online TD3 member's place among lockstep members (`train::lockstep`), set by
-    /// `train_seeds`: its agent trains in their batched model.
+    /// An online member's place among lockstep members (`train::lockstep`), set by
+    /// `train_seeds`: its agent (HIRO: each level) trains in their batched model.
     pub lockstep: Option<super::lockstep::LockstepSeat>,
 }
 

@@ -70,6 +70,7 @@ pub fn random_batch(rng: &mut SmallRng, d: AgentDims, b: usize) -> Batch {
             .map(|_| if rng.random_bool(0.1) { 0.0 } else { 1.0 })
             .collect(),
         goals: (d.goal_dim > 0).then(|| uniform(rng, b * d.goal_dim, -1.0, 1.0)),
+        next_goals: None,
         batch_size: b,
         obs_dim: d.obs_dim,
         act_dim: d.act_dim,

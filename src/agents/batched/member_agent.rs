@@ -52,8 +52,27 @@ impl<C> StepInputs<'_, C> {
     }
 
     /// The members' batches, one per member, checked against the dims, normalised and
-    /// uploaded ([`MemberBatch::upload`]).
+    /// uploaded ([`MemberBatch::upload`]); batches with goals of s' are refused.
     pub fn upload(&self, agent: &'static str, batches: &[Batch]) -> Result<MemberBatch> {
+        self.upload_taking(agent, batches, false)
+    }
+
+    /// [`StepInputs::upload`] for an agent that conditions s' on [`Batch::next_goals`] where
+    /// the batches have them (the TD3 family).
+    pub fn upload_with_next_goals(
+        &self,
+        agent: &'static str,
+        batches: &[Batch],
+    ) -> Result<MemberBatch> {
+        self.upload_taking(agent, batches, true)
+    }
+
+    fn upload_taking(
+        &self,
+        agent: &'static str,
+        batches: &[Batch],
+        takes_next_goals: bool,
+    ) -> Result<MemberBatch> {
         MemberBatch::upload(
             agent,
             batches,
@@ -61,6 +80,7 @@ impl<C> StepInputs<'_, C> {
             self.members(),
             self.norm,
             self.inner,
+            takes_next_goals,
         )
     }
 }
@@ -288,6 +308,8 @@ impl<C: Seeded, N> MemberState<C, N> {
 
     /// [`Agent::act`] with `policy`: `obs` (and `goals`) checked, normalised and uploaded, the
     /// actions read back; exploration and Gaussian noise come from this agent's acting stream.
+    /// No rows (and no goals) give no actions and draw nothing: HIRO's high level, asked for
+    /// the goals of the copies due for one when none is, as lockstep members must ask.
     pub fn act_with(
         &self,
         agent: &'static str,
@@ -296,6 +318,9 @@ impl<C: Seeded, N> MemberState<C, N> {
         goals: Option<&[f32]>,
         deterministic: bool,
     ) -> Result<Vec<f32>> {
+        if obs.is_empty() && goals.is_none_or(<[f32]>::is_empty) {
+            return Ok(Vec::new());
+        }
         let (rows, obs, goals) = self.act_inputs(agent, obs, goals)?;
         let act_dim = self.dims.act_dim;
         let noise = |sigma: f32| {
@@ -571,26 +596,77 @@ pub(in crate::agents) struct Batched<A: MemberAgent> {
 }
 
 impl<A: MemberAgent> Batched<A> {
-    /// Acting inputs of all members checked (a whole number of rows per member), normalised
-    /// and uploaded: (rows, obs, goals) as [`upload_act_inputs`] gives them.
+    /// Member e's `rows[e]` acting inputs checked and laid out as `[E, n, ·]` (n the most
+    /// rows of a member; the others' padded with zeros), normalised and uploaded.
     fn act_inputs(
         &self,
+        rows: &[usize],
         obs: &[f32],
         goals: Option<&[f32]>,
-    ) -> Result<(usize, Tensor<2>, Option<Tensor<2>>)> {
+    ) -> Result<(usize, Tensor<3>, Option<Tensor<3>>)> {
         let c = &self.core;
-        let (e, d) = (c.members(), c.dims.obs_dim);
-        if d == 0 || !obs.len().is_multiple_of(e * d) {
-            return Err(crate::error::Error::AgentInput {
+        let (e, d, g) = (c.members(), c.dims.obs_dim, c.dims.goal_dim);
+        let bad = |field: &'static str, expected: usize, got: usize, what: String| {
+            crate::error::Error::AgentInput {
                 agent: A::NAME,
-                field: "obs",
-                expected: e * d,
-                got: obs.len(),
-                what: "a multiple of members × obs_dim values (the same rows for every member)"
-                    .into(),
-            });
+                field,
+                expected,
+                got,
+                what,
+            }
+        };
+        let total: usize = rows.iter().sum();
+        if rows.len() != e {
+            return Err(bad(
+                "rows",
+                e,
+                rows.len(),
+                "one row count per member".into(),
+            ));
         }
-        upload_act_inputs(A::NAME, c.dims, &c.norm, obs, goals, &c.inner)
+        if d == 0 || obs.len() != total * d {
+            return Err(bad(
+                "obs",
+                total * d,
+                obs.len(),
+                format!("the members' {total} rows of {d}"),
+            ));
+        }
+        let n = rows.iter().copied().max().unwrap_or(0);
+        // Member e's rows first, then zeros up to n.
+        let padded = |values: &[f32], width: usize| -> Vec<f32> {
+            if rows.iter().all(|&r| r == n) {
+                return values.to_vec();
+            }
+            let mut out = vec![0.0; e * n * width];
+            let mut at = 0;
+            for (k, &r) in rows.iter().enumerate() {
+                out[k * n * width..(k * n + r) * width]
+                    .copy_from_slice(&values[at..at + r * width]);
+                at += r * width;
+            }
+            out
+        };
+        let obs = padded(obs, d);
+        let goals = match goals {
+            Some(goals) if g > 0 && goals.len() != total * g => {
+                return Err(bad(
+                    "goals",
+                    total * g,
+                    goals.len(),
+                    format!("the members' {total} rows of {g}"),
+                ));
+            }
+            Some(goals) if g > 0 => Some(padded(goals, g)),
+            _ => None,
+        };
+        let (_, obs, goals) =
+            upload_act_inputs(A::NAME, c.dims, &c.norm, &obs, goals.as_deref(), &c.inner)?;
+        let per_member = |t: Tensor<2>| {
+            let [_, width] = t.dims();
+            t.reshape([e, n, width])
+        };
+        Ok((n, per_member(obs), goals.map(per_member)))
     }
 
     /// Errors unless the members differ only in their seed and per-member keys
@@ -633,7 +709,13 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
         Ok(split_metrics(self.core.members(), values))
     }
 
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+    fn act_rows(
+        &self,
+        rows: &[usize],
+        obs: &[f32],
+        goals: Option<&[f32]>,
+        deterministic: bool,
+    ) -> Result<Vec<f32>> {
         let c = &self.core;
         let Some((actor, sigma)) = A::exploring_actor(&self.nets, &c.config) else {
             return Err(crate::error::Error::AgentConfig {
@@ -645,29 +727,39 @@ impl<A: MemberAgent> BatchedAgent for Batched<A> {
                     .into(),
             });
         };
-        let (rows, obs, goals) = self.act_inputs(obs, goals)?;
+        if rows.iter().all(|&r| r == 0) && obs.is_empty() && goals.is_none_or(<[f32]>::is_empty) {
+            return Ok(Vec::new());
+        }
+        let (n, obs, goals) = self.act_inputs(rows, obs, goals)?;
         let (e, act_dim) = (c.members(), c.dims.act_dim);
-        let n = rows / e;
-        let per_member = |t: Tensor<2>| {
-            let [_, width] = t.dims();
-            t.reshape([e, n, width])
-        };
-        let mut actions = actor.forward_members(per_member(obs), goals.map(per_member));
+        let mut actions = actor.forward_members(obs, goals);
         // As `act_with` does alone: no draw when deterministic or σ is 0, else N(0, σ²) from
-        // member e's own stream on its rows, then the clip to the action bounds.
+        // member e's own stream on its rows (none on the padding), then the clip to the
+        // action bounds.
         if !deterministic && sigma > 0.0 {
             let noise: Vec<f32> = c
                 .act_streams
                 .iter()
-                .flat_map(|stream| {
+                .zip(rows)
+                .flat_map(|(stream, &r)| {
                     let mut rng = stream.lock().unwrap_or_else(|p| p.into_inner());
-                    normal_noise(&mut *rng, n, act_dim, sigma as f32, None)
+                    let mut drawn = normal_noise(&mut *rng, r, act_dim, sigma as f32, None);
+                    drawn.resize(n * act_dim, 0.0);
+                    drawn
                 })
                 .collect();
             let noise = Tensor::<3>::from_data(TensorData::new(noise, [e, n, act_dim]), &c.inner);
             actions = (actions + noise).clamp(-1.0, 1.0);
         }
-        read_actions(actions.reshape([rows, act_dim]))
+        let all = read_actions(actions.reshape([e * n, act_dim]))?;
+        if rows.iter().all(|&r| r == n) {
+            return Ok(all);
+        }
+        Ok(rows
+            .iter()
+            .enumerate()
+            .flat_map(|(k, &r)| all[k * n * act_dim..(k * n + r) * act_dim].iter().copied())
+            .collect())
     }
 
     fn member(&self, e: usize) -> Result<Box<dyn Agent>> {

@@ -65,7 +65,30 @@ pub trait BatchedAgent: Send {
     /// noise comes from its own acting stream, which [`BatchedAgent::member`] hands on.
     /// Errors for an agent kind that does not act batched (only the TD3 family explores with
     /// a deterministic actor, which is what online members need).
-    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>>;
+    fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
+        let (e, d) = (self.members(), self.dims().obs_dim);
+        if d == 0 || !obs.len().is_multiple_of(e * d) {
+            return Err(Error::AgentInput {
+                agent: self.name(),
+                field: "obs",
+                expected: e * d,
+                got: obs.len(),
+                what: "a multiple of members × obs_dim values (the same rows for every member)"
+                    .into(),
+            });
+        }
+        self.act_rows(&vec![obs.len() / (e * d); e], obs, goals, deterministic)
+    }
+    /// [`BatchedAgent::act`] where member e has `rows[e]` rows (maybe none), one after
+    /// another in `obs` (and `goals`) and in the result: HIRO's high level, which sets goals
+    /// only for the env copies due for one.
+    fn act_rows(
+        &self,
+        rows: &[usize],
+        obs: &[f32],
+        goals: Option<&[f32]>,
+        deterministic: bool,
+    ) -> Result<Vec<f32>>;
     /// Member `e` as a standalone agent: its weights, optimizer moments, step count, seed
     /// and acting stream. This is what gets evaluated and checkpointed.
     fn member(&self, e: usize) -> Result<Box<dyn Agent>>;
@@ -384,12 +407,16 @@ pub struct MemberBatch {
     pub next_obs: Tensor<3>,
     pub masks: Tensor<2>,
     pub goals: Option<Tensor<3>>,
+    /// `[E, B, goal_dim]` (normalised) goals conditioning s' ([`Batch::next_goals`]) when
+    /// every batch has them (then only an agent that takes them uploads the batch).
+    pub next_goals: Option<Tensor<3>>,
     /// `[E, B]` per-row regression targets ([`Batch::returns`]) when every batch has them.
     pub returns: Option<Tensor<2>>,
 }
 
 impl MemberBatch {
-    /// Errors unless every batch fits `dims` and all have the same size.
+    /// Errors unless every batch fits `dims` and all have the same size, and unless the
+    /// agent `takes_next_goals` where a batch has them (another would ignore them).
     pub fn upload(
         agent: &'static str,
         batches: &[Batch],
@@ -397,6 +424,7 @@ impl MemberBatch {
         members: usize,
         norm: &InputNormalizer,
         device: &Device,
+        takes_next_goals: bool,
     ) -> Result<Self> {
         if batches.len() != members {
             return Err(Error::AgentInput {
@@ -430,6 +458,22 @@ impl MemberBatch {
                 what: "per-row returns in every member's batch or in none".into(),
             });
         }
+        let with_next_goals = batches.iter().filter(|x| x.next_goals.is_some()).count();
+        if with_next_goals != 0 && (with_next_goals != members || !takes_next_goals) {
+            return Err(Error::AgentInput {
+                agent,
+                field: "next_goals",
+                expected: if takes_next_goals { members } else { 0 },
+                got: with_next_goals,
+                what: if takes_next_goals {
+                    "goals of s' in every member's batch or in none".into()
+                } else {
+                    "this agent conditions s' on the batch's goals (only td3 and td3_bc take \
+                     goals of their own for s')"
+                        .into()
+                },
+            });
+        }
         let e = members;
         let stack3 = |width: usize, rows: &dyn Fn(&Batch) -> Vec<f32>| -> Tensor<3> {
             let data: Vec<f32> = batches.iter().flat_map(rows).collect();
@@ -445,6 +489,12 @@ impl MemberBatch {
                     .normalized(x.goals.as_deref().expect("checked: goal-conditioned"))
             })
         });
+        let next_goals = (with_next_goals > 0).then(|| {
+            stack3(dims.goal_dim, &|x: &Batch| {
+                norm.goal
+                    .normalized(x.next_goals.as_deref().expect("checked: all have"))
+            })
+        });
         Ok(Self {
             obs: stack3(dims.obs_dim, &|x: &Batch| norm.obs.normalized(&x.obs)),
             actions: stack3(dims.act_dim, &|x: &Batch| x.actions.clone()),
@@ -454,6 +504,7 @@ impl MemberBatch {
             returns: (with_returns > 0)
                 .then(|| stack2(&|x: &Batch| x.returns.as_deref().expect("checked: all have"))),
             goals,
+            next_goals,
         })
     }
 }
