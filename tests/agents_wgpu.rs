@@ -332,3 +332,67 @@ fn batched_members_train_the_same_on_wgpu_as_on_the_cpu() {
         }
     }
 }
+
+/// Goal-conditioned TD3 members as one model (HIRO's levels in lockstep) on wgpu as on the
+/// CPU: updates whose batches carry goals of s', and acts on a different number of rows per
+/// member (none for one), deterministic and exploring (the same noise streams).
+#[test]
+fn td3_members_with_next_goals_and_rows_of_their_own_on_wgpu() {
+    use subgoal::agents::td3::{Td3, Td3Config};
+    let Some(wgpu) = wgpu_or_skip("td3_members_with_next_goals_and_rows_of_their_own_on_wgpu")
+    else {
+        return;
+    };
+    let stack = |device: &Device| {
+        let member = |seed| {
+            let config = Td3Config {
+                actor: MlpConfig::new(&[8, 8]),
+                critic: MlpConfig::new(&[8, 8]),
+                seed,
+                ..Td3Config::default()
+            };
+            Td3::new(config, DIMS, InputNormalizer::identity(4, 2), device).unwrap()
+        };
+        Td3::stack(vec![member(3), member(4)]).unwrap()
+    };
+    let (mut cpu, mut gpu) = (stack(&Device::flex()), stack(&wgpu.device));
+    let mut rng = SmallRng::seed_from_u64(8);
+    for _ in 0..4 {
+        let batches: Vec<Batch> = (0..2)
+            .map(|_| {
+                let mut b = batch(&mut rng, 8);
+                b.next_goals = Some((0..8 * 2).map(|_| rng.random_range(-1.0..1.0)).collect());
+                b
+            })
+            .collect();
+        let (mc, mg) = (cpu.update(&batches).unwrap(), gpu.update(&batches).unwrap());
+        for (c, g) in mc.into_iter().zip(mg) {
+            for ((name, x), (_, y)) in c.read().unwrap().0.iter().zip(&g.read().unwrap().0) {
+                assert!(
+                    y.is_finite() && (x - y).abs() < 1e-3 * (1.0 + x.abs()),
+                    "{name}: cpu {x} vs wgpu {y}"
+                );
+            }
+        }
+    }
+    for rows in [[3usize, 0], [0, 2], [2, 5]] {
+        let n: usize = rows.iter().sum();
+        let obs: Vec<f32> = (0..n * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let goals: Vec<f32> = (0..n * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for deterministic in [true, false] {
+            let a = cpu
+                .act_rows(&rows, &obs, Some(&goals), deterministic)
+                .unwrap();
+            let b = gpu
+                .act_rows(&rows, &obs, Some(&goals), deterministic)
+                .unwrap();
+            assert_eq!((a.len(), b.len()), (n * 2, n * 2));
+            assert!(
+                a.iter()
+                    .zip(&b)
+                    .all(|(x, y)| y.is_finite() && (x - y).abs() < 1e-3),
+                "rows {rows:?} deterministic {deterministic}: cpu {a:?} vs wgpu {b:?}"
+            );
+        }
+    }
+}

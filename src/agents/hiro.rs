@@ -382,8 +382,9 @@ pub fn relabel_goals(
         }
         cands.push(c);
     }
-    // One batched forward for every (segment, candidate, step).
-    let means = low.act(&rows_obs, Some(&rows_goal), true)?;
+    // One batched forward for every (segment, candidate, step); lockstep members make it
+    // together (they correct at the same update).
+    let means = low.act_in_step(&rows_obs, Some(&rows_goal), true)?;
     let (mut goals, mut chosen) = (Vec::with_capacity(segments.len() * g), Vec::new());
     let mut row = 0;
     for (seg, c) in segments.iter().zip(&cands) {

@@ -333,6 +333,18 @@ pub trait Agent: Send {
     /// A deterministic policy without exploration noise (BC-MSE, deterministic IQL) returns
     /// its mode either way.
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>>;
+    /// [`Agent::act`] at a point that every online `--seeds` member in lockstep reaches
+    /// together (HIRO's goal correction, deterministic): a member's agent in lockstep
+    /// (`train::lockstep`) makes it one batched call with the others'; any other agent acts.
+    /// (Exploring acts are always such points; deterministic ones, evaluation, are not.)
+    fn act_in_step(
+        &self,
+        obs: &[f32],
+        goals: Option<&[f32]>,
+        deterministic: bool,
+    ) -> Result<Vec<f32>> {
+        self.act(obs, goals, deterministic)
+    }
     /// Writes a checkpoint folder (atomically, see the module docs).
     fn save(&self, dir: &Path) -> Result<()>;
     /// Loads a checkpoint written by an agent of the same kind, dims and network shapes.

@@ -331,19 +331,26 @@ pub fn auto_cpu_reason(adapters: &[AdapterReport]) -> String {
     }
 }
 
-/// Minimal kernel autotuning for the process (unless `CUBECL_AUTOTUNE_LEVEL` says otherwise,
-/// or cubecl's config was already read): on a software adapter every candidate kernel is one
-/// more LLVM compilation on the CPU and timing them measures the CPU, so tuning costs minutes
-/// (a small wgpu training test: 81 s minimal, over 7 min by default) and buys nothing.
-fn tune_minimally_on_software() {
+/// cubecl's settings for the process, before its first kernel (unless its config was
+/// already read):
+/// - One stream for every thread (cubecl's default is one per thread). Lockstep members
+///   (`train::lockstep`) run their batched model's calls on whichever member's thread comes
+///   last, and evaluation threads read a shared agent: tensors made on one thread's stream
+///   and used on another's went wrong there (NaN actions after a few hundred HIRO updates of
+///   two members in lockstep on lavapipe, where each alone trained fine).
+/// - On a software adapter, minimal kernel autotuning (unless `CUBECL_AUTOTUNE_LEVEL` says
+///   otherwise): every candidate kernel is one more LLVM compilation on the CPU and timing
+///   them measures the CPU, so tuning costs minutes (a small wgpu training test: 81 s
+///   minimal, over 7 min by default) and buys nothing.
+fn configure_cubecl(software: bool) {
     use burn_cubecl::cubecl::config::{
-        CubeClRuntimeConfig, RuntimeConfig, autotune::AutotuneLevel,
+        CubeClRuntimeConfig, RuntimeConfig, autotune::AutotuneLevel, streaming::StreamPolicy,
     };
-    if std::env::var_os("CUBECL_AUTOTUNE_LEVEL").is_some() {
-        return;
-    }
     let mut config = CubeClRuntimeConfig::from_current_dir().override_from_env();
-    config.autotune.level = AutotuneLevel::Minimal;
+    config.streaming.policy = StreamPolicy::Single;
+    if software && std::env::var_os("CUBECL_AUTOTUNE_LEVEL").is_none() {
+        config.autotune.level = AutotuneLevel::Minimal;
+    }
     // `false` when cubecl's config is already in use: then it stays as it is.
     let _ = CubeClRuntimeConfig::try_set(config);
 }
@@ -367,9 +374,7 @@ fn open_wgpu(adapter: &AdapterReport) -> std::result::Result<Device, String> {
     if let Some((_, result)) = opened.iter().find(|(k, _)| *k == key) {
         return result.clone();
     }
-    if adapter.class == AdapterClass::Software {
-        tune_minimally_on_software();
-    }
+    configure_cubecl(adapter.class == AdapterClass::Software);
     let result = Device::wgpu_options()
         .device_kind(adapter.burn_kind())
         .graphics_api(adapter.burn_api())

@@ -24,8 +24,9 @@
 //! calls stay in step because HIRO asks its high level for goals at every exploring step,
 //! for no rows where no copy of the member is due for one, and updates on a schedule that is
 //! the same for all (`train::members` trains them as separate runs where a member's
-//! high-level buffer could still be empty at its first update). The goal correction and
-//! evaluation act deterministically, on the member's standalone copy.
+//! high-level buffer could still be empty at its first update). The goal correction is one
+//! batched deterministic act of all members ([`Agent::act_in_step`]); evaluation acts on the
+//! member's standalone copy.
 //!
 //! A Ctrl-C stops every member at the same iteration: the members read the interrupt flag
 //! at a turn of their own at the end of each iteration ([`Lockstep::interrupted`]), so they
@@ -48,10 +49,12 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 /// What a member asks of the batched model at its turn.
 enum Request {
-    /// Exploring actions for the member's rows (`[n, obs_dim]`, n maybe 0) and their goals.
+    /// Actions for the member's rows (`[n, obs_dim]`, n maybe 0) and their goals: exploring,
+    /// or the policy's (HIRO's goal correction).
     Act {
         obs: Vec<f32>,
         goals: Option<Vec<f32>>,
+        deterministic: bool,
     },
     /// One update on the member's batch.
     Update(Batch),
@@ -374,20 +377,37 @@ fn turn(
             let stop = super::interrupt::requested();
             Ok(taken.iter().map(|_| Reply::Tick(stop)).collect())
         }
-        Request::Act { .. } => {
+        Request::Act { deterministic, .. } => {
             let d = model.dims().obs_dim.max(1);
             let (mut rows, mut obs, mut goals) = (Vec::new(), Vec::new(), Vec::new());
             for &e in slots {
-                let Request::Act { obs: o, goals: g } = request(e) else {
+                let Request::Act {
+                    obs: o,
+                    goals: g,
+                    deterministic: same,
+                } = request(e)
+                else {
                     unreachable!("one kind per turn (checked)")
                 };
+                if same != deterministic {
+                    return Err(format!(
+                        "the members are out of step: member {} asked for deterministic = \
+                         {deterministic} actions, member {e} for {same}",
+                        taken[0].0
+                    ));
+                }
                 rows.push(o.len() / d);
                 obs.extend_from_slice(o);
                 goals.extend_from_slice(g.as_deref().unwrap_or_default());
             }
             let with_goals = model.dims().goal_dim > 0;
             let actions = model
-                .act_rows(&rows, &obs, with_goals.then_some(&goals[..]), false)
+                .act_rows(
+                    &rows,
+                    &obs,
+                    with_goals.then_some(&goals[..]),
+                    *deterministic,
+                )
                 .map_err(text)?;
             let a = model.dims().act_dim;
             let start = |k: usize| rows[..k].iter().sum::<usize>() * a;
@@ -516,18 +536,10 @@ impl Agent for LockstepMember {
 
     fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
         if !deterministic {
-            let request = Request::Act {
-                obs: obs.to_vec(),
-                goals: goals.map(<[f32]>::to_vec),
-            };
-            return match self.lockstep.call(self.e, request)? {
-                Reply::Act(a) => Ok(a),
-                _ => unreachable!("an act's reply"),
-            };
+            return self.act_in_step(obs, goals, deterministic);
         }
-        // Evaluation (and HIRO's goal correction): episodes of members end at different
-        // steps, so they act on their own copy of the policy, taken again once the model has
-        // updated.
+        // Evaluation: episodes of members end at different steps, so they act on their own
+        // copy of the policy, taken again once the model has updated.
         let mut snapshot = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
         let steps = self.steps();
         if snapshot.as_ref().is_none_or(|(at, _)| *at != steps) {
@@ -535,6 +547,23 @@ impl Agent for LockstepMember {
         }
         let (_, agent) = snapshot.as_ref().expect("just taken");
         agent.act(obs, goals, deterministic)
+    }
+
+    fn act_in_step(
+        &self,
+        obs: &[f32],
+        goals: Option<&[f32]>,
+        deterministic: bool,
+    ) -> Result<Vec<f32>> {
+        let request = Request::Act {
+            obs: obs.to_vec(),
+            goals: goals.map(<[f32]>::to_vec),
+            deterministic,
+        };
+        match self.lockstep.call(self.e, request)? {
+            Reply::Act(a) => Ok(a),
+            _ => unreachable!("an act's reply"),
+        }
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
