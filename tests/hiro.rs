@@ -1445,12 +1445,7 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
         assert_eq!(summary.run, run);
         let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
         assert!(text.contains(&format!("seed = {seed}")), "{text}");
-        assert_eq!(
-            lockstep_members(&run),
-            Some(2),
-            "{} in lockstep",
-            run.display()
-        );
+        assert_lockstep_members(&run, Some(2));
         assert_same_run(&run, whole, None);
     }
     // The folder's own plots: the mean over the members of every series they draw.
@@ -1505,7 +1500,7 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
     assert_eq!(both.len(), 2);
     for (&seed, whole) in seeds.iter().zip(&alone) {
         let run = side.join(format!("seed-{seed}"));
-        assert_eq!(lockstep_members(&run), None, "{} alone", run.display());
+        assert_lockstep_members(&run, None);
         assert_same_run(&run, whole, None);
     }
 }
@@ -1653,11 +1648,13 @@ fn lockstep_members_stopping_early_or_resuming_apart_train_their_own_runs() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `timing.json`'s count of the members in `run`'s lockstep model (None: it trained alone).
-fn lockstep_members(run: &Path) -> Option<u64> {
+/// Asserts `timing.json`'s count of the members in `run`'s lockstep model (None: it trained
+/// alone).
+fn assert_lockstep_members(run: &Path, want: Option<u64>) {
     let text = std::fs::read_to_string(run.join("timing.json")).unwrap();
     let timing: serde_json::Value = serde_json::from_str(&text).unwrap();
-    timing["lockstep_members"].as_u64()
+    let got = timing["lockstep_members"].as_u64();
+    assert_eq!(got, want, "{}: lockstep members", run.display());
 }
 
 /// HIRO `--seeds` members train in lockstep, each level one batched model (the high level
@@ -1691,12 +1688,7 @@ fn hiro_seeds_train_in_lockstep_as_their_separate_runs() {
     assert_eq!(spans(&resumed), [(300, 600), (300, 600)]);
     for (&seed, whole) in TWO_SEEDS.iter().zip(&alone) {
         let run = out.join(format!("seed-{seed}"));
-        assert_eq!(
-            lockstep_members(&run),
-            Some(2),
-            "{} in lockstep",
-            run.display()
-        );
+        assert_lockstep_members(&run, Some(2));
         assert_same_run(&run, whole, None);
     }
     // Warmup 10 ≤ (c − 1) × 2 envs: separate runs.
@@ -1709,7 +1701,7 @@ fn hiro_seeds_train_in_lockstep_as_their_separate_runs() {
     train_two_seeds(&file, &short, false, None).unwrap();
     for (&seed, whole) in TWO_SEEDS.iter().zip(&alone_short) {
         let run = short.join(format!("seed-{seed}"));
-        assert_eq!(lockstep_members(&run), None, "{} alone", run.display());
+        assert_lockstep_members(&run, None);
         assert_same_run(&run, whole, None);
     }
     let _ = std::fs::remove_dir_all(&dir);
