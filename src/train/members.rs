@@ -230,9 +230,11 @@ pub fn train_online_seeds(
         ));
     }
     let online = base.online.as_ref().expect("an online experiment");
-    let levels = (opts.jobs == 0 && seeds.len() > 1)
-        .then(|| lockstep_levels(online, runs, opts.quiet))
-        .unwrap_or_default();
+    let levels = if opts.jobs == 0 && seeds.len() > 1 {
+        lockstep_levels(online, runs, opts.quiet)
+    } else {
+        Vec::new()
+    };
     let jobs = match levels.is_empty() {
         false => seeds.len(),
         true if opts.jobs == 0 && online.algorithm == OnlineAlgorithm::Hiro => 1,
