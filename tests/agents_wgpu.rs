@@ -343,6 +343,15 @@ fn td3_members_with_next_goals_and_rows_of_their_own_on_wgpu() {
     else {
         return;
     };
+    // Lockstep members call a batched model from several threads: one cubecl stream for all
+    // (set when the device opened; per-thread streams gave NaN there).
+    {
+        use burn_cubecl::cubecl::config::{
+            CubeClRuntimeConfig, RuntimeConfig, streaming::StreamPolicy,
+        };
+        let policy = CubeClRuntimeConfig::get().streaming.policy;
+        assert_eq!(policy, StreamPolicy::Single, "cubecl's stream policy");
+    }
     let stack = |device: &Device| {
         let member = |seed| {
             let config = Td3Config {

@@ -101,7 +101,7 @@ struct Table {
     replies: Vec<Option<std::result::Result<Reply, String>>>,
 }
 
-/// The meeting point of E online members' agents (of one HIRO level).
+/// The meeting point of E online members' agents (HIRO's: of one level).
 pub struct Lockstep {
     /// Each member's run folder, for its errors.
     runs: Vec<PathBuf>,
