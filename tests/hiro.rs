@@ -1570,6 +1570,8 @@ fn ctrl_c_stops_every_lockstep_member_and_the_resume_goes_on() {
     assert_eq!(status.code(), Some(130), "{stderr}");
     assert!(
         stderr.contains("2 TD3 members train side by side as one batched model")
+            // Each member's line, above the bars (also into this file, where they are hidden).
+            && stderr.contains(&format!("[train] seed 1 (2 of 2): {}", out.join("seed-1").display()))
             && stderr.contains(&format!(
                 "subgoal train --out {} --seeds 0,1 --resume",
                 out.display()

@@ -1085,11 +1085,10 @@ impl Sweep {
                             }
                             failed.fetch_add(1, Ordering::SeqCst);
                             if !quiet {
-                                bar.println(format!(
-                                    "trial {} ({}) failed: {e}",
-                                    self.trials[i].id,
-                                    self.trials[i].label()
-                                ));
+                                // Also into a log file, where the bar is hidden and
+                                // `println` would drop the line.
+                                let (id, label) = (&self.trials[i].id, self.trials[i].label());
+                                bar.suspend(|| eprintln!("trial {id} ({label}) failed: {e}"));
                             }
                         }
                         bar.inc(unit.len() as u64);

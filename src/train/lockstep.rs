@@ -108,6 +108,8 @@ pub struct Lockstep {
     /// What the members are ("TD3") for the lines on stderr that say whether they train as
     /// one model; None: no such lines.
     say: Option<&'static str>,
+    /// The members' progress bars, which those lines go above.
+    bars: Option<indicatif::MultiProgress>,
     table: Mutex<Table>,
     turn: Condvar,
 }
@@ -130,12 +132,17 @@ pub enum Joined {
 
 impl Lockstep {
     /// A meeting point for the members training into `runs` (member e into `runs[e]`); `say`
-    /// names them in the lines on stderr (None: quiet).
-    pub fn new(runs: Vec<PathBuf>, say: Option<&'static str>) -> Arc<Self> {
+    /// names them in the lines on stderr (None: quiet), printed above `bars` where given.
+    pub fn new(
+        runs: Vec<PathBuf>,
+        say: Option<&'static str>,
+        bars: Option<indicatif::MultiProgress>,
+    ) -> Arc<Self> {
         let n = runs.len();
         Arc::new(Self {
             runs,
             say,
+            bars,
             table: Mutex::new(Table {
                 stage: Stage::Joining,
                 joining: (0..n).map(|_| None).collect(),
@@ -153,6 +160,15 @@ impl Lockstep {
 
     fn wait<'a>(&self, table: MutexGuard<'a, Table>) -> MutexGuard<'a, Table> {
         self.turn.wait(table).unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A line on stderr, above the progress bars (`suspend`: also where they are hidden, as
+    /// in a log file, where `println` would drop it).
+    fn note(&self, line: String) {
+        match &self.bars {
+            Some(bars) => bars.suspend(|| eprintln!("{line}")),
+            None => eprintln!("{line}"),
+        }
     }
 
     fn failure(&self, e: usize, message: String) -> Error {
@@ -226,11 +242,11 @@ impl Lockstep {
                     .zip(&steps)
                     .map(|(&e, s)| format!("{} after {s} updates", self.runs[e].display()))
                     .collect();
-                eprintln!(
+                self.note(format!(
                     "[train] the {what} members go on from different steps ({}): they train \
                      as separate runs side by side",
                     at.join(", ")
-                );
+                ));
             }
             table.stage = Stage::Separate;
             return;
@@ -242,11 +258,11 @@ impl Lockstep {
         table.stage = match Td3::stack(members) {
             Ok(model) => {
                 if let Some(what) = self.say {
-                    eprintln!(
+                    self.note(format!(
                         "[train] {} {what} members train side by side as one batched model, in \
                          lockstep (--jobs N trains them as separate runs)",
                         slots.len()
-                    );
+                    ));
                 }
                 Stage::Batched { model, slots }
             }

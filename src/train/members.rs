@@ -170,14 +170,19 @@ fn online_base(
 /// agent), or none where they train as separate runs: HIRO members whose updates start
 /// within a copy's first c steps (where one member's high-level buffer may still be empty
 /// and another's not, so their updates would not keep in step), which stderr says.
-fn lockstep_levels(online: &OnlineSection, runs: &[PathBuf], quiet: bool) -> Vec<Arc<Lockstep>> {
+fn lockstep_levels(
+    online: &OnlineSection,
+    runs: &[PathBuf],
+    quiet: bool,
+    bars: &indicatif::MultiProgress,
+) -> Vec<Arc<Lockstep>> {
     let what = match online.algorithm {
         OnlineAlgorithm::Td3 => "TD3",
         OnlineAlgorithm::Hiro => "HIRO",
     };
     let say = (!quiet).then_some(what);
     match online.algorithm {
-        OnlineAlgorithm::Td3 => vec![Lockstep::new(runs.to_vec(), say)],
+        OnlineAlgorithm::Td3 => vec![Lockstep::new(runs.to_vec(), say, Some(bars.clone()))],
         OnlineAlgorithm::Hiro => {
             let (c, envs) = (online.hiro.c as u64, online.envs.max(1) as u64);
             if online.warmup <= (c - 1) * envs {
@@ -194,8 +199,8 @@ fn lockstep_levels(online: &OnlineSection, runs: &[PathBuf], quiet: bool) -> Vec
             }
             // One note for both levels: the low one's.
             vec![
-                Lockstep::new(runs.to_vec(), say),
-                Lockstep::new(runs.to_vec(), None),
+                Lockstep::new(runs.to_vec(), say, Some(bars.clone())),
+                Lockstep::new(runs.to_vec(), None, None),
             ]
         }
     }
@@ -230,8 +235,10 @@ pub fn train_online_seeds(
         ));
     }
     let online = base.online.as_ref().expect("an online experiment");
+    // The members' bars (drawn when more than one trains at a time), which notes go above.
+    let group = indicatif::MultiProgress::new();
     let levels = if opts.jobs == 0 && seeds.len() > 1 {
-        lockstep_levels(online, runs, opts.quiet)
+        lockstep_levels(online, runs, opts.quiet, &group)
     } else {
         Vec::new()
     };
@@ -240,11 +247,10 @@ pub fn train_online_seeds(
         true if opts.jobs == 0 && online.algorithm == OnlineAlgorithm::Hiro => 1,
         true => opts.jobs.clamp(1, seeds.len().max(1)),
     };
-    let bars = (jobs > 1 && !opts.quiet).then(indicatif::MultiProgress::new);
+    let bars = (jobs > 1 && !opts.quiet).then_some(group);
+    // Above the bars, and also where they are hidden (a log file: `println` would drop it).
     let say = |line: String| match &bars {
-        Some(group) => {
-            let _ = group.println(line);
-        }
+        Some(group) => group.suspend(|| eprintln!("{line}")),
         None => eprintln!("{line}"),
     };
     let leave = |e: usize| {
