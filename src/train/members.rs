@@ -185,7 +185,7 @@ fn lockstep_levels(
         OnlineAlgorithm::Td3 => vec![Lockstep::new(runs.to_vec(), say, Some(bars.clone()))],
         OnlineAlgorithm::Hiro => {
             let (c, envs) = (online.hiro.c as u64, online.envs.max(1) as u64);
-            if online.warmup <= (c - 1) * envs {
+            if online.warmup <= c.saturating_sub(1) * envs {
                 if !quiet {
                     eprintln!(
                         "[train] the HIRO members train as separate runs, one after another: \
