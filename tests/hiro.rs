@@ -13,6 +13,7 @@ use subgoal::agents::hiro::{
 };
 use subgoal::agents::td3::{Td3, Td3Config};
 use subgoal::agents::{Agent, AgentDims, Batch};
+use subgoal::data::columns;
 use subgoal::data::replay::{ReplayBuffer, Transition};
 use subgoal::env::vector::VecEnv;
 use subgoal::nn::mlp::MlpConfig;
@@ -309,7 +310,7 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
     let dir = tmp("replay-file");
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("replay.bin");
-    buf.save(&file).unwrap();
+    buf.save(&file, None).unwrap();
     let mut back = ReplayBuffer::new(3, dims, 99).unwrap();
     back.restore(&file, 5).unwrap();
     assert_eq!((back.len(), back.pushed()), (3, 5));
@@ -334,7 +335,7 @@ fn replay_buffer_wraps_around_and_samples_what_it_holds() {
     // A partly filled buffer round-trips too.
     let mut part = ReplayBuffer::new(10, dims, 1).unwrap();
     part.push(next).unwrap();
-    part.save(&file).unwrap();
+    part.save(&file, None).unwrap();
     let mut back = ReplayBuffer::new(10, dims, 1).unwrap();
     back.restore(&file, 1).unwrap();
     assert_eq!((back.len(), back.obs(0)), (1, &[9.0f32, 9.0][..]));
@@ -504,7 +505,20 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
         "the high level trained"
     );
     assert!(run.join("plots/reward_per_episode.png").exists());
-    assert!(run.join("timing.json").exists());
+    // Where the time went, with what the checkpoint's replay files wrote (one, at the end:
+    // written whole, nothing before it to link from).
+    let timing: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("timing.json")).unwrap()).unwrap();
+    assert!(timing["checkpoint_s"].as_f64().unwrap() > 0.0, "{timing}");
+    assert!(
+        timing["checkpoint_written_bytes"].as_u64().unwrap() > 0,
+        "{timing}"
+    );
+    assert_eq!(
+        timing["checkpoint_reused_bytes"].as_u64(),
+        Some(0),
+        "{timing}"
+    );
     // The run folder evaluates, and the checkpoint loads into an agent that acts the same.
     let report = subgoal::train::eval_run(&run, Some(2), None).unwrap();
     assert_eq!(report.episodes, 2);
@@ -586,13 +600,31 @@ fn tiny_hiro_run_trains_checkpoints_and_writes_metrics() {
     let damaged = dir.join("damaged");
     copy_dir(&run, &damaged);
     let segments = damaged.join("checkpoint/high_segments.bin");
-    let mut bytes = std::fs::read(&segments).unwrap();
-    let n = bytes.len();
-    bytes[n - 4..].copy_from_slice(&0.0f32.to_le_bytes()); // the last segment's length
-    std::fs::write(&segments, bytes).unwrap();
+    // A well-formed file (its chunk hashes fit) with a segment of length 0 …
+    let (meta, mut columns) = columns::read_columns(&segments).unwrap();
+    let rows = meta["rows"].as_u64().unwrap() as usize;
+    let lengths = &mut columns.iter_mut().find(|(n, _)| n == "lengths").unwrap().1;
+    *lengths.last_mut().unwrap() = 0.0;
+    let borrowed: Vec<(&str, &[f32])> = columns
+        .iter()
+        .map(|(n, c)| (n.as_str(), c.as_slice()))
+        .collect();
+    columns::write_columns(&segments, meta, rows, &borrowed, None).unwrap();
     let e = try_resume(&damaged, Some(1200)).unwrap_err().to_string();
     assert!(
         e.contains("high_segments.bin") && e.contains("lengths"),
+        "{e}"
+    );
+    // … and a damaged chunk (one float changed), caught by its hash, naming the chunk file.
+    let damaged = dir.join("damaged-chunk");
+    copy_dir(&run, &damaged);
+    let chunk = damaged.join("checkpoint/low_replay.bin.0000");
+    let mut bytes = std::fs::read(&chunk).unwrap();
+    bytes[40] ^= 0x10;
+    std::fs::write(&chunk, bytes).unwrap();
+    let e = try_resume(&damaged, Some(1200)).unwrap_err().to_string();
+    assert!(
+        e.contains("low_replay.bin.0000") && e.contains("hash") && e.contains("damaged"),
         "{e}"
     );
     // A damaged rollout in flight (a segment position past c, an open segment of the wrong

@@ -45,7 +45,8 @@
 
 use super::td3::{Td3, Td3Config};
 use super::{Agent, AgentDims, Batch, Metrics, write_checkpoint};
-use crate::data::replay::{ReplayBuffer, Transition, read_columns, take_column, write_columns};
+use crate::data::columns::{WriteStats, read_columns, take_column, write_columns};
+use crate::data::replay::{ReplayBuffer, Transition};
 use crate::error::{Error, Result};
 use crate::nn::normalizer::InputNormalizer;
 use crate::rng::StreamRng;
@@ -965,10 +966,11 @@ impl Hiro {
     /// Writes both levels' replay buffers and the high level's c-step segments (what its
     /// off-policy correction re-scores) beside the networks of a checkpoint, so an online run
     /// resumes with its experience. Segments still open in a rollout are in
-    /// [`Hiro::in_flight`].
-    pub fn save_replay(&self, dir: &Path) -> Result<()> {
-        self.low_buf.save(&dir.join(LOW_REPLAY))?;
-        self.high_buf.save(&dir.join(HIGH_REPLAY))?;
+    /// [`Hiro::in_flight`]. `previous`: the last checkpoint's folder, whose unchanged chunks
+    /// of these files are linked, not written again ([`crate::data::columns`]).
+    pub fn save_replay(&self, dir: &Path, previous: Option<&Path>) -> Result<WriteStats> {
+        let mut stats = self.low_buf.save(&dir.join(LOW_REPLAY), previous)?;
+        stats += self.high_buf.save(&dir.join(HIGH_REPLAY), previous)?;
         let (n, c, o, a) = (
             self.high_buf.len(),
             self.config.c,
@@ -977,15 +979,18 @@ impl Hiro {
         );
         // Lengths are at most c, so f32 holds them exactly.
         let lengths: Vec<f32> = self.seg_len[..n].iter().map(|&k| k as f32).collect();
-        write_columns(
+        stats += write_columns(
             &dir.join(HIGH_SEGMENTS),
             serde_json::json!({ "rows": n, "c": c }),
+            n,
             &[
                 ("obs", &self.seg_obs[..n * c * o]),
                 ("actions", &self.seg_act[..n * c * a]),
                 ("lengths", &lengths),
             ],
-        )
+            previous,
+        )?;
+        Ok(stats)
     }
 
     /// Restores what [`Hiro::save_replay`] wrote into this agent (loaded from the same

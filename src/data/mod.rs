@@ -8,9 +8,12 @@
 //! - `relabel`: goal space, TDM (seed 000 eq. 2) and sparse rewards, the CVAE goal codec.
 //! - `sampler`: uniform, goal-relabeled (with noisy goals, eq. 3) and subgoal-pair samplers.
 //! - `replay`: the ring replay buffer of the online learners (TD3, HIRO).
+//! - `columns`: the chunked column files a checkpoint keeps replay rows in (each checkpoint
+//!   writes only the chunks that changed since the last).
 //! - `h5`: shared HDF5 reading/writing helpers.
 
 pub mod collect;
+pub mod columns;
 pub mod d4rl;
 pub mod dataset;
 mod h5;

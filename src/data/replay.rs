@@ -11,12 +11,12 @@
 //! through a checkpoint, so an online run resumes with the experience it had and draws the
 //! batches it would have drawn.
 
+use super::columns::{WriteStats, read_columns, take_column, write_columns};
 use crate::agents::{AgentDims, Batch};
 use crate::error::{Error, Result};
 use crate::rng::StreamRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::Path;
 
 /// One transition, borrowed from the caller's buffers.
@@ -225,126 +225,6 @@ impl ReplayBuffer {
     }
 }
 
-/// The start of every saved buffer file (version 1).
-const FILE_MAGIC: &[u8; 8] = b"SGRPLY1\0";
-
-/// Writes named f32 columns behind a JSON header: `FILE_MAGIC`, the header's length (u64
-/// little-endian), the header (`{"meta": meta, "columns": [[name, floats], …]}`), then each
-/// column's floats (little-endian) in order. What a checkpoint keeps of a replay buffer, and
-/// of HIRO's high-level segments beside its buffer. The checkpoint folder it goes into is
-/// made atomic as a whole by its writer, so the file is written in place.
-pub(crate) fn write_columns(
-    path: &Path,
-    meta: serde_json::Value,
-    columns: &[(&str, &[f32])],
-) -> Result<()> {
-    let io = |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let names: Vec<(&str, usize)> = columns.iter().map(|(n, c)| (*n, c.len())).collect();
-    let header = serde_json::to_vec(&serde_json::json!({ "meta": meta, "columns": names }))
-        .expect("a JSON value serialises");
-    let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
-    out.write_all(FILE_MAGIC).map_err(io)?;
-    out.write_all(&(header.len() as u64).to_le_bytes())
-        .map_err(io)?;
-    out.write_all(&header).map_err(io)?;
-    for (_, column) in columns {
-        if cfg!(target_endian = "little") {
-            out.write_all(bytemuck::cast_slice(column)).map_err(io)?;
-        } else {
-            for x in *column {
-                out.write_all(&x.to_le_bytes()).map_err(io)?;
-            }
-        }
-    }
-    out.into_inner()
-        .map_err(|e| io(e.into_error()))?
-        .sync_all()
-        .map_err(io)
-}
-
-/// Reads a file written by [`write_columns`]: its `meta` and its columns by name, each
-/// checked for presence and length against what the header says.
-pub(crate) fn read_columns(path: &Path) -> Result<(serde_json::Value, Vec<(String, Vec<f32>)>)> {
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let bad = |message: String| Error::Checkpoint {
-        path: path.to_path_buf(),
-        key: "replay".into(),
-        message,
-    };
-    if bytes.get(..8) != Some(FILE_MAGIC.as_slice()) {
-        return Err(bad("not a subgoal replay file (wrong magic bytes)".into()));
-    }
-    let header_len = bytes
-        .get(8..16)
-        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
-        .ok_or_else(|| bad("the file is truncated in its header".into()))?;
-    // Lengths come from the file: checked arithmetic, so a damaged one is an error.
-    let header_end = usize::try_from(header_len)
-        .ok()
-        .and_then(|n| n.checked_add(16))
-        .filter(|&end| end <= bytes.len())
-        .ok_or_else(|| bad("the header is truncated".into()))?;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[16..header_end])
-        .map_err(|e| bad(format!("the header is not JSON: {e}")))?;
-    let names: Vec<(String, usize)> = serde_json::from_value(header["columns"].clone())
-        .map_err(|e| bad(format!("header `columns`: {e}")))?;
-    let mut at = header_end;
-    let mut columns = Vec::with_capacity(names.len());
-    for (name, len) in names {
-        let end = len
-            .checked_mul(4)
-            .and_then(|n| n.checked_add(at))
-            .filter(|&end| end <= bytes.len())
-            .ok_or_else(|| bad(format!("the file is truncated in column `{name}`")))?;
-        let raw = &bytes[at..end];
-        at = end;
-        let floats = raw
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect();
-        columns.push((name, floats));
-    }
-    if at != bytes.len() {
-        return Err(bad(format!(
-            "{} bytes follow the last column",
-            bytes.len() - at
-        )));
-    }
-    Ok((header["meta"].clone(), columns))
-}
-
-/// Takes column `name` of `columns`, checking it holds `len` floats.
-pub(crate) fn take_column(
-    path: &Path,
-    columns: &mut Vec<(String, Vec<f32>)>,
-    name: &str,
-    len: usize,
-) -> Result<Vec<f32>> {
-    let bad = |message: String| Error::Checkpoint {
-        path: path.to_path_buf(),
-        key: name.into(),
-        message,
-    };
-    let i = columns
-        .iter()
-        .position(|(n, _)| n == name)
-        .ok_or_else(|| bad("the column is missing".into()))?;
-    let (_, column) = columns.swap_remove(i);
-    if column.len() != len {
-        return Err(bad(format!(
-            "the column holds {} floats, the header's rows need {len}",
-            column.len()
-        )));
-    }
-    Ok(column)
-}
-
 /// What a saved buffer records besides its rows.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -364,8 +244,9 @@ struct SavedBuffer {
 impl ReplayBuffer {
     /// Writes the held rows (slots `0..len`, so a wrapped ring keeps its slot order and
     /// HIRO's per-slot segments stay in step), the ring position and the sampling stream to
-    /// `path`.
-    pub fn save(&self, path: &Path) -> Result<()> {
+    /// `path` (a chunked table, [`super::columns`]), linking the chunks that are unchanged
+    /// from the same file in `previous` (the last checkpoint's folder).
+    pub fn save(&self, path: &Path, previous: Option<&Path>) -> Result<WriteStats> {
         let AgentDims {
             obs_dim: o,
             act_dim: a,
@@ -385,6 +266,7 @@ impl ReplayBuffer {
         write_columns(
             path,
             serde_json::to_value(meta).expect("plain fields serialise"),
+            n,
             &[
                 ("obs", &self.obs[..n * o]),
                 ("actions", &self.actions[..n * a]),
@@ -394,6 +276,7 @@ impl ReplayBuffer {
                 ("goals", &self.goals[..n * g]),
                 ("next_goals", &self.next_goals[..n * g]),
             ],
+            previous,
         )
     }
 
@@ -498,7 +381,7 @@ mod tests {
             std::env::temp_dir().join(format!("subgoal-replay-stream-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("replay.bin");
-        buf.save(&file).unwrap();
+        buf.save(&file, None).unwrap();
         let mut back = ReplayBuffer::new(8, dims, 99).unwrap();
         back.restore(&file, 5).unwrap();
         assert_eq!(
@@ -513,7 +396,7 @@ mod tests {
             .iter()
             .map(|(name, values)| (name.as_str(), values.as_slice()))
             .collect();
-        write_columns(&file, meta, &columns).unwrap();
+        write_columns(&file, meta, 6, &columns, None).unwrap();
         let mut older = ReplayBuffer::new(8, dims, 99).unwrap();
         older.restore(&file, 5).unwrap();
         let mut seeded = StreamRng::seed_from_u64(5);

@@ -33,7 +33,10 @@
 //! series and `plots/reward_per_episode.png` (return against episode number, seed 001's plot).
 //! Every checkpoint also holds the replay buffer(s) (HIRO's with its c-step segments), so
 //! `train --resume` continues an online run from its last checkpoint with the agent, its
-//! optimizer moments and the experience it had. A recording (`record_dataset`) is saved
+//! optimizer moments and the experience it had; their chunks that did not change since the
+//! checkpoint before are hard-linked from it, not written again (`data::columns`), so a
+//! checkpoint costs the rows added since the last one (`timing.json`: `checkpoint_s`,
+//! `checkpoint_written_bytes`, `checkpoint_reused_bytes`). A recording (`record_dataset`) is saved
 //! into each checkpoint too (`checkpoint/replay.hdf5`, atomically with it; `RUN/replay.hdf5`
 //! is a hard link to the last one), so it goes on from exactly the checkpoint's step. A run
 //! that ended at its `stop_at_return` resumes as done.
@@ -59,6 +62,7 @@ use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout, Level};
 use crate::agents::td3::{Td3, Td3Config};
 use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
 use crate::data::collect::TrajectoryRecorder;
+use crate::data::columns::WriteStats;
 use crate::data::replay::{ReplayBuffer, Transition};
 use crate::env::vector::VecEnvState;
 use crate::env::vector::{VecEnv, episode_seed};
@@ -208,8 +212,10 @@ pub trait OnlineLearner {
     /// A deterministic policy for `n` fresh copies.
     fn policy(&self, n: usize) -> Box<dyn RolloutPolicy + '_>;
     /// Writes the agent, its replay buffer(s) and its random streams and rollout state
-    /// (`learner.json`) into the checkpoint folder `dir`.
-    fn save(&self, dir: &Path) -> Result<()>;
+    /// (`learner.json`) into the checkpoint folder `dir`; the buffers' chunks that are
+    /// unchanged from the `previous` checkpoint folder are linked from there, not written
+    /// again. What the buffers' writes cost.
+    fn save(&self, dir: &Path, previous: Option<&Path>) -> Result<WriteStats>;
     /// Writes the agent alone (the policy `subgoal eval` loads) into `dir`.
     fn save_policy(&self, dir: &Path) -> Result<()>;
     /// The replay files [`OnlineLearner::save`] writes beside the agent.
@@ -395,15 +401,16 @@ impl OnlineLearner for Td3Learner {
         Box::new(AgentPolicy(&*self.agent))
     }
 
-    fn save(&self, dir: &Path) -> Result<()> {
+    fn save(&self, dir: &Path, previous: Option<&Path>) -> Result<WriteStats> {
         self.agent.save(dir)?;
-        self.buffer.save(&dir.join(TD3_REPLAY))?;
+        let stats = self.buffer.save(&dir.join(TD3_REPLAY), previous)?;
         write_json(
             &dir.join(LEARNER_FILE),
             &Td3InFlight {
                 rng: self.rng.clone(),
             },
-        )
+        )?;
+        Ok(stats)
     }
 
     fn save_policy(&self, dir: &Path) -> Result<()> {
@@ -541,14 +548,15 @@ impl OnlineLearner for HiroLearner {
         })
     }
 
-    fn save(&self, dir: &Path) -> Result<()> {
+    fn save(&self, dir: &Path, previous: Option<&Path>) -> Result<WriteStats> {
         self.agent.save(dir)?;
-        self.agent.save_replay(dir)?;
+        let stats = self.agent.save_replay(dir, previous)?;
         let in_flight = HiroLearnerInFlight {
             agent: self.agent.in_flight(),
             rollout: self.rollout.clone(),
         };
-        write_json(&dir.join(LEARNER_FILE), &in_flight)
+        write_json(&dir.join(LEARNER_FILE), &in_flight)?;
+        Ok(stats)
     }
 
     fn save_policy(&self, dir: &Path) -> Result<()> {
@@ -937,6 +945,10 @@ pub struct OnlineTiming {
     pub update: Duration,
     /// Evaluation episodes.
     pub eval: Duration,
+    /// Writing checkpoints.
+    pub checkpoint: Duration,
+    /// What the checkpoints' replay files wrote, and took over from the checkpoint before.
+    pub checkpoint_bytes: WriteStats,
     pub env_steps: u64,
     pub updates: u64,
 }
@@ -1101,7 +1113,7 @@ fn save_checkpoint(
     state: &TrainState,
     rollout: &RolloutState,
     recorded: Option<(&crate::data::Dataset, &str)>,
-) -> Result<PathBuf> {
+) -> Result<(PathBuf, WriteStats)> {
     if let Some((name, v)) = learner
         .param_norms()
         .into_iter()
@@ -1114,10 +1126,13 @@ fn save_checkpoint(
             checkpoint: None,
         });
     }
+    // The checkpoint this one replaces: the replay chunks it shares with it are linked.
+    let previous = super::checkpoint::checkpoint_dir(run);
+    let mut stats = WriteStats::default();
     let dir = super::checkpoint::save_with(
         run,
         |dir| {
-            learner.save(dir)?;
+            stats = learner.save(dir, previous.as_deref())?;
             write_json(&dir.join(ROLLOUT_FILE), rollout)?;
             match recorded {
                 Some((ds, origin)) => crate::data::d4rl::save(&dir.join(RECORDING), ds, origin),
@@ -1129,7 +1144,7 @@ fn save_checkpoint(
     if recorded.is_some() {
         crate::report::publish(&dir.join(RECORDING), &run.join(RECORDING))?;
     }
-    Ok(dir)
+    Ok((dir, stats))
 }
 
 /// `subgoal train` for a config with `[online]`; see the module docs. `resume`: the run's
@@ -1283,6 +1298,7 @@ pub fn train_online(
     let mut window = (Instant::now(), start);
     let stop = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
     let mut eval_time = Duration::ZERO;
+    let (mut ckpt_time, mut ckpt_bytes) = (Duration::ZERO, WriteStats::default());
     let mut reached = false;
     let origin = format!(
         "subgoal train {} ({name} online, seed {})",
@@ -1405,9 +1421,11 @@ pub fn train_online(
                     envs: venv.save_state(),
                     episodes: episodes.clone(),
                 };
-                last_ckpt = Some(save_checkpoint(
-                    &run, &*learner, &state, &rollout, recorded,
-                )?);
+                let c0 = Instant::now();
+                let (dir, bytes) = save_checkpoint(&run, &*learner, &state, &rollout, recorded)?;
+                ckpt_time += c0.elapsed();
+                ckpt_bytes += bytes;
+                last_ckpt = Some(dir);
                 while next_ckpt <= step {
                     next_ckpt += every(t.checkpoint_every);
                 }
@@ -1441,6 +1459,7 @@ pub fn train_online(
         );
     }
     timing.eval = eval_time;
+    (timing.checkpoint, timing.checkpoint_bytes) = (ckpt_time, ckpt_bytes);
     bar.finish_and_clear();
     // Where the time went (rollout vs updates vs evaluation), beside the metrics.
     let mut timing_json = serde_json::json!({
@@ -1452,6 +1471,11 @@ pub fn train_online(
         "rollout_s": timing.rollout.as_secs_f64(),
         "update_s": timing.update.as_secs_f64(),
         "eval_s": timing.eval.as_secs_f64(),
+        // The replay files' bytes the checkpoints wrote, and linked unchanged from the one
+        // before (`data::columns`): an online checkpoint writes its new rows, not its buffer.
+        "checkpoint_s": timing.checkpoint.as_secs_f64(),
+        "checkpoint_written_bytes": timing.checkpoint_bytes.written,
+        "checkpoint_reused_bytes": timing.checkpoint_bytes.reused,
     });
     // A member that trained in lockstep: how many members its agent's batched model held.
     if let Some(members) = opts
