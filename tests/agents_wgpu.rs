@@ -186,9 +186,12 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
     gpu.save(&back).unwrap();
     assert_same_moments_files(&here, &back);
     Iql::from_checkpoint(&back, &Device::flex()).unwrap();
-    // On wgpu itself a loaded agent continues exactly: two more updates (the second's
-    // metrics see the first's step, which reads the moments) and the actions match the
-    // agent that never stopped, bit for bit.
+    // On wgpu itself a loaded agent continues where it stopped: two more updates (the
+    // second's metrics see the first's step, which reads the moments) and the actions match
+    // the agent that never stopped, to float rounding. Not bit for bit: cubecl's autotune
+    // times candidate kernels for each new tensor layout, so the loaded agent's tensors may
+    // get another kernel (another summation order) than the running agent's: one CI run saw
+    // an actor loss one ulp apart (6.3151765 vs 6.315176), every other metric equal.
     let mut resumed = Iql::from_checkpoint(&back, &wgpu.device).unwrap();
     for _ in 0..2 {
         let next = batch(&mut rng, 8);
@@ -196,11 +199,22 @@ fn a_cpu_checkpoint_acts_and_trains_the_same_on_wgpu() {
             gpu.update(&next).unwrap().read().unwrap(),
             resumed.update(&next).unwrap().read().unwrap(),
         );
-        assert_eq!(format!("{x:?}"), format!("{y:?}"), "resumed on wgpu");
+        assert_eq!(x.0.len(), y.0.len(), "{x:?} vs {y:?}");
+        for ((name, a), (other, b)) in x.0.iter().zip(&y.0) {
+            assert_eq!(name, other);
+            assert!(
+                (a - b).abs() <= 1e-5 * (1.0 + a.abs()),
+                "resumed on wgpu: {name} {a} vs {b}"
+            );
+        }
     }
-    assert_eq!(
+    let (a, b) = (
         gpu.act(&obs, Some(&goals), true).unwrap(),
-        resumed.act(&obs, Some(&goals), true).unwrap()
+        resumed.act(&obs, Some(&goals), true).unwrap(),
+    );
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5),
+        "resumed on wgpu: {a:?} vs {b:?}"
     );
     for d in [&dir, &here, &back] {
         std::fs::remove_dir_all(d).unwrap();
