@@ -2,6 +2,9 @@
 //! those of dead processes (a checkpoint's `.NAME.tmp-<pid>-<n>/`, a dataset's or report's
 //! `FILE.tmp<pid>`) and keeps those of live ones, our own other writes in flight included.
 
+#[path = "common/children.rs"]
+#[allow(dead_code)] // the interrupt helpers are for other binaries
+mod children;
 #[path = "common/scratch.rs"]
 mod scratch;
 
@@ -18,6 +21,10 @@ use subgoal::nn::normalizer::InputNormalizer;
 
 /// The pid of a process that has exited (and been waited for).
 fn dead_pid() -> u32 {
+    // Every spawn waits for the HDF5 writes of the other tests: a child spawned while one has
+    // its file open inherits the descriptor and its `flock` (`common/children.rs`), and the
+    // dataset test could not reopen its file (`unable to lock file, errno = 11`, once in CI).
+    let _spawn = children::spawning();
     let mut child = std::process::Command::new("true").spawn().unwrap();
     let pid = child.id();
     child.wait().unwrap();
@@ -29,6 +36,7 @@ struct Sleeper(std::process::Child);
 
 impl Sleeper {
     fn new() -> Self {
+        let _spawn = children::spawning();
         Self(
             std::process::Command::new("sleep")
                 .arg("600")
@@ -147,8 +155,10 @@ fn a_dataset_write_removes_dead_writers_temp_files_only() {
         source: None,
     })
     .unwrap();
+    let hdf5 = children::writing_hdf5();
     d4rl::save(&path, &ds, "t").unwrap();
     assert_eq!(d4rl::load(&path).unwrap().len(), n);
+    drop(hdf5);
     assert!(
         !stale.exists(),
         "a dead pid's temporary dataset was not removed"
