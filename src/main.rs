@@ -84,9 +84,15 @@ enum Command {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
-        /// `random`, or a `subgoal train` run folder whose checkpoint acts.
+        /// `random`, or a `subgoal train` run folder whose checkpoint acts; antmaze: the
+        /// goal-reaching ant (`models/ant-reacher`, or a run of configs/antmaze/ant_reacher.toml).
         #[arg(long, default_value = "random")]
         policy: String,
+        /// antmaze: how episodes pick start and goal (D4RL's datasets): `fixed` (umaze: origin
+        /// to the evaluation goal), `diverse` (random start and goal cells), `play` (random
+        /// start, hand-picked goal cells). Default: from the name (`-diverse`, `-play`), else fixed.
+        #[arg(long, value_enum)]
+        variant: Option<AntmazeVariantArg>,
         /// Gaussian action noise σ, finite and ≥ 0 (D4RL's noisy maze2d used 0.5).
         #[arg(long, allow_negative_numbers = true, value_parser = noise_sigma)]
         noise: Option<f64>,
@@ -161,6 +167,22 @@ enum Command {
         /// the last checkpoint.
         #[arg(long)]
         best: bool,
+    },
+    /// The goal-reaching ant's bars (a `configs/antmaze/ant_reacher.toml` run, or
+    /// models/ant-reacher): fresh waypoints reached, and the umaze followed by BFS waypoints.
+    Reacher {
+        /// The controller's run folder.
+        #[arg(long, default_value = "models/ant-reacher")]
+        run: PathBuf,
+        /// Fresh ant-reacher waypoints (episodes of 150 steps).
+        #[arg(long, default_value_t = 200, value_parser = at_least_one)]
+        waypoints: usize,
+        /// antmaze-umaze episodes (700 steps) from the fixed start to the evaluation goal.
+        #[arg(long, default_value_t = 50, value_parser = whole::<usize>)]
+        maze_episodes: usize,
+        /// Seeds the episodes' resets (the training evaluations use another stream).
+        #[arg(long, default_value_t = 1_000_003, value_parser = whole::<u64>)]
+        seed: u64,
     },
 }
 
@@ -446,11 +468,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             out,
             policy,
+            variant,
             noise,
             force,
         } => {
             subgoal::data::d4rl::check_output(&out, force)?;
-            collect(&env, steps, seed, &out, &policy, noise)?
+            collect(&env, steps, seed, &out, &policy, variant, noise)?
         }
         Command::Dataset { command } => match command {
             DatasetCommand::Info { file } => {
@@ -567,6 +590,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let c = compare(&runs, &series, &out)?;
             print!("{}", c.table().render());
             println!("chart: {}", c.chart.display());
+        }
+        Command::Reacher {
+            run,
+            waypoints,
+            maze_episodes,
+            seed,
+        } => {
+            use subgoal::train::goal_reacher::{Reacher, reacher_report};
+            let device =
+                subgoal::nn::device::ChosenDevice::cpu("the controller acts on the CPU").device;
+            let reacher = Reacher::load(&run, &device)?;
+            let report = reacher_report(&reacher, waypoints, maze_episodes, seed)?;
+            print!("{}", report.render());
+            println!("{}", serde_json::to_string(&report)?);
         }
         Command::Eval {
             run,
@@ -733,12 +770,21 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `collect --variant`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum AntmazeVariantArg {
+    Fixed,
+    Diverse,
+    Play,
+}
+
 fn collect(
     env: &str,
     steps: usize,
     seed: u64,
     out: &std::path::Path,
     policy: &str,
+    variant: Option<AntmazeVariantArg>,
     noise: Option<f64>,
 ) -> anyhow::Result<()> {
     use subgoal::data::collect;
@@ -750,10 +796,19 @@ fn collect(
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
     }
-    if name.starts_with("antmaze-") {
-        anyhow::bail!(
-            "--env {env}: `subgoal collect` cannot make antmaze data: D4RL collected it with a goal-reaching ant policy that is not public, and collect rolls out only goal-free policies (`random` and --policy RUN of a goal-free agent); fix: download D4RL's {env} dataset file and point your config's `[dataset] path` at it"
+    if let Some(layout) = name.strip_prefix("antmaze-") {
+        return collect_antmaze(
+            env,
+            MazeLayout::from_name(layout).expect("antmaze layout"),
+            steps,
+            seed,
+            out,
+            policy,
+            variant,
         );
+    }
+    if variant.is_some() {
+        anyhow::bail!("--variant applies to antmaze envs, not {name}; fix: leave it out");
     }
     // A saved policy: the checkpoint of a `subgoal train` run, acting deterministically.
     let agent = if policy == "random" {
@@ -803,6 +858,53 @@ fn collect(
         out.display(),
         ds.len(),
         ds.episodes().len()
+    );
+    Ok(())
+}
+
+/// `collect --env antmaze-*`: the goal-reaching ant of `policy` through the maze
+/// (`data::collect::collect_antmaze`).
+fn collect_antmaze(
+    env: &str,
+    layout: subgoal::env::maze::MazeLayout,
+    steps: usize,
+    seed: u64,
+    out: &std::path::Path,
+    policy: &str,
+    variant: Option<AntmazeVariantArg>,
+) -> anyhow::Result<()> {
+    use subgoal::data::collect::AntmazeVariant;
+    if policy == "random" {
+        anyhow::bail!(
+            "--env {env}: antmaze data is collected by a goal-reaching ant driven through the maze, not random actions; fix: pass --policy models/ant-reacher (the released controller) or a run trained with `subgoal train --config configs/antmaze/ant_reacher.toml`"
+        );
+    }
+    let lower = env.to_ascii_lowercase();
+    let variant = match variant {
+        Some(AntmazeVariantArg::Fixed) => AntmazeVariant::FixedGoal,
+        Some(AntmazeVariantArg::Diverse) => AntmazeVariant::Diverse,
+        Some(AntmazeVariantArg::Play) => AntmazeVariant::Play,
+        None if lower.contains("-diverse") => AntmazeVariant::Diverse,
+        None if lower.contains("-play") => AntmazeVariant::Play,
+        None => AntmazeVariant::FixedGoal,
+    };
+    let device = subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
+    let reacher = subgoal::train::goal_reacher::Reacher::load(std::path::Path::new(policy), &device)
+        .map_err(|e| anyhow::anyhow!("--policy {policy}: {e}"))?;
+    let mut act = |obs: &[f32], waypoint: [f64; 2]| {
+        reacher.act(&obs[..29], &[waypoint[0] as f32, waypoint[1] as f32])
+    };
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    let ds = subgoal::data::collect::collect_antmaze(layout, variant, steps, seed, &mut act, &bar)?;
+    bar.finish();
+    let source = ds.source().unwrap_or("subgoal collect").to_string();
+    subgoal::data::d4rl::save(out, &ds, &source)?;
+    println!(
+        "wrote {} ({} rows, {} episodes, {} rows rewarded)",
+        out.display(),
+        ds.len(),
+        ds.episodes().len(),
+        ds.rewards().iter().filter(|&&r| r > 0.0).count()
     );
     Ok(())
 }

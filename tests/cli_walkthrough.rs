@@ -163,8 +163,9 @@ fn dataset_paths_that_are_missing_folders_or_the_input_are_said_plainly() {
         "--out",
         s(&dir.join("a.hdf5")),
     ]);
+    // antmaze data needs the goal-reaching ant: the error says which policy to pass.
     assert!(
-        err.contains("[dataset] path") && !err.contains("collect_antmaze"),
+        err.contains("--policy") && err.contains("ant_reacher.toml"),
         "{err}"
     );
 }

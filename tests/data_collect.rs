@@ -160,7 +160,7 @@ fn antmaze_writer_drives_any_policy_through_bfs_waypoints() {
         let mut policy = |obs: &[f32], waypoint: [f64; 2]| {
             assert_eq!(obs.len(), 29);
             seen_waypoints.push(waypoint);
-            vec![0.0f32; 8]
+            Ok(vec![0.0f32; 8])
         };
         let ds = collect_antmaze(
             MazeLayout::UMaze,
@@ -172,16 +172,25 @@ fn antmaze_writer_drives_any_policy_through_bfs_waypoints() {
         )
         .unwrap();
         assert_eq!(ds.len(), 2100);
-        let lens: Vec<usize> = ds.episodes().iter().map(|e| e.len()).collect();
-        assert_eq!(
-            lens,
-            vec![1001, 1001, 98],
-            "{variant:?}: 1001-step episodes"
+        // 1001-step episodes, each closed by a timeout. (A reached goal sets `terminals` as
+        // antmaze-v2 does, which the episode view also splits at; the collector's episodes
+        // are the timeout segments.)
+        let ends: Vec<usize> = (0..ds.len()).filter(|&t| ds.timeouts()[t]).collect();
+        assert_eq!(ends, vec![1000, 2001, 2099], "{variant:?}: 1001-step episodes");
+        assert!(
+            ds.terminals()
+                .iter()
+                .zip(ds.rewards())
+                .all(|(&t, &r)| t == (r == 1.0)),
+            "{variant:?}: terminals mark the rewarded rows"
         );
-        assert!(ds.terminals().iter().all(|&t| !t));
+        if variant == AntmazeVariant::FixedGoal {
+            // A motionless ant at the start never reaches the evaluation target.
+            assert!(ds.rewards().iter().all(|&r| r == 0.0));
+        }
         let goals = ds.infos().goal.as_ref().unwrap();
-        for e in ds.episodes() {
-            let g = goals.row(e.start);
+        for (start, end) in [(0, 1001), (1001, 2002), (2002, 2100)] {
+            let g = goals.row(start);
             let cell = MazeFrame::ANTMAZE
                 .cell_of(&grid, [g[0] as f64, g[1] as f64])
                 .unwrap();
@@ -196,12 +205,12 @@ fn antmaze_writer_drives_any_policy_through_bfs_waypoints() {
                     "fixed-goal data always commands the eval goal cell"
                 );
                 assert!(
-                    ds.obs(e.start)[0].abs() < 0.2 && ds.obs(e.start)[1].abs() < 0.2,
+                    ds.obs(start)[0].abs() < 0.2 && ds.obs(start)[1].abs() < 0.2,
                     "fixed start at the origin"
                 );
             }
             assert!(
-                (e.start..e.end).all(|t| goals.row(t) == g),
+                (start..end).all(|t| goals.row(t) == g),
                 "one goal per episode"
             );
         }

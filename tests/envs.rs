@@ -31,6 +31,7 @@ fn every_env_resets_and_steps_with_its_dims() {
         ("antmaze-medium", 29, 8),
         ("antmaze-large", 29, 8),
         ("hiro-antmaze", 29, 8),
+        ("ant-reacher", 31, 8),
     ];
     assert_eq!(expected.len(), ENV_NAMES.len());
     let mut rng = SmallRng::seed_from_u64(3);
@@ -53,7 +54,7 @@ fn every_env_resets_and_steps_with_its_dims() {
         assert_eq!(env.elapsed_steps(), 5);
         assert_eq!(
             env.spec().goal.is_some(),
-            name.contains("maze"),
+            name.contains("maze") || name == "ant-reacher",
             "{name} goal space"
         );
     }

@@ -723,7 +723,7 @@ fn the_antmaze_higoc_configs_follow_seed_000_and_run_end_to_end() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/antmaze");
     let dir = Scratch::new("higoc", "antmaze");
     let data = dir.join("antmaze-umaze.hdf5");
-    let mut still = |_: &[f32], _: [f64; 2]| vec![0.0f32; 8];
+    let mut still = |_: &[f32], _: [f64; 2]| Ok(vec![0.0f32; 8]);
     let ds = collect_antmaze(
         MazeLayout::UMaze,
         AntmazeVariant::FixedGoal,

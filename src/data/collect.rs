@@ -20,11 +20,12 @@
 //!
 //! antmaze: `collect_antmaze` drives any goal-reaching policy through BFS waypoints over cells
 //! (non-final waypoint = cell + U(0, 1) per axis, D4RL's convention) with N(0, 0.2²) action
-//! noise, in fixed-goal, diverse or play mode, 1001-step episodes.
+//! noise, in fixed-goal, diverse or play mode, 1001-step episodes, rewards and terminals as
+//! antmaze-v2 relabels them (against the evaluation target).
 
 use super::dataset::{Dataset, DatasetParts, Infos, Rows};
 use crate::env::antmaze::AntMaze;
-use crate::env::maze::{MazeFrame, MazeGrid, MazeLayout, bfs_path};
+use crate::env::maze::{MazeFrame, MazeGrid, MazeLayout, MazeWaypoints};
 use crate::env::{Env, StepOutcome, make};
 use crate::error::{Error, Result};
 use indicatif::ProgressBar;
@@ -448,13 +449,23 @@ fn play_cells(layout: MazeLayout) -> &'static [(usize, usize)] {
     }
 }
 
-/// An antmaze dataset: `policy(obs, waypoint_xy)` is any goal-reaching ant controller.
+/// An antmaze dataset by D4RL's procedure: `policy(obs, waypoint_xy)` is any goal-reaching
+/// ant controller (`train::goal_reacher::Reacher`), driven through BFS waypoints over the
+/// maze's cells. Each 1001-step episode (D4RL's length) starts at the origin cell (fixed) or
+/// a random free cell (diverse, play) and heads for the evaluation goal cell, a random free
+/// cell, or one of the play cells; the waypoint is the centre of the next cell on the BFS
+/// path plus U(0, 1) per axis (drawn once per cell and episode, as D4RL's controller keeps its
+/// waypoints), the episode's goal itself in the goal cell. Actions get N(0, 0.2²) noise, then
+/// clip. Rewards as antmaze-v2 has them: `rewards[t] = terminals[t] = 1` where the state
+/// reached is within 0.5 of the evaluation target (one draw of the env's goal sampler for the
+/// whole file, whatever the episode's own goal: the task the flat agents learn), the episode
+/// running on; `timeouts` on each episode's last row; `infos/goal` the episode's goal.
 pub fn collect_antmaze(
     layout: MazeLayout,
     variant: AntmazeVariant,
     steps: usize,
     seed: u64,
-    policy: &mut dyn FnMut(&[f32], [f64; 2]) -> Vec<f32>,
+    policy: &mut dyn FnMut(&[f32], [f64; 2]) -> Result<Vec<f32>>,
     progress: &ProgressBar,
 ) -> Result<Dataset> {
     const EPISODE: usize = 1001;
@@ -465,6 +476,7 @@ pub fn collect_antmaze(
     let grid = layout.grid();
     let frame = MazeFrame::ANTMAZE;
     let mut rng = SmallRng::seed_from_u64(seed);
+    let target = AntMaze::eval_goal(layout, &mut rng);
     let mut cols = Columns::new(env.as_ref(), steps, false, true);
     let free = grid.free_cells();
     let mut row = 0;
@@ -493,30 +505,24 @@ pub fn collect_antmaze(
         }
         let goal = AntMaze::eval_goal_at(goal_cell, &mut rng);
         env.set_desired_goal(&[goal[0] as f32, goal[1] as f32])?;
+        let mut waypoints = MazeWaypoints::new(&grid, frame, goal);
         let mut obs = vec![0.0f32; env.spec().obs_dim];
         env.observe(&mut obs);
         for t in 0..EPISODE.min(steps - row) {
-            let here = frame
-                .cell_of(&grid, [obs[0] as f64, obs[1] as f64])
-                .unwrap_or(start);
-            let path = bfs_path(&grid, here, goal_cell).unwrap_or_else(|| vec![goal_cell]);
-            let waypoint = if path.len() > 1 {
-                let c = frame.cell_center(path[1]);
-                [c[0] + rng.random::<f64>(), c[1] + rng.random::<f64>()]
-            } else {
-                goal
-            };
-            let mut action = policy(&obs, waypoint);
+            let waypoint = waypoints.next([obs[0] as f64, obs[1] as f64], start, &mut rng);
+            let mut action = policy(&obs, waypoint)?;
             for x in &mut action {
                 *x = (*x as f64 + NOISE * gaussian(&mut rng)).clamp(-1.0, 1.0) as f32;
             }
             cols.push_state(env.as_ref(), &obs);
             let s = env.step(&action)?;
+            let reached = ((s.obs[0] as f64 - target[0]).powi(2)
+                + (s.obs[1] as f64 - target[1]).powi(2))
+            .sqrt()
+                <= crate::env::antmaze::SUCCESS_RADIUS;
             cols.actions.extend_from_slice(&action);
-            cols.rewards.push(s.reward);
-            // D4RL's antmaze data never terminates inside an episode: reaching the goal is
-            // only rewarded, the episode runs its full length.
-            cols.terminals.push(false);
+            cols.rewards.push(if reached { 1.0 } else { 0.0 });
+            cols.terminals.push(reached);
             cols.timeouts.push(t + 1 == EPISODE || row + 1 == steps);
             cols.goals
                 .as_mut()
@@ -529,7 +535,8 @@ pub fn collect_antmaze(
         episode += 1;
     }
     cols.finish(&format!(
-        "subgoal collect {name} ({variant:?}, seed {seed})"
+        "subgoal collect {name} ({variant:?}, seed {seed}, target {:.3} {:.3})",
+        target[0], target[1]
     ))
 }
 

@@ -340,3 +340,43 @@ impl WaypointPd {
         a
     }
 }
+
+/// D4RL's antmaze waypoints for a goal-reaching ant: the centre of the next cell on the BFS
+/// path from the ant's cell to the goal cell plus U(0, 1) per axis (drawn once per cell, as
+/// D4RL's controller keeps the waypoints it planned), and in the goal cell the goal itself.
+pub struct MazeWaypoints<'a> {
+    grid: &'a MazeGrid,
+    frame: MazeFrame,
+    goal_cell: (usize, usize),
+    goal: [f64; 2],
+    jitter: std::collections::HashMap<(usize, usize), [f64; 2]>,
+}
+
+impl<'a> MazeWaypoints<'a> {
+    pub fn new(grid: &'a MazeGrid, frame: MazeFrame, goal: [f64; 2]) -> Self {
+        let goal_cell = frame.cell_of(grid, goal).unwrap_or((1, 1));
+        Self {
+            grid,
+            frame,
+            goal_cell,
+            goal,
+            jitter: Default::default(),
+        }
+    }
+
+    /// Where to steer from `xy` (`fallback`: the cell to plan from when xy is off the grid).
+    pub fn next(&mut self, xy: [f64; 2], fallback: (usize, usize), rng: &mut SmallRng) -> [f64; 2] {
+        let here = self.frame.cell_of(self.grid, xy).unwrap_or(fallback);
+        let path = bfs_path(self.grid, here, self.goal_cell).unwrap_or_else(|| vec![self.goal_cell]);
+        if path.len() < 2 {
+            return self.goal;
+        }
+        let next = path[1];
+        let c = self.frame.cell_center(next);
+        let j = *self
+            .jitter
+            .entry(next)
+            .or_insert_with(|| [rng.random::<f64>(), rng.random::<f64>()]);
+        [c[0] + j[0], c[1] + j[1]]
+    }
+}

@@ -51,6 +51,7 @@ macro_rules! sim_state_methods {
     };
 }
 
+pub mod ant_reacher;
 pub mod antmaze;
 pub mod assets;
 pub mod hiro_antmaze;
@@ -258,6 +259,7 @@ pub const ENV_NAMES: &[&str] = &[
     "antmaze-medium",
     "antmaze-large",
     "hiro-antmaze",
+    "ant-reacher",
 ];
 
 /// Builds an environment by name. D4RL-style suffixes (`-v2`, `-diverse`, `-play`, `-dense`)
@@ -282,6 +284,9 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
     }
     if canonical == hiro_antmaze::NAME {
         return Ok(Box::new(hiro_antmaze::HiroAntMaze::new()?));
+    }
+    if canonical == ant_reacher::NAME {
+        return Ok(Box::new(ant_reacher::AntReacher::new()?));
     }
     unreachable!("ENV_NAMES and make() disagree on {canonical}")
 }

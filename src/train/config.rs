@@ -141,12 +141,28 @@ pub enum SamplerKind {
     Goal,
 }
 
-#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SamplerSection {
     pub kind: SamplerKind,
     /// Used when `kind = "goal"`.
     pub goal: GoalSamplerConfig,
+    /// Uniform batches: each reward r becomes `reward_scale · r + reward_bias`, as CORL sets
+    /// them per dataset (antmaze IQL: bias −1, so reaching the goal is worth 0 and every other
+    /// step −1). Goal batches relabel their rewards and leave these at their defaults.
+    pub reward_scale: f32,
+    pub reward_bias: f32,
+}
+
+impl Default for SamplerSection {
+    fn default() -> Self {
+        Self {
+            kind: SamplerKind::Uniform,
+            goal: GoalSamplerConfig::default(),
+            reward_scale: 1.0,
+            reward_bias: 0.0,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -621,6 +637,24 @@ impl ExperimentConfig {
                     "add a `[cvae]` section (HiGOC), or set `noisy = { eta = 0.0 }` in [sampler.goal]",
                 ));
             }
+        }
+        for (key, v) in [
+            ("reward_scale", self.sampler.reward_scale),
+            ("reward_bias", self.sampler.reward_bias),
+        ] {
+            if !v.is_finite() {
+                return Err(err("sampler", key, format!("is {v}"), "give a finite number"));
+            }
+        }
+        if self.sampler.kind == SamplerKind::Goal
+            && (self.sampler.reward_scale, self.sampler.reward_bias) != (1.0, 0.0)
+        {
+            return Err(err(
+                "sampler",
+                "reward_bias",
+                "applies to uniform batches; goal batches relabel their rewards".into(),
+                "leave reward_scale and reward_bias out of a goal-sampled config",
+            ));
         }
         if let Some(c) = &self.cvae {
             if self.sampler.kind != SamplerKind::Goal {

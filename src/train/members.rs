@@ -179,10 +179,18 @@ fn lockstep_levels(
     let what = match online.algorithm {
         OnlineAlgorithm::Td3 => "TD3",
         OnlineAlgorithm::Hiro => "HIRO",
+        OnlineAlgorithm::GoalTd3 => "goal-conditioned TD3",
     };
     let say = (!quiet).then_some(what);
     match online.algorithm {
         OnlineAlgorithm::Td3 => vec![Lockstep::new(runs.to_vec(), say, Some(bars.clone()))],
+        // Its buffers fill as episodes end, at other steps in other members: no lockstep.
+        OnlineAlgorithm::GoalTd3 => {
+            if !quiet {
+                eprintln!("[train] {what} members train as separate runs, one after another");
+            }
+            Vec::new()
+        }
         OnlineAlgorithm::Hiro => {
             let (c, envs) = (online.hiro.c as u64, online.envs.max(1) as u64);
             if online.warmup <= c.saturating_sub(1) * envs {

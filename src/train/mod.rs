@@ -6,6 +6,7 @@
 
 pub mod checkpoint;
 pub mod compare;
+pub mod goal_reacher;
 pub mod config;
 pub mod interrupt;
 pub mod lock;

@@ -55,6 +55,8 @@
 //! (HIRO's high level) can be missing from the first line.
 
 use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
+use super::goal_reacher::{self, GoalTd3Learner, HindsightConfig, ReacherPolicy};
+use crate::env::ant_reacher;
 use super::config::ExperimentConfig;
 use super::lockstep::LockstepSeat;
 use super::runner::{MetricsLog, TrainOptions, TrainSummary, eval_line, headline, write_plots};
@@ -87,6 +89,9 @@ pub enum OnlineAlgorithm {
     Td3,
     /// HIRO (`[online.hiro]`).
     Hiro,
+    /// TD3 with hindsight goals on `ant-reacher` (`[online.td3]`, `[online.hindsight]`;
+    /// `goal_reacher.rs`).
+    GoalTd3,
 }
 
 impl OnlineAlgorithm {
@@ -94,6 +99,7 @@ impl OnlineAlgorithm {
         match self {
             Self::Td3 => "td3",
             Self::Hiro => "hiro",
+            Self::GoalTd3 => "goal_td3",
         }
     }
 }
@@ -130,6 +136,7 @@ pub struct OnlineSection {
     pub init_from: Option<PathBuf>,
     pub td3: Td3Config,
     pub hiro: HiroConfig,
+    pub hindsight: HindsightConfig,
 }
 
 impl Default for OnlineSection {
@@ -146,6 +153,7 @@ impl Default for OnlineSection {
             init_from: None,
             td3: Td3Config::default(),
             hiro: HiroConfig::default(),
+            hindsight: HindsightConfig::default(),
         }
     }
 }
@@ -182,8 +190,19 @@ impl OnlineSection {
                 "leave init_from out for HIRO runs".into(),
             ));
         }
+        if self.algorithm == OnlineAlgorithm::GoalTd3 && obs_dim != ant_reacher::OBS_DIM {
+            return Err((
+                "algorithm".into(),
+                format!(
+                    "goal_td3 trains the ant-reacher controller (observations of {} values), \
+                     this env has {obs_dim}",
+                    ant_reacher::OBS_DIM
+                ),
+                "set [env] name = \"ant-reacher\" (configs/antmaze/ant_reacher.toml)".into(),
+            ));
+        }
         let agent = match self.algorithm {
-            OnlineAlgorithm::Td3 => self.td3.check(),
+            OnlineAlgorithm::Td3 | OnlineAlgorithm::GoalTd3 => self.td3.check(),
             OnlineAlgorithm::Hiro => self.hiro.resolve(obs_dim).map(|_| ()),
         };
         agent.map_err(|e| {
@@ -262,7 +281,7 @@ const ROLLOUT_FILE: &str = "rollout.json";
 const ONLINE_FILES: [&str; 2] = [LEARNER_FILE, ROLLOUT_FILE];
 
 /// Writes `value` as JSON into a checkpoint's staging folder (atomic with the checkpoint).
-fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+pub(super) fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
     let text = serde_json::to_string(value).expect("plain fields serialise");
     std::fs::write(path, text).map_err(|source| Error::Io {
         path: path.to_path_buf(),
@@ -272,7 +291,7 @@ fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
 
 /// Reads a checkpoint's JSON file, `None` where it is absent (checkpoints written before it
 /// was kept).
-fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>> {
+pub(super) fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>> {
     if !path.exists() {
         return Ok(None);
     }
@@ -656,6 +675,11 @@ fn seat_levels(seat: Option<&LockstepSeat>) -> impl FnMut(Level, Td3) -> Result<
     }
 }
 
+/// `ant-reacher`'s control period (the hindsight rewards' dt).
+fn reacher_dt() -> Result<f32> {
+    Ok(crate::env::make(ant_reacher::NAME)?.spec().dt as f32)
+}
+
 /// Builds the learner an `[online]` section names for `env` (obs / act dims); a TD3 agent
 /// takes its `seat` among lockstep members when given.
 pub fn build_learner(
@@ -688,6 +712,20 @@ pub fn build_learner(
                 }
             }
             Box::new(learner)
+        }
+        OnlineAlgorithm::GoalTd3 => {
+            let config = Td3Config {
+                seed,
+                ..online.td3.clone()
+            };
+            let agent = fresh_td3(config, ant_reacher::POLICY_INPUT_DIM, act_dim, device)?;
+            Box::new(GoalTd3Learner::new(
+                seated(agent, seat, 0)?,
+                online.hindsight.clone(),
+                online.buffer_size,
+                reacher_dt()?,
+                seed,
+            )?)
         }
         OnlineAlgorithm::Hiro => Box::new(HiroLearner::new(Hiro::new_seated(
             HiroConfig {
@@ -738,6 +776,27 @@ fn resume_learner(
                 )?;
                 (Box::new(learner), saved, vec![dir.to_path_buf()])
             }
+            OnlineAlgorithm::GoalTd3 => {
+                let agent = Td3::from_checkpoint(dir, device)?;
+                let want = Td3Config {
+                    seed: state.seed,
+                    ..online.td3.clone()
+                };
+                if agent.config() != &want {
+                    return Err(edited_section(run, dir, "td3", "agent.json"));
+                }
+                goal_reacher::check_dims(&agent)?;
+                // The agent sees policy inputs; the env's observations are what it checks.
+                let saved = (ant_reacher::OBS_DIM, agent.dims().act_dim);
+                let learner = GoalTd3Learner::new(
+                    seated(agent, seat, 0)?,
+                    online.hindsight.clone(),
+                    online.buffer_size,
+                    reacher_dt()?,
+                    state.seed,
+                )?;
+                (Box::new(learner), saved, vec![dir.to_path_buf()])
+            }
             OnlineAlgorithm::Hiro => {
                 let agent = Hiro::from_checkpoint_seated(dir, device, &mut seat_levels(seat))?;
                 let want = HiroConfig {
@@ -784,7 +843,7 @@ fn resume_learner(
                     "start a new run (its `[online] init_from = {:?}` continues this agent)",
                     run.display().to_string()
                 ),
-                OnlineAlgorithm::Hiro => "start a new run".into(),
+                OnlineAlgorithm::Hiro | OnlineAlgorithm::GoalTd3 => "start a new run".into(),
             },
         });
     }
@@ -1520,6 +1579,17 @@ pub fn eval_online_run(
             let agent = Td3::from_checkpoint(dir, device)?;
             evaluate_policy(
                 &mut AgentPolicy(&agent),
+                &cfg.env.name,
+                episodes,
+                t.eval_threads,
+                seed,
+            )
+        }
+        OnlineAlgorithm::GoalTd3 => {
+            let agent = Td3::from_checkpoint(dir, device)?;
+            goal_reacher::check_dims(&agent)?;
+            evaluate_policy(
+                &mut ReacherPolicy(&agent),
                 &cfg.env.name,
                 episodes,
                 t.eval_threads,

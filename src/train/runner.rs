@@ -283,6 +283,8 @@ pub(super) enum Sampling<'a> {
     Uniform {
         ds: &'a Dataset,
         buf: TransitionBatch,
+        /// `[sampler] reward_scale`, `reward_bias`.
+        reward: (f32, f32),
     },
     Goal {
         ds: &'a Dataset,
@@ -307,6 +309,7 @@ impl<'a> Sampling<'a> {
             None => Sampling::Uniform {
                 ds,
                 buf: TransitionBatch::for_dataset(ds, b),
+                reward: (cfg.sampler.reward_scale, cfg.sampler.reward_bias),
             },
             Some(s) => Sampling::Goal {
                 ds,
@@ -330,11 +333,15 @@ impl<'a> Sampling<'a> {
     pub(super) fn draw(&mut self, seed: u64, step: u64, batch: &mut Batch) -> Result<()> {
         let s = batch_seed(seed, step);
         match self {
-            Sampling::Uniform { ds, buf } => {
+            Sampling::Uniform { ds, buf, reward } => {
                 UniformSampler::new(ds, s)?.sample_into(buf);
                 batch.obs.clone_from(&buf.obs);
                 batch.actions.clone_from(&buf.actions);
                 batch.rewards.clone_from(&buf.rewards);
+                let (scale, bias) = *reward;
+                if (scale, bias) != (1.0, 0.0) {
+                    batch.rewards.iter_mut().for_each(|r| *r = scale * *r + bias);
+                }
                 batch.next_obs.clone_from(&buf.next_obs);
                 batch.masks.clone_from(&buf.masks);
                 batch.goals = None;
