@@ -244,6 +244,15 @@ enum SweepCommand {
 enum DatasetCommand {
     /// Episodes, steps, per-episode return statistics (seed 003 Table 1) and flag counts.
     Info { file: PathBuf },
+    /// A maze dataset's coverage: the xy of every row over the maze's walls (PNG).
+    Coverage {
+        file: PathBuf,
+        /// The maze (antmaze-umaze / -medium / -large, maze2d-*; D4RL names accepted).
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Keep the episodes whose return is at least the given quantile ("refined dataset").
     Filter {
         /// Between 0 (keep every episode) and 1 (keep only the best).
@@ -479,6 +488,36 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             DatasetCommand::Info { file } => {
                 check_dataset_input(&file)?;
                 print!("{}", subgoal::data::info_report(&file)?)
+            }
+            DatasetCommand::Coverage { file, env, out } => {
+                use subgoal::env::maze::{MazeFrame, MazeLayout};
+                let name = subgoal::env::canonical_name(&env).ok_or_else(|| {
+                    subgoal::Error::UnknownEnv {
+                        name: env.clone(),
+                        known: ENV_NAMES.to_vec(),
+                    }
+                })?;
+                let (layout, frame, goal_cell) = match name.split_once('-') {
+                    Some(("antmaze", l)) => {
+                        let layout = MazeLayout::from_name(l).expect("antmaze layout");
+                        (layout, MazeFrame::ANTMAZE, layout.antmaze_goal_cell())
+                    }
+                    Some(("maze2d", l)) => {
+                        let layout = MazeLayout::from_name(l).expect("maze2d layout");
+                        (layout, MazeFrame::MAZE2D, layout.maze2d_goal_cell())
+                    }
+                    _ => anyhow::bail!(
+                        "--env {env}: coverage pictures are of mazes; fix: pass antmaze-umaze/-medium/-large or maze2d-umaze/-medium/-large"
+                    ),
+                };
+                check_dataset_input(&file)?;
+                let ds = subgoal::data::load_any(&file)?;
+                let xy: Vec<[f64; 2]> = (0..ds.len())
+                    .map(|i| [ds.obs(i)[0] as f64, ds.obs(i)[1] as f64])
+                    .collect();
+                subgoal::tour::draw_coverage(&layout.grid(), frame, &xy, frame.cell_center(goal_cell))
+                    .save_png(&out)?;
+                println!("wrote {} ({} rows over {})", out.display(), ds.len(), name);
             }
             DatasetCommand::Filter {
                 quantile,

@@ -228,3 +228,30 @@ pub fn draw_maze(grid: &MazeGrid, frame: MazeFrame, path: &[[f64; 2]], goal: [f6
     canvas.disc(gx, gy, 0.5 / frame.scale * PX, [200, 40, 40]);
     canvas
 }
+
+/// A dataset's coverage of a maze: walls, and every row's xy as a pixel shaded by how many
+/// rows fell on it (log scale, light blue → dark blue), the evaluation goal in red.
+pub fn draw_coverage(grid: &MazeGrid, frame: MazeFrame, xy: &[[f64; 2]], goal: [f64; 2]) -> Canvas {
+    let mut canvas = draw_maze(grid, frame, &[], goal);
+    let (w, h) = (canvas.width, canvas.height);
+    let to_px = maze_pixel(frame);
+    let mut counts = vec![0u32; w * h];
+    for &p in xy {
+        let (x, y) = to_px(p);
+        if x >= 0.0 && y >= 0.0 && (x as usize) < w && (y as usize) < h {
+            counts[y as usize * w + x as usize] += 1;
+        }
+    }
+    let top = (*counts.iter().max().unwrap_or(&1)).max(2) as f64;
+    for (i, &n) in counts.iter().enumerate() {
+        if n > 0 {
+            let t = ((n as f64).ln() / top.ln()).clamp(0.0, 1.0);
+            let lerp = |a: f64, b: f64| (a + (b - a) * t) as u8;
+            let color = [lerp(150.0, 10.0), lerp(190.0, 30.0), lerp(250.0, 120.0)];
+            canvas.set((i % w) as i64, (i / w) as i64, color);
+        }
+    }
+    let (gx, gy) = to_px(goal);
+    canvas.disc(gx, gy, 0.5 / frame.scale * PX, [200, 40, 40]);
+    canvas
+}

@@ -315,3 +315,16 @@ fn collect_refuses_a_policy_that_is_not_goal_conditioned() {
     .expect("goal_td3 on antmaze-umaze is refused");
     assert!(err.to_string().contains("ant-reacher"), "{err}");
 }
+
+/// The released controller (`models/ant-reacher`, what `subgoal collect` makes antmaze data
+/// with) still walks to waypoints and through the umaze: the bars of `subgoal reacher` on a
+/// CI-sized sample (its full figures are in models/README.md).
+#[test]
+fn the_released_reacher_reaches_waypoints_and_the_umaze_goal() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let device = subgoal::nn::device::ChosenDevice::cpu("test").device;
+    let reacher = Reacher::load(&root.join("models/ant-reacher"), &device).unwrap();
+    let report = subgoal::train::goal_reacher::reacher_report(&reacher, 40, 6, 7).unwrap();
+    assert!(report.waypoint_success >= 0.85, "{}", report.render());
+    assert!(report.maze_success >= 4.0 / 6.0, "{}", report.render());
+}

@@ -263,7 +263,7 @@ fn missing_datasets_are_an_error_before_any_trial_runs() {
     );
     assert!(err.contains("subgoal collect"), "{err}");
     assert!(!out.exists(), "nothing was made");
-    // antmaze data cannot be collected: the fix says where D4RL's file goes instead.
+    // antmaze data: the fix names the collector with the released goal-reaching ant.
     let spec = write(
         &dir,
         "antmaze.toml",
@@ -277,7 +277,7 @@ fn missing_datasets_are_an_error_before_any_trial_runs() {
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("copy D4RL's antmaze files there") && !err.contains("subgoal collect"),
+        err.contains("models/ant-reacher") && err.contains("--variant diverse"),
         "{err}"
     );
 }

@@ -141,7 +141,7 @@ impl Sweep {
             .filter(|p| !Path::new(p).exists())
             .collect();
         if let Some(first) = missing.first() {
-            // antmaze data cannot be collected here (D4RL's goal-reaching ant is not public).
+            // antmaze data is collected with the released goal-reaching ant.
             let antmaze = trials.iter().any(|t| {
                 t.config
                     .get("env")
@@ -150,7 +150,12 @@ impl Sweep {
                     .is_some_and(|n| n.starts_with("antmaze"))
             });
             let make = if antmaze {
-                format!("copy D4RL's antmaze files there (e.g. {first}; see the spec's comments)")
+                format!(
+                    "collect them with the goal-reaching ant (`subgoal collect --env antmaze-umaze \
+                     --policy models/ant-reacher --steps 1000000 --seed 0 --out {first}`, \
+                     `--variant diverse` for the -diverse files; see the spec's comments), or \
+                     copy D4RL's own files there"
+                )
             } else {
                 format!(
                     "make them first (`subgoal collect ... --out {first}`, see the spec's comments)"
