@@ -10,7 +10,7 @@ mod scratch;
 use rand::SeedableRng;
 use scratch::Scratch;
 use subgoal::env::ant_reacher::{OBS_DIM, POLICY_INPUT_DIM, STATE_DIM, policy_input, reward};
-use subgoal::env::make;
+use subgoal::env::{Env, make};
 use subgoal::train::goal_reacher::{Reacher, hindsight_transitions};
 use subgoal::train::{TrainOptions, train};
 
@@ -327,4 +327,23 @@ fn the_released_reacher_reaches_waypoints_and_the_umaze_goal() {
     let report = subgoal::train::goal_reacher::reacher_report(&reacher, 40, 6, 7).unwrap();
     assert!(report.waypoint_success >= 0.85, "{}", report.render());
     assert!(report.maze_success >= 4.0 / 6.0, "{}", report.render());
+}
+
+/// ant-reacher's physics are antmaze's (the parity-tested D4RL ant): from the same state, the
+/// same actions give the same states, bit for bit, while no wall is touched.
+#[test]
+fn the_reacher_ant_moves_as_the_antmaze_ant() {
+    let mut reacher = make("ant-reacher").unwrap();
+    let mut maze = make("antmaze-umaze").unwrap();
+    maze.reset(3);
+    let (q, v) = (maze.qpos().to_vec(), maze.qvel().to_vec());
+    reacher.reset(3);
+    reacher.reset_to_state(&q, &v).unwrap();
+    maze.reset_to_state(&q, &v).unwrap();
+    for t in 0..30 {
+        let a: Vec<f32> = (0..8).map(|i| ((t * 8 + i) as f32 * 1.3).sin()).collect();
+        let (r, m) = (reacher.step(&a).unwrap(), maze.step(&a).unwrap());
+        assert_eq!(&r.obs[..STATE_DIM], &m.obs[..], "step {t}");
+        assert_eq!(reacher.qpos(), maze.qpos(), "step {t}");
+    }
 }

@@ -77,7 +77,9 @@ fn check(file: &str) {
 
 #[test]
 fn every_environment_has_a_fixture() {
-    for name in ENV_NAMES {
+    // ant-reacher has no reference to record: it is this project's task for D4RL's ant, whose
+    // physics the antmaze fixtures check and `tests/antmaze_chain.rs` ties it to step by step.
+    for name in ENV_NAMES.iter().filter(|&&n| n != "ant-reacher") {
         assert!(
             fixture_dir().join(format!("{name}.json")).is_file(),
             "missing fixture for {name}"
