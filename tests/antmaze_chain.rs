@@ -10,7 +10,7 @@ mod scratch;
 use rand::SeedableRng;
 use scratch::Scratch;
 use subgoal::env::ant_reacher::{OBS_DIM, POLICY_INPUT_DIM, STATE_DIM, policy_input, reward};
-use subgoal::env::{Env, make};
+use subgoal::env::make;
 use subgoal::train::goal_reacher::{Reacher, hindsight_transitions};
 use subgoal::train::{TrainOptions, train};
 

@@ -457,9 +457,14 @@ fn play_cells(layout: MazeLayout) -> &'static [(usize, usize)] {
 /// path plus U(0, 1) per axis (drawn once per cell and episode, as D4RL's controller keeps its
 /// waypoints), the episode's goal itself in the goal cell. Actions get N(0, 0.2²) noise, then
 /// clip. Rewards as antmaze-v2 has them: `rewards[t] = terminals[t] = 1` where the state
-/// reached is within 0.5 of the evaluation target (one draw of the env's goal sampler for the
-/// whole file, whatever the episode's own goal: the task the flat agents learn), the episode
-/// running on; `timeouts` on each episode's last row; `infos/goal` the episode's goal.
+/// reached is within 0.5 of the episode's evaluation target, the episode running on;
+/// `timeouts` on each episode's last row; `infos/goal` the episode's goal. The evaluation
+/// target is a draw of the env's evaluation-goal sampler per episode (goal cell + noise, as
+/// the v2 env draws one at every reset): in fixed-goal data the episode's goal itself, in
+/// diverse and play data a draw of its own (from a separate stream, so the trajectories do
+/// not depend on it), whatever cell the ant is sent to. So the task reward covers the region
+/// the evaluation goals fall in, not one point of it: a flat agent trained on it is asked for
+/// what the evaluation asks.
 pub fn collect_antmaze(
     layout: MazeLayout,
     variant: AntmazeVariant,
@@ -476,7 +481,7 @@ pub fn collect_antmaze(
     let grid = layout.grid();
     let frame = MazeFrame::ANTMAZE;
     let mut rng = SmallRng::seed_from_u64(seed);
-    let target = AntMaze::eval_goal(layout, &mut rng);
+    let mut target_rng = SmallRng::seed_from_u64(seed ^ 0x7A26_E7C1_D2B4_9F03);
     let mut cols = Columns::new(env.as_ref(), steps, false, true);
     let free = grid.free_cells();
     let mut row = 0;
@@ -504,6 +509,10 @@ pub fn collect_antmaze(
             env.reset_to_state(&q, &v)?;
         }
         let goal = AntMaze::eval_goal_at(goal_cell, &mut rng);
+        let target = match variant {
+            AntmazeVariant::FixedGoal => goal,
+            _ => AntMaze::eval_goal(layout, &mut target_rng),
+        };
         env.set_desired_goal(&[goal[0] as f32, goal[1] as f32])?;
         let mut waypoints = MazeWaypoints::new(&grid, frame, goal);
         let mut obs = vec![0.0f32; env.spec().obs_dim];
@@ -535,8 +544,7 @@ pub fn collect_antmaze(
         episode += 1;
     }
     cols.finish(&format!(
-        "subgoal collect {name} ({variant:?}, seed {seed}, target {:.3} {:.3})",
-        target[0], target[1]
+        "subgoal collect {name} ({variant:?}, seed {seed}; rewards: a drawn evaluation target per episode)"
     ))
 }
 

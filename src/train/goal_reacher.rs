@@ -14,7 +14,10 @@
 //! The episodes in flight live in the learner until they end; a checkpoint keeps them
 //! (`learner.json`), so a resume that continues the env copies' episodes relabels them whole.
 
-use super::online::{OnlineLearner, RolloutPolicy, next_observations, read_json_if_present, write_json};
+use super::online::{
+    OnlineLearner, RolloutPolicy, next_observations, random_actions, read_json_if_present,
+    replay_update, write_json,
+};
 use crate::agents::td3::Td3;
 use crate::agents::{Agent, Batch, Metrics};
 use crate::data::columns::WriteStats;
@@ -265,8 +268,8 @@ impl OnlineLearner for GoalTd3Learner {
 
     fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>> {
         if random {
-            let n = obs.len() / OBS_DIM * self.agent.dims().act_dim;
-            return Ok((0..n).map(|_| self.rng.random_range(-1.0..=1.0)).collect());
+            let rows = obs.len() / OBS_DIM;
+            return Ok(random_actions(&mut self.rng, rows * self.agent.dims().act_dim));
         }
         self.agent.act(&inputs_of(obs), None, false)
     }
@@ -291,11 +294,7 @@ impl OnlineLearner for GoalTd3Learner {
     }
 
     fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>> {
-        if self.buffer.is_empty() {
-            return Ok(Vec::new());
-        }
-        self.buffer.sample_into(batch_size, &mut self.batch)?;
-        Ok(vec![("", self.agent.update(&self.batch)?)])
+        replay_update(&mut *self.agent, &mut self.buffer, &mut self.batch, batch_size)
     }
 
     fn policy(&self, _n: usize) -> Box<dyn RolloutPolicy + '_> {

@@ -309,6 +309,25 @@ pub(super) fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) 
         .map_err(|e| bad(e.to_string()))
 }
 
+/// One update of a flat `agent` on a batch drawn from `buffer` (none while it is empty).
+pub(super) fn replay_update(
+    agent: &mut dyn Agent,
+    buffer: &mut ReplayBuffer,
+    batch: &mut Batch,
+    batch_size: usize,
+) -> Result<Vec<(&'static str, Metrics)>> {
+    if buffer.is_empty() {
+        return Ok(Vec::new());
+    }
+    buffer.sample_into(batch_size, batch)?;
+    Ok(vec![("", agent.update(batch)?)])
+}
+
+/// `n` warm-up action values, uniform in [−1, 1].
+pub(super) fn random_actions(rng: &mut StreamRng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0..=1.0)).collect()
+}
+
 /// Flat TD3 with its replay buffer.
 pub struct Td3Learner {
     /// The TD3 agent, or its place in a batched model of lockstep members
@@ -384,8 +403,8 @@ impl OnlineLearner for Td3Learner {
 
     fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>> {
         if random {
-            let n = obs.len() / self.agent.dims().obs_dim * self.agent.dims().act_dim;
-            return Ok((0..n).map(|_| self.rng.random_range(-1.0..=1.0)).collect());
+            let rows = obs.len() / self.agent.dims().obs_dim;
+            return Ok(random_actions(&mut self.rng, rows * self.agent.dims().act_dim));
         }
         self.agent.act(obs, None, false)
     }
@@ -409,11 +428,7 @@ impl OnlineLearner for Td3Learner {
     }
 
     fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>> {
-        if self.buffer.is_empty() {
-            return Ok(Vec::new());
-        }
-        self.buffer.sample_into(batch_size, &mut self.batch)?;
-        Ok(vec![("", self.agent.update(&self.batch)?)])
+        replay_update(&mut *self.agent, &mut self.buffer, &mut self.batch, batch_size)
     }
 
     fn policy(&self, _n: usize) -> Box<dyn RolloutPolicy + '_> {
