@@ -449,11 +449,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let folder = if seeds_run {
                 let report = subgoal::higoc::plan_seeds(&opts)?;
                 print!("{}", report.table().render());
+                println!("{}", subgoal::higoc::report::FLAT_BASELINE_NOTE);
                 println!("{}", serde_json::to_string(&report.over_seeds)?);
                 report.folder
             } else {
                 let report = subgoal::higoc::plan_run(&opts)?;
                 print!("{}", report.table().render());
+                println!("{}", subgoal::higoc::report::FLAT_BASELINE_NOTE);
                 println!("{}", serde_json::to_string(&report)?);
                 report.folder
             };

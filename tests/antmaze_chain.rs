@@ -254,7 +254,7 @@ cem = {{ samples = 32, iterations = 2 }}
     })
     .unwrap();
     let report = subgoal::higoc::plan_run(&subgoal::higoc::PlanOptions {
-        run,
+        run: run.clone(),
         plots: 0,
         quiet: true,
         ..Default::default()
@@ -262,6 +262,9 @@ cem = {{ samples = 32, iterations = 2 }}
     .unwrap();
     assert_eq!(report.rows.len(), 1);
     assert!(report.rows[0].plans_per_episode >= 14.0, "{:?}", report.rows[0]);
+    // The report says which flat baseline its `flat` row is.
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(md.contains(subgoal::higoc::report::FLAT_BASELINE_NOTE), "{md}");
 }
 
 #[test]

@@ -12,6 +12,13 @@ use crate::tour::draw_maze;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
+/// Which flat baseline a report's `flat` row is (seed 000's margins are taken against the
+/// other one).
+pub const FLAT_BASELINE_NOTE: &str = "`flat` is the goal-conditioned low level alone, given \
+the goal. The baseline a HiGOC − flat margin is taken against (seed 000's Table 5 columns) is \
+the flat agent trained on the task's own reward, a separate run: configs/<maze>/iql.toml or \
+td3_bc.toml.";
+
 /// One row of `report.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct ReportRow {
@@ -114,12 +121,13 @@ impl PlanReport {
         let plots = self.write_plots(&out.join("paths"), plots_per_method)?;
         let md = out.join("report.md");
         let mut doc = format!(
-            "# HiGOC on {}\n\nLow level: `{}`; planner backend: `{}`; seed {}.\n\n{}\n",
+            "# HiGOC on {}\n\nLow level: `{}`; planner backend: `{}`; seed {}.\n\n{}\n{}\n",
             self.env,
             self.low_level,
             self.planner_backend,
             self.seed,
-            self.table().render()
+            self.table().render(),
+            FLAT_BASELINE_NOTE
         );
         if !plots.is_empty() {
             doc.push_str(
