@@ -517,8 +517,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let xy: Vec<[f64; 2]> = (0..ds.len())
                     .map(|i| [ds.obs(i)[0] as f64, ds.obs(i)[1] as f64])
                     .collect();
-                subgoal::tour::draw_coverage(&layout.grid(), frame, &xy, frame.cell_center(goal_cell))
-                    .save_png(&out)?;
+                subgoal::tour::draw_coverage(
+                    &layout.grid(),
+                    frame,
+                    &xy,
+                    frame.cell_center(goal_cell),
+                )
+                .save_png(&out)?;
                 println!("wrote {} ({} rows over {})", out.display(), ds.len(), name);
             }
             DatasetCommand::Filter {
@@ -929,9 +934,11 @@ fn collect_antmaze(
         None if lower.contains("-play") => AntmazeVariant::Play,
         None => AntmazeVariant::FixedGoal,
     };
-    let device = subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
-    let reacher = subgoal::train::goal_reacher::Reacher::load(std::path::Path::new(policy), &device)
-        .map_err(|e| anyhow::anyhow!("--policy {policy}: {e}"))?;
+    let device =
+        subgoal::nn::device::ChosenDevice::cpu("collect runs the policy on the CPU").device;
+    let reacher =
+        subgoal::train::goal_reacher::Reacher::load(std::path::Path::new(policy), &device)
+            .map_err(|e| anyhow::anyhow!("--policy {policy}: {e}"))?;
     let mut act = |obs: &[f32], waypoint: [f64; 2]| {
         reacher.act(&obs[..29], &[waypoint[0] as f32, waypoint[1] as f32])
     };

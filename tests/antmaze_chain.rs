@@ -72,7 +72,11 @@ fn the_controller_input_ignores_where_the_ant_stands_and_faces() {
     facing_y[3..7].copy_from_slice(&[half.cos(), 0.0, 0.0, half.sin()]);
     let mut input = vec![0.0; POLICY_INPUT_DIM];
     policy_input(&facing_y, &[state[0], state[1] + 2.0], &mut input);
-    assert!((input[27] - 2.0).abs() < 1e-4 && input[28].abs() < 1e-4, "{:?}", &input[27..]);
+    assert!(
+        (input[27] - 2.0).abs() < 1e-4 && input[28].abs() < 1e-4,
+        "{:?}",
+        &input[27..]
+    );
 }
 
 #[test]
@@ -88,7 +92,13 @@ fn hindsight_goals_are_reached_states_and_their_rewards_follow_them() {
         o
     };
     let episode: Vec<_> = (0..20)
-        .map(|t| (row(t as f32 * 0.1), vec![0.0f32; 8], row((t + 1) as f32 * 0.1)))
+        .map(|t| {
+            (
+                row(t as f32 * 0.1),
+                vec![0.0f32; 8],
+                row((t + 1) as f32 * 0.1),
+            )
+        })
         .collect();
     let mut rows = Vec::new();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
@@ -106,11 +116,17 @@ fn hindsight_goals_are_reached_states_and_their_rewards_follow_them() {
         for (input, r, next, mask) in &chunk[1..] {
             // Relabeled goals lie ahead on the x axis, at a state reached after t.
             let ahead = input[27];
-            assert!(input[28].abs() < 1e-5 && ahead >= 0.1 - 1e-5, "t {t}: goal {ahead}");
+            assert!(
+                input[28].abs() < 1e-5 && ahead >= 0.1 - 1e-5,
+                "t {t}: goal {ahead}"
+            );
             // Walking towards it at 1 m/s, plus the bonus where the step arrives.
             let arrived = next[27] <= 0.5;
             let expect = 1.0 + if arrived { 10.0 } else { 0.0 };
-            assert!((r - expect).abs() < 1e-3, "t {t}: reward {r}, expected {expect}");
+            assert!(
+                (r - expect).abs() < 1e-3,
+                "t {t}: reward {r}, expected {expect}"
+            );
             assert_eq!(*mask, if arrived { 0.0 } else { 1.0 });
             arrivals += arrived as usize;
         }
@@ -261,10 +277,17 @@ cem = {{ samples = 32, iterations = 2 }}
     })
     .unwrap();
     assert_eq!(report.rows.len(), 1);
-    assert!(report.rows[0].plans_per_episode >= 14.0, "{:?}", report.rows[0]);
+    assert!(
+        report.rows[0].plans_per_episode >= 14.0,
+        "{:?}",
+        report.rows[0]
+    );
     // The report says which flat baseline its `flat` row is.
     let md = std::fs::read_to_string(run.join("report.md")).unwrap();
-    assert!(md.contains(subgoal::higoc::report::FLAT_BASELINE_NOTE), "{md}");
+    assert!(
+        md.contains(subgoal::higoc::report::FLAT_BASELINE_NOTE),
+        "{md}"
+    );
 }
 
 #[test]
@@ -287,7 +310,9 @@ fn collect_refuses_a_policy_that_is_not_goal_conditioned() {
     })
     .unwrap();
     let device = subgoal::nn::device::ChosenDevice::cpu("test").device;
-    let err = Reacher::load(&run, &device).err().expect("a TD3 run is refused");
+    let err = Reacher::load(&run, &device)
+        .err()
+        .expect("a TD3 run is refused");
     match &err {
         subgoal::Error::Run { path, message, fix } => {
             assert_eq!(path, &run);

@@ -176,7 +176,11 @@ fn antmaze_writer_drives_any_policy_through_bfs_waypoints() {
         // antmaze-v2 does, which the episode view also splits at; the collector's episodes
         // are the timeout segments.)
         let ends: Vec<usize> = (0..ds.len()).filter(|&t| ds.timeouts()[t]).collect();
-        assert_eq!(ends, vec![1000, 2001, 2099], "{variant:?}: 1001-step episodes");
+        assert_eq!(
+            ends,
+            vec![1000, 2001, 2099],
+            "{variant:?}: 1001-step episodes"
+        );
         assert!(
             ds.terminals()
                 .iter()

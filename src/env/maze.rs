@@ -367,7 +367,8 @@ impl<'a> MazeWaypoints<'a> {
     /// Where to steer from `xy` (`fallback`: the cell to plan from when xy is off the grid).
     pub fn next(&mut self, xy: [f64; 2], fallback: (usize, usize), rng: &mut SmallRng) -> [f64; 2] {
         let here = self.frame.cell_of(self.grid, xy).unwrap_or(fallback);
-        let path = bfs_path(self.grid, here, self.goal_cell).unwrap_or_else(|| vec![self.goal_cell]);
+        let path =
+            bfs_path(self.grid, here, self.goal_cell).unwrap_or_else(|| vec![self.goal_cell]);
         if path.len() < 2 {
             return self.goal;
         }

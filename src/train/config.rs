@@ -643,7 +643,12 @@ impl ExperimentConfig {
             ("reward_bias", self.sampler.reward_bias),
         ] {
             if !v.is_finite() {
-                return Err(err("sampler", key, format!("is {v}"), "give a finite number"));
+                return Err(err(
+                    "sampler",
+                    key,
+                    format!("is {v}"),
+                    "give a finite number",
+                ));
             }
         }
         if self.sampler.kind == SamplerKind::Goal

@@ -80,7 +80,13 @@ pub fn hindsight_transitions(
         policy_input(&obs[..STATE_DIM], goal, &mut input);
         policy_input(&next[..STATE_DIM], goal, &mut next_input);
         let (r, arrived) = reward(&obs[..2], &next[..2], goal, dt);
-        push(&input, action, r, &next_input, if arrived { 0.0 } else { 1.0 })
+        push(
+            &input,
+            action,
+            r,
+            &next_input,
+            if arrived { 0.0 } else { 1.0 },
+        )
     };
     let n = episode.len();
     for (t, (obs, action, next)) in episode.iter().enumerate() {
@@ -239,8 +245,9 @@ impl Reacher {
                 ));
             }
         }
-        let dir = super::checkpoint::checkpoint_dir(run)
-            .ok_or_else(|| refuse("no checkpoint/ folder: the run has not saved its agent".into()))?;
+        let dir = super::checkpoint::checkpoint_dir(run).ok_or_else(|| {
+            refuse("no checkpoint/ folder: the run has not saved its agent".into())
+        })?;
         let agent = Td3::from_checkpoint(&dir, device)?;
         check_dims(&agent)?;
         Ok(Self { agent })
@@ -269,7 +276,10 @@ impl OnlineLearner for GoalTd3Learner {
     fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>> {
         if random {
             let rows = obs.len() / OBS_DIM;
-            return Ok(random_actions(&mut self.rng, rows * self.agent.dims().act_dim));
+            return Ok(random_actions(
+                &mut self.rng,
+                rows * self.agent.dims().act_dim,
+            ));
         }
         self.agent.act(&inputs_of(obs), None, false)
     }
@@ -294,7 +304,12 @@ impl OnlineLearner for GoalTd3Learner {
     }
 
     fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>> {
-        replay_update(&mut *self.agent, &mut self.buffer, &mut self.batch, batch_size)
+        replay_update(
+            &mut *self.agent,
+            &mut self.buffer,
+            &mut self.batch,
+            batch_size,
+        )
     }
 
     fn policy(&self, _n: usize) -> Box<dyn RolloutPolicy + '_> {

@@ -6,8 +6,8 @@
 
 pub mod checkpoint;
 pub mod compare;
-pub mod goal_reacher;
 pub mod config;
+pub mod goal_reacher;
 pub mod interrupt;
 pub mod lock;
 pub mod lockstep;

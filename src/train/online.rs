@@ -55,9 +55,8 @@
 //! (HIRO's high level) can be missing from the first line.
 
 use super::checkpoint::{TRAIN_STATE_FORMAT, TrainState};
-use super::goal_reacher::{self, GoalTd3Learner, HindsightConfig, ReacherPolicy};
-use crate::env::ant_reacher;
 use super::config::ExperimentConfig;
+use super::goal_reacher::{self, GoalTd3Learner, HindsightConfig, ReacherPolicy};
 use super::lockstep::LockstepSeat;
 use super::runner::{MetricsLog, TrainOptions, TrainSummary, eval_line, headline, write_plots};
 use crate::agents::hiro::{ActMode, Hiro, HiroConfig, HiroRollout, Level};
@@ -66,6 +65,7 @@ use crate::agents::{Agent, AgentDims, Batch, MetricValues, Metrics};
 use crate::data::collect::TrajectoryRecorder;
 use crate::data::columns::WriteStats;
 use crate::data::replay::{ReplayBuffer, Transition};
+use crate::env::ant_reacher;
 use crate::env::vector::VecEnvState;
 use crate::env::vector::{VecEnv, episode_seed};
 use crate::error::{Error, Result};
@@ -291,7 +291,9 @@ pub(super) fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
 
 /// Reads a checkpoint's JSON file, `None` where it is absent (checkpoints written before it
 /// was kept).
-pub(super) fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>> {
+pub(super) fn read_json_if_present<T: serde::de::DeserializeOwned>(
+    path: &Path,
+) -> Result<Option<T>> {
     if !path.exists() {
         return Ok(None);
     }
@@ -404,7 +406,10 @@ impl OnlineLearner for Td3Learner {
     fn act(&mut self, obs: &[f32], random: bool) -> Result<Vec<f32>> {
         if random {
             let rows = obs.len() / self.agent.dims().obs_dim;
-            return Ok(random_actions(&mut self.rng, rows * self.agent.dims().act_dim));
+            return Ok(random_actions(
+                &mut self.rng,
+                rows * self.agent.dims().act_dim,
+            ));
         }
         self.agent.act(obs, None, false)
     }
@@ -428,7 +433,12 @@ impl OnlineLearner for Td3Learner {
     }
 
     fn update(&mut self, batch_size: usize) -> Result<Vec<(&'static str, Metrics)>> {
-        replay_update(&mut *self.agent, &mut self.buffer, &mut self.batch, batch_size)
+        replay_update(
+            &mut *self.agent,
+            &mut self.buffer,
+            &mut self.batch,
+            batch_size,
+        )
     }
 
     fn policy(&self, _n: usize) -> Box<dyn RolloutPolicy + '_> {

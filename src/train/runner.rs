@@ -340,7 +340,10 @@ impl<'a> Sampling<'a> {
                 batch.rewards.clone_from(&buf.rewards);
                 let (scale, bias) = *reward;
                 if (scale, bias) != (1.0, 0.0) {
-                    batch.rewards.iter_mut().for_each(|r| *r = scale * *r + bias);
+                    batch
+                        .rewards
+                        .iter_mut()
+                        .for_each(|r| *r = scale * *r + bias);
                 }
                 batch.next_obs.clone_from(&buf.next_obs);
                 batch.masks.clone_from(&buf.masks);
