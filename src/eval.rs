@@ -119,6 +119,16 @@ pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     (m, v.sqrt())
 }
 
+/// One evaluation episode's trace: the xy of the first two observation entries (the agent's
+/// position in the mazes) at reset and after every step, and whether it reached the goal.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeTrace {
+    pub xy: Vec<[f64; 2]>,
+    pub success: bool,
+    /// The episode's last observation.
+    pub last_obs: Vec<f32>,
+}
+
 /// Runs `episodes` episodes of `env` (one per env copy, on `threads` host threads, 0 = one per
 /// core) with the agent acting deterministically; copy i's reset seed comes from `seed`.
 pub fn evaluate(
@@ -128,6 +138,18 @@ pub fn evaluate(
     threads: usize,
     seed: u64,
 ) -> Result<EvalReport> {
+    evaluate_traced(agent, env, episodes, threads, seed).map(|(report, _)| report)
+}
+
+/// [`evaluate`], also returning each episode's [`EpisodeTrace`] (what `subgoal eval --paths`
+/// draws).
+pub fn evaluate_traced(
+    agent: &dyn Agent,
+    env: &str,
+    episodes: usize,
+    threads: usize,
+    seed: u64,
+) -> Result<(EvalReport, Vec<EpisodeTrace>)> {
     let mut venv = VecEnv::new(env, episodes.max(1), threads, seed)?;
     let n = venv.len();
     let spec = venv.envs()[0].spec().clone();
@@ -144,6 +166,12 @@ pub fn evaluate(
     let mut success = vec![false; n];
     let mut done = vec![false; n];
     let mut goals = vec![0.0f32; n * goal_dim];
+    let od = spec.obs_dim;
+    let xy_of = |obs: &[f32], i: usize| [obs[i * od] as f64, obs[i * od + 1.min(od - 1)] as f64];
+    let mut paths: Vec<Vec<[f64; 2]>> = (0..n).map(|i| vec![xy_of(&venv.obs, i)]).collect();
+    let mut last_obs: Vec<Vec<f32>> = (0..n)
+        .map(|i| venv.obs[i * od..(i + 1) * od].to_vec())
+        .collect();
     for _ in 0..spec.max_episode_steps + 1 {
         if done.iter().all(|&d| d) {
             break;
@@ -175,14 +203,33 @@ pub fn evaluate(
                 continue;
             }
             let out = venv.outcomes[i];
+            // After a done the copy has already reset: its last position is in `final_obs`.
+            let now = if venv.done(i) {
+                &venv.final_obs
+            } else {
+                &venv.obs
+            };
+            paths[i].push(xy_of(now, i));
+            last_obs[i].copy_from_slice(&now[i * od..(i + 1) * od]);
             returns[i] += out.reward as f64;
             lengths[i] += 1;
             success[i] |= out.success == Some(true);
             done[i] = venv.done(i);
         }
     }
-    Ok(EvalReport::from_episodes(
-        &spec, returns, &success, &lengths,
+    let traces = paths
+        .into_iter()
+        .zip(last_obs)
+        .zip(&success)
+        .map(|((xy, last_obs), &success)| EpisodeTrace {
+            xy,
+            success,
+            last_obs,
+        })
+        .collect();
+    Ok((
+        EvalReport::from_episodes(&spec, returns, &success, &lengths),
+        traces,
     ))
 }
 

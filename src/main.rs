@@ -167,6 +167,10 @@ enum Command {
         /// the last checkpoint.
         #[arg(long)]
         best: bool,
+        /// Draw every episode's path over the maze into this PNG (maze envs; one run, not a
+        /// --seeds folder): reached episodes in green, the others in blue ending in a dot.
+        #[arg(long)]
+        paths: Option<PathBuf>,
     },
     /// The goal-reaching ant's bars (a `configs/antmaze/ant_reacher.toml` run, or
     /// models/ant-reacher): fresh waypoints reached, and the umaze followed by BFS waypoints.
@@ -492,38 +496,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 print!("{}", subgoal::data::info_report(&file)?)
             }
             DatasetCommand::Coverage { file, env, out } => {
-                use subgoal::env::maze::{MazeFrame, MazeLayout};
                 let name = subgoal::env::canonical_name(&env).ok_or_else(|| {
                     subgoal::Error::UnknownEnv {
                         name: env.clone(),
                         known: ENV_NAMES.to_vec(),
                     }
                 })?;
-                let (layout, frame, goal_cell) = match name.split_once('-') {
-                    Some(("antmaze", l)) => {
-                        let layout = MazeLayout::from_name(l).expect("antmaze layout");
-                        (layout, MazeFrame::ANTMAZE, layout.antmaze_goal_cell())
-                    }
-                    Some(("maze2d", l)) => {
-                        let layout = MazeLayout::from_name(l).expect("maze2d layout");
-                        (layout, MazeFrame::MAZE2D, layout.maze2d_goal_cell())
-                    }
-                    _ => anyhow::bail!(
+                let Some((grid, frame, goal)) = subgoal::tour::maze_picture(name) else {
+                    anyhow::bail!(
                         "--env {env}: coverage pictures are of mazes; fix: pass antmaze-umaze/-medium/-large or maze2d-umaze/-medium/-large"
-                    ),
+                    )
                 };
                 check_dataset_input(&file)?;
                 let ds = subgoal::data::load_any(&file)?;
                 let xy: Vec<[f64; 2]> = (0..ds.len())
                     .map(|i| [ds.obs(i)[0] as f64, ds.obs(i)[1] as f64])
                     .collect();
-                subgoal::tour::draw_coverage(
-                    &layout.grid(),
-                    frame,
-                    &xy,
-                    frame.cell_center(goal_cell),
-                )
-                .save_png(&out)?;
+                subgoal::tour::draw_coverage(&grid, frame, &xy, goal).save_png(&out)?;
                 println!("wrote {} ({} rows over {})", out.display(), ds.len(), name);
             }
             DatasetCommand::Filter {
@@ -656,6 +645,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             device,
             best,
+            paths,
         } => {
             let device = device.map(|d| d.parse()).transpose()?;
             let saved = if best {
@@ -689,12 +679,47 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             }
             if seeds_run {
+                if paths.is_some() {
+                    anyhow::bail!(
+                        "--paths draws one run's episodes and {} is a --seeds folder; fix: pass one member, e.g. --run {}",
+                        run.display(),
+                        run.join("seed-0").display()
+                    );
+                }
                 let r = subgoal::train::runner::eval_seeds(&run, saved, episodes, device)?;
                 print!("{}", r.table().render());
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                let r = subgoal::train::runner::eval_saved(&run, saved, episodes, device)?;
+                let (r, traces) =
+                    subgoal::train::runner::eval_saved_traced(&run, saved, episodes, device)?;
                 print!("{}", r.table().render());
+                if let Some(png) = paths {
+                    let Some((grid, frame, goal)) = subgoal::tour::maze_picture(&r.env) else {
+                        anyhow::bail!(
+                            "--paths draws maze envs and {} is {}; fix: drop --paths",
+                            run.display(),
+                            r.env
+                        );
+                    };
+                    if traces.is_empty() {
+                        anyhow::bail!(
+                            "--paths: {} is an online run, whose evaluation records no paths; fix: drop --paths",
+                            run.display()
+                        );
+                    }
+                    let xy: Vec<_> = traces.iter().map(|t| t.xy.clone()).collect();
+                    let reached: Vec<bool> = traces.iter().map(|t| t.success).collect();
+                    subgoal::tour::draw_paths(&grid, frame, &xy, &reached, goal).save_png(&png)?;
+                    eprintln!("wrote {} ({} episodes)", png.display(), traces.len());
+                    // The ant's usual way to fail: on its back, where it stays.
+                    if r.env.starts_with("antmaze") {
+                        let flipped = traces
+                            .iter()
+                            .filter(|t| subgoal::env::ant_reacher::upside_down(&t.last_obs))
+                            .count();
+                        println!("{flipped} of {} episodes ended upside down", traces.len());
+                    }
+                }
                 println!("{}", serde_json::to_string(&r)?);
             }
         }

@@ -229,6 +229,59 @@ pub fn draw_maze(grid: &MazeGrid, frame: MazeFrame, path: &[[f64; 2]], goal: [f6
     canvas
 }
 
+/// The maze picture frame of a maze env name (antmaze-* or maze2d-*, any accepted spelling):
+/// its grid, its env → cell frame and its evaluation goal cell's centre; None for other envs.
+pub fn maze_picture(env: &str) -> Option<(MazeGrid, MazeFrame, [f64; 2])> {
+    use crate::env::maze::MazeLayout;
+    let name = crate::env::canonical_name(env)?;
+    let (layout, frame, cell) = match name.split_once('-')? {
+        ("antmaze", l) => {
+            let layout = MazeLayout::from_name(l)?;
+            (layout, MazeFrame::ANTMAZE, layout.antmaze_goal_cell())
+        }
+        ("maze2d", l) => {
+            let layout = MazeLayout::from_name(l)?;
+            (layout, MazeFrame::MAZE2D, layout.maze2d_goal_cell())
+        }
+        _ => return None,
+    };
+    Some((layout.grid(), frame, frame.cell_center(cell)))
+}
+
+/// Evaluation episodes over a maze: every episode's xy path (green where it reached the goal,
+/// blue where it did not), a dark end marker per failed episode, the start in green and the
+/// goal region (the success radius around `goal`) in red.
+pub fn draw_paths(
+    grid: &MazeGrid,
+    frame: MazeFrame,
+    paths: &[Vec<[f64; 2]>],
+    success: &[bool],
+    goal: [f64; 2],
+) -> Canvas {
+    let mut canvas = draw_maze(grid, frame, &[], goal);
+    let to_px = maze_pixel(frame);
+    for (k, path) in paths.iter().enumerate() {
+        let reached = success.get(k).copied().unwrap_or(false);
+        let color = if reached {
+            [40, 150, 70]
+        } else {
+            [40, 90, 200]
+        };
+        for pair in path.windows(2) {
+            canvas.line(to_px(pair[0]), to_px(pair[1]), 1.5, color);
+        }
+        if let (false, Some(&last)) = (reached, path.last()) {
+            let (x, y) = to_px(last);
+            canvas.disc(x, y, 3.5, [20, 20, 60]);
+        }
+    }
+    if let Some(&first) = paths.first().and_then(|p| p.first()) {
+        let (x, y) = to_px(first);
+        canvas.disc(x, y, 6.0, [40, 160, 60]);
+    }
+    canvas
+}
+
 /// A dataset's coverage of a maze: walls, and every row's xy as a pixel shaded by how many
 /// rows fell on it (log scale, light blue → dark blue), the evaluation goal in red.
 pub fn draw_coverage(grid: &MazeGrid, frame: MazeFrame, xy: &[[f64; 2]], goal: [f64; 2]) -> Canvas {

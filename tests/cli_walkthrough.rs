@@ -352,6 +352,37 @@ fn eval_best_says_which_agent_it_loaded() {
         stdout.contains(&format!("best agent from step {}", best["step"])),
         "{stdout}"
     );
+    // --paths draws the episodes over the maze; the traces behind it follow each episode.
+    let png = dir.join("paths.png");
+    let (ok, _, err) = subgoal(&[
+        "eval",
+        "--run",
+        s(&run),
+        "--episodes",
+        "2",
+        "--paths",
+        s(&png),
+    ]);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    let (report, traces) = subgoal::train::runner::eval_saved_traced(
+        &run,
+        subgoal::train::checkpoint::Saved::Last,
+        Some(2),
+        None,
+    )
+    .unwrap();
+    assert_eq!(traces.len(), 2);
+    let steps: usize = traces.iter().map(|t| t.xy.len() - 1).sum();
+    assert_eq!(steps as f64 / 2.0, report.mean_length);
+    for t in &traces {
+        let last = t.xy.last().unwrap();
+        assert_eq!(
+            [last[0] as f32, last[1] as f32],
+            [t.last_obs[0], t.last_obs[1]]
+        );
+    }
 }
 
 /// While one command holds a run folder (here this test, through the same lock), a second

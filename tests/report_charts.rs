@@ -252,3 +252,26 @@ fn seeds_runs_compare_as_their_mean_over_a_std_band() {
     .to_string();
     assert!(e.contains("seed-<s>"), "{e}");
 }
+
+/// `draw_paths`: a reached episode's path is drawn green, a failed one's blue with a dark end
+/// dot; the walls stay wall-coloured.
+#[test]
+fn evaluation_paths_are_coloured_by_outcome() {
+    use subgoal::env::maze::MazeFrame;
+    use subgoal::tour::{draw_paths, maze_picture, maze_pixel};
+    let (grid, frame, goal) = maze_picture("antmaze-umaze").unwrap();
+    assert!(maze_picture("hopper").is_none());
+    // Along the top corridor (row 1: y = 0, x 0 → 8) and back along the bottom (y = 8).
+    let top: Vec<[f64; 2]> = (0..=8).map(|x| [x as f64, 0.0]).collect();
+    let bottom: Vec<[f64; 2]> = (0..=4).map(|x| [8.0 - x as f64, 8.0]).collect();
+    let canvas = draw_paths(&grid, frame, &[top, bottom], &[true, false], goal);
+    let px = maze_pixel(MazeFrame::ANTMAZE);
+    let at = |xy: [f64; 2]| {
+        let (x, y) = px(xy);
+        canvas.pixel(x as usize, y as usize)
+    };
+    assert_eq!(at([5.5, 0.0]), [40, 150, 70], "reached: green");
+    assert_eq!(at([6.5, 8.0]), [40, 90, 200], "failed: blue");
+    assert_eq!(at([4.0, 8.0]), [20, 20, 60], "failed episode's end dot");
+    assert_eq!(at([-4.0, -4.0]), [110, 80, 50], "a wall cell");
+}

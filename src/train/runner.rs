@@ -1043,6 +1043,17 @@ pub fn eval_saved(
     episodes: Option<usize>,
     device: Option<DeviceChoice>,
 ) -> Result<EvalReport> {
+    eval_saved_traced(run, saved, episodes, device).map(|(report, _)| report)
+}
+
+/// [`eval_saved`] with each episode's trace (`subgoal eval --paths`); online runs evaluate
+/// through their own learner and give no traces (an empty list).
+pub fn eval_saved_traced(
+    run: &Path,
+    saved: checkpoint::Saved,
+    episodes: Option<usize>,
+    device: Option<DeviceChoice>,
+) -> Result<(EvalReport, Vec<crate::eval::EpisodeTrace>)> {
     let found = match saved {
         // A damaged checkpoint is said, naming the file, rather than taken for none.
         checkpoint::Saved::Last => checkpoint::usable_dir(run)?,
@@ -1086,10 +1097,11 @@ pub fn eval_saved(
         ));
     }
     if cfg.online.is_some() {
-        return super::online::eval_online_run(&dir, &cfg, n, &chosen.device);
+        return super::online::eval_online_run(&dir, &cfg, n, &chosen.device)
+            .map(|r| (r, Vec::new()));
     }
     let agent = registry::load_checkpoint(&dir, &chosen.device)?;
-    evaluate(
+    crate::eval::evaluate_traced(
         agent.as_ref(),
         &cfg.env.name,
         n,
