@@ -894,7 +894,7 @@ fn collect(
         Some(subgoal::agents::registry::load_checkpoint(&dir, &device)?)
     };
     // The collectors label and style the bar themselves (`report::progress::bar_style`).
-    let bar = indicatif::ProgressBar::new(steps as u64);
+    let bar = subgoal::report::progress::new_bar(steps as u64);
     let ds = if let Some(agent) = agent {
         if agent.dims().goal_dim != 0 {
             anyhow::bail!(
@@ -967,7 +967,7 @@ fn collect_antmaze(
     let mut act = |obs: &[f32], waypoint: [f64; 2]| {
         reacher.act(&obs[..29], &[waypoint[0] as f32, waypoint[1] as f32])
     };
-    let bar = indicatif::ProgressBar::new(steps as u64);
+    let bar = subgoal::report::progress::new_bar(steps as u64);
     let ds = subgoal::data::collect::collect_antmaze(layout, variant, steps, seed, &mut act, &bar)?;
     bar.finish();
     let source = ds.source().unwrap_or("subgoal collect").to_string();

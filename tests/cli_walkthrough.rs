@@ -430,3 +430,48 @@ fn a_folder_in_use_by_another_command_is_refused() {
         "nothing written"
     );
 }
+
+/// Off a terminal (here stderr is a pipe) training progress comes as plain lines on stdout:
+/// the step count with its total, the rate and the ETA, no bar, no escape codes.
+#[test]
+fn training_off_a_terminal_logs_plain_progress_lines() {
+    let dir = Scratch::new("cli", "plain-progress");
+    let data = dir.join("u.hdf5");
+    let (ok, _, err) = subgoal(&[
+        "collect",
+        "--env",
+        "maze2d-umaze",
+        "--steps",
+        "300",
+        "--out",
+        s(&data),
+    ]);
+    assert!(ok, "{err}");
+    let cfg = dir.join("bc.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[env]\nname = \"maze2d-umaze\"\n[dataset]\npath = {:?}\n[agent]\nkind = \"bc\"\n\
+             [train]\nsteps = 40\nlog_every = 10\neval_every = 40\neval_episodes = 1\n",
+            data.display().to_string()
+        ),
+    )
+    .unwrap();
+    let _children = children::spawning();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
+        .args(["train", "--config", s(&cfg), "--out", s(&dir.join("run"))])
+        .env("SUBGOAL_PROGRESS_SECONDS", "0")
+        .env_remove("SUBGOAL_PROGRESS")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<&str> = stdout.lines().filter(|l| l.contains("/40 steps")).collect();
+    assert!(!lines.is_empty(), "no progress line in:\n{stdout}");
+    assert!(lines.iter().any(|l| l.contains("eta")), "{stdout}");
+    assert!(!stdout.contains('\u{1b}') && !stdout.contains('\r') && !stdout.contains("[="));
+}

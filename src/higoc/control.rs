@@ -628,7 +628,7 @@ pub fn evaluate_methods(
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        indicatif::ProgressBar::new(total)
+        crate::report::progress::new_bar(total)
     };
     bar.set_style(crate::report::progress::bar_style("episodes"));
     let mut results = Vec::new();

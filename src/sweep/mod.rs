@@ -1037,15 +1037,9 @@ impl Sweep {
         let bar = if quiet {
             indicatif::ProgressBar::hidden()
         } else {
-            indicatif::ProgressBar::new(pending.len() as u64)
+            crate::report::progress::new_bar(pending.len() as u64)
         };
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "sweep [{bar:30}] {pos}/{len} trials {msg} eta {eta}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
-        );
+        bar.set_style(crate::report::progress::sweep_style());
         let units = self.work_units(&pending, jobs);
         let next = AtomicUsize::new(0);
         let running = AtomicUsize::new(0);

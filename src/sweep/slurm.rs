@@ -134,15 +134,9 @@ pub fn run_slurm(sweep: &Sweep, quiet: bool) -> Result<Progress> {
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        indicatif::ProgressBar::new(sweep.trials.len() as u64)
+        crate::report::progress::new_bar(sweep.trials.len() as u64)
     };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "sweep [{bar:30}] {pos}/{len} trials {msg} eta {eta}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
+    bar.set_style(crate::report::progress::sweep_style());
     loop {
         let queue = run_cmd(Command::new("squeue").args(["-h", "-j", &job, "-o", "%T"]))?;
         let states: Vec<&str> = queue

@@ -244,7 +244,7 @@ pub fn train_online_seeds(
     }
     let online = base.online.as_ref().expect("an online experiment");
     // The members' bars (drawn when more than one trains at a time), which notes go above.
-    let group = indicatif::MultiProgress::new();
+    let group = crate::report::progress::new_group();
     let levels = if opts.jobs == 0 && seeds.len() > 1 {
         lockstep_levels(online, runs, opts.quiet, &group)
     } else {

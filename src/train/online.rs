@@ -1344,7 +1344,7 @@ pub fn train_online(
     let bar = if opts.quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        let bar = indicatif::ProgressBar::new(t.steps);
+        let bar = crate::report::progress::new_bar(t.steps);
         bar.set_position(start);
         match &opts.progress {
             Some(group) => group.add(bar),

@@ -155,7 +155,7 @@ pub fn load_dataset(cfg: &ExperimentConfig, run: &Path, quiet: bool) -> Result<D
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        indicatif::ProgressBar::new(c.steps as u64)
+        crate::report::progress::new_bar(c.steps as u64)
     };
     let ds = crate::data::collect::collect_maze2d(
         layout,
@@ -211,7 +211,7 @@ pub(crate) fn progress_bar(
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        indicatif::ProgressBar::new(total)
+        crate::report::progress::new_bar(total)
     };
     bar.set_style(crate::report::progress::bar_style("steps"));
     bar.set_message(message);
