@@ -72,6 +72,9 @@ enum Command {
         /// Path plots per method (maze envs).
         #[arg(long, default_value_t = 3, allow_negative_numbers = true, value_parser = whole::<usize>)]
         plots: usize,
+        /// Override one [planner] setting of the run (repeatable): --set planner.cem.candidates=4096
+        #[arg(long = "set", value_name = "planner.KEY=VALUE")]
+        sets: Vec<String>,
     },
     /// Make a dataset by D4RL's procedure (maze2d) or by policy rollouts, as D4RL HDF5.
     Collect {
@@ -132,6 +135,10 @@ enum Command {
         /// in lockstep).
         #[arg(long, value_parser = whole::<usize>)]
         jobs: Option<usize>,
+        /// Override one config setting (repeatable; dotted keys, checked as the file is):
+        /// --set train.steps=1000 --set agent.config.beta=3.0
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
     },
     /// Sweeps over config keys and seeds, locally or as a Slurm job array.
     Sweep {
@@ -430,6 +437,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             planner_device,
             seed,
             plots,
+            sets,
         } => {
             let methods = methods
                 .map(|m| m.iter().map(|s| s.parse()).collect::<Result<Vec<_>, _>>())
@@ -443,6 +451,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 planner_device: planner_device.parse()?,
                 seed,
                 plots,
+                sets,
                 quiet: false,
                 run: run.clone(),
             };
@@ -554,6 +563,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             resume,
             seeds,
             jobs,
+            sets,
         } => {
             if jobs == Some(0) {
                 anyhow::bail!("--jobs 0: no member would train; fix: pass --jobs 1 or more");
@@ -579,6 +589,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 device: device.map(|d| d.parse()).transpose()?,
                 steps,
                 resume,
+                sets,
                 stop_after: None,
                 quiet: false,
                 jobs: jobs.unwrap_or(0),

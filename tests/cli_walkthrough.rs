@@ -475,3 +475,60 @@ fn training_off_a_terminal_logs_plain_progress_lines() {
     assert!(lines.iter().any(|l| l.contains("eta")), "{stdout}");
     assert!(!stdout.contains('\u{1b}') && !stdout.contains('\r') && !stdout.contains("[="));
 }
+
+/// `train --set` changes one setting of the saved config; with `--resume` it is refused
+/// (the run keeps its config); a misspelt key fails before the run folder exists.
+#[test]
+fn train_set_changes_the_saved_config() {
+    let dir = Scratch::new("cli", "train-set");
+    let cfg = dir.join("bc.toml");
+    std::fs::write(
+        &cfg,
+        "[env]\nname = \"maze2d-umaze\"\n[dataset]\ncollect = { steps = 300 }\n[agent]\n\
+         kind = \"bc\"\n[train]\nsteps = 40\neval_every = 40\neval_episodes = 1\n",
+    )
+    .unwrap();
+    let run = dir.join("run");
+    let (ok, _, err) = subgoal(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&run),
+        "--set",
+        "train.steps=12",
+        "--set",
+        "train.batch_size=8",
+    ]);
+    assert!(ok, "{err}");
+    let saved: toml::Table = std::fs::read_to_string(run.join("config.toml"))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(saved["train"]["steps"].as_integer(), Some(12));
+    assert_eq!(saved["train"]["batch_size"].as_integer(), Some(8));
+    let err = fails(&[
+        "train",
+        "--out",
+        s(&run),
+        "--resume",
+        "--set",
+        "train.steps=20",
+    ]);
+    assert!(
+        err.contains("--set train.steps=20") && err.contains("--resume"),
+        "{err}"
+    );
+    let fresh = dir.join("fresh");
+    let err = fails(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&fresh),
+        "--set",
+        "train.stesp=3",
+    ]);
+    assert!(err.contains("stesp"), "{err}");
+    assert!(!fresh.exists());
+}

@@ -723,6 +723,7 @@ fn history(run: &Path) -> Vec<serde_json::Value> {
         .filter(|v| v["kind"] != "eval")
         .map(|mut v| {
             v.as_object_mut().unwrap().remove("env_steps_per_s");
+            v.as_object_mut().unwrap().remove("elapsed_s");
             v
         })
         .collect()
@@ -945,6 +946,11 @@ fn online_td3_resumes_with_its_buffer_and_recording() {
             lines(r)
                 .into_iter()
                 .filter(|v| v["kind"] == "episode")
+                .map(|mut v| {
+                    // Wall-clock: differs between any two runs.
+                    v.as_object_mut().unwrap().remove("elapsed_s");
+                    v
+                })
                 .collect()
         };
         assert_ne!(

@@ -1637,6 +1637,7 @@ fn online_seed_groups_give_the_results_of_separate_trials() {
                     .map(|l| {
                         let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
                         v.as_object_mut().unwrap().remove("env_steps_per_s");
+                        v.as_object_mut().unwrap().remove("elapsed_s");
                         v
                     })
                     .collect::<Vec<_>>()

@@ -347,3 +347,55 @@ fn value_type_errors_name_the_dotted_key_and_what_is_expected() {
     let (_, msg) = parse_err(&format!("{BASE}\n[train]\nsteps = \n"));
     assert!(msg.contains("fix: correct the TOML syntax"), "{msg}");
 }
+
+/// `--set` overrides: values typed as TOML (bare words as strings), tables created, and the
+/// result checked as the file is: an unknown key or a wrong type is refused naming the flag.
+#[test]
+fn set_overrides_change_one_key_and_are_checked_as_the_file() {
+    use subgoal::train::config::{ExperimentConfig, apply_sets};
+    let dir = std::env::temp_dir().join(format!("subgoal-sets-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("bc.toml");
+    std::fs::write(
+        &file,
+        "[env]\nname = \"maze2d-umaze\"\n[dataset]\ncollect = { steps = 500 }\n\
+         [agent]\nkind = \"bc\"\n[train]\nsteps = 100\n",
+    )
+    .unwrap();
+    let sets = |s: &[&str]| s.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let cfg = ExperimentConfig::load_with_sets(
+        &file,
+        &sets(&[
+            "train.steps=7",
+            "train.batch_size = 64",
+            "env.name=maze2d-medium",
+        ]),
+    )
+    .unwrap();
+    assert_eq!((cfg.train.steps, cfg.train.batch_size), (7, 64));
+    assert_eq!(cfg.env.name, "maze2d-medium");
+    let text = apply_sets("[a]\nx = 1\n", &sets(&["b.c.d=[1, 2]", "a.y=true"]), &file).unwrap();
+    let t: toml::Table = text.parse().unwrap();
+    assert_eq!(
+        t["b"]["c"]["d"],
+        toml::Value::Array(vec![1.into(), 2.into()])
+    );
+    assert_eq!(
+        (t["a"]["x"].as_integer(), t["a"]["y"].as_bool()),
+        (Some(1), Some(true))
+    );
+    for (bad, what) in [
+        (&["train.stpes=7"][..], "stpes"),
+        (&["train.steps=many"][..], "train.steps"),
+        (&["train.steps"][..], "no `=`"),
+        (&["env.name.x=1"][..], "env.name"),
+    ] {
+        let e = ExperimentConfig::load_with_sets(&file, &sets(bad)).unwrap_err();
+        let subgoal::Error::Config { path, .. } = &e else {
+            panic!("{bad:?}: {e}")
+        };
+        assert!(path.to_string_lossy().contains("bc.toml"), "{e}");
+        assert!(e.to_string().contains(what), "{bad:?}: {e}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -150,10 +150,12 @@ fn short_run_writes_config_metrics_checkpoint_and_plots() {
         let bytes = std::fs::read(p).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{}", p.display());
     }
-    // One chart per logged series: every numeric train field of IQL's, and the eval score.
+    // One chart per logged series: every numeric train field of IQL's, and the eval score
+    // (the run's wall-clock so far, `elapsed_s`, is a time stamp, not a series).
     let last = ls.iter().rev().find(|l| l["kind"] == "train").unwrap();
+    assert!(last["elapsed_s"].as_f64().is_some_and(|e| e > 0.0));
     for (k, v) in last.as_object().unwrap() {
-        if k != "step" && v.is_number() {
+        if k != "step" && k != "elapsed_s" && v.is_number() {
             let chart = run.join(format!("plots/train_{k}.png"));
             assert!(s.plots.contains(&chart), "{} not drawn", chart.display());
         }
@@ -185,7 +187,9 @@ fn comparable(ls: &[serde_json::Value]) -> Vec<serde_json::Value> {
     ls.iter()
         .map(|l| {
             let mut l = l.clone();
+            // Wall-clock fields: measured again by each run.
             l.as_object_mut().unwrap().remove("steps_per_s");
+            l.as_object_mut().unwrap().remove("elapsed_s");
             l
         })
         .collect()
@@ -1321,4 +1325,170 @@ fn a_checkpoint_folder_without_train_state_is_refused_not_retrained() {
         );
         assert_eq!(all_files(&run), before, "{folder}: run changed");
     }
+}
+
+/// Reads a TensorBoard event file by the format's own rules, checking both masked CRC-32Cs of
+/// every record: the (step, tag, value) scalars and the steps of START session logs.
+fn read_events(path: &Path) -> (Vec<(u64, String, f32)>, Vec<u64>, String) {
+    use subgoal::report::tensorboard::masked_crc32c;
+    let bytes = std::fs::read(path).unwrap();
+    let (mut scalars, mut starts, mut version) = (Vec::new(), Vec::new(), String::new());
+    let varint = |b: &[u8], i: &mut usize| -> u64 {
+        let (mut v, mut shift) = (0u64, 0);
+        loop {
+            let byte = b[*i];
+            *i += 1;
+            v |= ((byte & 0x7f) as u64) << shift;
+            if byte < 0x80 {
+                return v;
+            }
+            shift += 7;
+        }
+    };
+    // (field, wire type, payload range) of each field of a message.
+    let fields = |b: &[u8]| -> Vec<(u64, u64, std::ops::Range<usize>)> {
+        let (mut i, mut out) = (0, Vec::new());
+        while i < b.len() {
+            let key = varint(b, &mut i);
+            let (field, wire) = (key >> 3, key & 7);
+            let range = match wire {
+                0 => {
+                    let s = i;
+                    varint(b, &mut i);
+                    s..i
+                }
+                1 => (i..i + 8, i += 8).0,
+                2 => {
+                    let n = varint(b, &mut i) as usize;
+                    (i..i + n, i += n).0
+                }
+                5 => (i..i + 4, i += 4).0,
+                w => panic!("wire type {w}"),
+            };
+            out.push((field, wire, range));
+        }
+        out
+    };
+    let mut at = 0;
+    while at < bytes.len() {
+        let len_bytes = &bytes[at..at + 8];
+        let len = u64::from_le_bytes(len_bytes.try_into().unwrap()) as usize;
+        let crc = u32::from_le_bytes(bytes[at + 8..at + 12].try_into().unwrap());
+        assert_eq!(crc, masked_crc32c(len_bytes), "length CRC at byte {at}");
+        let data = &bytes[at + 12..at + 12 + len];
+        let crc = u32::from_le_bytes(bytes[at + 12 + len..at + 16 + len].try_into().unwrap());
+        assert_eq!(crc, masked_crc32c(data), "data CRC at byte {at}");
+        at += 16 + len;
+        let mut step = 0;
+        for (field, _, r) in fields(data) {
+            match field {
+                2 => step = varint(&data[r], &mut 0),
+                3 => version = String::from_utf8(data[r].to_vec()).unwrap(),
+                5 => {
+                    let summary = &data[r];
+                    for (_, _, v) in fields(summary) {
+                        let v = &summary[v];
+                        let (mut tag, mut x) = (String::new(), f32::NAN);
+                        for (f, _, q) in fields(v) {
+                            match f {
+                                1 => tag = String::from_utf8(v[q].to_vec()).unwrap(),
+                                2 => x = f32::from_le_bytes(v[q].try_into().unwrap()),
+                                _ => {}
+                            }
+                        }
+                        scalars.push((step, tag, x));
+                    }
+                }
+                6 => starts.push(step),
+                _ => {}
+            }
+        }
+    }
+    (scalars, starts, version)
+}
+
+/// Every run folder says what made it (`run.json`: version, commit, command, host, device,
+/// start/end per session), stamps each metrics line with the run's wall-clock so far, and
+/// writes the same scalars as TensorBoard events whose records pass the format's CRC
+/// checks; a resume adds a session, continues the clock and marks its step for TensorBoard.
+#[test]
+fn runs_record_their_sessions_and_write_tensorboard_events() {
+    use subgoal::train::run_record::RunRecord;
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("run-record");
+    let cfg = experiment(&dir, "bc", COLLECT, "", 20);
+    let run = dir.join("run");
+    train(&TrainOptions {
+        stop_after: Some(10),
+        ..opts(&cfg, &run)
+    })
+    .unwrap();
+    let first: Vec<f64> = lines(&run)
+        .iter()
+        .map(|l| l["elapsed_s"].as_f64().unwrap())
+        .collect();
+    train(&TrainOptions {
+        config: None,
+        resume: true,
+        ..opts(&cfg, &run)
+    })
+    .unwrap();
+    let record: RunRecord =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(record.sessions.len(), 2);
+    let (a, b) = (&record.sessions[0], &record.sessions[1]);
+    assert_eq!(
+        (a.start_step, a.end_step, b.start_step, b.end_step),
+        (0, Some(10), 10, Some(20))
+    );
+    for s in [a, b] {
+        assert_eq!(s.git_commit, subgoal::train::run_record::GIT_COMMIT);
+        assert_eq!(s.device, "cpu");
+        assert!(!s.host.is_empty() && !s.command.is_empty());
+        assert!(s.started.ends_with('Z') && s.ended.as_deref() >= Some(s.started.as_str()));
+        assert!(s.elapsed_s.unwrap() > 0.0);
+    }
+    let all = lines(&run);
+    let elapsed: Vec<f64> = all
+        .iter()
+        .map(|l| l["elapsed_s"].as_f64().unwrap())
+        .collect();
+    assert_eq!(&elapsed[..first.len()], &first[..], "kept lines unchanged");
+    assert!(
+        elapsed.windows(2).all(|w| w[0] <= w[1]),
+        "the clock runs on: {elapsed:?}"
+    );
+
+    let mut files: Vec<PathBuf> = std::fs::read_dir(run.join("tb"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 2, "one event file per session");
+    let mut points = Vec::new();
+    let mut starts = Vec::new();
+    for f in &files {
+        let (scalars, s, version) = read_events(f);
+        assert_eq!(version, "brain.Event:2");
+        points.extend(scalars);
+        starts.extend(s);
+    }
+    assert_eq!(starts, [10], "the resume's START marks its step");
+    // Every numeric metric of every line is an event point, as kind/name.
+    for l in &all {
+        let (step, kind) = (l["step"].as_u64().unwrap(), l["kind"].as_str().unwrap());
+        for (k, v) in l.as_object().unwrap() {
+            let Some(x) = v.as_f64().filter(|_| k != "step" && k != "elapsed_s") else {
+                continue;
+            };
+            let tag = format!("{kind}/{k}");
+            assert!(
+                points
+                    .iter()
+                    .any(|(s, t, y)| *s == step && *t == tag && *y == x as f32),
+                "{tag} at {step} = {x} missing from the events"
+            );
+        }
+    }
+    assert!(points.iter().all(|(_, t, _)| !t.ends_with("elapsed_s")));
 }

@@ -11,7 +11,7 @@
 use super::report::PlanReport;
 use super::{PlanOptions, plan_run};
 use crate::error::{Error, Result};
-use crate::sweep::set_dotted;
+use crate::train::config::set_dotted;
 use crate::train::{TrainOptions, checkpoint, train};
 use std::path::{Path, PathBuf};
 

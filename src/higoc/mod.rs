@@ -30,6 +30,7 @@ use burn::tensor::Device;
 use control::{ControlConfig, Method, evaluate_methods};
 use cvae::{CvaeConfig, HostCvae, SubgoalCvae, train_cvae};
 use report::PlanReport;
+use serde::{Deserialize, Serialize};
 use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 
@@ -126,7 +127,50 @@ pub struct PlanOptions {
     pub seed: Option<u64>,
     /// Path plots per method.
     pub plots: usize,
+    /// `--set planner.KEY=VALUE` overrides of the run's `[planner]` settings.
+    pub sets: Vec<String>,
     pub quiet: bool,
+}
+
+/// `control` with `--set planner.…` overrides ([`crate::train::config::apply_sets`]); keys
+/// outside `[planner]` are refused: they would change how the run was trained, not how it
+/// plans. Errors name the run's config.toml and the flag.
+pub fn control_with_sets(
+    control: &ControlConfig,
+    sets: &[String],
+    run: &Path,
+) -> Result<ControlConfig> {
+    if sets.is_empty() {
+        return Ok(control.clone());
+    }
+    let path = run.join("config.toml");
+    if let Some(other) = sets
+        .iter()
+        .find(|s| !s.trim_start().starts_with("planner."))
+    {
+        return Err(Error::Config {
+            path,
+            line: None,
+            message: format!("--set {other}: plan changes only [planner] settings"),
+            fix: "set planner.KEY=VALUE (e.g. planner.cem.candidates=4096), or retrain with                   `subgoal train --set …` to change how the run was trained"
+                .into(),
+        });
+    }
+    #[derive(Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct PlannerOnly {
+        planner: ControlConfig,
+    }
+    let text = toml::to_string(&PlannerOnly {
+        planner: control.clone(),
+    })
+    .expect("planner settings serialise");
+    let text = crate::train::config::apply_sets(&text, sets, &path)?;
+    let shown = crate::train::config::path_with_sets(&path, sets);
+    let parsed: PlannerOnly =
+        toml::from_str(&text).map_err(|e| crate::train::config::toml_err(&shown, &text, &e, ""))?;
+    parsed.planner.check()?;
+    Ok(parsed.planner)
 }
 
 fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<String>) -> Error {
@@ -366,7 +410,7 @@ pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
     if !opts.quiet {
         eprintln!("planner: {}", run.backend_reason);
     }
-    let mut control = run.control();
+    let mut control = control_with_sets(&run.control(), &opts.sets, &opts.run)?;
     if let Some(n) = opts.episodes {
         control.episodes = n;
     }

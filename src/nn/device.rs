@@ -211,6 +211,14 @@ pub struct ChosenDevice {
 }
 
 impl ChosenDevice {
+    /// The backend and adapter in words, as run records keep it: `cpu`, `wgpu (NVIDIA H100)`.
+    pub fn describe(&self) -> String {
+        match &self.adapter {
+            Some(a) => format!("{} ({a})", self.backend),
+            None => self.backend.to_string(),
+        }
+    }
+
     /// The CPU (burn flex) device.
     pub fn cpu(reason: impl Into<String>) -> Self {
         Self {

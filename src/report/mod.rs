@@ -5,6 +5,7 @@ pub mod font;
 pub mod plot;
 pub mod progress;
 pub mod table;
+pub mod tensorboard;
 
 use crate::error::{Error, Result};
 use std::io::Write;
@@ -25,6 +26,18 @@ pub fn publish(from: &Path, to: &Path) -> Result<()> {
         std::fs::copy(from, &tmp).map_err(io(&tmp))?;
     }
     std::fs::rename(&tmp, to).map_err(io(to))
+}
+
+/// This machine's host name (`gethostname`), or "unknown".
+pub fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: the buffer is valid for its length; gethostname writes at most that much.
+    let r = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) };
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    match (r, std::str::from_utf8(&buf[..end])) {
+        (0, Ok(name)) if !name.is_empty() => name.to_string(),
+        _ => "unknown".into(),
+    }
 }
 
 /// Whether process `pid` is alive. Only a definite "no such process" (`kill(pid, 0)` failing

@@ -47,7 +47,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
-pub use spec::set_dotted;
+pub use crate::train::config::set_dotted;
 
 /// Most episodes a plan-sweep worker runs side by side (one env each).
 pub const LOCKSTEP_EPISODES: usize = 256;

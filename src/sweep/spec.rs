@@ -38,7 +38,7 @@
 
 use crate::error::{Error, Result};
 use crate::higoc::control::Method;
-use crate::train::config::{ExperimentConfig, key_line};
+use crate::train::config::{ExperimentConfig, key_line, set_dotted};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -237,28 +237,6 @@ fn spec_err(path: &Path, message: String, fix: &str) -> Error {
         message,
         fix: fix.into(),
     }
-}
-
-/// Sets `root[a][b]…[key] = value` for a dotted key, creating tables on the way; errors when
-/// a prefix names a value that is not a table.
-pub fn set_dotted(root: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<()> {
-    let parts: Vec<&str> = dotted.split('.').collect();
-    let (last, prefix) = parts.split_last().expect("split gives one part");
-    let mut t = root;
-    for (i, part) in prefix.iter().enumerate() {
-        t = t
-            .entry(part.to_string())
-            .or_insert_with(|| toml::Value::Table(Default::default()))
-            .as_table_mut()
-            .ok_or_else(|| Error::Config {
-                path: PathBuf::from(dotted),
-                line: None,
-                message: format!("`{}` is a value, not a section", parts[..=i].join(".")),
-                fix: "sweep over a key inside it instead".into(),
-            })?;
-    }
-    t.insert(last.to_string(), value);
-    Ok(())
 }
 
 /// FNV-1a 64 of the canonical settings text: stable across runs, platforms and versions.

@@ -239,7 +239,7 @@ pub fn line_of(text: &str, offset: usize) -> usize {
 /// span (`train.steps`), and for a value of the wrong type what is expected in words.
 /// `fix` is the fix of any other error (an unknown key); `""`: [`unknown_key_fix`] at the top
 /// level, "remove or correct the key" inside a section.
-fn toml_err(path: &Path, text: &str, e: &toml::de::Error, fix: &str) -> Error {
+pub(crate) fn toml_err(path: &Path, text: &str, e: &toml::de::Error, fix: &str) -> Error {
     let at = e.span().map(|s| s.start);
     let line = at.map(|at| line_of(text, at));
     let raw = e.message().trim();
@@ -452,14 +452,100 @@ pub(crate) fn key_line(text: &str, section: &str, key: &str) -> Option<usize> {
     None
 }
 
+/// The `--set KEY=VALUE` overrides applied to a config's text: each dotted key (`train.steps`,
+/// `agent.config.beta`) set to the TOML value after `=` (`1000`, `0.5`, `true`, `[64, 64]`,
+/// `"text"`; a bare word that is no TOML value is taken as a string: `env.name=hopper`),
+/// missing tables created. The result is checked as the file would be, so an unknown key or
+/// a wrong type is refused the same way. Errors name `path` and the flag.
+pub fn apply_sets(text: &str, sets: &[String], path: &Path) -> Result<String> {
+    let err = |message: String, fix: &str| Error::Config {
+        path: path.to_path_buf(),
+        line: None,
+        message,
+        fix: fix.into(),
+    };
+    let mut table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| toml_err(path, text, &e, ""))?;
+    for set in sets {
+        let Some((key, value)) = set.split_once('=') else {
+            return Err(err(
+                format!("--set {set}: no `=`"),
+                "write --set section.key=value, e.g. --set train.steps=1000",
+            ));
+        };
+        let (key, value) = (key.trim(), value.trim());
+        let parts: Vec<&str> = key.split('.').map(str::trim).collect();
+        if parts.iter().any(|p| p.is_empty()) {
+            return Err(err(
+                format!("--set {set}: `{key}` is not a dotted key"),
+                "write --set section.key=value, e.g. --set train.steps=1000",
+            ));
+        }
+        let parsed = format!("v = {value}")
+            .parse::<toml::Table>()
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        set_dotted(&mut table, &parts.join("."), parsed).map_err(|e| match e {
+            Error::Config { message, .. } => err(
+                format!("--set {set}: {message}"),
+                "set the value itself, or a key of an existing section",
+            ),
+            other => other,
+        })?;
+    }
+    Ok(toml::to_string(&table).expect("a TOML table serialises"))
+}
+
+/// Sets `root[a][b]…[key] = value` for a dotted key, creating tables on the way; errors when
+/// a prefix names a value that is not a table.
+pub fn set_dotted(root: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<()> {
+    let parts: Vec<&str> = dotted.split('.').collect();
+    let (last, prefix) = parts.split_last().expect("split gives one part");
+    let mut t = root;
+    for (i, part) in prefix.iter().enumerate() {
+        t = t
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .ok_or_else(|| Error::Config {
+                path: PathBuf::from(dotted),
+                line: None,
+                message: format!("`{}` is a value, not a section", parts[..=i].join(".")),
+                fix: "use a key inside it instead".into(),
+            })?;
+    }
+    t.insert(last.to_string(), value);
+    Ok(())
+}
+
+/// The path messages name for a config with `--set` overrides: `FILE (with --set k=v ...)`.
+pub fn path_with_sets(path: &Path, sets: &[String]) -> PathBuf {
+    if sets.is_empty() {
+        return path.to_path_buf();
+    }
+    let flags: Vec<String> = sets.iter().map(|s| format!("--set {s}")).collect();
+    PathBuf::from(format!("{} (with {})", path.display(), flags.join(" ")))
+}
+
 impl ExperimentConfig {
     /// Reads and checks a config file; errors name the file and line.
     pub fn load(path: &Path) -> Result<Self> {
+        Self::load_with_sets(path, &[])
+    }
+
+    /// [`ExperimentConfig::load`] with `--set` overrides applied ([`apply_sets`]).
+    pub fn load_with_sets(path: &Path, sets: &[String]) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::parse(&text, path)
+        if sets.is_empty() {
+            return Self::parse(&text, path);
+        }
+        let text = apply_sets(&text, sets, path)?;
+        Self::parse(&text, &path_with_sets(path, sets))
     }
 
     /// Parses `text` (read from `path`, used in messages) and checks every section.

@@ -127,6 +127,7 @@ pub fn member_dir(out: &Path, seed: u64) -> PathBuf {
 /// `opts.out`'s lock ([`super::lock`]) while it trains.
 pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummary>> {
     let _lock = super::lock::lock_folder(&opts.out, "train")?;
+    super::runner::check_sets(opts)?;
     let runs: Vec<PathBuf> = seeds.iter().map(|&s| member_dir(&opts.out, s)).collect();
     let summaries = if let Some(base) = online_base(opts, &runs)? {
         train_online_seeds(opts, seeds, &runs, base)?
@@ -162,7 +163,11 @@ fn online_base(
     let Some(source) = source else {
         return Ok(None);
     };
-    let cfg = ExperimentConfig::load(&source)?;
+    let cfg = if opts.resume {
+        ExperimentConfig::load(&source)?
+    } else {
+        ExperimentConfig::load_with_sets(&source, &opts.sets)?
+    };
     Ok(cfg.online.is_some().then_some((cfg, source)))
 }
 
@@ -411,7 +416,10 @@ pub fn train_members(
             .config
             .as_ref()
             .ok_or_else(|| run_err(&root, "no experiment config given", "pass --config FILE"))?;
-        (ExperimentConfig::load(file)?, file.clone())
+        (
+            ExperimentConfig::load_with_sets(file, &opts.sets)?,
+            super::config::path_with_sets(file, &opts.sets),
+        )
     };
     if let Some(s) = opts.steps {
         if s == 0 {
@@ -580,7 +588,13 @@ pub fn train_members(
         .enumerate()
         .map(|(e, (run, ckpt))| {
             let state = states.as_ref().map(|s| &s[e]);
-            RunLog::open(run, start, state, ckpt.clone().filter(|_| state.is_some()))
+            RunLog::open(
+                run,
+                start,
+                state,
+                ckpt.clone().filter(|_| state.is_some()),
+                &chosen.describe(),
+            )
         })
         .collect::<Result<Vec<_>>>()?;
 

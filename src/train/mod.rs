@@ -13,6 +13,7 @@ pub mod lock;
 pub mod lockstep;
 pub mod members;
 pub mod online;
+pub mod run_record;
 pub mod runner;
 
 pub use config::ExperimentConfig;

@@ -1340,7 +1340,11 @@ pub fn train_online(
         let _ = std::fs::remove_file(&metrics_path);
     }
     let kept = super::checkpoint::prior_best(&run, resume.is_some())?;
-    let log = std::cell::RefCell::new(MetricsLog::open(&metrics_path)?);
+    let log = std::cell::RefCell::new(MetricsLog::open(
+        &metrics_path,
+        &chosen.describe(),
+        resume.is_some().then_some(start),
+    )?);
     let bar = if opts.quiet {
         indicatif::ProgressBar::hidden()
     } else {

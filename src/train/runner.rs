@@ -50,6 +50,9 @@ pub struct TrainOptions {
     pub device: Option<DeviceChoice>,
     /// Overrides `train.steps`.
     pub steps: Option<u64>,
+    /// `--set KEY=VALUE` overrides of the config file (`config::apply_sets`); a fresh run
+    /// only (a resumed run keeps its own config.toml).
+    pub sets: Vec<String>,
     pub resume: bool,
     /// Stop after this step as if interrupted (after its checkpoint, if one is due).
     pub stop_after: Option<u64>,
@@ -392,28 +395,83 @@ pub(super) fn truncate_metrics(path: &Path, keep: u64) -> Result<()> {
     crate::report::write_atomic(path, kept.as_bytes())
 }
 
+/// A run's log: `metrics.jsonl` (each line stamped with `elapsed_s`, the run's training
+/// wall-clock so far), the same scalars as TensorBoard events in `tb/`, and this session in
+/// `run.json` ([`super::run_record`]).
 pub(crate) struct MetricsLog {
     file: std::fs::File,
     path: PathBuf,
+    events: crate::report::tensorboard::EventWriter,
+    session: super::run_record::SessionLog,
+    /// `elapsed_s` of the kept lines of earlier sessions, and this session's start.
+    elapsed_before: f64,
+    started: std::time::Instant,
 }
 
+/// The TensorBoard folder of a run.
+pub const TENSORBOARD_DIR: &str = "tb";
+
 impl MetricsLog {
-    pub(crate) fn open(path: &Path) -> Result<Self> {
+    /// Opens `path` (RUN/metrics.jsonl) for appending; `resumed_at`: the step a resumed run
+    /// continues from (its file already truncated there), None for a fresh run (whose old
+    /// `tb/` events are removed with its old metrics).
+    pub(crate) fn open(path: &Path, device: &str, resumed_at: Option<u64>) -> Result<Self> {
+        let run = path.parent().unwrap_or(Path::new("."));
+        let tb = run.join(TENSORBOARD_DIR);
+        let elapsed_before = match resumed_at {
+            Some(_) => std::fs::read_to_string(path)
+                .ok()
+                .and_then(|t| {
+                    t.lines()
+                        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                        .filter_map(|v| v.get("elapsed_s").and_then(|e| e.as_f64()))
+                        .last()
+                })
+                .unwrap_or(0.0),
+            None => {
+                let _ = std::fs::remove_dir_all(&tb);
+                0.0
+            }
+        };
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
             .map_err(io(path))?;
+        let start = resumed_at.unwrap_or(0);
         Ok(Self {
             file,
             path: path.to_path_buf(),
+            events: crate::report::tensorboard::EventWriter::create(&tb, resumed_at)?,
+            session: super::run_record::SessionLog::start(
+                run,
+                device,
+                start,
+                resumed_at.is_some(),
+            )?,
+            elapsed_before,
+            started: std::time::Instant::now(),
         })
     }
 
     pub(crate) fn write(&mut self, value: &serde_json::Value) -> Result<()> {
+        let mut value = value.clone();
+        if let Some(map) = value.as_object_mut() {
+            let elapsed = self.elapsed_before + self.started.elapsed().as_secs_f64();
+            map.insert("elapsed_s".into(), serde_json::json!(elapsed));
+            if let Some(step) = map.get("step").and_then(|s| s.as_u64()) {
+                self.session.logged(step);
+            }
+        }
         writeln!(self.file, "{value}")
             .and_then(|()| self.file.flush())
-            .map_err(io(&self.path))
+            .map_err(io(&self.path))?;
+        let mut scalars = value;
+        if let Some(map) = scalars.as_object_mut() {
+            // TensorBoard keeps its own wall time per point.
+            map.remove("elapsed_s");
+        }
+        self.events.metrics_line(&scalars)
     }
 }
 
@@ -515,6 +573,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let run = opts.out.clone();
     let resolved_path = run.join("config.toml");
     let ckpt = checkpoint::checkpoint_dir(&run);
+    check_sets(opts)?;
     let (cfg, state, source) = if opts.resume {
         // A damaged checkpoint (train_state.json or agent.json missing or not text) is said
         // here, naming the file, rather than taken for none.
@@ -545,9 +604,25 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         if let Some(dir) = &ckpt {
             return Err(checkpoint::refuse_existing(&run, dir));
         }
-        (ExperimentConfig::load(file)?, None, file.clone())
+        (
+            ExperimentConfig::load_with_sets(file, &opts.sets)?,
+            None,
+            super::config::path_with_sets(file, &opts.sets),
+        )
     };
     train_loaded(opts, cfg, state, &source)
+}
+
+/// `--set` changes a new run's config; a resumed run continues with its own.
+pub(super) fn check_sets(opts: &TrainOptions) -> Result<()> {
+    match opts.sets.first() {
+        Some(first) if opts.resume => Err(run_err(
+            &opts.out,
+            format!("--set {first} with --resume: a resumed run keeps its config.toml"),
+            "drop --set to continue the run, or start a new run (another --out) with it",
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// [`train`] of a config in hand: `state` the run's checkpoint state on `--resume`, `source`
@@ -652,7 +727,13 @@ pub(super) fn train_loaded(
     }
     crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
 
-    let mut log = RunLog::open(&run, start, state.as_ref(), ckpt.filter(|_| opts.resume))?;
+    let mut log = RunLog::open(
+        &run,
+        start,
+        state.as_ref(),
+        ckpt.filter(|_| opts.resume),
+        &chosen.describe(),
+    )?;
     let t = cfg.train.clone();
     let mut sampling = Sampling::new(&ds, space.as_ref(), &cfg, codec.clone());
     let mut batch = empty_batch(t.batch_size, dims);
@@ -747,6 +828,7 @@ impl RunLog {
         start: u64,
         state: Option<&TrainState>,
         checkpoint: Option<PathBuf>,
+        device: &str,
     ) -> Result<Self> {
         let path = run.join("metrics.jsonl");
         if state.is_some() {
@@ -758,7 +840,7 @@ impl RunLog {
         let best = checkpoint::better_best(state, kept);
         Ok(Self {
             run: run.to_path_buf(),
-            log: MetricsLog::open(&path)?,
+            log: MetricsLog::open(&path, device, state.map(|_| start))?,
             best: best.map(|b| b.0),
             best_step: best.map(|b| b.1),
             last_ckpt: checkpoint,
@@ -926,7 +1008,12 @@ pub fn run_series(run: &Path) -> Result<BTreeMap<String, Vec<(f64, f64)>>> {
             .unwrap_or("train")
             .to_string();
         for (k, v) in &m {
-            if k == "step" || k == "kind" || k == "episodes" || k.ends_with("_std") {
+            if k == "step"
+                || k == "kind"
+                || k == "episodes"
+                || k == "elapsed_s"
+                || k.ends_with("_std")
+            {
                 continue;
             }
             if let Some(x) = v.as_f64() {
