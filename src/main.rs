@@ -58,14 +58,15 @@ enum Command {
         #[arg(long, allow_negative_numbers = true, value_parser = whole::<usize>)]
         episodes: Option<usize>,
         /// Comma-separated: flat,higoc,distance-higoc (default: the run's planner.methods).
-        #[arg(long, value_delimiter = ',')]
-        methods: Option<Vec<String>>,
+        #[arg(long, value_delimiter = ',', value_enum)]
+        methods: Option<Vec<subgoal::higoc::control::Method>>,
         /// cpu | wgpu | auto for the low level (default: the run's train.device).
         #[arg(long)]
-        device: Option<String>,
+        #[arg(value_enum)]
+        device: Option<subgoal::nn::device::DeviceChoice>,
         /// cpu | wgpu | auto for the CEM planner (auto: a real GPU, else the CPU).
-        #[arg(long, default_value = "cpu")]
-        planner_device: String,
+        #[arg(long, value_enum, default_value_t = subgoal::nn::device::DeviceChoice::Cpu)]
+        planner_device: subgoal::nn::device::DeviceChoice,
         /// Seed of the episodes and plans (default: the run's train.seed).
         #[arg(long, allow_negative_numbers = true, value_parser = whole::<u64>)]
         seed: Option<u64>,
@@ -118,7 +119,8 @@ enum Command {
         out: PathBuf,
         /// cpu | wgpu | auto (overrides train.device).
         #[arg(long)]
-        device: Option<String>,
+        #[arg(value_enum)]
+        device: Option<subgoal::nn::device::DeviceChoice>,
         /// Overrides train.steps.
         #[arg(long, allow_negative_numbers = true, value_parser = whole::<u64>)]
         steps: Option<u64>,
@@ -169,7 +171,8 @@ enum Command {
         episodes: Option<usize>,
         /// cpu | wgpu | auto (default: the run's train.device).
         #[arg(long)]
-        device: Option<String>,
+        #[arg(value_enum)]
+        device: Option<subgoal::nn::device::DeviceChoice>,
         /// Evaluate the best evaluation's agent (RUN/best/, `train.keep_best`) instead of
         /// the last checkpoint.
         #[arg(long)]
@@ -178,6 +181,12 @@ enum Command {
         /// --seeds folder): reached episodes in green, the others in blue ending in a dot.
         #[arg(long)]
         paths: Option<PathBuf>,
+    },
+    /// Print a shell completion script: `subgoal completions bash > ~/.local/share/bash-completion/completions/subgoal`
+    /// (zsh: into a folder on $fpath as `_subgoal`; fish: ~/.config/fish/completions/subgoal.fish).
+    Completions {
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
     },
     /// The goal-reaching ant's bars (a `configs/antmaze/ant_reacher.toml` run, or
     /// models/ant-reacher): fresh waypoints reached, and the umaze followed by BFS waypoints.
@@ -206,9 +215,9 @@ enum SweepCommand {
         /// Sweep folder: trials/, report.md, report.csv, report.json, plots/.
         #[arg(long)]
         out: PathBuf,
-        /// local | slurm
-        #[arg(long, default_value = "local")]
-        backend: String,
+        /// Where the trials run: threads here, or a Slurm job array.
+        #[arg(long, value_enum, default_value_t = SweepBackend::Local)]
+        backend: SweepBackend,
         /// Local worker threads (0: one per core).
         #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<usize>)]
         jobs: usize,
@@ -373,6 +382,15 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Completions { shell } => {
+            use clap::CommandFactory;
+            clap_complete::generate(
+                shell,
+                &mut Cli::command(),
+                "subgoal",
+                &mut std::io::stdout(),
+            );
+        }
         Command::Envs => {
             let mut t = Table::new([
                 "env",
@@ -439,16 +457,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             plots,
             sets,
         } => {
-            let methods = methods
-                .map(|m| m.iter().map(|s| s.parse()).collect::<Result<Vec<_>, _>>())
-                .transpose()?;
             let opts = subgoal::higoc::PlanOptions {
                 out: out.clone(),
                 env,
                 episodes,
                 methods,
-                device: device.map(|d| d.parse()).transpose()?,
-                planner_device: planner_device.parse()?,
+                device,
+                planner_device,
                 seed,
                 plots,
                 sets,
@@ -586,7 +601,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let opts = subgoal::train::TrainOptions {
                 config,
                 out,
-                device: device.map(|d| d.parse()).transpose()?,
+                device,
                 steps,
                 resume,
                 sets,
@@ -658,7 +673,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             best,
             paths,
         } => {
-            let device = device.map(|d| d.parse()).transpose()?;
             let saved = if best {
                 subgoal::train::checkpoint::Saved::Best
             } else {
@@ -759,8 +773,8 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                 before.failed,
                 before.pending
             );
-            let p = match backend.as_str() {
-                "local" => {
+            let p = match backend {
+                SweepBackend::Local => {
                     let groups = sweep.batched_groups();
                     if !groups.is_empty() {
                         let list: Vec<String> = groups.iter().map(usize::to_string).collect();
@@ -777,7 +791,7 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                     subgoal::train::interrupt::install();
                     sweep.run_local(jobs, false)?
                 }
-                "slurm" => {
+                SweepBackend::Slurm => {
                     let spec = &sweep.spec.spec;
                     if spec.batch_seeds || spec.batch_settings {
                         // Each array task runs one trial: there is no group to batch.
@@ -788,7 +802,6 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                     }
                     slurm::run_slurm(&sweep, false)?
                 }
-                other => anyhow::bail!("unknown backend `{other}`: use local or slurm"),
             };
             let r = report::build(&sweep);
             r.write(&sweep)?;
@@ -850,6 +863,22 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `sweep run --backend`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum SweepBackend {
+    Local,
+    Slurm,
+}
+
+impl std::fmt::Display for SweepBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Local => "local",
+            Self::Slurm => "slurm",
+        })
+    }
 }
 
 /// `collect --variant`.

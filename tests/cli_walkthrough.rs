@@ -532,3 +532,53 @@ fn train_set_changes_the_saved_config() {
     assert!(err.contains("stesp"), "{err}");
     assert!(!fresh.exists());
 }
+
+/// Enumerated flags are checked by the parser: `--help` lists the choices, and a typo fails
+/// before anything is created. Completion scripts come for bash, zsh and fish.
+#[test]
+fn enumerated_flags_list_their_choices_and_completions_are_printed() {
+    let dir = Scratch::new("cli", "enums");
+    let out = dir.join("never");
+    for args in [
+        &[
+            "train",
+            "--config",
+            "x.toml",
+            "--out",
+            s(&out),
+            "--device",
+            "gpu",
+        ][..],
+        &["plan", "--run", s(&out), "--methods", "flat,hgoc"][..],
+        &[
+            "sweep",
+            "run",
+            "--spec",
+            "x.toml",
+            "--out",
+            s(&out),
+            "--backend",
+            "slrum",
+        ][..],
+    ] {
+        let err = fails(args);
+        assert!(err.contains("possible values"), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?} created its folder");
+    }
+    let (ok, help, _) = subgoal(&["train", "--help"]);
+    assert!(ok && help.contains("cpu") && help.contains("wgpu") && help.contains("auto"));
+    let (ok, help, _) = subgoal(&["plan", "--help"]);
+    assert!(ok && help.contains("distance-higoc"), "{help}");
+    for (shell, marker) in [
+        ("bash", "_subgoal()"),
+        ("zsh", "#compdef subgoal"),
+        ("fish", "complete -c subgoal"),
+    ] {
+        let (ok, script, err) = subgoal(&["completions", shell]);
+        assert!(ok, "{err}");
+        assert!(
+            script.contains(marker) && script.contains("train"),
+            "{shell}: {script}"
+        );
+    }
+}

@@ -31,7 +31,7 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 /// How the low level gets its goal.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// The final goal, every step.
@@ -41,6 +41,7 @@ pub enum Method {
     /// Subgoals from the distance-HiGOC objective (eq. 5–6). Written `distance-higoc`, as
     /// on the command line and in tables; `distance_higoc` (what older runs wrote) is read too.
     #[serde(rename = "distance-higoc", alias = "distance_higoc")]
+    #[value(name = "distance-higoc", alias = "distance_higoc")]
     DistanceHigoc,
 }
 

@@ -28,7 +28,17 @@ use std::str::FromStr;
 use std::sync::{Mutex, OnceLock};
 
 /// What the user asked for (`--device cpu|wgpu|auto`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
     /// burn flex on the host CPU.
