@@ -137,34 +137,6 @@ fn hindsight_goals_are_reached_states_and_their_rewards_follow_them() {
     assert!((r - 11.0).abs() < 1e-4 && arrived);
 }
 
-/// Turning upside down ends a reacher episode with the penalty, for every goal; an upright
-/// step does not; arriving upside down counts as arriving.
-#[test]
-fn a_flipped_ant_ends_its_episode_with_the_penalty() {
-    use subgoal::env::ant_reacher::{FLIP_PENALTY, step_outcome, upside_down};
-    let mut upright = [0.0f32; 29];
-    upright[2] = 0.55;
-    upright[3] = 1.0; // identity quaternion (w, x, y, z)
-    let mut flipped = upright;
-    flipped[2] = 0.27;
-    flipped[3] = 0.0;
-    flipped[4] = 1.0; // turned π about x: up axis points down
-    assert!(!upside_down(&upright) && upside_down(&flipped));
-    // Tilted 60° about y: still upright.
-    let half = (std::f32::consts::PI / 6.0).sin();
-    let mut tilted = upright;
-    tilted[3] = (std::f32::consts::PI / 6.0).cos();
-    tilted[5] = half;
-    assert!(!upside_down(&tilted));
-    let goal = [3.0f32, 0.0];
-    let (r_up, arrived, ended) = step_outcome(&upright, &upright, &goal, 0.1);
-    assert!(r_up.abs() < 1e-6 && !arrived && !ended);
-    let (r_flip, arrived, ended) = step_outcome(&upright, &flipped, &goal, 0.1);
-    assert!((r_flip + FLIP_PENALTY).abs() < 1e-5 && !arrived && ended);
-    let (r_at, arrived, ended) = step_outcome(&upright, &flipped, &[0.0, 0.0], 0.1);
-    assert!(arrived && ended && r_at > 0.0);
-}
-
 /// A CI-sized run of the whole chain: a few hundred reacher steps, a small antmaze-umaze file
 /// collected with that controller that reads back in D4RL's layout, a few HiGOC updates on it,
 /// one planned episode.
@@ -402,4 +374,25 @@ fn the_reacher_ant_moves_as_the_antmaze_ant() {
         assert_eq!(&r.obs[..STATE_DIM], &m.obs[..], "step {t}");
         assert_eq!(reacher.qpos(), maze.qpos(), "step {t}");
     }
+}
+
+/// `upside_down` on hand-worked orientations: upright and tilted 60° are not, turned π about
+/// x is (the torso's up axis points down).
+#[test]
+fn upside_down_reads_the_torso_orientation() {
+    use subgoal::env::ant_reacher::upside_down;
+    let mut upright = [0.0f32; 29];
+    upright[2] = 0.55;
+    upright[3] = 1.0; // identity quaternion (w, x, y, z)
+    let mut flipped = upright;
+    flipped[3] = 0.0;
+    flipped[4] = 1.0;
+    let mut tilted = upright;
+    tilted[3] = (std::f32::consts::PI / 6.0).cos();
+    tilted[5] = (std::f32::consts::PI / 6.0).sin();
+    assert!(!upside_down(&upright) && !upside_down(&tilted) && upside_down(&flipped));
+    // Unnormalised quaternions (D4RL's reset leaves them so) read the same.
+    let mut scaled = flipped;
+    scaled[4] = 2.0;
+    assert!(upside_down(&scaled));
 }

@@ -14,12 +14,7 @@
 //! - r = (d_t − d_{t+1}) / dt + 10·[d_{t+1} ≤ 0.5] with d the distance to the goal
 //!   ([`reward`]): the speed towards the goal (potential-based, so it does not change which
 //!   policies are optimal) and a bonus for arriving; the episode terminates on arrival,
-//!   success = arrived, truncated after 150 steps (15 s);
-//! - an ant that turns upside down ([`upside_down`]) ends its episode with −10
-//!   ([`FLIP_PENALTY`]): it cannot right itself, and without the penalty a flip only loses
-//!   the speed reward, so a controller learnt to risk gaits that flip it under the
-//!   collection's N(0, 0.2²) action noise, and the antmaze data that policies imitate held
-//!   13 % upside-down rows.
+//!   success = arrived, truncated after 150 steps (15 s).
 
 use super::antmaze::{SUCCESS_RADIUS, ant_ctrl, ant_reset_state};
 use super::maze2d::set_goal_checked;
@@ -45,11 +40,10 @@ pub const GOAL_DISTANCE: (f64, f64) = (1.0, 5.0);
 pub const MAX_GOAL_INPUT: f32 = 5.0;
 /// Reward for arriving within [`SUCCESS_RADIUS`].
 pub const ARRIVAL_BONUS: f32 = 10.0;
-/// Reward of the step that turns the ant upside down (which ends the episode).
-pub const FLIP_PENALTY: f32 = 10.0;
 
 /// Whether an ant state's torso is upside down: the z of its up axis, 1 − 2(x² + y²) for
-/// the orientation quaternion (w, x, y, z) at `state[3..7]`, is negative.
+/// the orientation quaternion (w, x, y, z) at `state[3..7]`, is negative. A flipped ant
+/// cannot right itself: the way its episodes fail.
 pub fn upside_down(state: &[f32]) -> bool {
     let n2 = state[3..7].iter().map(|q| q * q).sum::<f32>().max(1e-12);
     1.0 - 2.0 * (state[4] * state[4] + state[5] * state[5]) / n2 < 0.0
@@ -122,16 +116,6 @@ pub fn reward(from: &[f32], to: &[f32], goal: &[f32], dt: f32) -> (f32, bool) {
     ((before - after) / dt + bonus, arrived)
 }
 
-/// A step's outcome between ant states `from` and `to` (29-d or longer) for `goal`:
-/// `(reward, arrived, ended)`. Arriving ([`reward`]) or turning upside down (−
-/// [`FLIP_PENALTY`] on top) ends the episode; both the env and hindsight relabeling use it.
-pub fn step_outcome(from: &[f32], to: &[f32], goal: &[f32], dt: f32) -> (f32, bool, bool) {
-    let (r, arrived) = reward(&from[..2], &to[..2], goal, dt);
-    let flipped = !arrived && upside_down(to);
-    let r = if flipped { r - FLIP_PENALTY } else { r };
-    (r, arrived, arrived || flipped)
-}
-
 pub struct AntReacher {
     spec: EnvSpec,
     sim: Sim,
@@ -145,14 +129,6 @@ pub struct AntReacher {
 }
 
 impl AntReacher {
-    /// The 29-d ant state (qpos[:15] ++ qvel[:14]) into `state`.
-    fn observe_state(&self, state: &mut [f32]) {
-        let (q, v) = (self.sim.qpos(), self.sim.qvel());
-        for (o, &x) in state.iter_mut().zip(q[..15].iter().chain(&v[..14])) {
-            *o = x as f32;
-        }
-    }
-
     pub fn new() -> Result<Self> {
         let ant = super::assets::read_model("d4rl_ant.xml")?;
         let sim = Sim::from_xml_string(NAME, "D4RL ant, open floor", &ant, 5)?;
@@ -185,6 +161,11 @@ impl AntReacher {
         let (q, v) = (env.init_qpos.clone(), vec![0.0; env.sim.nv()]);
         env.sim.reset_to(&q, &v)?;
         Ok(env)
+    }
+
+    fn xy(&self) -> [f32; 2] {
+        let q = self.sim.qpos();
+        [q[0] as f32, q[1] as f32]
     }
 
     /// A goal U(1, 5) m from `from` in a uniform direction.
@@ -220,28 +201,25 @@ impl Env for AntReacher {
 
     fn step_into(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome> {
         check_action(&self.spec, action)?;
-        let mut from = [0.0f32; STATE_DIM];
-        self.observe_state(&mut from);
+        let from = self.xy();
         ant_ctrl(action, &self.ctrl_lo, &self.ctrl_hi, &mut self.ctrl);
         self.sim.step(&self.ctrl);
         self.elapsed += 1;
         self.observe(obs);
-        let (r, arrived, ended) = step_outcome(
-            &from,
-            &obs[..STATE_DIM],
-            &self.goal_f32,
-            self.spec.dt as f32,
-        );
+        let (r, arrived) = reward(&from, &self.xy(), &self.goal_f32, self.spec.dt as f32);
         Ok(StepOutcome {
             reward: r,
-            terminated: ended,
+            terminated: arrived,
             truncated: self.elapsed >= self.spec.max_episode_steps,
             success: Some(arrived),
         })
     }
 
     fn observe(&self, obs: &mut [f32]) {
-        self.observe_state(obs);
+        let (q, v) = (self.sim.qpos(), self.sim.qvel());
+        for (o, &x) in obs.iter_mut().zip(q[..15].iter().chain(&v[..14])) {
+            *o = x as f32;
+        }
         obs[STATE_DIM..OBS_DIM].copy_from_slice(&self.goal_f32);
     }
 

@@ -7,8 +7,8 @@
 //! (Andrychowicz et al. 2017, "future" strategy): a finished episode s_0..s_T with goal g
 //! enters the buffer once with g and `future_goals` more times, each transition t with the
 //! xy reached at a uniformly drawn later step t' ∈ [t + 1, T] as its goal; every copy's
-//! reward and mask are recomputed for its goal ([`ant_reacher::step_outcome`]: speed towards the
-//! goal, a bonus and the episode's end on arrival, a penalty and the end on a flip). So even a stumbling ant's first episodes
+//! reward and mask are recomputed for its goal ([`ant_reacher::reward`]: speed towards the
+//! goal, a bonus and the episode's end on arrival). So even a stumbling ant's first episodes
 //! teach it how to reach the places it did reach.
 //!
 //! The episodes in flight live in the learner until they end; a checkpoint keeps them
@@ -23,7 +23,7 @@ use crate::agents::{Agent, Batch, Metrics};
 use crate::data::columns::WriteStats;
 use crate::data::replay::{ReplayBuffer, Transition};
 use crate::env::ant_reacher::{
-    OBS_DIM, POLICY_INPUT_DIM, STATE_DIM, policy_input, step_outcome, upside_down,
+    OBS_DIM, POLICY_INPUT_DIM, STATE_DIM, policy_input, reward, upside_down,
 };
 use crate::env::vector::{VecEnv, episode_seed};
 use crate::error::{Error, Result};
@@ -81,13 +81,13 @@ pub fn hindsight_transitions(
     let mut one = |obs: &[f32], action: &[f32], next: &[f32], goal: &[f32]| {
         policy_input(&obs[..STATE_DIM], goal, &mut input);
         policy_input(&next[..STATE_DIM], goal, &mut next_input);
-        let (r, _, ended) = step_outcome(obs, next, goal, dt);
+        let (r, arrived) = reward(&obs[..2], &next[..2], goal, dt);
         push(
             &input,
             action,
             r,
             &next_input,
-            if ended { 0.0 } else { 1.0 },
+            if arrived { 0.0 } else { 1.0 },
         )
     };
     let n = episode.len();
