@@ -182,6 +182,16 @@ enum Command {
         #[arg(long)]
         paths: Option<PathBuf>,
     },
+    /// Write a run's policy for use outside the framework: safetensors weights, a JSON
+    /// description, reference actions and a NumPy (and PyTorch) module that rebuilds it.
+    Export {
+        /// Run folder written by `subgoal train` (a --seeds run: one member, RUN/seed-N).
+        #[arg(long)]
+        run: PathBuf,
+        /// Folder for policy.safetensors, policy.json, reference.json, subgoal_policy.py.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Print a shell completion script: `subgoal completions bash > ~/.local/share/bash-completion/completions/subgoal`
     /// (zsh: into a folder on $fpath as `_subgoal`; fish: ~/.config/fish/completions/subgoal.fish).
     Completions {
@@ -382,6 +392,26 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Export { run, out } => {
+            check_run_folder(&run)?;
+            let s = subgoal::train::export::export_run(&run, &out)?;
+            println!(
+                "exported the {} policy of {} (step {}, env {}) to {}; max |exported − agent| on the reference rows = {:.1e}",
+                s.agent,
+                run.display(),
+                s.step,
+                s.env,
+                out.display(),
+                s.max_diff
+            );
+            for f in &s.files {
+                println!("  {}", f.display());
+            }
+            println!(
+                "  in Python: import subgoal_policy; p = subgoal_policy.load({:?}); p.act(obs)",
+                out.display().to_string()
+            );
+        }
         Command::Completions { shell } => {
             use clap::CommandFactory;
             clap_complete::generate(

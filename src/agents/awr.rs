@@ -442,6 +442,10 @@ impl_member_agent! {
             self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
+        fn export_policy(&self) -> Result<crate::planner::mlp::FlatMlp> {
+            self.state.export_policy(ActingPolicy::Gaussian(&self.state.nets.actor.valid()))
+        }
+
         /// Returns over whole episodes; goal-conditioned AWR keeps one-step targets (relabeled
         /// goals change the rewards, so per-row returns would not apply).
         fn dataset_returns(&self, ds: &Dataset) -> Option<Result<DatasetReturns>> {

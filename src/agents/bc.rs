@@ -205,17 +205,25 @@ impl Bc {
     }
 }
 
+/// What BC acts with.
+fn acting(policy: &BcPolicy) -> ActingPolicy<'_> {
+    match policy {
+        BcPolicy::Deterministic(p) => ActingPolicy::Deterministic(p),
+        BcPolicy::Gaussian(p) => ActingPolicy::Gaussian(p),
+    }
+}
+
 impl_member_agent! {
     Bc, NAME, BcConfig, BcNets, bc_nets, bc_step,
     same_arch(loss, actor),
     impl Agent {
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
             let valid = self.state.nets.policy.valid();
-            let policy = match &valid {
-                BcPolicy::Deterministic(p) => ActingPolicy::Deterministic(p),
-                BcPolicy::Gaussian(p) => ActingPolicy::Gaussian(p),
-            };
-            self.state.act_with(NAME, policy, obs, goals, deterministic)
+            self.state.act_with(NAME, acting(&valid), obs, goals, deterministic)
+        }
+
+        fn export_policy(&self) -> Result<crate::planner::mlp::FlatMlp> {
+            self.state.export_policy(acting(&self.state.nets.policy.valid()))
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

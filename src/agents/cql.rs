@@ -733,6 +733,10 @@ impl_member_agent! {
             self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
+        fn export_policy(&self) -> Result<crate::planner::mlp::FlatMlp> {
+            self.state.export_policy(ActingPolicy::Gaussian(&self.state.nets.actor.valid()))
+        }
+
         /// Networks that train under this config: log α only with automatic entropy tuning,
         /// log α' only with `lagrange`.
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

@@ -452,6 +452,14 @@ impl Iql {
     }
 }
 
+/// What IQL acts with.
+fn acting(actor: &IqlActor) -> ActingPolicy<'_> {
+    match actor {
+        IqlActor::Deterministic(p) => ActingPolicy::Deterministic(p),
+        IqlActor::Gaussian(p) => ActingPolicy::Gaussian(p),
+    }
+}
+
 impl_member_agent! {
     Iql, NAME, IqlConfig, IqlNets, iql_networks, iql_step,
     same_arch(actor, critic, value, deterministic_actor),
@@ -473,11 +481,11 @@ impl_member_agent! {
 
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
             let valid = self.state.nets.actor.valid();
-            let policy = match &valid {
-                IqlActor::Deterministic(p) => ActingPolicy::Deterministic(p),
-                IqlActor::Gaussian(p) => ActingPolicy::Gaussian(p),
-            };
-            self.state.act_with(NAME, policy, obs, goals, deterministic)
+            self.state.act_with(NAME, acting(&valid), obs, goals, deterministic)
+        }
+
+        fn export_policy(&self) -> Result<crate::planner::mlp::FlatMlp> {
+            self.state.export_policy(acting(&self.state.nets.actor.valid()))
         }
 
         fn param_norms(&self) -> Vec<(&'static str, f32)> {

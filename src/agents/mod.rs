@@ -358,6 +358,20 @@ pub trait Agent: Send {
     fn dataset_returns(&self, _ds: &Dataset) -> Option<Result<DatasetReturns>> {
         None
     }
+    /// The deterministic acting policy (what `act(.., deterministic = true)` computes) as a
+    /// host MLP over raw `[obs | goal]`, the input normaliser folded into its first layer, its
+    /// output the action in [−1, 1]: what `subgoal export` writes for use outside the
+    /// framework. Agents whose acting is not one network (BCQ's sampled candidates scored by
+    /// Q, HIRO's two levels) say so.
+    fn export_policy(&self) -> Result<crate::planner::mlp::FlatMlp> {
+        Err(Error::Planner {
+            message: format!(
+                "the `{}` agent does not act through one policy network, so it cannot be \
+                 exported as one; export a bc, td3, td3_bc, iql, cql or awr run",
+                self.name()
+            ),
+        })
+    }
     /// The goal-conditioned value V(s, g) as host MLPs over raw `[obs | goal]` (the input
     /// normalisers folded in): what the HiGOC planner scores subgoal chains with. IQL exports
     /// its V; actor-critic agents Q(s, g, π(s, g)); agents with neither say so.

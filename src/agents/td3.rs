@@ -495,6 +495,11 @@ macro_rules! td3_agent_methods {
             self.state.act_with(NAME, policy, obs, goals, deterministic)
         }
 
+        fn export_policy(&self) -> Result<crate::planner::mlp::FlatMlp> {
+            self.state
+                .export_policy(ActingPolicy::Deterministic(&self.state.nets.actor.valid()))
+        }
+
         fn param_norms(&self) -> Vec<(&'static str, f32)> {
             self.state.td3_param_norms()
         }

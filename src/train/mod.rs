@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod compare;
 pub mod config;
+pub mod export;
 pub mod goal_reacher;
 pub mod interrupt;
 pub mod lock;

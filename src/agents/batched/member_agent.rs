@@ -342,6 +342,26 @@ impl<C: Seeded, N> MemberState<C, N> {
         read_actions(actions)
     }
 
+    /// `policy` as [`Agent::export_policy`] gives it: tanh of the network's first `act_dim`
+    /// outputs (a deterministic actor's output, a Gaussian's mean), the normaliser folded in.
+    pub fn export_policy(&self, policy: ActingPolicy<'_>) -> Result<crate::planner::mlp::FlatMlp> {
+        use crate::planner::export::{InputAffine, export_head};
+        let net = match policy {
+            ActingPolicy::Deterministic(p) | ActingPolicy::Exploring(p, _) => &p.net,
+            ActingPolicy::Gaussian(p) => &p.net,
+        };
+        let (mean, std) = crate::agents::obs_goal_affine(&self.norm);
+        export_head(
+            net,
+            Some(InputAffine {
+                mean: &mean,
+                std: &std,
+            }),
+            self.dims.act_dim,
+            crate::planner::mlp::Activation::Tanh,
+        )
+    }
+
     /// Sets the step count and restarts the acting stream there, as a checkpoint resumed at
     /// `steps` does where it did not save the stream itself.
     fn restart_at(&mut self, steps: u64) {
