@@ -275,3 +275,53 @@ fn evaluation_paths_are_coloured_by_outcome() {
     assert_eq!(at([4.0, 8.0]), [20, 20, 60], "failed episode's end dot");
     assert_eq!(at([-4.0, -4.0]), [110, 80, 50], "a wall cell");
 }
+
+/// Every saved chart has an SVG twin: the same lines, the title and legend as text in their
+/// own case (the PNG's bitmap font has capitals only), markup escaped.
+#[test]
+fn charts_are_saved_as_svg_beside_the_png() {
+    use subgoal::report::plot::{Series, save_chart};
+    let dir = std::env::temp_dir().join(format!("subgoal-svg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let a = [(0.0, 1.0), (1.0, 2.0), (2.0, 1.5)];
+    let b = [(0.0, 0.5), (2.0, 3.0)];
+    let png = dir.join("c.png");
+    let range = save_chart(
+        "Return <seed 0> & mean",
+        &[
+            Series {
+                name: "iql b256",
+                points: &a,
+                band: &[],
+            },
+            Series {
+                name: "BC",
+                points: &b,
+                band: &[],
+            },
+        ],
+        &png,
+    )
+    .unwrap()
+    .unwrap();
+    assert_eq!(
+        (range.x_min, range.x_max, range.y_min, range.y_max),
+        (0.0, 2.0, 0.5, 3.0)
+    );
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    let svg = std::fs::read_to_string(dir.join("c.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+    assert!(
+        svg.contains(">Return &lt;seed 0&gt; &amp; mean</text>"),
+        "{svg}"
+    );
+    assert!(svg.contains(">iql b256</text>") && svg.contains(">BC</text>"));
+    // Both series' colours stroke lines: 2 + 1 segments, and a legend swatch each.
+    let strokes = |c: &str| {
+        svg.matches(&format!("stroke=\"{c}\" stroke-width=\"2\""))
+            .count()
+    };
+    assert_eq!(strokes("#1f77b4"), 2);
+    assert_eq!(strokes("#ff7f0e"), 1);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,8 +1,9 @@
-//! Line charts on the [`Canvas`]: a title, five labelled ticks per axis, one line per series
-//! (optionally over a shaded band, e.g. ± std over seeds) and a legend when there are several
-//! (`subgoal compare` overlays runs). Text uses the
-//! built-in bitmap font (`font.rs`); the data ranges behind the ticks are also returned (and
-//! written by the trainer next to each PNG) for exact values.
+//! Line charts: a title, five labelled ticks per axis, one line per series (optionally over a
+//! shaded band, e.g. ± std over seeds) and a legend when there are several (`subgoal compare`
+//! overlays runs). One drawing, two surfaces: the raster [`Canvas`] (PNG, text in the built-in
+//! bitmap font, `font.rs`, which has capitals only) and an SVG document (vector, text as text
+//! in its own case, for papers and slides); [`save_chart`] writes both. The data ranges behind
+//! the ticks are also returned (and written by the trainer next to each PNG) for exact values.
 
 use super::canvas::{Canvas, Rgb};
 use super::font::{text_height, text_width};
@@ -81,8 +82,112 @@ pub fn tick_label(value: f64, step: f64) -> String {
     format!("{text}{suffix}")
 }
 
-/// Draws the series under `title`. `None` if no series has a finite point.
+/// What a chart draws on; coordinates in pixels of a WIDTH × HEIGHT picture, y down.
+trait Surface {
+    fn line(&mut self, a: (f64, f64), b: (f64, f64), thickness: f64, color: Rgb);
+    fn disc(&mut self, cx: f64, cy: f64, radius: f64, color: Rgb);
+    fn fill_rect(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, color: Rgb);
+    /// `text` with its top-left corner at (x, y), [`TEXT_SCALE`]-sized.
+    fn text(&mut self, x: i64, y: i64, text: &str, color: Rgb);
+}
+
+impl Surface for Canvas {
+    fn line(&mut self, a: (f64, f64), b: (f64, f64), thickness: f64, color: Rgb) {
+        Canvas::line(self, a, b, thickness, color)
+    }
+    fn disc(&mut self, cx: f64, cy: f64, radius: f64, color: Rgb) {
+        Canvas::disc(self, cx, cy, radius, color)
+    }
+    fn fill_rect(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, color: Rgb) {
+        Canvas::fill_rect(self, x0, y0, x1, y1, color)
+    }
+    fn text(&mut self, x: i64, y: i64, text: &str, color: Rgb) {
+        Canvas::text(self, x, y, text, TEXT_SCALE, color)
+    }
+}
+
+/// An SVG document being drawn.
+struct Svg(String);
+
+fn hex(c: Rgb) -> String {
+    format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2])
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+impl Svg {
+    fn new() -> Self {
+        Svg(format!(
+            "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{WIDTH}\" height=\"{HEIGHT}\" \
+             viewBox=\"0 0 {WIDTH} {HEIGHT}\" font-family=\"DejaVu Sans, Helvetica, Arial, sans-serif\">\n\
+             <rect width=\"100%\" height=\"100%\" fill=\"{}\"/>\n",
+            hex(BACKGROUND)
+        ))
+    }
+    fn finish(mut self) -> String {
+        self.0.push_str("</svg>\n");
+        self.0
+    }
+}
+
+impl Surface for Svg {
+    fn line(&mut self, a: (f64, f64), b: (f64, f64), thickness: f64, color: Rgb) {
+        self.0.push_str(&format!(
+            "<line x1=\"{:.1}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"{}\" \
+             stroke-width=\"{thickness}\" stroke-linecap=\"round\"/>\n",
+            a.0,
+            a.1,
+            b.0,
+            b.1,
+            hex(color)
+        ));
+    }
+    fn disc(&mut self, cx: f64, cy: f64, radius: f64, color: Rgb) {
+        self.0.push_str(&format!(
+            "<circle cx=\"{cx:.1}\" cy=\"{cy:.1}\" r=\"{radius}\" fill=\"{}\"/>\n",
+            hex(color)
+        ));
+    }
+    fn fill_rect(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, color: Rgb) {
+        self.0.push_str(&format!(
+            "<rect x=\"{x0}\" y=\"{y0}\" width=\"{}\" height=\"{}\" fill=\"{}\"/>\n",
+            x1 - x0,
+            y1 - y0,
+            hex(color)
+        ));
+    }
+    fn text(&mut self, x: i64, y: i64, text: &str, color: Rgb) {
+        // The bitmap font's line box: anchor the text's top edge as the PNG's.
+        self.0.push_str(&format!(
+            "<text x=\"{x}\" y=\"{}\" font-size=\"{}\" fill=\"{}\">{}</text>\n",
+            y + text_height(TEXT_SCALE),
+            text_height(TEXT_SCALE) + 1,
+            hex(color),
+            xml_escape(text)
+        ));
+    }
+}
+
+/// Draws the series under `title` as PNG pixels. `None` if no series has a finite point.
 pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)> {
+    let mut c = Canvas::new(WIDTH, HEIGHT, BACKGROUND);
+    let r = draw(title, series, &mut c)?;
+    Some((c, r))
+}
+
+/// [`chart`] as an SVG document.
+pub fn chart_svg(title: &str, series: &[Series<'_>]) -> Option<(String, ChartRange)> {
+    let mut svg = Svg::new();
+    let r = draw(title, series, &mut svg)?;
+    Some((svg.finish(), r))
+}
+
+fn draw(title: &str, series: &[Series<'_>], c: &mut dyn Surface) -> Option<ChartRange> {
     let finite: Vec<Vec<(f64, f64)>> = series
         .iter()
         .map(|s| {
@@ -118,7 +223,6 @@ pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)>
         r.y_min -= pad;
         r.y_max += pad;
     }
-    let mut c = Canvas::new(WIDTH, HEIGHT, BACKGROUND);
     let (w, h) = (WIDTH as f64, HEIGHT as f64);
     let (x0, x1, y0, y1) = (LEFT, w - RIGHT, h - BOTTOM, TOP);
     let px = |x: f64| x0 + (x - r.x_min) / (r.x_max - r.x_min) * (x1 - x0);
@@ -139,20 +243,19 @@ pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)>
         let xw = text_width(&xl, s);
         // The last label ends at the plot's right edge rather than past the canvas.
         let left = (gx as i64 - xw / 2).min(WIDTH as i64 - 2 - xw);
-        c.text(left, y0 as i64 + 9, &xl, s, AXIS);
+        c.text(left, y0 as i64 + 9, &xl, AXIS);
         let yl = tick_label(r.y_min + f * (r.y_max - r.y_min), y_step);
         let yw = text_width(&yl, s);
         c.text(
             x0 as i64 - 10 - yw,
             gy as i64 - text_height(s) / 2,
             &yl,
-            s,
             AXIS,
         );
     }
     c.line((x0, y0), (x1, y0), 2.0, AXIS);
     c.line((x0, y0), (x0, y1), 2.0, AXIS);
-    c.text(x0 as i64, 8, title, s, AXIS);
+    c.text(x0 as i64, 8, title, AXIS);
     // Bands first, so every line stays visible over them: one vertical stroke per pixel
     // column between the interpolated edges.
     for (i, band) in series.iter().map(|s| s.band).enumerate() {
@@ -210,10 +313,10 @@ pub fn chart(title: &str, series: &[Series<'_>]) -> Option<(Canvas, ChartRange)>
             let (color, top) = (PALETTE[i % PALETTE.len()], ly + i as i64 * row);
             let mid = (top + text_height(s) / 2) as f64;
             c.line((lx as f64, mid), (lx as f64 + 22.0, mid), 3.0, color);
-            c.text(lx + 30, top, x.name, s, AXIS);
+            c.text(lx + 30, top, x.name, AXIS);
         }
     }
-    Some((c, r))
+    Some(r)
 }
 
 /// One series under `title`, drawn and saved as PNG (atomically); returns its range, `None`
@@ -234,13 +337,15 @@ pub fn save_line_chart(
     )
 }
 
-/// [`chart`] saved as PNG (atomically); returns its range, `None` if nothing to draw.
+/// [`chart`] saved as PNG at `path` and as SVG beside it (`.svg`), both atomically; returns
+/// its range, `None` if nothing to draw.
 pub fn save_chart(title: &str, series: &[Series<'_>], path: &Path) -> Result<Option<ChartRange>> {
-    match chart(title, series) {
-        Some((canvas, range)) => {
+    match (chart(title, series), chart_svg(title, series)) {
+        (Some((canvas, range)), Some((svg, _))) => {
             canvas.save_png(path)?;
+            super::write_atomic(&path.with_extension("svg"), svg.as_bytes())?;
             Ok(Some(range))
         }
-        None => Ok(None),
+        _ => Ok(None),
     }
 }
