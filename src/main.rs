@@ -363,6 +363,11 @@ fn main() -> ExitCode {
         unsafe { std::env::set_var("NODEVICE_SELECT", "1") };
     }
     let cli = Cli::parse();
+    // The documentation's commands are checked against this parser (tests/docs_commands.rs):
+    // parsed, flags and values checked, nothing run.
+    if std::env::var_os("SUBGOAL_PARSE_ONLY").is_some() {
+        return ExitCode::SUCCESS;
+    }
     // The commands that train stop cleanly on Ctrl-C / SIGTERM, with a checkpoint of the
     // step they were on (train::interrupt; sweeps install it where they train in this
     // process); the others keep the default action.
