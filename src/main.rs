@@ -73,7 +73,7 @@ enum Command {
         /// Path plots per method (maze envs).
         #[arg(long, default_value_t = 3, allow_negative_numbers = true, value_parser = whole::<usize>)]
         plots: usize,
-        /// Override one [planner] setting of the run (repeatable): --set planner.cem.candidates=4096
+        /// Override one [planner] setting of the run (repeatable): --set planner.cem.samples=4096
         #[arg(long = "set", value_name = "planner.KEY=VALUE")]
         sets: Vec<String>,
     },

@@ -399,3 +399,32 @@ fn set_overrides_change_one_key_and_are_checked_as_the_file() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `plan --set`: planner keys change the run's planning settings, checked as the config file's
+/// `[planner]` section is; other keys are refused (they would change the trained run).
+#[test]
+fn plan_sets_change_planner_settings_only() {
+    use subgoal::higoc::control::ControlConfig;
+    use subgoal::higoc::control_with_sets;
+    let run = std::path::Path::new("runs/some-higoc-run");
+    let base = ControlConfig::default();
+    let sets = |s: &[&str]| s.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let c = control_with_sets(
+        &base,
+        &sets(&["planner.cem.samples=64", "planner.episodes=3"]),
+        run,
+    )
+    .unwrap();
+    assert_eq!((c.cem.samples, c.episodes), (64, 3));
+    assert_eq!(c.replan_radius, base.replan_radius, "the rest unchanged");
+    for bad in [
+        "train.steps=5",
+        "planner.cem.candidates=4096",
+        "planner.episodes=-1",
+    ] {
+        let e = control_with_sets(&base, &sets(&[bad]), run).unwrap_err();
+        assert!(e.to_string().contains("config.toml"), "{bad}: {e}");
+    }
+    let e = control_with_sets(&base, &sets(&["train.steps=5"]), run).unwrap_err();
+    assert!(e.to_string().contains("only [planner]"), "{e}");
+}

@@ -152,7 +152,7 @@ pub fn control_with_sets(
             path,
             line: None,
             message: format!("--set {other}: plan changes only [planner] settings"),
-            fix: "set planner.KEY=VALUE (e.g. planner.cem.candidates=4096), or retrain with                   `subgoal train --set …` to change how the run was trained"
+            fix: "set planner.KEY=VALUE (e.g. planner.cem.samples=4096), or retrain with `subgoal train --set …` to change how the run was trained"
                 .into(),
         });
     }
