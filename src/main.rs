@@ -76,6 +76,11 @@ enum Command {
         /// Override one [planner] setting of the run (repeatable): --set planner.cem.samples=4096
         #[arg(long = "set", value_name = "planner.KEY=VALUE")]
         sets: Vec<String>,
+        /// A flat run trained on the task's own reward (configs/<maze>/iql.toml): evaluated as
+        /// the `task-trained` row, the baseline the margins are taken against (a --seeds
+        /// folder pairs members by seed).
+        #[arg(long)]
+        baseline: Option<PathBuf>,
     },
     /// Make a dataset by D4RL's procedure (maze2d) or by policy rollouts, as D4RL HDF5.
     Collect {
@@ -491,6 +496,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             plots,
             sets,
+            baseline,
         } => {
             let opts = subgoal::higoc::PlanOptions {
                 out: out.clone(),
@@ -502,6 +508,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 plots,
                 sets,
+                baseline,
                 quiet: false,
                 run: run.clone(),
             };
@@ -512,12 +519,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let folder = if seeds_run {
                 let report = subgoal::higoc::plan_seeds(&opts)?;
                 print!("{}", report.table().render());
+                if let Some(m) = report.margins_text() {
+                    println!("{m}");
+                }
                 println!("{}", subgoal::higoc::report::FLAT_BASELINE_NOTE);
                 println!("{}", serde_json::to_string(&report.over_seeds)?);
                 report.folder
             } else {
                 let report = subgoal::higoc::plan_run(&opts)?;
                 print!("{}", report.table().render());
+                if let Some(m) = report.margins_text() {
+                    println!("{m}");
+                }
                 println!("{}", subgoal::higoc::report::FLAT_BASELINE_NOTE);
                 println!("{}", serde_json::to_string(&report)?);
                 report.folder

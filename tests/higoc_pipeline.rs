@@ -429,6 +429,59 @@ fn a_tiny_higoc_run_trains_plans_and_reports() {
         ),
     }
 
+    // `--baseline`: a flat BC run trained on the task's reward becomes the `task-trained`
+    // row, and the margins are taken against it; a goal-conditioned run is refused.
+    let flat_cfg = dir.join("flat.toml");
+    std::fs::write(
+        &flat_cfg,
+        "[env]\nname = \"maze2d-umaze\"\n[dataset]\ncollect = { steps = 2000, seed = 1 }\n\
+         [agent]\nkind = \"bc\"\n[train]\nsteps = 20\nbatch_size = 32\neval_every = 0\n",
+    )
+    .unwrap();
+    let flat = dir.join("flat");
+    train(&TrainOptions {
+        config: Some(flat_cfg),
+        out: flat.clone(),
+        quiet: true,
+        ..TrainOptions::default()
+    })
+    .unwrap();
+    let with_base = plan_run(&PlanOptions {
+        run: run.clone(),
+        out: Some(dir.join("report-baseline")),
+        episodes: Some(2),
+        methods: Some(vec![Method::Flat, Method::Higoc]),
+        baseline: Some(flat.clone()),
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap();
+    let names: Vec<&str> = with_base.rows.iter().map(|r| r.method).collect();
+    assert_eq!(names, ["flat", "higoc", "task-trained"]);
+    let base = with_base.rows[2].normalized_score.unwrap();
+    for (m, d) in with_base.margins() {
+        let row = with_base.rows.iter().find(|r| r.method == m).unwrap();
+        assert!(
+            (row.normalized_score.unwrap() - base - d).abs() < 1e-9,
+            "{m}"
+        );
+    }
+    assert_eq!(with_base.baseline.as_ref().unwrap().agent, "bc");
+    let md = std::fs::read_to_string(dir.join("report-baseline/report.md")).unwrap();
+    assert!(md.contains("task-trained flat `bc`"), "{md}");
+    let err = plan_run(&PlanOptions {
+        run: run.clone(),
+        out: Some(dir.join("report-refused")),
+        episodes: Some(1),
+        methods: Some(vec![Method::Flat]),
+        baseline: Some(run.clone()),
+        quiet: true,
+        ..PlanOptions::default()
+    })
+    .unwrap_err();
+    assert!(matches!(err, subgoal::Error::Config { .. }), "{err}");
+    assert!(err.to_string().contains("goal-conditioned"), "{err}");
+
     // A resumed run reuses its CVAE; a changed [cvae] section is an error naming the fix.
     let changed = std::fs::read_to_string(&config)
         .unwrap()

@@ -129,6 +129,11 @@ pub struct PlanOptions {
     pub plots: usize,
     /// `--set planner.KEY=VALUE` overrides of the run's `[planner]` settings.
     pub sets: Vec<String>,
+    /// A flat agent trained on the task's own reward (e.g. configs/antmaze/iql.toml), evaluated
+    /// on the same env and episode stream as the [`report::TASK_TRAINED`] row: the baseline
+    /// the HiGOC margins are taken against. A `--seeds` folder pairs member seed s with its
+    /// seed-s member where it has one.
+    pub baseline: Option<PathBuf>,
     pub quiet: bool,
 }
 
@@ -365,9 +370,17 @@ pub fn plan_seeds(opts: &PlanOptions) -> Result<report::PlanSeedsReport> {
     let reports = members
         .into_iter()
         .map(|(seed, run)| {
+            // A --seeds baseline: its member of the same seed, where it has one.
+            let baseline = opts.baseline.as_ref().map(|b| {
+                crate::train::runner::member_runs(b)
+                    .into_iter()
+                    .find(|(s, _)| *s == seed)
+                    .map_or_else(|| b.clone(), |(_, m)| m)
+            });
             let member = PlanOptions {
                 out: opts.out.as_ref().map(|o| o.join(format!("seed-{seed}"))),
                 run,
+                baseline,
                 ..opts.clone()
             };
             Ok((seed, plan_run(&member)?))
@@ -387,6 +400,62 @@ pub fn plan_seeds(opts: &PlanOptions) -> Result<report::PlanSeedsReport> {
     };
     over_seeds.write(&over_seeds.folder)?;
     Ok(over_seeds)
+}
+
+/// Evaluates the task-trained flat agent of run folder `baseline` on `env` over `episodes`
+/// episodes of the evaluation stream of `seed`: (its agent's name, the evaluation).
+fn evaluate_baseline(
+    baseline: &Path,
+    env: &str,
+    episodes: usize,
+    seed: u64,
+) -> Result<(String, crate::eval::EvalReport)> {
+    let cfg_path = baseline.join("config.toml");
+    if !cfg_path.exists() {
+        return Err(run_err(
+            baseline,
+            "--baseline: not a run folder (no config.toml)",
+            "pass a flat run trained on the task's reward, e.g. `subgoal train --config \
+             configs/antmaze/iql.toml --out runs/iql`",
+        ));
+    }
+    let cfg = ExperimentConfig::load(&cfg_path)?;
+    if crate::env::canonical_name(&cfg.env.name) != crate::env::canonical_name(env) {
+        return Err(run_err(
+            baseline,
+            format!(
+                "--baseline trained on {}, the plan evaluates {env}",
+                cfg.env.name
+            ),
+            "pass a baseline trained on the same env",
+        ));
+    }
+    let dir = checkpoint::usable_dir(baseline)?.ok_or_else(|| {
+        run_err(
+            baseline,
+            "--baseline: no checkpoint in this run folder",
+            "train it first",
+        )
+    })?;
+    let device =
+        crate::nn::device::ChosenDevice::cpu("the baseline is evaluated on the CPU").device;
+    let agent = registry::load_checkpoint(&dir, &device)?;
+    if agent.dims().goal_dim != 0 {
+        return Err(run_err(
+            baseline,
+            "--baseline is goal-conditioned (a HiGOC low level?); the baseline is the flat agent \
+             trained on the task's own reward, with no goal input",
+            "train one with configs/<maze>/iql.toml or td3_bc.toml and pass its run",
+        ));
+    }
+    let eval = crate::eval::evaluate(
+        agent.as_ref(),
+        env,
+        episodes,
+        cfg.train.eval_threads,
+        crate::train::runner::eval_seed(seed),
+    )?;
+    Ok((agent.name().to_string(), eval))
 }
 
 /// The member run folder a member's report folder is in (itself, or its parent for a
@@ -417,11 +486,12 @@ pub fn plan_run(opts: &PlanOptions) -> Result<PlanReport> {
     if let Some(m) = &opts.methods {
         control.methods = m.clone();
     }
-    let report = run.evaluate(
-        &control,
-        opts.seed.unwrap_or(run.cfg.train.seed),
-        opts.quiet,
-    )?;
+    let seed = opts.seed.unwrap_or(run.cfg.train.seed);
+    let mut report = run.evaluate(&control, seed, opts.quiet)?;
+    if let Some(b) = &opts.baseline {
+        let (agent, eval) = evaluate_baseline(b, &run.env, control.episodes, seed)?;
+        report = report.with_baseline(b, &agent, &eval);
+    }
     // Another env's report goes beside the run's own, not over it.
     let out = match (&opts.out, &opts.env) {
         (Some(out), _) => out.clone(),

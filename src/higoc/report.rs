@@ -47,6 +47,9 @@ impl From<&MethodResult> for ReportRow {
     }
 }
 
+/// The `method` of a report's task-trained baseline row (`plan --baseline RUN`).
+pub const TASK_TRAINED: &str = "task-trained";
+
 /// Everything `report.json` records.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanReport {
@@ -55,6 +58,10 @@ pub struct PlanReport {
     pub seed: u64,
     pub planner_backend: String,
     pub rows: Vec<ReportRow>,
+    /// The flat agent trained on the task's own reward (`plan --baseline RUN`): its run and
+    /// agent; its results are the [`TASK_TRAINED`] row, the one margins are taken against.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<BaselineRun>,
     #[serde(skip)]
     pub results: Vec<MethodResult>,
     /// Where `plan` wrote it (empty until written).
@@ -62,7 +69,73 @@ pub struct PlanReport {
     pub folder: PathBuf,
 }
 
+/// Where a report's task-trained baseline came from.
+#[derive(Debug, Clone, Serialize)]
+pub struct BaselineRun {
+    pub run: String,
+    pub agent: String,
+}
+
 impl PlanReport {
+    /// Adds the task-trained baseline's evaluation as the [`TASK_TRAINED`] row.
+    pub fn with_baseline(
+        mut self,
+        run: &Path,
+        agent: &str,
+        eval: &crate::eval::EvalReport,
+    ) -> Self {
+        self.rows.push(ReportRow {
+            method: TASK_TRAINED,
+            episodes: eval.episodes,
+            success_rate: eval.success_rate.unwrap_or(f64::NAN),
+            normalized_score: eval.score_mean,
+            normalized_score_std: eval.score_std,
+            return_mean: eval.return_mean,
+            // Its episodes run side by side on the env copies: no per-episode wall time.
+            episode_wall_s: f64::NAN,
+            plans_per_episode: 0.0,
+        });
+        self.baseline = Some(BaselineRun {
+            run: run.display().to_string(),
+            agent: agent.to_string(),
+        });
+        self
+    }
+
+    /// Each method's normalised-score margin over the task-trained baseline, where there is
+    /// one: `(method, method − baseline)`.
+    pub fn margins(&self) -> Vec<(&'static str, f64)> {
+        let Some(base) = self
+            .rows
+            .iter()
+            .find(|r| r.method == TASK_TRAINED)
+            .and_then(|r| r.normalized_score)
+        else {
+            return Vec::new();
+        };
+        self.rows
+            .iter()
+            .filter(|r| r.method != TASK_TRAINED)
+            .filter_map(|r| Some((r.method, r.normalized_score? - base)))
+            .collect()
+    }
+
+    /// The sentence under a table that names the baseline behind its margins.
+    pub fn margins_text(&self) -> Option<String> {
+        let b = self.baseline.as_ref()?;
+        let list: Vec<String> = self
+            .margins()
+            .iter()
+            .map(|(m, d)| format!("{m} {d:+.1}"))
+            .collect();
+        Some(format!(
+            "Margins in normalised score against the task-trained flat `{}` ({}): {}.",
+            b.agent,
+            b.run,
+            list.join(", ")
+        ))
+    }
+
     pub fn new(
         env: &str,
         low_level: &str,
@@ -76,6 +149,7 @@ impl PlanReport {
             seed,
             planner_backend: planner_backend.to_string(),
             rows: results.iter().map(ReportRow::from).collect(),
+            baseline: None,
             results,
             folder: PathBuf::new(),
         }
@@ -99,7 +173,11 @@ impl PlanReport {
                     (Some(m), Some(s)) => format!("{m:.1} ± {s:.1}"),
                     _ => "-".into(),
                 },
-                format!("{:.3}", r.episode_wall_s),
+                if r.episode_wall_s.is_finite() {
+                    format!("{:.3}", r.episode_wall_s)
+                } else {
+                    "-".into()
+                },
                 format!("{:.1}", r.plans_per_episode),
             ]);
         }
@@ -127,7 +205,10 @@ impl PlanReport {
             self.planner_backend,
             self.seed,
             self.table().render(),
-            FLAT_BASELINE_NOTE
+            match self.margins_text() {
+                Some(m) => format!("{m}\n\n{FLAT_BASELINE_NOTE}"),
+                None => FLAT_BASELINE_NOTE.to_string(),
+            }
         );
         if !plots.is_empty() {
             doc.push_str(
@@ -258,6 +339,31 @@ impl PlanSeedsReport {
         }
     }
 
+    /// The margins over seeds: each method's mean normalised score minus the task-trained
+    /// baseline's (where `plan --baseline` gave one), named.
+    pub fn margins_text(&self) -> Option<String> {
+        let b = self.members.first()?.1.baseline.as_ref()?;
+        let base = self
+            .over_seeds
+            .iter()
+            .find(|m| m.method == TASK_TRAINED)?
+            .normalized_score?
+            .0;
+        let list: Vec<String> = self
+            .over_seeds
+            .iter()
+            .filter(|m| m.method != TASK_TRAINED)
+            .filter_map(|m| Some(format!("{} {:+.1}", m.method, m.normalized_score?.0 - base)))
+            .collect();
+        Some(format!(
+            "Margins in mean normalised score over seeds against the task-trained flat `{}` \
+             ({}): {}.",
+            b.agent,
+            b.run,
+            list.join(", ")
+        ))
+    }
+
     /// Per method: one row per seed, then the row over seeds.
     pub fn table(&self) -> Table {
         let mut t = Table::new([
@@ -308,9 +414,11 @@ impl PlanSeedsReport {
         let doc = format!(
             "# HiGOC on {env} over {} seeds\n\nMean ± std over seeds of each seed's result; \
              every member's own report is in its member folder (`seed-<s>/`, \
-             `seed-<s>/plan-<env>/` for another env).\n\n{}\n",
+             `seed-<s>/plan-<env>/` for another env).\n\n{}\n{}\n",
             self.members.len(),
-            self.table().render()
+            self.table().render(),
+            self.margins_text()
+                .unwrap_or_else(|| FLAT_BASELINE_NOTE.to_string())
         );
         write_atomic(&md, doc.as_bytes())?;
         Ok(vec![json, md])
