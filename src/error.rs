@@ -101,6 +101,8 @@ pub enum Error {
 
     /// The GPU planner's device work failed after an adapter was opened (device request,
     /// shader compilation, a buffer beyond the adapter's limits, a lost device).
+    #[error("rendering: {message}; fix: {fix}")]
+    Render { message: String, fix: String },
     #[error("wgpu: {message}; fix: {fix}")]
     Gpu { message: String, fix: String },
 

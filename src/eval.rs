@@ -291,3 +291,66 @@ impl EvalReport {
         t
     }
 }
+
+/// Frames of `episodes` evaluation episodes of `env` played side by side (the same episodes
+/// [`evaluate`] runs with `seed`), each `width × height`, tiled left to right: one picture
+/// every `every` steps, and the last one. An episode that ended keeps its last frame.
+/// Returns the frames and their width (episodes × `width`).
+pub fn record_episodes(
+    agent: &dyn Agent,
+    env: &str,
+    episodes: usize,
+    seed: u64,
+    (width, height): (usize, usize),
+    every: usize,
+) -> Result<(Vec<Vec<u8>>, usize)> {
+    let mut venv = VecEnv::new(env, episodes.max(1), 1, seed)?;
+    let n = venv.len();
+    let spec = venv.envs()[0].spec().clone();
+    let goal_dim = agent.dims().goal_dim;
+    let mut cameras = (0..n)
+        .map(|i| crate::env::render::Camera::new(venv.envs()[i].as_ref(), width, height))
+        .collect::<Result<Vec<_>>>()?;
+    let mut last: Vec<Vec<u8>> = (0..n)
+        .map(|i| cameras[i].frame(venv.envs()[i].as_ref()))
+        .collect::<Result<_>>()?;
+    let mut frames = vec![crate::env::render::tile(&last, width, height)];
+    let mut done = vec![false; n];
+    let mut goals = vec![0.0f32; n * goal_dim];
+    for step in 1..=spec.max_episode_steps {
+        if done.iter().all(|&d| d) {
+            break;
+        }
+        if goal_dim > 0 {
+            for (i, e) in venv.envs().iter().enumerate() {
+                let g = e
+                    .desired_goal()
+                    .ok_or(Error::NotGoalConditioned { env: spec.name })?;
+                goals[i * goal_dim..(i + 1) * goal_dim].copy_from_slice(&g[..goal_dim]);
+            }
+        }
+        let goal_arg = (goal_dim > 0).then_some(goals.as_slice());
+        let mut actions = agent.act(&venv.obs, goal_arg, true)?;
+        to_env_actions(&spec, &mut actions);
+        // The state before an auto-reset is the one to show for a copy that ends now.
+        let ending: Vec<bool> = (0..n).map(|i| !done[i]).collect();
+        venv.step(&actions)?;
+        let due = step % every.max(1) == 0;
+        for i in 0..n {
+            if !ending[i] {
+                continue;
+            }
+            if venv.done(i) {
+                // The copy has already reset: its final state is gone from the env, so its
+                // last rendered frame stays (at most `every` steps old).
+                done[i] = true;
+            } else if due {
+                last[i] = cameras[i].frame(venv.envs()[i].as_ref())?;
+            }
+        }
+        if due || done.iter().all(|&d| d) {
+            frames.push(crate::env::render::tile(&last, width, height));
+        }
+    }
+    Ok((frames, n * width))
+}

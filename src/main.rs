@@ -186,6 +186,13 @@ enum Command {
         /// --seeds folder): reached episodes in green, the others in blue ending in a dot.
         #[arg(long)]
         paths: Option<PathBuf>,
+        /// Film episodes side by side, rendered headless (EGL): OUT.gif, or OUT.mp4 through
+        /// ffmpeg where it is installed. Mazes are seen from above, whole.
+        #[arg(long)]
+        video: Option<PathBuf>,
+        /// Episodes in the video (side by side).
+        #[arg(long, default_value_t = 3, value_parser = at_least_one)]
+        video_episodes: usize,
     },
     /// Write a run's policy for use outside the framework: safetensors weights, a JSON
     /// description, reference actions and a NumPy (and PyTorch) module that rebuilds it.
@@ -720,6 +727,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             device,
             best,
             paths,
+            video,
+            video_episodes,
         } => {
             let saved = if best {
                 subgoal::train::checkpoint::Saved::Best
@@ -750,6 +759,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         );
                     }
                 }
+            }
+            if let Some(out) = &video {
+                // A --seeds folder: its first member.
+                let saved_run = match subgoal::train::runner::member_runs(&run).first() {
+                    Some((_, first)) if seeds_run => first.clone(),
+                    _ => run.clone(),
+                };
+                write_video(&saved_run, saved, video_episodes, out)?;
             }
             if seeds_run {
                 if paths.is_some() {
@@ -797,6 +814,65 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+/// `eval --video`: renders and writes `out` (.gif here, .mp4 through ffmpeg).
+fn write_video(
+    run: &std::path::Path,
+    saved: subgoal::train::checkpoint::Saved,
+    episodes: usize,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if ext != "gif" && ext != "mp4" {
+        anyhow::bail!("--video {}: write .gif or .mp4", out.display());
+    }
+    // 10 frames per simulated second whatever the env's control period, at most ~300
+    // frames an episode (a 1000-step episode at dt 0.1 plays in 30 s).
+    let cfg = subgoal::train::ExperimentConfig::load(&run.join("config.toml"))?;
+    let spec = make(&cfg.env.name)?.spec().clone();
+    let every = ((0.1 / spec.dt).round() as usize)
+        .max(spec.max_episode_steps.div_ceil(300))
+        .max(1);
+    let (frames, width, height) =
+        subgoal::train::runner::record_saved(run, saved, episodes, (240, 240), every)?;
+    match ext {
+        "gif" => subgoal::env::render::write_gif(out, &frames, width, height, 10)?,
+        _ => {
+            let tmp = out.with_extension("tmp.mp4");
+            let mut child = std::process::Command::new("ffmpeg")
+                .args(["-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s"])
+                .arg(format!("{width}x{height}"))
+                .args(["-r", "10", "-i", "-", "-pix_fmt", "yuv420p"])
+                .arg(&tmp)
+                .stdin(std::process::Stdio::piped())
+                .spawn()
+                .map_err(|e| {
+                    anyhow::anyhow!(
+                        "--video {}: ffmpeg did not start ({e}); fix: install it (apt-get install ffmpeg) or write .gif",
+                        out.display()
+                    )
+                })?;
+            {
+                use std::io::Write;
+                let stdin = child.stdin.as_mut().expect("piped");
+                for f in &frames {
+                    stdin.write_all(f)?;
+                }
+            }
+            let status = child.wait()?;
+            if !status.success() {
+                anyhow::bail!("--video {}: ffmpeg failed ({status})", out.display());
+            }
+            std::fs::rename(&tmp, out)?;
+        }
+    }
+    println!(
+        "wrote {} ({} frames of {episodes} episodes side by side, {width}×{height})",
+        out.display(),
+        frames.len()
+    );
     Ok(())
 }
 

@@ -376,6 +376,24 @@ fn eval_best_says_which_agent_it_loaded() {
     assert_eq!(traces.len(), 2);
     let steps: usize = traces.iter().map(|t| t.xy.len() - 1).sum();
     assert_eq!(steps as f64 / 2.0, report.mean_length);
+    // --video films episodes side by side, headless.
+    let gif = dir.join("episodes.gif");
+    let (ok, stdout, err) = subgoal(&[
+        "eval",
+        "--run",
+        s(&run),
+        "--episodes",
+        "1",
+        "--video",
+        s(&gif),
+        "--video-episodes",
+        "2",
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("2 episodes side by side"), "{stdout}");
+    assert_eq!(&std::fs::read(&gif).unwrap()[..6], b"GIF89a");
+    let err = fails(&["eval", "--run", s(&run), "--video", s(&dir.join("x.avi"))]);
+    assert!(err.contains(".gif or .mp4"), "{err}");
     for t in &traces {
         let last = t.xy.last().unwrap();
         assert_eq!(

@@ -177,6 +177,10 @@ impl AntReacher {
 }
 
 impl Env for AntReacher {
+    fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

@@ -122,6 +122,10 @@ impl AntMaze {
 }
 
 impl Env for AntMaze {
+    fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

@@ -104,6 +104,10 @@ impl HiroAntMaze {
 }
 
 impl Env for HiroAntMaze {
+    fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

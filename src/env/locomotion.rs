@@ -189,6 +189,10 @@ impl Locomotion {
 }
 
 impl Env for Locomotion {
+    fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

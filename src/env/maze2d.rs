@@ -92,6 +92,10 @@ impl PointMaze {
 }
 
 impl Env for PointMaze {
+    fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

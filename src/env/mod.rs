@@ -58,6 +58,7 @@ pub mod hiro_antmaze;
 pub mod locomotion;
 pub mod maze;
 pub mod maze2d;
+pub mod render;
 pub mod sim;
 pub mod vector;
 
@@ -213,6 +214,9 @@ pub trait Env: Send {
             info,
         })
     }
+
+    /// The MuJoCo simulation behind the env, for rendering its state (`env::render`).
+    fn sim(&self) -> &sim::Sim;
 
     /// The goal the env currently rewards (mazes), else `None`.
     fn desired_goal(&self) -> Option<&[f32]> {

@@ -72,6 +72,41 @@ impl Sim {
         }
     }
 
+    /// A second simulation of the same model, in its initial state (a renderer's copy that
+    /// mirrors an env's state without touching its data).
+    pub fn twin(&self) -> Self {
+        Self::from_model(self.env, self.model.clone(), self.frame_skip)
+    }
+
+    /// The world box spanned by the model's box geoms (a maze's walls) at the current state,
+    /// as (min, max) xy; None without box geoms.
+    pub fn box_geoms_xy_bounds(&self) -> Option<([f64; 2], [f64; 2])> {
+        let (types, sizes) = (self.model.geom_type(), self.model.geom_size());
+        let pos = self.data.geom_xpos();
+        let mut bounds: Option<([f64; 2], [f64; 2])> = None;
+        for g in 0..types.len() {
+            if types[g] as i32 != mujoco_rs::mujoco_c::mjtGeom::mjGEOM_BOX as i32 {
+                continue;
+            }
+            let (p, h) = (pos[g], sizes[g]);
+            let (lo, hi) = bounds.get_or_insert(([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]));
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k] - h[k]);
+                hi[k] = hi[k].max(p[k] + h[k]);
+            }
+        }
+        bounds
+    }
+
+    /// MuJoCo's data, for the renderer's scene update.
+    pub(crate) fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
+
+    pub fn env_name(&self) -> &'static str {
+        self.env
+    }
+
     pub fn model(&self) -> &MjModel {
         &self.model
     }

@@ -1196,3 +1196,39 @@ pub fn eval_saved_traced(
         eval_seed(cfg.train.seed),
     )
 }
+
+/// `subgoal eval --video`: frames of `episodes` episodes of `run`'s `saved` agent played side
+/// by side ([`crate::eval::record_episodes`], the evaluation's own episode stream), one every
+/// `every` steps. Online runs act through their learners and are not filmed here.
+pub fn record_saved(
+    run: &Path,
+    saved: checkpoint::Saved,
+    episodes: usize,
+    size: (usize, usize),
+    every: usize,
+) -> Result<(Vec<Vec<u8>>, usize, usize)> {
+    let cfg = ExperimentConfig::load(&run.join("config.toml"))?;
+    if cfg.online.is_some() {
+        return Err(run_err(
+            run,
+            "--video films offline runs; this one trained online (TD3, HIRO or the ant reacher)",
+            "film an offline run, or evaluate this one without --video",
+        ));
+    }
+    let dir = match saved {
+        checkpoint::Saved::Last => checkpoint::usable_dir(run)?,
+        checkpoint::Saved::Best => saved.dir(run),
+    }
+    .ok_or_else(|| run_err(run, "no checkpoint in this run folder", "train it first"))?;
+    let device = crate::nn::device::ChosenDevice::cpu("--video acts on the CPU").device;
+    let agent = registry::load_checkpoint(&dir, &device)?;
+    let (frames, width) = crate::eval::record_episodes(
+        agent.as_ref(),
+        &cfg.env.name,
+        episodes,
+        eval_seed(cfg.train.seed),
+        size,
+        every,
+    )?;
+    Ok((frames, width, size.1))
+}
