@@ -316,9 +316,9 @@ fn compare_reports_the_minimum_of_a_loss() {
     assert_eq!(&cells[cells.len() - 2..], ["2", "1.500"], "{stdout}");
 }
 
-#[test]
-fn eval_best_says_which_agent_it_loaded() {
-    let dir = Scratch::new("cli", "eval-best");
+/// A BC experiment on 300 collected maze2d-umaze rows in `dir`, with `train` as its [train]
+/// section's keys: the config file.
+fn tiny_bc(dir: &Path, train: &str) -> std::path::PathBuf {
     let data = dir.join("u.hdf5");
     let (ok, _, err) = subgoal(&[
         "collect",
@@ -335,11 +335,18 @@ fn eval_best_says_which_agent_it_loaded() {
         &cfg,
         format!(
             "[env]\nname = \"maze2d-umaze\"\n[dataset]\npath = {:?}\n[agent]\nkind = \"bc\"\n\
-             [train]\nsteps = 20\neval_every = 10\neval_episodes = 1\n",
+             [train]\n{train}\n",
             data.display().to_string()
         ),
     )
     .unwrap();
+    cfg
+}
+
+#[test]
+fn eval_best_says_which_agent_it_loaded() {
+    let dir = Scratch::new("cli", "eval-best");
+    let cfg = tiny_bc(&dir, "steps = 20\neval_every = 10\neval_episodes = 1");
     let run = dir.join("run");
     let (ok, _, err) = subgoal(&["train", "--config", s(&cfg), "--out", s(&run)]);
     assert!(ok, "{err}");
@@ -454,27 +461,10 @@ fn a_folder_in_use_by_another_command_is_refused() {
 #[test]
 fn training_off_a_terminal_logs_plain_progress_lines() {
     let dir = Scratch::new("cli", "plain-progress");
-    let data = dir.join("u.hdf5");
-    let (ok, _, err) = subgoal(&[
-        "collect",
-        "--env",
-        "maze2d-umaze",
-        "--steps",
-        "300",
-        "--out",
-        s(&data),
-    ]);
-    assert!(ok, "{err}");
-    let cfg = dir.join("bc.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[env]\nname = \"maze2d-umaze\"\n[dataset]\npath = {:?}\n[agent]\nkind = \"bc\"\n\
-             [train]\nsteps = 40\nlog_every = 10\neval_every = 40\neval_episodes = 1\n",
-            data.display().to_string()
-        ),
-    )
-    .unwrap();
+    let cfg = tiny_bc(
+        &dir,
+        "steps = 40\nlog_every = 10\neval_every = 40\neval_episodes = 1",
+    );
     let _children = children::spawning();
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_subgoal"))
         .args(["train", "--config", s(&cfg), "--out", s(&dir.join("run"))])

@@ -212,15 +212,10 @@ impl HigocRun {
         planner_device: DeviceChoice,
         quiet: bool,
     ) -> Result<Self> {
-        let cfg_path = run.join("config.toml");
-        if !cfg_path.exists() {
-            return Err(run_err(
-                run,
-                "not a run folder (no config.toml)",
-                "pass the --out folder of a `subgoal train` run",
-            ));
-        }
-        let cfg = ExperimentConfig::load(&cfg_path)?;
+        let cfg = crate::train::config::load_run_config(
+            run,
+            "pass the --out folder of a `subgoal train` run",
+        )?;
         let ckpt = checkpoint::checkpoint_dir(run).ok_or_else(|| {
             run_err(
                 run,
@@ -410,16 +405,11 @@ fn evaluate_baseline(
     episodes: usize,
     seed: u64,
 ) -> Result<(String, crate::eval::EvalReport)> {
-    let cfg_path = baseline.join("config.toml");
-    if !cfg_path.exists() {
-        return Err(run_err(
-            baseline,
-            "--baseline: not a run folder (no config.toml)",
-            "pass a flat run trained on the task's reward, e.g. `subgoal train --config \
-             configs/antmaze/iql.toml --out runs/iql`",
-        ));
-    }
-    let cfg = ExperimentConfig::load(&cfg_path)?;
+    let cfg = crate::train::config::load_run_config(
+        baseline,
+        "--baseline takes a flat run trained on the task's reward, e.g. `subgoal train \
+         --config configs/antmaze/iql.toml --out runs/iql`",
+    )?;
     if crate::env::canonical_name(&cfg.env.name) != crate::env::canonical_name(env) {
         return Err(run_err(
             baseline,

@@ -529,6 +529,20 @@ pub fn path_with_sets(path: &Path, sets: &[String]) -> PathBuf {
     PathBuf::from(format!("{} (with {})", path.display(), flags.join(" ")))
 }
 
+/// A run folder's own `config.toml`, read and checked; a folder without one is said to be no
+/// run folder, with `fix` (what the caller wanted a run for).
+pub fn load_run_config(run: &Path, fix: &str) -> Result<ExperimentConfig> {
+    let path = run.join("config.toml");
+    if !path.exists() {
+        return Err(Error::Run {
+            path: run.to_path_buf(),
+            message: "not a run folder (no config.toml)".into(),
+            fix: fix.into(),
+        });
+    }
+    ExperimentConfig::load(&path)
+}
+
 impl ExperimentConfig {
     /// Reads and checks a config file; errors name the file and line.
     pub fn load(path: &Path) -> Result<Self> {

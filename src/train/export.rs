@@ -17,7 +17,6 @@
 //! without a protobuf toolchain; `policy.torch()` then `torch.onnx.export` gives one.
 
 use super::checkpoint;
-use super::config::ExperimentConfig;
 use crate::agents::registry;
 use crate::error::{Error, Result};
 use crate::planner::mlp::{Activation, FlatMlp, Scratch};
@@ -94,15 +93,10 @@ pub fn safetensors_bytes(
 
 /// Exports `run`'s policy (its last checkpoint) into `out`; see the module docs.
 pub fn export_run(run: &Path, out: &Path) -> Result<ExportSummary> {
-    let cfg_path = run.join("config.toml");
-    if !cfg_path.exists() {
-        return Err(run_err(
-            run,
-            "not a run folder (no config.toml)",
-            "pass the --out folder of `subgoal train` (one member of a --seeds run: RUN/seed-N)",
-        ));
-    }
-    let cfg = ExperimentConfig::load(&cfg_path)?;
+    let cfg = super::config::load_run_config(
+        run,
+        "pass the --out folder of `subgoal train` (one member of a --seeds run: RUN/seed-N)",
+    )?;
     if let Some(online) = &cfg.online {
         use super::online::OnlineAlgorithm;
         match online.algorithm {
