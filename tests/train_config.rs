@@ -428,3 +428,33 @@ fn plan_sets_change_planner_settings_only() {
     let e = control_with_sets(&base, &sets(&["train.steps=5"]), run).unwrap_err();
     assert!(e.to_string().contains("only [planner]"), "{e}");
 }
+
+/// `[sampler] normalize_returns` (CORL's locomotion reward normalisation): rewards × 1000 /
+/// (max − min episode return), then `reward_scale`, `reward_bias` (CORL's CQL order); refused
+/// with goal sampling, and on data whose returns span nothing.
+#[test]
+fn corl_return_normalisation_by_hand() {
+    use subgoal::train::config::{SamplerSection, reward_map};
+    let mut s = SamplerSection::default();
+    let returns = [10.0, 30.0, 60.0];
+    assert_eq!(
+        reward_map(&s, &returns).unwrap(),
+        (1.0, 0.0),
+        "off by default"
+    );
+    s.normalize_returns = true;
+    assert_eq!(reward_map(&s, &returns).unwrap(), (20.0, 0.0)); // 1000 / (60 − 10)
+    s.reward_scale = 0.5;
+    s.reward_bias = -1.0;
+    let (k, b) = reward_map(&s, &returns).unwrap();
+    assert_eq!((k, b), (10.0, -1.0));
+    // A reward of 2 in such data becomes 0.5 · 20 · 2 − 1 = 19.
+    assert_eq!(k * 2.0 + b, 19.0);
+    let e = reward_map(&s, &[5.0, 5.0]).unwrap_err();
+    assert!(e.contains("normalize_returns"), "{e}");
+    let text = "[env]\nname = \"maze2d-umaze\"\n[dataset]\ncollect = { steps = 500 }\n\
+                [agent]\nkind = \"iql\"\n[sampler]\nkind = \"goal\"\nnormalize_returns = true\n\
+                [sampler.goal]\nnoisy = { eta = 0.0 }\n";
+    let e = ExperimentConfig::parse(text, Path::new("goal.toml")).unwrap_err();
+    assert!(e.to_string().contains("normalize_returns"), "{e}");
+}

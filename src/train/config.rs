@@ -152,6 +152,11 @@ pub struct SamplerSection {
     /// step −1). Goal batches relabel their rewards and leave these at their defaults.
     pub reward_scale: f32,
     pub reward_bias: f32,
+    /// Uniform batches: first scale every reward by 1000 / (max − min episode return of the
+    /// dataset), as CORL's IQL and CQL do on the locomotion datasets (`modify_reward`), so a
+    /// return range of the data spans 1000 whatever the env's reward scale; `reward_scale`
+    /// and `reward_bias` then apply to the normalised reward (CORL's CQL order).
+    pub normalize_returns: bool,
 }
 
 impl Default for SamplerSection {
@@ -161,8 +166,31 @@ impl Default for SamplerSection {
             goal: GoalSamplerConfig::default(),
             reward_scale: 1.0,
             reward_bias: 0.0,
+            normalize_returns: false,
         }
     }
+}
+
+/// The affine reward map of uniform batches, `r ↦ scale·r + bias` ([`SamplerSection`]):
+/// `normalize_returns` folded into the scale with `returns`, the dataset's episode returns.
+/// Errors when the returns span nothing to normalise by.
+pub fn reward_map(s: &SamplerSection, returns: &[f64]) -> std::result::Result<(f32, f32), String> {
+    if !s.normalize_returns {
+        return Ok((s.reward_scale, s.reward_bias));
+    }
+    let (lo, hi) = returns
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+            (lo.min(r), hi.max(r))
+        });
+    if !(hi > lo) {
+        return Err(format!(
+            "normalize_returns: the dataset's {} episode returns span [{lo}, {hi}], nothing to \
+             normalise by",
+            returns.len()
+        ));
+    }
+    Ok(((1000.0 / (hi - lo)) as f32 * s.reward_scale, s.reward_bias))
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -750,6 +778,14 @@ impl ExperimentConfig {
                     "give a finite number",
                 ));
             }
+        }
+        if self.sampler.kind == SamplerKind::Goal && self.sampler.normalize_returns {
+            return Err(err(
+                "sampler",
+                "normalize_returns",
+                "applies to uniform batches; goal batches relabel their rewards".into(),
+                "leave normalize_returns out of a goal-sampler config".into(),
+            ));
         }
         if self.sampler.kind == SamplerKind::Goal
             && (self.sampler.reward_scale, self.sampler.reward_bias) != (1.0, 0.0)

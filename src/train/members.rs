@@ -603,7 +603,7 @@ pub fn train_members(
     let mut samplings: Vec<Sampling> = codecs
         .into_iter()
         .map(|codec| Sampling::new(&ds, space.as_ref(), &base, codec))
-        .collect();
+        .collect::<Result<_>>()?;
     let mut batches = vec![empty_batch(t.batch_size, dims); seeds.len()];
     // Each member's own returns (bootstrap-AWR's follow that member's V).
     let mut returns: Vec<RowReturns> = samplings.iter().map(RowReturns::new).collect();

@@ -306,13 +306,30 @@ impl<'a> Sampling<'a> {
         space: Option<&GoalSpace>,
         cfg: &ExperimentConfig,
         codec: Option<HostCvae>,
+    ) -> Result<Self> {
+        let reward =
+            super::config::reward_map(&cfg.sampler, &crate::data::stats::episode_returns(ds))
+                .map_err(|message| Error::DataConfig {
+                    key: "sampler.normalize_returns".into(),
+                    message,
+                    fix: "leave [sampler] normalize_returns out for this dataset".into(),
+                })?;
+        Ok(Self::with_reward(ds, space, cfg, codec, reward))
+    }
+
+    fn with_reward(
+        ds: &'a Dataset,
+        space: Option<&GoalSpace>,
+        cfg: &ExperimentConfig,
+        codec: Option<HostCvae>,
+        reward: (f32, f32),
     ) -> Self {
         let b = cfg.train.batch_size;
         match space {
             None => Sampling::Uniform {
                 ds,
                 buf: TransitionBatch::for_dataset(ds, b),
-                reward: (cfg.sampler.reward_scale, cfg.sampler.reward_bias),
+                reward,
             },
             Some(s) => Sampling::Goal {
                 ds,
@@ -735,7 +752,7 @@ pub(super) fn train_loaded(
         &chosen.describe(),
     )?;
     let t = cfg.train.clone();
-    let mut sampling = Sampling::new(&ds, space.as_ref(), &cfg, codec.clone());
+    let mut sampling = Sampling::new(&ds, space.as_ref(), &cfg, codec.clone())?;
     let mut batch = empty_batch(t.batch_size, dims);
 
     let bar = progress_bar(
