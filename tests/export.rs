@@ -60,15 +60,19 @@ fn tiny_run(dir: &Path, agent: &str, extra: &str) -> std::path::PathBuf {
 
 #[test]
 fn exported_policies_act_as_the_agent_in_numpy() {
-    let _hdf5 = children::writing_hdf5();
     let dir = Scratch::new("export", "numpy");
+    let runs = {
+        let _hdf5 = children::writing_hdf5();
+        [
+            ("bc", tiny_run(&dir, "bc", "")),
+            // The Gaussian actor's mean, through tanh.
+            ("iql", tiny_run(&dir, "iql", "")),
+            ("td3_bc", tiny_run(&dir, "td3_bc", "")),
+        ]
+    };
+    // Python runs as a child process: not while another test writes HDF5 (`children`).
+    let _children = children::spawning();
     let python = python_with_numpy();
-    let runs = [
-        ("bc", tiny_run(&dir, "bc", "")),
-        // The Gaussian actor's mean, through tanh.
-        ("iql", tiny_run(&dir, "iql", "")),
-        ("td3_bc", tiny_run(&dir, "td3_bc", "")),
-    ];
     for (kind, run) in runs {
         let out = dir.join(format!("{kind}-export"));
         let s = subgoal::train::export::export_run(&run, &out).unwrap();
