@@ -325,3 +325,25 @@ fn charts_are_saved_as_svg_beside_the_png() {
     assert_eq!(strokes("#ff7f0e"), 1);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Chart text keeps its case: a lower-case letter is drawn with its own glyph, not the
+/// capital's (the bitmap font has both).
+#[test]
+fn chart_text_keeps_lower_case() {
+    use subgoal::report::canvas::Canvas;
+    let draw = |t: &str| {
+        let mut c = Canvas::new(12, 9, [255, 255, 255]);
+        c.text(1, 1, t, 1, [0, 0, 0]);
+        (0..9)
+            .flat_map(|y| (0..12).map(move |x| (x, y)))
+            .map(|(x, y)| c.pixel(x, y))
+            .collect::<Vec<_>>()
+    };
+    for (lower, upper) in [("a", "A"), ("e", "E"), ("s", "S"), ("q", "Q")] {
+        assert_ne!(draw(lower), draw(upper), "{lower} vs {upper}");
+        assert_ne!(draw(lower), draw("?"), "{lower} has a glyph");
+    }
+    // x-height letters leave the top row empty; ascenders reach it.
+    let top_row = |t: &str| draw(t)[12..24].iter().any(|&p| p == [0, 0, 0]);
+    assert!(!top_row("a") && top_row("b") && top_row("l"));
+}
