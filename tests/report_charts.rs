@@ -347,3 +347,40 @@ fn chart_text_keeps_lower_case() {
     let top_row = |t: &str| draw(t)[12..24].iter().any(|&p| p == [0, 0, 0]);
     assert!(!top_row("a") && top_row("b") && top_row("l"));
 }
+
+/// The legend goes to the corner that hides the fewest points of the lines: the top left when
+/// the lines rise (they start bottom left, end top right), elsewhere when they fill it.
+#[test]
+fn the_legend_avoids_the_lines() {
+    use subgoal::report::plot::{Series, chart_svg};
+    let legend_x = |a: &[(f64, f64)], b: &[(f64, f64)]| -> f64 {
+        let (svg, _) = chart_svg(
+            "t",
+            &[
+                Series {
+                    name: "one",
+                    points: a,
+                    band: &[],
+                },
+                Series {
+                    name: "two",
+                    points: b,
+                    band: &[],
+                },
+            ],
+        )
+        .unwrap();
+        let at = svg.find(">one</text>").unwrap();
+        let tag = &svg[svg[..at].rfind("<text").unwrap()..at];
+        let x = tag.split("x=\"").nth(1).unwrap().split('"').next().unwrap();
+        x.parse().unwrap()
+    };
+    let rising = [(0.0, 0.0), (1.0, 1.0)];
+    // Rising lines leave the top left free.
+    assert!(legend_x(&rising, &rising) < 200.0);
+    // Lines up the left edge (the range reaching x = 1 mid-height, away from the corners)
+    // push the legend to the right.
+    let left = [(0.0, 0.0), (0.05, 1.0), (1.0, 0.5)];
+    let left2 = [(0.1, 1.0), (0.1, 0.0)];
+    assert!(legend_x(&left, &left2) > 300.0);
+}

@@ -294,14 +294,53 @@ fn draw(title: &str, series: &[Series<'_>], c: &mut dyn Surface) -> Option<Chart
         }
     }
     if series.len() > 1 {
-        // Legend in the top-left corner of the plot area, on a white box over the lines.
+        // The legend, on a white box over the lines, goes in the corner of the plot area
+        // that hides the fewest points of the lines (segments sampled every few pixels), the
+        // top-left one on a tie.
         let row = text_height(s) + 6;
         let wide = series
             .iter()
             .map(|x| text_width(x.name, s))
             .max()
             .unwrap_or(0);
-        let (lx, ly) = (x0 as i64 + 10, y1 as i64 + 8);
+        let (bw, bh) = (30 + wide + 8, row * series.len() as i64 + 4);
+        let corners = [
+            (x0 as i64 + 10, y1 as i64 + 8),
+            (x1 as i64 - 10 - bw + 4, y1 as i64 + 8),
+            (x0 as i64 + 10, y0 as i64 - 8 - bh + 4),
+            (x1 as i64 - 10 - bw + 4, y0 as i64 - 8 - bh + 4),
+        ];
+        let mut samples = Vec::new();
+        for pts in &finite {
+            for pair in pts.windows(2) {
+                let (a, b) = (
+                    (px(pair[0].0), py(pair[0].1)),
+                    (px(pair[1].0), py(pair[1].1)),
+                );
+                let n = ((b.0 - a.0).hypot(b.1 - a.1) / 4.0).ceil().max(1.0) as usize;
+                samples.extend((0..=n).map(|k| {
+                    let t = k as f64 / n as f64;
+                    (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
+                }));
+            }
+            samples.extend(pts.iter().map(|p| (px(p.0), py(p.1))));
+        }
+        let hidden = |&(lx, ly): &(i64, i64)| {
+            samples
+                .iter()
+                .filter(|(x, y)| {
+                    (lx - 4) as f64 <= *x
+                        && *x <= (lx - 4 + bw) as f64
+                        && (ly - 4) as f64 <= *y
+                        && *y <= (ly - 4 + bh) as f64
+                })
+                .count()
+        };
+        let (lx, ly) = corners
+            .iter()
+            .copied()
+            .min_by_key(|c| hidden(c))
+            .expect("four corners");
         c.fill_rect(
             lx - 4,
             ly - 4,
