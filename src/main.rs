@@ -32,6 +32,10 @@ enum Command {
         quick: bool,
         #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<u64>)]
         seed: u64,
+        /// Override one setting of the demo's experiment config (repeatable; after --quick):
+        /// --set train.steps=10000
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
     },
     /// Random rollouts in every environment, with maze pictures (a quick install check).
     Tour {
@@ -243,6 +247,10 @@ enum SweepCommand {
         /// Local worker threads (0: one per core).
         #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole::<usize>)]
         jobs: usize,
+        /// Override one setting of the spec's base config for every trial (repeatable):
+        /// --set train.steps=2000
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         /// Run into a folder whose finished trials used another base config, keeping their
         /// results for the same settings (otherwise that is an error).
         #[arg(long)]
@@ -470,7 +478,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             print!("{}", t.render());
         }
-        Command::Demo { out, quick, seed } => {
+        Command::Demo {
+            out,
+            quick,
+            seed,
+            sets,
+        } => {
             let _lock = subgoal::train::lock::lock_folder(&out, "demo")?;
             println!(
                 "subgoal demo: HiGOC on maze2d-medium{} (seed {seed}) → {}",
@@ -482,6 +495,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out: out.clone(),
                 quick,
                 seed,
+                sets,
                 quiet: false,
             })?;
             print!("{}", report.table().render());
@@ -884,10 +898,11 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             out,
             backend,
             jobs,
+            sets,
             force,
         } => {
             let _lock = subgoal::train::lock::lock_folder(&out, "sweep run")?;
-            let sweep = Sweep::create_with(&spec, &out, force)?;
+            let sweep = Sweep::create_with_sets(&spec, &out, force, &sets)?;
             let before = sweep.progress();
             println!(
                 "sweep {}: {} trials ({} done, {} failed for good, {} to run) on {backend}",

@@ -590,3 +590,20 @@ fn enumerated_flags_list_their_choices_and_completions_are_printed() {
         );
     }
 }
+
+/// `demo --set` is checked as a config file is, before anything is collected or trained.
+#[test]
+fn demo_set_is_checked_before_anything_runs() {
+    let dir = Scratch::new("cli", "demo-set");
+    let out = dir.join("demo");
+    let err = fails(&[
+        "demo",
+        "--quick",
+        "--out",
+        s(&out),
+        "--set",
+        "train.stesp=5",
+    ]);
+    assert!(err.contains("stesp"), "{err}");
+    assert!(!out.join("run").exists(), "nothing trained");
+}

@@ -1694,3 +1694,34 @@ fn a_changed_base_config_does_not_reuse_finished_results() {
     let kept = std::fs::read_to_string(out.join("base.toml")).unwrap();
     assert!(kept.contains("steps = 30"), "{kept}");
 }
+
+/// `sweep run --set`: the override reaches every trial's config and the folder's base.toml
+/// (a later run without it is a changed base); a misspelt key is refused naming the flag.
+#[test]
+fn sweep_sets_change_the_base_of_every_trial() {
+    let dir = Scratch::new("sweep", "sets");
+    let base = write(&dir, "base.toml", BASE);
+    let spec = write(
+        &dir,
+        "s.toml",
+        &spec_text(&base, "[axes]\n\"train.batch_size\" = [16, 32]\n"),
+    );
+    let out = dir.join("sweep");
+    let sets = vec!["train.steps=7".to_string()];
+    let sweep = Sweep::create_with_sets(&spec, &out, false, &sets).unwrap();
+    assert_eq!(sweep.trials.len(), 4);
+    for t in &sweep.trials {
+        assert_eq!(t.config["train"]["steps"].as_integer(), Some(7), "{}", t.id);
+    }
+    let saved: toml::Table = std::fs::read_to_string(out.join("base.toml"))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(saved["train"]["steps"].as_integer(), Some(7));
+    let Err(e) =
+        Sweep::create_with_sets(&spec, &dir.join("other"), false, &["train.stpes=7".into()])
+    else {
+        panic!("a misspelt key")
+    };
+    assert!(e.to_string().contains("stpes"), "{e}");
+}

@@ -23,6 +23,8 @@ pub struct DemoOptions {
     pub out: PathBuf,
     pub quick: bool,
     pub seed: u64,
+    /// `--set KEY=VALUE` overrides of the demo's experiment config (after `--quick`).
+    pub sets: Vec<String>,
     pub quiet: bool,
 }
 
@@ -61,7 +63,19 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
         source: e,
     })?;
     let config = out.join("experiment.toml");
-    crate::report::write_atomic(&config, demo_config(opts.quick, opts.seed)?.as_bytes())?;
+    let text = demo_config(opts.quick, opts.seed)?;
+    let text = if opts.sets.is_empty() {
+        text
+    } else {
+        let text = crate::train::config::apply_sets(&text, &opts.sets, &config)?;
+        // Checked as `subgoal train` would check it, before anything trains.
+        crate::train::config::ExperimentConfig::parse(
+            &text,
+            &crate::train::config::path_with_sets(&config, &opts.sets),
+        )?;
+        text
+    };
+    crate::report::write_atomic(&config, text.as_bytes())?;
     let run = out.join("run");
     let earlier = checkpoint::checkpoint_dir(&run);
     let resume = earlier.is_some();

@@ -131,7 +131,24 @@ impl Sweep {
     /// ids hash the axis settings only, so those results would stand for trials they are
     /// not).
     pub fn create_with(spec_path: &Path, dir: &Path, other_base: bool) -> Result<Self> {
-        let spec = LoadedSpec::load(spec_path)?;
+        Self::create_with_sets(spec_path, dir, other_base, &[])
+    }
+
+    /// [`Sweep::create_with`] with `--set KEY=VALUE` overrides of the spec's base config
+    /// ([`crate::train::config::apply_sets`]): every trial starts from the changed base, and
+    /// the folder's `base.toml` records it (a later run without them is a changed base).
+    pub fn create_with_sets(
+        spec_path: &Path,
+        dir: &Path,
+        other_base: bool,
+        sets: &[String],
+    ) -> Result<Self> {
+        let mut spec = LoadedSpec::load(spec_path)?;
+        if !sets.is_empty() {
+            let text = toml::to_string(&spec.base).expect("a table serialises");
+            let text = crate::train::config::apply_sets(&text, sets, &spec.base_path)?;
+            spec.base = text.parse().expect("apply_sets writes a TOML table");
+        }
         let trials = spec.trials()?;
         let unranked = spec.check_metric(&trials)?;
         // Data the trials read must be there before any of them runs (each would fail alone).
