@@ -1040,3 +1040,23 @@ fn awr_regresses_on_whole_episode_returns_of_the_dataset() {
             .contains("returns")
     );
 }
+
+/// AWR's advantages standardised per batch, each member's row on its own: (A − mean) /
+/// (std + 1e-5) with the population std, by hand; on by default, off for old checkpoints.
+#[test]
+fn awr_advantages_are_normalised_per_batch_row() {
+    let a = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0f32, 2.0, 3.0, 6.0, 5.0, 5.0, 5.0, 5.0], [2, 4]),
+        &Device::flex(),
+    );
+    let n = vec2(awr::normalized_advantages(a));
+    // Row 0: mean 3, deviations −2, −1, 0, 3, std √3.5.
+    let s = 3.5f64.sqrt() + 1e-5;
+    close(&n[..4], &[-2.0 / s, -1.0 / s, 0.0, 3.0 / s], 1e-5);
+    // Row 1: no spread, so all zero (the 1e-5 keeps it finite).
+    close(&n[4..], &[0.0; 4], 1e-6);
+    assert!(
+        AwrConfig::default().normalize_advantages,
+        "the reference's default"
+    );
+}

@@ -5,8 +5,11 @@
 //! Reinforcement Learning", 2019 (arXiv:1910.00177); seed 003 §2.2.
 //!
 //! - Value: L_V = E_D[(R_t − V(s_t))²]
-//! - Actor: L_π = −E_D[w_t · log π(a_t|s_t)],  w_t = min(exp((R_t − V(s_t)) / β), w_max)
-//!   (β = 1, w_max = 20 as in the paper; the advantage is a constant for the actor)
+//! - Actor: L_π = −E_D[w_t · log π(a_t|s_t)],  w_t = min(exp(Â_t / β), w_max)
+//!   (β = 1, w_max = 20 as in the paper; the advantage is a constant for the actor), with
+//!   A_t = R_t − V(s_t) and Â_t = (A_t − mean_B A) / (std_B A + 1e-5) over the batch, as the
+//!   reference code normalises it ([`AwrConfig::normalize_advantages`], the default; off,
+//!   Â = A as checkpoints from before the option ran)
 //!
 //! Returns R_t (per dataset row, computed over whole episodes by [`Agent::dataset_returns`],
 //! which the training loop calls before the first update and, for bootstrapped returns, every
@@ -74,6 +77,9 @@ pub struct AwrConfig {
     pub bootstrap_w: f64,
     /// Updates between recomputations of bootstrapped returns with the current V.
     pub returns_refresh_every: u64,
+    /// Normalise each batch's advantages to zero mean and unit std (+1e-5) before the
+    /// exponential, as Peng et al.'s code does, so β is in units of the batch's spread.
+    pub normalize_advantages: bool,
     pub actor_lr: f64,
     pub value_lr: f64,
     pub actor: MlpConfig,
@@ -90,6 +96,7 @@ impl Default for AwrConfig {
             weight_clip: 20.0,
             bootstrap_w: 0.0,
             returns_refresh_every: 5000,
+            normalize_advantages: true,
             actor_lr: 5e-5,
             value_lr: 1e-3,
             actor: MlpConfig::default(),
@@ -220,6 +227,15 @@ pub fn bootstrapped_returns(
 
 /// w_t = min(exp(A_t / β), w_max), A a constant, elementwise (`[B]`, or `[E, B]` for
 /// batched members).
+/// Each row of `advantage` `[E, B]` standardised over its B entries: (A − mean) / (std +
+/// 1e-5), std the population one (the reference's `np.std`).
+pub fn normalized_advantages(advantage: Tensor<2>) -> Tensor<2> {
+    let mean = advantage.clone().mean_dim(1);
+    let centred = advantage - mean;
+    let std = centred.clone().square().mean_dim(1).sqrt();
+    centred / std.add_scalar(1e-5)
+}
+
 pub fn awr_weights<const D: usize>(
     advantage: Tensor<D>,
     beta: impl Into<PerMember>,
@@ -310,7 +326,12 @@ pub(in crate::agents) fn awr_step(
         .mean_dim(1)
         .reshape([e]);
     let advantage = returns.clone() - v.clone().detach();
-    let weights = awr_weights(advantage.clone(), inputs.each(|c| c.beta), c.weight_clip);
+    let scaled = if c.normalize_advantages {
+        normalized_advantages(advantage.clone())
+    } else {
+        advantage.clone()
+    };
+    let weights = awr_weights(scaled, inputs.each(|c| c.beta), c.weight_clip);
     let log_probs = t.actor.log_prob_members(b.obs, b.goals, b.actions);
     let actor_loss = awr_actor_losses(weights.clone(), log_probs);
 
@@ -434,7 +455,9 @@ impl Awr {
 
 impl_member_agent! {
     Awr, NAME, AwrConfig, AwrNets, awr_networks, awr_step,
-    same_arch(actor, value),
+    same_arch(actor, value, normalize_advantages),
+    // Checkpoints from before the advantage normalisation weighted raw advantages.
+    legacy_config("normalize_advantages" = "false"),
     impl Agent {
         fn act(&self, obs: &[f32], goals: Option<&[f32]>, deterministic: bool) -> Result<Vec<f32>> {
             let actor = self.state.nets.actor.valid();
