@@ -343,6 +343,12 @@ impl PlanSeedsReport {
     /// baseline's (where `plan --baseline` gave one), named.
     pub fn margins_text(&self) -> Option<String> {
         let b = self.members.first()?.1.baseline.as_ref()?;
+        // Members were paired with the baseline's members: name the baseline's folder.
+        let run = Path::new(&b.run);
+        let folder = match run.file_name().and_then(|n| n.to_str()) {
+            Some(n) if n.starts_with("seed-") => run.parent().unwrap_or(run),
+            _ => run,
+        };
         let base = self
             .over_seeds
             .iter()
@@ -359,7 +365,7 @@ impl PlanSeedsReport {
             "Margins in mean normalised score over seeds against the task-trained flat `{}` \
              ({}): {}.",
             b.agent,
-            b.run,
+            folder.display(),
             list.join(", ")
         ))
     }
