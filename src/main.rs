@@ -853,34 +853,7 @@ fn write_video(
         subgoal::train::runner::record_saved(run, saved, episodes, (240, 240), every)?;
     match ext {
         "gif" => subgoal::env::render::write_gif(out, &frames, width, height, 10)?,
-        _ => {
-            let tmp = out.with_extension("tmp.mp4");
-            let mut child = std::process::Command::new("ffmpeg")
-                .args(["-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s"])
-                .arg(format!("{width}x{height}"))
-                .args(["-r", "10", "-i", "-", "-pix_fmt", "yuv420p"])
-                .arg(&tmp)
-                .stdin(std::process::Stdio::piped())
-                .spawn()
-                .map_err(|e| {
-                    anyhow::anyhow!(
-                        "--video {}: ffmpeg did not start ({e}); fix: install it (apt-get install ffmpeg) or write .gif",
-                        out.display()
-                    )
-                })?;
-            {
-                use std::io::Write;
-                let stdin = child.stdin.as_mut().expect("piped");
-                for f in &frames {
-                    stdin.write_all(f)?;
-                }
-            }
-            let status = child.wait()?;
-            if !status.success() {
-                anyhow::bail!("--video {}: ffmpeg failed ({status})", out.display());
-            }
-            std::fs::rename(&tmp, out)?;
-        }
+        _ => subgoal::env::render::write_mp4(out, &frames, width, height, 10)?,
     }
     println!(
         "wrote {} ({} frames of {episodes} episodes side by side, {width}×{height})",

@@ -138,3 +138,55 @@ pub fn write_gif(
     }
     crate::report::write_atomic(path, &bytes)
 }
+
+/// Writes RGB `frames` (`width × height`) as an H.264 MP4 at `fps` through `ffmpeg` (raw
+/// frames on its stdin), into a temporary file renamed at the end; a missing ffmpeg is said,
+/// with the fix.
+pub fn write_mp4(
+    path: &Path,
+    frames: &[Vec<u8>],
+    width: usize,
+    height: usize,
+    fps: u32,
+) -> Result<()> {
+    use std::io::Write;
+    let fail = |message: String| Error::Render {
+        message: format!("{}: {message}", path.display()),
+        fix: "install ffmpeg (apt-get install ffmpeg), or write a .gif".into(),
+    };
+    let tmp = path.with_extension("tmp.mp4");
+    let mut child = std::process::Command::new("ffmpeg")
+        .args([
+            "-y",
+            "-loglevel",
+            "error",
+            "-f",
+            "rawvideo",
+            "-pix_fmt",
+            "rgb24",
+            "-s",
+        ])
+        .arg(format!("{width}x{height}"))
+        .args(["-r", &fps.to_string(), "-i", "-", "-pix_fmt", "yuv420p"])
+        .arg(&tmp)
+        .stdin(std::process::Stdio::piped())
+        .spawn()
+        .map_err(|e| fail(format!("ffmpeg did not start ({e})")))?;
+    {
+        let stdin = child.stdin.as_mut().expect("piped");
+        for f in frames {
+            stdin
+                .write_all(f)
+                .map_err(|e| fail(format!("writing frames to ffmpeg: {e}")))?;
+        }
+    }
+    let status = child.wait().map_err(|e| fail(format!("ffmpeg: {e}")))?;
+    if !status.success() {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(fail(format!("ffmpeg failed ({status})")));
+    }
+    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
