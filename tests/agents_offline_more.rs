@@ -43,7 +43,24 @@ fn bad_configs_and_returns_are_errors() {
     assert!(toml::from_str::<BcqConfig>("lamda = 0.75").is_err());
     assert!(toml::from_str::<AwrConfig>("bootstrap = 0.5").is_err());
     let c: AwrConfig = toml::from_str("bootstrap_w = 0.5").unwrap();
-    assert_eq!((c.bootstrap_w, c.beta, c.weight_clip), (0.5, 1.0, 20.0));
+    assert_eq!(
+        (c.bootstrap_weight(), c.beta, c.weight_clip),
+        (0.5, 1.0, 20.0)
+    );
+    let c: AwrConfig = toml::from_str("td_lambda = 1.0").unwrap();
+    assert_eq!(c.bootstrap_weight(), 0.0);
+    // Peng et al.'s λ 0.95 by default, refreshed every few hundred updates.
+    let c = AwrConfig::default();
+    assert!((c.bootstrap_weight() - 0.05).abs() < 1e-12);
+    assert_eq!(c.returns_refresh_every, 500);
+    // The two notations of one recursion cannot both be given.
+    let c: AwrConfig = toml::from_str("td_lambda = 0.9\nbootstrap_w = 0.1").unwrap();
+    match c.check() {
+        Err(subgoal::Error::AgentConfig { agent, key, .. }) => {
+            assert_eq!((agent, key), ("awr", "bootstrap_w"))
+        }
+        other => panic!("{other:?}"),
+    }
     let norm = InputNormalizer::identity(5, 0);
     let f = Device::flex();
     let e = Cql::new(
@@ -79,7 +96,7 @@ fn bad_configs_and_returns_are_errors() {
     assert!(e.err().unwrap().to_string().contains("lambda"));
     let e = Awr::new(
         AwrConfig {
-            bootstrap_w: 2.0,
+            bootstrap_w: Some(2.0),
             ..AwrConfig::default()
         },
         PLAIN,
@@ -128,6 +145,38 @@ fn the_registry_builds_and_reloads_every_agent_here() {
 }
 
 #[test]
+fn td_lambda_returns_of_a_three_step_episode_match_the_hand_worked_recursion() {
+    // r = 1, 2, 3; V(s_1), V(s_2), V(s_3) = 10, 20, 30; γ 0.9.
+    let (r, v, gamma) = ([1.0f32, 2.0, 3.0], [10.0f32, 20.0, 30.0], 0.9);
+    let ends = [false, false, true];
+    let returns = |lambda: f64, terminal: bool| {
+        let c = AwrConfig {
+            td_lambda: Some(lambda),
+            ..AwrConfig::default()
+        };
+        c.check().unwrap();
+        let terminals = [false, false, terminal];
+        awr::bootstrapped_returns(&r, &ends, &terminals, &v, gamma, c.bootstrap_weight()).unwrap()
+    };
+    let close = |got: Vec<f32>, want: [f32; 3]| {
+        for (a, b) in got.iter().zip(want) {
+            assert!((a - b).abs() < 1e-4, "{got:?} vs {want:?}");
+        }
+    };
+    // λ ½, a time-limit end: R_2 = 3 + 0.9·30 = 30; R_1 = 2 + 0.9·(½·20 + ½·30) = 24.5;
+    // R_0 = 1 + 0.9·(½·10 + ½·24.5) = 16.525.
+    close(returns(0.5, false), [16.525, 24.5, 30.0]);
+    // A terminal end does not bootstrap: R_2 = 3, R_1 = 2 + 0.9·(10 + 1.5) = 12.35,
+    // R_0 = 1 + 0.9·(5 + 6.175) = 11.0575.
+    close(returns(0.5, true), [11.0575, 12.35, 3.0]);
+    // λ 1 is Monte Carlo (and agrees with `discounted_returns`); λ 0 the one-step target.
+    close(returns(1.0, true), [5.23, 4.7, 3.0]);
+    let mc = awr::discounted_returns(&r, &ends, gamma).unwrap();
+    close(mc, [5.23, 4.7, 3.0]);
+    close(returns(0.0, false), [10.0, 20.0, 30.0]);
+}
+
+#[test]
 fn awr_trains_on_bootstrapped_returns_refreshed_from_its_value() {
     // What a training loop does per dataset: V(s_{t+1}) for every row, then the returns.
     let mut rng = SmallRng::seed_from_u64(6);
@@ -144,7 +193,7 @@ fn awr_trains_on_bootstrapped_returns_refreshed_from_its_value() {
     for _ in 0..3 {
         let next_v = agent.values(&data.next_obs, None).unwrap();
         assert_eq!(next_v.len(), BATCH);
-        let w = agent.config().bootstrap_w;
+        let w = agent.config().bootstrap_weight();
         let returns =
             awr::bootstrapped_returns(&data.rewards, &ends, &terminals, &next_v, 0.99, w).unwrap();
         let m = agent
@@ -180,6 +229,47 @@ fn four_episode_dataset(rng: &mut SmallRng) -> subgoal::data::Dataset {
 }
 
 #[test]
+fn awr_returns_come_from_v_at_the_last_refresh_step_across_a_checkpoint() {
+    // What makes a run resumed between two refreshes exact: the returns it recomputes are
+    // those of V at the last refresh, not of the V it resumed with.
+    use subgoal::agents::registry;
+    let mut rng = SmallRng::seed_from_u64(17);
+    let ds = four_episode_dataset(&mut rng);
+    let config = AwrConfig {
+        returns_refresh_every: 4,
+        ..awr_config(17)
+    };
+    let mut agent = Awr::new(config, PLAIN, normalizer(&mut rng, PLAIN), &Device::flex()).unwrap();
+    let batch = random_batch(&mut rng, PLAIN, BATCH);
+    let returns = |a: &dyn Agent| a.dataset_returns(&ds).unwrap().unwrap().per_row;
+    for _ in 0..4 {
+        agent.update(&batch).unwrap();
+    }
+    let at_refresh = returns(&agent);
+    for _ in 0..2 {
+        agent.update(&batch).unwrap();
+    }
+    assert_eq!(
+        returns(&agent),
+        at_refresh,
+        "V moved, the refresh's returns did not"
+    );
+    let dir = scratch("awr-target-value");
+    agent.save(&dir).unwrap();
+    let back = registry::load_checkpoint(&dir, &Device::flex()).unwrap();
+    assert_eq!(returns(back.as_ref()), at_refresh);
+    // A checkpoint from before the snapshot existed takes the saved V as it.
+    std::fs::remove_file(dir.join("target_value.bpk")).unwrap();
+    let legacy = registry::load_checkpoint(&dir, &Device::flex()).unwrap();
+    assert_ne!(returns(legacy.as_ref()), at_refresh);
+    for _ in 0..2 {
+        agent.update(&batch).unwrap();
+    }
+    assert_ne!(returns(&agent), at_refresh, "refreshed at step 8");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn awr_value_loss_falls_and_refreshed_returns_follow_the_current_value() {
     // The training loop's cycle: returns over the dataset from the current V
     // (`dataset_returns`), a block of updates regressing on them, refresh, repeat.
@@ -187,7 +277,8 @@ fn awr_value_loss_falls_and_refreshed_returns_follow_the_current_value() {
     let ds = four_episode_dataset(&mut rng);
     let n = ds.len();
     let config = AwrConfig {
-        bootstrap_w: 0.5,
+        bootstrap_w: Some(0.5),
+        returns_refresh_every: 100,
         ..awr_config(16)
     };
     let mut agent = Awr::new(config, PLAIN, normalizer(&mut rng, PLAIN), &Device::flex()).unwrap();
@@ -965,7 +1056,7 @@ fn awr_regresses_on_whole_episode_returns_of_the_dataset() {
     let norm = InputNormalizer::identity(5, 0);
     let make = |w: f64| {
         let config = AwrConfig {
-            bootstrap_w: w,
+            bootstrap_w: Some(w),
             ..awr_config(3)
         };
         Awr::new(config, PLAIN, norm.clone(), &Device::flex()).unwrap()
@@ -991,7 +1082,7 @@ fn awr_regresses_on_whole_episode_returns_of_the_dataset() {
     // next_observations at an episode end; refreshed with the current V.
     let boot = make(0.5);
     let r = boot.dataset_returns(&ds).unwrap().unwrap();
-    assert_eq!(r.refresh_every, Some(5000));
+    assert_eq!(r.refresh_every, Some(500));
     let obs = ds.observations().as_slice();
     let next_rows = ds.next_observations().unwrap().as_slice();
     let mut next = Vec::new();

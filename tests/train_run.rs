@@ -299,8 +299,8 @@ fn resume_with_goal_relabeling_matches_an_uninterrupted_run() {
 #[test]
 fn resume_of_agents_that_draw_update_noise_matches_an_uninterrupted_run() {
     let _hdf5 = children::writing_hdf5();
-    // Their update noise comes from (seed, step) streams; AWR also regresses on the
-    // dataset's Monte Carlo returns, which the loop recomputes on resume.
+    // Their update noise comes from (seed, step) streams; AWR also regresses on TD(λ)
+    // returns, which the loop recomputes on resume from the V of the last refresh step.
     for agent in ["td3_bc", "cql", "bcq", "awr"] {
         resume_matches_an_uninterrupted_run(agent);
     }

@@ -1,5 +1,5 @@
-//! Advantage-Weighted Regression (AWR), offline, with the partially bootstrapped returns of
-//! seed 003 ("bootstrap-AWR").
+//! Advantage-Weighted Regression (AWR), offline, with TD(λ) returns (seed 003's
+//! "bootstrap-AWR" is the same recursion in its own notation).
 //!
 //! Peng, Kumar, Zhang, Levine, "Advantage-Weighted Regression: Simple and Scalable Off-Policy
 //! Reinforcement Learning", 2019 (arXiv:1910.00177); seed 003 §2.2.
@@ -12,27 +12,31 @@
 //!   Â = A as checkpoints from before the option ran)
 //!
 //! Returns R_t (per dataset row, computed over whole episodes by [`Agent::dataset_returns`],
-//! which the training loop calls before the first update and, for bootstrapped returns, every
-//! [`AwrConfig::returns_refresh_every`] updates):
-//! - Monte Carlo, [`discounted_returns`]: R_t = r_t + γ·R_{t+1}, R_T = r_T at an episode end,
-//!   a time-limit end included: the seed report's plain-AWR baseline, whose truncated tails
-//!   are part of what its bootstrapped variant fixes (so w → 0⁺ is not w = 0 at such ends).
-//! - Partially bootstrapped, [`bootstrapped_returns`]:
-//!   R_t = r_t + γ·((1 − w)·R_{t+1} + w·V(s_{t+1})), and at an episode end
+//! which the training loop calls before the first update and, unless they are Monte Carlo,
+//! every [`AwrConfig::returns_refresh_every`] updates with the current V):
+//! - TD(λ), [`bootstrapped_returns`] with w = 1 − λ:
+//!   R_t = r_t + γ·((1 − λ)·V(s_{t+1}) + λ·R_{t+1}), and at an episode end
 //!   R_T = r_T + γ·(1 − terminal_T)·V(s_{T+1}) (a time-limit end bootstraps, a terminal does
-//!   not). w = [`AwrConfig::bootstrap_w`]: 0 (the default) is plain AWR with Monte Carlo
-//!   returns; bootstrap-AWR takes 0.05, which the report's text chose from
-//!   {0, 0.05, 0.1, 0.2, 0.5} (the code it shows, its Figure 2, used 0.5, and bootstrapped
-//!   the last step of its buffer with V of that step's own state, as done here for a final
-//!   row without a next observation). V changes as it trains: the report recomputed these
-//!   returns with the current V each iteration; here every `returns_refresh_every` updates.
+//!   not). λ = [`AwrConfig::td_lambda`], 0.95 by default as in Peng et al.'s code (its
+//!   `compute_return`, recomputed over the buffer once per iteration of a few hundred value
+//!   steps; here every 500 updates by default).
+//! - Seed 003's "bootstrap-AWR" is this recursion in other words: its Figure 2 code weighs V
+//!   by w and the next return by 1 − w, so w = 1 − λ ([`AwrConfig::bootstrap_w`], the same
+//!   knob in its notation). Its text chose w = 0.05 (λ 0.95, the reference's own value) from
+//!   {0, 0.05, 0.1, 0.2, 0.5}; the code it shows used 0.5 and bootstrapped the last step of
+//!   its buffer with V of that step's own state, as done here for a final row without a next
+//!   observation.
+//! - Monte Carlo, [`discounted_returns`] (λ = 1, w = 0): R_t = r_t + γ·R_{t+1}, R_T = r_T at
+//!   an episode end, a time-limit end included: the seed report's plain-AWR baseline, whose
+//!   truncated tails are part of what its bootstrapped variant fixes (so λ → 1⁻ is not λ = 1
+//!   at such ends).
 //!
 //! Implementation notes:
 //! - [`Agent::update`] regresses on [`Batch::returns`] when the batch carries them. Without
 //!   (goal-relabeled batches, whose rewards depend on the goal, or a caller without a
 //!   dataset) it uses the one-step target R = r + γ·m·V(s') on a graph-free snapshot of V
-//!   (the w = 1 limit of the recursion, for a row whose R_{t+1} is not known).
-//! - A resumed bootstrap-AWR run recomputes its returns with the loaded V: it matches an
+//!   (the λ = 0 limit of the recursion, for a row whose R_{t+1} is not known).
+//! - A resumed TD(λ) run recomputes its returns with the loaded V: it matches an
 //!   uninterrupted run exactly when it resumes at a refresh step (Monte Carlo returns never
 //!   change, so plain AWR always does).
 //! - Actor: CORL IQL's Gaussian (μ = tanh(net), free log-std), so AWR and IQL differ only
@@ -54,6 +58,7 @@ use crate::nn::members::PerMember;
 use crate::nn::mlp::MlpConfig;
 use crate::nn::normalizer::InputNormalizer;
 use crate::nn::policy::{GaussianConfig, GaussianPolicy, Squash};
+use crate::nn::polyak::target_copy;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -62,6 +67,9 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 pub const NAME: &str = "awr";
+
+/// Peng et al.'s λ (their code's `td_lambda` default).
+pub const DEFAULT_TD_LAMBDA: f64 = 0.95;
 
 /// AWR hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -73,9 +81,16 @@ pub struct AwrConfig {
     pub beta: f64,
     /// w_max, the upper clip of the weights.
     pub weight_clip: f64,
-    /// w of the partially bootstrapped returns (see the module docs); 0: Monte Carlo.
-    pub bootstrap_w: f64,
-    /// Updates between recomputations of bootstrapped returns with the current V.
+    /// λ of the TD(λ) returns (Peng et al.'s `td_lambda`; see the module docs): 1 is Monte
+    /// Carlo. Unset: 0.95, the reference's, unless `bootstrap_w` is set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub td_lambda: Option<f64>,
+    /// Seed 003's partial-bootstrap weight w on V, the same recursion in its notation
+    /// (λ = 1 − w; 0: Monte Carlo). Set at most one of `td_lambda` and `bootstrap_w`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bootstrap_w: Option<f64>,
+    /// Updates between recomputations of the returns with the current V (Monte Carlo
+    /// returns never change and are computed once).
     pub returns_refresh_every: u64,
     /// Normalise each batch's advantages to zero mean and unit std (+1e-5) before the
     /// exponential, as Peng et al.'s code does, so β is in units of the batch's spread.
@@ -94,8 +109,9 @@ impl Default for AwrConfig {
             discount: 0.99,
             beta: 1.0,
             weight_clip: 20.0,
-            bootstrap_w: 0.0,
-            returns_refresh_every: 5000,
+            td_lambda: None,
+            bootstrap_w: None,
+            returns_refresh_every: 500,
             normalize_advantages: true,
             actor_lr: 5e-5,
             value_lr: 1e-3,
@@ -125,8 +141,29 @@ impl AwrConfig {
         if !(self.weight_clip > 0.0) {
             return bad("weight_clip", self.weight_clip, "must be positive");
         }
-        if !(0.0..=1.0).contains(&self.bootstrap_w) {
-            return bad("bootstrap_w", self.bootstrap_w, "must lie in [0, 1]");
+        match (self.td_lambda, self.bootstrap_w) {
+            (Some(_), Some(w)) => {
+                return bad(
+                    "bootstrap_w",
+                    w,
+                    "set td_lambda or bootstrap_w, not both: they are one recursion (λ = 1 − w)",
+                );
+            }
+            (Some(l), None) if !(0.0..=1.0).contains(&l) => {
+                return bad(
+                    "td_lambda",
+                    l,
+                    "must lie in [0, 1] (1: Monte Carlo returns)",
+                );
+            }
+            (None, Some(w)) if !(0.0..=1.0).contains(&w) => {
+                return bad(
+                    "bootstrap_w",
+                    w,
+                    "must lie in [0, 1] (0: Monte Carlo returns)",
+                );
+            }
+            _ => {}
         }
         if self.returns_refresh_every == 0 {
             return bad(
@@ -142,6 +179,15 @@ impl AwrConfig {
         }
         self.actor.check(NAME, "actor")?;
         self.value.check(NAME, "value")
+    }
+
+    /// The weight w = 1 − λ on V in the return recursion (0: Monte Carlo).
+    pub fn bootstrap_weight(&self) -> f64 {
+        match (self.td_lambda, self.bootstrap_w) {
+            (_, Some(w)) => w,
+            (Some(l), None) => 1.0 - l,
+            (None, None) => 1.0 - DEFAULT_TD_LAMBDA,
+        }
     }
 
     fn gaussian(&self) -> GaussianConfig {
@@ -281,6 +327,7 @@ fn awr_networks(
     let value = ValueNet::with_members(members, obs_dim, goal_dim, &config.value, device, rng);
     AwrNets {
         actor: Slot::new(actor),
+        target_value: Slot::new(target_copy(&value)),
         value: Slot::new(value),
         actor_optim: Adam::new(device),
         value_optim: Adam::new(device),
@@ -295,6 +342,7 @@ member_nets! {
             actor: GaussianPolicy => actor_optim,
             value: ValueNet => value_optim,
         }
+        snapshots { target_value: ValueNet = value }
     }
 }
 
@@ -344,6 +392,12 @@ pub(in crate::agents) fn awr_step(
         .replace_with(|m| t.value_optim.step(value_lr, m, value_grads));
     t.actor
         .replace_with(|m| t.actor_optim.step(actor_lr, m, actor_grads));
+    // The V that TD(λ) returns are computed from: a copy taken every `returns_refresh_every`
+    // updates, the steps at which the training loop recomputes them, so that a run resumed
+    // between two refreshes recomputes the very returns it had.
+    if c.bootstrap_weight() > 0.0 && (inputs.steps + 1).is_multiple_of(c.returns_refresh_every) {
+        t.target_value = Slot::new(target_copy(&*t.value));
+    }
 
     let mean = |t: Tensor<2>| t.mean_dim(1).reshape([e]);
     Ok(vec![
@@ -390,16 +444,21 @@ impl Awr {
     /// V(s, g) for `obs` `[B, obs_dim]` (raw, normalised here), e.g. to refresh
     /// [`bootstrapped_returns`] on a dataset.
     pub fn values(&self, obs: &[f32], goals: Option<&[f32]>) -> Result<Vec<f32>> {
+        self.values_of(&self.state.nets.value.valid(), obs, goals)
+    }
+
+    fn values_of(&self, net: &ValueNet, obs: &[f32], goals: Option<&[f32]>) -> Result<Vec<f32>> {
         let (_, obs, goals) = self.state.act_inputs(NAME, obs, goals)?;
-        let v = self.state.nets.value.valid().forward(obs, goals);
+        let v = net.forward(obs, goals);
         v.try_into_vec_as::<f32>().map_err(|e| Error::Readback {
             what: "values",
             message: format!("{e:?}"),
         })
     }
 
-    /// R_t for every row of `ds`: Monte Carlo when w = 0, else bootstrapped from the current V
-    /// (V(s_{t+1}) for every row: the next row's observation inside an episode, the
+    /// R_t for every row of `ds`: Monte Carlo when λ = 1, else TD(λ) from V as it was at the
+    /// last multiple of `returns_refresh_every` updates (the current V when called at a
+    /// refresh step, as the training loop does; V(s_{t+1}) for every row: the next row's observation inside an episode, the
     /// dataset's `next_observations` at an episode end, or the row's own observation when
     /// the file has none).
     pub fn returns_over(&self, ds: &Dataset) -> Result<DatasetReturns> {
@@ -408,7 +467,10 @@ impl Awr {
         for e in ds.episodes() {
             ends[e.last()] = true;
         }
-        let (gamma, w) = (self.state.config.discount, self.state.config.bootstrap_w);
+        let (gamma, w) = (
+            self.state.config.discount,
+            self.state.config.bootstrap_weight(),
+        );
         if w == 0.0 {
             return Ok(DatasetReturns {
                 per_row: discounted_returns(ds.rewards(), &ends, gamma)?,
@@ -430,7 +492,7 @@ impl Awr {
                 };
                 next_obs.extend_from_slice(next);
             }
-            next_values.extend(self.values(&next_obs, None)?);
+            next_values.extend(self.values_of(&self.state.nets.target_value, &next_obs, None)?);
         }
         Ok(DatasetReturns {
             per_row: bootstrapped_returns(

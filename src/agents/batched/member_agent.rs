@@ -103,7 +103,10 @@ pub(in crate::agents) trait MemberNets: Sized + Send {
 
 /// Declares an agent's `*Nets` struct and its [`MemberNets`] impl from one list of fields:
 /// `trained { net: Type => its_optimizer, … }` (a `Slot<Type>` and its `Adam` each) and
-/// optionally `targets { net: Type, … }` (Polyak copies, no optimizer). Checkpoint files are
+/// optionally `targets { net: Type, … }` (Polyak copies, no optimizer) and `snapshots { net:
+/// Type = source, … }` (copies of a trained net taken at steps the agent chooses; a checkpoint
+/// written before a snapshot existed loads it as a copy of its source; name them `target_*`
+/// too, as the resume check knows untrained files by that prefix). Checkpoint files are
 /// named after the fields (`actor.bpk` with `actor.adam…`, `target_critic.bpk`).
 macro_rules! member_nets {
     (
@@ -111,6 +114,7 @@ macro_rules! member_nets {
         $vis:vis struct $name:ident {
             trained { $($net:ident: $net_ty:ty => $optim:ident),+ $(,)? }
             $(targets { $($target:ident: $target_ty:ty),+ $(,)? })?
+            $(snapshots { $($snap:ident: $snap_ty:ty = $source:ident),+ $(,)? })?
         }
     ) => {
         $(#[$doc])*
@@ -120,6 +124,7 @@ macro_rules! member_nets {
                 pub $optim: $crate::nn::adam::Adam,
             )+
             $($(pub $target: $crate::agents::Slot<$target_ty>,)+)?
+            $($(pub $snap: $crate::agents::Slot<$snap_ty>,)+)?
         }
 
         impl $crate::agents::batched::member_agent::MemberNets for $name {
@@ -146,9 +151,16 @@ macro_rules! member_nets {
                         &members.iter().map(|m| &*m.$target).collect::<Vec<_>>(),
                     );
                 )+)?
+                $($(
+                    let $snap = stack(
+                        template.$snap.into_inner(),
+                        &members.iter().map(|m| &*m.$snap).collect::<Vec<_>>(),
+                    );
+                )+)?
                 Ok(Self {
                     $($net: $crate::agents::Slot::new($net), $optim,)+
                     $($($target: $crate::agents::Slot::new($target),)+)?
+                    $($($snap: $crate::agents::Slot::new($snap),)+)?
                 })
             }
 
@@ -173,6 +185,14 @@ macro_rules! member_nets {
                         count,
                     ));
                 )+)?
+                $($(
+                    single.$snap = $crate::agents::Slot::new(member(
+                        &*self.$snap,
+                        (*single.$snap).clone(),
+                        e,
+                        count,
+                    ));
+                )+)?
                 Ok(())
             }
 
@@ -183,6 +203,13 @@ macro_rules! member_nets {
                         &*self.$target,
                         dir,
                         concat!(stringify!($target), ".bpk"),
+                    )?;
+                )+)?
+                $($(
+                    $crate::agents::save_module(
+                        &*self.$snap,
+                        dir,
+                        concat!(stringify!($snap), ".bpk"),
                     )?;
                 )+)?
                 Ok(())
@@ -208,9 +235,18 @@ macro_rules! member_nets {
                         concat!(stringify!($target), ".bpk"),
                     )?;
                 )+)?
+                $($(
+                    let file = concat!(stringify!($snap), ".bpk");
+                    let $snap = if dir.join(file).exists() {
+                        $crate::agents::load_module((*self.$snap).clone(), dir, file)?
+                    } else {
+                        $crate::nn::polyak::target_copy(&$source)
+                    };
+                )+)?
                 Ok(Self {
                     $($net: $crate::agents::Slot::new($net), $optim,)+
                     $($($target: $crate::agents::Slot::new($target),)+)?
+                    $($($snap: $crate::agents::Slot::new($snap),)+)?
                 })
             }
         }
