@@ -1492,3 +1492,87 @@ fn runs_record_their_sessions_and_write_tensorboard_events() {
     }
     assert!(points.iter().all(|(_, t, _)| !t.ends_with("elapsed_s")));
 }
+
+/// Deterministic actions of the agent in `run`'s checkpoint on a few fixed maze2d states.
+fn checkpoint_actions(run: &Path) -> Vec<f32> {
+    let agent = subgoal::agents::registry::load_checkpoint(
+        &run.join("checkpoint"),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    let obs: Vec<f32> = (0..12)
+        .map(|i| (i as f32 * 0.37).sin() * 2.0 + 2.0)
+        .collect();
+    agent.act(&obs, None, true).unwrap()
+}
+
+#[test]
+fn init_from_starts_an_offline_run_from_an_earlier_runs_networks_at_its_own_settings() {
+    let _hdf5 = children::writing_hdf5();
+    let dir = scratch("offline-init-from");
+    let cfg = experiment(&dir, "bcq", COLLECT, "", 20);
+    let first = dir.join("first");
+    train(&opts(&cfg, &first)).unwrap();
+
+    // Seed 003's recipe in miniature: the same agent at lower rates (so low here that ten
+    // steps cannot move it), from the first run's networks; and the same without them.
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "[agent.config.actor]",
+        "[agent.config]\nactor_lr = 1e-9\ncritic_lr = 1e-9\nvae_lr = 1e-9\n[agent.config.actor]",
+    );
+    let write = |name: &str, init: &str| {
+        let path = dir.join(name);
+        std::fs::write(
+            &path,
+            text.replace("[train]\n", &format!("[train]\n{init}")),
+        )
+        .unwrap();
+        path
+    };
+    let init = format!("init_from = {:?}\n", first.display().to_string());
+    let (tuned_cfg, fresh_cfg) = (write("tuned.toml", &init), write("fresh.toml", ""));
+    let (tuned, fresh) = (dir.join("tuned"), dir.join("fresh"));
+    let s = train(&opts(&tuned_cfg, &tuned)).unwrap();
+    assert_eq!((s.start_step, s.step), (0, 20), "a new run, counted from 0");
+    train(&opts(&fresh_cfg, &fresh)).unwrap();
+
+    let gap = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    };
+    let want = checkpoint_actions(&first);
+    assert!(
+        gap(&checkpoint_actions(&tuned), &want) < 1e-4,
+        "acts as the run it started from"
+    );
+    assert!(
+        gap(&checkpoint_actions(&fresh), &want) > 1e-3,
+        "fresh networks act otherwise"
+    );
+    let resolved = std::fs::read_to_string(tuned.join("config.toml")).unwrap();
+    let resolved: toml::Value = toml::from_str(&resolved).unwrap();
+    assert_eq!(
+        resolved["agent"]["config"]["critic_lr"].as_float(),
+        Some(1e-9)
+    );
+    assert!(resolved["train"]["init_from"].as_str().is_some());
+
+    // A folder that is not a run is refused before anything is written, naming the key.
+    let bad = write("bad.toml", "init_from = \"/nonexistent/run\"\n");
+    match train(&opts(&bad, &dir.join("bad"))).unwrap_err() {
+        Error::Config { message, .. } => assert!(message.contains("train.init_from"), "{message}"),
+        e => panic!("{e:?}"),
+    }
+    assert!(!dir.join("bad").exists());
+    // Another agent kind's run does not load into this one.
+    let td3_bc = experiment(&dir, "td3_bc", COLLECT, "", 10);
+    let other = dir.join("other");
+    train(&opts(&td3_bc, &other)).unwrap();
+    let wrong = write(
+        "wrong.toml",
+        &format!("init_from = {:?}\n", other.display().to_string()),
+    );
+    assert!(train(&opts(&wrong, &dir.join("wrong"))).is_err());
+}

@@ -349,6 +349,18 @@ pub trait Agent: Send {
     fn save(&self, dir: &Path) -> Result<()>;
     /// Loads a checkpoint written by an agent of the same kind, dims and network shapes.
     fn load(&mut self, dir: &Path) -> Result<()>;
+    /// Starts from the networks (and normaliser) of a checkpoint of the same kind, dims and
+    /// shapes, keeping this agent's config, seed and step count 0, with fresh optimizers:
+    /// fine-tuning an earlier run at new learning rates (`[train] init_from`).
+    fn start_from(&mut self, dir: &Path) -> Result<()> {
+        let _ = dir;
+        Err(Error::AgentConfig {
+            agent: self.name(),
+            key: "init_from",
+            value: dir.display().to_string(),
+            message: "this agent cannot start from another run's networks".into(),
+        })
+    }
     /// L2 norm of each network's parameters (targets included), for diagnostics and tests.
     fn param_norms(&self) -> Vec<(&'static str, f32)>;
     /// Per-row regression targets over a whole dataset, for agents that regress on returns

@@ -92,6 +92,17 @@ pub fn checkpoint_dir(run: &Path) -> Option<PathBuf> {
         .cloned()
 }
 
+/// The folder holding an agent's files for `path`: `path` itself when it has an
+/// `agent.json` (a checkpoint or `best/` folder), else the run folder's [`checkpoint_dir`]
+/// when that has one; `None` otherwise.
+pub fn agent_dir(path: &Path) -> Option<PathBuf> {
+    let meta = crate::agents::META_FILE;
+    if path.join(meta).exists() {
+        return Some(path.to_path_buf());
+    }
+    checkpoint_dir(path).filter(|dir| dir.join(meta).exists())
+}
+
 /// [`checkpoint_dir`] for a resume or an evaluation: `None` where the run has no checkpoint,
 /// an error naming the file where it is damaged (`train_state.json` or the agent's
 /// `agent.json` missing or not readable).

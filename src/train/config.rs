@@ -216,6 +216,11 @@ pub struct TrainSection {
     pub normalize_obs: bool,
     /// Keep the agent of the best evaluation so far in `RUN/best/` (`train::checkpoint`).
     pub keep_best: bool,
+    /// Start from the networks of an earlier offline run of the same agent kind and shapes
+    /// (its run folder, whose `checkpoint/` is taken, or a checkpoint folder such as
+    /// `RUN/best`), with this file's agent settings and fresh optimizers: fine-tuning at a
+    /// lower learning rate, as seed 003's "new BCQ" does. Unset: fresh networks.
+    pub init_from: Option<PathBuf>,
 }
 
 impl Default for TrainSection {
@@ -232,6 +237,7 @@ impl Default for TrainSection {
             device: DeviceChoice::Cpu,
             normalize_obs: true,
             keep_best: true,
+            init_from: None,
         }
     }
 }
@@ -704,6 +710,14 @@ impl ExperimentConfig {
                 ));
             }
         }
+        if self.online.is_some() && self.train.init_from.is_some() {
+            return Err(err(
+                "train",
+                "init_from",
+                "starts an offline run from another's networks".into(),
+                "for an online run, set `init_from` in [online] instead",
+            ));
+        }
         if self.sampler.kind == SamplerKind::Goal && self.sampler.normalize_returns {
             return Err(err(
                 "sampler",
@@ -923,6 +937,25 @@ impl ExperimentConfig {
                     "make it with `subgoal collect --env {env} --steps N --out {}` (random or `--policy RUN` rollouts), or put D4RL's HDF5 file (or a Minari dataset folder) there{collect}",
                     data.display()
                 ),
+            });
+        }
+        if let Some(from) = &self.train.init_from
+            && !resume
+            && super::checkpoint::agent_dir(from).is_none()
+        {
+            let problem = if from.exists() {
+                "not a run folder (no checkpoint/ with a train_state.json) nor a checkpoint folder (no agent.json)"
+            } else {
+                "no such folder"
+            };
+            return Err(Error::Config {
+                path: path.to_path_buf(),
+                line: key_line(&text, "train", "init_from").or_else(|| section_line(&text, "train")),
+                message: format!(
+                    "`train.init_from` = {}: {problem} (a relative path is taken from the current folder{here})",
+                    from.display()
+                ),
+                fix: "give the --out folder of an earlier `subgoal train` run of this agent on this data, or its checkpoint/ or best/ folder; or remove `init_from` to start from fresh networks".into(),
             });
         }
         if let Some(from) = self.online.as_ref().and_then(|o| o.init_from.as_ref())

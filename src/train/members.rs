@@ -450,6 +450,16 @@ pub fn train_members(
             "train this agent's seeds as separate runs (a sweep over train.seed)",
         ));
     }
+    if let Some(from) = &base.train.init_from {
+        return Err(run_err(
+            &root,
+            format!(
+                "--seeds with `train.init_from` = {}: the members would all start from one run's networks",
+                from.display()
+            ),
+            "fine-tune each seed as its own run (`--set train.seed=N` with `train.init_from` set to that seed's run)",
+        ));
+    }
     // Before the device line and the member folders: the files the run reads.
     base.check_inputs(&source, opts.resume)?;
     base = member_config(&base, seeds, seeds[0]);

@@ -724,13 +724,24 @@ pub(super) fn train_loaded(
             }
             registry::load_checkpoint(dir, &device)?
         }
-        _ => registry::build(
-            &cfg.agent.kind,
-            cfg.agent_table(),
-            dims,
-            normalizer(&cfg, &ds, space.as_ref())?,
-            &device,
-        )?,
+        _ => {
+            let mut agent = registry::build(
+                &cfg.agent.kind,
+                cfg.agent_table(),
+                dims,
+                normalizer(&cfg, &ds, space.as_ref())?,
+                &device,
+            )?;
+            if let Some(from) = &cfg.train.init_from {
+                // check_inputs made sure there is one.
+                let dir = checkpoint::agent_dir(from).unwrap_or_else(|| from.clone());
+                agent.start_from(&dir)?;
+                if !opts.quiet {
+                    eprintln!("[train] starting from the networks of {}", dir.display());
+                }
+            }
+            agent
+        }
     };
     if agent.dims() != dims {
         return Err(run_err(

@@ -96,6 +96,8 @@ pub(in crate::agents) trait MemberNets: Sized + Send {
     /// Every network into the checkpoint folder `dir` (trained ones with their moments), one
     /// file per field name.
     fn save(&self, dir: &Path) -> Result<()>;
+    /// Every optimizer back to its first step (fine-tuning loaded networks).
+    fn fresh_optimizers(&mut self, train: &Device);
     /// The nets [`MemberNets::save`] wrote to `dir`, in the shapes of `self`; `self` is
     /// untouched, so a failed load changes nothing.
     fn load(&self, dir: &Path, train: &Device) -> Result<Self>;
@@ -194,6 +196,10 @@ macro_rules! member_nets {
                     ));
                 )+)?
                 Ok(())
+            }
+
+            fn fresh_optimizers(&mut self, train: &burn::tensor::Device) {
+                $(self.$optim = $crate::nn::adam::Adam::new(train);)+
             }
 
             fn save(&self, dir: &std::path::Path) -> $crate::error::Result<()> {
@@ -536,6 +542,20 @@ macro_rules! impl_member_agent {
             )?
         }
 
+        impl $agent {
+            /// Errors unless a checkpoint's config `theirs` gives this agent's network shapes.
+            fn same_shapes(
+                dir: &std::path::Path,
+                ours: &$config,
+                theirs: &$config,
+            ) -> $crate::error::Result<()> {
+                $(
+                    $crate::agents::same_arch(dir, stringify!($arch), &ours.$arch, &theirs.$arch)?;
+                )+
+                Ok(())
+            }
+        }
+
         impl $crate::agents::Agent for $agent {
             fn name(&self) -> &'static str {
                 $name
@@ -561,17 +581,11 @@ macro_rules! impl_member_agent {
             }
 
             fn load(&mut self, dir: &std::path::Path) -> $crate::error::Result<()> {
-                $crate::agents::batched::member_agent::load_member(self, dir, |dir, ours, theirs| {
-                    $(
-                        $crate::agents::same_arch(
-                            dir,
-                            stringify!($arch),
-                            &ours.$arch,
-                            &theirs.$arch,
-                        )?;
-                    )+
-                    Ok(())
-                })
+                $crate::agents::batched::member_agent::load_member(self, dir, Self::same_shapes)
+            }
+
+            fn start_from(&mut self, dir: &std::path::Path) -> $crate::error::Result<()> {
+                $crate::agents::batched::member_agent::start_member_from(self, dir, Self::same_shapes)
             }
 
             $($methods)*
@@ -630,6 +644,24 @@ pub(in crate::agents) fn load_member<A: MemberAgent>(
     if let Some(stream) = meta.act_stream {
         s.act_rng = Mutex::new(stream);
     }
+    Ok(())
+}
+
+/// [`Agent::start_from`] of a [`MemberAgent`]: the checkpoint's networks and normaliser
+/// (checked as [`load_member`] checks them), this agent's config, seed and step count, fresh
+/// optimizers.
+pub(in crate::agents) fn start_member_from<A: MemberAgent>(
+    agent: &mut A,
+    dir: &Path,
+    same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
+) -> Result<()> {
+    let s = agent.state_mut();
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims), A::LEGACY_CONFIG)?;
+    same_arch(dir, &s.config, &meta.config)?;
+    let mut nets = s.nets.load(dir, &s.train)?;
+    nets.fresh_optimizers(&s.train);
+    s.nets = nets;
+    s.norm = meta.normalizer;
     Ok(())
 }
 
