@@ -349,6 +349,11 @@ pub trait Agent: Send {
     fn save(&self, dir: &Path) -> Result<()>;
     /// Loads a checkpoint written by an agent of the same kind, dims and network shapes.
     fn load(&mut self, dir: &Path) -> Result<()>;
+    /// Every network's parameters with their names, shapes and values (empty for an agent
+    /// that does not list them).
+    fn named_params(&self) -> Vec<crate::nn::inspect::NamedParam> {
+        Vec::new()
+    }
     /// Starts from the networks (and normaliser) of a checkpoint of the same kind, dims and
     /// shapes, keeping this agent's config, seed and step count 0, with fresh optimizers:
     /// fine-tuning an earlier run at new learning rates (`[train] init_from`).

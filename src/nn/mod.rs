@@ -19,6 +19,7 @@ pub mod critic;
 pub mod device;
 pub mod fused;
 pub mod init;
+pub mod inspect;
 pub mod members;
 pub mod mlp;
 pub mod normalizer;

@@ -98,6 +98,8 @@ pub(in crate::agents) trait MemberNets: Sized + Send {
     fn save(&self, dir: &Path) -> Result<()>;
     /// Every optimizer back to its first step (fine-tuning loaded networks).
     fn fresh_optimizers(&mut self, train: &Device);
+    /// Every network's parameters, named after its field ([`crate::nn::inspect`]).
+    fn named_params(&self) -> Vec<crate::nn::inspect::NamedParam>;
     /// The nets [`MemberNets::save`] wrote to `dir`, in the shapes of `self`; `self` is
     /// untouched, so a failed load changes nothing.
     fn load(&self, dir: &Path, train: &Device) -> Result<Self>;
@@ -200,6 +202,15 @@ macro_rules! member_nets {
 
             fn fresh_optimizers(&mut self, train: &burn::tensor::Device) {
                 $(self.$optim = $crate::nn::adam::Adam::new(train);)+
+            }
+
+            fn named_params(&self) -> Vec<$crate::nn::inspect::NamedParam> {
+                use $crate::nn::inspect::named_params;
+                let mut out = Vec::new();
+                $(out.extend(named_params(stringify!($net), &*self.$net));)+
+                $($(out.extend(named_params(stringify!($target), &*self.$target));)+)?
+                $($(out.extend(named_params(stringify!($snap), &*self.$snap));)+)?
+                out
             }
 
             fn save(&self, dir: &std::path::Path) -> $crate::error::Result<()> {
@@ -582,6 +593,10 @@ macro_rules! impl_member_agent {
 
             fn load(&mut self, dir: &std::path::Path) -> $crate::error::Result<()> {
                 $crate::agents::batched::member_agent::load_member(self, dir, Self::same_shapes)
+            }
+
+            fn named_params(&self) -> Vec<$crate::nn::inspect::NamedParam> {
+                $crate::agents::batched::member_agent::MemberNets::named_params(&self.state.nets)
             }
 
             fn start_from(&mut self, dir: &std::path::Path) -> $crate::error::Result<()> {
