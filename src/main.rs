@@ -499,6 +499,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 quiet: false,
             })?;
             print!("{}", report.table().render());
+            if let Some(m) = report.margins_text() {
+                println!("{m}");
+            }
             println!(
                 "report: {} and {} ({:.0} s)",
                 out.join("report.md").display(),

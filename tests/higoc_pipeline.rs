@@ -937,3 +937,41 @@ fn the_antmaze_higoc_configs_follow_seed_000_and_run_end_to_end() {
         );
     }
 }
+
+#[test]
+fn the_demos_baseline_is_flat_iql_on_the_task_reward_with_the_demos_data_and_budget() {
+    use subgoal::higoc::demo::{baseline_config, demo_config};
+    use subgoal::train::config::{ExperimentConfig, SamplerKind};
+    let run = std::path::Path::new("runs/demo/run");
+    let demo = demo_config(true, 4).unwrap();
+    let text = baseline_config(&demo, run).unwrap();
+    let c = ExperimentConfig::parse(&text, std::path::Path::new("baseline.toml")).unwrap();
+    let d = ExperimentConfig::parse(&demo, std::path::Path::new("experiment.toml")).unwrap();
+    assert_eq!(c.env.name, d.env.name);
+    assert_eq!(c.agent.kind, "iql");
+    assert_eq!(
+        c.sampler.kind,
+        SamplerKind::Uniform,
+        "trained on the task's own reward"
+    );
+    assert!(c.cvae.is_none() && c.planner.is_none());
+    assert_eq!(
+        c.dataset.path.as_deref(),
+        Some(run.join("dataset.hdf5").as_path())
+    );
+    assert_eq!(
+        (c.train.seed, c.train.steps, c.train.batch_size),
+        (4, d.train.steps, d.train.batch_size)
+    );
+    // A demo that reads a file (`--set dataset.path=…`) gives its baseline the same file.
+    let mut table: toml::Table = demo.parse().unwrap();
+    let mut dataset = toml::Table::new();
+    dataset.insert("path".into(), "data/m.hdf5".into());
+    table.insert("dataset".into(), toml::Value::Table(dataset));
+    let text = baseline_config(&toml::to_string(&table).unwrap(), run).unwrap();
+    let c = ExperimentConfig::parse(&text, std::path::Path::new("b.toml")).unwrap();
+    assert_eq!(
+        c.dataset.path.as_deref(),
+        Some(std::path::Path::new("data/m.hdf5"))
+    );
+}
