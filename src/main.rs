@@ -921,6 +921,9 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             let r = report::build(&sweep);
             r.write(&sweep)?;
             print!("{}", r.table().render());
+            if let Some(note) = r.note() {
+                println!("{note}");
+            }
             println!(
                 "{} of {} trials done, {} failed, {} pending; report: {}",
                 p.done,
@@ -961,6 +964,9 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
             let r = report::build(&sweep);
             let files = r.write(&sweep)?;
             print!("{}", r.table().render());
+            if let Some(note) = r.note() {
+                println!("{note}");
+            }
             for m in &r.missing {
                 println!(
                     "missing {} ({}, seed {}): {}",

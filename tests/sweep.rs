@@ -1205,6 +1205,12 @@ fn a_plan_sweep_evaluates_its_trials_together_as_they_would_run_alone() {
     let r = report::build(&sweep);
     assert_eq!(r.rows.len(), 4);
     assert_eq!(r.rows.iter().filter(|row| row.best).count(), 1);
+    // HiGOC trials' `flat` is the goal-conditioned low level: the report says so, and which
+    // agent a margin is taken against.
+    assert_eq!(r.note(), Some(subgoal::higoc::report::FLAT_BASELINE_NOTE));
+    r.write(&sweep).unwrap();
+    let md = std::fs::read_to_string(sweep.dir.join("report.md")).unwrap();
+    assert!(md.contains(subgoal::higoc::report::FLAT_BASELINE_NOTE));
 }
 
 fn row(
@@ -1263,6 +1269,7 @@ fn sweep_tables_pivot_two_axes_across_sweeps() {
             3,
         ),
     ]);
+    assert_eq!(fast.note(), None, "no HiGOC rows, nothing to say");
     let slow = report(vec![
         row(
             json!({"agent": {"kind": "cql"}, "dataset.path": "d/medium.hdf5"}),

@@ -144,6 +144,15 @@ impl SweepReport {
         names
     }
 
+    /// What a reader must know to compare the rows: for HiGOC trials (`flat.*` metrics), which
+    /// flat agent `flat` is and which baseline a margin is taken against.
+    pub fn note(&self) -> Option<&'static str> {
+        self.metric_names()
+            .iter()
+            .any(|n| n.starts_with("flat."))
+            .then_some(crate::higoc::report::FLAT_BASELINE_NOTE)
+    }
+
     pub fn table(&self) -> Table {
         let names = self.metric_names();
         let mut header = vec!["".to_string(), "setting".into(), "seeds".into()];
@@ -226,6 +235,9 @@ impl SweepReport {
             self.metric,
             self.table().render()
         );
+        if let Some(note) = self.note() {
+            md.push_str(&format!("\n{note}\n"));
+        }
         if self.missing.is_empty() {
             md.push_str("\nEvery trial finished.\n");
         } else {
