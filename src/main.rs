@@ -391,7 +391,7 @@ fn main() -> ExitCode {
     // The commands that train stop cleanly on Ctrl-C / SIGTERM, with a checkpoint of the
     // step they were on (train::interrupt; sweeps install it where they train in this
     // process); the others keep the default action.
-    use subgoal::train::interrupt::{install, install_with};
+    use subgoal::interrupt::{install, install_with};
     match cli.command {
         Command::Train { .. } | Command::Demo { .. } => install(),
         Command::Collect { .. } => install_with(
@@ -567,7 +567,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let report = subgoal::tour::run(&out, steps, seed)?;
             print!("{}", report.table());
             let summary = out.join("summary.txt");
-            subgoal::report::write_atomic(&summary, report.table().as_bytes())?;
+            subgoal::files::write_atomic(&summary, report.table().as_bytes())?;
             for p in &report.pictures {
                 println!("picture: {}", p.display());
             }
@@ -903,7 +903,7 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                             list.join(", ")
                         );
                     }
-                    subgoal::train::interrupt::install();
+                    subgoal::interrupt::install();
                     sweep.run_local(jobs, false)?
                 }
                 SweepBackend::Slurm => {
@@ -956,7 +956,7 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
                 println!();
             }
             if let Some(out) = out {
-                subgoal::report::write_atomic(&out, md.as_bytes())?;
+                subgoal::files::write_atomic(&out, md.as_bytes())?;
             }
         }
         SweepCommand::Report { dir } => {
@@ -979,7 +979,7 @@ fn sweep(command: SweepCommand) -> anyhow::Result<()> {
         }
         SweepCommand::Task { out, list, task } => {
             let sweep = Sweep::open(&out)?;
-            subgoal::train::interrupt::install();
+            subgoal::interrupt::install();
             slurm::run_task(&sweep, &list, task)?;
         }
     }
@@ -1055,7 +1055,7 @@ fn collect(
         Some(subgoal::agents::registry::load_checkpoint(&dir, &device)?)
     };
     // The collectors label and style the bar themselves (`report::progress::bar_style`).
-    let bar = subgoal::report::progress::new_bar(steps as u64);
+    let bar = subgoal::progress::new_bar(steps as u64);
     let ds = if let Some(agent) = agent {
         if agent.dims().goal_dim != 0 {
             anyhow::bail!(
@@ -1128,7 +1128,7 @@ fn collect_antmaze(
     let mut act = |obs: &[f32], waypoint: [f64; 2]| {
         reacher.act(&obs[..29], &[waypoint[0] as f32, waypoint[1] as f32])
     };
-    let bar = subgoal::report::progress::new_bar(steps as u64);
+    let bar = subgoal::progress::new_bar(steps as u64);
     let ds = subgoal::data::collect::collect_antmaze(layout, variant, steps, seed, &mut act, &bar)?;
     bar.finish();
     let source = ds.source().unwrap_or("subgoal collect").to_string();

@@ -174,11 +174,11 @@ fn a_report_write_removes_dead_writers_temp_files_only() {
     let path = dir.join("report.md");
     let (dead, me, sleeper) = (dead_pid(), std::process::id(), Sleeper::new());
     let live = sleeper.0.id();
-    assert!(!subgoal::report::pid_alive(dead));
-    assert!(subgoal::report::pid_alive(live) && subgoal::report::pid_alive(me));
+    assert!(!subgoal::files::pid_alive(dead));
+    assert!(subgoal::files::pid_alive(live) && subgoal::files::pid_alive(me));
     let stale = plant(&dir, &format!("report.md.tmp{dead}"), false);
     let kept = plant(&dir, &format!("report.md.tmp{live}"), false);
-    subgoal::report::write_atomic(&path, b"# report\n").unwrap();
+    subgoal::files::write_atomic(&path, b"# report\n").unwrap();
     assert_eq!(std::fs::read(&path).unwrap(), b"# report\n");
     assert!(
         !stale.exists(),

@@ -232,7 +232,7 @@ fn antmaze_writer_drives_any_policy_through_bfs_waypoints() {
 
 #[test]
 fn collect_progress_rates_are_rounded() {
-    use subgoal::report::progress::format_rate;
+    use subgoal::progress::format_rate;
     assert_eq!(format_rate(9465.9693), "9466/s");
     assert_eq!(format_rate(89.2477), "89.2/s");
     assert_eq!(format_rate(0.534), "0.53/s");

@@ -941,7 +941,7 @@ impl Hiro {
         seat: &mut SeatLevel<'_>,
     ) -> Result<Self> {
         let path = dir.join(META_FILE);
-        let text = crate::train::checkpoint::read_text(&path, META_FILE)?;
+        let text = crate::files::read_text(&path, META_FILE)?;
         let meta: HiroMeta = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
             path: path.clone(),
             key: META_FILE.into(),

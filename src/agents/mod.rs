@@ -601,12 +601,7 @@ impl<C: Clone> CheckpointMeta<C> {
 pub(crate) const CHECKPOINT_FORMAT: u32 = 1;
 pub(crate) const META_FILE: &str = "agent.json";
 
-fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
-    move |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
+use crate::files::io_error as io_err;
 
 /// Writes a checkpoint folder through a sibling temp folder and renames.
 pub(crate) fn write_checkpoint(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
@@ -630,7 +625,7 @@ pub(crate) fn write_checkpoint(dir: &Path, write: impl FnOnce(&Path) -> Result<(
     // A killed writer's siblings (`.{name}.tmp-<pid>-<n>`, a replay buffer's worth, and
     // `.{name}.old-<pid>-<n>`) would stay forever: remove those of dead processes.
     for tag in ["tmp", "old"] {
-        crate::report::remove_stale_temps(
+        crate::files::remove_stale_temps(
             dir.parent().unwrap_or(Path::new("")),
             &format!(".{name}.{tag}-"),
         );
@@ -758,7 +753,7 @@ pub(crate) fn read_meta<C: DeserializeOwned>(
     legacy: &[(&str, &str)],
 ) -> Result<CheckpointMeta<C>> {
     let path = dir.join(META_FILE);
-    let text = crate::train::checkpoint::read_text(&path, "agent.json")?;
+    let text = crate::files::read_text(&path, "agent.json")?;
     let err = |key: &str, message: String| Error::Checkpoint {
         path: path.clone(),
         key: key.to_string(),

@@ -70,7 +70,7 @@ fn unknown_kind(kind: &str) -> Error {
 /// The agent name a checkpoint folder was written by (its `agent.json`).
 pub fn checkpoint_kind(dir: &Path) -> Result<String> {
     let path = dir.join(META_FILE);
-    let text = crate::train::checkpoint::read_text(&path, "agent.json")?;
+    let text = crate::files::read_text(&path, "agent.json")?;
     let head: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
         path: path.clone(),
         key: "agent.json".into(),

@@ -143,15 +143,15 @@ impl Columns {
 
 /// Labels and styles a collector's progress bar (a hidden bar stays hidden).
 fn label_bar(progress: &ProgressBar, name: &str) {
-    progress.set_style(crate::report::progress::bar_style("rows"));
+    progress.set_style(crate::progress::bar_style("rows"));
     progress.set_message(format!("collect {name}"));
 }
 
 /// Ends a collection on Ctrl-C / SIGTERM (`train::interrupt`): nothing is written, as the
 /// dataset is only saved whole.
 fn check_interrupt(name: &str, row: usize, steps: usize) -> Result<()> {
-    if crate::train::interrupt::requested() {
-        return Err(crate::train::interrupt::stopped(
+    if crate::interrupt::requested() {
+        return Err(crate::interrupt::stopped(
             format!("collecting {name} stopped at row {row} of {steps}; nothing was written"),
             "run the same command again (collection starts over)".into(),
         ));

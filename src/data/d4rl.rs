@@ -202,7 +202,7 @@ pub fn save(path: &Path, ds: &Dataset, source: &str) -> Result<()> {
     // A killed writer's (e.g. `collect`'s) full-size temporary file would stay forever:
     // remove those of dead processes first.
     if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
-        crate::report::remove_stale_temps(
+        crate::files::remove_stale_temps(
             path.parent().unwrap_or(Path::new("")),
             &format!("{name}.tmp"),
         );

@@ -136,7 +136,7 @@ pub fn write_gif(
             enc.write_frame(&frame).map_err(gif_err)?;
         }
     }
-    crate::report::write_atomic(path, &bytes)
+    crate::files::write_atomic(path, &bytes)
 }
 
 /// Writes RGB `frames` (`width × height`) as an H.264 MP4 at `fps` through `ffmpeg` (raw

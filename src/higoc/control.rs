@@ -453,8 +453,8 @@ pub fn run_episodes_lockstep(
         if live.is_empty() {
             break;
         }
-        if crate::train::interrupt::requested() {
-            return Err(crate::train::interrupt::stopped(
+        if crate::interrupt::requested() {
+            return Err(crate::interrupt::stopped(
                 format!(
                     "the evaluation stopped with {} of {} episodes unfinished; nothing was written",
                     live.len(),
@@ -629,9 +629,9 @@ pub fn evaluate_methods(
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        crate::report::progress::new_bar(total)
+        crate::progress::new_bar(total)
     };
-    bar.set_style(crate::report::progress::bar_style("episodes"));
+    bar.set_style(crate::progress::bar_style("episodes"));
     let mut results = Vec::new();
     for &method in &control.methods {
         bar.set_message(format!("evaluate {}", method.name()));
@@ -643,9 +643,9 @@ pub fn evaluate_methods(
         }
         let mut traces = Vec::with_capacity(control.episodes);
         for episode in 0..control.episodes {
-            if crate::train::interrupt::requested() {
+            if crate::interrupt::requested() {
                 bar.abandon();
-                return Err(crate::train::interrupt::stopped(
+                return Err(crate::interrupt::stopped(
                     format!(
                         "the evaluation stopped before {} episode {episode} of {}; nothing \
                          was written",

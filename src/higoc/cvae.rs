@@ -481,16 +481,16 @@ impl SubgoalCvae {
         let total = (per_epoch * c.epochs) as u64;
         let mut optim = Adam::new(&self.train);
 
-        let bar = crate::train::runner::progress_bar(quiet, total, 0, "train cvae".into());
+        let bar = crate::progress::progress_bar(quiet, total, 0, "train cvae".into());
 
         let mut report = CvaeTrainReport::default();
         let mut step = 0u64;
         for epoch in 0..c.epochs {
             let mut sums: Option<(Tensor<1>, Tensor<1>, Tensor<1>)> = None;
             for _ in 0..per_epoch {
-                if crate::train::interrupt::requested() {
+                if crate::interrupt::requested() {
                     bar.abandon();
-                    return Err(crate::train::interrupt::stopped(
+                    return Err(crate::interrupt::stopped(
                         format!("the CVAE stopped at step {step} of {total}, before it was saved"),
                         "run the same command again (the CVAE trains again from its start)".into(),
                     ));

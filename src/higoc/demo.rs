@@ -113,7 +113,7 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
         )?;
         text
     };
-    crate::report::write_atomic(&config, text.as_bytes())?;
+    crate::files::write_atomic(&config, text.as_bytes())?;
     let run = out.join("run");
     let earlier = checkpoint::checkpoint_dir(&run);
     let resume = earlier.is_some();
@@ -145,7 +145,7 @@ pub fn run(opts: &DemoOptions) -> Result<PlanReport> {
     }
     let baseline = out.join(BASELINE_DIR);
     let baseline_cfg = out.join("baseline.toml");
-    crate::report::write_atomic(&baseline_cfg, baseline_config(&text, &run)?.as_bytes())?;
+    crate::files::write_atomic(&baseline_cfg, baseline_config(&text, &run)?.as_bytes())?;
     let earlier = checkpoint::checkpoint_dir(&baseline);
     if earlier.is_some() {
         check_same_config(&baseline, &baseline_cfg)?;

@@ -70,7 +70,7 @@ pub fn train_or_load_cvae(
     let (cvae, losses) = train_cvae(ds, space, config, seed, device, quiet)?;
     cvae.save(&dir)?;
     let text = serde_json::to_string_pretty(&losses).expect("plain data");
-    crate::report::write_atomic(&run.join("cvae_train.json"), text.as_bytes())?;
+    crate::files::write_atomic(&run.join("cvae_train.json"), text.as_bytes())?;
     Ok(cvae)
 }
 

@@ -5,9 +5,9 @@
 use super::control::{EpisodeTrace, MethodResult};
 use crate::env::maze::{MazeFrame, MazeLayout};
 use crate::error::Result;
+use crate::files::write_atomic;
 use crate::report::canvas::Canvas;
 use crate::report::table::Table;
-use crate::report::write_atomic;
 use crate::tour::draw_maze;
 use serde::Serialize;
 use std::path::{Path, PathBuf};

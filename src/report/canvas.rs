@@ -88,6 +88,6 @@ impl Canvas {
     }
 
     pub fn save_png(&self, path: &Path) -> Result<()> {
-        super::write_atomic(path, &self.encode_png()?)
+        crate::files::write_atomic(path, &self.encode_png()?)
     }
 }

@@ -382,7 +382,7 @@ pub fn save_chart(title: &str, series: &[Series<'_>], path: &Path) -> Result<Opt
     match (chart(title, series), chart_svg(title, series)) {
         (Some((canvas, range)), Some((svg, _))) => {
             canvas.save_png(path)?;
-            super::write_atomic(&path.with_extension("svg"), svg.as_bytes())?;
+            crate::files::write_atomic(&path.with_extension("svg"), svg.as_bytes())?;
             Ok(Some(range))
         }
         _ => Ok(None),

@@ -35,9 +35,9 @@ pub mod slurm;
 pub mod spec;
 
 use crate::error::{Error, Result};
+use crate::files::write_atomic;
 use crate::higoc::HigocRun;
 use crate::higoc::control::ControlConfig;
-use crate::report::write_atomic;
 use crate::train::config::ExperimentConfig;
 use serde::{Deserialize, Serialize};
 use spec::{LoadedSpec, SweepKind, Trial};
@@ -102,12 +102,7 @@ pub enum TrialState {
     Pending(Attempts),
 }
 
-fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
-    move |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
+use crate::files::io_error as io;
 
 /// A sweep folder with its spec and trials.
 pub struct Sweep {
@@ -298,7 +293,7 @@ impl Sweep {
     fn judge_killed(&self, t: &Trial, mut a: Attempts) -> Attempts {
         let running = a
             .pid
-            .is_some_and(|p| p != std::process::id() && crate::report::pid_alive(p));
+            .is_some_and(|p| p != std::process::id() && crate::files::pid_alive(p));
         if a.attempts == 0 || a.last_error.is_some() || running {
             return a;
         }
@@ -1054,9 +1049,9 @@ impl Sweep {
         let bar = if quiet {
             indicatif::ProgressBar::hidden()
         } else {
-            crate::report::progress::new_bar(pending.len() as u64)
+            crate::progress::new_bar(pending.len() as u64)
         };
-        bar.set_style(crate::report::progress::sweep_style());
+        bar.set_style(crate::progress::sweep_style());
         let units = self.work_units(&pending, jobs);
         let next = AtomicUsize::new(0);
         let running = AtomicUsize::new(0);
@@ -1074,7 +1069,7 @@ impl Sweep {
                         }
                     };
                     loop {
-                        if crate::train::interrupt::requested() {
+                        if crate::interrupt::requested() {
                             break;
                         }
                         let k = next.fetch_add(1, Ordering::SeqCst);
@@ -1121,9 +1116,9 @@ impl Sweep {
         if let Some(e) = fatal.into_inner().expect("no poisoning") {
             return Err(e);
         }
-        if crate::train::interrupt::requested() {
+        if crate::interrupt::requested() {
             let left = self.pending().len();
-            return Err(crate::train::interrupt::stopped(
+            return Err(crate::interrupt::stopped(
                 format!(
                     "sweep {}: {left} of {} trials left to run",
                     self.dir.display(),

@@ -6,8 +6,8 @@
 use super::{Sweep, TrialState};
 use crate::error::Result;
 use crate::eval::mean_std;
+use crate::files::write_atomic;
 use crate::report::table::Table;
-use crate::report::write_atomic;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::PathBuf;

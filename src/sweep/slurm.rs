@@ -104,7 +104,7 @@ pub fn run_slurm(sweep: &Sweep, quiet: bool) -> Result<Progress> {
         .iter()
         .map(|&i| sweep.trials[i].id.as_str())
         .collect();
-    crate::report::write_atomic(&list, (ids.join("\n") + "\n").as_bytes())?;
+    crate::files::write_atomic(&list, (ids.join("\n") + "\n").as_bytes())?;
     let chunk = sweep.spec.spec.slurm.chunk.max(1);
     let tasks = pending.len().div_ceil(chunk);
     let bin = std::env::current_exe().map_err(|e| {
@@ -115,7 +115,7 @@ pub fn run_slurm(sweep: &Sweep, quiet: bool) -> Result<Progress> {
     })?;
     let abs = sweep.moved_to(&dir);
     let script = slurm_dir.join(format!("job-{n}.sbatch"));
-    crate::report::write_atomic(&script, job_script(&abs, &bin, &list, tasks).as_bytes())?;
+    crate::files::write_atomic(&script, job_script(&abs, &bin, &list, tasks).as_bytes())?;
     let out = run_cmd(Command::new("sbatch").arg("--parsable").arg(&script))?;
     let job = out.trim().split(';').next().unwrap_or("").to_string();
     if job.is_empty() {
@@ -134,9 +134,9 @@ pub fn run_slurm(sweep: &Sweep, quiet: bool) -> Result<Progress> {
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        crate::report::progress::new_bar(sweep.trials.len() as u64)
+        crate::progress::new_bar(sweep.trials.len() as u64)
     };
-    bar.set_style(crate::report::progress::sweep_style());
+    bar.set_style(crate::progress::sweep_style());
     loop {
         let queue = run_cmd(Command::new("squeue").args(["-h", "-j", &job, "-o", "%T"]))?;
         let states: Vec<&str> = queue
@@ -185,8 +185,8 @@ pub fn run_task(sweep: &Sweep, list: &Path, task: usize) -> Result<()> {
     let plan_run = sweep.open_plan_run()?;
     let mut first_err = None;
     for id in mine {
-        if crate::train::interrupt::requested() {
-            return Err(crate::train::interrupt::stopped(
+        if crate::interrupt::requested() {
+            return Err(crate::interrupt::stopped(
                 format!("slurm task {task}: trial {id} and the ones after it did not start"),
                 "`subgoal sweep run --backend slurm` with the same --spec and --out submits \
                  the trials left"

@@ -47,37 +47,7 @@ pub struct TrainState {
     pub online_files: bool,
 }
 
-fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
-    move |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-/// Reads a checkpoint's JSON file as text. A missing file, or one that is not text (binary
-/// garbage), is a damaged checkpoint (`Error::Checkpoint` naming the file and `key`), not a
-/// disk problem; other I/O errors (permissions) stay `Error::Io`.
-pub(crate) fn read_text(path: &Path, key: &str) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|source| {
-        let message = match source.kind() {
-            std::io::ErrorKind::NotFound => "the file is missing".to_string(),
-            std::io::ErrorKind::InvalidData => {
-                format!("the file is not text ({source}): it is damaged")
-            }
-            _ => {
-                return Error::Io {
-                    path: path.to_path_buf(),
-                    source,
-                };
-            }
-        };
-        Error::Checkpoint {
-            path: path.to_path_buf(),
-            key: key.into(),
-            message,
-        }
-    })
-}
+use crate::files::{io_error as io, read_text};
 
 /// The checkpoint folder of a run, falling back to the moved-aside one after a crash. A
 /// folder without `train_state.json` (where neither has one) is returned too: it is a
@@ -217,7 +187,7 @@ fn stage_folder(
         key: file.into(),
         message: e.to_string(),
     })?;
-    crate::report::write_atomic(&staging.join(file), text.as_bytes())?;
+    crate::files::write_atomic(&staging.join(file), text.as_bytes())?;
     Ok(staging)
 }
 

@@ -228,7 +228,7 @@ pub fn export_run(run: &Path, out: &Path) -> Result<ExportSummary> {
     let mut written = Vec::new();
     for (name, bytes) in files {
         let path = out.join(name);
-        crate::report::write_atomic(&path, &bytes)?;
+        crate::files::write_atomic(&path, &bytes)?;
         written.push(path);
     }
     Ok(ExportSummary {

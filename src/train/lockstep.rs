@@ -341,7 +341,7 @@ impl Lockstep {
                 && !table.left[e]
         };
         if !in_model {
-            return Ok(super::interrupt::requested());
+            return Ok(crate::interrupt::requested());
         }
         match self.call(e, Request::Tick)? {
             Reply::Tick(stop) => Ok(stop),
@@ -390,7 +390,7 @@ fn turn(
     let text = |e: Error| e.to_string();
     match &taken[0].1 {
         Request::Tick => {
-            let stop = super::interrupt::requested();
+            let stop = crate::interrupt::requested();
             Ok(taken.iter().map(|_| Reply::Tick(stop)).collect())
         }
         Request::Act { deterministic, .. } => {
@@ -499,7 +499,7 @@ impl LockstepSeat {
     pub fn interrupted(&self) -> Result<bool> {
         match self.levels.first() {
             Some(lockstep) => lockstep.interrupted(self.member),
-            None => Ok(super::interrupt::requested()),
+            None => Ok(crate::interrupt::requested()),
         }
     }
 }

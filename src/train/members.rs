@@ -36,13 +36,14 @@ use super::lockstep::{Lockstep, LockstepSeat};
 use super::online::{OnlineAlgorithm, OnlineSection};
 use super::runner::{
     RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, already_done, empty_batch,
-    goal_space, load_dataset, normalizer, progress_bar, resume_is_done, run_err,
+    goal_space, load_dataset, normalizer, resume_is_done, run_err,
 };
 use crate::agents::AgentDims;
 use crate::agents::batched;
 use crate::data::GoalSpace;
 use crate::error::Result;
 use crate::nn::device::resolve_device;
+use crate::progress::progress_bar;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -249,7 +250,7 @@ pub fn train_online_seeds(
     }
     let online = base.online.as_ref().expect("an online experiment");
     // The members' bars (drawn when more than one trains at a time), which notes go above.
-    let group = crate::report::progress::new_group();
+    let group = crate::progress::new_group();
     let levels = if opts.jobs == 0 && seeds.len() > 1 {
         lockstep_levels(online, runs, opts.quiet, &group)
     } else {
@@ -314,7 +315,7 @@ pub fn train_online_seeds(
                 loop {
                     let e = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                     let Some(slot) = outcomes.get(e) else { break };
-                    if super::interrupt::requested() {
+                    if crate::interrupt::requested() {
                         // Not started; lockstep members stop waiting for it.
                         leave(e);
                         continue;
@@ -343,7 +344,7 @@ pub fn train_online_seeds(
             eprintln!("error: {e}");
         }
         let list: Vec<String> = seeds.iter().map(u64::to_string).collect();
-        return Err(super::interrupt::stopped(
+        return Err(crate::interrupt::stopped(
             format!(
                 "{} ({} of {} members done)",
                 stopped.join("; "),
@@ -585,11 +586,11 @@ pub fn train_members(
         ));
     }
     for (run, cfg) in runs.iter().zip(&configs) {
-        crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
+        crate::files::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
         // A collected dataset is the member's too (what `plan` and a rerun alone read).
         let collected = root.join("dataset.hdf5");
         if base.dataset.path.is_none() && collected.exists() {
-            crate::report::publish(&collected, &run.join("dataset.hdf5"))?;
+            crate::files::publish(&collected, &run.join("dataset.hdf5"))?;
         }
     }
     let mut logs = runs
@@ -641,7 +642,7 @@ pub fn train_members(
         let metrics = agent.update(&batches)?;
         let last = step == t.steps || opts.stop_after == Some(step);
         // Ctrl-C / SIGTERM: log and checkpoint every member at this step, then stop.
-        interrupted = super::interrupt::requested();
+        interrupted = crate::interrupt::requested();
         let log_now = step % t.log_every == 0 || last || interrupted;
         let ckpt_now = step % t.checkpoint_every == 0 || last || interrupted;
         if log_now || ckpt_now {

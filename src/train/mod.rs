@@ -9,7 +9,6 @@ pub mod compare;
 pub mod config;
 pub mod export;
 pub mod goal_reacher;
-pub mod interrupt;
 pub mod lock;
 pub mod lockstep;
 pub mod members;

@@ -305,7 +305,7 @@ pub(super) fn read_json_if_present<T: serde::de::DeserializeOwned>(
         key: key.clone(),
         message,
     };
-    let text = super::checkpoint::read_text(path, &key)?;
+    let text = crate::files::read_text(path, &key)?;
     serde_json::from_str(&text)
         .map(Some)
         .map_err(|e| bad(e.to_string()))
@@ -1226,7 +1226,7 @@ fn save_checkpoint(
         state,
     )?;
     if recorded.is_some() {
-        crate::report::publish(&dir.join(RECORDING), &run.join(RECORDING))?;
+        crate::files::publish(&dir.join(RECORDING), &run.join(RECORDING))?;
     }
     Ok((dir, stats))
 }
@@ -1332,7 +1332,7 @@ pub fn train_online(
         path: run.clone(),
         source,
     })?;
-    crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
+    crate::files::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
     let metrics_path = run.join("metrics.jsonl");
     if resume.is_some() {
         super::runner::truncate_metrics(&metrics_path, start)?;
@@ -1348,14 +1348,14 @@ pub fn train_online(
     let bar = if opts.quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        let bar = crate::report::progress::new_bar(t.steps);
+        let bar = crate::progress::new_bar(t.steps);
         bar.set_position(start);
         match &opts.progress {
             Some(group) => group.add(bar),
             None => bar,
         }
     };
-    bar.set_style(crate::report::progress::bar_style("env steps"));
+    bar.set_style(crate::progress::bar_style("env steps"));
     let name = online.algorithm.name();
     // Side by side with other members' bars, each says whose it is.
     let whose = match (&opts.progress, run.file_name()) {
@@ -1418,7 +1418,7 @@ pub fn train_online(
             let interrupted = match &opts.lockstep {
                 // Lockstep members agree on it, so that all stop at the same step.
                 Some(seat) => seat.interrupted()?,
-                None => super::interrupt::requested(),
+                None => crate::interrupt::requested(),
             };
             if step >= next_log || last || interrupted {
                 if !latest.is_empty() {
@@ -1574,10 +1574,10 @@ pub fn train_online(
         timing_json["lockstep_members"] = members.into();
     }
     let text = serde_json::to_string_pretty(&timing_json).expect("json");
-    crate::report::write_atomic(&run.join("timing.json"), text.as_bytes())?;
+    crate::files::write_atomic(&run.join("timing.json"), text.as_bytes())?;
     drop(log);
     let plots = write_plots(&run)?;
-    if super::interrupt::requested() && !reached && final_step < stop {
+    if crate::interrupt::requested() && !reached && final_step < stop {
         return Err(super::runner::stopped_at(&run, final_step, t.steps, ""));
     }
     Ok(TrainSummary {

@@ -107,7 +107,7 @@ impl SessionLog {
 
     fn save(&self) -> Result<()> {
         let text = serde_json::to_string_pretty(&self.record).expect("plain data");
-        crate::report::write_atomic(&self.path, text.as_bytes())
+        crate::files::write_atomic(&self.path, text.as_bytes())
     }
 
     /// The latest step this session logged.

@@ -24,6 +24,7 @@ use crate::eval::{EvalReport, evaluate};
 use crate::higoc::cvae::HostCvae;
 use crate::nn::device::{DeviceChoice, resolve_device};
 use crate::nn::normalizer::InputNormalizer;
+use crate::progress::progress_bar;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -90,12 +91,7 @@ pub(super) fn run_err(run: &Path, message: impl Into<String>, fix: impl Into<Str
     }
 }
 
-pub(super) fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
-    move |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
+pub(super) use crate::files::io_error as io;
 
 /// Run folders a call creates (`create_dir_all`), with the parents it had to make: those
 /// still empty when this is dropped are removed again, so that an error before anything was
@@ -158,7 +154,7 @@ pub fn load_dataset(cfg: &ExperimentConfig, run: &Path, quiet: bool) -> Result<D
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        crate::report::progress::new_bar(c.steps as u64)
+        crate::progress::new_bar(c.steps as u64)
     };
     let ds = crate::data::collect::collect_maze2d(
         layout,
@@ -202,25 +198,6 @@ pub(super) fn normalizer(
         g
     });
     InputNormalizer::from_dataset(obs, od, goals.as_deref().map(|g| (g, gd)))
-}
-
-/// The training progress bar (hidden with `quiet`), positioned at `start`.
-pub(crate) fn progress_bar(
-    quiet: bool,
-    total: u64,
-    start: u64,
-    message: String,
-) -> indicatif::ProgressBar {
-    let bar = if quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        crate::report::progress::new_bar(total)
-    };
-    bar.set_style(crate::report::progress::bar_style("steps"));
-    bar.set_message(message);
-    bar.set_position(start);
-    bar.reset_eta();
-    bar
 }
 
 /// A batch for `dims` with no rows yet (filled by [`Sampling::draw`]).
@@ -409,7 +386,7 @@ pub(super) fn truncate_metrics(path: &Path, keep: u64) -> Result<()> {
         })
         .map(|l| format!("{l}\n"))
         .collect();
-    crate::report::write_atomic(path, kept.as_bytes())
+    crate::files::write_atomic(path, kept.as_bytes())
 }
 
 /// A run's log: `metrics.jsonl` (each line stamped with `elapsed_s`, the run's training
@@ -753,7 +730,7 @@ pub(super) fn train_loaded(
             "resume with the run's own dataset",
         ));
     }
-    crate::report::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
+    crate::files::write_atomic(&run.join("config.toml"), cfg.resolved_toml()?.as_bytes())?;
 
     let mut log = RunLog::open(
         &run,
@@ -784,7 +761,7 @@ pub(super) fn train_loaded(
         let metrics = agent.update(&batch)?;
         let last = step == t.steps || opts.stop_after == Some(step);
         // Ctrl-C / SIGTERM: log and checkpoint this step, skip the evaluation, stop.
-        interrupted = super::interrupt::requested();
+        interrupted = crate::interrupt::requested();
         let log_now = step.is_multiple_of(t.log_every) || last || interrupted;
         let ckpt_now = step.is_multiple_of(t.checkpoint_every) || last || interrupted;
         if log_now || ckpt_now {
@@ -825,7 +802,7 @@ pub(super) fn train_loaded(
 /// The error of a run stopped by Ctrl-C / SIGTERM at `step` with its checkpoint written;
 /// `extra` goes into the resume command (`--seeds …`).
 pub(super) fn stopped_at(run: &Path, step: u64, steps: u64, extra: &str) -> Error {
-    super::interrupt::stopped(
+    crate::interrupt::stopped(
         format!(
             "{} stopped at step {step} of {steps}, with a checkpoint of that step",
             run.display()
@@ -1092,7 +1069,7 @@ pub fn write_plots(run: &Path) -> Result<Vec<PathBuf>> {
     }
     if !out.is_empty() {
         let text = serde_json::to_string_pretty(&serde_json::Value::Object(ranges)).expect("json");
-        crate::report::write_atomic(&dir.join("ranges.json"), text.as_bytes())?;
+        crate::files::write_atomic(&dir.join("ranges.json"), text.as_bytes())?;
     }
     Ok(out)
 }

@@ -242,3 +242,22 @@ impl indicatif::TermLike for PlainLines {
         Ok(())
     }
 }
+
+/// The training progress bar (hidden with `quiet`), positioned at `start`.
+pub fn progress_bar(
+    quiet: bool,
+    total: u64,
+    start: u64,
+    message: String,
+) -> indicatif::ProgressBar {
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        new_bar(total)
+    };
+    bar.set_style(bar_style("steps"));
+    bar.set_message(message);
+    bar.set_position(start);
+    bar.reset_eta();
+    bar
+}
