@@ -12,6 +12,7 @@
 //!   writes only the chunks that changed since the last).
 //! - `h5`: shared HDF5 reading/writing helpers.
 
+pub mod batch;
 pub mod collect;
 pub mod columns;
 pub mod d4rl;

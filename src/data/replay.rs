@@ -11,8 +11,8 @@
 //! through a checkpoint, so an online run resumes with the experience it had and draws the
 //! batches it would have drawn.
 
+use super::batch::{AgentDims, Batch};
 use super::columns::{WriteStats, read_columns, take_column, write_columns};
-use crate::agents::{AgentDims, Batch};
 use crate::error::{Error, Result};
 use crate::rng::StreamRng;
 use rand::{Rng, SeedableRng};
