@@ -6,12 +6,80 @@
 //! The checkpoint is trained here first (small: 100k rows, 64-wide networks, 2k steps) so the
 //! bench needs nothing on disk; each evaluation is one HiGOC episode, the settings a grid over
 //! K, H, the replanning radius and the final-approach radius.
+//!
+//! With `SUBGOAL_BENCH_PLANNER_DEVICE=wgpu` (the GPU pack, `tools/gpu-check`) it measures the
+//! planner device instead: one sweep of 8 settings × 3 seeds at larger K (1024, 4096) with the
+//! spec's `planner_device = "cpu"` and the same sweep with the device, ratio = CPU / device
+//! wall time. `SUBGOAL_BIN` names the `subgoal` binary where it is not where it was built.
 
 use std::process::Command;
 use std::time::Instant;
 
 fn subgoal() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_subgoal"))
+    match std::env::var_os("SUBGOAL_BIN") {
+        Some(bin) => Command::new(bin),
+        None => Command::new(env!("CARGO_BIN_EXE_subgoal")),
+    }
+}
+
+/// A plan-sweep spec over `ckpt` with these axes.
+fn plan_spec(ckpt: &std::path::Path, device: &str, axes: &[(&str, String)]) -> String {
+    let mut text = format!(
+        "kind = \"plan\"\nrun = {:?}\nmetric = \"higoc.success_rate\"\nseeds = [0, 1, 2]\nplanner_device = {device:?}\n[axes]\n",
+        ckpt.display().to_string()
+    );
+    for (key, values) in axes {
+        text.push_str(&format!("\"{key}\" = {values}\n"));
+    }
+    text
+}
+
+/// The wall time of `subgoal sweep run` on `spec` into `out`.
+fn timed_sweep(spec: &std::path::Path, out: &std::path::Path) -> f64 {
+    let t = Instant::now();
+    run(subgoal()
+        .args(["sweep", "run", "--spec"])
+        .arg(spec)
+        .arg("--out")
+        .arg(out));
+    t.elapsed().as_secs_f64()
+}
+
+/// The planner-device comparison (module docs).
+fn device_sweeps(root: &std::path::Path, ckpt: &std::path::Path, device: &str) {
+    // SUBGOAL_BENCH_QUICK (a dry run of the pack on a software adapter): one setting.
+    let quick = std::env::var_os("SUBGOAL_BENCH_QUICK").is_some();
+    let axes = if quick {
+        [
+            ("planner.cem.samples", "[256]".to_string()),
+            ("planner.cem.horizon", "[5]".to_string()),
+            ("planner.final_approach_radius", "[1.0]".to_string()),
+        ]
+    } else {
+        [
+            ("planner.cem.samples", "[1024, 4096]".to_string()),
+            ("planner.cem.horizon", "[5, 10]".to_string()),
+            ("planner.final_approach_radius", "[1.0, 2.0]".to_string()),
+        ]
+    };
+    let trials = if quick {
+        "3 trials (1 setting × 3 seeds, K 256, H 5)"
+    } else {
+        "24 trials (8 settings × 3 seeds, K 1024/4096, H 5/10)"
+    };
+    let mut wall = Vec::new();
+    for d in ["cpu", device] {
+        let spec = root.join(format!("spec-{d}.toml"));
+        std::fs::write(&spec, plan_spec(ckpt, d, &axes)).unwrap();
+        wall.push(timed_sweep(&spec, &root.join(format!("sweep-{d}"))));
+    }
+    println!(
+        "[ratio] sweep_plan on {device}: {trials} — CPU planner {:.1} s vs {device} planner \
+         {:.1} s = {:.2}× faster",
+        wall[0],
+        wall[1],
+        wall[0] / wall[1]
+    );
 }
 
 fn run(cmd: &mut Command) {
@@ -66,6 +134,11 @@ methods = ["higoc"]
         .arg(&config)
         .arg("--out")
         .arg(&ckpt));
+    if let Ok(device) = std::env::var("SUBGOAL_BENCH_PLANNER_DEVICE") {
+        device_sweeps(&root, &ckpt, &device);
+        let _ = std::fs::remove_dir_all(&root);
+        return;
+    }
 
     let samples = [64, 128, 256, 512];
     let horizons = [3, 5];
@@ -75,22 +148,23 @@ methods = ["higoc"]
     let spec = root.join("spec.toml");
     std::fs::write(
         &spec,
-        format!(
-            "kind = \"plan\"\nrun = {:?}\nmetric = \"higoc.success_rate\"\nseeds = {seeds:?}\n[axes]\n\"planner.cem.samples\" = {samples:?}\n\"planner.cem.horizon\" = {horizons:?}\n\"planner.replan_radius\" = {radii:?}\n\"planner.final_approach_radius\" = {approach:?}\n",
-            ckpt.display().to_string()
+        plan_spec(
+            &ckpt,
+            "cpu",
+            &[
+                ("planner.cem.samples", format!("{samples:?}")),
+                ("planner.cem.horizon", format!("{horizons:?}")),
+                ("planner.replan_radius", format!("{radii:?}")),
+                ("planner.final_approach_radius", format!("{approach:?}")),
+            ],
         ),
     )
     .unwrap();
     let settings = samples.len() * horizons.len() * radii.len() * approach.len();
     assert_eq!(settings, 64);
+    assert_eq!(seeds.len(), 3, "plan_spec's seed axis");
 
-    let t = Instant::now();
-    run(subgoal()
-        .args(["sweep", "run", "--spec"])
-        .arg(&spec)
-        .arg("--out")
-        .arg(root.join("sweep")));
-    let sweep_s = t.elapsed().as_secs_f64();
+    let sweep_s = timed_sweep(&spec, &root.join("sweep"));
 
     // The same 192 evaluations, one `subgoal plan` process each, on a copy of the run whose
     // [planner] section is rewritten per setting.

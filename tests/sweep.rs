@@ -169,6 +169,21 @@ fn expansion_is_deterministic_and_ids_depend_only_on_settings() {
             "{err}"
         );
     }
+    // A plan sweep chooses its planner's device; a train sweep has none to choose.
+    let spec: subgoal::sweep::spec::SweepSpec = toml::from_str(
+        "kind = \"plan\"\nrun = \"runs/x\"\nmetric = \"higoc.success_rate\"\nplanner_device = \"wgpu\"\n",
+    )
+    .unwrap();
+    assert_eq!(spec.planner_device, subgoal::nn::device::DeviceChoice::Wgpu);
+    let train = write(
+        &dir,
+        "train-device.toml",
+        &spec_text(&base, "planner_device = \"wgpu\"\n"),
+    );
+    match LoadedSpec::load(&train).unwrap_err() {
+        subgoal::Error::Config { line, .. } => assert!(line.is_some()),
+        e => panic!("{e:?}"),
+    }
 }
 
 /// The error of `Sweep::create` for a spec with `extra` (after `base`, `seeds`) and the

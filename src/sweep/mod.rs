@@ -527,7 +527,7 @@ impl Sweep {
                 run,
                 None,
                 None,
-                crate::nn::device::DeviceChoice::Cpu,
+                self.spec.spec.planner_device,
                 true,
             )?)),
             _ => Ok(None),

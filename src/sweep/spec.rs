@@ -157,6 +157,10 @@ pub struct SweepSpec {
     /// GPU's memory holds fewer members.
     #[serde(default)]
     pub max_members: Option<usize>,
+    /// `kind = "plan"`: where the trials' CEM planners run (`cpu`, the default; `wgpu`, the
+    /// WGSL kernels; `auto`). A train sweep's trials plan as their configs say.
+    #[serde(default)]
+    pub planner_device: crate::nn::device::DeviceChoice,
     #[serde(default)]
     pub slurm: SlurmSection,
 }
@@ -468,7 +472,17 @@ impl LoadedSpec {
                     });
                 }
             }
-            SweepKind::Train => {}
+            SweepKind::Train => {
+                if spec.planner_device != crate::nn::device::DeviceChoice::Cpu {
+                    return Err(err(
+                        "planner_device",
+                        "`planner_device` chooses a plan sweep's planner; a train sweep's \
+                         trials plan as their configs say"
+                            .into(),
+                        "remove it, or use kind = \"plan\" on a trained run",
+                    ));
+                }
+            }
         }
         Ok((spec, text))
     }
