@@ -182,20 +182,14 @@ macro_rules! member_nets {
                     single.$net = $crate::agents::Slot::new(net);
                 )+
                 $($(
-                    single.$target = $crate::agents::Slot::new(member(
-                        &*self.$target,
-                        (*single.$target).clone(),
-                        e,
-                        count,
-                    ));
+                    single.$target = $crate::agents::Slot::new(
+                        member(&*self.$target, (*single.$target).clone(), e, count),
+                    );
                 )+)?
                 $($(
-                    single.$snap = $crate::agents::Slot::new(member(
-                        &*self.$snap,
-                        (*single.$snap).clone(),
-                        e,
-                        count,
-                    ));
+                    single.$snap = $crate::agents::Slot::new(
+                        member(&*self.$snap, (*single.$snap).clone(), e, count),
+                    );
                 )+)?
                 Ok(())
             }
