@@ -200,7 +200,7 @@ fn seeds_three_ways_of(algo: &str) {
             &subgoal::train::TrainOptions {
                 config: Some(config.clone()),
                 out: dir.join(format!("jobs-{jobs}")),
-                jobs,
+                online_members: subgoal::train::runner::OnlineMembers::from_jobs(Some(jobs)),
                 quiet: true,
                 ..Default::default()
             },

@@ -679,7 +679,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 sets,
                 stop_after: None,
                 quiet: false,
-                jobs: jobs.unwrap_or(0),
+                online_members: subgoal::train::runner::OnlineMembers::from_jobs(jobs),
                 progress: None,
                 lockstep: None,
             };

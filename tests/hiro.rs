@@ -1528,7 +1528,7 @@ fn online_seeds_train_one_run_per_seed_and_resume_each_where_it_is() {
         &TrainOptions {
             config: Some(file.clone()),
             out: side.clone(),
-            jobs: 2,
+            online_members: subgoal::train::runner::OnlineMembers::Separate(2),
             quiet: true,
             ..TrainOptions::default()
         },

@@ -34,6 +34,7 @@ use super::checkpoint;
 use super::config::ExperimentConfig;
 use super::lockstep::{Lockstep, LockstepSeat};
 use super::online::{OnlineAlgorithm, OnlineSection};
+use super::runner::OnlineMembers;
 use super::runner::{
     RowReturns, RunLog, Sampling, TrainOptions, TrainSummary, already_done, empty_batch,
     goal_space, load_dataset, normalizer, resume_is_done, run_err,
@@ -133,7 +134,7 @@ pub fn train_seeds(opts: &TrainOptions, seeds: &[u64]) -> Result<Vec<TrainSummar
     let summaries = if let Some(base) = online_base(opts, &runs)? {
         train_online_seeds(opts, seeds, &runs, base)?
     } else {
-        if opts.jobs > 0 && !opts.quiet {
+        if matches!(opts.online_members, OnlineMembers::Separate(_)) && !opts.quiet {
             eprintln!(
                 "note: --jobs trains online members as separate runs; these offline seeds \
                  train as one batched model"
@@ -221,10 +222,10 @@ fn lockstep_levels(
 }
 
 /// `--seeds` on an online experiment: member e trains into `runs[e]` with
-/// `train.seed = seeds[e]`, the run it would train alone. With `opts.jobs` 0 (the default)
-/// the members train side by side in lockstep, their agents one batched model (HIRO: one per
-/// level; [`super::lockstep`], [`lockstep_levels`]); otherwise as separate runs, `opts.jobs`
-/// of them side by side (each steps its own env copies on its config's threads). On
+/// `train.seed = seeds[e]`, the run it would train alone. With [`OnlineMembers::Lockstep`]
+/// (the default) the members train side by side in lockstep, their agents one batched model
+/// (HIRO: one per level; [`super::lockstep`], [`lockstep_levels`]); with
+/// [`OnlineMembers::Separate`]`(n)` as separate runs, n of them side by side (each steps its own env copies on its config's threads). On
 /// `--resume` each member goes on
 /// as `subgoal train --resume` would take it (a finished one is done, one a Ctrl-C stopped
 /// continues from its checkpoint, exactly on the CPU), and one with no checkpoint yet (not
@@ -251,15 +252,18 @@ pub fn train_online_seeds(
     let online = base.online.as_ref().expect("an online experiment");
     // The members' bars (drawn when more than one trains at a time), which notes go above.
     let group = crate::progress::new_group();
-    let levels = if opts.jobs == 0 && seeds.len() > 1 {
+    let lockstep = opts.online_members == OnlineMembers::Lockstep;
+    let levels = if lockstep && seeds.len() > 1 {
         lockstep_levels(online, runs, opts.quiet, &group)
     } else {
         Vec::new()
     };
-    let jobs = match levels.is_empty() {
-        false => seeds.len(),
-        true if opts.jobs == 0 && online.algorithm == OnlineAlgorithm::Hiro => 1,
-        true => opts.jobs.clamp(1, seeds.len().max(1)),
+    let jobs = match (levels.is_empty(), opts.online_members) {
+        (false, _) => seeds.len(),
+        // Lockstep with no batched levels (one member, or HIRO members whose warm-up lies
+        // within a copy's first c steps): one after another.
+        (true, OnlineMembers::Lockstep) => 1,
+        (true, OnlineMembers::Separate(n)) => n.clamp(1, seeds.len().max(1)),
     };
     let bars = (jobs > 1 && !opts.quiet).then_some(group);
     // Above the bars, and also where they are hidden (a log file: `println` would drop it).

@@ -59,16 +59,35 @@ pub struct TrainOptions {
     pub stop_after: Option<u64>,
     /// No progress bar.
     pub quiet: bool,
-    /// `--seeds` on an online experiment: 0 (the default) trains the members as one batched
-    /// model in lockstep (`train::lockstep`; HIRO whose warmup is within a copy's first c
-    /// steps: one after another); N ≥ 1 trains them as separate runs, N side by side.
-    /// Offline members always train as one batched model.
-    pub jobs: usize,
+    /// How `--seeds` trains an online experiment's members (offline members always train as
+    /// one batched model).
+    pub online_members: OnlineMembers,
     /// Draw the progress bar in this group of bars (members trained side by side).
     pub progress: Option<indicatif::MultiProgress>,
     /// An online member's place among lockstep members (`train::lockstep`), set by
     /// `train_seeds`: its agent (HIRO: each level) trains in their batched model.
     pub lockstep: Option<super::lockstep::LockstepSeat>,
+}
+
+/// How `--seeds` trains the members of an online experiment.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum OnlineMembers {
+    /// As one batched model in lockstep (`train::lockstep`; HIRO members whose warm-up lies
+    /// within a copy's first c steps train one after another instead).
+    #[default]
+    Lockstep,
+    /// As separate runs, this many side by side (`--jobs N`, N ≥ 1).
+    Separate(usize),
+}
+
+impl OnlineMembers {
+    /// `--jobs`: absent or 0 is lockstep, N ≥ 1 separate runs N at a time.
+    pub fn from_jobs(jobs: Option<usize>) -> Self {
+        match jobs {
+            None | Some(0) => Self::Lockstep,
+            Some(n) => Self::Separate(n),
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
