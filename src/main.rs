@@ -364,7 +364,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Export { run, out } => {
-            check_run_folder(&run)?;
+            subgoal::train::run_folder::check_run_folder(&run)?;
             let s = subgoal::train::export::export_run(&run, &out)?;
             println!(
                 "exported the {} policy of {} (step {}, env {}) to {}; max |exported − agent| on the reference rows = {:.1e}",
@@ -482,7 +482,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 quiet: false,
                 run: run.clone(),
             };
-            check_run_folder(&run)?;
+            subgoal::train::run_folder::check_run_folder(&run)?;
             // A `--seeds` folder: every member, and the mean ± std over seeds.
             let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
                 && !subgoal::train::runner::member_runs(&run).is_empty();
@@ -609,7 +609,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             // `train` and `train_seeds` hold the folder's lock while they train.
             if resume {
-                check_resume(&out, seeds.is_some())?;
+                subgoal::train::run_folder::check_resume(&out, seeds.is_some())?;
             }
             if resume && config.is_some() {
                 eprintln!(
@@ -698,7 +698,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 subgoal::train::checkpoint::Saved::Last
             };
-            check_run_folder(&run)?;
+            subgoal::train::run_folder::check_run_folder(&run)?;
             // A `--seeds` run folder: every member, and the mean ± std over seeds.
             let seeds_run = subgoal::train::checkpoint::checkpoint_dir(&run).is_none()
                 && !subgoal::train::runner::member_runs(&run).is_empty();
@@ -810,104 +810,4 @@ fn write_video(
         frames.len()
     );
     Ok(())
-}
-
-/// `eval --run` / `plan --run` on a folder that does not exist, or on a sweep folder.
-fn check_run_folder(run: &std::path::Path) -> anyhow::Result<()> {
-    let err = |message: String, fix: String| subgoal::Error::Run {
-        path: run.to_path_buf(),
-        message,
-        fix,
-    };
-    if !run.exists() {
-        return Err(err(
-            "does not exist".into(),
-            "check the path: pass the --out folder of a `subgoal train` run".into(),
-        )
-        .into());
-    }
-    if run.join("spec.toml").is_file() && run.join("trials").is_dir() {
-        let mut ids: Vec<String> = std::fs::read_dir(run.join("trials"))
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter(|e| e.path().join("run").is_dir())
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .collect();
-        ids.sort();
-        let example = ids
-            .first()
-            .map(|id| {
-                format!(
-                    " (e.g. --run {})",
-                    run.join("trials").join(id).join("run").display()
-                )
-            })
-            .unwrap_or_default();
-        return Err(err(
-            "this is a sweep folder (spec.toml, trials/), not a run".into(),
-            format!(
-                "pass one trial's run: --run {}{example}; `subgoal sweep report {}` summarises them all",
-                run.join("trials").join("<id>").join("run").display(),
-                run.display()
-            ),
-        )
-        .into());
-    }
-    if subgoal::train::checkpoint::checkpoint_dir(run).is_none()
-        && subgoal::train::checkpoint::checkpoint_dir(&run.join("run")).is_some()
-    {
-        return Err(err(
-            "no checkpoint here, but its run/ folder has one (a sweep trial or a demo folder)"
-                .into(),
-            format!("pass --run {}", run.join("run").display()),
-        )
-        .into());
-    }
-    Ok(())
-}
-
-/// `train --resume` on a folder that does not exist, or on a `--seeds` folder without
-/// `--seeds` (its members are `seed-<s>/`), said before training looks for a checkpoint.
-fn check_resume(out: &std::path::Path, seeds_given: bool) -> anyhow::Result<()> {
-    if !out.exists() {
-        return Err(subgoal::Error::Run {
-            path: out.to_path_buf(),
-            message: "--resume: the folder does not exist".into(),
-            fix: "check the path, or train without --resume to start a new run there".into(),
-        }
-        .into());
-    }
-    if seeds_given || subgoal::train::checkpoint::checkpoint_dir(out).is_some() {
-        return Ok(());
-    }
-    let seeds: Vec<u64> = subgoal::train::runner::member_runs(out)
-        .into_iter()
-        .map(|(s, _)| s)
-        .collect();
-    if seeds.is_empty() {
-        return Ok(());
-    }
-    let contiguous = seeds.windows(2).all(|w| w[1] == w[0] + 1);
-    let text = if contiguous && seeds.len() > 1 {
-        format!("{}..{}", seeds[0], seeds[seeds.len() - 1] + 1)
-    } else {
-        seeds
-            .iter()
-            .map(u64::to_string)
-            .collect::<Vec<_>>()
-            .join(",")
-    };
-    Err(subgoal::Error::Run {
-        path: out.to_path_buf(),
-        message: format!(
-            "--resume: this is a --seeds folder with {} member runs (seed-<s>/), not one run",
-            seeds.len()
-        ),
-        fix: format!(
-            "resume them together: subgoal train --out {} --seeds {text} --resume",
-            out.display()
-        ),
-    }
-    .into())
 }

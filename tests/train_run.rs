@@ -1576,3 +1576,55 @@ fn init_from_starts_an_offline_run_from_an_earlier_runs_networks_at_its_own_sett
     );
     assert!(train(&opts(&wrong, &dir.join("wrong"))).is_err());
 }
+
+#[test]
+fn folder_checks_tell_a_run_from_a_sweep_a_demo_and_a_seeds_folder() {
+    use subgoal::train::run_folder::{check_resume, check_run_folder};
+    let dir = scratch("folder-checks");
+    let fix_of = |r: subgoal::Result<()>| match r {
+        Err(Error::Run { fix, .. }) => fix,
+        other => panic!("{other:?}"),
+    };
+    // A checkpoint folder is what makes a run (checkpoint_dir finds `checkpoint/`).
+    let make_run = |run: &Path| std::fs::create_dir_all(run.join("checkpoint")).unwrap();
+
+    let missing = dir.join("missing");
+    assert!(matches!(check_run_folder(&missing), Err(Error::Run { path, .. }) if path == missing));
+    assert!(matches!(
+        check_resume(&missing, false),
+        Err(Error::Run { .. })
+    ));
+
+    let run = dir.join("run");
+    make_run(&run);
+    check_run_folder(&run).unwrap();
+    check_resume(&run, false).unwrap();
+
+    // A sweep folder: the fix names one of its trials' runs.
+    let sweep = dir.join("sweep");
+    std::fs::create_dir_all(sweep.join("trials/abc/run")).unwrap();
+    std::fs::write(sweep.join("spec.toml"), "").unwrap();
+    let fix = fix_of(check_run_folder(&sweep));
+    assert!(
+        fix.contains(&sweep.join("trials/abc/run").display().to_string()),
+        "{fix}"
+    );
+
+    // A demo folder (or a trial): its run/ holds the checkpoint.
+    let demo = dir.join("demo");
+    make_run(&demo.join("run"));
+    let fix = fix_of(check_run_folder(&demo));
+    assert!(
+        fix.contains(&demo.join("run").display().to_string()),
+        "{fix}"
+    );
+
+    // A --seeds folder resumed without --seeds: the fix gives the seeds as a range.
+    let seeds = dir.join("seeds");
+    for s in [3, 4, 5] {
+        make_run(&seeds.join(format!("seed-{s}")));
+    }
+    let fix = fix_of(check_resume(&seeds, false));
+    assert!(fix.contains("--seeds 3..6 --resume"), "{fix}");
+    check_resume(&seeds, true).unwrap();
+}

@@ -14,6 +14,7 @@ pub mod lockstep;
 pub mod members;
 pub mod online;
 pub mod overrides;
+pub mod run_folder;
 pub mod run_record;
 pub mod runner;
 
