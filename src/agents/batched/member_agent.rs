@@ -634,19 +634,31 @@ pub(in crate::agents) fn save_member<A: MemberAgent>(agent: &A, dir: &Path) -> R
     })
 }
 
-/// [`Agent::load`] of a [`MemberAgent`]. `same_arch(dir, ours, theirs)` checks that the
-/// checkpoint's networks have this agent's shapes; everything is read before anything is
-/// replaced, so a failed load changes nothing, and the checkpoint's seed and step count then
-/// drive the restored noise streams.
+/// A checkpoint's meta and networks for `agent`, checked by `same_arch(dir, ours, theirs)`
+/// (the checkpoint's networks have this agent's shapes); nothing of `agent` is replaced.
+fn read_member<A: MemberAgent>(
+    agent: &A,
+    dir: &Path,
+    same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
+) -> Result<(CheckpointMeta<A::Config>, A::Nets)> {
+    let s = agent.state();
+    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims), A::LEGACY_CONFIG)?;
+    same_arch(dir, &s.config, &meta.config)?;
+    let nets = s.nets.load(dir, &s.train)?;
+    Ok((meta, nets))
+}
+
+/// [`Agent::load`] of a [`MemberAgent`]: everything is read ([`read_member`]) before anything
+/// is replaced, so a failed load changes nothing, and the checkpoint's seed and step count
+/// then drive the restored noise streams.
 pub(in crate::agents) fn load_member<A: MemberAgent>(
     agent: &mut A,
     dir: &Path,
     same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
 ) -> Result<()> {
+    let (meta, nets) = read_member(agent, dir, same_arch)?;
     let s = agent.state_mut();
-    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims), A::LEGACY_CONFIG)?;
-    same_arch(dir, &s.config, &meta.config)?;
-    s.nets = s.nets.load(dir, &s.train)?;
+    s.nets = nets;
     s.norm = meta.normalizer;
     s.config = s.config.with_seed(meta.seed);
     s.restart_at(meta.steps);
@@ -657,17 +669,15 @@ pub(in crate::agents) fn load_member<A: MemberAgent>(
 }
 
 /// [`Agent::start_from`] of a [`MemberAgent`]: the checkpoint's networks and normaliser
-/// (checked as [`load_member`] checks them), this agent's config, seed and step count, fresh
+/// (read as [`load_member`] reads them), this agent's config, seed and step count, fresh
 /// optimizers.
 pub(in crate::agents) fn start_member_from<A: MemberAgent>(
     agent: &mut A,
     dir: &Path,
     same_arch: impl FnOnce(&Path, &A::Config, &A::Config) -> Result<()>,
 ) -> Result<()> {
+    let (meta, mut nets) = read_member(agent, dir, same_arch)?;
     let s = agent.state_mut();
-    let meta: CheckpointMeta<A::Config> = read_meta(dir, A::NAME, Some(s.dims), A::LEGACY_CONFIG)?;
-    same_arch(dir, &s.config, &meta.config)?;
-    let mut nets = s.nets.load(dir, &s.train)?;
     nets.fresh_optimizers(&s.train);
     s.nets = nets;
     s.norm = meta.normalizer;
