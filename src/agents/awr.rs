@@ -90,7 +90,9 @@ pub struct AwrConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bootstrap_w: Option<f64>,
     /// Updates between recomputations of the returns with the current V (Monte Carlo
-    /// returns never change and are computed once).
+    /// returns never change and are computed once). Each one runs V over every row: on a
+    /// 1M-row dataset about 5.6 s on two busy CPU cores against ~4.6 ms per update, so at
+    /// 500 a CPU run takes about 3× as long as at 5000 (a GPU makes it cheap).
     pub returns_refresh_every: u64,
     /// Normalise each batch's advantages to zero mean and unit std (+1e-5) before the
     /// exponential, as Peng et al.'s code does, so β is in units of the batch's spread.
